@@ -1,0 +1,160 @@
+"""The REST contract v1 (DESIGN §3): paths, headers, and the JSON bodies, shared by server and client.
+
+Single tile: ``GET|HEAD|PUT /v1/maps/{map_id}/tiles/{tx}/{ty}`` with raw payload bytes.
+Batch: ``POST /v1/maps/{map_id}/tiles:read`` (JSON :class:`BatchReadRequest` → batch body of
+:class:`BatchReadItem`) and ``POST /v1/maps/{map_id}/tiles:write`` (batch body of
+:class:`BatchWriteItem` → JSON :class:`BatchWriteResponse`).  Each tile in a batch succeeds or
+fails on its own, with the same conditional rules as the single-tile request.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from contract.geometry import GridSpec, TileKey
+
+API_PREFIX = "/v1"
+MAP_ID_PATTERN = r"^[a-z0-9][a-z0-9._-]{0,63}$"
+
+TILE_MEDIA_TYPE = "application/octet-stream"
+BATCH_MEDIA_TYPE = "application/x-nmp-tile-batch"
+WRITER_HEADER = "X-NMP-Writer"
+# An opaque client-chosen id per logical write: a retried PUT whose first try did commit gets
+# that commit back instead of a 412 (so a lost response never makes the client re-apply).
+IDEMPOTENCY_HEADER = "Idempotency-Key"
+
+
+def map_path(map_id: str) -> str:
+    return f"{API_PREFIX}/maps/{map_id}"
+
+
+def tile_path(map_id: str, key: TileKey) -> str:
+    return f"{API_PREFIX}/maps/{map_id}/tiles/{key.tx}/{key.ty}"
+
+
+def batch_read_path(map_id: str) -> str:
+    return f"{API_PREFIX}/maps/{map_id}/tiles:read"
+
+
+def batch_write_path(map_id: str) -> str:
+    return f"{API_PREFIX}/maps/{map_id}/tiles:write"
+
+
+def tiles_path(map_id: str) -> str:
+    return f"{API_PREFIX}/maps/{map_id}/tiles"
+
+
+def commits_path(map_id: str) -> str:
+    return f"{API_PREFIX}/maps/{map_id}/commits"
+
+
+class MapConfig(BaseModel):
+    """Configuration of a map layer (the body of ``PUT /v1/maps/{map_id}``)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    resolution_m: float = Field(0.3, gt=0, le=100, description="metres per prior cell")
+    tile_cells: int = Field(128, ge=4, le=1024, description="cells per tile side (T)")
+    channels: int = Field(64, ge=1, le=1024, description="feature channels (C)")
+    dtype: Literal["float16"] = "float16"
+
+    def grid(self) -> GridSpec:
+        return GridSpec(self.resolution_m, self.tile_cells, self.channels)
+
+
+class MapInfo(BaseModel):
+    map_id: str
+    config: MapConfig
+    tiles: int = Field(description="tiles stored")
+    bytes: int = Field(description="payload bytes stored (uncompressed)")
+    commits: int = Field(description="commits in the log")
+
+
+class MapList(BaseModel):
+    maps: list[MapInfo]
+
+
+class TileEntry(BaseModel):
+    tx: int
+    ty: int
+    etag: str
+
+
+class TileListing(BaseModel):
+    map_id: str
+    tiles: list[TileEntry]
+
+
+class Commit(BaseModel):
+    """One entry of the commit log: every successful write appends one."""
+
+    seq: int = Field(description="position in the map's log, increasing")
+    map_id: str
+    tx: int
+    ty: int
+    base_etag: str | None = Field(description="the version this write replaced (None for a create)")
+    etag: str
+    writer: str
+    time: datetime
+    sha256: str = Field(description="hex SHA-256 of the stored payload bytes")
+
+
+class CommitLog(BaseModel):
+    map_id: str
+    commits: list[Commit]
+    next_after: int | None = Field(None, description="pass as ?after= for the next page; None at the end")
+
+
+class BatchReadTile(BaseModel):
+    tx: int
+    ty: int
+    if_none_match: str | None = Field(None, description="an ETag the client holds: 304 if still current")
+
+
+class BatchReadRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    tiles: list[BatchReadTile] = Field(max_length=256)
+
+
+class BatchReadItem(BaseModel):
+    """Header item of a batch-read response; ``length`` bytes of payload follow for status 200."""
+
+    tx: int
+    ty: int
+    status: Literal[200, 304, 404]
+    etag: str | None = None
+
+
+class BatchWriteItem(BaseModel):
+    """Header item of a batch-write request; exactly one of ``if_match`` / ``if_none_match`` is required."""
+
+    model_config = ConfigDict(extra="forbid")
+    tx: int
+    ty: int
+    if_match: str | None = None
+    if_none_match: Literal["*"] | None = None
+    idempotency_key: str | None = None
+    length: int = Field(ge=0)
+
+
+class BatchWriteResult(BaseModel):
+    tx: int
+    ty: int
+    status: int = Field(description="200 replaced, 201 created, 412 stale or existing, 428 no condition, 4xx invalid")
+    etag: str | None = Field(None, description="the new ETag on success, the current one on 412")
+    error: str | None = None
+
+
+class BatchWriteResponse(BaseModel):
+    tiles: list[BatchWriteResult]
+
+
+class ErrorBody(BaseModel):
+    """Every 4xx/5xx carries this JSON."""
+
+    error: str = Field(description="a stable machine-readable code, e.g. 'precondition_failed'")
+    detail: str = Field(description="what was wrong, for a person")
+    etag: str | None = Field(None, description="the tile's current ETag, on 412")
