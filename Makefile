@@ -1,0 +1,32 @@
+# The two commands of the README:  `make demo` (the main job)  and  `make test` (the tests; CI runs it).
+# Both create the virtual environment on first use, from pyproject.toml alone.
+PYTHON ?= python3.11
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed-stamp
+
+.PHONY: demo test fleet lint clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+# Replay the example drive twice through the embedded tile server: the second run reads the prior the first wrote.
+demo: $(STAMP)
+	$(BIN)/nmp-client replay examples/straight-road/scene.json --out out/demo/run-1
+	$(BIN)/nmp-client replay examples/straight-road/scene.json --out out/demo/run-2
+	$(BIN)/python -c "import json; [print(r, json.load(open(f'out/demo/{r}/summary.json'))['prior']) for r in ('run-1', 'run-2')]"
+
+test: $(STAMP)
+	$(BIN)/python -m pytest
+
+fleet: $(STAMP)
+	$(BIN)/nmp-client fleet examples/straight-road/scene.json --vehicles 8 --out out/fleet
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+
+clean:
+	rm -rf out .nmp

@@ -1,0 +1,127 @@
+"""``nmp-client``: replay recorded drives through the vehicle runtime, one car or a fleet.
+
+Without ``--server`` an embedded tile server is started on 127.0.0.1 over a persistent local
+Zarr store (``--store``, default ``.nmp/store``), so a second run reads the prior the first wrote.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import sys
+from contextlib import contextmanager
+from pathlib import Path
+
+import httpx
+
+from client.embedded import EmbeddedServer
+from client.errors import ClientError
+from client.fleet import run_fleet
+from client.inference import load_frozen_model
+from client.replay import ReplayOptions, public_summary, replay_scene
+from contract.scene import SceneError, load_scene
+
+DEFAULT_STORE = Path(".nmp/store")
+
+
+@contextmanager
+def _server(url: str | None, store: Path, out: Path):
+    if url:
+        yield url.rstrip("/")
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    server = EmbeddedServer(store, log_path=out / "server.log")
+    print(f"embedded tile server on {server.url} over store {store} (log: {out / 'server.log'})", file=sys.stderr)
+    with server as base_url:
+        yield base_url
+
+
+def _model(args):
+    model = load_frozen_model(args.checkpoint)
+    if not model.trained:
+        print(
+            "WARNING: the model weights are UNTRAINED (fresh initialisation): the pipeline runs end to end,"
+            " but predictions and mIoU are not meaningful.",
+            file=sys.stderr,
+        )
+    return model
+
+
+def cmd_replay(args) -> int:
+    loaded = load_scene(args.scene)
+    model = _model(args)
+    out = args.out or Path("out") / loaded.scene.scene_id
+
+    async def go(url: str) -> dict:
+        async with httpx.AsyncClient(base_url=url, timeout=60.0) as http:
+            options = ReplayOptions(out_dir=out, writer=args.writer, pictures=not args.no_pictures)
+            return await replay_scene(loaded, model, http, options)
+
+    with _server(args.server, args.store, out) as url:
+        summary = asyncio.run(go(url))
+    _report(public_summary(summary), out / "summary.json")
+    return 0
+
+
+def cmd_fleet(args) -> int:
+    scenes = [load_scene(p) for p in args.scenes]
+    model = _model(args)
+    out = args.out or Path("out") / "fleet"
+    with _server(args.server, args.store, out) as url:
+        summary = asyncio.run(
+            run_fleet(scenes, args.vehicles, model, url, out_dir=out, pictures=args.pictures, progress=True)
+        )
+    brief = {k: v for k, v in summary.items() if k != "per_vehicle"}
+    _report(brief, out / "fleet_summary.json")
+    return 0 if summary["audit_ok"] else 1
+
+
+def _report(summary: dict, path: Path) -> None:
+    print(json.dumps(summary, indent=2))
+    print(f"wrote {path}", file=sys.stderr)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="nmp-client", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("-v", "--verbose", action="store_true", help="log uploader and cache events")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    def common(sp: argparse.ArgumentParser) -> None:
+        sp.add_argument("--server", help="tile service base URL (default: start an embedded one on loopback)")
+        sp.add_argument("--store", type=Path, default=DEFAULT_STORE, help="store of the embedded server (default: %(default)s)")
+        sp.add_argument("--out", type=Path, help="output folder (default: out/<scene id> or out/fleet)")
+        sp.add_argument("--checkpoint", type=Path, help="model checkpoint (default: the one shipped in model/checkpoints)")
+
+    r = sub.add_parser("replay", help="replay one scene.json through one vehicle")
+    r.add_argument("scene", type=Path, help="path to scene.json")
+    r.add_argument("--writer", default="vehicle-0", help="writer id recorded in the commit log (default: %(default)s)")
+    r.add_argument("--no-pictures", action="store_true", help="skip the per-frame PNGs")
+    common(r)
+    r.set_defaults(func=cmd_replay)
+
+    f = sub.add_parser("fleet", help="replay scenes with N vehicles at once, then audit the commit log")
+    f.add_argument("scenes", type=Path, nargs="+", help="scene.json files; vehicle i drives scenes[i % len]")
+    f.add_argument("--vehicles", type=int, default=8, help="number of vehicles (default: %(default)s)")
+    f.add_argument("--pictures", action="store_true", help="also write per-frame PNGs for every vehicle")
+    common(f)
+    f.set_defaults(func=cmd_fleet)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return args.func(args)
+    except SceneError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except ClientError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 3
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,77 @@
+"""Fleet replay: many vehicles at once against one server, then the lost-update audit of the commit log."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+from client.audit import audit_log
+from client.inference import FrozenModel
+from client.replay import ReplayOptions, public_summary, replay_scene
+from client.tiles import TileClient
+from contract.scene import LoadedScene
+
+
+async def run_fleet(
+    scenes: list[LoadedScene],
+    vehicles: int,
+    model: FrozenModel,
+    base_url: str,
+    *,
+    out_dir: Path | None = None,
+    pictures: bool = False,
+    progress: bool = True,
+    tile_cells: int = 128,
+) -> dict[str, Any]:
+    """Vehicle ``i`` replays ``scenes[i % len(scenes)]`` as writer ``vehicle-i``; all run concurrently.
+
+    The model weights are shared; one lock serialises inference (the CPU is the bottleneck
+    anyway), while fetches, uploads and rebases of all vehicles interleave freely.
+    """
+    compute_lock = asyncio.Lock()
+    limits = httpx.Limits(max_connections=4 * vehicles, max_keepalive_connections=2 * vehicles)
+    async with httpx.AsyncClient(base_url=base_url, timeout=60.0, limits=limits) as http:
+
+        async def one(i: int) -> dict[str, Any]:
+            options = ReplayOptions(
+                out_dir=None if out_dir is None else out_dir / f"vehicle-{i:02d}",
+                writer=f"vehicle-{i:02d}",
+                pictures=pictures,
+                progress=progress,
+                tile_cells=tile_cells,
+            )
+            return await replay_scene(scenes[i % len(scenes)], model, http, options, compute_lock=compute_lock)
+
+        per_vehicle = await asyncio.gather(*(one(i) for i in range(vehicles)))
+        maps = {s.scene.map_id for s in scenes}
+        audits = {}
+        for map_id in sorted(maps):
+            acked = [e for v in per_vehicle if v["map_id"] == map_id for e in v["acked_etags"]]
+            audits[map_id] = await audit_log(TileClient(http, map_id, model.grid(tile_cells)), acked)
+
+    def total(key: str) -> int:
+        return sum(v[key] for v in per_vehicle)
+
+    summary = {
+        "vehicles": vehicles,
+        "scenes": [s.scene.scene_id for s in scenes],
+        "weights": per_vehicle[0]["weights"],
+        "frames": total("frames"),
+        "conflicts": total("conflicts"),
+        "rebases": total("rebases"),
+        "tiles_written": sum(v["tiles"]["written"] for v in per_vehicle),
+        "bytes": {"down": sum(v["bytes"]["down"] for v in per_vehicle), "up": sum(v["bytes"]["up"] for v in per_vehicle)},
+        "all_uploads_committed": all(v["all_uploads_committed"] for v in per_vehicle),
+        "lost_updates": sum(a.lost_updates for a in audits.values()),
+        "audit": {m: a.model_dump() for m, a in audits.items()},
+        "audit_ok": all(a.ok for a in audits.values()),
+        "per_vehicle": [public_summary(v) for v in per_vehicle],
+    }
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "fleet_summary.json").write_text(json.dumps(summary, indent=2))
+    return summary

@@ -1,0 +1,81 @@
+"""The frozen model as the vehicle uses it: numpy in, numpy out, no gradients, one frame at a time."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from contract.geometry import BevSpec, GridSpec
+from contract.scene import Frame, LoadedScene, load_image
+from model import NMPModel
+
+
+@dataclass(frozen=True)
+class CameraBatch:
+    """One frame's surround images and calibrations, batched for the model (B = 1)."""
+
+    images: torch.Tensor  # 1 × N × 3 × h × w, float in [0, 1]
+    intrinsics: torch.Tensor  # 1 × N × 3 × 3, pixels
+    sensor2ego: torch.Tensor  # 1 × N × 4 × 4
+    raw: dict[str, np.ndarray]  # camera name → h × w × 3 uint8, for pictures
+
+    @classmethod
+    def from_frame(cls, loaded: LoadedScene, frame: Frame) -> CameraBatch:
+        cams = loaded.scene.cameras
+        raw = {c.name: load_image(loaded.image_path(frame, c.name)) for c in cams}
+        images = np.stack([raw[c.name] for c in cams]).astype(np.float32) / 255.0
+        return cls(
+            images=torch.from_numpy(images).permute(0, 3, 1, 2).unsqueeze(0),
+            intrinsics=torch.tensor([c.intrinsics for c in cams], dtype=torch.float32).unsqueeze(0),
+            sensor2ego=torch.tensor([c.sensor2ego for c in cams], dtype=torch.float32).unsqueeze(0),
+            raw=raw,
+        )
+
+
+class FrozenModel:
+    """Wraps an :class:`NMPModel` in eval mode for inference.
+
+    ``trained`` is False when the weights are a fresh initialisation; every user-facing output says so.
+    """
+
+    def __init__(self, model: NMPModel, *, trained: bool, description: str = "") -> None:
+        self.net = model.eval()
+        for p in self.net.parameters():
+            p.requires_grad_(False)
+        self.trained = trained
+        self.description = description
+
+    @property
+    def bev(self) -> BevSpec:
+        return self.net.config.bev
+
+    @property
+    def channels(self) -> int:
+        return self.net.config.channels
+
+    def grid(self, tile_cells: int = 128) -> GridSpec:
+        return GridSpec(self.bev.resolution_m, tile_cells, self.channels)
+
+    @torch.inference_mode()
+    def encode(self, cams: CameraBatch) -> np.ndarray:
+        """Images → BEV features ``o``: C × H × W float32."""
+        return self.net.encode(cams.images, cams.intrinsics, cams.sensor2ego)[0].numpy()
+
+    @torch.inference_mode()
+    def fuse(self, current: np.ndarray, prior: np.ndarray) -> np.ndarray:
+        """``(o, p_{t-1})`` → ``p_t``, each C × H × W float32."""
+        out = self.net.fuse(torch.from_numpy(current)[None], torch.from_numpy(prior)[None])
+        return out.prior_next[0].numpy()
+
+    @torch.inference_mode()
+    def decode(self, features: np.ndarray) -> np.ndarray:
+        """C × H × W → class probabilities 3 × 2H × 2W."""
+        return torch.sigmoid(self.net.decode(torch.from_numpy(features)[None]))[0].numpy()
+
+    def run(self, cams: CameraBatch, prior: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One frame: ``(o, p_t, probabilities)``."""
+        current = self.encode(cams)
+        updated = self.fuse(current, prior)
+        return current, updated, self.decode(updated)

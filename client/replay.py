@@ -1,0 +1,138 @@
+"""Replay a recorded drive through one vehicle: predictions, pictures and ``summary.json``."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Awaitable, Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+from tqdm import tqdm
+
+from client.inference import CameraBatch, FrozenModel
+from client.tiles import TileClient
+from client.vehicle import Vehicle
+from client.visualize import frame_picture
+from contract.scene import LoadedScene, load_gt, save_gt
+from evaluation import IoUAccumulator
+
+FrameHook = Callable[[int], Awaitable[None] | None]
+
+
+@dataclass
+class ReplayOptions:
+    out_dir: Path | None = None
+    writer: str = "vehicle-0"
+    pictures: bool = True
+    progress: bool = True
+    drain_timeout_s: float = 30.0
+    tile_cells: int = 128
+    on_frame: FrameHook | None = None  # called after each frame (tests use it to stop the server)
+
+
+def percentiles_ms(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {}
+    v = np.asarray(values) * 1000.0
+    return {f"p{q}": round(float(np.percentile(v, q)), 2) for q in (50, 90, 99)} | {"max": round(float(v.max()), 2)}
+
+
+def distance_km(loaded: LoadedScene) -> float:
+    poses = [f.pose() for f in loaded.scene.frames]
+    return sum(math.hypot(b.x - a.x, b.y - a.y) for a, b in zip(poses, poses[1:])) / 1000.0
+
+
+async def replay_scene(
+    loaded: LoadedScene,
+    model: FrozenModel,
+    http: httpx.AsyncClient,
+    options: ReplayOptions,
+    *,
+    compute_lock=None,
+) -> dict[str, Any]:
+    """Run every frame of ``loaded`` in order; returns the summary (also written to ``out_dir/summary.json``)."""
+    scene = loaded.scene
+    client = TileClient(http, scene.map_id, model.grid(options.tile_cells), writer=options.writer)
+    vehicle = Vehicle(model, client, compute_lock=compute_lock)
+    out = options.out_dir
+    if out is not None:
+        for sub in ("predictions", "frames"):
+            (out / sub).mkdir(parents=True, exist_ok=True)
+    await vehicle.start()
+    ious = IoUAccumulator()
+    touched: set = set()
+    frames_with_prior = 0
+    coverage: list[float] = []
+    title_tag = "" if model.trained else "  [UNTRAINED WEIGHTS: predictions are not meaningful]"
+    bar = tqdm(scene.frames, desc=f"{options.writer} {scene.scene_id}", unit="frame", disable=not options.progress)
+    for k, frame in enumerate(bar):
+        cams = CameraBatch.from_frame(loaded, frame)
+        result = await vehicle.step(cams, frame.pose(), frame.timestamp)
+        touched.update(result.tiles)
+        coverage.append(result.prior_coverage)
+        frames_with_prior += result.prior_coverage > 0
+        pred = result.probabilities > 0.5
+        gt_path = loaded.gt_path(frame)
+        gt = load_gt(gt_path) if gt_path is not None else None
+        if gt is not None:
+            ious.add(pred, gt)
+        if out is not None:
+            save_gt(out / "predictions" / f"{k:06d}.png", pred)
+            if options.pictures:
+                title = f"{scene.scene_id} frame {k} t={frame.timestamp:.1f}s {frame.weather}{title_tag}"
+                frame_picture(cams.raw, result.probabilities, result.prior, gt, title=title).save(
+                    out / "frames" / f"{k:06d}.png"
+                )
+        bar.set_postfix(prior=f"{result.prior_coverage:.0%}", queued=vehicle.uploader.pending_tiles)
+        if options.on_frame is not None:
+            maybe = options.on_frame(k)
+            if maybe is not None:
+                await maybe
+    drained = await vehicle.close(drain_timeout_s=options.drain_timeout_s)
+
+    traffic, up = client.traffic, vehicle.uploader.stats
+    km = distance_km(loaded)
+    summary: dict[str, Any] = {
+        "scene_id": scene.scene_id,
+        "map_id": scene.map_id,
+        "writer": options.writer,
+        "weights": {"trained": model.trained, "description": model.description},
+        "frames": vehicle.stats.frames,
+        "km_driven": round(km, 4),
+        "tiles": {"touched": len(touched), "read": traffic.tiles_read, "written": traffic.tiles_written},
+        "bytes": {
+            "down": traffic.bytes_down,
+            "up": traffic.bytes_up,
+            "per_km_down": round(traffic.bytes_down / km) if km > 0 else None,
+            "per_km_up": round(traffic.bytes_up / km) if km > 0 else None,
+        },
+        "requests": traffic.requests,
+        "conflicts": up.conflicts,
+        "rebases": up.rebases,
+        "uploads": asdict(up),
+        "pending_tiles_at_exit": vehicle.uploader.pending_tiles,
+        "all_uploads_committed": drained,
+        "prior": {
+            "frames_with_prior": int(frames_with_prior),
+            "mean_coverage": round(float(np.mean(coverage)), 4),
+        },
+        "cache": {"hits": vehicle.cache.hits, "misses": vehicle.cache.misses, "offline": vehicle.cache.offline_misses},
+        "latency_ms": percentiles_ms(vehicle.stats.latencies_s),
+        "tile_wait_ms": percentiles_ms(vehicle.stats.waits_s),
+        "recomputed_after_rebase": vehicle.stats.recomputed,
+        "acked_etags": traffic.acked_etags,
+    }
+    if ious.frames:
+        summary["metrics"] = ious.summary()
+    if out is not None:
+        (out / "summary.json").write_text(json.dumps(public_summary(summary), indent=2))
+    return summary
+
+
+def public_summary(summary: dict[str, Any]) -> dict[str, Any]:
+    """The summary without the bookkeeping that only the fleet audit needs."""
+    return {k: v for k, v in summary.items() if k != "acked_etags"}

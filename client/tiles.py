@@ -1,0 +1,193 @@
+"""The HTTP tile client: the REST contract (``contract.api``) spoken over an injected ``httpx.AsyncClient``.
+
+Unit tests pass an ``httpx.AsyncClient(transport=httpx.MockTransport(...))``; the vehicle passes a
+real one.  Transport failures and 5xx become :class:`ServerUnavailable`, other 4xx
+:class:`RequestRejected`, so callers only handle the client's own errors.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import httpx
+import numpy as np
+
+from client.errors import MapConfigMismatch, RequestRejected, ServerUnavailable
+from contract import api, wire
+from contract.geometry import GridSpec, TileKey
+
+
+@dataclass(frozen=True)
+class FetchedTile:
+    """A tile as the server holds it: ``etag`` None and ``tile`` None when it was never written."""
+
+    key: TileKey
+    etag: str | None
+    tile: np.ndarray | None
+    not_modified: bool = False
+
+
+@dataclass(frozen=True)
+class TileWrite:
+    """One conditional write: ``base_etag`` None means create-only (``If-None-Match: *``)."""
+
+    key: TileKey
+    tile: np.ndarray
+    base_etag: str | None
+    idempotency_key: str | None = None
+
+
+@dataclass
+class Traffic:
+    """Bytes on the wire (bodies), requests and outcomes, for the replay summary."""
+
+    bytes_down: int = 0
+    bytes_up: int = 0
+    requests: int = 0
+    tiles_read: int = 0
+    tiles_written: int = 0
+    conflicts: int = 0
+    acked_etags: list[str] = field(default_factory=list)
+
+
+def _error_detail(resp: httpx.Response) -> str:
+    try:
+        return api.ErrorBody.model_validate_json(resp.content).detail
+    except ValueError:
+        return resp.text[:200]
+
+
+class TileClient:
+    """Tile access for one map layer."""
+
+    def __init__(self, http: httpx.AsyncClient, map_id: str, grid: GridSpec, *, writer: str = "anonymous") -> None:
+        self.http = http
+        self.map_id = map_id
+        self.grid = grid
+        self.writer = writer
+        self.traffic = Traffic()
+
+    async def _request(self, method: str, url: str, **kw) -> httpx.Response:
+        headers = {api.WRITER_HEADER: self.writer, **kw.pop("headers", {})}
+        try:
+            resp = await self.http.request(method, url, headers=headers, **kw)
+        except httpx.TransportError as exc:
+            raise ServerUnavailable(f"{method} {url}: {exc.__class__.__name__}: {exc}") from exc
+        self.traffic.requests += 1
+        self.traffic.bytes_down += resp.num_bytes_downloaded  # on the wire, before zstd decoding
+        if resp.status_code >= 500:
+            raise ServerUnavailable(f"{method} {url}: HTTP {resp.status_code}: {_error_detail(resp)}")
+        return resp
+
+    async def ensure_map(self) -> api.MapInfo:
+        """Create the map layer for this grid (a no-op when it exists with the same grid)."""
+        g = self.grid
+        config = api.MapConfig(resolution_m=g.resolution_m, tile_cells=g.tile_cells, channels=g.channels)
+        body = config.model_dump_json().encode()
+        self.traffic.bytes_up += len(body)
+        resp = await self._request(
+            "PUT", api.map_path(self.map_id), content=body, headers={"Content-Type": "application/json"}
+        )
+        if resp.status_code == 409:
+            raise MapConfigMismatch(409, f"map {self.map_id!r} exists with another grid: {_error_detail(resp)}")
+        if resp.status_code not in (200, 201):
+            raise RequestRejected(resp.status_code, _error_detail(resp))
+        return await self.map_info()
+
+    async def map_info(self) -> api.MapInfo:
+        resp = await self._request("GET", api.map_path(self.map_id))
+        if resp.status_code != 200:
+            raise RequestRejected(resp.status_code, _error_detail(resp))
+        return api.MapInfo.model_validate_json(resp.content)
+
+    async def read(self, keys: Sequence[TileKey], known: dict[TileKey, str] | None = None) -> dict[TileKey, FetchedTile]:
+        """Fetch many tiles in one round trip; tiles whose ETag is in ``known`` come back ``not_modified``."""
+        if not keys:
+            return {}
+        known = known or {}
+        req = api.BatchReadRequest(
+            tiles=[api.BatchReadTile(tx=k.tx, ty=k.ty, if_none_match=known.get(k)) for k in keys]
+        )
+        body = req.model_dump_json().encode()
+        self.traffic.bytes_up += len(body)
+        resp = await self._request(
+            "POST", api.batch_read_path(self.map_id), content=body, headers={"Content-Type": "application/json"}
+        )
+        if resp.status_code != 200:
+            raise RequestRejected(resp.status_code, _error_detail(resp))
+        items, payloads = wire.decode_batch(resp.content)
+        out: dict[TileKey, FetchedTile] = {}
+        for raw, payload in zip(items, payloads):
+            item = api.BatchReadItem.model_validate(raw)
+            key = TileKey(item.tx, item.ty)
+            if item.status == 200:
+                out[key] = FetchedTile(key, item.etag, wire.decode_tile(payload, self.grid).copy())
+                self.traffic.tiles_read += 1
+            elif item.status == 304:
+                out[key] = FetchedTile(key, item.etag, None, not_modified=True)
+            else:
+                out[key] = FetchedTile(key, None, None)
+        return out
+
+    async def write(self, writes: Sequence[TileWrite]) -> dict[TileKey, api.BatchWriteResult]:
+        """Conditionally write many tiles in one round trip; each tile succeeds or fails on its own."""
+        if not writes:
+            return {}
+        items, payloads = [], []
+        for w in writes:
+            item = api.BatchWriteItem(
+                tx=w.key.tx,
+                ty=w.key.ty,
+                if_match=w.base_etag,
+                if_none_match=None if w.base_etag is not None else "*",
+                idempotency_key=w.idempotency_key,
+                length=0,
+            ).model_dump(exclude={"length"})
+            items.append(item)
+            payloads.append(wire.encode_tile(w.tile))
+        body = wire.encode_batch(items, payloads)
+        self.traffic.bytes_up += len(body)
+        resp = await self._request(
+            "POST", api.batch_write_path(self.map_id), content=body, headers={"Content-Type": api.BATCH_MEDIA_TYPE}
+        )
+        if resp.status_code != 200:
+            raise RequestRejected(resp.status_code, _error_detail(resp))
+        results = api.BatchWriteResponse.model_validate_json(resp.content).tiles
+        out = {TileKey(r.tx, r.ty): r for r in results}
+        for r in results:
+            if r.status in (200, 201):
+                self.traffic.tiles_written += 1
+                self.traffic.acked_etags.append(r.etag or "")
+            elif r.status == 412:
+                self.traffic.conflicts += 1
+        return out
+
+    async def commits(self, key: TileKey | None = None) -> list[api.Commit]:
+        """The whole commit log of this map (optionally of one tile), following pages."""
+        params: dict[str, int] = {} if key is None else {"tx": key.tx, "ty": key.ty}
+        out: list[api.Commit] = []
+        after: int | None = 0
+        while after is not None:
+            resp = await self._request("GET", api.commits_path(self.map_id), params={**params, "after": after})
+            if resp.status_code != 200:
+                raise RequestRejected(resp.status_code, _error_detail(resp))
+            page = api.CommitLog.model_validate_json(resp.content)
+            out.extend(page.commits)
+            after = page.next_after
+        return out
+
+    async def listing(self) -> list[api.TileEntry]:
+        resp = await self._request("GET", api.tiles_path(self.map_id))
+        if resp.status_code != 200:
+            raise RequestRejected(resp.status_code, _error_detail(resp))
+        return api.TileListing.model_validate_json(resp.content).tiles
+
+    async def get_bytes(self, key: TileKey) -> tuple[bytes, str] | None:
+        """Raw stored bytes and ETag of one tile (None if never written) — for audits."""
+        resp = await self._request("GET", api.tile_path(self.map_id, key))
+        if resp.status_code == 404:
+            return None
+        if resp.status_code != 200:
+            raise RequestRejected(resp.status_code, _error_detail(resp))
+        return resp.content, resp.headers["ETag"]

@@ -1,0 +1,142 @@
+"""The per-frame loop of one vehicle: footprint → tiles → prior → frozen model → updated tiles → uploader.
+
+    pose ──► footprint tiles ──► cache (fetch missing, prefetch ahead)
+                                   │ read_prior (bilinear)
+    images ──► encoder ──► o ──► fuse(o, p_{t-1}) ──► p_t ──► decoder ──► local map
+                                   │ write_prior (inverse warp)
+                                   └──► dirty tiles ──► uploader (coalesce, rebase, retry)
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from client.cache import TileCache
+from client.inference import CameraBatch, FrozenModel
+from client.tiles import TileClient
+from client.uploader import Observation, Uploader
+from contract.geometry import BevSpec, GridSpec, Pose, TileKey, footprint_tiles, read_prior, write_prior
+
+
+@dataclass
+class FrameResult:
+    probabilities: np.ndarray  # 3 × 2H × 2W in [0, 1]: divider, crossing, boundary at the GT resolution
+    prior: np.ndarray  # C × H × W: p_{t-1} as read from the tiles
+    updated: np.ndarray  # C × H × W: p_t as written back
+    tiles: list[TileKey]
+    prior_coverage: float  # fraction of BEV cells where the prior was non-empty
+    latency_s: float  # wall time of the whole step, waiting for tiles included
+    wait_s: float  # time spent waiting for tile fetches
+
+
+@dataclass
+class VehicleStats:
+    frames: int = 0
+    latencies_s: list[float] = field(default_factory=list)
+    waits_s: list[float] = field(default_factory=list)
+    recomputed: int = 0  # frames re-fused because a rebase changed their tiles during inference
+
+
+class Vehicle:
+    """One car: a frozen model, its tile cache and its uploader, sharing one :class:`TileClient`."""
+
+    def __init__(
+        self,
+        model: FrozenModel,
+        client: TileClient,
+        *,
+        bev: BevSpec | None = None,
+        prefetch_horizon_s: tuple[float, ...] = (1.0, 2.0),
+        compute_lock: asyncio.Lock | None = None,
+        uploader_options: dict | None = None,
+    ) -> None:
+        self.model = model
+        self.client = client
+        self.grid: GridSpec = client.grid
+        self.bev = bev or model.bev
+        self.cache = TileCache(client)
+        self.uploader = Uploader(client, self.cache, self._reapply, **(uploader_options or {}))
+        self.prefetch_horizon_s = prefetch_horizon_s
+        self.compute_lock = compute_lock or asyncio.Lock()
+        self.stats = VehicleStats()
+        self._seq = 0
+        self._track: deque[tuple[float, Pose]] = deque(maxlen=2)
+
+    async def start(self) -> None:
+        await self.client.ensure_map()
+        self.uploader.start()
+
+    async def close(self, *, drain_timeout_s: float = 30.0) -> bool:
+        await self.cache.drain_prefetch()
+        return await self.uploader.close(drain_timeout_s=drain_timeout_s)
+
+    # -- the frame loop ---------------------------------------------------------------------------
+    async def step(self, cameras: CameraBatch, pose: Pose, timestamp: float) -> FrameResult:
+        t0 = time.perf_counter()
+        keys = footprint_tiles(pose, self.bev, self.grid)
+        await self.cache.ensure(keys)
+        wait = time.perf_counter() - t0
+        self._prefetch_ahead(pose, timestamp)
+
+        prior, revisions = self._read(keys, pose)
+        async with self.compute_lock:
+            current, updated, probs = await asyncio.to_thread(self.model.run, cameras, prior)
+            if self.cache.revisions(keys) != revisions:
+                # A rebase landed while the model ran: fuse again on the new prior so that
+                # writing p_t back cannot erase what the rebase brought in.
+                self.stats.recomputed += 1
+                prior, _ = self._read(keys, pose)
+                updated = await asyncio.to_thread(self.model.fuse, current, prior)
+                probs = await asyncio.to_thread(self.model.decode, updated)
+
+        written = write_prior(updated, pose, self.bev, self.grid, self.cache.views(keys))
+        seq = self._seq = self._seq + 1
+        for key, tile in written.items():
+            t = self.cache.get(key)
+            t.local = tile
+            t.pending.append(seq)
+        self.uploader.submit(Observation(seq, pose, current.astype(np.float16), frozenset(written)))
+
+        latency = time.perf_counter() - t0
+        self.stats.frames += 1
+        self.stats.latencies_s.append(latency)
+        self.stats.waits_s.append(wait)
+        coverage = float((np.abs(prior).sum(axis=0) > 0).mean())
+        return FrameResult(probs, prior, updated, keys, coverage, latency, wait)
+
+    def _read(self, keys: list[TileKey], pose: Pose) -> tuple[np.ndarray, dict[TileKey, int]]:
+        return read_prior(self.cache.views(keys), pose, self.bev, self.grid), self.cache.revisions(keys)
+
+    def _prefetch_ahead(self, pose: Pose, timestamp: float) -> None:
+        """Constant-velocity extrapolation of the trajectory: fetch the tiles of where the car will be."""
+        self._track.append((timestamp, pose))
+        if len(self._track) < 2:
+            return
+        (ta, a), (tb, b) = self._track
+        dt = tb - ta
+        if dt <= 0:
+            return
+        vx, vy = (b.x - a.x) / dt, (b.y - a.y) / dt
+        if math.hypot(vx, vy) < 0.5:
+            return
+        ahead: set[TileKey] = set()
+        for h in self.prefetch_horizon_s:
+            ahead.update(footprint_tiles(Pose(b.x + vx * h, b.y + vy * h, b.yaw), self.bev, self.grid))
+        self.cache.prefetch(ahead)
+
+    # -- rebase: the uploader's way back into the model -------------------------------------------
+    def _reapply(
+        self, obs: Observation, contents: dict[TileKey, np.ndarray | None], targets: list[TileKey]
+    ) -> dict[TileKey, np.ndarray]:
+        """Re-run this observation's fusion on new tile contents and write it into ``targets``."""
+        keys = footprint_tiles(obs.pose, self.bev, self.grid)
+        tiles = {k: contents[k] if k in contents else self.cache.views([k])[k] for k in keys}
+        prior = read_prior(tiles, obs.pose, self.bev, self.grid)
+        updated = self.model.fuse(obs.current.astype(np.float32), prior)
+        return write_prior(updated, obs.pose, self.bev, self.grid, tiles, keys=targets)

@@ -1,0 +1,38 @@
+"""HDMapNet-style IoU: intersection and union summed over every evaluated frame, per class."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from contract.scene import CLASSES
+
+
+@dataclass
+class IoUAccumulator:
+    """Add ``3 × H × W`` boolean prediction / GT pairs; read per-class IoU and mIoU (in percent)."""
+
+    intersection: np.ndarray = field(default_factory=lambda: np.zeros(len(CLASSES), dtype=np.int64))
+    union: np.ndarray = field(default_factory=lambda: np.zeros(len(CLASSES), dtype=np.int64))
+    frames: int = 0
+
+    def add(self, pred: np.ndarray, gt: np.ndarray) -> None:
+        if pred.shape != gt.shape:
+            raise ValueError(f"prediction {pred.shape} and GT {gt.shape} differ in shape")
+        pred, gt = pred.astype(bool), gt.astype(bool)
+        self.intersection += (pred & gt).reshape(len(CLASSES), -1).sum(axis=1)
+        self.union += (pred | gt).reshape(len(CLASSES), -1).sum(axis=1)
+        self.frames += 1
+
+    def iou(self) -> dict[str, float]:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            values = np.where(self.union > 0, 100.0 * self.intersection / np.maximum(self.union, 1), np.nan)
+        return {name: float(v) for name, v in zip(CLASSES, values)}
+
+    def miou(self) -> float:
+        vals = [v for v in self.iou().values() if not np.isnan(v)]
+        return float(np.mean(vals)) if vals else float("nan")
+
+    def summary(self) -> dict[str, float | int]:
+        return {**{f"iou_{k}": v for k, v in self.iou().items()}, "miou": self.miou(), "frames": self.frames}

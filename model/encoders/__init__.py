@@ -1,0 +1,13 @@
+"""Pluggable BEV encoders ``F_enc``; importing this package registers the built-in ones."""
+
+from model.encoders.base import BevEncoder, available_encoders, build_encoder, check_camera_inputs, register_encoder
+from model.encoders.geometric import GeometricEncoder
+
+__all__ = [
+    "BevEncoder",
+    "GeometricEncoder",
+    "available_encoders",
+    "build_encoder",
+    "check_camera_inputs",
+    "register_encoder",
+]

@@ -1,0 +1,101 @@
+"""``F_fuse``: the NMP fusion stage between encoder and decoder, with every part switchable.
+
+::
+
+    o ──(+PE_c)──► C2P attention ◄──(+PE_p)── p_{t-1}        (use_c2p; PE only with use_pe)
+                        │ o'
+                        ▼
+    update:  "gru"             p_t = ConvGRU(o', p_{t-1})   (PE on the gates with use_pe)
+             "moving_average"  p_t = α·o' + (1 − α)·p_{t-1}
+             "none"            p_t = o'                     (replace, as the tile write-back does)
+
+With nothing switched on this is the identity (``p_t = o' = o``): the baseline base model.
+``p_t`` is what gets decoded and written back to the float16 tiles, so it is clamped to
+``±PRIOR_LIMIT`` (a no-op for the GRU, whose state stays in ``[−1, 1]`` from an empty start).
+"""
+
+from __future__ import annotations
+
+from typing import Literal, NamedTuple
+
+from torch import Tensor, nn
+
+from model.fusion.c2p import C2PAttention
+from model.fusion.convgru import ConvGRU
+from model.fusion.moving_average import MovingAverageFusion
+from model.fusion.positional import PositionalEmbedding
+
+__all__ = ["PRIOR_LIMIT", "FusionMode", "FusionOutput", "PriorFusion"]
+
+FusionMode = Literal["gru", "moving_average", "none"]
+
+PRIOR_LIMIT = 1.0e4
+"""Bound on ``|p_t|``: finite and far inside float16's ±65504 (tiles are stored as float16)."""
+
+
+class FusionOutput(NamedTuple):
+    prior_next: Tensor
+    """``B×C×H×W`` updated local prior ``p_t``: decoded, and written back to the tiles."""
+    refined: Tensor
+    """``B×C×H×W`` refined current features ``o'`` (``= o`` without C2P)."""
+    update_gate: Tensor | None
+    """``B×C×H×W`` GRU update gate ``z_t`` (``None`` unless the update is ``"gru"``)."""
+
+
+class PriorFusion(nn.Module):
+    """Fuse current BEV features ``o`` with the local prior ``p_{t-1}`` into ``p_t``.
+
+    Args:
+        channels, height, width: shape ``C×H×W`` of the BEV features (the PEs are tied to it).
+        use_pe: learned positional embeddings ``PE_c``, ``PE_p`` (needs C2P or the GRU to act on).
+        use_c2p: current-to-prior window attention before the update.
+        update: how ``p_t`` is formed from ``o'`` and ``p_{t-1}`` (see module docstring).
+        ma_alpha: ``α`` of the moving average.
+        c2p_dim, c2p_heads, c2p_window: see :class:`C2PAttention`.
+    """
+
+    def __init__(
+        self,
+        *,
+        channels: int,
+        height: int,
+        width: int,
+        use_pe: bool = True,
+        use_c2p: bool = True,
+        update: FusionMode = "gru",
+        ma_alpha: float = 0.5,
+        c2p_dim: int = 64,
+        c2p_heads: int = 8,
+        c2p_window: int = 10,
+    ) -> None:
+        super().__init__()
+        if update not in ("gru", "moving_average", "none"):
+            raise ValueError(f"update must be 'gru', 'moving_average' or 'none', got {update!r}")
+        if use_pe and not (use_c2p or update == "gru"):
+            raise ValueError("use_pe needs use_c2p or the 'gru' update: positional embeddings only steer those")
+        self.update = update
+        grid = {"channels": channels, "height": height, "width": width}
+        self.pe_current = PositionalEmbedding(**grid) if use_pe else None
+        self.pe_prior = PositionalEmbedding(**grid) if use_pe else None
+        self.c2p = (
+            C2PAttention(channels=channels, dim=c2p_dim, num_heads=c2p_heads, window=c2p_window) if use_c2p else None
+        )
+        self.gru = ConvGRU(channels=channels) if update == "gru" else None
+        self.moving_average = MovingAverageFusion(ma_alpha) if update == "moving_average" else None
+
+    def forward(self, current: Tensor, prior: Tensor) -> FusionOutput:
+        """``B×C×H×W`` current ``o`` and local prior ``p_{t-1}`` (zeros = empty) → :class:`FusionOutput`."""
+        if prior.shape != current.shape:
+            raise ValueError(f"prior must have the shape of the current features {tuple(current.shape)}, "
+                             f"got {tuple(prior.shape)}")
+        pos_c = None if self.pe_current is None else self.pe_current()
+        pos_p = None if self.pe_prior is None else self.pe_prior()
+        refined = current if self.c2p is None else self.c2p(current, prior, pos_current=pos_c, pos_prior=pos_p)
+        gate = None
+        if self.gru is not None:
+            prior_next, gate = self.gru(refined, prior, pos_x=pos_c, pos_h=pos_p)
+        elif self.moving_average is not None:
+            prior_next = self.moving_average(refined, prior)
+        else:
+            prior_next = refined
+        return FusionOutput(prior_next.clamp(-PRIOR_LIMIT, PRIOR_LIMIT), refined, gate)

@@ -1,0 +1,216 @@
+"""The NMP model: base model (encoder ``F_enc`` + decoder ``F_dec``) with the prior fusion between them.
+
+::
+
+    images, calibration ──encode──► o ──fuse(o, p_{t-1})──► p_t ──decode──► logits (divider, crossing, boundary)
+                                                            └──► written back to the global prior tiles
+
+The baseline (``NMPConfig.preset("baseline")``) is the same base model with the fusion switched
+off: it decodes ``o`` and reports ``prior_next = o`` (the replace update), so a client loop needs
+no special case; whether to write that back is the client's choice (``config.uses_prior``).
+
+Prior contract: ``prior`` is the local prior ``p_{t-1}`` read from the tiles (``B×C×H×W``, zeros =
+empty prior).  The returned ``p_t`` is finite and bounded by ``PRIOR_LIMIT`` (the GRU keeps it in
+``[−1, 1]``), so it survives the float16 tile format.  ``fuse`` does not detach the prior; a
+training loop detaches it between frames (paper §4).
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import torch
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+from torch import Tensor, nn
+
+from contract.geometry import BevSpec
+from contract.scene import CLASSES
+from model.decoder import MapDecoder
+from model.encoders import BevEncoder, available_encoders, build_encoder, check_camera_inputs
+from model.encoders.camera import ImageSize
+from model.fusion import FusionMode, FusionOutput, PriorFusion
+
+__all__ = ["PRESETS", "NMPConfig", "NMPModel", "NMPOutput"]
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "baseline": {"use_pe": False, "use_c2p": False, "fusion": "none"},
+    "moving_average": {"use_pe": False, "use_c2p": False, "fusion": "moving_average"},
+    "gru": {"use_pe": False, "use_c2p": False, "fusion": "gru"},
+    "gru_pe": {"use_pe": True, "use_c2p": False, "fusion": "gru"},
+    "c2p": {"use_pe": False, "use_c2p": True, "fusion": "none"},
+    "c2p_gru": {"use_pe": False, "use_c2p": True, "fusion": "gru"},
+    "nmp": {"use_pe": True, "use_c2p": True, "fusion": "gru"},
+}
+"""Named fusion ablations (paper Table 7): the switches of :class:`NMPConfig`."""
+
+
+class NMPConfig(BaseModel):
+    """Everything needed to rebuild an :class:`NMPModel`; stored in checkpoints as JSON.
+
+    The defaults are the full NMP model (PE + C2P + ConvGRU) at CPU-friendly widths.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    encoder: str = Field("geometric", description="registered encoder name (model.encoders.available_encoders())")
+    encoder_kwargs: dict[str, Any] = Field(default_factory=dict, description="keyword arguments of the encoder")
+    channels: int = Field(64, ge=1, description="C: channels of the BEV features and of the prior tiles")
+    bev: BevSpec = Field(default_factory=BevSpec, description="local BEV grid at the prior resolution")
+    use_pe: bool = Field(True, description="learned positional embeddings PE_c, PE_p")
+    use_c2p: bool = Field(True, description="current-to-prior window attention")
+    fusion: FusionMode = Field("gru", description="prior update: ConvGRU, moving average, or none (p_t = o')")
+    ma_alpha: float = Field(0.5, gt=0.0, le=1.0, description="weight of the current features in the moving average")
+    c2p_dim: int = Field(64, ge=1, description="C2P projection width (paper: 256)")
+    c2p_heads: int = Field(8, ge=1)
+    c2p_window: int = Field(10, ge=1, description="C2P window side in cells (10 = 3 m at 0.3 m)")
+    decoder_channels: int = Field(16, ge=1, description="decoder width at the 2H×2W GT resolution")
+
+    @model_validator(mode="after")
+    def _consistent(self) -> NMPConfig:
+        if self.encoder not in available_encoders():
+            raise ValueError(f"unknown encoder {self.encoder!r}; available: {available_encoders()}")
+        if self.c2p_dim % self.c2p_heads:
+            raise ValueError(f"c2p_dim ({self.c2p_dim}) must be divisible by c2p_heads ({self.c2p_heads})")
+        if self.use_pe and not (self.use_c2p or self.fusion == "gru"):
+            raise ValueError("use_pe needs use_c2p or fusion='gru': positional embeddings only steer those")
+        return self
+
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> NMPConfig:
+        """A named ablation from :data:`PRESETS`, with any other field overridden."""
+        try:
+            switches = PRESETS[name]
+        except KeyError:
+            raise ValueError(f"unknown preset {name!r}; available: {sorted(PRESETS)}") from None
+        return cls(**{**switches, **overrides})
+
+    @property
+    def use_gru(self) -> bool:
+        return self.fusion == "gru"
+
+    @property
+    def uses_prior(self) -> bool:
+        """Whether the prior influences the output (False for the baseline)."""
+        return self.use_c2p or self.fusion != "none"
+
+    @property
+    def gt_bev(self) -> BevSpec:
+        """The decoder's output grid: the BEV footprint at half the prior resolution (0.15 m)."""
+        return self.bev.scaled(2)
+
+
+class NMPOutput(NamedTuple):
+    logits: Tensor
+    """``B×3×2H×2W`` logits of divider, crossing, boundary on the GT raster."""
+    prior_next: Tensor
+    """``B×C×H×W`` updated local prior ``p_t`` to write back to the tiles."""
+    current: Tensor
+    """``B×C×H×W`` current BEV features ``o`` (kept for rebasing an upload on a newer tile)."""
+    update_gate: Tensor | None = None
+    """``B×C×H×W`` GRU update gate ``z_t`` or ``None``."""
+
+
+class NMPModel(nn.Module):
+    """Encoder → prior fusion → decoder, built from an :class:`NMPConfig`.
+
+    Attributes:
+        encoder: the BEV encoder ``F_enc`` (frozen by :meth:`freeze_base_encoder`).
+        fusion: :class:`~model.fusion.PriorFusion` (parameter-free identity for the baseline).
+        decoder: :class:`~model.decoder.MapDecoder` ``F_dec``.
+    """
+
+    def __init__(self, config: NMPConfig | None = None) -> None:
+        super().__init__()
+        self.config = cfg = config if config is not None else NMPConfig()
+        self.encoder: BevEncoder = build_encoder(
+            cfg.encoder, bev=cfg.bev, out_channels=cfg.channels, **cfg.encoder_kwargs
+        )
+        if self.encoder.out_channels != cfg.channels or self.encoder.bev != cfg.bev:
+            raise ValueError(f"encoder {cfg.encoder!r} does not produce {cfg.channels} channels on {cfg.bev}")
+        self.fusion = PriorFusion(
+            channels=cfg.channels, height=cfg.bev.height, width=cfg.bev.width,
+            use_pe=cfg.use_pe, use_c2p=cfg.use_c2p, update=cfg.fusion, ma_alpha=cfg.ma_alpha,
+            c2p_dim=cfg.c2p_dim, c2p_heads=cfg.c2p_heads, c2p_window=cfg.c2p_window,
+        )
+        self.decoder = MapDecoder(
+            in_channels=cfg.channels, num_classes=len(CLASSES), upsampled_channels=cfg.decoder_channels
+        )
+        self._encoder_frozen = False
+
+    @property
+    def bev(self) -> BevSpec:
+        return self.config.bev
+
+    @property
+    def prior_shape(self) -> tuple[int, int, int]:
+        """``(C, H, W)`` of one local prior."""
+        return (self.config.channels, *self.config.bev.shape)
+
+    def empty_prior(self, batch_size: int = 1, *, device: torch.device | str | None = None) -> Tensor:
+        """The empty local prior: ``B×C×H×W`` zeros."""
+        return torch.zeros(batch_size, *self.prior_shape, device=device)
+
+    def encode(
+        self,
+        images: Tensor,
+        intrinsics: Tensor,
+        sensor2ego: Tensor,
+        *,
+        image_size: ImageSize | None = None,
+    ) -> Tensor:
+        """Current BEV features ``o``: ``B×C×H×W``.
+
+        Args:
+            images: ``B×N×3×h×w`` float RGB in ``[0, 1]``.
+            intrinsics: ``B×N×3×3`` in pixels of the original images of size ``image_size``.
+            sensor2ego: ``B×N×4×4`` camera-to-ego (camera x right, y down, z forward; metres).
+            image_size: original ``(width, height)`` (or ``B×N×2``); ``None`` = the size of ``images``.
+        """
+        check_camera_inputs(images, intrinsics, sensor2ego)
+        # A frozen encoder needs no graph: nothing before it trains.
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self._encoder_frozen):
+            return self.encoder(images, intrinsics, sensor2ego, image_size=image_size)
+
+    def fuse(self, current: Tensor, prior: Tensor) -> FusionOutput:
+        """Fuse ``o`` (``B×C×H×W``) with the local prior ``p_{t-1}`` (``B×C×H×W``, zeros = empty)."""
+        return self.fusion(current, prior)
+
+    def decode(self, features: Tensor) -> Tensor:
+        """``B×C×H×W`` features (``p_t``) → ``B×3×2H×2W`` logits (divider, crossing, boundary)."""
+        return self.decoder(features)
+
+    def forward(
+        self,
+        images: Tensor,
+        intrinsics: Tensor,
+        sensor2ego: Tensor,
+        prior: Tensor | None = None,
+        *,
+        image_size: ImageSize | None = None,
+    ) -> NMPOutput:
+        """One frame: encode, fuse with ``prior`` (``None`` = empty prior), decode ``p_t``."""
+        current = self.encode(images, intrinsics, sensor2ego, image_size=image_size)
+        if prior is None:
+            prior = torch.zeros_like(current)
+        fused = self.fuse(current, prior)
+        return NMPOutput(self.decode(fused.prior_next), fused.prior_next, current, fused.update_gate)
+
+    @property
+    def base_encoder_frozen(self) -> bool:
+        return self._encoder_frozen
+
+    def freeze_base_encoder(self) -> None:
+        """Freeze everything before the BEV features (the encoder module) for fusion training (paper §4).
+
+        Its parameters stop requiring gradients and it stays in eval mode (normalisation statistics
+        fixed) even when the model is put in training mode.
+        """
+        self._encoder_frozen = True
+        self.encoder.requires_grad_(False)
+        self.encoder.eval()
+
+    def train(self, mode: bool = True) -> NMPModel:
+        super().train(mode)
+        if self._encoder_frozen:
+            self.encoder.eval()
+        return self

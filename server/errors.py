@@ -1,0 +1,145 @@
+"""The server's error hierarchy.
+
+Every error the storage layer or a route raises on purpose is a :class:`NmpServerError`; the app
+turns it into a JSON :class:`contract.api.ErrorBody` with the class's HTTP status and stable
+``code``.  Foreign exceptions (``WireError``, ``sqlite3.Error``, zarr's) are converted where they
+are caught, never leaked to a client as a bare 500 traceback.
+
+::
+
+    NmpServerError
+    ├── NotFound                    404
+    │   ├── MapNotFound                 map_not_found
+    │   └── TileNotFound                tile_not_found
+    ├── InvalidRequest              400 invalid_request
+    │   ├── InvalidTile                 invalid_tile           (wrong size, NaN/Inf)
+    │   ├── TileOutOfRange              tile_out_of_range
+    │   ├── InvalidPrecondition         invalid_precondition   (If-Match syntax)
+    │   └── InvalidBatch                invalid_batch          (batch framing)
+    ├── MapConfigConflict           409 map_config_conflict
+    ├── PreconditionFailed          412 precondition_failed    (carries the current ETag)
+    ├── PayloadTooLarge             413 payload_too_large
+    ├── UnsupportedMediaType        415 unsupported_media_type
+    ├── IdempotencyKeyReused        422 idempotency_key_reused (carries the committed ETag)
+    ├── PreconditionRequired        428 precondition_required
+    └── StorageError                500 storage_error
+"""
+
+from __future__ import annotations
+
+from contract.api import ErrorBody
+
+
+class NmpServerError(Exception):
+    """Base class: an error with an HTTP status and a stable machine-readable code."""
+
+    status_code: int = 500
+    code: str = "internal_error"
+
+    def __init__(self, detail: str, *, etag: str | None = None) -> None:
+        super().__init__(detail)
+        self.detail = detail
+        self.etag = etag
+
+    def body(self) -> ErrorBody:
+        return ErrorBody(error=self.code, detail=self.detail, etag=self.etag)
+
+
+class NotFound(NmpServerError):
+    status_code = 404
+    code = "not_found"
+
+
+class MapNotFound(NotFound, KeyError):
+    code = "map_not_found"
+
+    def __init__(self, map_id: str) -> None:
+        super().__init__(f"map {map_id!r} does not exist (create it with PUT /v1/maps/{map_id})")
+        self.map_id = map_id
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return self.detail
+
+
+class TileNotFound(NotFound):
+    code = "tile_not_found"
+
+
+class InvalidRequest(NmpServerError, ValueError):
+    status_code = 400
+    code = "invalid_request"
+
+
+class InvalidTile(InvalidRequest):
+    code = "invalid_tile"
+
+
+class TileOutOfRange(InvalidRequest):
+    code = "tile_out_of_range"
+
+
+class InvalidPrecondition(InvalidRequest):
+    code = "invalid_precondition"
+
+
+class InvalidBatch(InvalidRequest):
+    code = "invalid_batch"
+
+
+class MapConfigConflict(NmpServerError):
+    status_code = 409
+    code = "map_config_conflict"
+
+
+class PreconditionFailed(NmpServerError):
+    """The tile's current version is not the one the request was conditioned on."""
+
+    status_code = 412
+    code = "precondition_failed"
+
+    def __init__(self, current_etag: str | None, detail: str | None = None) -> None:
+        if detail is None:
+            detail = (
+                f"the tile's current version is {current_etag}: fetch it, re-apply your update and retry"
+                if current_etag
+                else "the tile does not exist yet (send If-None-Match: * to create it)"
+            )
+        super().__init__(detail, etag=current_etag)
+
+    @property
+    def current_etag(self) -> str | None:
+        return self.etag
+
+
+class PayloadTooLarge(NmpServerError):
+    status_code = 413
+    code = "payload_too_large"
+
+
+class UnsupportedMediaType(NmpServerError):
+    status_code = 415
+    code = "unsupported_media_type"
+
+
+class IdempotencyKeyReused(NmpServerError):
+    """An Idempotency-Key that already committed different bytes to this tile."""
+
+    status_code = 422
+    code = "idempotency_key_reused"
+
+
+class PreconditionRequired(NmpServerError):
+    status_code = 428
+    code = "precondition_required"
+
+    def __init__(self, detail: str | None = None) -> None:
+        super().__init__(
+            detail
+            or "a tile write must be conditional: send If-Match: <etag> to replace a version, "
+            "or If-None-Match: * to create the tile"
+        )
+
+
+class StorageError(NmpServerError):
+    status_code = 500
+    code = "storage_error"

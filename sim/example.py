@@ -1,0 +1,146 @@
+"""A small self-contained example: a straight two-by-two-lane road with one zebra crossing, driven for 6 s.
+
+``python -m sim.example --out examples/straight-road`` writes a complete scene folder: six camera
+images per keyframe, the BEV ground truth, ``scene.json`` and the world map (``world.json``).
+The road runs from −60 m to +60 m rotated 10° from the map's x axis, so the drive crosses tile
+borders and negative coordinates and its BEV footprint is rotated against the prior grid.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from contract.geometry import Pose
+from contract.scene import WEATHERS, Frame, Scene, save_gt
+from sim.cameras import nuscenes_rig
+from sim.gt import GT_BEV, GtRasterizer
+from sim.render import Renderer, Vehicle
+from sim.world import Line, RoadEdge, World
+
+__all__ = ["EXAMPLE_MAP_ID", "LANE_WIDTH_M", "example_drive", "straight_road", "write_scene"]
+
+EXAMPLE_MAP_ID = "example-straight"
+LANE_WIDTH_M = 3.5
+ROAD_YAW = math.radians(10.0)
+HALF_LENGTH_M = 60.0
+CROSSING_S_M, CROSSING_WIDTH_M = 18.0, 4.0
+
+
+def _to_map(s: np.ndarray | float, t: np.ndarray | float) -> np.ndarray:
+    """Road coordinates (``s`` along the road, ``t`` to its left, metres) → map frame ``(..., 2)``."""
+    c, n = math.cos(ROAD_YAW), math.sin(ROAD_YAW)
+    s, t = np.broadcast_arrays(np.asarray(s, dtype=np.float64), np.asarray(t, dtype=np.float64))
+    return np.stack([c * s - n * t, n * s + c * t], axis=-1)
+
+
+def straight_road(lanes_per_direction: int = 2) -> World:
+    """The example world: solid centre line, dashed lane dividers, curbs, one crossing, a two-edge graph."""
+    s = np.linspace(-HALF_LENGTH_M, HALF_LENGTH_M, 25)
+    half = lanes_per_direction * LANE_WIDTH_M
+    dividers = [Line(_to_map(s, 0.0), dashed=False)]
+    for k in range(1, lanes_per_direction):
+        dividers += [Line(_to_map(s, k * LANE_WIDTH_M), dashed=True), Line(_to_map(s, -k * LANE_WIDTH_M), dashed=True)]
+    boundaries = [Line(_to_map(s, half)), Line(_to_map(s, -half))]
+    surface = _to_map(np.array([-HALF_LENGTH_M, HALF_LENGTH_M, HALF_LENGTH_M, -HALF_LENGTH_M]),
+                      np.array([-half, -half, half, half]))
+    c0, c1 = CROSSING_S_M - CROSSING_WIDTH_M / 2, CROSSING_S_M + CROSSING_WIDTH_M / 2
+    crossing = _to_map(np.array([c0, c1, c1, c0]), np.array([-half, -half, half, half]))
+    # Each directed edge runs along the middle of its own carriageway (right-hand traffic).
+    mid = half / 2
+    edges = [
+        RoadEdge("west", "east", _to_map(s, -mid), lanes=lanes_per_direction, speed_mps=13.9),
+        RoadEdge("east", "west", _to_map(s[::-1], mid), lanes=lanes_per_direction, speed_mps=13.9),
+    ]
+    return World(EXAMPLE_MAP_ID, dividers=dividers, crossings=[crossing], boundaries=boundaries,
+                 road_surface=[surface], edges=edges, attribution="synthetic example (NMP project)")
+
+
+def example_drive(frames: int = 12, hz: float = 2.0, speed_mps: float = 8.0, start_s: float = -30.0) -> list[Pose]:
+    """Keyframe poses driving east in the inner eastbound lane."""
+    t_lane = -LANE_WIDTH_M / 2
+    out = []
+    for k in range(frames):
+        s = start_s + speed_mps * k / hz
+        x, y = _to_map(s, t_lane)
+        out.append(Pose(float(x), float(y), ROAD_YAW))
+    return out
+
+
+def example_traffic(time_s: float) -> list[Vehicle]:
+    """Two other cars: one ahead in the outer eastbound lane, one oncoming."""
+    ahead_s = -12.0 + 7.0 * time_s
+    oncoming_s = 45.0 - 11.0 * time_s
+    a = _to_map(ahead_s, -1.5 * LANE_WIDTH_M)
+    b = _to_map(oncoming_s, 0.5 * LANE_WIDTH_M)
+    return [
+        Vehicle(float(a[0]), float(a[1]), ROAD_YAW, color=(30, 60, 140)),
+        Vehicle(float(b[0]), float(b[1]), ROAD_YAW + math.pi, color=(200, 200, 195), length=4.9, height=1.6),
+    ]
+
+
+def write_scene(
+    out: Path, world: World, poses: Sequence[Pose], *, scene_id: str, weather: str = "clear",
+    traffic=None, t0: float = 0.0, hz: float = 2.0, height: int = 128, width: int = 352,
+    seed: int = 0, jpeg_quality: int = 90, renderer: Renderer | None = None, gt: GtRasterizer | None = None,
+) -> Scene:
+    """Render ``poses`` into a scene folder ``out`` (``images/``, ``gt/``, ``scene.json``); returns the scene.
+
+    ``traffic(time_s) -> list[Vehicle]`` places other vehicles per frame.
+    """
+    if weather not in WEATHERS:
+        raise ValueError(f"weather must be one of {WEATHERS}, got {weather!r}")
+    cameras = renderer.cameras if renderer is not None else nuscenes_rig(height, width)
+    renderer = renderer or Renderer(world, cameras, seed=seed)
+    gt = gt or GtRasterizer(world)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    (out / "gt").mkdir(exist_ok=True)
+    frames = []
+    for k, pose in enumerate(poses):
+        time_s = k / hz
+        vehicles = traffic(time_s) if traffic is not None else []
+        images = renderer.render(pose, weather=weather, vehicles=vehicles, seed=seed * 100003 + k)
+        paths = {}
+        for name, img in images.items():
+            rel = f"images/{k:04d}_{name}.jpg"
+            _save_jpeg(out / rel, img, jpeg_quality)
+            paths[name] = rel
+        gt_rel = f"gt/{k:04d}.png"
+        save_gt(out / gt_rel, gt(pose, GT_BEV))
+        frames.append(Frame(timestamp=round(t0 + time_s, 6), ego2global=pose.matrix().tolist(), weather=weather,
+                            images=paths, gt=gt_rel))
+    scene = Scene(scene_id=scene_id, map_id=world.map_id, cameras=cameras, frames=frames,
+                  gt_resolution_m=GT_BEV.resolution_m, bev_x_range=GT_BEV.x_range, bev_y_range=GT_BEV.y_range,
+                  synthetic=True)
+    (out / "scene.json").write_text(scene.model_dump_json(indent=1))
+    return scene
+
+
+def _save_jpeg(path: Path, img: np.ndarray, quality: int) -> None:
+    from PIL import Image
+
+    Image.fromarray(img).save(path, quality=quality, optimize=True)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m sim.example", description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=Path("examples/straight-road"), help="scene folder to write")
+    ap.add_argument("--frames", type=int, default=12, help="keyframes at 2 Hz")
+    ap.add_argument("--weather", choices=WEATHERS, default="clear")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    world = straight_road()
+    args.out.mkdir(parents=True, exist_ok=True)
+    world.save(args.out / "world.json")
+    write_scene(args.out, world, example_drive(args.frames), scene_id=f"straight-road-{args.weather}",
+                weather=args.weather, traffic=example_traffic, seed=args.seed)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

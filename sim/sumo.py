@@ -1,0 +1,614 @@
+"""Import a SUMO ``.net.xml`` road network as a :class:`~sim.world.World`, and fetch the Berlin one.
+
+SUMO networks are lane-level: every directed ``<edge>`` holds ``<lane>`` children with a centreline
+``shape`` ("x,y x,y ..."), a ``width`` (default 3.2 m) and permissions (``allow`` / ``disallow``
+vehicle classes); lane index 0 is the outermost (kerb-side) lane.  Shapes are already in projected
+metres (``<location netOffset>`` has been applied by netconvert), so they are the map frame as is.
+
+What becomes what:
+
+* **road surface**: every lane a road vehicle may use (normal and junction-internal lanes),
+  buffered to its width with flat ends, unioned with the ``<junction shape>`` polygons of junctions
+  that road lanes enter, minus the pedestrian walking areas at the corners; its rings are the
+  **boundaries** (curbs).  Sidewalk, cycle, tram and rail lanes are not road.
+* **dividers**: between adjacent road lanes of an edge (dashed; solid when the two lanes have
+  different permissions, e.g. a bus lane), and between an edge and its opposite edge
+  (``<neigh>``, or the edge with ``from``/``to`` swapped whose inner border coincides): solid.
+  Lanes end at the junction shape, so dividers stop before junctions.
+* **crossings**: ``function="crossing"`` edges across a road edge, each crossing lane buffered to its width.
+* **road graph**: one :class:`~sim.world.RoadEdge` per normal edge with a road lane; its
+  centreline is the middle of the edge's road lanes, its speed the middle lane's ``speed``.
+
+Corrupt input (not XML, truncated, no ``<net>``, no edges, a lane without ``shape``, a number
+that is not one) raises :class:`~sim.errors.NetFormatError` naming the file and the element,
+attribute or line; degenerate geometry (a lane of fewer than two points or zero length, an invalid
+junction polygon) is skipped or repaired and counted in :class:`ImportStats`.
+"""
+
+from __future__ import annotations
+
+import gzip
+import hashlib
+import logging
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import xml.etree.ElementTree as ET
+import zipfile
+import zlib
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO
+
+import numpy as np
+import shapely
+from shapely.geometry import LineString, MultiLineString, Polygon
+
+from sim.errors import FetchError, NetFormatError, WorldNotFoundError
+from sim.surface import buffer_polyline, polygons_of, surface_to_world_parts
+from sim.world import Line, RoadEdge, World
+
+__all__ = [
+    "BERLIN_ATTRIBUTION",
+    "BERLIN_MAP_ID",
+    "SUMO_VERSION",
+    "ImportStats",
+    "NetLocation",
+    "SumoEdge",
+    "SumoJunction",
+    "SumoLane",
+    "SumoNet",
+    "default_cache_dir",
+    "fetch_berlin_net",
+    "load_berlin",
+    "load_sumo_net",
+    "net_to_world",
+    "parse_sumo_net",
+]
+
+log = logging.getLogger(__name__)
+
+#: The eclipse-sumo release whose wheel ships the Berlin network; pinned so the map never changes under us.
+SUMO_VERSION = "1.28.0"
+#: Where the network lies inside the wheel.
+BERLIN_MEMBER = "sumo/tools/game/DRT/osm.net.xml"
+#: SHA-256 of that file in eclipse-sumo 1.28.0 (measured), checked after extraction.
+BERLIN_SHA256 = "dcc30bd0cb98d30ac04f12f49d62bfcb91e056f632aea9c505f1b5a0dccef638"
+BERLIN_MAP_ID = "berlin-se"
+BERLIN_ATTRIBUTION = (
+    "Road network: © OpenStreetMap contributors, ODbL 1.0 (openstreetmap.org/copyright); "
+    f"converted by Eclipse SUMO netconvert, from eclipse-sumo {SUMO_VERSION} tools/game/DRT/osm.net.xml"
+)
+OSM_ATTRIBUTION = "Road network: © OpenStreetMap contributors, ODbL 1.0 (openstreetmap.org/copyright)"
+
+DEFAULT_LANE_WIDTH_M = 3.2  # SUMO's default when a lane has no width attribute
+DEFAULT_CROSSING_WIDTH_M = 4.0  # netconvert's default crossing width
+DEFAULT_SPEED_MPS = 13.89
+
+#: SUMO vehicle classes that drive on a road carriageway; a lane open to none of them is not road.
+ROAD_VCLASSES = frozenset(
+    {
+        "private", "emergency", "authority", "army", "vip", "passenger", "hov", "taxi", "bus", "coach",
+        "delivery", "truck", "trailer", "motorcycle", "moped", "evehicle",
+    }
+)
+_SKIPPED_FUNCTIONS = frozenset({"walkingarea", "connector"})
+
+
+# ----------------------------------------------------------------------------- parsed network
+
+
+@dataclass(frozen=True)
+class NetLocation:
+    """``<location>``: the offset netconvert added to projected coordinates, and the projection."""
+
+    net_offset: tuple[float, float] = (0.0, 0.0)
+    conv_boundary: tuple[float, float, float, float] | None = None
+    proj: str = ""
+
+
+@dataclass
+class SumoLane:
+    id: str
+    index: int
+    shape: np.ndarray  # (N, 2) metres
+    width_m: float
+    speed_mps: float
+    road: bool  # open to a road vehicle class
+    permissions: tuple[str, str]  # raw (allow, disallow), to tell lanes of different use apart
+    neigh: str | None = None  # the opposite-direction lane, when netconvert wrote one
+
+    @property
+    def degenerate(self) -> bool:
+        return len(self.shape) < 2 or float(np.linalg.norm(np.diff(self.shape, axis=0), axis=1).sum()) <= 1e-6
+
+
+@dataclass
+class SumoEdge:
+    id: str
+    function: str  # "normal", "internal", "crossing", "walkingarea", "connector"
+    from_node: str | None
+    to_node: str | None
+    lanes: list[SumoLane] = field(default_factory=list)
+    crossing_edges: tuple[str, ...] = ()
+
+    def road_lanes(self) -> list[SumoLane]:
+        """Non-degenerate road lanes, kerb side first."""
+        return sorted((ln for ln in self.lanes if ln.road and not ln.degenerate), key=lambda ln: ln.index)
+
+
+@dataclass
+class SumoJunction:
+    id: str
+    type: str
+    shape: np.ndarray | None  # (N, 2), None when absent
+    lanes: tuple[str, ...]  # incoming and internal lanes
+
+
+@dataclass
+class ImportStats:
+    edges: int = 0
+    lanes: int = 0
+    non_road_lanes: int = 0
+    degenerate_lanes: int = 0
+    repaired_polygons: int = 0
+    skipped_crossings: int = 0
+
+
+@dataclass
+class SumoNet:
+    path: Path
+    location: NetLocation
+    lefthand: bool
+    edges: dict[str, SumoEdge]
+    junctions: list[SumoJunction]
+    osm_derived: bool
+    stats: ImportStats
+
+
+# ----------------------------------------------------------------------------- parsing
+
+
+class _Reader:
+    """Attribute access that names the file and element in every error."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def error(self, where: str, what: str) -> NetFormatError:
+        return NetFormatError(f"{self.path}: {where}: {what}")
+
+    def required(self, el: ET.Element, name: str, where: str) -> str:
+        value = el.get(name)
+        if value is None:
+            raise self.error(where, f"missing attribute '{name}'")
+        return value
+
+    def number(self, el: ET.Element, name: str, where: str, default: float) -> float:
+        value = el.get(name)
+        if value is None:
+            return default
+        try:
+            out = float(value)
+        except ValueError:
+            raise self.error(where, f"attribute '{name}' is not a number: {value!r}") from None
+        if not np.isfinite(out):
+            raise self.error(where, f"attribute '{name}' is not finite: {value!r}")
+        return out
+
+    def points(self, text: str, name: str, where: str) -> np.ndarray:
+        """Parse a SUMO position list ``"x,y x,y"`` (``x,y,z`` allowed; z dropped) to ``(N, 2)``."""
+        try:
+            pts = [tuple(map(float, tok.split(",")))[:2] for tok in text.split()]
+        except ValueError:
+            raise self.error(where, f"attribute '{name}' is not a list of 'x,y' positions: {_clip(text)!r}") from None
+        if any(len(p) != 2 for p in pts):
+            raise self.error(where, f"attribute '{name}' is not a list of 'x,y' positions: {_clip(text)!r}")
+        arr = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
+        if not np.isfinite(arr).all():
+            raise self.error(where, f"attribute '{name}' has a non-finite position: {_clip(text)!r}")
+        return arr
+
+
+def _clip(text: str, n: int = 60) -> str:
+    return text if len(text) <= n else text[:n] + "…"
+
+
+def _is_road(allow: str | None, disallow: str | None) -> bool:
+    if allow is not None:
+        classes = set(allow.split())
+        return "all" in classes or bool(classes & ROAD_VCLASSES)
+    if disallow is not None:
+        classes = set(disallow.split())
+        return "all" not in classes and bool(ROAD_VCLASSES - classes)
+    return True  # no restriction: every class may use it
+
+
+def _open(path: Path) -> IO[bytes]:
+    with open(path, "rb") as f:
+        magic = f.read(2)
+    return gzip.open(path, "rb") if magic == b"\x1f\x8b" else open(path, "rb")
+
+
+def _sniff_osm(path: Path) -> bool:
+    """netconvert writes its configuration as a comment at the top; an OSM import names its osm-files there."""
+    try:
+        with _open(path) as f:
+            head = f.read(16384)
+    except (OSError, EOFError):
+        return False
+    return b"<osm-files" in head or b"osmNetconvert" in head
+
+
+def parse_sumo_net(path: str | os.PathLike[str]) -> SumoNet:
+    """Read a ``.net.xml`` (or ``.net.xml.gz``) into plain records; no geometry is built yet."""
+    path = Path(path)
+    if not path.is_file():
+        raise WorldNotFoundError(f"{path}: no such SUMO network file")
+    rd = _Reader(path)
+    stats = ImportStats()
+    edges: dict[str, SumoEdge] = {}
+    junctions: list[SumoJunction] = []
+    location = NetLocation()
+    lefthand = False
+    root: ET.Element | None = None
+    edge: SumoEdge | None = None
+    try:
+        with _open(path) as f:
+            for event, el in ET.iterparse(f, events=("start", "end")):
+                tag = el.tag
+                if event == "start":
+                    if root is None:
+                        root = el
+                        if tag != "net":
+                            raise rd.error(f"root element <{tag}>", "not a SUMO network (expected <net>)")
+                        lefthand = el.get("lefthand", "false").lower() == "true"
+                    elif tag == "edge":
+                        eid = rd.required(el, "id", "<edge>")
+                        function = el.get("function", "normal")
+                        edge = SumoEdge(eid, function, el.get("from"), el.get("to"),
+                                        crossing_edges=tuple(el.get("crossingEdges", "").split()))
+                        if function == "normal" and (edge.from_node is None or edge.to_node is None):
+                            missing = "from" if edge.from_node is None else "to"
+                            raise rd.error(f"<edge id='{eid}'>", f"missing attribute '{missing}'")
+                    continue
+                # end events
+                if tag == "lane" and edge is not None:
+                    edge.lanes.append(_lane(rd, el, edge))
+                elif tag == "edge" and edge is not None:
+                    edges[edge.id] = edge
+                    edge = None
+                    el.clear()
+                elif tag == "junction":
+                    jid = rd.required(el, "id", "<junction>")
+                    where = f"<junction id='{jid}'>"
+                    shape = el.get("shape")
+                    junctions.append(SumoJunction(
+                        jid, el.get("type", ""),
+                        rd.points(shape, "shape", where) if shape else None,
+                        tuple(el.get("incLanes", "").split()) + tuple(el.get("intLanes", "").split()),
+                    ))
+                    el.clear()
+                elif tag == "location":
+                    location = _location(rd, el)
+                elif tag in ("tlLogic", "connection", "roundabout", "type", "request"):
+                    el.clear()
+                if root is not None and el is not root and tag in ("edge", "junction", "connection", "tlLogic"):
+                    root.clear()  # drop finished top-level elements: memory stays flat on big nets
+    except ET.ParseError as err:
+        line, col = err.position
+        raise NetFormatError(f"{path}: line {line}, column {col}: not well-formed XML ({err.msg})") from None
+    except (EOFError, gzip.BadGzipFile, zlib.error) as err:
+        raise NetFormatError(f"{path}: truncated or corrupt gzip stream ({err})") from None
+    if root is None:
+        raise NetFormatError(f"{path}: empty file")
+    if not edges:
+        raise NetFormatError(f"{path}: no <edge> elements: not a road network")
+    stats.edges = sum(1 for e in edges.values() if e.function == "normal")
+    for e in edges.values():
+        for ln in e.lanes:
+            stats.lanes += 1
+            stats.non_road_lanes += not ln.road
+            stats.degenerate_lanes += ln.road and ln.degenerate
+    return SumoNet(path, location, lefthand, edges, junctions, _sniff_osm(path), stats)
+
+
+def _lane(rd: _Reader, el: ET.Element, edge: SumoEdge) -> SumoLane:
+    lid = el.get("id") or f"{edge.id}_?"
+    where = f"<lane id='{lid}'> of <edge id='{edge.id}'>"
+    if el.get("id") is None:
+        raise rd.error(where, "missing attribute 'id'")
+    shape = rd.points(rd.required(el, "shape", where), "shape", where)
+    default_width = DEFAULT_CROSSING_WIDTH_M if edge.function == "crossing" else DEFAULT_LANE_WIDTH_M
+    width = rd.number(el, "width", where, default_width)
+    if width <= 0:  # SUMO writes -1 for "default"
+        width = default_width
+    neigh = el.find("neigh")
+    allow, disallow = el.get("allow"), el.get("disallow")
+    return SumoLane(
+        id=lid,
+        index=int(rd.number(el, "index", where, len(edge.lanes))),
+        shape=shape,
+        width_m=width,
+        speed_mps=rd.number(el, "speed", where, DEFAULT_SPEED_MPS),
+        road=_is_road(allow, disallow),
+        permissions=(allow or "", disallow or ""),
+        neigh=neigh.get("lane") if neigh is not None else None,
+    )
+
+
+def _location(rd: _Reader, el: ET.Element) -> NetLocation:
+    where = "<location>"
+    off = rd.points(el.get("netOffset", "0,0"), "netOffset", where)
+    conv = el.get("convBoundary")
+    boundary = None
+    if conv:
+        try:
+            vals = tuple(float(v) for v in conv.split(","))
+        except ValueError:
+            raise rd.error(where, f"attribute 'convBoundary' is not 'x0,y0,x1,y1': {conv!r}") from None
+        if len(vals) != 4:
+            raise rd.error(where, f"attribute 'convBoundary' is not 'x0,y0,x1,y1': {conv!r}")
+        boundary = vals
+    return NetLocation((float(off[0, 0]), float(off[0, 1])) if len(off) else (0.0, 0.0), boundary,
+                       el.get("projParameter", ""))
+
+
+# ----------------------------------------------------------------------------- geometry
+
+
+def _as_points(geom: LineString | MultiLineString) -> np.ndarray | None:
+    if geom.is_empty:
+        return None
+    if isinstance(geom, MultiLineString):
+        geom = max(geom.geoms, key=lambda g: g.length)
+    pts = np.asarray(geom.coords, dtype=np.float64)
+    return pts if len(pts) >= 2 else None
+
+
+def _border(lane: SumoLane, side: float) -> np.ndarray | None:
+    """A lane's border line: ``side`` +1 = its left edge, -1 = its right edge (in its direction of travel)."""
+    geom = LineString(lane.shape).offset_curve(side * lane.width_m / 2, join_style="mitre", mitre_limit=2.0)
+    pts = _as_points(geom)
+    if pts is None:
+        return None
+    # offset_curve keeps the direction in shapely 2, but guard anyway: dividers run with the lane.
+    if np.linalg.norm(pts[0] - lane.shape[0]) > np.linalg.norm(pts[-1] - lane.shape[0]):
+        pts = pts[::-1]
+    return pts
+
+
+def _between(a: SumoLane, b: SumoLane, toward_b: float) -> np.ndarray | None:
+    """The line half-way between two adjacent lanes' centrelines.
+
+    netconvert offsets all lanes of an edge from one shape, so lanes usually share their vertex
+    count and the pointwise mean is exact; otherwise ``a``'s border toward ``b`` is used.
+    """
+    if len(a.shape) == len(b.shape) and np.linalg.norm(a.shape[0] - b.shape[0]) < a.width_m + b.width_m:
+        return (a.shape + b.shape) / 2.0
+    return _border(a, toward_b)
+
+
+def _mean_distance(points: np.ndarray, other: LineString) -> float:
+    return float(np.median(shapely.distance(shapely.points(points), other)))
+
+
+def net_to_world(net: SumoNet, *, map_id: str, attribution: str = "") -> World:
+    """Build the vector map and road graph from a parsed network."""
+    stats = net.stats
+    left = -1.0 if net.lefthand else 1.0  # the side of a lane that faces the opposite direction
+    road_lane_ids: set[str] = set()
+    pieces: list[Polygon] = []
+    for e in net.edges.values():
+        if e.function in ("normal", "internal"):
+            for ln in e.road_lanes():
+                road_lane_ids.add(ln.id)
+                strip = buffer_polyline(ln.shape, ln.width_m / 2)
+                if strip is not None:
+                    pieces.append(strip)
+
+    walking: list[Polygon] = []
+    for e in net.edges.values():
+        if e.function == "walkingarea":
+            for ln in e.lanes:
+                if len(ln.shape) >= 3:
+                    walking.extend(polygons_of(Polygon(ln.shape)))
+    junction_area: list[Polygon] = []
+    for j in net.junctions:
+        if j.shape is None or len(j.shape) < 3 or not any(lid in road_lane_ids for lid in j.lanes):
+            continue
+        poly = Polygon(j.shape)
+        if not poly.is_valid:
+            stats.repaired_polygons += 1
+        junction_area.extend(polygons_of(poly))
+    if junction_area:
+        area = shapely.union_all(junction_area)
+        if walking:
+            # Cutting the walking areas out leaves slivers along shared edges; a small opening removes them.
+            area = area.difference(shapely.union_all(walking)).buffer(-0.2, join_style="mitre").buffer(
+                0.2, join_style="mitre")
+        pieces.extend(p for p in polygons_of(area) if p.area >= 1.0)
+    if not pieces:
+        raise NetFormatError(f"{net.path}: no lane open to road vehicles: nothing to build a road surface from")
+    _, road_surface, boundaries = surface_to_world_parts(pieces)
+
+    normal = {eid: e for eid, e in net.edges.items() if e.function == "normal"}
+    by_ends: dict[tuple[str | None, str | None], list[SumoEdge]] = defaultdict(list)
+    lane_edge: dict[str, SumoEdge] = {}
+    for e in normal.values():
+        by_ends[(e.from_node, e.to_node)].append(e)
+        for ln in e.lanes:
+            lane_edge[ln.id] = e
+
+    dividers: list[Line] = []
+    graph: list[RoadEdge] = []
+    done_pairs: set[frozenset[str]] = set()
+    for e in normal.values():
+        lanes = e.road_lanes()
+        if not lanes:
+            continue
+        for a, b in zip(lanes, lanes[1:], strict=False):
+            if b.index != a.index + 1:
+                continue  # a non-road lane (bike, tram) lies between: no paint between cars here
+            mid = _between(a, b, left)
+            if mid is not None:
+                dividers.append(Line(mid, dashed=a.permissions == b.permissions))
+        centre = _centre_divider(e, lanes[-1], left, by_ends, lane_edge, done_pairs)
+        if centre is not None:
+            dividers.append(Line(centre, dashed=False))
+        graph.append(_graph_edge(e, lanes, left))
+
+    crossings: list[np.ndarray] = []
+    for e in net.edges.values():
+        if e.function != "crossing":
+            continue
+        if e.crossing_edges and not any(
+            any(ln.road for ln in normal[c].lanes) for c in e.crossing_edges if c in normal
+        ):
+            stats.skipped_crossings += 1  # a crossing over a cycle track or tramway only
+            continue
+        for ln in e.lanes:
+            strip = None if ln.degenerate else buffer_polyline(ln.shape, ln.width_m / 2)
+            if strip is None:
+                stats.skipped_crossings += 1
+                continue
+            crossings.append(np.asarray(strip.exterior.coords, dtype=np.float64)[:-1])
+
+    if not graph:
+        raise NetFormatError(f"{net.path}: no normal <edge> has a lane open to road vehicles")
+    return World(map_id=map_id, dividers=dividers, crossings=crossings, boundaries=boundaries,
+                 road_surface=road_surface, edges=graph, attribution=attribution)
+
+
+def _centre_divider(
+    e: SumoEdge,
+    inner: SumoLane,
+    left: float,
+    by_ends: dict[tuple[str | None, str | None], list[SumoEdge]],
+    lane_edge: dict[str, SumoEdge],
+    done: set[frozenset[str]],
+) -> np.ndarray | None:
+    """The solid line between ``e`` and its opposite edge, once per pair; ``None`` without one."""
+    border = _border(inner, left)
+    if border is None:
+        return None
+    candidates = []
+    if inner.neigh and inner.neigh in lane_edge:
+        candidates.append(lane_edge[inner.neigh])
+    candidates.extend(by_ends.get((e.to_node, e.from_node), []))
+    for opp in candidates:
+        if opp.id == e.id:
+            continue
+        opp_lanes = opp.road_lanes()
+        if not opp_lanes:
+            continue
+        opp_border = _border(opp_lanes[-1], left)
+        # Same road only if the two inner borders coincide (a dual carriageway with a median does not).
+        if opp_border is None or _mean_distance(border, LineString(opp_border)) > 1.0:
+            continue
+        pair = frozenset((e.id, opp.id))
+        if pair in done:
+            return None
+        done.add(pair)
+        return border
+    return None
+
+
+def _graph_edge(e: SumoEdge, lanes: list[SumoLane], left: float) -> RoadEdge:
+    n = len(lanes)
+    mid = lanes[n // 2]
+    if n % 2 == 1:
+        centre = mid.shape
+    else:
+        centre = _between(lanes[n // 2 - 1], mid, left)
+        centre = mid.shape if centre is None else centre
+    assert e.from_node is not None and e.to_node is not None  # checked while parsing
+    return RoadEdge(e.from_node, e.to_node, centre.copy(), lanes=n, speed_mps=mid.speed_mps)
+
+
+# ----------------------------------------------------------------------------- public entry points
+
+
+def _default_map_id(path: Path) -> str:
+    name = re.sub(r"(\.net)?\.xml(\.gz)?$", "", path.name)
+    return re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-") or "sumo"
+
+
+def load_sumo_net(path: str | os.PathLike[str], *, map_id: str | None = None, attribution: str | None = None) -> World:
+    """Import any SUMO ``.net.xml`` (or ``.net.xml.gz``) as a World in the network's own metric frame.
+
+    ``map_id`` defaults to the file name without ``.net.xml``; ``attribution`` defaults to the
+    OpenStreetMap credit when netconvert's header says the network came from OSM, else ``""``.
+    """
+    net = parse_sumo_net(path)
+    if attribution is None:
+        attribution = OSM_ATTRIBUTION if net.osm_derived else ""
+    world = net_to_world(net, map_id=map_id or _default_map_id(net.path), attribution=attribution)
+    s = net.stats
+    log.info("%s: %d edges, %d lanes (%d not road, %d degenerate), %d crossings skipped", net.path, s.edges,
+             s.lanes, s.non_road_lanes, s.degenerate_lanes, s.skipped_crossings)
+    return world
+
+
+def default_cache_dir() -> Path:
+    """``$NMP_CACHE`` if set, else ``~/.cache/nmp``."""
+    env = os.environ.get("NMP_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "nmp"
+
+
+def fetch_berlin_net(cache_dir: str | os.PathLike[str] | None = None, *, timeout_s: float = 900.0) -> Path:
+    """Path of the south-east Berlin network (5.4 MB), downloading it from PyPI on first use.
+
+    Runs ``python -m pip download --no-deps --only-binary=:all: eclipse-sumo==SUMO_VERSION`` into a
+    temporary folder (pip's own index configuration applies; the wheel is ~150 MB), extracts
+    only ``sumo/tools/game/DRT/osm.net.xml``, checks its SHA-256, and deletes the wheel.
+    """
+    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    target = cache / f"eclipse-sumo-{SUMO_VERSION}" / "DRT" / "osm.net.xml"
+    if target.is_file():
+        return target
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=cache, prefix="sumo-wheel-") as tmp:
+        cmd = [sys.executable, "-m", "pip", "download", "--no-deps", "--only-binary=:all:",
+               f"eclipse-sumo=={SUMO_VERSION}", "-d", tmp]
+        log.info("downloading eclipse-sumo %s (~150 MB) to extract the Berlin network", SUMO_VERSION)
+        try:
+            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, check=False)
+        except (OSError, subprocess.TimeoutExpired) as err:
+            raise FetchError(f"pip download eclipse-sumo=={SUMO_VERSION} failed: {err}") from None
+        if proc.returncode != 0:
+            tail = (proc.stderr or proc.stdout).strip().splitlines()[-5:]
+            raise FetchError(f"pip download eclipse-sumo=={SUMO_VERSION} failed: " + " | ".join(tail))
+        wheels = sorted(Path(tmp).glob("eclipse_sumo-*.whl"))
+        if not wheels:
+            raise FetchError(f"pip download eclipse-sumo=={SUMO_VERSION} left no wheel in {tmp}")
+        _extract_member(wheels[0], target)
+    return target
+
+
+def _extract_member(wheel: Path, target: Path) -> None:
+    try:
+        with zipfile.ZipFile(wheel) as zf:
+            names = zf.namelist()
+            member = next((n for n in names if n in (BERLIN_MEMBER, BERLIN_MEMBER + ".gz")), None)
+            if member is None:
+                raise FetchError(f"{wheel.name}: no {BERLIN_MEMBER} inside")
+            data = zf.read(member)
+    except zipfile.BadZipFile as err:
+        raise FetchError(f"{wheel.name}: not a zip file ({err})") from None
+    if member.endswith(".gz"):
+        data = gzip.decompress(data)
+    digest = hashlib.sha256(data).hexdigest()
+    if digest != BERLIN_SHA256:
+        raise FetchError(f"{wheel.name}:{member}: sha256 {digest} differs from the pinned {BERLIN_SHA256}")
+    partial = target.with_suffix(".partial")
+    partial.write_bytes(data)
+    os.replace(partial, target)  # atomic: a reader never sees half a file
+
+
+def load_berlin(cache_dir: str | os.PathLike[str] | None = None) -> World:
+    """The ``berlin-se`` world (fetched on first use, see :func:`fetch_berlin_net`)."""
+    return load_sumo_net(fetch_berlin_net(cache_dir), map_id=BERLIN_MAP_ID, attribution=BERLIN_ATTRIBUTION)
