@@ -1,7 +1,6 @@
 # The tile service with its store on a named volume, and a fleet replay against it.
 #   docker compose up server               # the service alone, on :8080
 #   docker compose run --rm fleet          # 8 simulated vehicles, then the lost-update audit
-name: neural-map-prior
 
 services:
   server:

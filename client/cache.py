@@ -112,7 +112,7 @@ class TileCache:
             for k, f in futs.items():
                 self._inflight.pop(k, None)
                 f.set_result(None)
-        for k, ft in fetched.items():
+        for ft in fetched.values():
             self.install(ft)
 
     def install(self, fetched: FetchedTile) -> CachedTile:

@@ -84,15 +84,21 @@ def _report(summary: dict, path: Path) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="nmp-client", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="nmp-client", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("-v", "--verbose", action="store_true", help="log uploader and cache events")
     sub = p.add_subparsers(dest="command", required=True)
 
     def common(sp: argparse.ArgumentParser) -> None:
         sp.add_argument("--server", help="tile service base URL (default: start an embedded one on loopback)")
-        sp.add_argument("--store", type=Path, default=DEFAULT_STORE, help="store of the embedded server (default: %(default)s)")
+        sp.add_argument(
+            "--store", type=Path, default=DEFAULT_STORE, help="store of the embedded server (default: %(default)s)"
+        )
         sp.add_argument("--out", type=Path, help="output folder (default: out/<scene id> or out/fleet)")
-        sp.add_argument("--checkpoint", type=Path, help="model checkpoint (default: the one shipped in model/checkpoints)")
+        sp.add_argument(
+            "--checkpoint", type=Path, help="model checkpoint (default: the one shipped in model/checkpoints)"
+        )
 
     r = sub.add_parser("replay", help="replay one scene.json through one vehicle")
     r.add_argument("scene", type=Path, help="path to scene.json")
@@ -112,7 +118,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
+    )
     try:
         return args.func(args)
     except SceneError as exc:

@@ -37,7 +37,17 @@ class EmbeddedServer:
     def start(self, timeout_s: float = 60.0) -> str:
         self.store.mkdir(parents=True, exist_ok=True)
         log = open(self.log_path or os.devnull, "ab")
-        cmd = [sys.executable, "-m", "server", "--store", str(self.store), "--host", "127.0.0.1", "--port", str(self.port)]
+        cmd = [
+            sys.executable,
+            "-m",
+            "server",
+            "--store",
+            str(self.store),
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(self.port),
+        ]
         self.proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
         log.close()
         deadline = time.monotonic() + timeout_s

@@ -1,10 +1,10 @@
 """Client errors.
 
-    ClientError
-    ├── ServerUnavailable   – no answer, a connection error or a 5xx: retry later, keep working offline
-    ├── RequestRejected     – a 4xx that retrying will not fix (bad payload, unknown map, ...)
-    │   └── MapConfigMismatch – the server's map layer has another grid than the model needs
-    └── ReplayError         – a scene or option the replay cannot run with
+ClientError
+├── ServerUnavailable   – no answer, a connection error or a 5xx: retry later, keep working offline
+├── RequestRejected     – a 4xx that retrying will not fix (bad payload, unknown map, ...)
+│   └── MapConfigMismatch – the server's map layer has another grid than the model needs
+└── ReplayError         – a scene or option the replay cannot run with
 """
 
 from __future__ import annotations

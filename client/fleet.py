@@ -64,7 +64,10 @@ async def run_fleet(
         "conflicts": total("conflicts"),
         "rebases": total("rebases"),
         "tiles_written": sum(v["tiles"]["written"] for v in per_vehicle),
-        "bytes": {"down": sum(v["bytes"]["down"] for v in per_vehicle), "up": sum(v["bytes"]["up"] for v in per_vehicle)},
+        "bytes": {
+            "down": sum(v["bytes"]["down"] for v in per_vehicle),
+            "up": sum(v["bytes"]["up"] for v in per_vehicle),
+        },
         "all_uploads_committed": all(v["all_uploads_committed"] for v in per_vehicle),
         "lost_updates": sum(a.lost_updates for a in audits.values()),
         "audit": {m: a.model_dump() for m, a in audits.items()},

@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
 
+from client.errors import ReplayError
 from contract.geometry import BevSpec, GridSpec
 from contract.scene import Frame, LoadedScene, load_image
 from model import NMPModel
+from model.checkpoints import default_model
 
 
 @dataclass(frozen=True)
@@ -19,6 +22,7 @@ class CameraBatch:
     images: torch.Tensor  # 1 × N × 3 × h × w, float in [0, 1]
     intrinsics: torch.Tensor  # 1 × N × 3 × 3, pixels
     sensor2ego: torch.Tensor  # 1 × N × 4 × 4
+    image_size: torch.Tensor  # 1 × N × 2: (width, height) the intrinsics refer to
     raw: dict[str, np.ndarray]  # camera name → h × w × 3 uint8, for pictures
 
     @classmethod
@@ -30,6 +34,7 @@ class CameraBatch:
             images=torch.from_numpy(images).permute(0, 3, 1, 2).unsqueeze(0),
             intrinsics=torch.tensor([c.intrinsics for c in cams], dtype=torch.float32).unsqueeze(0),
             sensor2ego=torch.tensor([c.sensor2ego for c in cams], dtype=torch.float32).unsqueeze(0),
+            image_size=torch.tensor([[c.width, c.height] for c in cams], dtype=torch.float32).unsqueeze(0),
             raw=raw,
         )
 
@@ -61,7 +66,7 @@ class FrozenModel:
     @torch.inference_mode()
     def encode(self, cams: CameraBatch) -> np.ndarray:
         """Images → BEV features ``o``: C × H × W float32."""
-        return self.net.encode(cams.images, cams.intrinsics, cams.sensor2ego)[0].numpy()
+        return self.net.encode(cams.images, cams.intrinsics, cams.sensor2ego, image_size=cams.image_size)[0].numpy()
 
     @torch.inference_mode()
     def fuse(self, current: np.ndarray, prior: np.ndarray) -> np.ndarray:
@@ -79,3 +84,11 @@ class FrozenModel:
         current = self.encode(cams)
         updated = self.fuse(current, prior)
         return current, updated, self.decode(updated)
+
+
+def load_frozen_model(checkpoint: Path | None = None) -> FrozenModel:
+    """The shipped checkpoint (or ``checkpoint``); fresh untrained weights when none is shipped."""
+    if checkpoint is not None and not Path(checkpoint).is_file():
+        raise ReplayError(f"checkpoint not found: {checkpoint}")
+    loaded = default_model(path=checkpoint)
+    return FrozenModel(loaded.model, trained=loaded.meta.trained, description=loaded.meta.description)

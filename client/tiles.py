@@ -101,7 +101,9 @@ class TileClient:
             raise RequestRejected(resp.status_code, _error_detail(resp))
         return api.MapInfo.model_validate_json(resp.content)
 
-    async def read(self, keys: Sequence[TileKey], known: dict[TileKey, str] | None = None) -> dict[TileKey, FetchedTile]:
+    async def read(
+        self, keys: Sequence[TileKey], known: dict[TileKey, str] | None = None
+    ) -> dict[TileKey, FetchedTile]:
         """Fetch many tiles in one round trip; tiles whose ETag is in ``known`` come back ``not_modified``."""
         if not keys:
             return {}

@@ -1,10 +1,10 @@
 """The per-frame loop of one vehicle: footprint → tiles → prior → frozen model → updated tiles → uploader.
 
-    pose ──► footprint tiles ──► cache (fetch missing, prefetch ahead)
-                                   │ read_prior (bilinear)
-    images ──► encoder ──► o ──► fuse(o, p_{t-1}) ──► p_t ──► decoder ──► local map
-                                   │ write_prior (inverse warp)
-                                   └──► dirty tiles ──► uploader (coalesce, rebase, retry)
+pose ──► footprint tiles ──► cache (fetch missing, prefetch ahead)
+                               │ read_prior (bilinear)
+images ──► encoder ──► o ──► fuse(o, p_{t-1}) ──► p_t ──► decoder ──► local map
+                               │ write_prior (inverse warp)
+                               └──► dirty tiles ──► uploader (coalesce, rebase, retry)
 """
 
 from __future__ import annotations

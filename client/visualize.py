@@ -6,7 +6,9 @@ import numpy as np
 from matplotlib import colormaps
 from PIL import Image, ImageDraw
 
-CLASS_COLOURS = np.array([[255, 140, 0], [60, 140, 255], [40, 200, 80]], dtype=np.float32)  # divider, crossing, boundary
+CLASS_COLOURS = np.array(
+    [[255, 140, 0], [60, 140, 255], [40, 200, 80]], dtype=np.float32
+)  # divider, crossing, boundary
 CAMERA_LAYOUT = (
     ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"),
     ("CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"),

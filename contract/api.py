@@ -158,3 +158,17 @@ class ErrorBody(BaseModel):
     error: str = Field(description="a stable machine-readable code, e.g. 'precondition_failed'")
     detail: str = Field(description="what was wrong, for a person")
     etag: str | None = Field(None, description="the tile's current ETag, on 412")
+
+
+HEALTH_PATH = "/healthz"
+METRICS_PATH = "/metrics"
+
+
+class Health(BaseModel):
+    """The body of ``GET /healthz`` (200 once the store is open and requests are served)."""
+
+    status: Literal["ok"] = "ok"
+    version: str = Field(description="server package version")
+    backend: str = Field(description="storage backend, e.g. 'ZarrTileStore'")
+    durable: bool = Field(description="whether acknowledged writes survive a restart")
+    maps: int = Field(description="map layers in the store")

@@ -238,8 +238,10 @@ def write_prior(
         gx, gy = np.meshgrid(key.tx * t * r + local, key.ty * t * r + local)  # (T, T): rows i, cols j
         ego = pose.global_to_ego(np.stack([gx, gy], axis=-1)).reshape(-1, 2)
         inside = np.flatnonzero(
-            (ego[:, 0] >= bev.x_range[0]) & (ego[:, 0] < bev.x_range[1])
-            & (ego[:, 1] >= bev.y_range[0]) & (ego[:, 1] < bev.y_range[1])
+            (ego[:, 0] >= bev.x_range[0])
+            & (ego[:, 0] < bev.x_range[1])
+            & (ego[:, 1] >= bev.y_range[0])
+            & (ego[:, 1] < bev.y_range[1])
         )
         if inside.size == 0:
             continue

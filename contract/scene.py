@@ -44,7 +44,7 @@ Matrix4 = Annotated[list[list[float]], _matrix(4, 4)]
 
 
 class Camera(BaseModel):
-    """One camera's calibration: pinhole ``intrinsics`` (pixels) and ``sensor2ego`` (camera x right, y down, z forward)."""
+    """A camera's calibration: pinhole ``intrinsics`` (pixels), ``sensor2ego`` (camera x right, y down, z forward)."""
 
     model_config = ConfigDict(extra="forbid")
     name: str
@@ -131,7 +131,9 @@ def load_scene(path: str | Path, *, check_files: bool = True) -> LoadedScene:
         for k, frame in enumerate(scene.frames):
             for cam, rel in frame.images.items():
                 if not (loaded.root / rel).is_file():
-                    raise SceneError(f"{path}: field frames[{k}].images.{cam}: image file not found: {loaded.root / rel}")
+                    raise SceneError(
+                        f"{path}: field frames[{k}].images.{cam}: image file not found: {loaded.root / rel}"
+                    )
             if frame.gt is not None and not (loaded.root / frame.gt).is_file():
                 raise SceneError(f"{path}: field frames[{k}].gt: GT file not found: {loaded.root / frame.gt}")
     return loaded

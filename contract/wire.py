@@ -24,6 +24,7 @@ from contract.geometry import GridSpec
 __all__ = [
     "BATCH_MAGIC",
     "WireError",
+    "WireTooLarge",
     "compress",
     "decode_batch",
     "decode_tile",
@@ -38,6 +39,10 @@ _TILE_DTYPE = np.dtype("<f2")
 
 class WireError(ValueError):
     """A payload or batch body that does not follow the wire format."""
+
+
+class WireTooLarge(WireError):
+    """A compressed body that decodes to more than the allowed size (HTTP 413 rather than 400)."""
 
 
 def encode_tile(tile: np.ndarray) -> bytes:
@@ -77,7 +82,9 @@ def decode_batch(body: bytes) -> tuple[list[dict[str, Any]], list[bytes]]:
         items = header["tiles"]
         lengths = [int(item["length"]) for item in items]
     except (ValueError, KeyError, TypeError) as exc:
-        raise WireError(f"batch header is not valid JSON of the form {{'tiles': [{{..., 'length': n}}]}}: {exc}") from exc
+        raise WireError(
+            f"batch header is not valid JSON of the form {{'tiles': [{{..., 'length': n}}]}}: {exc}"
+        ) from exc
     if any(length < 0 for length in lengths):
         raise WireError("batch item lengths must be non-negative")
     offset, payloads = 8 + n, []
@@ -104,5 +111,5 @@ def decompress(data: bytes, max_size: int) -> bytes:
     except zstandard.ZstdError as exc:
         raise WireError(f"body is not valid zstd: {exc}") from exc
     if len(out) > max_size:
-        raise WireError(f"decompressed body exceeds the limit of {max_size} bytes")
+        raise WireTooLarge(f"decompressed body exceeds the limit of {max_size} bytes")
     return out

@@ -1,0 +1,53 @@
+"""The Neural Map Prior model: pluggable BEV encoders, prior fusion (PE, C2P, ConvGRU, moving average), decoder.
+
+Data flows ``contract ← model ← client``: this package imports only the contract and torch.
+"""
+
+from model.checkpoints import (
+    CheckpointError,
+    CheckpointMeta,
+    LoadedModel,
+    default_model,
+    load_checkpoint,
+    save_checkpoint,
+)
+from model.decoder import MapDecoder
+from model.encoders import BevEncoder, GeometricEncoder, available_encoders, build_encoder, register_encoder
+from model.fusion import (
+    PRIOR_LIMIT,
+    C2PAttention,
+    ConvGRU,
+    FusionOutput,
+    MovingAverageFusion,
+    PositionalEmbedding,
+    PriorFusion,
+)
+from model.losses import MapLoss
+from model.nmp import PRESETS, NMPConfig, NMPModel, NMPOutput
+
+__all__ = [
+    "PRESETS",
+    "PRIOR_LIMIT",
+    "BevEncoder",
+    "C2PAttention",
+    "CheckpointError",
+    "CheckpointMeta",
+    "ConvGRU",
+    "FusionOutput",
+    "GeometricEncoder",
+    "LoadedModel",
+    "MapDecoder",
+    "MapLoss",
+    "MovingAverageFusion",
+    "NMPConfig",
+    "NMPModel",
+    "NMPOutput",
+    "PositionalEmbedding",
+    "PriorFusion",
+    "available_encoders",
+    "build_encoder",
+    "default_model",
+    "load_checkpoint",
+    "register_encoder",
+    "save_checkpoint",
+]

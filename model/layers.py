@@ -34,7 +34,9 @@ class ConvNormAct(nn.Sequential):
 class BasicBlock(nn.Module):
     """Residual block of two 3×3 convs at constant width (ResNet "basic" block)."""
 
-    def __init__(self, channels: int, *, norm_layer: LayerType = nn.BatchNorm2d, act_layer: LayerType = nn.ReLU) -> None:
+    def __init__(
+        self, channels: int, *, norm_layer: LayerType = nn.BatchNorm2d, act_layer: LayerType = nn.ReLU
+    ) -> None:
         super().__init__()
         self.conv1 = ConvNormAct(channels, channels, norm_layer=norm_layer, act_layer=act_layer)
         self.conv2 = nn.Conv2d(channels, channels, 3, padding=1, bias=False)

@@ -17,10 +17,11 @@ training loop detaches it between frames (paper §4).
 
 from __future__ import annotations
 
+import json
 from typing import Any, NamedTuple
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from torch import Tensor, nn
 
 from contract.geometry import BevSpec
@@ -64,6 +65,15 @@ class NMPConfig(BaseModel):
     c2p_heads: int = Field(8, ge=1)
     c2p_window: int = Field(10, ge=1, description="C2P window side in cells (10 = 3 m at 0.3 m)")
     decoder_channels: int = Field(16, ge=1, description="decoder width at the 2H×2W GT resolution")
+
+    @field_validator("encoder_kwargs")
+    @classmethod
+    def _json_kwargs(cls, kwargs: dict[str, Any]) -> dict[str, Any]:
+        # Canonical JSON form (tuples → lists), so a config equals itself after a checkpoint round trip.
+        try:
+            return json.loads(json.dumps(kwargs))
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"encoder_kwargs must be JSON-serialisable: {exc}") from None
 
     @model_validator(mode="after")
     def _consistent(self) -> NMPConfig:

@@ -28,6 +28,25 @@ DASHED_DIVIDER = "#ffffff"  # white: broken lines between lanes of one direction
 CROSSING = "#e8511e"
 
 
+def _palette() -> Image.Image:
+    """Class colours, black and white, and blends of each with the background and the road grey."""
+    def rgb(h: str) -> tuple[int, int, int]:
+        return int(h[1:3], 16), int(h[3:5], 16), int(h[5:7], 16)
+
+    inks = [rgb(c) for c in (BOUNDARY, SOLID_DIVIDER, DASHED_DIVIDER, CROSSING, SURFACE, "#000000", "#d0d0d0",
+                              "#606060", "#303030")]
+    bases = [rgb(BACKGROUND), rgb(SURFACE), rgb("#d0d0d0")]
+    colours = set(inks) | set(bases)
+    for ink in inks:
+        for base in bases:
+            for a in (0.2, 0.4, 0.6, 0.8):
+                colours.add(tuple(round(a * i + (1 - a) * b) for i, b in zip(ink, base, strict=True)))
+    flat = [v for c in sorted(colours)[:256] for v in c]
+    pal = Image.new("P", (1, 1))
+    pal.putpalette(flat + flat[:3] * (256 - len(flat) // 3))
+    return pal
+
+
 def _nice_length(target_m: float) -> float:
     """The largest 1/2/5 × 10^k metres not above ``target_m``."""
     exp = 10 ** math.floor(math.log10(target_m))
@@ -45,8 +64,8 @@ def draw_world(
     """Write a PNG of ``world``: road surface, boundaries, dividers, crossings, a scale bar and a legend.
 
     ``size_px`` is the longer side of the image; ``bbox`` ``(x0, y0, x1, y1)`` in metres zooms
-    in (default: the whole map plus a margin).  The PNG is palette-quantised (a map has a few
-    flat colours), which keeps a city at 2000 px well under a megabyte.
+    in (default: the whole map plus a margin).  The image is mapped onto a fixed palette of the
+    class colours and their anti-aliasing blends, which keeps a city at 2000 px near 200 kB.
     """
     path = Path(path)
     if bbox is None:
@@ -80,7 +99,9 @@ def draw_world(
     solid = [d.points for d in world.dividers if not d.dashed]
     dashed = [d.points for d in world.dividers if d.dashed]
     ax.add_collection(LineCollection(solid, colors=SOLID_DIVIDER, linewidths=paint_lw))
-    dash_pattern = (0, (max(3.0 * px_per_m, 3.0) / paint_lw / (dpi / 72), max(6.0 * px_per_m, 3.0) / paint_lw / (dpi / 72)))
+    # Paint of 3 m dashes with 6 m gaps; matplotlib counts dash lengths in line widths.
+    lw_px = paint_lw * dpi / 72
+    dash_pattern = (0, (max(3.0 * px_per_m, 3.0) / lw_px, max(6.0 * px_per_m, 3.0) / lw_px))
     ax.add_collection(LineCollection(dashed, colors=DASHED_DIVIDER, linewidths=paint_lw, linestyles=[dash_pattern]))
 
     bar_m = _nice_length(w_m / 5)
@@ -108,7 +129,43 @@ def draw_world(
     fig.savefig(buf, format="png", dpi=dpi, facecolor=BACKGROUND)
     plt.close(fig)
     buf.seek(0)
-    img = Image.open(buf).convert("RGB").quantize(colors=48, method=Image.Quantize.MEDIANCUT)
+    img = Image.open(buf).convert("RGB").quantize(palette=_palette(), dither=Image.Dither.NONE)
     path.parent.mkdir(parents=True, exist_ok=True)
     img.save(path, optimize=True)
     return path
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``python -m sim.draw {berlin,procedural,sumo} OUT.png``: draw a world to a PNG."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m sim.draw", description=main.__doc__)
+    parser.add_argument("source", choices=["berlin", "procedural", "sumo"],
+                        help="berlin: the cached/fetched berlin-se network; procedural: generate_city; "
+                             "sumo: any .net.xml given with --net")
+    parser.add_argument("out", type=Path, help="PNG to write")
+    parser.add_argument("--net", type=Path, help="the .net.xml for source=sumo")
+    parser.add_argument("--seed", type=int, default=0, help="procedural: seed")
+    parser.add_argument("--layout", choices=["grid", "irregular"], default="grid", help="procedural: layout")
+    parser.add_argument("--blocks", type=int, nargs=2, default=(4, 4), help="procedural: blocks in x and y")
+    parser.add_argument("--size-px", type=int, default=2000, help="longer side of the image")
+    args = parser.parse_args(argv)
+    if args.source == "berlin":
+        from sim.sumo import load_berlin
+
+        world = load_berlin()
+    elif args.source == "sumo":
+        from sim.sumo import load_sumo_net
+
+        if args.net is None:
+            parser.error("source=sumo needs --net FILE")
+        world = load_sumo_net(args.net)
+    else:
+        from sim.procedural import generate_city
+
+        world = generate_city(args.seed, layout=args.layout, blocks=tuple(args.blocks))
+    print(draw_world(world, args.out, size_px=args.size_px))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,4 +1,4 @@
-"""A small self-contained example: a straight two-by-two-lane road with one zebra crossing, driven for 6 s.
+"""A small self-contained example: a straight two-by-two-lane road with one zebra crossing, 12 keyframes at 2 Hz.
 
 ``python -m sim.example --out examples/straight-road`` writes a complete scene folder: six camera
 images per keyframe, the BEV ground truth, ``scene.json`` and the world map (``world.json``).
@@ -16,13 +16,12 @@ from pathlib import Path
 import numpy as np
 
 from contract.geometry import Pose
-from contract.scene import WEATHERS, Frame, Scene, save_gt
-from sim.cameras import nuscenes_rig
-from sim.gt import GT_BEV, GtRasterizer
-from sim.render import Renderer, Vehicle
+from contract.scene import WEATHERS
+from sim.dataset import write_scene
+from sim.render import Vehicle
 from sim.world import Line, RoadEdge, World
 
-__all__ = ["EXAMPLE_MAP_ID", "LANE_WIDTH_M", "example_drive", "straight_road", "write_scene"]
+__all__ = ["EXAMPLE_MAP_ID", "LANE_WIDTH_M", "example_drive", "example_traffic", "straight_road"]
 
 EXAMPLE_MAP_ID = "example-straight"
 LANE_WIDTH_M = 3.5
@@ -60,9 +59,9 @@ def straight_road(lanes_per_direction: int = 2) -> World:
                  road_surface=[surface], edges=edges, attribution="synthetic example (NMP project)")
 
 
-def example_drive(frames: int = 12, hz: float = 2.0, speed_mps: float = 8.0, start_s: float = -30.0) -> list[Pose]:
+def example_drive(frames: int = 12, hz: float = 2.0, speed_mps: float = 8.0, start_s: float = -20.0) -> list[Pose]:
     """Keyframe poses driving east in the inner eastbound lane."""
-    t_lane = -LANE_WIDTH_M / 2
+    t_lane = -LANE_WIDTH_M / 2 - 0.12  # a little off the lane centre, as drivers are
     out = []
     for k in range(frames):
         s = start_s + speed_mps * k / hz
@@ -81,49 +80,6 @@ def example_traffic(time_s: float) -> list[Vehicle]:
         Vehicle(float(a[0]), float(a[1]), ROAD_YAW, color=(30, 60, 140)),
         Vehicle(float(b[0]), float(b[1]), ROAD_YAW + math.pi, color=(200, 200, 195), length=4.9, height=1.6),
     ]
-
-
-def write_scene(
-    out: Path, world: World, poses: Sequence[Pose], *, scene_id: str, weather: str = "clear",
-    traffic=None, t0: float = 0.0, hz: float = 2.0, height: int = 128, width: int = 352,
-    seed: int = 0, jpeg_quality: int = 90, renderer: Renderer | None = None, gt: GtRasterizer | None = None,
-) -> Scene:
-    """Render ``poses`` into a scene folder ``out`` (``images/``, ``gt/``, ``scene.json``); returns the scene.
-
-    ``traffic(time_s) -> list[Vehicle]`` places other vehicles per frame.
-    """
-    if weather not in WEATHERS:
-        raise ValueError(f"weather must be one of {WEATHERS}, got {weather!r}")
-    cameras = renderer.cameras if renderer is not None else nuscenes_rig(height, width)
-    renderer = renderer or Renderer(world, cameras, seed=seed)
-    gt = gt or GtRasterizer(world)
-    (out / "images").mkdir(parents=True, exist_ok=True)
-    (out / "gt").mkdir(exist_ok=True)
-    frames = []
-    for k, pose in enumerate(poses):
-        time_s = k / hz
-        vehicles = traffic(time_s) if traffic is not None else []
-        images = renderer.render(pose, weather=weather, vehicles=vehicles, seed=seed * 100003 + k)
-        paths = {}
-        for name, img in images.items():
-            rel = f"images/{k:04d}_{name}.jpg"
-            _save_jpeg(out / rel, img, jpeg_quality)
-            paths[name] = rel
-        gt_rel = f"gt/{k:04d}.png"
-        save_gt(out / gt_rel, gt(pose, GT_BEV))
-        frames.append(Frame(timestamp=round(t0 + time_s, 6), ego2global=pose.matrix().tolist(), weather=weather,
-                            images=paths, gt=gt_rel))
-    scene = Scene(scene_id=scene_id, map_id=world.map_id, cameras=cameras, frames=frames,
-                  gt_resolution_m=GT_BEV.resolution_m, bev_x_range=GT_BEV.x_range, bev_y_range=GT_BEV.y_range,
-                  synthetic=True)
-    (out / "scene.json").write_text(scene.model_dump_json(indent=1))
-    return scene
-
-
-def _save_jpeg(path: Path, img: np.ndarray, quality: int) -> None:
-    from PIL import Image
-
-    Image.fromarray(img).save(path, quality=quality, optimize=True)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -10,6 +10,10 @@ ego x ascending) at the GT resolution, 0.15 m by default:
   a crossing?") and the rendered zebra paint covers it, so a filled mask is what the cameras can
   actually supervise.  ``crossing_style="outline"`` gives the HDMapNet variant for comparisons;
 * boundary — road boundaries (curbs), lines ``line_px`` thick.
+
+PIL snaps coordinates to whole pixels, so each mask is drawn ``subpixel`` (4) times finer and a
+cell is on when at least half of it is covered: strokes stay centred on the true line to a
+quarter pixel, and a millimetre change of the map does not shift a whole line by one pixel.
 """
 
 from __future__ import annotations
@@ -40,34 +44,37 @@ class GtRasterizer:
     """Rasterises one world at many poses; builds the spatial index once."""
 
     def __init__(
-        self, world: World, *, line_px: int = 5, crossing_style: Literal["fill", "outline"] = "fill"
+        self, world: World, *, line_px: int = 5, crossing_style: Literal["fill", "outline"] = "fill",
+        subpixel: int = 4,
     ) -> None:
         if crossing_style not in ("fill", "outline"):
             raise ValueError(f"crossing_style must be 'fill' or 'outline', got {crossing_style!r}")
         self.line_px = line_px
         self.crossing_style = crossing_style
+        self.subpixel = subpixel
         self._dividers = SpatialIndex([ln.points for ln in world.dividers])
         self._crossings = SpatialIndex(world.crossings)
         self._boundaries = SpatialIndex([ln.points for ln in world.boundaries])
 
     def __call__(self, pose: Pose, bev: BevSpec = GT_BEV) -> np.ndarray:
         """``3 × H × W`` bool masks (divider, crossing, boundary) of the world seen from ``pose``."""
-        to_px = Affine2.for_bev(pose, bev)
+        f = self.subpixel
+        to_px = Affine2.for_bev(pose, bev).supersampled(f)
         corners = pose.ego_to_global(bev.corners())
         margin = self.line_px * bev.resolution_m
         (x0, y0), (x1, y1) = corners.min(axis=0) - margin, corners.max(axis=0) + margin
-        size = (bev.width, bev.height)
+        size = (bev.width * f, bev.height * f)
         masks = []
         for index, kind in ((self._dividers, "line"), (self._crossings, "polygon"), (self._boundaries, "line")):
             im = Image.new("L", size, 0)
             draw = ImageDraw.Draw(im)
             shapes = index.query(x0, y0, x1, y1)
             if kind == "polygon" and self.crossing_style == "fill":
-                draw_polygons(draw, shapes, to_px, fill=1)
+                draw_polygons(draw, shapes, to_px, fill=255)
             else:
                 closed = [np.vstack([s, s[:1]]) for s in shapes] if kind == "polygon" else shapes
-                draw_polylines(draw, closed, to_px, self.line_px, fill=1)
-            masks.append(np.asarray(im, dtype=bool))
+                draw_polylines(draw, closed, to_px, self.line_px * f, fill=255)
+            masks.append(np.asarray(im.reduce(f) if f > 1 else im) >= 128)
         return np.stack(masks)
 
 

@@ -32,6 +32,10 @@ class Affine2:
     def inverse(self, q: np.ndarray) -> np.ndarray:
         return (np.asarray(q, dtype=np.float64) - self.b) @ np.linalg.inv(self.m).T
 
+    def supersampled(self, factor: int) -> Affine2:
+        """The same placement on a raster ``factor`` times finer (pixel edges, not centres, line up)."""
+        return Affine2(self.m * factor, (self.b + 0.5) * factor - 0.5)
+
     @classmethod
     def for_bev(cls, pose: Pose, bev: BevSpec) -> Affine2:
         """Map frame → BEV raster at ``pose``: column along ego x, row along ego y (contract convention)."""
@@ -71,11 +75,30 @@ def _xy(q: np.ndarray) -> list[tuple[float, float]]:
     return [(float(c), float(r)) for c, r in np.round(q)]
 
 
-def draw_polylines(draw: ImageDraw.ImageDraw, lines: Iterable[np.ndarray], to_px: Affine2, width_px: int, fill: int) -> None:
-    """Stroke polylines ``(N, 2)`` (map frame) ``width_px`` pixels wide, with round joints."""
+def draw_polylines(
+    draw: ImageDraw.ImageDraw, lines: Iterable[np.ndarray], to_px: Affine2, width_px: int, fill: int
+) -> None:
+    """Stroke polylines ``(N, 2)`` (map frame) ``width_px`` pixels wide, with round joints where they bend.
+
+    PIL's own ``joint="curve"`` draws a pie slice in Python at every vertex, which is slow for the
+    dense polylines of imported maps; a disc at the vertices that turn by more than 10° fills the
+    same notches.
+    """
+    width = max(1, int(width_px))
     for pts in lines:
-        if len(pts) >= 2:
-            draw.line(_xy(to_px(pts)), fill=fill, width=max(1, int(width_px)), joint="curve")
+        if len(pts) < 2:
+            continue
+        q = np.round(to_px(pts))
+        draw.line([(float(c), float(r)) for c, r in q], fill=fill, width=width)
+        if width >= 3 and len(q) > 2:
+            d = np.diff(q, axis=0)
+            d1, d2 = d[:-1], d[1:]
+            cross = np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0])
+            dot = (d1 * d2).sum(axis=1)
+            turn = np.arctan2(cross, dot) > np.radians(10)
+            half = width / 2
+            for c, r in q[1:-1][turn]:
+                draw.ellipse((c - half, r - half, c + half, r + half), fill=fill)
 
 
 def draw_polygons(draw: ImageDraw.ImageDraw, polygons: Iterable[np.ndarray], to_px: Affine2, fill: int) -> None:

@@ -26,7 +26,7 @@ from PIL import Image, ImageFilter
 
 from contract.geometry import Pose
 from contract.scene import WEATHERS, Camera
-from sim.cameras import camera_rays
+from sim.cameras import camera_rays, project
 from sim.raster import SpatialIndex
 from sim.texture import WorldTexture, value_noise
 from sim.world import World
@@ -80,7 +80,7 @@ assert set(LIGHTING) == set(WEATHERS)
 
 _SUN = np.array([0.45, 0.35, 0.82]) / np.linalg.norm([0.45, 0.35, 0.82])
 _LAMP_COLOR = np.array([1.0, 0.8, 0.52], dtype=np.float32)
-_LAMP_SPACING_M, _LAMP_HEIGHT_M, _LAMP_RADIUS_M = 28.0, 7.0, 9.0
+_LAMP_SPACING_M, _LAMP_HEIGHT_M, _LAMP_RADIUS_M, _LAMP_REACH_M = 28.0, 7.0, 9.0, 55.0
 _BEAM_COLOR = np.array([1.0, 0.97, 0.9], dtype=np.float32)
 
 
@@ -90,7 +90,7 @@ class _Box:
     half: np.ndarray  # (3,) half extents, box frame
     yaw: float
     color: np.ndarray  # (3,) 0–1
-    part: str  # "body" or "cabin"
+    part: str  # "body", "cabin" (a vehicle); "post", "lamp" (a street lamp)
 
 
 def _boxes(v: Vehicle) -> list[_Box]:
@@ -103,6 +103,18 @@ def _boxes(v: Vehicle) -> list[_Box]:
     cabin = _Box(np.array([v.x + c * back, v.y + s * back, (body_top + v.height) / 2]),
                  np.array([0.28 * v.length, 0.44 * v.width, (v.height - body_top) / 2]), v.yaw, color, "cabin")
     return [body, cabin]
+
+
+_POST_GREY = np.array([0.32, 0.33, 0.34], dtype=np.float32)
+
+
+def _lamp_post(xy: np.ndarray) -> list[_Box]:
+    """A street lamp: a thin mast and a lamp head at ``_LAMP_HEIGHT_M`` (it lights the road at night)."""
+    x, y = float(xy[0]), float(xy[1])
+    mast = _Box(np.array([x, y, _LAMP_HEIGHT_M / 2]), np.array([0.08, 0.08, _LAMP_HEIGHT_M / 2]), 0.0,
+                _POST_GREY, "post")
+    head = _Box(np.array([x, y, _LAMP_HEIGHT_M]), np.array([0.3, 0.3, 0.09]), 0.0, _POST_GREY, "lamp")
+    return [mast, head]
 
 
 def _lamp_posts(world: World) -> np.ndarray:
@@ -157,9 +169,11 @@ class Renderer:
         r = self.range_m + 8
         mosaic = self.texture.mosaic(pose.x - r, pose.y - r, pose.x + r, pose.y + r)
         near = [v for v in vehicles if math.hypot(v.x - pose.x, v.y - pose.y) < self.range_m + 20]
-        boxes = [b for v in near for b in _boxes(v)]
-        lamps = np.array(self._lamps.query(pose.x - r - 20, pose.y - r - 20, pose.x + r + 20, pose.y + r + 20))
-        lamps = lamps.reshape(-1, 2) if light.lights else np.zeros((0, 2))
+        posts = np.array(self._lamps.query(pose.x - r, pose.y - r, pose.x + r, pose.y + r)).reshape(-1, 2)
+        # Lamps farther than this light only the last few rows above the horizon: leave them out.
+        posts = posts[np.hypot(posts[:, 0] - pose.x, posts[:, 1] - pose.y) < _LAMP_REACH_M]
+        boxes = [b for v in near for b in _boxes(v)] + [b for xy in posts for b in _lamp_post(xy)]
+        lamps = posts if light.lights else np.zeros((0, 2))
         out = {}
         for k, cam in enumerate(self.cameras):
             rng = np.random.default_rng([seed & 0xFFFFFFFF, k])
@@ -191,25 +205,30 @@ class Renderer:
         box_sign = np.zeros(n)
         box_local = np.zeros((n, 3))
         for b_i, b in enumerate(boxes):
+            rays = self._rays_near_box(k, pose, b, w, h)
+            if rays is not None and rays.size == 0:
+                continue
+            dsel = d if rays is None else d[rays]
             cb, sb = math.cos(b.yaw), math.sin(b.yaw)
             to_local = np.array([[cb, sb, 0], [-sb, cb, 0], [0, 0, 1]])
             ol = to_local @ (o - b.centre)
-            dl = d @ to_local.T
+            dl = dsel @ to_local.T
             with np.errstate(divide="ignore", invalid="ignore"):
                 inv = 1.0 / dl
                 t1, t2 = (-b.half - ol) * inv, (b.half - ol) * inv
-            tlo, thi = np.minimum(t1, t2), np.maximum(t1, t2)
-            tlo = np.nan_to_num(tlo, nan=-np.inf)
-            thi = np.nan_to_num(thi, nan=np.inf)
+            tlo = np.nan_to_num(np.minimum(t1, t2), nan=-np.inf)
+            thi = np.nan_to_num(np.maximum(t1, t2), nan=np.inf)
             t_in, t_out = tlo.max(axis=1), thi.min(axis=1)
-            hit = (t_out >= t_in) & (t_in > 0) & (t_in < t_box)
-            if hit.any():
-                t_box[hit] = t_in[hit]
+            idx = np.arange(n) if rays is None else rays
+            hit_local = (t_out >= t_in) & (t_in > 0) & (t_in < t_box[idx])
+            if hit_local.any():
+                hit = idx[hit_local]
+                t_box[hit] = t_in[hit_local]
                 box_id[hit] = b_i
-                ax = tlo[hit].argmax(axis=1)
+                ax = tlo[hit_local].argmax(axis=1)
                 box_axis[hit] = ax
-                box_sign[hit] = -np.sign(dl[hit, ax])
-                box_local[hit] = ol + dl[hit] * t_in[hit, None]
+                box_sign[hit] = -np.sign(dl[hit_local, ax])
+                box_local[hit] = ol + dl[hit_local] * t_in[hit_local, None]
 
         color = np.zeros((n, 3), dtype=np.float32)
         t_hit = np.minimum(t_ground, t_box)
@@ -236,6 +255,32 @@ class Renderer:
         if self.ss > 1:
             img = img.reshape(cam.height, self.ss, cam.width, self.ss, 3).mean(axis=(1, 3))
         return img
+
+    def _rays_near_box(self, k: int, pose: Pose, b: _Box, w: int, h: int) -> np.ndarray | None:
+        """Indices of the (sub)pixel rays that can hit box ``b`` (its projected bounding rectangle).
+
+        ``None`` means "test them all" (a corner behind the camera plane); an empty array: none can.
+        """
+        cam = self.cameras[k]
+        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+        cb, sb = math.cos(b.yaw), math.sin(b.yaw)
+        local = signs * b.half
+        corners = np.stack([b.centre[0] + cb * local[:, 0] - sb * local[:, 1],
+                            b.centre[1] + sb * local[:, 0] + cb * local[:, 1], b.centre[2] + local[:, 2]], axis=-1)
+        ego = np.c_[pose.global_to_ego(corners[:, :2]), corners[:, 2]]
+        uv, depth = project(cam, ego)
+        if (depth <= 0.05).all():
+            return np.zeros(0, dtype=np.int64)
+        if (depth <= 0.05).any():
+            return None
+        s = self.ss
+        u0, v0 = np.floor(uv.min(axis=0) * s).astype(int) - 1
+        u1, v1 = np.ceil(uv.max(axis=0) * s).astype(int) + 1
+        u0, u1, v0, v1 = max(u0, 0), min(u1, w), max(v0, 0), min(v1, h)
+        if u0 >= u1 or v0 >= v1:
+            return np.zeros(0, dtype=np.int64)
+        rows, cols = np.mgrid[v0:v1, u0:u1]
+        return (rows * w + cols).ravel()
 
     def _shade_ground(self, g, o, d, t_ground, pose, light, mosaic, vehicles, lamps, pixel_angle) -> np.ndarray:
         t = t_ground[g]
@@ -293,19 +338,22 @@ class Renderer:
         tail = np.exp(-((np.hypot(ego[:, 0] + 1.2, ego[:, 1]) / 3.0) ** 2)) * (ego[:, 0] < -0.8)
         illum = illum + 0.25 * tail[:, None] * np.array([1.0, 0.08, 0.05], dtype=np.float32)
         lamp = np.zeros(p.shape[0], dtype=np.float32)
-        for lx, ly in lamps:
-            dd = (p[:, 0] - lx) ** 2 + (p[:, 1] - ly) ** 2
-            lamp += 1.1 / (1 + dd / _LAMP_RADIUS_M**2) ** 1.5
+        if len(lamps):
+            dx = p[:, 0:1].astype(np.float32) - lamps[None, :, 0].astype(np.float32)  # (N, M)
+            dy = p[:, 1:2].astype(np.float32) - lamps[None, :, 1].astype(np.float32)
+            lamp = (1.1 / (1 + (dx * dx + dy * dy) * (1 / _LAMP_RADIUS_M**2)) ** 1.5).sum(axis=1)
         return illum + lamp[:, None] * _LAMP_COLOR, lamp
 
     def _lamp_glints(self, p: np.ndarray, r: np.ndarray, lamps: np.ndarray) -> np.ndarray:
         """Mirror highlights of street lamps on a wet road: along the reflected ray ``r``."""
-        acc = np.zeros(p.shape[0], dtype=np.float32)
-        for lx, ly in lamps:
-            lv = np.stack([lx - p[:, 0], ly - p[:, 1], np.full(p.shape[0], _LAMP_HEIGHT_M)], axis=-1)
-            dist = np.linalg.norm(lv, axis=1)
-            cos = np.clip((lv * r).sum(1) / dist, 0, 1)
-            acc += cos**60 * 1.5 / (1 + (dist / 40) ** 2)
+        lx = lamps[None, :, 0].astype(np.float32) - p[:, 0:1].astype(np.float32)  # (N, M)
+        ly = lamps[None, :, 1].astype(np.float32) - p[:, 1:2].astype(np.float32)
+        dist = np.sqrt(lx * lx + ly * ly + _LAMP_HEIGHT_M**2)
+        r32 = r.astype(np.float32)
+        lobe = np.clip((lx * r32[:, 0:1] + ly * r32[:, 1:2] + _LAMP_HEIGHT_M * r32[:, 2:3]) / dist, 0, 1)
+        for _ in range(6):  # cos^64 by squaring: a tight mirror lobe, much cheaper than a float power
+            lobe = lobe * lobe
+        acc = (lobe * (1.5 / (1 + (dist / 40) ** 2))).sum(axis=1)
         return acc[:, None] * _LAMP_COLOR
 
     def _shade_boxes(self, p, d, boxes, ids, axis, sign, local, light, pose, lamps) -> np.ndarray:
@@ -331,7 +379,12 @@ class Renderer:
                 r = dn - 2 * (dn * n_map).sum(1, keepdims=True) * n_map  # mirror off the window
                 sky = self._shade_sky(r, light, skyline=False)
                 alb[glass] = 0.06 + 0.5 * sky[glass] * (0.3 if light.lights else 1.0)
-            else:
+            elif b.part == "lamp":
+                if light.lights:
+                    emissive[sel] = _LAMP_COLOR * 3.0
+                else:
+                    alb[:] = (0.75, 0.75, 0.72)
+            elif b.part == "body":
                 low = zq < -hz * 0.45  # bumper / wheels band
                 alb[low] = 0.07
                 lamp_zone = (ax == 0) & (np.abs(q[:, 1]) > hy - 0.45) & (np.abs(q[:, 1]) < hy - 0.1) \
@@ -348,7 +401,9 @@ class Renderer:
             if light.sun:
                 illum = illum + light.sun * 0.62 * np.clip(n_map @ _SUN, 0, 1)[:, None]
             if light.lights:
-                illum = illum + 0.6 * self._artificial_light(p[sel], pose, lamps)[0]
+                # A mast stands under its own lamp, which does not shine on it: lamps light it only a little.
+                gain = 0.6 if b.part in ("body", "cabin") else 0.12
+                illum = illum + gain * self._artificial_light(p[sel], pose, lamps)[0]
             color[sel] = alb * illum
         return color + emissive
 
@@ -368,11 +423,16 @@ class Renderer:
         """Lens and sensor: drops, blur, vignetting, exposure jitter, shot and read noise, 8-bit quantisation."""
         h, w = img.shape[:2]
         if light.drops:
-            yy, xx = np.mgrid[0:h, 0:w]
+            mean = img.mean(axis=(0, 1)) * 1.15
             for _ in range(light.drops):
                 cx, cy, rad = rng.uniform(0, w), rng.uniform(0, h), rng.uniform(4, 14)
-                m = np.exp(-(((xx - cx) ** 2 + (yy - cy) ** 2) / rad**2) ** 2)[..., None].astype(np.float32)
-                img = img * (1 - 0.6 * m) + img.mean(axis=(0, 1)) * 1.15 * 0.6 * m
+                x0, x1 = max(int(cx - 2 * rad), 0), min(int(cx + 2 * rad) + 1, w)
+                y0, y1 = max(int(cy - 2 * rad), 0), min(int(cy + 2 * rad) + 1, h)
+                if x0 >= x1 or y0 >= y1:
+                    continue
+                yy, xx = np.mgrid[y0:y1, x0:x1]
+                m = 0.6 * np.exp(-(((xx - cx) ** 2 + (yy - cy) ** 2) / rad**2) ** 2)[..., None].astype(np.float32)
+                img[y0:y1, x0:x1] = img[y0:y1, x0:x1] * (1 - m) + mean * m
         if light.blur_px > 0:
             im = Image.fromarray((np.clip(img, 0, 1) * 255).astype(np.uint8))
             img = np.asarray(im.filter(ImageFilter.GaussianBlur(light.blur_px)), dtype=np.float32) / 255

@@ -8,16 +8,23 @@ metres (``<location netOffset>`` has been applied by netconvert), so they are th
 What becomes what:
 
 * **road surface**: every lane a road vehicle may use (normal and junction-internal lanes),
-  buffered to its width with flat ends, unioned with the ``<junction shape>`` polygons of junctions
-  that road lanes enter, minus the pedestrian walking areas at the corners; its rings are the
+  buffered to its width with flat ends, unioned with the carriageway part of the ``<junction shape>``
+  polygons (cut to the hull of the road lanes that meet there: no sidewalk corners); its rings are the
   **boundaries** (curbs).  Sidewalk, cycle, tram and rail lanes are not road.
 * **dividers**: between adjacent road lanes of an edge (dashed; solid when the two lanes have
   different permissions, e.g. a bus lane), and between an edge and its opposite edge
   (``<neigh>``, or the edge with ``from``/``to`` swapped whose inner border coincides): solid.
   Lanes end at the junction shape, so dividers stop before junctions.
 * **crossings**: ``function="crossing"`` edges across a road edge, each crossing lane buffered to its width.
-* **road graph**: one :class:`~sim.world.RoadEdge` per normal edge with a road lane; its
-  centreline is the middle of the edge's road lanes, its speed the middle lane's ``speed``.
+* **road graph**: one :class:`~sim.world.RoadEdge` per normal edge with a road lane (a *street
+  edge*), from its own node ``"<edge id>#in"`` to its own node ``"<edge id>#out"``; its centreline is
+  the middle of the edge's road lanes, its speed the middle lane's ``speed``.  Street edges are
+  joined only by *connector* edges, one per ``<connection>`` between road lanes of two street edges
+  (deduplicated per pair of edges), from ``"<from>#out"`` to ``"<to>#in"``: the turn SUMO allows,
+  along its junction-internal lane(s) (``via``, followed through chained internal lanes), so a route
+  never jumps across a merged junction and never takes a turn SUMO forbids.  U-turns (``dir="t"``)
+  are kept only where they are an edge's only way on (a dead end).  :func:`is_connector` tells the
+  two kinds apart; :func:`street_length_m` is the road length without connectors.
 
 Corrupt input (not XML, truncated, no ``<net>``, no edges, a lane without ``shape``, a number
 that is not one) raises :class:`~sim.errors.NetFormatError` naming the file and the element,
@@ -57,16 +64,19 @@ __all__ = [
     "SUMO_VERSION",
     "ImportStats",
     "NetLocation",
+    "SumoConnection",
     "SumoEdge",
     "SumoJunction",
     "SumoLane",
     "SumoNet",
     "default_cache_dir",
     "fetch_berlin_net",
+    "is_connector",
     "load_berlin",
     "load_sumo_net",
     "net_to_world",
     "parse_sumo_net",
+    "street_length_m",
 ]
 
 log = logging.getLogger(__name__)
@@ -88,6 +98,11 @@ DEFAULT_LANE_WIDTH_M = 3.2  # SUMO's default when a lane has no width attribute
 DEFAULT_CROSSING_WIDTH_M = 4.0  # netconvert's default crossing width
 DEFAULT_SPEED_MPS = 13.89
 
+#: Road-graph node ids: a street edge runs from ``edge_id + NODE_IN`` to ``edge_id + NODE_OUT``; a
+#: connector from ``from_edge + NODE_OUT`` to ``to_edge + NODE_IN``.
+NODE_IN, NODE_OUT = "#in", "#out"
+U_TURN = "t"  # SUMO's <connection dir> of a turnaround
+
 #: SUMO vehicle classes that drive on a road carriageway; a lane open to none of them is not road.
 ROAD_VCLASSES = frozenset(
     {
@@ -95,7 +110,6 @@ ROAD_VCLASSES = frozenset(
         "delivery", "truck", "trailer", "motorcycle", "moped", "evehicle",
     }
 )
-_SKIPPED_FUNCTIONS = frozenset({"walkingarea", "connector"})
 
 
 # ----------------------------------------------------------------------------- parsed network
@@ -140,6 +154,19 @@ class SumoEdge:
         return sorted((ln for ln in self.lanes if ln.road and not ln.degenerate), key=lambda ln: ln.index)
 
 
+@dataclass(frozen=True)
+class SumoConnection:
+    """``<connection>``: lane ``from_lane`` of edge ``from_edge`` may continue into lane ``to_lane`` of
+    ``to_edge``, through the junction-internal lane ``via`` (``None`` when the connection has none)."""
+
+    from_edge: str
+    to_edge: str
+    from_lane: int
+    to_lane: int
+    via: str | None = None
+    dir: str = ""
+
+
 @dataclass
 class SumoJunction:
     id: str
@@ -156,6 +183,10 @@ class ImportStats:
     degenerate_lanes: int = 0
     repaired_polygons: int = 0
     skipped_crossings: int = 0
+    connections: int = 0  # <connection> elements read
+    connectors: int = 0  # road-graph connector edges built from them
+    straight_connectors: int = 0  # connectors without a usable internal-lane shape: a straight segment
+    dropped_u_turns: int = 0  # (from, to) pairs only joined by a U-turn, dropped: the edge had another way on
 
 
 @dataclass
@@ -167,6 +198,7 @@ class SumoNet:
     junctions: list[SumoJunction]
     osm_derived: bool
     stats: ImportStats
+    connections: list[SumoConnection] = field(default_factory=list)
 
 
 # ----------------------------------------------------------------------------- parsing
@@ -238,7 +270,7 @@ def _sniff_osm(path: Path) -> bool:
     try:
         with _open(path) as f:
             head = f.read(16384)
-    except (OSError, EOFError):
+    except (OSError, EOFError, zlib.error):
         return False
     return b"<osm-files" in head or b"osmNetconvert" in head
 
@@ -252,6 +284,7 @@ def parse_sumo_net(path: str | os.PathLike[str]) -> SumoNet:
     stats = ImportStats()
     edges: dict[str, SumoEdge] = {}
     junctions: list[SumoJunction] = []
+    connections: list[SumoConnection] = []
     location = NetLocation()
     lefthand = False
     root: ET.Element | None = None
@@ -259,7 +292,7 @@ def parse_sumo_net(path: str | os.PathLike[str]) -> SumoNet:
     try:
         with _open(path) as f:
             for event, el in ET.iterparse(f, events=("start", "end")):
-                tag = el.tag
+                tag = el.tag.rpartition("}")[2]  # tolerate a default XML namespace
                 if event == "start":
                     if root is None:
                         root = el
@@ -294,13 +327,17 @@ def parse_sumo_net(path: str | os.PathLike[str]) -> SumoNet:
                     el.clear()
                 elif tag == "location":
                     location = _location(rd, el)
-                elif tag in ("tlLogic", "connection", "roundabout", "type", "request"):
+                elif tag == "connection":
+                    connections.append(_connection(rd, el))
+                    el.clear()
+                elif tag in ("tlLogic", "roundabout", "type", "request"):
                     el.clear()
                 if root is not None and el is not root and tag in ("edge", "junction", "connection", "tlLogic"):
                     root.clear()  # drop finished top-level elements: memory stays flat on big nets
     except ET.ParseError as err:
         line, col = err.position
-        raise NetFormatError(f"{path}: line {line}, column {col}: not well-formed XML ({err.msg})") from None
+        reason = re.sub(r": line \d+, column \d+$", "", err.msg)
+        raise NetFormatError(f"{path}: line {line}, column {col}: not well-formed XML ({reason})") from None
     except (EOFError, gzip.BadGzipFile, zlib.error) as err:
         raise NetFormatError(f"{path}: truncated or corrupt gzip stream ({err})") from None
     if root is None:
@@ -308,12 +345,13 @@ def parse_sumo_net(path: str | os.PathLike[str]) -> SumoNet:
     if not edges:
         raise NetFormatError(f"{path}: no <edge> elements: not a road network")
     stats.edges = sum(1 for e in edges.values() if e.function == "normal")
+    stats.connections = len(connections)
     for e in edges.values():
         for ln in e.lanes:
             stats.lanes += 1
             stats.non_road_lanes += not ln.road
             stats.degenerate_lanes += ln.road and ln.degenerate
-    return SumoNet(path, location, lefthand, edges, junctions, _sniff_osm(path), stats)
+    return SumoNet(path, location, lefthand, edges, junctions, _sniff_osm(path), stats, connections)
 
 
 def _lane(rd: _Reader, el: ET.Element, edge: SumoEdge) -> SumoLane:
@@ -338,6 +376,18 @@ def _lane(rd: _Reader, el: ET.Element, edge: SumoEdge) -> SumoLane:
         permissions=(allow or "", disallow or ""),
         neigh=neigh.get("lane") if neigh is not None else None,
     )
+
+
+def _connection(rd: _Reader, el: ET.Element) -> SumoConnection:
+    where = f"<connection from='{el.get('from', '?')}' to='{el.get('to', '?')}'>"
+    src, dst = rd.required(el, "from", where), rd.required(el, "to", where)
+    lanes = []
+    for name in ("fromLane", "toLane"):
+        text = rd.required(el, name, where)
+        if not text.strip().isdigit():
+            raise rd.error(where, f"attribute '{name}' is not a lane index: {_clip(text)!r}")
+        lanes.append(int(text))
+    return SumoConnection(src, dst, lanes[0], lanes[1], el.get("via") or None, el.get("dir", ""))
 
 
 def _location(rd: _Reader, el: ET.Element) -> NetLocation:
@@ -396,41 +446,32 @@ def _mean_distance(points: np.ndarray, other: LineString) -> float:
     return float(np.median(shapely.distance(shapely.points(points), other)))
 
 
-def net_to_world(net: SumoNet, *, map_id: str, attribution: str = "") -> World:
-    """Build the vector map and road graph from a parsed network."""
+def net_to_world(net: SumoNet, *, map_id: str, attribution: str = "", all_u_turns: bool = False) -> World:
+    """Build the vector map and road graph from a parsed network.
+
+    ``all_u_turns`` keeps every U-turn connection in the graph; by default a U-turn is kept only
+    where it is the edge's only way on, as :func:`sim.drive.successors` avoids them.
+    """
     stats = net.stats
     left = -1.0 if net.lefthand else 1.0  # the side of a lane that faces the opposite direction
-    road_lane_ids: set[str] = set()
-    pieces: list[Polygon] = []
+    strips: dict[str, Polygon] = {}  # road lane id -> its strip, normal and junction-internal lanes
     for e in net.edges.values():
         if e.function in ("normal", "internal"):
             for ln in e.road_lanes():
-                road_lane_ids.add(ln.id)
                 strip = buffer_polyline(ln.shape, ln.width_m / 2)
                 if strip is not None:
-                    pieces.append(strip)
-
-    walking: list[Polygon] = []
-    for e in net.edges.values():
-        if e.function == "walkingarea":
-            for ln in e.lanes:
-                if len(ln.shape) >= 3:
-                    walking.extend(polygons_of(Polygon(ln.shape)))
-    junction_area: list[Polygon] = []
+                    strips[ln.id] = strip
+    # Lanes meeting at each junction: incoming and internal ones it lists, and outgoing ones from the edges.
+    meeting: dict[str, list[str]] = defaultdict(list)
     for j in net.junctions:
-        if j.shape is None or len(j.shape) < 3 or not any(lid in road_lane_ids for lid in j.lanes):
-            continue
-        poly = Polygon(j.shape)
-        if not poly.is_valid:
-            stats.repaired_polygons += 1
-        junction_area.extend(polygons_of(poly))
-    if junction_area:
-        area = shapely.union_all(junction_area)
-        if walking:
-            # Cutting the walking areas out leaves slivers along shared edges; a small opening removes them.
-            area = area.difference(shapely.union_all(walking)).buffer(-0.2, join_style="mitre").buffer(
-                0.2, join_style="mitre")
-        pieces.extend(p for p in polygons_of(area) if p.area >= 1.0)
+        meeting[j.id].extend(j.lanes)
+    for e in net.edges.values():
+        if e.function == "normal":
+            for node in (e.from_node, e.to_node):
+                meeting[node or ""].extend(ln.id for ln in e.lanes)
+    pieces: list[Polygon] = list(strips.values())
+    for j in net.junctions:
+        pieces.extend(_junction_surface(j, [strips[lid] for lid in meeting[j.id] if lid in strips], stats))
     if not pieces:
         raise NetFormatError(f"{net.path}: no lane open to road vehicles: nothing to build a road surface from")
     _, road_surface, boundaries = surface_to_world_parts(pieces)
@@ -445,6 +486,8 @@ def net_to_world(net: SumoNet, *, map_id: str, attribution: str = "") -> World:
 
     dividers: list[Line] = []
     graph: list[RoadEdge] = []
+    street_lanes: dict[str, list[SumoLane]] = {}  # street edge id -> its road lanes, kerb side first
+    streets: dict[str, RoadEdge] = {}  # street edge id -> its graph edge
     done_pairs: set[frozenset[str]] = set()
     for e in normal.values():
         lanes = e.road_lanes()
@@ -459,7 +502,10 @@ def net_to_world(net: SumoNet, *, map_id: str, attribution: str = "") -> World:
         centre = _centre_divider(e, lanes[-1], left, by_ends, lane_edge, done_pairs)
         if centre is not None:
             dividers.append(Line(centre, dashed=False))
-        graph.append(_graph_edge(e, lanes, left))
+        streets[e.id] = _graph_edge(e, lanes, left)
+        street_lanes[e.id] = lanes
+    graph.extend(streets.values())
+    graph.extend(_connectors(net, street_lanes, streets, all_u_turns))
 
     crossings: list[np.ndarray] = []
     for e in net.edges.values():
@@ -481,6 +527,28 @@ def net_to_world(net: SumoNet, *, map_id: str, attribution: str = "") -> World:
         raise NetFormatError(f"{net.path}: no normal <edge> has a lane open to road vehicles")
     return World(map_id=map_id, dividers=dividers, crossings=crossings, boundaries=boundaries,
                  road_surface=road_surface, edges=graph, attribution=attribution)
+
+
+def _junction_surface(j: SumoJunction, own: list[Polygon], stats: ImportStats) -> list[Polygon]:
+    """The carriageway part of a junction's polygon, given the strips of the road lanes that meet there.
+
+    A ``<junction shape>`` also covers the sidewalk corners (pedestrian walking areas).  The
+    carriageway is the convex hull of the road lanes that meet there (incoming and outgoing
+    lanes clipped to the junction, and the internal turning lanes), so the polygon is cut to that hull.
+    """
+    if j.shape is None or len(j.shape) < 3:
+        return []
+    if not own:
+        return []  # a footpath or rail junction
+    poly = Polygon(j.shape)
+    if not poly.is_valid:
+        stats.repaired_polygons += 1
+        poly = shapely.union_all(polygons_of(poly))
+    if poly.is_empty:
+        return []
+    near = shapely.union_all([s.intersection(poly.buffer(1.0)) for s in own])
+    area = poly.intersection(near.convex_hull)
+    return [p for p in polygons_of(area) if p.area >= 1.0]
 
 
 def _centre_divider(
@@ -525,8 +593,111 @@ def _graph_edge(e: SumoEdge, lanes: list[SumoLane], left: float) -> RoadEdge:
     else:
         centre = _between(lanes[n // 2 - 1], mid, left)
         centre = mid.shape if centre is None else centre
-    assert e.from_node is not None and e.to_node is not None  # checked while parsing
-    return RoadEdge(e.from_node, e.to_node, centre.copy(), lanes=n, speed_mps=mid.speed_mps)
+    return RoadEdge(e.id + NODE_IN, e.id + NODE_OUT, centre.copy(), lanes=n, speed_mps=mid.speed_mps)
+
+
+def _connectors(
+    net: SumoNet, street_lanes: dict[str, list[SumoLane]], streets: dict[str, RoadEdge], all_u_turns: bool
+) -> list[RoadEdge]:
+    """One connector per (from, to) pair of street edges that a ``<connection>`` between road lanes joins.
+
+    Of a pair's lane-to-lane connections the one nearest the middle of both edges is taken (the
+    street centrelines run there).  Its centreline: the end of the from lane, the shapes of the
+    internal lanes from ``via`` on (an internal lane continues through another one where its own
+    ``<connection>`` has a ``via``: a left turn waiting inside the junction), the start of the to
+    lane.  Without a usable internal-lane shape it is the straight segment between the two lanes.
+    """
+    stats = net.stats
+    stats.connectors = stats.straight_connectors = stats.dropped_u_turns = 0  # describe the latest build
+    lane_by_id: dict[str, SumoLane] = {}
+    edge_of_lane: dict[str, str] = {}
+    for e in net.edges.values():
+        for ln in e.lanes:
+            lane_by_id[ln.id] = ln
+            edge_of_lane[ln.id] = e.id
+    rank = {eid: {ln.index: (k, len(lanes)) for k, ln in enumerate(lanes)} for eid, lanes in street_lanes.items()}
+    inner: dict[tuple[str, int, str], SumoConnection] = {}  # (internal edge, lane, to edge) -> its onward connection
+    pairs: dict[tuple[str, str], list[SumoConnection]] = defaultdict(list)
+    for c in net.connections:
+        src = net.edges.get(c.from_edge)
+        if src is not None and src.function == "internal":
+            inner.setdefault((c.from_edge, c.from_lane, c.to_edge), c)
+        elif c.from_lane in rank.get(c.from_edge, {}) and c.to_lane in rank.get(c.to_edge, {}):
+            pairs[(c.from_edge, c.to_edge)].append(c)
+
+    def off_middle(c: SumoConnection) -> float:
+        (i, n), (j, m) = rank[c.from_edge][c.from_lane], rank[c.to_edge][c.to_lane]
+        return abs(i - (n - 1) / 2) + abs(j - (m - 1) / 2)
+
+    way_on: set[str] = set()  # edges with a connection that is not a U-turn
+    for (src_id, _), conns in pairs.items():
+        if any(c.dir != U_TURN for c in conns):
+            way_on.add(src_id)
+    out: list[RoadEdge] = []
+    for (src_id, dst_id), conns in pairs.items():
+        if not all_u_turns and src_id in way_on and all(c.dir == U_TURN for c in conns):
+            stats.dropped_u_turns += 1
+            continue
+        c = min(conns, key=off_middle)  # min() keeps the first of equals: file order, deterministic
+        src_lane = street_lanes[src_id][rank[src_id][c.from_lane][0]]
+        dst_lane = street_lanes[dst_id][rank[dst_id][c.to_lane][0]]
+        chain = _via_chain(c, lane_by_id, edge_of_lane, inner)
+        shapes = [ln.shape for ln in chain if not ln.degenerate]
+        speed = min((ln.speed_mps for ln in chain), default=min(src_lane.speed_mps, dst_lane.speed_mps))
+        centre = _clean_polyline([src_lane.shape[-1:], *shapes, dst_lane.shape[:1]])
+        if not shapes or centre is None:
+            stats.straight_connectors += 1
+            centre = _clean_polyline([src_lane.shape[-1:], dst_lane.shape[:1]])
+        if centre is None:  # the two lanes touch: join the street centrelines instead
+            centre = _clean_polyline([streets[src_id].centerline[-1:], streets[dst_id].centerline[:1]])
+        if centre is None:  # they touch too: a zero-length joint keeps the graph connected
+            centre = np.repeat(streets[src_id].centerline[-1:], 2, axis=0)
+        out.append(RoadEdge(src_id + NODE_OUT, dst_id + NODE_IN, centre, lanes=1, speed_mps=speed))
+    stats.connectors = len(out)
+    return out
+
+
+def _via_chain(
+    c: SumoConnection,
+    lane_by_id: dict[str, SumoLane],
+    edge_of_lane: dict[str, str],
+    inner: dict[tuple[str, int, str], SumoConnection],
+) -> list[SumoLane]:
+    """The internal lanes a connection runs through: ``via``, then each one's onward ``via``, in order."""
+    chain: list[SumoLane] = []
+    via = c.via
+    while via is not None and via in lane_by_id and len(chain) < 16:  # 16: a loop in corrupt input ends
+        ln = lane_by_id[via]
+        if any(ln is seen for seen in chain):
+            break
+        chain.append(ln)
+        onward = inner.get((edge_of_lane[via], ln.index, c.to_edge))
+        via = onward.via if onward is not None else None
+    return chain
+
+
+def _clean_polyline(parts: list[np.ndarray], tol: float = 0.01) -> np.ndarray | None:
+    """Concatenate point arrays, dropping points within ``tol`` of the previous one; ``None`` if < 2 remain."""
+    pts = np.concatenate([p.reshape(-1, 2) for p in parts])
+    keep = [pts[0]]
+    for p in pts[1:]:
+        if np.linalg.norm(p - keep[-1]) > tol:
+            keep.append(p)
+    return np.asarray(keep, dtype=np.float64) if len(keep) >= 2 else None
+
+
+def is_connector(edge: RoadEdge) -> bool:
+    """Whether a road-graph edge of an imported SUMO network is a connector (a turn through a junction)."""
+    return edge.start.endswith(NODE_OUT) and edge.end.endswith(NODE_IN)
+
+
+def street_length_m(world: World) -> float:
+    """Length of the road graph without connectors: each street edge (one direction of a street) once.
+
+    For a SUMO world this is what :meth:`World.road_length_m` measured before connectors existed;
+    for a world without connectors (a procedural city) it equals ``road_length_m()``.
+    """
+    return sum(e.length_m for e in world.edges if not is_connector(e))
 
 
 # ----------------------------------------------------------------------------- public entry points

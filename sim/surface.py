@@ -72,17 +72,22 @@ def hole_free_parts(poly: Polygon) -> list[Polygon]:
 
 
 def surface_to_world_parts(
-    pieces: Iterable[BaseGeometry], *, min_hole_m2: float = 2.0, simplify_m: float = 0.02
+    pieces: Iterable[BaseGeometry], *, min_hole_m2: float = 2.0, simplify_m: float = 0.02, close_m: float = 0.3
 ) -> tuple[BaseGeometry, list[np.ndarray], list[Line]]:
     """Union road pieces into ``(surface, road_surface polygons, boundary lines)``.
 
     Holes smaller than ``min_hole_m2`` are slivers between abutting lanes (floating point),
-    not islands, and are filled; separate pieces that small are crumbs and are dropped.  Boundaries are closed rings, ``(N, 2)`` with first == last.
+    not islands, and are filled; separate pieces that small are crumbs and are dropped.
+    ``close_m`` is a morphological closing that fills notches narrower than twice it.
+    Boundaries are closed rings, ``(N, 2)`` with first == last.
     """
     valid = [p for g in pieces for p in polygons_of(g)]
     if not valid:
         return Polygon(), [], []
     merged = shapely.union_all(valid)
+    if close_m > 0:
+        # A closing fills the wedge-shaped notches where two lane strips meet at an angle.
+        merged = merged.buffer(close_m, join_style="mitre").buffer(-close_m, join_style="mitre")
     cleaned: list[Polygon] = []
     for poly in polygons_of(merged.simplify(simplify_m) if simplify_m > 0 else merged):
         if poly.area < min_hole_m2:

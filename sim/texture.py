@@ -35,7 +35,8 @@ _PALETTE = np.array([[84, 104, 58, 10],     # grass / verge
                      [176, 174, 168, 70],   # curb stone
                      [222, 222, 214, 110]],  # lane and crossing paint
                     dtype=np.float32)
-_GRAIN = np.array([10.0, 9.0, 5.0, 12.0, 8.0], dtype=np.float32)  # per-texel noise σ per material (0–255)
+_PALETTE_U8 = _PALETTE.astype(np.uint8)
+_GRAIN_U8 = np.array([10, 9, 5, 12, 8], dtype=np.uint8)  # per-texel noise σ per material (0–255)
 
 LANE_PAINT_M = 0.15
 CURB_M = 0.3
@@ -65,18 +66,21 @@ def value_noise(x: np.ndarray, y: np.ndarray, cell_m: float, seed: int = 0) -> n
     return ((a * (1 - tx) + b * tx) * (1 - ty) + (c * (1 - tx) + d * tx) * ty).astype(np.float32)
 
 
-def _road_direction_near(world: World, p: np.ndarray) -> np.ndarray | None:
-    """Unit direction of the road-graph segment closest to point ``p``, if the world has a graph."""
-    best, best_d = None, math.inf
-    for e in world.edges:
-        a, b = e.centerline[:-1], e.centerline[1:]
-        ab = b - a
+class _RoadSegments:
+    """Every segment of the road graph, for "which way does the road run here?" lookups."""
+
+    def __init__(self, world: World) -> None:
+        segs = [np.stack([e.centerline[:-1], e.centerline[1:]], axis=1) for e in world.edges if len(e.centerline) > 1]
+        self._segs = np.concatenate(segs) if segs else np.zeros((0, 2, 2))
+
+    def direction_near(self, p: np.ndarray) -> np.ndarray | None:
+        """Unit direction of the segment closest to point ``p``; ``None`` without a graph."""
+        if not len(self._segs):
+            return None
+        a, ab = self._segs[:, 0], self._segs[:, 1] - self._segs[:, 0]
         t = np.clip(((p - a) * ab).sum(1) / np.maximum((ab * ab).sum(1), 1e-12), 0, 1)
-        dist = np.linalg.norm(a + ab * t[:, None] - p, axis=1)
-        k = int(np.argmin(dist))
-        if dist[k] < best_d:
-            best_d, best = dist[k], ab[k] / max(np.linalg.norm(ab[k]), 1e-12)
-    return best
+        k = int(np.argmin(np.linalg.norm(a + ab * t[:, None] - p, axis=1)))
+        return ab[k] / max(float(np.linalg.norm(ab[k])), 1e-12)
 
 
 def zebra_stripes(polygon: np.ndarray, road_dir: np.ndarray | None = None) -> list[np.ndarray]:
@@ -171,10 +175,8 @@ class WorldTexture:
         boundaries = [ln.points for ln in world.boundaries]
         solid = [ln.points for ln in world.dividers if not ln.dashed]
         dashes = [d for ln in world.dividers if ln.dashed for d in dash_segments(ln.points, DASH_M, GAP_M)]
-        stripes = [
-            s for poly in world.crossings
-            for s in zebra_stripes(poly, _road_direction_near(world, poly.mean(axis=0)) if world.edges else None)
-        ]
+        roads = _RoadSegments(world)
+        stripes = [s for poly in world.crossings for s in zebra_stripes(poly, roads.direction_near(poly.mean(axis=0)))]
         self._layers = [  # (material, index, kind, stroke width in metres), in painting order
             (SIDEWALK, SpatialIndex(boundaries, SIDEWALK_M), "line", 2 * SIDEWALK_M),
             (ASPHALT, SpatialIndex(world.road_surface), "polygon", 0.0),
@@ -212,24 +214,30 @@ class WorldTexture:
             else:
                 draw_polygons(draw, shapes, to_px, fill=material)
         mat = np.asarray(ids)
-        rgba = _PALETTE[mat]  # (2n, 2n, 4)
-        rgba = rgba.reshape(n, 2, n, 2, 4).mean(axis=(1, 3))  # anti-aliased texels
-        grain_sigma = _GRAIN[mat].reshape(n, 2, n, 2).mean(axis=(1, 3))
-        rng = np.random.default_rng([self.seed, tx & 0xFFFFFFFF, ty & 0xFFFFFFFF])
-        cx = x0 + (np.arange(n) + 0.5) * self.texel_m
-        cy = y0 + (np.arange(n) + 0.5) * self.texel_m
+        # Colour at 2× and box-filter down (PIL's reduce is a C box filter): anti-aliased texels.
+        rgb = np.asarray(Image.fromarray(_PALETTE_U8[mat, :3]).reduce(2), dtype=np.float32)
+        mirror = Image.fromarray(_PALETTE_U8[mat, 3]).reduce(2)
+        grain = np.asarray(Image.fromarray(_GRAIN_U8[mat]).reduce(2), dtype=np.float32)
+        # Large blotches (repairs, dirt, wear), world-anchored so tiles join without seams, on a coarse
+        # lattice upsampled (cheap); fine grain per texel from a per-tile seeded generator.
+        m = n // 4
+        cx = x0 + (np.arange(m) + 0.5) * self.texel_m * 4
+        cy = y0 + (np.arange(m) + 0.5) * self.texel_m * 4
         gx, gy = np.meshgrid(cx, cy)
-        # Large blotches (repairs, dirt, wear) and fine grain; both world-anchored or per-tile seeded.
         blotch = 0.82 + 0.3 * value_noise(gx, gy, 6.0, self.seed) + 0.12 * value_noise(gx, gy, 1.3, self.seed + 1)
-        rgba[..., :3] *= blotch[..., None]
-        rgba[..., :3] += rng.normal(0.0, 1.0, (n, n, 1)).astype(np.float32) * grain_sigma[..., None]
-        rgba[..., :3] += rng.normal(0.0, 2.0, (n, n, 3)).astype(np.float32)
-        levels = [np.clip(rgba, 0, 255)]
+        blotch = np.asarray(Image.fromarray(blotch.astype(np.float32), mode="F").resize((n, n), Image.BILINEAR))
+        rng = np.random.default_rng([self.seed, tx & 0xFFFFFFFF, ty & 0xFFFFFFFF])
+        rgb *= blotch[..., None]
+        rgb += rng.standard_normal((n, n, 1), dtype=np.float32) * grain[..., None]
+        rgb += rng.standard_normal((n, n, 3), dtype=np.float32) * 2.0
+        base = Image.merge("RGBA", [*Image.fromarray(np.clip(rgb, 0, 255).round().astype(np.uint8)).split(), mirror])
+        # Mip levels by repeated 2× box filter; channels kept separate so alpha is not premultiplied.
+        bands = list(base.split())
+        levels = [np.asarray(base)]
         for _ in range(self.n_levels - 1):
-            a = levels[-1]
-            m = a.shape[0] // 2
-            levels.append(a.reshape(m, 2, m, 2, 4).mean(axis=(1, 3)))
-        return [lv.round().astype(np.uint8) for lv in levels]
+            bands = [b.reduce(2) for b in bands]
+            levels.append(np.asarray(Image.merge("RGBA", bands)))
+        return levels
 
     def mosaic(self, x0: float, y0: float, x1: float, y1: float) -> Mosaic:
         """Texture covering at least ``[x0, x1] × [y0, y1]`` (map frame, metres), snapped to tiles."""

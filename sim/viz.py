@@ -43,7 +43,7 @@ def gt_image(gt: np.ndarray, *, ego_up: bool = True) -> np.ndarray:
         img[gt[c]] = _CLASS_COLOURS[c]
     if ego_up:
         # rows are ego y ascending, columns ego x ascending: rotate so +x points up and +y left.
-        img = np.rot90(img, k=1)[:, ::-1][::-1, :]
+        img = img.transpose(1, 0, 2)[::-1, ::-1]
     return np.ascontiguousarray(img)
 
 

@@ -91,7 +91,8 @@ class World:
             crossings=[np.asarray(p, dtype=np.float64) for p in doc["crossings"]],
             road_surface=[np.asarray(p, dtype=np.float64) for p in doc["road_surface"]],
             edges=[
-                RoadEdge(e["start"], e["end"], np.asarray(e["centerline"], dtype=np.float64), e["lanes"], e["speed_mps"])
+                RoadEdge(e["start"], e["end"], np.asarray(e["centerline"], dtype=np.float64), e["lanes"],
+                         e["speed_mps"])
                 for e in doc["edges"]
             ],
         )

@@ -1,4 +1,4 @@
-"""NMP fusion modules: positional embeddings, C2P attention, ConvGRU, moving average, and the stage that composes them."""
+"""NMP fusion modules: positional embeddings, C2P attention, ConvGRU, moving average, and the stage composing them."""
 
 from model.fusion.c2p import C2PAttention
 from model.fusion.convgru import ConvGRU, ConvGRUOutput

@@ -1,0 +1,96 @@
+"""The app factory: ``create_app(settings)`` or ``create_app(store=...)``; the store opens in the lifespan."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.concurrency import run_in_threadpool
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from contract.api import ErrorBody
+from server import __version__
+from server.errors import NmpServerError
+from server.metrics import Metrics, MetricsMiddleware
+from server.routes import maps, ops, tiles
+from server.settings import ServerSettings, get_settings
+from server.storage import TileStore, open_store
+
+log = logging.getLogger("server")
+
+_HTTP_CODES = {404: "not_found", 405: "method_not_allowed", 413: "payload_too_large", 415: "unsupported_media_type"}
+
+
+def create_app(settings: ServerSettings | None = None, *, store: TileStore | None = None) -> FastAPI:
+    """Build the tile server.
+
+    Args:
+        settings: defaults to :func:`get_settings` (the ``NMP_SERVER_*`` environment).
+        store: an already-open store to serve (the caller keeps ownership and closes it); by
+            default the lifespan opens ``settings.backend`` at ``settings.store`` and closes it.
+    """
+    settings = settings or get_settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        owned = store is None
+        app.state.store = await run_in_threadpool(open_store, settings) if owned else store
+        opened = app.state.store
+        recovery = getattr(opened, "recovery", None)
+        log.info("store open: %s at %s (%s)", opened.name, getattr(opened, "root", "memory"), recovery or "clean")
+        try:
+            yield
+        finally:
+            if owned:
+                await run_in_threadpool(opened.close)
+
+    app = FastAPI(
+        title="Neural Map Prior tile server",
+        version=__version__,
+        summary="Versioned tiles of a global neural map prior, with optimistic locking and a commit log.",
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    if store is not None:  # usable without the lifespan too (e.g. httpx.ASGITransport in tests)
+        app.state.store = store
+    app.state.metrics = Metrics()
+    app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
+    _install_error_handlers(app)
+    app.include_router(ops.router)
+    app.include_router(maps.router)
+    app.include_router(tiles.router)
+    return app
+
+
+def _error_response(status: int, body: ErrorBody, headers: dict[str, str] | None = None) -> JSONResponse:
+    return JSONResponse(body.model_dump(), status_code=status, headers=headers)
+
+
+def _install_error_handlers(app: FastAPI) -> None:
+    @app.exception_handler(NmpServerError)
+    async def nmp_error(request: Request, exc: NmpServerError) -> JSONResponse:
+        if exc.status_code >= 500:
+            log.error("%s %s: %s", request.method, request.url.path, exc.detail, exc_info=exc)
+        headers = {"ETag": exc.etag} if exc.etag and exc.status_code == 412 else None
+        return _error_response(exc.status_code, exc.body(), headers)
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+        problems = [
+            f"{'.'.join(str(p) for p in err.get('loc', ()))}: {err.get('msg', 'invalid')}" for err in exc.errors()[:5]
+        ]
+        return _error_response(422, ErrorBody(error="invalid_request", detail="; ".join(problems)))
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        code = _HTTP_CODES.get(exc.status_code, "http_error")
+        return _error_response(exc.status_code, ErrorBody(error=code, detail=str(exc.detail)), exc.headers)
+
+    @app.exception_handler(Exception)
+    async def unexpected(request: Request, exc: Exception) -> JSONResponse:
+        log.error("%s %s failed", request.method, request.url.path, exc_info=exc)
+        return _error_response(500, ErrorBody(error="internal_error", detail=f"{type(exc).__name__}: {exc}"))

@@ -1,0 +1,75 @@
+"""``nmp-server`` (also ``python -m server``): parse arguments, bind the socket, run uvicorn."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import socket
+import sys
+
+import uvicorn
+
+from server import __version__
+from server.app import create_app
+from server.settings import ServerSettings
+
+STARTUP_LINE = "nmp-server {version}: listening on http://{host}:{port} (backend={backend}, store={store})"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="nmp-server",
+        description="Serve a neural map prior store over HTTP (REST v1, docs/api.md). Unset options fall back "
+        "to NMP_SERVER_* environment variables, then to the defaults.",
+    )
+    p.add_argument("--store", help="store directory (Zarr hierarchy + nmp-meta.sqlite3); default .nmp/store")
+    p.add_argument("--backend", choices=["zarr", "memory"], help="'memory' keeps nothing across restarts")
+    p.add_argument("--host", help="interface to bind; default 127.0.0.1")
+    p.add_argument("--port", type=int, help="TCP port; 0 picks a free one (printed at startup); default 8000")
+    p.add_argument("--max-body-bytes", type=int, help="largest request body after decoding; default 64 MiB")
+    p.add_argument("--log-level", choices=["critical", "error", "warning", "info", "debug"])
+    p.add_argument("--access-log", action="store_true", default=None, help="log every request")
+    p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    return p
+
+
+def bind_socket(host: str, port: int) -> socket.socket:
+    """A listening socket; binding here (not in uvicorn) lets ``--port 0`` report the port it got."""
+    family, kind, proto, _, address = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0]
+    sock = socket.socket(family, kind, proto)
+    # Restarting on the port of a just-killed server must not wait out TIME_WAIT.
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind(address)
+    sock.listen(2048)  # connections made before the app is ready wait in the backlog
+    return sock
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    given = {
+        "store": args.store, "backend": args.backend, "host": args.host, "port": args.port,
+        "max_body_bytes": args.max_body_bytes, "log_level": args.log_level, "access_log": args.access_log,
+    }
+    settings = ServerSettings(**{k: v for k, v in given.items() if v is not None})
+    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        sock = bind_socket(settings.host, settings.port)
+    except OSError as exc:
+        print(f"nmp-server: cannot listen on {settings.host}:{settings.port}: {exc.strerror}", file=sys.stderr)
+        return 2
+    host, port = sock.getsockname()[:2]
+    shown = f"[{host}]" if ":" in host else host
+    server = uvicorn.Server(
+        uvicorn.Config(
+            create_app(settings),
+            log_level=settings.log_level,
+            access_log=settings.access_log,
+            lifespan="on",
+            timeout_graceful_shutdown=5,
+        )
+    )
+    store = "memory" if settings.backend == "memory" else settings.store.resolve()
+    print(STARTUP_LINE.format(version=__version__, host=shown, port=port, backend=settings.backend, store=store),
+          flush=True)
+    server.run(sockets=[sock])
+    return 0 if server.started else 1

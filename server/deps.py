@@ -1,0 +1,62 @@
+"""Dependencies of the routes: the store, settings and metrics of the app, and validated request parts."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import Depends, Header, Path, Request
+
+from contract.api import IDEMPOTENCY_HEADER, MAP_ID_PATTERN, WRITER_HEADER, MapConfig
+from contract.geometry import TileKey
+from server.httpio import header_id
+from server.metrics import Metrics
+from server.settings import ServerSettings
+from server.storage import TileStore
+from server.storage.base import check_tile_key
+
+
+def get_store(request: Request) -> TileStore:
+    return request.app.state.store
+
+
+def get_app_settings(request: Request) -> ServerSettings:
+    return request.app.state.settings
+
+
+def get_metrics(request: Request) -> Metrics:
+    return request.app.state.metrics
+
+
+StoreDep = Annotated[TileStore, Depends(get_store)]
+SettingsDep = Annotated[ServerSettings, Depends(get_app_settings)]
+MetricsDep = Annotated[Metrics, Depends(get_metrics)]
+
+MapId = Annotated[str, Path(pattern=MAP_ID_PATTERN, description="map id, e.g. 'berlin-se'", examples=["berlin-se"])]
+
+
+def existing_map(map_id: MapId, store: StoreDep) -> MapConfig:
+    """The map's config; 404 if there is no such map."""
+    return store.require_config(map_id)
+
+
+def tile_key(
+    tx: Annotated[int, Path(description="tile column (x east), may be negative")],
+    ty: Annotated[int, Path(description="tile row (y north), may be negative")],
+) -> TileKey:
+    key = TileKey(tx, ty)
+    check_tile_key(key)
+    return key
+
+
+def writer_id(value: Annotated[str | None, Header(alias=WRITER_HEADER)] = None) -> str:
+    return header_id(value, WRITER_HEADER, "anonymous") or "anonymous"
+
+
+def idempotency_key(value: Annotated[str | None, Header(alias=IDEMPOTENCY_HEADER)] = None) -> str | None:
+    return header_id(value, IDEMPOTENCY_HEADER, None)
+
+
+MapConfigDep = Annotated[MapConfig, Depends(existing_map)]
+TileKeyDep = Annotated[TileKey, Depends(tile_key)]
+WriterDep = Annotated[str, Depends(writer_id)]
+IdempotencyKeyDep = Annotated[str | None, Depends(idempotency_key)]

@@ -1,0 +1,82 @@
+"""HTTP plumbing below the routes: bounded body reading, content codings, header values."""
+
+from __future__ import annotations
+
+from starlette.requests import Request
+
+from contract.wire import WireError, WireTooLarge, decompress
+from server.errors import InvalidRequest, PayloadTooLarge, UnsupportedMediaType
+
+_MAX_HEADER_ID = 255
+
+
+async def read_body(request: Request, limit: int) -> bytes:
+    """The raw request body, refusing (413) more than ``limit`` bytes before buffering them."""
+    declared = request.headers.get("content-length")
+    if declared is not None and declared.isdigit() and int(declared) > limit:
+        raise PayloadTooLarge(f"request body of {declared} bytes exceeds the limit of {limit} bytes")
+    parts: list[bytes] = []
+    size = 0
+    async for part in request.stream():
+        size += len(part)
+        if size > limit:
+            raise PayloadTooLarge(f"request body exceeds the limit of {limit} bytes")
+        parts.append(part)
+    return b"".join(parts)
+
+
+def decode_content(body: bytes, content_encoding: str | None, limit: int) -> bytes:
+    """Undo ``Content-Encoding`` (identity or zstd; anything else is 415), at most ``limit`` bytes out."""
+    codings = [c.strip().lower() for c in (content_encoding or "").split(",") if c.strip()]
+    codings = [c for c in codings if c != "identity"]
+    if not codings:
+        return body
+    if codings != ["zstd"]:
+        raise UnsupportedMediaType(f"Content-Encoding {content_encoding!r} is not supported: send identity or zstd")
+    try:
+        return decompress(body, limit)
+    except WireTooLarge as exc:
+        raise PayloadTooLarge(str(exc)) from None
+    except WireError as exc:
+        raise InvalidRequest(str(exc)) from None
+
+
+def check_media_type(content_type: str | None, *expected: str) -> None:
+    """415 unless the ``Content-Type`` (parameters ignored) is one of ``expected``; absent is accepted."""
+    if content_type is None:
+        return
+    media = content_type.split(";", 1)[0].strip().lower()
+    if media not in expected:
+        raise UnsupportedMediaType(f"Content-Type must be {' or '.join(expected)}, got {content_type!r}")
+
+
+def accepts_zstd(accept_encoding: str | None) -> bool:
+    """Whether ``Accept-Encoding`` (RFC 9110 §12.5.3, with q-values) admits zstd."""
+    if not accept_encoding:
+        return False
+    wildcard = False
+    for element in accept_encoding.split(","):
+        name, *params = (p.strip() for p in element.split(";"))
+        q = 1.0
+        for p in params:
+            if p.lower().startswith("q="):
+                try:
+                    q = float(p[2:])
+                except ValueError:
+                    q = 0.0
+        name = name.lower()
+        if name == "zstd":
+            return q > 0
+        if name == "*":
+            wildcard = q > 0
+    return wildcard
+
+
+def header_id(value: str | None, header: str, default: str | None) -> str | None:
+    """A short printable-ASCII identifier from a request header (writer id, idempotency key)."""
+    if value is None:
+        return default
+    value = value.strip()
+    if not value or len(value) > _MAX_HEADER_ID or not (value.isascii() and value.isprintable()):
+        raise InvalidRequest(f"{header} must be 1 to {_MAX_HEADER_ID} printable ASCII characters, got {value!r}")
+    return value

@@ -1,0 +1,68 @@
+"""Map layers and their commit logs: ``/v1/maps``."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Query, Response
+from starlette.concurrency import run_in_threadpool
+
+from contract.api import API_PREFIX, CommitLog, ErrorBody, MapConfig, MapInfo, MapList, map_path
+from contract.geometry import TileKey
+from server.deps import MapConfigDep, MapId, StoreDep
+from server.errors import InvalidRequest, MapNotFound
+
+router = APIRouter(prefix=f"{API_PREFIX}/maps", tags=["maps"])
+
+_ERRORS = {
+    404: {"model": ErrorBody, "description": "no such map"},
+    422: {"model": ErrorBody, "description": "invalid map id or parameters"},
+}
+
+
+@router.put(
+    "/{map_id}",
+    status_code=200,
+    responses={201: {"model": MapInfo, "description": "created"}, 409: {"model": ErrorBody}, **_ERRORS},
+)
+async def put_map(map_id: MapId, config: MapConfig, store: StoreDep, response: Response) -> MapInfo:
+    """Create a map layer; the same config again is a no-op (200), a different one is 409."""
+    created = await run_in_threadpool(store.create_map, map_id, config)
+    if created:
+        response.status_code = 201
+        response.headers["Location"] = map_path(map_id)
+    info = await run_in_threadpool(store.get_map, map_id)
+    assert info is not None
+    return info
+
+
+@router.get("")
+def list_maps(store: StoreDep) -> MapList:
+    return MapList(maps=store.list_maps())
+
+
+@router.get("/{map_id}", responses=_ERRORS)
+def get_map(map_id: MapId, store: StoreDep) -> MapInfo:
+    info = store.get_map(map_id)
+    if info is None:
+        raise MapNotFound(map_id)
+    return info
+
+
+@router.get("/{map_id}/commits", responses=_ERRORS)
+def list_commits(
+    map_id: MapId,
+    _config: MapConfigDep,
+    store: StoreDep,
+    tx: Annotated[int | None, Query(description="only this tile (with ty)")] = None,
+    ty: Annotated[int | None, Query(description="only this tile (with tx)")] = None,
+    writer: Annotated[str | None, Query(description="only this writer id")] = None,
+    after: Annotated[int, Query(ge=0, description="only commits with seq > after")] = 0,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+) -> CommitLog:
+    """The commit log, oldest first; page with ``after=next_after``."""
+    if (tx is None) != (ty is None):
+        raise InvalidRequest("give both tx and ty to select one tile, or neither")
+    tile = None if tx is None or ty is None else TileKey(tx, ty)
+    commits = store.commits(map_id, tile=tile, writer=writer, after=after, limit=limit)
+    return CommitLog(map_id=map_id, commits=commits, next_after=commits[-1].seq if len(commits) == limit else None)

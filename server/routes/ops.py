@@ -1,0 +1,24 @@
+"""Operations: liveness and Prometheus metrics."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+
+from contract.api import HEALTH_PATH, METRICS_PATH, Health
+from server import __version__
+from server.deps import MetricsDep, StoreDep
+
+router = APIRouter(tags=["ops"])
+
+
+@router.get(HEALTH_PATH, operation_id="healthz")
+@router.head(HEALTH_PATH, operation_id="healthz_head")
+def healthz(store: StoreDep) -> Health:
+    """200 once the store is open (after crash recovery) and requests are being served."""
+    return Health(version=__version__, backend=store.name, durable=store.durable, maps=len(store.map_ids()))
+
+
+@router.get(METRICS_PATH, response_class=Response)
+def metrics(metrics: MetricsDep) -> Response:
+    return Response(generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST)

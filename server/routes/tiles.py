@@ -1,0 +1,196 @@
+"""Tiles of a map layer: single-tile GET/HEAD/PUT, the batch read and write, the listing.
+
+The literal paths (``/tiles``, ``/tiles:read``, ``/tiles:write``) never collide with
+``/tiles/{tx}/{ty}``: a path parameter matches one segment, and ``tiles:read`` is not ``tiles``.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import partial
+from typing import Annotated
+
+from fastapi import APIRouter, Header, Query, Request, Response
+from fastapi.responses import JSONResponse
+from starlette.concurrency import run_in_threadpool
+
+from contract.api import (
+    API_PREFIX,
+    BATCH_MEDIA_TYPE,
+    TILE_MEDIA_TYPE,
+    BatchReadRequest,
+    BatchWriteResponse,
+    BatchWriteResult,
+    ErrorBody,
+    TileEntry,
+    TileListing,
+    tile_path,
+)
+from contract.wire import compress, encode_batch
+from server import tile_service
+from server.deps import IdempotencyKeyDep, MapConfigDep, MapId, MetricsDep, SettingsDep, StoreDep, TileKeyDep, WriterDep
+from server.errors import InvalidRequest
+from server.httpio import accepts_zstd, check_media_type, decode_content, read_body
+from server.storage import TileRange
+
+router = APIRouter(prefix=f"{API_PREFIX}/maps/{{map_id}}", tags=["tiles"])
+
+_CACHE_HEADERS = {"Vary": "Accept-Encoding", "Cache-Control": "no-cache"}
+_BINARY = {"schema": {"type": "string", "format": "binary"}}
+
+
+def _errors(*codes: int) -> dict:
+    return {code: {"model": ErrorBody} for code in codes}
+
+
+@router.get("/tiles", responses=_errors(400, 404, 422))
+def list_tiles(
+    map_id: MapId,
+    config: MapConfigDep,
+    store: StoreDep,
+    bbox: Annotated[
+        str | None, Query(description="x0,y0,x1,y1 in metres (map frame): tiles intersecting the box")
+    ] = None,
+) -> TileListing:
+    """Which tiles are stored (all, or those intersecting ``bbox``), with their ETags."""
+    box = None if bbox is None else TileRange.from_bbox(config.grid(), *_parse_bbox(bbox))
+    return TileListing(
+        map_id=map_id, tiles=[TileEntry(tx=h.key.tx, ty=h.key.ty, etag=h.etag) for h in store.list_tiles(map_id, box)]
+    )
+
+
+def _parse_bbox(text: str) -> tuple[float, float, float, float]:
+    try:
+        x0, y0, x1, y1 = (float(v) for v in text.split(","))
+    except ValueError:
+        raise InvalidRequest(f"bbox must be four numbers x0,y0,x1,y1 (metres), got {text!r}") from None
+    if not all(map(math.isfinite, (x0, y0, x1, y1))) or x0 > x1 or y0 > y1:
+        raise InvalidRequest(f"bbox must be finite with x0 <= x1 and y0 <= y1, got {text!r}")
+    return x0, y0, x1, y1
+
+
+@router.post(
+    "/tiles:read",
+    response_class=Response,
+    responses={200: {"content": {BATCH_MEDIA_TYPE: _BINARY}, "description": "batch body"}, **_errors(400, 404, 422)},
+)
+def read_tiles(
+    map_id: MapId,
+    request: BatchReadRequest,
+    store: StoreDep,
+    settings: SettingsDep,
+    metrics: MetricsDep,
+    accept_encoding: Annotated[str | None, Header()] = None,
+) -> Response:
+    """Many tiles in one round trip: JSON request → batch body (docs/api.md)."""
+    if len(request.tiles) > settings.max_batch_tiles:
+        raise InvalidRequest(f"a batch may carry at most {settings.max_batch_tiles} tiles, got {len(request.tiles)}")
+    items, payloads = tile_service.read_batch(store, map_id, request)
+    body = encode_batch(items, payloads)
+    headers = dict(_CACHE_HEADERS)
+    if accepts_zstd(accept_encoding):
+        body = compress(body)
+        headers["Content-Encoding"] = "zstd"
+    metrics.tile_bytes_out.inc(len(body))
+    return Response(body, media_type=BATCH_MEDIA_TYPE, headers=headers)
+
+
+@router.post(
+    "/tiles:write",
+    responses=_errors(400, 404, 413, 415, 422),
+    openapi_extra={"requestBody": {"required": True, "content": {BATCH_MEDIA_TYPE: _BINARY}}},
+)
+async def write_tiles(
+    map_id: MapId,
+    _config: MapConfigDep,
+    request: Request,
+    store: StoreDep,
+    settings: SettingsDep,
+    metrics: MetricsDep,
+    writer: WriterDep,
+    content_type: Annotated[str | None, Header()] = None,
+    content_encoding: Annotated[str | None, Header()] = None,
+) -> BatchWriteResponse:
+    """Many tile writes in one round trip; each tile succeeds or fails on its own (per-tile status)."""
+    check_media_type(content_type, BATCH_MEDIA_TYPE, TILE_MEDIA_TYPE)
+    raw = await read_body(request, settings.max_body_bytes)
+    body = await run_in_threadpool(decode_content, raw, content_encoding, settings.max_body_bytes)
+    entries = await run_in_threadpool(tile_service.parse_batch_write, body, settings.max_batch_tiles)
+    return await run_in_threadpool(
+        partial(tile_service.write_batch, store, metrics, map_id, entries, writer=writer)
+    )
+
+
+_TILE_READ_RESPONSES = {
+    200: {"content": {TILE_MEDIA_TYPE: _BINARY}, "description": "the tile's C×T×T float16 payload"},
+    304: {"description": "If-None-Match matched: the tile is unchanged"},
+    **_errors(400, 404, 412, 422),
+}
+
+
+@router.get("/tiles/{tx}/{ty}", response_class=Response, responses=_TILE_READ_RESPONSES, operation_id="get_tile")
+@router.head("/tiles/{tx}/{ty}", response_class=Response, responses=_TILE_READ_RESPONSES, operation_id="head_tile")
+def get_tile(
+    map_id: MapId,
+    _config: MapConfigDep,
+    key: TileKeyDep,
+    request: Request,
+    store: StoreDep,
+    metrics: MetricsDep,
+    if_match: Annotated[str | None, Header()] = None,
+    if_none_match: Annotated[str | None, Header()] = None,
+    accept_encoding: Annotated[str | None, Header()] = None,
+) -> Response:
+    """The tile's bytes and strong ETag; 404 if never written; conditional per RFC 9110."""
+    read = tile_service.read_tile(
+        store, map_id, key, if_match=if_match, if_none_match=if_none_match, zstd=accepts_zstd(accept_encoding)
+    )
+    headers = {"ETag": read.etag, **_CACHE_HEADERS}
+    if read.status == 304:
+        return Response(status_code=304, headers=headers)
+    if read.coding:
+        headers["Content-Encoding"] = read.coding
+    if request.method == "GET":
+        metrics.tile_bytes_out.inc(len(read.body))
+    return Response(read.body, media_type=TILE_MEDIA_TYPE, headers=headers)
+
+
+@router.put(
+    "/tiles/{tx}/{ty}",
+    status_code=200,
+    responses={
+        201: {"model": BatchWriteResult, "description": "created"},
+        **_errors(400, 404, 412, 413, 415, 422, 428),
+    },
+    openapi_extra={"requestBody": {"required": True, "content": {TILE_MEDIA_TYPE: _BINARY}}},
+)
+async def put_tile(
+    map_id: MapId,
+    _config: MapConfigDep,
+    key: TileKeyDep,
+    request: Request,
+    store: StoreDep,
+    settings: SettingsDep,
+    metrics: MetricsDep,
+    writer: WriterDep,
+    idempotency_key: IdempotencyKeyDep,
+    if_match: Annotated[str | None, Header()] = None,
+    if_none_match: Annotated[str | None, Header()] = None,
+    content_type: Annotated[str | None, Header()] = None,
+    content_encoding: Annotated[str | None, Header()] = None,
+) -> JSONResponse:
+    """Replace (``If-Match``) or create (``If-None-Match: *``) the tile; 412 with the current ETag when stale."""
+    check_media_type(content_type, TILE_MEDIA_TYPE)
+    raw = await read_body(request, settings.max_body_bytes)
+    data = await run_in_threadpool(decode_content, raw, content_encoding, settings.max_body_bytes)
+    version, created = await run_in_threadpool(
+        partial(
+            tile_service.write_tile, store, metrics, map_id, key, data,
+            if_match=if_match, if_none_match=if_none_match, writer=writer, idempotency_key=idempotency_key,
+        )
+    )
+    result = BatchWriteResult(tx=key.tx, ty=key.ty, status=201 if created else 200, etag=version.etag)
+    headers = {"ETag": version.etag}
+    if created:
+        headers["Location"] = tile_path(map_id, key)
+    return JSONResponse(result.model_dump(), status_code=result.status, headers=headers)

@@ -1,0 +1,309 @@
+"""The :class:`TileStore` interface: versioned tiles of map layers, with a commit log.
+
+A backend stores maps (a :class:`~contract.api.MapConfig` each), the current version of every
+written tile (bytes + strong ETag + SHA-256), and an append-only commit log.  The optimistic
+locking protocol lives here, once, for every backend (:meth:`TileStore.put`): under the tile's
+lock it checks the conditions against the current version and hands a fully prepared
+:class:`PendingWrite` to the backend's :meth:`TileStore._apply`, which must make it durable
+(bytes, head and commit together) before returning.  Writes to one tile are therefore
+serialised by this process; writes to different tiles run in parallel.
+
+Missing things are ``None`` (a never-written tile, an unknown map in :meth:`get_map`); reading a
+tile of a map that does not exist raises :class:`~server.errors.MapNotFound`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import threading
+from abc import ABC, abstractmethod
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+
+import numpy as np
+
+from contract.api import Commit, MapConfig, MapInfo
+from contract.geometry import GridSpec, TileKey
+from contract.wire import WireError, decode_tile
+from server.conditional import Preconditions, make_etag
+from server.errors import IdempotencyKeyReused, InvalidTile, MapNotFound, TileOutOfRange
+
+__all__ = [
+    "TILE_COORD_LIMIT",
+    "HeadRecord",
+    "PendingWrite",
+    "TileHead",
+    "TileRange",
+    "TileStore",
+    "TileVersion",
+    "check_tile_key",
+    "validate_payload",
+]
+
+# Tile coordinates must lie in [-LIMIT, LIMIT) on both axes: ±157 km around the map origin at the
+# default 38.4 m tiles (2^20 cells per side at T = 128), ±629 km at 1.2 m.  The Zarr backend needs a
+# bound (array indices start at 0) and some zarr tools walk the whole chunk grid, so it is not
+# astronomically large; every backend enforces the same bound so that a map can move between them.
+TILE_COORD_LIMIT = 1 << 12
+
+
+@dataclass(frozen=True)
+class TileVersion:
+    """One stored version of a tile: the payload bytes, their strong ETag, their hex SHA-256."""
+
+    data: bytes = field(repr=False)
+    etag: str
+    sha256: str
+
+
+@dataclass(frozen=True)
+class TileHead:
+    """A tile's current version without its bytes (what a listing returns)."""
+
+    key: TileKey
+    etag: str
+    sha256: str
+    nbytes: int
+
+
+@dataclass(frozen=True)
+class TileRange:
+    """An inclusive rectangle of tile coordinates."""
+
+    tx0: int
+    ty0: int
+    tx1: int
+    ty1: int
+
+    @classmethod
+    def from_bbox(cls, grid: GridSpec, x0: float, y0: float, x1: float, y1: float) -> TileRange:
+        """Tiles intersecting the map-frame box ``[x0, x1] × [y0, y1]`` in metres (as ``tiles_in_bbox``)."""
+        s = grid.tile_size_m
+        return cls(math.floor(x0 / s), math.floor(y0 / s), math.floor(x1 / s), math.floor(y1 / s))
+
+    def __contains__(self, key: object) -> bool:
+        return isinstance(key, TileKey) and self.tx0 <= key.tx <= self.tx1 and self.ty0 <= key.ty <= self.ty1
+
+
+@dataclass(frozen=True)
+class HeadRecord:
+    """What a backend keeps about a tile's current version."""
+
+    version: int
+    etag: str
+    sha256: str
+
+
+@dataclass(frozen=True)
+class PendingWrite:
+    """A checked write, ready to be made durable by :meth:`TileStore._apply`."""
+
+    map_id: str
+    key: TileKey
+    data: bytes = field(repr=False)
+    sha256: str
+    version: int
+    etag: str
+    base_etag: str | None
+    writer: str
+    idempotency_key: str | None
+    time: datetime
+
+
+def check_tile_key(key: TileKey) -> None:
+    for name, v in (("tx", key.tx), ("ty", key.ty)):
+        if not -TILE_COORD_LIMIT <= v < TILE_COORD_LIMIT:
+            raise TileOutOfRange(
+                f"tile {name}={v} is outside the supported range [{-TILE_COORD_LIMIT}, {TILE_COORD_LIMIT})"
+            )
+
+
+def validate_payload(data: bytes, config: MapConfig) -> np.ndarray:
+    """Check a payload's size and values (finite float16) → the ``C × T × T`` array; :class:`InvalidTile` if not."""
+    try:
+        return decode_tile(data, config.grid())
+    except WireError as exc:
+        raise InvalidTile(str(exc)) from None
+
+
+class _TileLocks:
+    """One lock per tile, created on first use and dropped when nobody holds or waits for it."""
+
+    def __init__(self) -> None:
+        self._guard = threading.Lock()
+        self._locks: dict[tuple[str, TileKey], list] = {}  # [lock, users]
+
+    @contextmanager
+    def hold(self, map_id: str, key: TileKey) -> Iterator[None]:
+        k = (map_id, key)
+        with self._guard:
+            entry = self._locks.setdefault(k, [threading.Lock(), 0])
+            entry[1] += 1
+        try:
+            with entry[0]:
+                yield
+        finally:
+            with self._guard:
+                entry[1] -= 1
+                if entry[1] == 0:
+                    del self._locks[k]
+
+
+class TileStore(ABC):
+    """Versioned tile storage for map layers.  Thread-safe; every method blocks (call it off the event loop)."""
+
+    def __init__(self) -> None:
+        self._tile_locks = _TileLocks()
+
+    # -- capabilities and lifecycle ------------------------------------------------------------
+
+    @property
+    @abstractmethod
+    def durable(self) -> bool:
+        """Whether acknowledged writes survive a restart of the process."""
+
+    @property
+    def name(self) -> str:
+        return type(self).__name__
+
+    def close(self) -> None:  # noqa: B027 - a no-op by default on purpose
+        """Release files and connections; the store is unusable afterwards."""
+
+    def __enter__(self) -> TileStore:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- maps ----------------------------------------------------------------------------------
+
+    @abstractmethod
+    def create_map(self, map_id: str, config: MapConfig) -> bool:
+        """Create a map layer; True if created, False if it exists with this config.
+
+        Raises :class:`~server.errors.MapConfigConflict` if it exists with a different one.
+        """
+
+    @abstractmethod
+    def map_config(self, map_id: str) -> MapConfig | None:
+        """The map's configuration (cheap), or None if there is no such map."""
+
+    @abstractmethod
+    def get_map(self, map_id: str) -> MapInfo | None:
+        """Config and stats (tiles, bytes, commits), or None."""
+
+    @abstractmethod
+    def map_ids(self) -> list[str]:
+        """Ids of every map, sorted."""
+
+    def list_maps(self) -> list[MapInfo]:
+        """Every map with its stats, ordered by id."""
+        return [info for m in self.map_ids() if (info := self.get_map(m)) is not None]
+
+    def require_config(self, map_id: str) -> MapConfig:
+        config = self.map_config(map_id)
+        if config is None:
+            raise MapNotFound(map_id)
+        return config
+
+    # -- tiles ---------------------------------------------------------------------------------
+
+    @abstractmethod
+    def get(self, map_id: str, key: TileKey) -> TileVersion | None:
+        """The tile's current version, or None if it was never written (the empty prior)."""
+
+    @abstractmethod
+    def head(self, map_id: str, key: TileKey) -> str | None:
+        """The tile's current ETag, or None."""
+
+    @abstractmethod
+    def list_tiles(self, map_id: str, bbox: TileRange | None = None) -> list[TileHead]:
+        """Stored tiles (all, or those inside ``bbox``), ordered by ``(ty, tx)``."""
+
+    @abstractmethod
+    def commits(
+        self,
+        map_id: str,
+        *,
+        tile: TileKey | None = None,
+        writer: str | None = None,
+        after: int = 0,
+        limit: int = 100,
+    ) -> list[Commit]:
+        """Commits with ``seq > after`` (optionally of one tile / one writer), oldest first, at most ``limit``."""
+
+    def put(
+        self,
+        map_id: str,
+        key: TileKey,
+        data: bytes,
+        *,
+        if_match: str | None = None,
+        if_none_match: str | bool | None = None,
+        writer: str = "anonymous",
+        idempotency_key: str | None = None,
+    ) -> tuple[TileVersion, bool]:
+        """Conditionally write a tile; returns the new version and whether the tile was created.
+
+        Args:
+            if_match: an ``If-Match`` field value: ``*`` (any existing version) or quoted ETags.
+            if_none_match: an ``If-None-Match`` field value; ``True`` means ``*`` (create only).
+            idempotency_key: if a commit with this key already exists for this tile, that commit
+                is returned (same ETag, ``created`` as then) instead of evaluating the conditions.
+        Raises:
+            MapNotFound, TileOutOfRange, InvalidTile, InvalidPrecondition: nothing was stored.
+            PreconditionRequired: neither condition given.  PreconditionFailed: stale or existing.
+            IdempotencyKeyReused: the key committed different bytes to this tile.
+        """
+        config = self.require_config(map_id)
+        check_tile_key(key)
+        conditions = Preconditions.parse(if_match, if_none_match)
+        if not conditions.present:
+            conditions.check_write(None)  # raises PreconditionRequired
+        validate_payload(data, config)
+        sha = hashlib.sha256(data).hexdigest()
+        with self._tile_locks.hold(map_id, key):
+            if idempotency_key is not None:
+                done = self._commit_by_idempotency_key(map_id, key, idempotency_key)
+                if done is not None:
+                    if done.sha256 != sha:
+                        raise IdempotencyKeyReused(
+                            f"Idempotency-Key {idempotency_key!r} already committed different bytes to tile {key} "
+                            f"as {done.etag}; use a new key for a new write",
+                            etag=done.etag,
+                        )
+                    return TileVersion(data, done.etag, sha), done.base_etag is None
+            head = self._head_record(map_id, key)
+            conditions.check_write(None if head is None else head.etag)
+            version = 1 if head is None else head.version + 1
+            write = PendingWrite(
+                map_id=map_id,
+                key=key,
+                data=bytes(data),
+                sha256=sha,
+                version=version,
+                etag=make_etag(version, sha),
+                base_etag=None if head is None else head.etag,
+                writer=writer,
+                idempotency_key=idempotency_key,
+                time=datetime.now(UTC),
+            )
+            self._apply(write)
+        return TileVersion(write.data, write.etag, sha), head is None
+
+    # -- backend primitives, called with the tile's lock held ----------------------------------
+
+    @abstractmethod
+    def _head_record(self, map_id: str, key: TileKey) -> HeadRecord | None:
+        """The tile's current version record."""
+
+    @abstractmethod
+    def _commit_by_idempotency_key(self, map_id: str, key: TileKey, idempotency_key: str) -> Commit | None:
+        """The commit of this tile that carried ``idempotency_key``, if any."""
+
+    @abstractmethod
+    def _apply(self, write: PendingWrite) -> None:
+        """Make ``write`` the tile's current version and append its commit; durable on return."""

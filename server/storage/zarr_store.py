@@ -1,0 +1,476 @@
+"""The default :class:`TileStore`: tile bytes in a Zarr v3 hierarchy, versions and the commit log in SQLite.
+
+Layout of the store directory (docs/storage.md has the full story)::
+
+    <store>/zarr.json                  root group; attributes["nmp"] describe the layout
+    <store>/<map_id>/zarr.json         one group per map; attributes["nmp"]["config"]
+    <store>/<map_id>/prior/zarr.json   one array per map layer, shape C × N·T × N·T, float16, fill 0
+    <store>/<map_id>/prior/c/0/<cy>/<cx>   one chunk (C, T, T) per written tile, zstd
+    <store>/nmp-meta.sqlite3           maps, heads (current ETag per tile), commits, intents (WAL)
+
+Tile ``(tx, ty)`` is chunk ``(0, ty + OFFSET, tx + OFFSET)`` with ``OFFSET`` = ``TILE_COORD_LIMIT``
+(stored as ``tile_origin_offset`` in the array attributes), because Zarr indices start at 0 and
+tile coordinates may be negative.  A missing chunk reads as the fill value: the empty prior.
+
+A write, under the tile's lock (crash-safety argument in docs/storage.md):
+
+1. check the conditions against the head row in SQLite (done by :meth:`TileStore.put`);
+2. durably insert an *intent* row carrying the payload;
+3. write the chunk through zarr (``LocalStore``: temp file + rename) and fsync it and its folders;
+4. in one SQLite transaction append the commit, move the head, delete the intent; then ack.
+
+Opening the store rolls every intent forward (rewrites its chunk from the stored payload and
+commits it) and deletes orphan ``*.partial`` files, before any request is served.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import logging
+import os
+import sqlite3
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+import zarr
+from zarr.codecs import ZstdCodec
+from zarr.storage import LocalStore
+
+from contract.api import Commit, MapConfig, MapInfo
+from contract.geometry import TileKey
+from contract.wire import encode_tile
+from server.errors import MapConfigConflict, StorageError
+from server.storage.base import (
+    TILE_COORD_LIMIT,
+    HeadRecord,
+    PendingWrite,
+    TileHead,
+    TileRange,
+    TileStore,
+    TileVersion,
+    validate_payload,
+)
+
+log = logging.getLogger(__name__)
+
+META_FILENAME = "nmp-meta.sqlite3"
+ARRAY_NAME = "prior"
+LAYOUT = "nmp-prior-v1"
+OFFSET = TILE_COORD_LIMIT
+_TILES_PER_SIDE = 2 * TILE_COORD_LIMIT
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS maps (
+    map_id TEXT PRIMARY KEY,
+    config TEXT NOT NULL,
+    created REAL NOT NULL
+);
+CREATE TABLE IF NOT EXISTS heads (
+    map_id TEXT NOT NULL, tx INTEGER NOT NULL, ty INTEGER NOT NULL,
+    version INTEGER NOT NULL, etag TEXT NOT NULL, sha256 TEXT NOT NULL, nbytes INTEGER NOT NULL,
+    PRIMARY KEY (map_id, ty, tx)
+) WITHOUT ROWID;
+CREATE TABLE IF NOT EXISTS commits (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT,
+    map_id TEXT NOT NULL, tx INTEGER NOT NULL, ty INTEGER NOT NULL,
+    base_etag TEXT, etag TEXT NOT NULL, writer TEXT NOT NULL, time REAL NOT NULL,
+    sha256 TEXT NOT NULL, idempotency_key TEXT
+);
+CREATE INDEX IF NOT EXISTS commits_by_map ON commits (map_id, seq);
+CREATE INDEX IF NOT EXISTS commits_by_tile ON commits (map_id, tx, ty, seq);
+CREATE INDEX IF NOT EXISTS commits_by_writer ON commits (map_id, writer, seq);
+CREATE UNIQUE INDEX IF NOT EXISTS commits_by_idempotency_key
+    ON commits (map_id, tx, ty, idempotency_key) WHERE idempotency_key IS NOT NULL;
+CREATE TABLE IF NOT EXISTS intents (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    map_id TEXT NOT NULL, tx INTEGER NOT NULL, ty INTEGER NOT NULL,
+    version INTEGER NOT NULL, base_etag TEXT, etag TEXT NOT NULL, sha256 TEXT NOT NULL,
+    writer TEXT NOT NULL, time REAL NOT NULL, idempotency_key TEXT, payload BLOB NOT NULL
+);
+"""
+_SCHEMA_VERSION = 1
+_COMMIT_COLUMNS = "seq, map_id, tx, ty, base_etag, etag, writer, time, sha256"
+
+
+@dataclass(frozen=True)
+class RecoveryReport:
+    """What opening the store had to repair after an unclean stop."""
+
+    intents_rolled_forward: int = 0
+    partial_files_removed: int = 0
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_up(path: Path, top: Path) -> None:
+    """fsync ``path`` and every folder from its parent up to ``top`` (so renames and new folders persist)."""
+    _fsync(path)
+    for parent in path.parents:
+        _fsync(parent)
+        if parent == top:
+            break
+
+
+def _commit_from_row(row: tuple) -> Commit:
+    seq, map_id, tx, ty, base_etag, etag, writer, time, sha256 = row
+    return Commit(
+        seq=seq, map_id=map_id, tx=tx, ty=ty, base_etag=base_etag, etag=etag, writer=writer,
+        time=datetime.fromtimestamp(time, UTC), sha256=sha256,
+    )
+
+
+class ZarrTileStore(TileStore):
+    """Zarr v3 on local disk + SQLite metadata.  Opening it recovers from any crash; one process per store."""
+
+    def __init__(self, root: str | Path, *, zstd_level: int = 3) -> None:
+        super().__init__()
+        self.root = Path(root).resolve()
+        self.root.mkdir(parents=True, exist_ok=True)
+        self._zstd_level = zstd_level
+        self._lock_fd = self._lock_store_dir()
+        self._db_lock = threading.Lock()
+        self._maps_lock = threading.Lock()
+        self._configs: dict[str, MapConfig] = {}
+        self._arrays: dict[str, zarr.Array] = {}
+        self._unsettled: dict[tuple[str, TileKey], int] = {}  # intents whose apply failed at runtime
+        try:
+            self._zstore = LocalStore(self.root)
+            self._root_group = self._open_root_group()
+            self._db = self._open_db()
+            for map_id, config_json in self._query("SELECT map_id, config FROM maps"):
+                self._configs[map_id] = MapConfig.model_validate_json(config_json)
+                self._arrays[map_id] = self._open_array(map_id)
+            self.recovery = self._recover()
+        except BaseException:
+            self._release_lock()
+            raise
+        if self.recovery != RecoveryReport():
+            log.warning("store %s recovered after an unclean stop: %s", self.root, self.recovery)
+
+    @property
+    def durable(self) -> bool:
+        return True
+
+    # -- opening and closing -------------------------------------------------------------------
+
+    def _lock_store_dir(self) -> int:
+        # Two servers on one store would each serialise writes only among their own requests.
+        fd = os.open(self.root, os.O_RDONLY)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise StorageError(f"store {self.root} is in use by another server process") from None
+        return fd
+
+    def _release_lock(self) -> None:
+        if self._lock_fd >= 0:
+            os.close(self._lock_fd)  # closing the descriptor releases the flock
+            self._lock_fd = -1
+
+    def _open_root_group(self) -> zarr.Group:
+        group = zarr.open_group(store=self._zstore, mode="a", zarr_format=3)
+        if "nmp" not in group.attrs:
+            group.attrs["nmp"] = {
+                "layout": LAYOUT,
+                "maps": f"one group per map, holding the array {ARRAY_NAME!r}",
+                "metadata": f"{META_FILENAME} (SQLite: tile versions and the commit log)",
+            }
+            _fsync_up(self.root / "zarr.json", self.root)
+        return group
+
+    def _open_db(self) -> sqlite3.Connection:
+        db = sqlite3.connect(self.root / META_FILENAME, isolation_level=None, check_same_thread=False)
+        db.execute("PRAGMA journal_mode=WAL")
+        db.execute("PRAGMA synchronous=FULL")  # a commit that returned is on disk
+        db.execute("PRAGMA foreign_keys=ON")
+        (version,) = db.execute("PRAGMA user_version").fetchone()
+        if version not in (0, _SCHEMA_VERSION):
+            raise StorageError(f"{self.root / META_FILENAME} has schema version {version}, expected {_SCHEMA_VERSION}")
+        db.executescript(_SCHEMA)
+        db.execute(f"PRAGMA user_version={_SCHEMA_VERSION}")
+        return db
+
+    def close(self) -> None:
+        with self._db_lock:
+            if getattr(self, "_db", None) is not None:
+                self._db.close()
+                self._db = None
+        self._release_lock()
+
+    # -- SQLite helpers ------------------------------------------------------------------------
+
+    def _query(self, sql: str, args: tuple = ()) -> list[tuple]:
+        with self._db_lock:
+            try:
+                return self._db.execute(sql, args).fetchall()
+            except sqlite3.Error as exc:
+                raise StorageError(f"metadata query failed: {exc}") from exc
+
+    @contextmanager
+    def _transaction(self) -> Iterator[sqlite3.Connection]:
+        with self._db_lock:
+            try:
+                self._db.execute("BEGIN IMMEDIATE")
+                try:
+                    yield self._db
+                except BaseException:
+                    self._db.execute("ROLLBACK")
+                    raise
+                self._db.execute("COMMIT")
+            except sqlite3.Error as exc:
+                raise StorageError(f"metadata transaction failed: {exc}") from exc
+
+    # -- maps ----------------------------------------------------------------------------------
+
+    def _array_path(self, map_id: str) -> str:
+        return f"{map_id}/{ARRAY_NAME}"
+
+    def _open_array(self, map_id: str) -> zarr.Array:
+        try:
+            array = zarr.open_array(store=self._zstore, path=self._array_path(map_id), mode="r+", zarr_format=3)
+        except Exception as exc:  # zarr raises several types for a missing or broken node
+            raise StorageError(f"map {map_id!r} is in the metadata but its array cannot be opened: {exc}") from exc
+        # A written all-zero tile still gets a chunk: "stored" must mean "has a chunk" for readers too.
+        return array.with_config({"write_empty_chunks": True})
+
+    def create_map(self, map_id: str, config: MapConfig) -> bool:
+        with self._maps_lock:
+            existing = self._configs.get(map_id)
+            if existing is not None:
+                if existing != config:
+                    raise MapConfigConflict(
+                        f"map {map_id!r} exists with {existing.model_dump()}, not {config.model_dump()}"
+                    )
+                return False
+            # Zarr nodes first, then the row: a crash in between leaves nodes without a row, which
+            # the next create overwrites (no row ⇒ no commits ⇒ nothing to lose).
+            t, c = config.tile_cells, config.channels
+            group = self._root_group.create_group(map_id, overwrite=True, attributes={
+                "nmp": {"map_id": map_id, "config": config.model_dump()},
+            })
+            group.create_array(
+                ARRAY_NAME,
+                shape=(c, _TILES_PER_SIDE * t, _TILES_PER_SIDE * t),
+                chunks=(c, t, t),
+                dtype="float16",
+                fill_value=0,
+                compressors=ZstdCodec(level=self._zstd_level),
+                dimension_names=("channel", "y", "x"),
+                attributes={"nmp": {
+                    "layout": LAYOUT,
+                    "resolution_m": config.resolution_m,
+                    "tile_cells": t,
+                    "channels": c,
+                    "tile_origin_offset": OFFSET,
+                    "tile_to_chunk": "tile (tx, ty) is chunk (0, ty + tile_origin_offset, tx + tile_origin_offset)",
+                    "cell_origin_offset": OFFSET * t,
+                    "cell_to_index": "global cell (i, j) is index [:, i + cell_origin_offset, j + cell_origin_offset]",
+                    "axes": "y = cell row i (north), x = cell column j (east); metres = index × resolution_m",
+                    "missing_chunk": "the empty prior (all zeros), never written",
+                }},
+            )
+            map_dir = self.root / map_id
+            _fsync_up(map_dir / ARRAY_NAME / "zarr.json", self.root)
+            _fsync(map_dir / "zarr.json")
+            with self._transaction() as db:
+                db.execute(
+                    "INSERT INTO maps (map_id, config, created) VALUES (?, ?, ?)",
+                    (map_id, config.model_dump_json(), datetime.now(UTC).timestamp()),
+                )
+            self._configs[map_id] = config
+            self._arrays[map_id] = self._open_array(map_id)
+            return True
+
+    def map_config(self, map_id: str) -> MapConfig | None:
+        return self._configs.get(map_id)
+
+    def get_map(self, map_id: str) -> MapInfo | None:
+        config = self._configs.get(map_id)
+        if config is None:
+            return None
+        ((tiles, nbytes),) = self._query("SELECT count(*), total(nbytes) FROM heads WHERE map_id = ?", (map_id,))
+        ((commits,),) = self._query("SELECT count(*) FROM commits WHERE map_id = ?", (map_id,))
+        return MapInfo(map_id=map_id, config=config, tiles=tiles, bytes=int(nbytes), commits=commits)
+
+    def map_ids(self) -> list[str]:
+        return sorted(self._configs)
+
+    # -- tiles: reads --------------------------------------------------------------------------
+
+    def _region(self, map_id: str, key: TileKey) -> tuple[slice, slice, slice]:
+        t = self._configs[map_id].tile_cells
+        i0, j0 = (key.ty + OFFSET) * t, (key.tx + OFFSET) * t
+        return slice(None), slice(i0, i0 + t), slice(j0, j0 + t)
+
+    def _read_chunk(self, map_id: str, key: TileKey) -> bytes:
+        try:
+            return encode_tile(self._arrays[map_id][self._region(map_id, key)])
+        except Exception as exc:
+            raise StorageError(f"reading tile {key} of map {map_id!r} failed: {exc}") from exc
+
+    def get(self, map_id: str, key: TileKey) -> TileVersion | None:
+        self.require_config(map_id)
+        # Under the tile's lock: between a chunk write and its commit, bytes and head disagree.
+        with self._tile_locks.hold(map_id, key):
+            head = self._head_record(map_id, key)
+            if head is None:
+                return None
+            return TileVersion(self._read_chunk(map_id, key), head.etag, head.sha256)
+
+    def head(self, map_id: str, key: TileKey) -> str | None:
+        self.require_config(map_id)
+        rows = self._query("SELECT etag FROM heads WHERE map_id = ? AND ty = ? AND tx = ?", (map_id, key.ty, key.tx))
+        return rows[0][0] if rows else None
+
+    def list_tiles(self, map_id: str, bbox: TileRange | None = None) -> list[TileHead]:
+        self.require_config(map_id)
+        sql = "SELECT tx, ty, etag, sha256, nbytes FROM heads WHERE map_id = ?"
+        args: tuple = (map_id,)
+        if bbox is not None:
+            sql += " AND ty BETWEEN ? AND ? AND tx BETWEEN ? AND ?"
+            args += (bbox.ty0, bbox.ty1, bbox.tx0, bbox.tx1)
+        rows = self._query(sql + " ORDER BY ty, tx", args)
+        return [TileHead(TileKey(tx, ty), etag, sha, n) for tx, ty, etag, sha, n in rows]
+
+    def commits(
+        self,
+        map_id: str,
+        *,
+        tile: TileKey | None = None,
+        writer: str | None = None,
+        after: int = 0,
+        limit: int = 100,
+    ) -> list[Commit]:
+        self.require_config(map_id)
+        sql = f"SELECT {_COMMIT_COLUMNS} FROM commits WHERE map_id = ? AND seq > ?"
+        args: tuple = (map_id, after)
+        if tile is not None:
+            sql += " AND tx = ? AND ty = ?"
+            args += (tile.tx, tile.ty)
+        if writer is not None:
+            sql += " AND writer = ?"
+            args += (writer,)
+        return [_commit_from_row(r) for r in self._query(sql + " ORDER BY seq LIMIT ?", (*args, limit))]
+
+    # -- tiles: the write protocol (tile lock held) --------------------------------------------
+
+    def _head_record(self, map_id: str, key: TileKey) -> HeadRecord | None:
+        self._settle(map_id, key)
+        rows = self._query(
+            "SELECT version, etag, sha256 FROM heads WHERE map_id = ? AND ty = ? AND tx = ?", (map_id, key.ty, key.tx)
+        )
+        return HeadRecord(*rows[0]) if rows else None
+
+    def _commit_by_idempotency_key(self, map_id: str, key: TileKey, idempotency_key: str) -> Commit | None:
+        self._settle(map_id, key)
+        rows = self._query(
+            f"SELECT {_COMMIT_COLUMNS} FROM commits WHERE map_id = ? AND tx = ? AND ty = ? AND idempotency_key = ?",
+            (map_id, key.tx, key.ty, idempotency_key),
+        )
+        return _commit_from_row(rows[0]) if rows else None
+
+    def _apply(self, write: PendingWrite) -> None:
+        with self._transaction() as db:  # (2) the intent, durable before the chunk is touched
+            intent_id = db.execute(
+                "INSERT INTO intents (map_id, tx, ty, version, base_etag, etag, sha256, writer, time,"
+                " idempotency_key, payload) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (write.map_id, write.key.tx, write.key.ty, write.version, write.base_etag, write.etag, write.sha256,
+                 write.writer, write.time.timestamp(), write.idempotency_key, write.data),
+            ).lastrowid
+        try:
+            self._roll_forward(intent_id, write)  # (3) and (4)
+        except Exception as exc:
+            # The intent stays; the next access to this tile (or the next start) rolls it forward.
+            self._unsettled[(write.map_id, write.key)] = intent_id
+            raise StorageError(f"writing tile {write.key} of map {write.map_id!r} failed: {exc}") from exc
+
+    def _roll_forward(self, intent_id: int, write: PendingWrite) -> None:
+        """Steps (3) and (4): idempotent, so recovery can repeat them after a crash at any point."""
+        tile = validate_payload(write.data, self._configs[write.map_id])
+        array = self._arrays[write.map_id]
+        array[self._region(write.map_id, write.key)] = tile
+        cy, cx = write.key.ty + OFFSET, write.key.tx + OFFSET
+        chunk = self.root / self._array_path(write.map_id) / array.metadata.encode_chunk_key((0, cy, cx))
+        _fsync_up(chunk, self.root / write.map_id)
+        with self._transaction() as db:
+            db.execute(
+                "INSERT INTO commits (map_id, tx, ty, base_etag, etag, writer, time, sha256, idempotency_key)"
+                " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (write.map_id, write.key.tx, write.key.ty, write.base_etag, write.etag, write.writer,
+                 write.time.timestamp(), write.sha256, write.idempotency_key),
+            )
+            db.execute(
+                "INSERT INTO heads (map_id, tx, ty, version, etag, sha256, nbytes) VALUES (?, ?, ?, ?, ?, ?, ?)"
+                " ON CONFLICT (map_id, ty, tx) DO UPDATE SET"
+                " version = excluded.version, etag = excluded.etag, sha256 = excluded.sha256, nbytes = excluded.nbytes",
+                (write.map_id, write.key.tx, write.key.ty, write.version, write.etag, write.sha256, len(write.data)),
+            )
+            db.execute("DELETE FROM intents WHERE id = ?", (intent_id,))
+
+    def _load_intent(self, intent_id: int) -> PendingWrite:
+        rows = self._query(
+            "SELECT map_id, tx, ty, version, base_etag, etag, sha256, writer, time, idempotency_key, payload"
+            " FROM intents WHERE id = ?",
+            (intent_id,),
+        )
+        if not rows:
+            raise StorageError(f"intent {intent_id} vanished")
+        map_id, tx, ty, version, base_etag, etag, sha, writer, time, idem, payload = rows[0]
+        return PendingWrite(
+            map_id=map_id, key=TileKey(tx, ty), data=bytes(payload), sha256=sha, version=version, etag=etag,
+            base_etag=base_etag, writer=writer, idempotency_key=idem, time=datetime.fromtimestamp(time, UTC),
+        )
+
+    def _settle(self, map_id: str, key: TileKey) -> None:
+        intent_id = self._unsettled.get((map_id, key))
+        if intent_id is not None:
+            self._recover_intent(intent_id)
+            del self._unsettled[(map_id, key)]
+
+    def _recover_intent(self, intent_id: int) -> None:
+        write = self._load_intent(intent_id)
+        if write.map_id not in self._configs:
+            raise StorageError(f"intent {intent_id} is for unknown map {write.map_id!r}")
+        rows = self._query(
+            "SELECT etag FROM heads WHERE map_id = ? AND ty = ? AND tx = ?", (write.map_id, write.key.ty, write.key.tx)
+        )
+        current = rows[0][0] if rows else None
+        if current != write.base_etag:
+            # Impossible while one process serialises each tile; refuse to guess rather than fork the chain.
+            raise StorageError(
+                f"intent {intent_id} for tile {write.key} of {write.map_id!r} is based on {write.base_etag}, "
+                f"but the head is {current}: the metadata was modified outside the server"
+            )
+        self._roll_forward(intent_id, write)
+
+    def _recover(self) -> RecoveryReport:
+        intents = [row[0] for row in self._query("SELECT id FROM intents ORDER BY id")]
+        for intent_id in intents:
+            self._recover_intent(intent_id)
+        # LocalStore's temp files of writes that a kill interrupted; zarr listings would return them.
+        removed = 0
+        for partial in self.root.rglob("*.partial"):
+            partial.unlink(missing_ok=True)
+            removed += 1
+        return RecoveryReport(intents_rolled_forward=len(intents), partial_files_removed=removed)
+
+
+def read_tile_with_zarr(store: str | Path, map_id: str, key: TileKey) -> np.ndarray:
+    """Read one tile with nothing but ``zarr.open`` and the array's documented attributes (a reader's view)."""
+    array = zarr.open(str(Path(store) / map_id / ARRAY_NAME), mode="r")
+    attrs = array.attrs["nmp"]
+    t, off = attrs["tile_cells"], attrs["tile_origin_offset"]
+    i0, j0 = (key.ty + off) * t, (key.tx + off) * t
+    return array[:, i0 : i0 + t, j0 : j0 + t]

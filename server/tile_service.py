@@ -1,0 +1,154 @@
+"""What the tile routes do, below HTTP: conditional reads, metered writes, the two batch requests.
+
+Everything here blocks (store calls, zstd); routes run it in a worker thread.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+from pydantic import ValidationError
+
+from contract.api import BatchReadItem, BatchReadRequest, BatchWriteItem, BatchWriteResponse, BatchWriteResult
+from contract.geometry import TileKey
+from contract.wire import WireError, compress, decode_batch
+from server.conditional import Preconditions, coded_etag
+from server.errors import InvalidBatch, NmpServerError, PreconditionFailed, TileNotFound, TileOutOfRange
+from server.metrics import Metrics
+from server.storage import TileStore, TileVersion
+from server.storage.base import check_tile_key
+
+
+@dataclass(frozen=True)
+class TileRead:
+    """The outcome of a conditional GET/HEAD: 200 with ``body``, or 304."""
+
+    status: int
+    etag: str  # of the selected representation (content coding included)
+    coding: str | None
+    body: bytes = field(default=b"", repr=False)
+
+
+def read_tile(
+    store: TileStore,
+    map_id: str,
+    key: TileKey,
+    *,
+    if_match: str | None,
+    if_none_match: str | None,
+    zstd: bool,
+) -> TileRead:
+    conditions = Preconditions.parse(if_match, if_none_match)
+    version = store.get(map_id, key)
+    coding = "zstd" if zstd else None
+    if version is None:
+        if conditions.check_read(None) == 412:
+            raise PreconditionFailed(None)
+        raise TileNotFound(f"tile {key} of map {map_id!r} was never written: it is the empty prior (all zeros)")
+    etag = coded_etag(version.etag, coding)
+    outcome = conditions.check_read(version.etag)
+    if outcome == 412:
+        raise PreconditionFailed(etag)
+    if outcome == 304:
+        return TileRead(304, etag, coding)
+    return TileRead(200, etag, coding, compress(version.data) if coding else version.data)
+
+
+def write_tile(
+    store: TileStore,
+    metrics: Metrics,
+    map_id: str,
+    key: TileKey,
+    data: bytes,
+    *,
+    if_match: str | None,
+    if_none_match: str | None,
+    writer: str,
+    idempotency_key: str | None,
+) -> tuple[TileVersion, bool]:
+    """``store.put`` with its metrics."""
+    start = time.perf_counter()
+    try:
+        version, created = store.put(
+            map_id, key, data, if_match=if_match, if_none_match=if_none_match,
+            writer=writer, idempotency_key=idempotency_key,
+        )
+    except PreconditionFailed:
+        metrics.conflicts.inc()
+        raise
+    metrics.write_seconds.observe(time.perf_counter() - start)
+    metrics.tile_writes.labels("created" if created else "replaced").inc()
+    metrics.tile_bytes_in.inc(len(data))
+    return version, created
+
+
+def read_batch(store: TileStore, map_id: str, request: BatchReadRequest) -> tuple[list[dict], list[bytes]]:
+    """Items (:class:`BatchReadItem` dicts) and payloads of a batch read, in request order."""
+    store.require_config(map_id)
+    conditions = [Preconditions.parse(None, t.if_none_match) for t in request.tiles]  # 400 before any work
+    items: list[dict] = []
+    payloads: list[bytes] = []
+    for tile, cond in zip(request.tiles, conditions):
+        key = TileKey(tile.tx, tile.ty)
+        try:
+            check_tile_key(key)
+            version = store.get(map_id, key)
+        except TileOutOfRange:
+            version = None  # cannot exist
+        if version is None:
+            item, payload = BatchReadItem(tx=key.tx, ty=key.ty, status=404), b""
+        elif cond.check_read(version.etag) == 304:
+            item, payload = BatchReadItem(tx=key.tx, ty=key.ty, status=304, etag=version.etag), b""
+        else:
+            item, payload = BatchReadItem(tx=key.tx, ty=key.ty, status=200, etag=version.etag), version.data
+        items.append(item.model_dump())
+        payloads.append(payload)
+    return items, payloads
+
+
+def parse_batch_write(body: bytes, max_tiles: int) -> list[tuple[BatchWriteItem, bytes]]:
+    """Decode a batch-write body into items and their payloads; :class:`InvalidBatch` on any framing fault."""
+    try:
+        raw_items, payloads = decode_batch(body)
+    except WireError as exc:
+        raise InvalidBatch(str(exc)) from None
+    if len(raw_items) > max_tiles:
+        raise InvalidBatch(f"a batch may carry at most {max_tiles} tiles, got {len(raw_items)}")
+    items = []
+    for i, raw in enumerate(raw_items):
+        try:
+            items.append(BatchWriteItem.model_validate(raw))
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            where = ".".join(str(p) for p in first["loc"])
+            raise InvalidBatch(f"batch item {i}: {where}: {first['msg']}") from None
+    return list(zip(items, payloads))
+
+
+def write_batch(
+    store: TileStore,
+    metrics: Metrics,
+    map_id: str,
+    entries: list[tuple[BatchWriteItem, bytes]],
+    *,
+    writer: str,
+) -> BatchWriteResponse:
+    """Each tile is written (or refused) on its own, with the single-tile rules, in request order."""
+    store.require_config(map_id)
+    results = []
+    for item, data in entries:
+        key = TileKey(item.tx, item.ty)
+        try:
+            version, created = write_tile(
+                store, metrics, map_id, key, data,
+                if_match=item.if_match, if_none_match=item.if_none_match,
+                writer=writer, idempotency_key=item.idempotency_key,
+            )
+            results.append(BatchWriteResult(tx=key.tx, ty=key.ty, status=201 if created else 200, etag=version.etag))
+        except NmpServerError as exc:
+            results.append(
+                BatchWriteResult(tx=key.tx, ty=key.ty, status=exc.status_code, etag=exc.etag,
+                                 error=f"{exc.code}: {exc.detail}")
+            )
+    return BatchWriteResponse(tiles=results)

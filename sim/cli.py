@@ -1,0 +1,209 @@
+"""``nmp-sim``: build driving datasets and look at them.
+
+Subcommands::
+
+    nmp-sim dataset --world procedural[:SEED] | sumo:NET.xml | berlin | WORLD.json --out DIR ...
+    nmp-sim example --out examples/straight-road
+    nmp-sim draw-map WORLD.json out.png
+    nmp-sim draw-frame SCENE.json --frame K out.png        (the six cameras as one grid)
+    nmp-sim draw-gt SCENE.json --frame K out.png [--world WORLD.json --range 100x100]
+
+Parsing only: the work is in :mod:`sim.dataset`, :mod:`sim.example`, :mod:`sim.draw`, :mod:`sim.viz`.
+Bad input (a missing image, a NaN pose, an unreadable world) ends with one line naming the file
+and field, and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from PIL import Image
+
+from contract.scene import WEATHERS, LoadedScene, SceneError, load_gt, load_image, load_scene
+from sim.world import World
+
+__all__ = ["load_world", "main"]
+
+
+class CliError(Exception):
+    """A user-facing problem: printed as one line, exit status 2."""
+
+
+def load_world(spec: str) -> World:
+    """``procedural[:SEED]``, ``procedural-irregular[:SEED]``, ``sumo:PATH``, ``berlin`` or a ``world.json`` path."""
+    kind, _, arg = spec.partition(":")
+    if kind in ("procedural", "procedural-irregular"):
+        from sim.procedural import generate_city
+
+        try:
+            seed = int(arg) if arg else 0
+        except ValueError:
+            raise CliError(f"--world {spec}: the seed after 'procedural:' must be an integer") from None
+        return generate_city(seed, layout="irregular" if kind.endswith("irregular") else "grid", blocks=(5, 5))
+    if kind == "sumo":
+        from sim.sumo import load_sumo_net
+
+        return load_sumo_net(arg)
+    if spec == "berlin":
+        from sim.sumo import load_berlin
+
+        return load_berlin()
+    path = Path(spec)
+    if not path.is_file():
+        raise CliError(f"--world {spec}: no such world file (or use procedural[:SEED], sumo:PATH, berlin)")
+    try:
+        return World.load(path)
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+        raise CliError(f"{path}: not a world.json ({type(exc).__name__}: {exc})") from None
+
+
+def _frame(loaded: LoadedScene, k: int, path: Path):
+    n = len(loaded.scene.frames)
+    if not -n <= k < n:
+        raise CliError(f"{path}: --frame {k} out of range; the scene has frames 0..{n - 1}")
+    return loaded.scene.frames[k]
+
+
+def _cmd_dataset(args: argparse.Namespace) -> int:
+    from sim.dataset import DatasetConfig, write_dataset
+
+    world = load_world(args.world)
+    mix = dict(zip(WEATHERS, args.weather_mix, strict=True)) if args.weather_mix else None
+    config = DatasetConfig(
+        areas=args.areas, traversals=args.traversals, scene_seconds=args.scene_seconds, days=args.days,
+        height=args.height, width=args.width, supersample=args.supersample, seed=args.seed,
+        test_fraction=args.test_fraction, split_margin_m=args.split_margin_m,
+        moving_vehicles=args.vehicles, parked_vehicles=args.parked,
+        pose_noise_m=args.pose_noise_m, pose_noise_deg=args.pose_noise_deg,
+        **({"weather_mix": mix} if mix else {}),
+    )
+    manifest = write_dataset(world, args.out, config, progress=not args.quiet)
+    print(f"{args.out}: {manifest['scenes']} scenes, {manifest['frames']} frames, "
+          f"{manifest['km_driven']} km, weather {manifest['weather_frames']}")
+    return 0
+
+
+def _cmd_example(args: argparse.Namespace) -> int:
+    from sim.example import main as example_main
+
+    return example_main(["--out", str(args.out), "--weather", args.weather])
+
+
+def _cmd_draw_map(args: argparse.Namespace) -> int:
+    from sim.draw import draw_world
+
+    world = load_world(str(args.world))
+    draw_world(world, args.out, size_px=args.size)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _cmd_draw_frame(args: argparse.Namespace) -> int:
+    from sim.viz import camera_grid
+
+    loaded = load_scene(args.scene)
+    frame = _frame(loaded, args.frame, args.scene)
+    images = {name: load_image(loaded.image_path(frame, name)) for name in frame.images}
+    Image.fromarray(camera_grid(images)).save(args.out)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _cmd_draw_gt(args: argparse.Namespace) -> int:
+    from sim.gt import GT_RANGES, GtRasterizer
+    from sim.viz import gt_image
+
+    loaded = load_scene(args.scene, check_files=False)
+    frame = _frame(loaded, args.frame, args.scene)
+    if args.world is not None:
+        gt = GtRasterizer(load_world(str(args.world)))(frame.pose(), GT_RANGES[args.range])
+    elif frame.gt is not None:
+        path = loaded.gt_path(frame)
+        if not path.is_file():
+            raise SceneError(f"{args.scene}: field frames[{args.frame}].gt: GT file not found: {path}")
+        gt = load_gt(path)
+    else:
+        raise CliError(f"{args.scene}: frames[{args.frame}] has no GT; pass --world WORLD.json to rasterise it")
+    Image.fromarray(gt_image(gt)).save(args.out)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="nmp-sim", description="Simulated driving data for the neural map prior.")
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    d = sub.add_parser("dataset", help="render a multi-traversal dataset (scenes, GT, splits, manifest)",
+                       description="Plan areas on the world's road graph, drive each several times over simulated "
+                                   "weeks in mixed weather and traffic, and write scenes, splits and a manifest.")
+    d.add_argument("--world", default="procedural",
+                   help="procedural[:SEED], procedural-irregular[:SEED], sumo:NET.xml, berlin, or a world.json")
+    d.add_argument("--out", type=Path, required=True, help="dataset folder")
+    d.add_argument("--areas", type=int, default=20, help="areas (stretches of road), train and test together")
+    d.add_argument("--traversals", type=int, default=5, help="drives through each area")
+    d.add_argument("--scene-seconds", type=float, default=20.0, help="length of each drive (keyframes at 2 Hz)")
+    d.add_argument("--days", type=float, default=28.0, help="simulated days the traversals are spread over")
+    d.add_argument("--test-fraction", type=float, default=0.25, help="share of areas in the (east) test part")
+    d.add_argument("--split-margin-m", type=float, default=35.0,
+                   help="gap between train and test areas on either side of the split line")
+    d.add_argument("--vehicles", type=int, default=6, help="moving vehicles around each drive")
+    d.add_argument("--parked", type=int, default=3, help="parked vehicles around each drive")
+    d.add_argument("--height", type=int, default=128)
+    d.add_argument("--width", type=int, default=352)
+    d.add_argument("--supersample", type=int, default=1, help="rays per pixel along each axis")
+    d.add_argument("--pose-noise-m", type=float, default=0.0, help="σ of localisation noise in scene.json poses")
+    d.add_argument("--pose-noise-deg", type=float, default=0.0, help="σ of yaw noise in scene.json poses")
+    d.add_argument("--weather-mix", type=float, nargs=4, metavar=("CLEAR", "RAIN", "NIGHT", "NIGHT_RAIN"),
+                   help="relative frequencies of the four weathers (default 0.5 0.2 0.2 0.1)")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--quiet", action="store_true", help="no progress bar")
+    d.set_defaults(run=_cmd_dataset)
+
+    e = sub.add_parser("example", help="write the small straight-road example scene")
+    e.add_argument("--out", type=Path, default=Path("examples/straight-road"))
+    e.add_argument("--weather", choices=WEATHERS, default="clear")
+    e.set_defaults(run=_cmd_example)
+
+    m = sub.add_parser("draw-map", help="picture of a whole world")
+    m.add_argument("world", help="world.json (or procedural[:SEED], sumo:NET.xml, berlin)")
+    m.add_argument("out", type=Path)
+    m.add_argument("--size", type=int, default=2000, help="longer side in pixels")
+    m.set_defaults(run=_cmd_draw_map)
+
+    f = sub.add_parser("draw-frame", help="the six camera images of one frame as a grid")
+    f.add_argument("scene", type=Path)
+    f.add_argument("out", type=Path)
+    f.add_argument("--frame", type=int, default=0)
+    f.set_defaults(run=_cmd_draw_frame)
+
+    g = sub.add_parser("draw-gt", help="the GT raster of one frame (car drives up the page)")
+    g.add_argument("scene", type=Path)
+    g.add_argument("out", type=Path)
+    g.add_argument("--frame", type=int, default=0)
+    g.add_argument("--world", type=Path, help="rasterise from this world instead of reading the GT PNG")
+    g.add_argument("--range", default="60x30", choices=("60x30", "100x100", "160x100"),
+                   help="BEV range when rasterising from --world")
+    g.set_defaults(run=_cmd_draw_gt)
+    return ap
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    from sim.errors import WorldError
+
+    try:
+        return args.run(args)
+    except (SceneError, CliError, WorldError) as exc:
+        print(f"nmp-sim {args.command}: {exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:  # bad combinations of arguments (e.g. a world too small for the areas)
+        print(f"nmp-sim {args.command}: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

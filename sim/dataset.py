@@ -1,0 +1,335 @@
+"""Multi-traversal datasets: many drives through the same areas over simulated weeks.
+
+Layout of a dataset folder::
+
+    world.json                 the vector map (sim.world.World)
+    scenes/<area>-t<k>/        one scene per traversal: scene.json, images/*.jpg, gt/*.png
+    splits.json                geography split and chronological scene lists
+    manifest.json              what is in it: frames, traversals per area, weather mix, km driven
+
+Splits (DESIGN §8): **by geography**, Boston-style — a straight line cuts the map (``x = at`` with
+the test part east of it by default; west, north or south when the east has no room): the
+stretch of road each train area drives lies wholly on one side, more than ``margin`` from the
+line, and each test area's on the other (the 35 m default exceeds the BEV half-diagonal, so no
+GT cell is shared).  **By time** — every list is
+in chronological order, and ``test`` holds only traversals of a test area that has an earlier
+traversal (``test_prior`` lists those first traversals: replay them first to build the prior).
+
+Poses: images and GT come from the true pose; ``scene.json`` records the (optionally noisy)
+localised pose, as a real drive would.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import Counter, defaultdict
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+from tqdm import tqdm
+
+from contract.geometry import Pose
+from contract.scene import WEATHERS, Frame, Scene, save_gt
+from sim.cameras import nuscenes_rig
+from sim.drive import (
+    DEFAULT_WEATHER_MIX,
+    RoutePath,
+    Traversal,
+    drive,
+    make_traffic,
+    random_route,
+    route_path,
+    speed_profile,
+    traversal_schedule,
+)
+from sim.gt import GT_BEV, GtRasterizer
+from sim.render import Renderer, Vehicle
+from sim.world import World
+
+__all__ = ["Area", "DatasetConfig", "SplitLine", "plan_areas", "write_dataset", "write_scene"]
+
+MANIFEST_VERSION = 1
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    """What to generate.  Times in seconds, distances in metres, images ``height × width`` pixels."""
+
+    areas: int = 20
+    traversals: int = 5
+    scene_seconds: float = 20.0
+    hz: float = 2.0
+    days: float = 28.0
+    test_fraction: float = 0.25
+    split_margin_m: float = 35.0
+    moving_vehicles: int = 6
+    parked_vehicles: int = 3
+    height: int = 128
+    width: int = 352
+    supersample: int = 1
+    jpeg_quality: int = 90
+    pose_noise_m: float = 0.0
+    pose_noise_deg: float = 0.0
+    weather_mix: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_WEATHER_MIX))
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.areas < 2 or self.traversals < 2:
+            raise ValueError("need at least 2 areas (train and test) and 2 traversals (a prior needs a past)")
+        if not 0 < self.test_fraction < 1:
+            raise ValueError(f"test_fraction must be in (0, 1), got {self.test_fraction}")
+        if self.scene_seconds * self.hz < 1:
+            raise ValueError("scene_seconds × hz must give at least one keyframe")
+
+
+@dataclass(frozen=True)
+class Area:
+    """A stretch of road driven again and again: the route's edges, where the drive starts on it, its split."""
+
+    area_id: str
+    split: str
+    edges: tuple[int, ...]
+    start_s: float
+    centre: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class SplitLine:
+    """The geography split: test areas lie beyond ``axis = at`` on ``test_side`` (+1: east/north, −1: west/south)."""
+
+    axis: str
+    at: float
+    test_side: int
+    margin_m: float
+
+    def side_of(self, points: np.ndarray) -> str | None:
+        """``"train"`` / ``"test"`` if all ``points`` ``(N, 2)`` are on one side beyond the margin, else ``None``."""
+        v = points[:, 0 if self.axis == "x" else 1] * self.test_side
+        at = self.at * self.test_side
+        if v.min() > at + self.margin_m:
+            return "test"
+        if v.max() < at - self.margin_m:
+            return "train"
+        return None
+
+    def describe(self) -> dict:
+        return {"axis": self.axis, "at_m": round(self.at, 3), "test_side": "+" if self.test_side > 0 else "-",
+                "margin_m": self.margin_m}
+
+
+def _driven_end(path: RoutePath, start_s: float, seconds: float) -> float | None:
+    """Arc length reached after ``seconds`` from ``start_s`` at the fastest plausible speeds; ``None`` past the end."""
+    v = speed_profile(path, 0.98)
+    t = np.concatenate([[0.0], np.cumsum(np.diff(path.arc) / np.maximum(v[:-1], 0.5))])
+    t_end = float(np.interp(start_s, path.arc, t)) + seconds
+    return None if t_end > t[-1] else float(np.interp(t_end, t, path.arc))
+
+
+def _try_split(world: World, config: DatasetConfig, rng: np.random.Generator, line: SplitLine,
+               want: dict[str, int], weights: np.ndarray) -> dict[str, list[Area]]:
+    found: dict[str, list[Area]] = {"train": [], "test": []}
+    # Start edges for each split: those with a vertex on its side of the line.
+    pools = {k: np.flatnonzero([any(line.side_of(p[None]) == k for p in e.centerline) for e in world.edges])
+             for k in want}
+    for attempt in range(60 * config.areas):
+        lacking = [k for k in want if len(found[k]) < want[k] and len(pools[k])]
+        if not lacking:
+            break
+        split = lacking[attempt % len(lacking)]
+        pool = pools[split]
+        start = int(rng.choice(pool, p=weights[pool] / weights[pool].sum()))
+        edges = random_route(world, rng, 30.0 * config.scene_seconds + 20.0, start)
+        path = route_path(world, edges)
+        # Start somewhere on the first edge that lies on this split's side.
+        first = (path.arc >= 2.0) & (path.arc <= world.edges[start].length_m)
+        first[first] = [line.side_of(p[None]) == split for p in path.points[first]]
+        if not first.any():
+            continue
+        start_s = float(rng.choice(path.arc[first]))
+        end_s = _driven_end(path, start_s + 1.5, config.scene_seconds)
+        if end_s is None:
+            continue
+        # The area is the stretch actually driven, from start_s (± the 1.5 m jitter) to end_s.
+        window = (path.arc >= start_s - 2.0) & (path.arc <= end_s + 0.5)
+        if line.side_of(path.points[window]) != split:
+            continue
+        c = path.points[window][window.sum() // 2]
+        if any(math.dist(c, a.centre) < 40 for a in found[split]) and rng.random() < 0.8:
+            continue  # prefer areas that are not on top of each other
+        found[split].append(Area("", split, tuple(edges), start_s, (float(c[0]), float(c[1]))))
+    return found
+
+
+def plan_areas(world: World, config: DatasetConfig, rng: np.random.Generator) -> tuple[list[Area], SplitLine]:
+    """Pick the areas and the split line (test part east of it, else west, north, south: the first that fits)."""
+    if not world.edges:
+        raise ValueError(f"world {world.map_id!r} has no road graph (edges); cannot plan drives")
+    mids = np.array([e.centerline.mean(axis=0) for e in world.edges])
+    weights = np.array([max(e.length_m, 1e-3) for e in world.edges])
+    n_test = max(1, round(config.areas * config.test_fraction))
+    want = {"train": config.areas - n_test, "test": n_test}
+    tried = []
+    for axis, side in (("x", 1), ("x", -1), ("y", 1), ("y", -1)):
+        coord = mids[:, 0 if axis == "x" else 1] * side
+        order = np.argsort(coord)
+        cum = np.cumsum(weights[order]) / weights.sum()
+        at = float(coord[order][min(np.searchsorted(cum, 1 - config.test_fraction), len(order) - 1)]) * side
+        line = SplitLine(axis, at, side, config.split_margin_m)
+        found = _try_split(world, config, rng, line, want, weights)
+        if all(len(found[k]) >= want[k] for k in want):
+            areas = [a for k in ("train", "test") for a in found[k][: want[k]]]
+            return [Area(f"a{i:03d}", a.split, a.edges, a.start_s, a.centre) for i, a in enumerate(areas)], line
+        tried.append(f"{axis}{'>' if side > 0 else '<'}{at:.0f} m: {len(found['train'])}+{len(found['test'])}")
+    raise ValueError(
+        f"could not place {want['train']} train and {want['test']} test areas of {config.scene_seconds:g} s drives "
+        f"{config.split_margin_m:g} m clear of a split line in world {world.map_id!r} (found train+test per "
+        f"split tried: {'; '.join(tried)}); use a bigger world, fewer areas or shorter scenes"
+    )
+
+
+def _save_jpeg(path: Path, img: np.ndarray, quality: int) -> None:
+    Image.fromarray(img).save(path, quality=quality, optimize=True)
+
+
+def write_scene(
+    out: Path, world: World, poses: Sequence[Pose], *, scene_id: str, weather: str = "clear",
+    times: Sequence[float] | None = None, recorded: Sequence[Pose] | None = None,
+    traffic: Callable[[float], list[Vehicle]] | None = None, t0: float = 0.0, hz: float = 2.0,
+    height: int = 128, width: int = 352, seed: int = 0, jpeg_quality: int = 90,
+    renderer: Renderer | None = None, gt: GtRasterizer | None = None,
+) -> Scene:
+    """Render ``poses`` (the truth) into a scene folder ``out``: ``images/``, ``gt/``, ``scene.json``.
+
+    ``times`` are seconds from the drive start (default ``k / hz``), stamped as ``t0 + time``;
+    ``recorded`` poses go into ``scene.json`` (default: the true ones); ``traffic(time)`` places
+    the other vehicles.  Returns the validated scene.
+    """
+    if weather not in WEATHERS:
+        raise ValueError(f"weather must be one of {WEATHERS}, got {weather!r}")
+    cameras = renderer.cameras if renderer is not None else nuscenes_rig(height, width)
+    renderer = renderer or Renderer(world, cameras, seed=seed)
+    gt = gt or GtRasterizer(world)
+    times = [k / hz for k in range(len(poses))] if times is None else list(times)
+    recorded = poses if recorded is None else recorded
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    (out / "gt").mkdir(exist_ok=True)
+    frames = []
+    for k, (pose, time_s) in enumerate(zip(poses, times, strict=True)):
+        vehicles = traffic(time_s) if traffic is not None else []
+        images = renderer.render(pose, weather=weather, vehicles=vehicles, seed=(seed * 1_000_003 + k) & 0x7FFFFFFF)
+        paths = {}
+        for name, img in images.items():
+            rel = f"images/{k:04d}_{name}.jpg"
+            _save_jpeg(out / rel, img, jpeg_quality)
+            paths[name] = rel
+        gt_rel = f"gt/{k:04d}.png"
+        save_gt(out / gt_rel, gt(pose, GT_BEV))
+        frames.append(Frame(timestamp=round(t0 + time_s, 6), ego2global=recorded[k].matrix().tolist(),
+                            weather=weather, images=paths, gt=gt_rel))
+    scene = Scene(scene_id=scene_id, map_id=world.map_id, cameras=cameras, frames=frames,
+                  gt_resolution_m=GT_BEV.resolution_m, bev_x_range=GT_BEV.x_range, bev_y_range=GT_BEV.y_range,
+                  synthetic=True)
+    (out / "scene.json").write_text(scene.model_dump_json(indent=1))
+    return scene
+
+
+def write_dataset(world: World, out: Path, config: DatasetConfig = DatasetConfig(), *,
+                  progress: bool = True) -> dict:
+    """Plan and render a whole dataset into ``out``; returns the manifest (also written to ``manifest.json``)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(config.seed)
+    areas, split = plan_areas(world, config, rng)
+    by_id = {a.area_id: a for a in areas}
+    max_lanes = max(e.lanes for e in world.edges)
+    schedule = traversal_schedule([a.area_id for a in areas], config.traversals, rng, days=config.days,
+                                  weather_mix=config.weather_mix, max_lanes=max_lanes)
+    world.save(out / "world.json")
+    cameras = nuscenes_rig(config.height, config.width)
+    renderer = Renderer(world, cameras, supersample=config.supersample, seed=config.seed)
+    gt = GtRasterizer(world)
+    frames_per_scene = int(math.floor(config.scene_seconds * config.hz + 1e-9))
+    records = []
+    bar = tqdm(total=len(schedule) * frames_per_scene, unit="frame", desc="rendering", disable=not progress)
+    # Render area by area (the texture cache then stays warm); the schedule only sets the timestamps.
+    for tr in sorted(schedule, key=lambda tr: (tr.area, tr.start_time)):
+        records.append(_write_traversal(out, world, by_id[tr.area], tr, config, renderer, gt, bar))
+    bar.close()
+    manifest = _manifest(world, config, areas, split, records)
+    _write_splits(out, areas, split, records)
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    return manifest
+
+
+def _write_traversal(out: Path, world: World, area: Area, tr: Traversal, config: DatasetConfig,
+                     renderer: Renderer, gt: GtRasterizer, bar: tqdm) -> dict:
+    rng = np.random.default_rng(tr.seed)
+    path: RoutePath = route_path(world, area.edges, tr.lane)
+    log = drive(path, duration_s=config.scene_seconds, hz=config.hz, start_s=area.start_s + rng.uniform(-1.5, 1.5),
+                speed_factor=float(rng.uniform(0.75, 0.98)), rng=rng,
+                pose_noise_m=config.pose_noise_m, pose_noise_deg=config.pose_noise_deg)
+    traffic = make_traffic(world, rng, path, tr.lane, log, moving=config.moving_vehicles,
+                           parked=config.parked_vehicles)
+    scene_id = f"{area.area_id}-t{tr.index:02d}"
+    folder = out / "scenes" / scene_id
+
+    def counted(t: float) -> list[Vehicle]:
+        bar.update(1)
+        return traffic(t)
+
+    write_scene(folder, world, log.poses, scene_id=scene_id, weather=tr.weather, times=log.times,
+                recorded=log.recorded, traffic=counted, t0=tr.start_time, hz=config.hz, seed=tr.seed,
+                jpeg_quality=config.jpeg_quality, renderer=renderer, gt=gt)
+    return {"scene": f"scenes/{scene_id}/scene.json", "area": area.area_id, "split": area.split,
+            "traversal": tr.index, "start_time": tr.start_time, "weather": tr.weather, "lane": tr.lane,
+            "frames": len(log.poses), "distance_m": round(log.distance_m, 2)}
+
+
+def _write_splits(out: Path, areas: list[Area], split: SplitLine, records: list[dict]) -> None:
+    chrono = sorted(records, key=lambda r: r["start_time"])
+    splits = {
+        "geography": {
+            "split_line": split.describe(),
+            "train_areas": [a.area_id for a in areas if a.split == "train"],
+            "test_areas": [a.area_id for a in areas if a.split == "test"],
+        },
+        "train": [r["scene"] for r in chrono if r["split"] == "train"],
+        "test_prior": [r["scene"] for r in chrono if r["split"] == "test" and r["traversal"] == 0],
+        "test": [r["scene"] for r in chrono if r["split"] == "test" and r["traversal"] > 0],
+        "chronological": [r["scene"] for r in chrono],
+    }
+    (out / "splits.json").write_text(json.dumps(splits, indent=1))
+
+
+def _manifest(world: World, config: DatasetConfig, areas: list[Area], split: SplitLine, records: list[dict]) -> dict:
+    per_area: dict[str, dict] = defaultdict(lambda: {"traversals": 0, "frames": 0})
+    for r in records:
+        a = per_area[r["area"]]
+        a["traversals"] += 1
+        a["frames"] += r["frames"]
+    weather_frames = Counter()
+    for r in records:
+        weather_frames[r["weather"]] += r["frames"]
+    frames = sum(r["frames"] for r in records)
+    return {
+        "version": MANIFEST_VERSION,
+        "map_id": world.map_id,
+        "world": "world.json",
+        "attribution": world.attribution,
+        "config": asdict(config),
+        "scenes": len(records),
+        "frames": frames,
+        "km_driven": round(sum(r["distance_m"] for r in records) / 1000, 3),
+        "time_span": [min(r["start_time"] for r in records), max(r["start_time"] for r in records)],
+        "split_line": split.describe(),
+        "splits": {s: {"areas": sum(a.split == s for a in areas),
+                       "frames": sum(r["frames"] for r in records if r["split"] == s)} for s in ("train", "test")},
+        "weather_frames": {w: weather_frames.get(w, 0) for w in WEATHERS},
+        "areas": {a.area_id: {"split": a.split, "centre": [round(c, 2) for c in a.centre], **per_area[a.area_id]}
+                  for a in areas},
+        "traversals": records,
+    }

@@ -1,0 +1,88 @@
+"""Client fixtures: a tiny frozen model, random camera frames, and the real tile service in-process.
+
+The service is the server's own app over its in-memory store behind ``httpx.ASGITransport``
+(no sockets); :class:`Outage` in front of it lets a test take the service down and back up.
+"""
+
+from __future__ import annotations
+
+import httpx
+import pytest
+import torch
+
+from client.inference import CameraBatch, FrozenModel
+from client.tiles import TileClient
+from contract.geometry import BevSpec, GridSpec
+from model import NMPConfig, NMPModel
+from model.testing import random_frame
+
+TINY_BEV = BevSpec((6.0, 9.0), (-1.5, 1.5), 0.3)  # 10 × 10 cells ahead of the car (in view): one C2P window
+TINY_GRID = GridSpec(0.3, 64, 8)  # 19.2 m tiles
+
+
+class Outage(httpx.AsyncBaseTransport):
+    """Passes requests to ``inner`` unless ``down``; ``lose_responses`` drops replies after the server acted."""
+
+    def __init__(self, inner: httpx.AsyncBaseTransport) -> None:
+        self.inner = inner
+        self.down = False
+        self.lose_responses = 0
+        self.requests: list[httpx.Request] = []
+
+    async def handle_async_request(self, request: httpx.Request) -> httpx.Response:
+        if self.down:
+            raise httpx.ConnectError("tile service down (test)", request=request)
+        self.requests.append(request)
+        response = await self.inner.handle_async_request(request)
+        if self.lose_responses:
+            self.lose_responses -= 1
+            await response.aread()
+            raise httpx.ReadTimeout("response lost (test)", request=request)
+        return response
+
+
+@pytest.fixture(scope="session")
+def tiny_model() -> FrozenModel:
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        config = NMPConfig(
+            channels=TINY_GRID.channels,
+            bev=TINY_BEV,
+            c2p_dim=16,
+            c2p_heads=4,
+            decoder_channels=8,
+            encoder_kwargs={"image_channels": 8, "backbone_widths": [8, 8, 8]},
+        )
+        return FrozenModel(NMPModel(config), trained=False, description="test: untrained tiny model")
+
+
+@pytest.fixture(scope="session")
+def cameras() -> CameraBatch:
+    images, intrinsics, sensor2ego = random_frame(
+        image_hw=(32, 88), original_size=(352, 128), generator=torch.Generator().manual_seed(1)
+    )
+    return CameraBatch(images, intrinsics, sensor2ego, torch.tensor([[[352.0, 128.0]] * 6]), raw={})
+
+
+@pytest.fixture
+async def service():
+    """A factory of fresh in-process tile services: ``outage, http = await service()``."""
+    from contextlib import AsyncExitStack
+
+    from server.app import create_app
+    from server.storage import MemoryTileStore
+
+    async with AsyncExitStack() as stack:
+
+        async def make() -> tuple[Outage, httpx.AsyncClient]:
+            app = create_app(store=MemoryTileStore())
+            await stack.enter_async_context(app.router.lifespan_context(app))
+            outage = Outage(httpx.ASGITransport(app=app))
+            http = await stack.enter_async_context(httpx.AsyncClient(transport=outage, base_url="http://tiles.test"))
+            return outage, http
+
+        yield make
+
+
+def tile_client(http: httpx.AsyncClient, writer: str, map_id: str = "test-map") -> TileClient:
+    return TileClient(http, map_id, TINY_GRID, writer=writer)

@@ -1,0 +1,24 @@
+"""Fixtures shared by every test folder."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from server.testing import LiveServer
+
+
+@pytest.fixture
+def live_server(tmp_path: Path) -> Iterator[LiveServer]:
+    """A real ``python -m server`` (Zarr store in ``tmp_path / 'store'``) on 127.0.0.1, started.
+
+    ``.url`` is the base URL; ``.kill()`` is a SIGKILL, ``.start()`` brings it back on the same store
+    and port, ``.store`` is the store directory.  Stopped at teardown.
+    """
+    server = LiveServer(tmp_path / "store").start()
+    try:
+        yield server
+    finally:
+        server.stop()

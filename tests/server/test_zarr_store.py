@@ -1,0 +1,146 @@
+"""The Zarr backend: the shared suite, plus persistence, crash recovery and plain-zarr readability."""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zarr
+
+from contract.geometry import TileKey
+from contract.wire import encode_tile
+from server.errors import StorageError
+from server.storage import ZarrTileStore, read_tile_with_zarr
+from server.storage.base import validate_payload
+from server.storage.zarr_store import META_FILENAME
+from server.testing.store_suite import CONFIG, KEY, MAP, TileStoreSuite, tile_bytes
+
+
+class TestZarrTileStore(TileStoreSuite):
+    @pytest.fixture
+    def store(self, tmp_path: Path) -> Iterator[ZarrTileStore]:
+        with ZarrTileStore(tmp_path / "store") as store:
+            yield store
+
+
+@pytest.fixture
+def root(tmp_path: Path) -> Path:
+    return tmp_path / "store"
+
+
+def _crash_after(step: str):
+    """A stand-in for ``_roll_forward`` that dies after the intent (step 2) or after the chunk (step 3)."""
+
+    def roll_forward(self: ZarrTileStore, intent_id: int, write) -> None:
+        if step == "chunk":
+            tile = validate_payload(write.data, self._configs[write.map_id])
+            self._arrays[write.map_id][self._region(write.map_id, write.key)] = tile
+        raise OSError("simulated crash")
+
+    return roll_forward
+
+
+def test_everything_persists_across_reopen(root: Path) -> None:
+    with ZarrTileStore(root) as store:
+        store.create_map(MAP, CONFIG)
+        v1, _ = store.put(MAP, KEY, tile_bytes(1), if_none_match=True, writer="w", idempotency_key="k")
+        v2, _ = store.put(MAP, KEY, tile_bytes(2), if_match=v1.etag)
+    with ZarrTileStore(root) as store:
+        assert store.recovery.intents_rolled_forward == 0
+        assert store.map_config(MAP) == CONFIG
+        got = store.get(MAP, KEY)
+        assert got is not None and got.data == tile_bytes(2) and got.etag == v2.etag
+        assert [c.etag for c in store.commits(MAP)] == [v1.etag, v2.etag]
+        # the idempotency record survives too
+        replay, created = store.put(MAP, KEY, tile_bytes(1), if_none_match=True, idempotency_key="k")
+        assert replay.etag == v1.etag and created
+        v3, _ = store.put(MAP, KEY, tile_bytes(3), if_match=v2.etag)
+        assert v3.etag not in (v1.etag, v2.etag)
+
+
+@pytest.mark.parametrize("crash", ["intent", "chunk"])
+def test_recovery_rolls_a_planted_intent_forward(root: Path, crash: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    with ZarrTileStore(root) as store:
+        store.create_map(MAP, CONFIG)
+        v1, _ = store.put(MAP, KEY, tile_bytes(1), if_none_match=True)
+        with monkeypatch.context() as patch:
+            patch.setattr(ZarrTileStore, "_roll_forward", _crash_after(crash))
+            with pytest.raises(StorageError):
+                store.put(MAP, KEY, tile_bytes(2), if_match=v1.etag, writer="crasher")
+        # "crash": close without settling; the intent row is all that is left
+        store._unsettled.clear()
+    with ZarrTileStore(root) as store:
+        assert store.recovery.intents_rolled_forward == 1
+        got = store.get(MAP, KEY)
+        assert got is not None and got.data == tile_bytes(2)
+        log = store.commits(MAP)
+        assert [c.base_etag for c in log] == [None, v1.etag]
+        assert log[-1].etag == got.etag and log[-1].writer == "crasher"
+        assert log[-1].sha256 == hashlib.sha256(got.data).hexdigest()
+        assert store._query("SELECT count(*) FROM intents") == [(0,)]
+
+
+def test_a_failed_apply_is_settled_before_the_next_access(root: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    with ZarrTileStore(root) as store:
+        store.create_map(MAP, CONFIG)
+        v1, _ = store.put(MAP, KEY, tile_bytes(1), if_none_match=True)
+        with monkeypatch.context() as patch:
+            patch.setattr(ZarrTileStore, "_roll_forward", _crash_after("chunk"))
+            with pytest.raises(StorageError):
+                store.put(MAP, KEY, tile_bytes(2), if_match=v1.etag)
+        got = store.get(MAP, KEY)  # rolls the intent forward first
+        assert got is not None and got.data == tile_bytes(2)
+        assert store.commits(MAP)[-1].etag == got.etag
+
+
+def test_orphan_partial_files_are_swept(root: Path) -> None:
+    with ZarrTileStore(root) as store:
+        store.create_map(MAP, CONFIG)
+        store.put(MAP, KEY, tile_bytes(1), if_none_match=True)
+    chunk_dir = next((root / MAP / "prior" / "c").rglob("*")).parent
+    orphans = [chunk_dir / "12.0123abcd.partial", root / MAP / "zarr.json.ffff.partial"]
+    for p in orphans:
+        p.write_bytes(b"torn")
+    with ZarrTileStore(root) as store:
+        assert store.recovery.partial_files_removed == 2
+        assert store.get(MAP, KEY).data == tile_bytes(1)
+    assert not any(p.exists() for p in orphans)
+
+
+def test_plain_zarr_reads_the_same_bytes(root: Path) -> None:
+    rng = np.random.default_rng(0)
+    keys = [KEY, TileKey(0, 0), TileKey(-1, -1), TileKey(5, -7)]
+    with ZarrTileStore(root) as store:
+        store.create_map(MAP, CONFIG)
+        for k in keys:
+            store.put(MAP, k, encode_tile(rng.standard_normal(CONFIG.grid().tile_shape)), if_none_match=True)
+        expected = {k: store.get(MAP, k).data for k in keys}
+    group = zarr.open(str(root), mode="r")
+    array = group[f"{MAP}/prior"]
+    assert array.dtype == np.float16 and array.chunks == (4, 16, 16)
+    t, off = array.attrs["nmp"]["tile_cells"], array.attrs["nmp"]["tile_origin_offset"]
+    for k in keys:
+        i0, j0 = (k.ty + off) * t, (k.tx + off) * t
+        assert encode_tile(array[:, i0 : i0 + t, j0 : j0 + t]) == expected[k]
+        assert encode_tile(read_tile_with_zarr(root, MAP, k)) == expected[k]
+    # a never-written tile reads as the empty prior
+    assert not read_tile_with_zarr(root, MAP, TileKey(3, 3)).any()
+    # (not array.nchunks_initialized: zarr-python walks every key of the 8192 × 8192 chunk grid for it)
+    assert len([k for k in (root / MAP / "prior" / "c").rglob("*") if k.is_file()]) == len(keys)
+
+
+def test_one_server_per_store(root: Path) -> None:
+    with ZarrTileStore(root):
+        with pytest.raises(StorageError, match="in use"):
+            ZarrTileStore(root)
+    ZarrTileStore(root).close()  # the lock goes with the first store
+
+
+def test_metadata_lives_beside_the_hierarchy(root: Path) -> None:
+    with ZarrTileStore(root) as store:
+        store.create_map(MAP, CONFIG)
+    assert (root / META_FILENAME).is_file()
+    assert zarr.open_group(str(root), mode="r").attrs["nmp"]["layout"] == "nmp-prior-v1"
