@@ -187,7 +187,8 @@ class TileClient:
 
     async def get_bytes(self, key: TileKey) -> tuple[bytes, str] | None:
         """Raw stored bytes and ETag of one tile (None if never written) — for audits."""
-        resp = await self._request("GET", api.tile_path(self.map_id, key))
+        # identity: a zstd-encoded response is another representation, with its own ETag (RFC 9110 §8.8.3)
+        resp = await self._request("GET", api.tile_path(self.map_id, key), headers={"Accept-Encoding": "identity"})
         if resp.status_code == 404:
             return None
         if resp.status_code != 200:

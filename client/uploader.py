@@ -81,6 +81,7 @@ class Uploader:
         self.stats = UploadStats()
         self._wake = asyncio.Event()
         self._task: asyncio.Task | None = None
+        self._closing = False
         self._outage = False
         self._recovering = False
         self._backoff = 0.0
@@ -115,23 +116,30 @@ class Uploader:
         self._task = asyncio.get_running_loop().create_task(self._run())
 
     async def _run(self) -> None:
-        while True:
-            try:
-                await asyncio.wait_for(self._wake.wait(), timeout=self.flush_interval_s)
-            except TimeoutError:
-                pass
-            self._wake.clear()
-            await asyncio.sleep(self.flush_interval_s)  # let a few frames coalesce
-            while self.cache.dirty_tiles():
+        while not self._closing:
+            await self._nap(self.flush_interval_s)  # woken early by submit()
+            await self._nap(self.flush_interval_s)  # then let a few frames coalesce
+            while self.cache.dirty_tiles() and not self._closing:
                 if not await self.flush_once():
-                    await asyncio.sleep(self._backoff)
+                    await self._nap(self._backoff)
                     break
+
+    async def _nap(self, seconds: float) -> None:
+        """Sleep up to ``seconds``; ``submit`` and ``close`` cut it short."""
+        # asyncio.timeout rather than wait_for: on 3.11, wait_for can swallow a cancellation.
+        try:
+            async with asyncio.timeout(seconds):
+                await self._wake.wait()
+        except TimeoutError:
+            pass
+        self._wake.clear()
 
     async def close(self, *, drain_timeout_s: float = 30.0) -> bool:
         """Stop the loop after trying to commit everything; True if nothing is left pending."""
         if self._task is not None:
-            self._task.cancel()
-            await asyncio.gather(self._task, return_exceptions=True)
+            self._closing = True
+            self._wake.set()
+            await self._task  # it finishes its current request, then sees _closing
             self._task = None
         loop = asyncio.get_running_loop()
         deadline = loop.time() + drain_timeout_s

@@ -6,6 +6,7 @@ import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
+import anyio.to_thread
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
@@ -38,6 +39,7 @@ def create_app(settings: ServerSettings | None = None, *, store: TileStore | Non
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         owned = store is None
+        anyio.to_thread.current_default_thread_limiter().total_tokens = settings.worker_threads
         app.state.store = await run_in_threadpool(open_store, settings) if owned else store
         opened = app.state.store
         recovery = getattr(opened, "recovery", None)

@@ -1,4 +1,8 @@
-"""Dependencies of the routes: the store, settings and metrics of the app, and validated request parts."""
+"""Dependencies of the routes: the store, settings and metrics of the app, and validated request parts.
+
+They are ``async def`` on purpose: none of them blocks, and FastAPI would run a plain ``def``
+dependency in a worker thread (one thread hop each, per request).
+"""
 
 from __future__ import annotations
 
@@ -15,15 +19,15 @@ from server.storage import TileStore
 from server.storage.base import check_tile_key
 
 
-def get_store(request: Request) -> TileStore:
+async def get_store(request: Request) -> TileStore:
     return request.app.state.store
 
 
-def get_app_settings(request: Request) -> ServerSettings:
+async def get_app_settings(request: Request) -> ServerSettings:
     return request.app.state.settings
 
 
-def get_metrics(request: Request) -> Metrics:
+async def get_metrics(request: Request) -> Metrics:
     return request.app.state.metrics
 
 
@@ -34,12 +38,12 @@ MetricsDep = Annotated[Metrics, Depends(get_metrics)]
 MapId = Annotated[str, Path(pattern=MAP_ID_PATTERN, description="map id, e.g. 'berlin-se'", examples=["berlin-se"])]
 
 
-def existing_map(map_id: MapId, store: StoreDep) -> MapConfig:
+async def existing_map(map_id: MapId, store: StoreDep) -> MapConfig:
     """The map's config; 404 if there is no such map."""
     return store.require_config(map_id)
 
 
-def tile_key(
+async def tile_key(
     tx: Annotated[int, Path(description="tile column (x east), may be negative")],
     ty: Annotated[int, Path(description="tile row (y north), may be negative")],
 ) -> TileKey:
@@ -48,11 +52,11 @@ def tile_key(
     return key
 
 
-def writer_id(value: Annotated[str | None, Header(alias=WRITER_HEADER)] = None) -> str:
+async def writer_id(value: Annotated[str | None, Header(alias=WRITER_HEADER)] = None) -> str:
     return header_id(value, WRITER_HEADER, "anonymous") or "anonymous"
 
 
-def idempotency_key(value: Annotated[str | None, Header(alias=IDEMPOTENCY_HEADER)] = None) -> str | None:
+async def idempotency_key(value: Annotated[str | None, Header(alias=IDEMPOTENCY_HEADER)] = None) -> str | None:
     return header_id(value, IDEMPOTENCY_HEADER, None)
 
 

@@ -23,6 +23,9 @@ class ServerSettings(BaseSettings):
     port: int = Field(8000, ge=0, le=65535, description="0 picks a free port")
     max_body_bytes: int = Field(64 * MiB, gt=0, description="largest request body, after zstd decoding")
     max_batch_tiles: int = Field(256, ge=1, description="most tiles in one batch read or write")
+    worker_threads: int = Field(
+        64, ge=4, description="threads for blocking store calls; requests waiting on a busy tile's lock hold one each"
+    )
     log_level: Literal["critical", "error", "warning", "info", "debug"] = "info"
     access_log: bool = Field(False, description="log every request (uvicorn access log)")
 

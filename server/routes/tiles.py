@@ -59,6 +59,13 @@ def list_tiles(
     )
 
 
+async def _decoded_body(request: Request, content_encoding: str | None, limit: int) -> bytes:
+    raw = await read_body(request, limit)
+    if content_encoding is None:
+        return raw
+    return await run_in_threadpool(decode_content, raw, content_encoding, limit)  # zstd is CPU work
+
+
 def _parse_bbox(text: str) -> tuple[float, float, float, float]:
     try:
         x0, y0, x1, y1 = (float(v) for v in text.split(","))
@@ -113,8 +120,7 @@ async def write_tiles(
 ) -> BatchWriteResponse:
     """Many tile writes in one round trip; each tile succeeds or fails on its own (per-tile status)."""
     check_media_type(content_type, BATCH_MEDIA_TYPE, TILE_MEDIA_TYPE)
-    raw = await read_body(request, settings.max_body_bytes)
-    body = await run_in_threadpool(decode_content, raw, content_encoding, settings.max_body_bytes)
+    body = await _decoded_body(request, content_encoding, settings.max_body_bytes)
     entries = await run_in_threadpool(tile_service.parse_batch_write, body, settings.max_batch_tiles)
     return await run_in_threadpool(
         partial(tile_service.write_batch, store, metrics, map_id, entries, writer=writer)
@@ -181,8 +187,7 @@ async def put_tile(
 ) -> JSONResponse:
     """Replace (``If-Match``) or create (``If-None-Match: *``) the tile; 412 with the current ETag when stale."""
     check_media_type(content_type, TILE_MEDIA_TYPE)
-    raw = await read_body(request, settings.max_body_bytes)
-    data = await run_in_threadpool(decode_content, raw, content_encoding, settings.max_body_bytes)
+    data = await _decoded_body(request, content_encoding, settings.max_body_bytes)
     version, created = await run_in_threadpool(
         partial(
             tile_service.write_tile, store, metrics, map_id, key, data,

@@ -144,6 +144,7 @@ class ZarrTileStore(TileStore):
         self._configs: dict[str, MapConfig] = {}
         self._arrays: dict[str, zarr.Array] = {}
         self._unsettled: dict[tuple[str, TileKey], int] = {}  # intents whose apply failed at runtime
+        self._db: sqlite3.Connection | None = None
         try:
             self._zstore = LocalStore(self.root)
             self._root_group = self._open_root_group()
@@ -153,7 +154,7 @@ class ZarrTileStore(TileStore):
                 self._arrays[map_id] = self._open_array(map_id)
             self.recovery = self._recover()
         except BaseException:
-            self._release_lock()
+            self.close()
             raise
         if self.recovery != RecoveryReport():
             log.warning("store %s recovered after an unclean stop: %s", self.root, self.recovery)
@@ -204,31 +205,37 @@ class ZarrTileStore(TileStore):
 
     def close(self) -> None:
         with self._db_lock:
-            if getattr(self, "_db", None) is not None:
+            if self._db is not None:
                 self._db.close()
                 self._db = None
         self._release_lock()
 
     # -- SQLite helpers ------------------------------------------------------------------------
 
+    def _connection(self) -> sqlite3.Connection:
+        if self._db is None:
+            raise StorageError(f"store {self.root} is closed")
+        return self._db
+
     def _query(self, sql: str, args: tuple = ()) -> list[tuple]:
         with self._db_lock:
             try:
-                return self._db.execute(sql, args).fetchall()
+                return self._connection().execute(sql, args).fetchall()
             except sqlite3.Error as exc:
                 raise StorageError(f"metadata query failed: {exc}") from exc
 
     @contextmanager
     def _transaction(self) -> Iterator[sqlite3.Connection]:
         with self._db_lock:
+            db = self._connection()
             try:
-                self._db.execute("BEGIN IMMEDIATE")
+                db.execute("BEGIN IMMEDIATE")
                 try:
-                    yield self._db
+                    yield db
                 except BaseException:
-                    self._db.execute("ROLLBACK")
+                    db.execute("ROLLBACK")
                     raise
-                self._db.execute("COMMIT")
+                db.execute("COMMIT")
             except sqlite3.Error as exc:
                 raise StorageError(f"metadata transaction failed: {exc}") from exc
 
@@ -289,8 +296,8 @@ class ZarrTileStore(TileStore):
                     "INSERT INTO maps (map_id, config, created) VALUES (?, ?, ?)",
                     (map_id, config.model_dump_json(), datetime.now(UTC).timestamp()),
                 )
-            self._configs[map_id] = config
             self._arrays[map_id] = self._open_array(map_id)
+            self._configs[map_id] = config  # last: a map is visible to requests once it is complete
             return True
 
     def map_config(self, map_id: str) -> MapConfig | None:
@@ -400,10 +407,12 @@ class ZarrTileStore(TileStore):
         """Steps (3) and (4): idempotent, so recovery can repeat them after a crash at any point."""
         tile = validate_payload(write.data, self._configs[write.map_id])
         array = self._arrays[write.map_id]
-        array[self._region(write.map_id, write.key)] = tile
         cy, cx = write.key.ty + OFFSET, write.key.tx + OFFSET
         chunk = self.root / self._array_path(write.map_id) / array.metadata.encode_chunk_key((0, cy, cx))
-        _fsync_up(chunk, self.root / write.map_id)
+        replacing = chunk.exists()
+        array[self._region(write.map_id, write.key)] = tile
+        # The rename changed the chunk's folder; folders further up only changed if they were created.
+        _fsync_up(chunk, chunk.parent if replacing else self.root / write.map_id)
         with self._transaction() as db:
             db.execute(
                 "INSERT INTO commits (map_id, tx, ty, base_etag, etag, writer, time, sha256, idempotency_key)"

@@ -379,7 +379,9 @@ async def test_healthz_metrics_docs(client: httpx.AsyncClient) -> None:
     assert "nmp_tile_write_seconds_count 1.0" in text
     assert (await client.get("/docs")).status_code == 200
     paths = (await client.get("/openapi.json")).json()["paths"]
-    assert {tile_path("{map_id}", TileKey("{tx}", "{ty}")), batch_read_path("{map_id}")} <= set(paths)
+    assert {"/v1/maps/{map_id}/tiles/{tx}/{ty}", "/v1/maps/{map_id}/tiles:read", "/v1/maps/{map_id}/tiles"} <= set(
+        paths
+    )
     assert etag
     error(await client.get("/no/such/route"), 404, "not_found")
     error(await client.delete(URL), 405, "method_not_allowed")
