@@ -48,8 +48,17 @@ def _sumo_id(e: RoadEdge) -> str:
 
 def junction_graph(world: World, net: SumoNet) -> World:
     """The graph before connectors: the street edges, joined where they share a SUMO junction id."""
-    edges = [RoadEdge(net.edges[_sumo_id(e)].from_node or "", net.edges[_sumo_id(e)].to_node or "", e.centerline,
-                      e.lanes, e.speed_mps) for e in world.edges if not is_connector(e)]
+    edges = [
+        RoadEdge(
+            net.edges[_sumo_id(e)].from_node or "",
+            net.edges[_sumo_id(e)].to_node or "",
+            e.centerline,
+            e.lanes,
+            e.speed_mps,
+        )
+        for e in world.edges
+        if not is_connector(e)
+    ]
     return World(map_id=world.map_id, road_surface=world.road_surface, edges=edges)
 
 
@@ -137,8 +146,10 @@ def _drives(world: World, on_road: OnRoad, n: int, seed: int = 0) -> tuple[float
     rng = np.random.default_rng(seed)
     pts = [route_path(world, random_route(world, rng, 300.0), 0).points for _ in range(n)]
     ok = [on_road.inside(p) for p in pts]
-    far = [float(shapely.distance(on_road.surface, shapely.points(p[~k])).max()) if not k.all() else 0.0
-           for p, k in zip(pts, ok, strict=True)]
+    far = [
+        float(shapely.distance(on_road.surface, shapely.points(p[~k])).max()) if not k.all() else 0.0
+        for p, k in zip(pts, ok, strict=True)
+    ]
     return float(np.concatenate(ok).mean()), float(np.mean(np.array(far) > 1.0)), max(far)
 
 
@@ -177,16 +188,23 @@ def main() -> int:
     print(f"fetch        {t1 - t0:.2f} s (0 when cached)")
     print(f"import       {t3 - t1:.2f} s  (parse {t2 - t1:.2f} s, geometry {t3 - t2:.2f} s)")
     print(f"extent       {x1 - x0:.0f} m x {y1 - y0:.0f} m")
-    print(f"net          {s.edges} normal edges, {s.lanes} lanes ({s.non_road_lanes} not road, "
-          f"{s.degenerate_lanes} degenerate), {s.repaired_polygons} junction polygons repaired, "
-          f"{s.connections} connections")
-    print(f"road graph   {len(streets)} street edges, {street_km:.1f} km directed, {one_way_km:.1f} km of streets; "
-          f"+ {len(connectors)} connectors, {connector_km:.1f} km; "
-          f"road_length_m() {world.road_length_m() / 1000:.1f} km")
-    print(f"connectors   {n_connectors} ({n_straight} straight: no usable internal lane; "
-          f"{n_dropped} U-turn-only pairs dropped where the edge has another way on)")
-    print(f"dividers     {len(world.dividers)} ({len(solid)} solid, {len(dashed)} dashed), "
-          f"{_km(world.dividers):.1f} km")
+    print(
+        f"net          {s.edges} normal edges, {s.lanes} lanes ({s.non_road_lanes} not road, "
+        f"{s.degenerate_lanes} degenerate), {s.repaired_polygons} junction polygons repaired, "
+        f"{s.connections} connections"
+    )
+    print(
+        f"road graph   {len(streets)} street edges, {street_km:.1f} km directed, {one_way_km:.1f} km of streets; "
+        f"+ {len(connectors)} connectors, {connector_km:.1f} km; "
+        f"road_length_m() {world.road_length_m() / 1000:.1f} km"
+    )
+    print(
+        f"connectors   {n_connectors} ({n_straight} straight: no usable internal lane; "
+        f"{n_dropped} U-turn-only pairs dropped where the edge has another way on)"
+    )
+    print(
+        f"dividers     {len(world.dividers)} ({len(solid)} solid, {len(dashed)} dashed), {_km(world.dividers):.1f} km"
+    )
     print(f"boundaries   {len(world.boundaries)} rings, {_km(world.boundaries):.1f} km")
     print(f"crossings    {len(world.crossings)} ({s.skipped_crossings} skipped: over no road lane, or degenerate)")
     print(f"surface      {len(world.road_surface)} hole-free polygons")
@@ -196,8 +214,10 @@ def main() -> int:
     for name, g in (("graph", world), ("all U-turns", all_u), ("before", before)):
         scc, n_nodes = largest_scc(g.edges)
         n_streets = sum(1 for e in scc if not is_connector(e))
-        print(f"largest SCC  {name + ':':13s}{len(scc)} of {len(g.edges)} edges ({_pct(len(scc) / len(g.edges))}), "
-              f"{n_nodes} nodes; {n_streets} of {len(streets)} street edges ({_pct(n_streets / len(streets))})")
+        print(
+            f"largest SCC  {name + ':':13s}{len(scc)} of {len(g.edges)} edges ({_pct(len(scc) / len(g.edges))}), "
+            f"{n_nodes} nodes; {n_streets} of {len(streets)} street edges ({_pct(n_streets / len(streets))})"
+        )
 
     # The old graph's junction transitions: which SUMO forbids, and how its straight jumps lie.
     allowed = {(e.start[: -len(NODE_OUT)], e.end[: -len(NODE_IN)]) for e in all_u.edges if is_connector(e)}
@@ -220,17 +240,23 @@ def main() -> int:
     f_jump, n_j = on_road.fraction([j for j in jumps if np.linalg.norm(j[1] - j[0]) > 1e-9])
     print("on road      fraction of graph centreline points (every 0.5 m) inside the road surface (±0.1 m):")
     print(f"             street edges {_pct(f_streets)} ({n_s} points), connectors {_pct(f_conn)} ({n_c} points)")
-    print(f"             before: {len(jumps)} junction transitions (no U-turns) of shared junction ids, "
-          f"{forbidden} not allowed by any <connection> between road lanes;")
-    print(f"             their straight jumps {_pct(f_jump)} on road ({n_j} points), "
-          f"gap median {np.median(gap):.1f} m, max {gap.max():.1f} m")
+    print(
+        f"             before: {len(jumps)} junction transitions (no U-turns) of shared junction ids, "
+        f"{forbidden} not allowed by any <connection> between road lanes;"
+    )
+    print(
+        f"             their straight jumps {_pct(f_jump)} on road ({n_j} points), "
+        f"gap median {np.median(gap):.1f} m, max {gap.max():.1f} m"
+    )
     if args.routes:
         t4 = time.perf_counter()
         print(f"drives       {args.routes} random 300 m drives (sim.drive random_route + route_path, lane 0):")
         for name, g in (("graph", world), ("before", before)):
             f, off, far = _drives(g, on_road, args.routes)
-            print(f"             {name + ':':8s}path points on road {_pct(f)}, drives > 1 m off road {_pct(off)}, "
-                  f"farthest {far:.1f} m off")
+            print(
+                f"             {name + ':':8s}path points on road {_pct(f)}, drives > 1 m off road {_pct(off)}, "
+                f"farthest {far:.1f} m off"
+            )
         print(f"             ({time.perf_counter() - t4:.1f} s)")
     if args.png:
         from sim.draw import draw_world

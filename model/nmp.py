@@ -138,9 +138,16 @@ class NMPModel(nn.Module):
         if self.encoder.out_channels != cfg.channels or self.encoder.bev != cfg.bev:
             raise ValueError(f"encoder {cfg.encoder!r} does not produce {cfg.channels} channels on {cfg.bev}")
         self.fusion = PriorFusion(
-            channels=cfg.channels, height=cfg.bev.height, width=cfg.bev.width,
-            use_pe=cfg.use_pe, use_c2p=cfg.use_c2p, update=cfg.fusion, ma_alpha=cfg.ma_alpha,
-            c2p_dim=cfg.c2p_dim, c2p_heads=cfg.c2p_heads, c2p_window=cfg.c2p_window,
+            channels=cfg.channels,
+            height=cfg.bev.height,
+            width=cfg.bev.width,
+            use_pe=cfg.use_pe,
+            use_c2p=cfg.use_c2p,
+            update=cfg.fusion,
+            ma_alpha=cfg.ma_alpha,
+            c2p_dim=cfg.c2p_dim,
+            c2p_heads=cfg.c2p_heads,
+            c2p_window=cfg.c2p_window,
         )
         self.decoder = MapDecoder(
             in_channels=cfg.channels, num_classes=len(CLASSES), upsampled_channels=cfg.decoder_channels

@@ -15,8 +15,15 @@ from torch import Tensor
 from contract.geometry import BevSpec
 from model.nmp import NMPConfig
 
-__all__ = ["TINY_BEV", "TINY_IMAGE_HW", "TINY_ORIGINAL_SIZE", "camera_to_ego", "random_frame", "surround_rig",
-           "tiny_config"]
+__all__ = [
+    "TINY_BEV",
+    "TINY_IMAGE_HW",
+    "TINY_ORIGINAL_SIZE",
+    "camera_to_ego",
+    "random_frame",
+    "surround_rig",
+    "tiny_config",
+]
 
 TINY_BEV = BevSpec(x_range=(-6.0, 6.0), y_range=(-3.0, 3.0), resolution_m=0.3)
 """12 m × 6 m at 0.3 m: 20×40 cells, a whole number of 10×10 C2P windows."""

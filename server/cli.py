@@ -47,8 +47,13 @@ def bind_socket(host: str, port: int) -> socket.socket:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     given = {
-        "store": args.store, "backend": args.backend, "host": args.host, "port": args.port,
-        "max_body_bytes": args.max_body_bytes, "log_level": args.log_level, "access_log": args.access_log,
+        "store": args.store,
+        "backend": args.backend,
+        "host": args.host,
+        "port": args.port,
+        "max_body_bytes": args.max_body_bytes,
+        "log_level": args.log_level,
+        "access_log": args.access_log,
     }
     settings = ServerSettings(**{k: v for k, v in given.items() if v is not None})
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -69,7 +74,9 @@ def main(argv: list[str] | None = None) -> int:
         )
     )
     store = "memory" if settings.backend == "memory" else settings.store.resolve()
-    print(STARTUP_LINE.format(version=__version__, host=shown, port=port, backend=settings.backend, store=store),
-          flush=True)
+    print(
+        STARTUP_LINE.format(version=__version__, host=shown, port=port, backend=settings.backend, store=store),
+        flush=True,
+    )
     server.run(sockets=[sock])
     return 0 if server.started else 1

@@ -13,27 +13,34 @@ class Metrics:
     def __init__(self) -> None:
         self.registry = CollectorRegistry()
         self.requests = Counter(
-            "nmp_http_requests", "HTTP requests by route template, method and status",
-            ["route", "method", "status"], registry=self.registry,
+            "nmp_http_requests",
+            "HTTP requests by route template, method and status",
+            ["route", "method", "status"],
+            registry=self.registry,
         )
         self.tile_bytes_in = Counter(
-            "nmp_tile_bytes_in", "tile payload bytes received (after content decoding)",
+            "nmp_tile_bytes_in",
+            "tile payload bytes received (after content decoding)",
             registry=self.registry,
         )
         self.tile_bytes_out = Counter(
-            "nmp_tile_bytes_out", "tile bytes sent in GET and batch-read bodies (as on the wire)",
+            "nmp_tile_bytes_out",
+            "tile bytes sent in GET and batch-read bodies (as on the wire)",
             registry=self.registry,
         )
         self.tile_writes = Counter(
             "nmp_tile_writes", "committed tile writes by result", ["result"], registry=self.registry
         )
         self.conflicts = Counter(
-            "nmp_tile_conflicts", "tile writes refused with 412 (stale If-Match or existing tile)",
+            "nmp_tile_conflicts",
+            "tile writes refused with 412 (stale If-Match or existing tile)",
             registry=self.registry,
         )
         self.write_seconds = Histogram(
-            "nmp_tile_write_seconds", "time to check and durably commit one tile write (lock wait included)",
-            buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5), registry=self.registry,
+            "nmp_tile_write_seconds",
+            "time to check and durably commit one tile write (lock wait included)",
+            buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5),
+            registry=self.registry,
         )
 
 

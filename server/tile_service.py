@@ -71,8 +71,13 @@ def write_tile(
     start = time.perf_counter()
     try:
         version, created = store.put(
-            map_id, key, data, if_match=if_match, if_none_match=if_none_match,
-            writer=writer, idempotency_key=idempotency_key,
+            map_id,
+            key,
+            data,
+            if_match=if_match,
+            if_none_match=if_none_match,
+            writer=writer,
+            idempotency_key=idempotency_key,
         )
     except PreconditionFailed:
         metrics.conflicts.inc()
@@ -141,14 +146,21 @@ def write_batch(
         key = TileKey(item.tx, item.ty)
         try:
             version, created = write_tile(
-                store, metrics, map_id, key, data,
-                if_match=item.if_match, if_none_match=item.if_none_match,
-                writer=writer, idempotency_key=item.idempotency_key,
+                store,
+                metrics,
+                map_id,
+                key,
+                data,
+                if_match=item.if_match,
+                if_none_match=item.if_none_match,
+                writer=writer,
+                idempotency_key=item.idempotency_key,
             )
             results.append(BatchWriteResult(tx=key.tx, ty=key.ty, status=201 if created else 200, etag=version.etag))
         except NmpServerError as exc:
             results.append(
-                BatchWriteResult(tx=key.tx, ty=key.ty, status=exc.status_code, etag=exc.etag,
-                                 error=f"{exc.code}: {exc.detail}")
+                BatchWriteResult(
+                    tx=key.tx, ty=key.ty, status=exc.status_code, etag=exc.etag, error=f"{exc.code}: {exc.detail}"
+                )
             )
     return BatchWriteResponse(tiles=results)

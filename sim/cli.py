@@ -74,16 +74,27 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
     world = load_world(args.world)
     mix = dict(zip(WEATHERS, args.weather_mix, strict=True)) if args.weather_mix else None
     config = DatasetConfig(
-        areas=args.areas, traversals=args.traversals, scene_seconds=args.scene_seconds, days=args.days,
-        height=args.height, width=args.width, supersample=args.supersample, seed=args.seed,
-        test_fraction=args.test_fraction, split_margin_m=args.split_margin_m,
-        moving_vehicles=args.vehicles, parked_vehicles=args.parked,
-        pose_noise_m=args.pose_noise_m, pose_noise_deg=args.pose_noise_deg,
+        areas=args.areas,
+        traversals=args.traversals,
+        scene_seconds=args.scene_seconds,
+        days=args.days,
+        height=args.height,
+        width=args.width,
+        supersample=args.supersample,
+        seed=args.seed,
+        test_fraction=args.test_fraction,
+        split_margin_m=args.split_margin_m,
+        moving_vehicles=args.vehicles,
+        parked_vehicles=args.parked,
+        pose_noise_m=args.pose_noise_m,
+        pose_noise_deg=args.pose_noise_deg,
         **({"weather_mix": mix} if mix else {}),
     )
     manifest = write_dataset(world, args.out, config, progress=not args.quiet)
-    print(f"{args.out}: {manifest['scenes']} scenes, {manifest['frames']} frames, "
-          f"{manifest['km_driven']} km, weather {manifest['weather_frames']}")
+    print(
+        f"{args.out}: {manifest['scenes']} scenes, {manifest['frames']} frames, "
+        f"{manifest['km_driven']} km, weather {manifest['weather_frames']}"
+    )
     return 0
 
 
@@ -137,19 +148,29 @@ def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="nmp-sim", description="Simulated driving data for the neural map prior.")
     sub = ap.add_subparsers(dest="command", required=True)
 
-    d = sub.add_parser("dataset", help="render a multi-traversal dataset (scenes, GT, splits, manifest)",
-                       description="Plan areas on the world's road graph, drive each several times over simulated "
-                                   "weeks in mixed weather and traffic, and write scenes, splits and a manifest.")
-    d.add_argument("--world", default="procedural",
-                   help="procedural[:SEED], procedural-irregular[:SEED], sumo:NET.xml, berlin, or a world.json")
+    d = sub.add_parser(
+        "dataset",
+        help="render a multi-traversal dataset (scenes, GT, splits, manifest)",
+        description="Plan areas on the world's road graph, drive each several times over simulated "
+        "weeks in mixed weather and traffic, and write scenes, splits and a manifest.",
+    )
+    d.add_argument(
+        "--world",
+        default="procedural",
+        help="procedural[:SEED], procedural-irregular[:SEED], sumo:NET.xml, berlin, or a world.json",
+    )
     d.add_argument("--out", type=Path, required=True, help="dataset folder")
     d.add_argument("--areas", type=int, default=20, help="areas (stretches of road), train and test together")
     d.add_argument("--traversals", type=int, default=5, help="drives through each area")
     d.add_argument("--scene-seconds", type=float, default=20.0, help="length of each drive (keyframes at 2 Hz)")
     d.add_argument("--days", type=float, default=28.0, help="simulated days the traversals are spread over")
     d.add_argument("--test-fraction", type=float, default=0.25, help="share of areas in the (east) test part")
-    d.add_argument("--split-margin-m", type=float, default=35.0,
-                   help="gap between train and test areas on either side of the split line")
+    d.add_argument(
+        "--split-margin-m",
+        type=float,
+        default=35.0,
+        help="gap between train and test areas on either side of the split line",
+    )
     d.add_argument("--vehicles", type=int, default=6, help="moving vehicles around each drive")
     d.add_argument("--parked", type=int, default=3, help="parked vehicles around each drive")
     d.add_argument("--height", type=int, default=128)
@@ -157,8 +178,13 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--supersample", type=int, default=1, help="rays per pixel along each axis")
     d.add_argument("--pose-noise-m", type=float, default=0.0, help="σ of localisation noise in scene.json poses")
     d.add_argument("--pose-noise-deg", type=float, default=0.0, help="σ of yaw noise in scene.json poses")
-    d.add_argument("--weather-mix", type=float, nargs=4, metavar=("CLEAR", "RAIN", "NIGHT", "NIGHT_RAIN"),
-                   help="relative frequencies of the four weathers (default 0.5 0.2 0.2 0.1)")
+    d.add_argument(
+        "--weather-mix",
+        type=float,
+        nargs=4,
+        metavar=("CLEAR", "RAIN", "NIGHT", "NIGHT_RAIN"),
+        help="relative frequencies of the four weathers (default 0.5 0.2 0.2 0.1)",
+    )
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--quiet", action="store_true", help="no progress bar")
     d.set_defaults(run=_cmd_dataset)
@@ -185,8 +211,12 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("out", type=Path)
     g.add_argument("--frame", type=int, default=0)
     g.add_argument("--world", type=Path, help="rasterise from this world instead of reading the GT PNG")
-    g.add_argument("--range", default="60x30", choices=("60x30", "100x100", "160x100"),
-                   help="BEV range when rasterising from --world")
+    g.add_argument(
+        "--range",
+        default="60x30",
+        choices=("60x30", "100x100", "160x100"),
+        help="BEV range when rasterising from --world",
+    )
     g.set_defaults(run=_cmd_draw_gt)
     return ap
 

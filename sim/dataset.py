@@ -117,8 +117,12 @@ class SplitLine:
         return None
 
     def describe(self) -> dict:
-        return {"axis": self.axis, "at_m": round(self.at, 3), "test_side": "+" if self.test_side > 0 else "-",
-                "margin_m": self.margin_m}
+        return {
+            "axis": self.axis,
+            "at_m": round(self.at, 3),
+            "test_side": "+" if self.test_side > 0 else "-",
+            "margin_m": self.margin_m,
+        }
 
 
 def _driven_end(path: RoutePath, start_s: float, seconds: float) -> float | None:
@@ -129,12 +133,19 @@ def _driven_end(path: RoutePath, start_s: float, seconds: float) -> float | None
     return None if t_end > t[-1] else float(np.interp(t_end, t, path.arc))
 
 
-def _try_split(world: World, config: DatasetConfig, rng: np.random.Generator, line: SplitLine,
-               want: dict[str, int], weights: np.ndarray) -> dict[str, list[Area]]:
+def _try_split(
+    world: World,
+    config: DatasetConfig,
+    rng: np.random.Generator,
+    line: SplitLine,
+    want: dict[str, int],
+    weights: np.ndarray,
+) -> dict[str, list[Area]]:
     found: dict[str, list[Area]] = {"train": [], "test": []}
     # Start edges for each split: those with a vertex on its side of the line.
-    pools = {k: np.flatnonzero([any(line.side_of(p[None]) == k for p in e.centerline) for e in world.edges])
-             for k in want}
+    pools = {
+        k: np.flatnonzero([any(line.side_of(p[None]) == k for p in e.centerline) for e in world.edges]) for k in want
+    }
     for attempt in range(60 * config.areas):
         lacking = [k for k in want if len(found[k]) < want[k] and len(pools[k])]
         if not lacking:
@@ -196,11 +207,23 @@ def _save_jpeg(path: Path, img: np.ndarray, quality: int) -> None:
 
 
 def write_scene(
-    out: Path, world: World, poses: Sequence[Pose], *, scene_id: str, weather: str = "clear",
-    times: Sequence[float] | None = None, recorded: Sequence[Pose] | None = None,
-    traffic: Callable[[float], list[Vehicle]] | None = None, t0: float = 0.0, hz: float = 2.0,
-    height: int = 128, width: int = 352, seed: int = 0, jpeg_quality: int = 90,
-    renderer: Renderer | None = None, gt: GtRasterizer | None = None,
+    out: Path,
+    world: World,
+    poses: Sequence[Pose],
+    *,
+    scene_id: str,
+    weather: str = "clear",
+    times: Sequence[float] | None = None,
+    recorded: Sequence[Pose] | None = None,
+    traffic: Callable[[float], list[Vehicle]] | None = None,
+    t0: float = 0.0,
+    hz: float = 2.0,
+    height: int = 128,
+    width: int = 352,
+    seed: int = 0,
+    jpeg_quality: int = 90,
+    renderer: Renderer | None = None,
+    gt: GtRasterizer | None = None,
 ) -> Scene:
     """Render ``poses`` (the truth) into a scene folder ``out``: ``images/``, ``gt/``, ``scene.json``.
 
@@ -228,17 +251,30 @@ def write_scene(
             paths[name] = rel
         gt_rel = f"gt/{k:04d}.png"
         save_gt(out / gt_rel, gt(pose, GT_BEV))
-        frames.append(Frame(timestamp=round(t0 + time_s, 6), ego2global=recorded[k].matrix().tolist(),
-                            weather=weather, images=paths, gt=gt_rel))
-    scene = Scene(scene_id=scene_id, map_id=world.map_id, cameras=cameras, frames=frames,
-                  gt_resolution_m=GT_BEV.resolution_m, bev_x_range=GT_BEV.x_range, bev_y_range=GT_BEV.y_range,
-                  synthetic=True)
+        frames.append(
+            Frame(
+                timestamp=round(t0 + time_s, 6),
+                ego2global=recorded[k].matrix().tolist(),
+                weather=weather,
+                images=paths,
+                gt=gt_rel,
+            )
+        )
+    scene = Scene(
+        scene_id=scene_id,
+        map_id=world.map_id,
+        cameras=cameras,
+        frames=frames,
+        gt_resolution_m=GT_BEV.resolution_m,
+        bev_x_range=GT_BEV.x_range,
+        bev_y_range=GT_BEV.y_range,
+        synthetic=True,
+    )
     (out / "scene.json").write_text(scene.model_dump_json(indent=1))
     return scene
 
 
-def write_dataset(world: World, out: Path, config: DatasetConfig = DatasetConfig(), *,
-                  progress: bool = True) -> dict:
+def write_dataset(world: World, out: Path, config: DatasetConfig = DatasetConfig(), *, progress: bool = True) -> dict:
     """Plan and render a whole dataset into ``out``; returns the manifest (also written to ``manifest.json``)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -246,8 +282,14 @@ def write_dataset(world: World, out: Path, config: DatasetConfig = DatasetConfig
     areas, split = plan_areas(world, config, rng)
     by_id = {a.area_id: a for a in areas}
     max_lanes = max(e.lanes for e in world.edges)
-    schedule = traversal_schedule([a.area_id for a in areas], config.traversals, rng, days=config.days,
-                                  weather_mix=config.weather_mix, max_lanes=max_lanes)
+    schedule = traversal_schedule(
+        [a.area_id for a in areas],
+        config.traversals,
+        rng,
+        days=config.days,
+        weather_mix=config.weather_mix,
+        max_lanes=max_lanes,
+    )
     world.save(out / "world.json")
     cameras = nuscenes_rig(config.height, config.width)
     renderer = Renderer(world, cameras, supersample=config.supersample, seed=config.seed)
@@ -265,15 +307,29 @@ def write_dataset(world: World, out: Path, config: DatasetConfig = DatasetConfig
     return manifest
 
 
-def _write_traversal(out: Path, world: World, area: Area, tr: Traversal, config: DatasetConfig,
-                     renderer: Renderer, gt: GtRasterizer, bar: tqdm) -> dict:
+def _write_traversal(
+    out: Path,
+    world: World,
+    area: Area,
+    tr: Traversal,
+    config: DatasetConfig,
+    renderer: Renderer,
+    gt: GtRasterizer,
+    bar: tqdm,
+) -> dict:
     rng = np.random.default_rng(tr.seed)
     path: RoutePath = route_path(world, area.edges, tr.lane)
-    log = drive(path, duration_s=config.scene_seconds, hz=config.hz, start_s=area.start_s + rng.uniform(-1.5, 1.5),
-                speed_factor=float(rng.uniform(0.75, 0.98)), rng=rng,
-                pose_noise_m=config.pose_noise_m, pose_noise_deg=config.pose_noise_deg)
-    traffic = make_traffic(world, rng, path, tr.lane, log, moving=config.moving_vehicles,
-                           parked=config.parked_vehicles)
+    log = drive(
+        path,
+        duration_s=config.scene_seconds,
+        hz=config.hz,
+        start_s=area.start_s + rng.uniform(-1.5, 1.5),
+        speed_factor=float(rng.uniform(0.75, 0.98)),
+        rng=rng,
+        pose_noise_m=config.pose_noise_m,
+        pose_noise_deg=config.pose_noise_deg,
+    )
+    traffic = make_traffic(world, rng, path, tr.lane, log, moving=config.moving_vehicles, parked=config.parked_vehicles)
     scene_id = f"{area.area_id}-t{tr.index:02d}"
     folder = out / "scenes" / scene_id
 
@@ -281,12 +337,33 @@ def _write_traversal(out: Path, world: World, area: Area, tr: Traversal, config:
         bar.update(1)
         return traffic(t)
 
-    write_scene(folder, world, log.poses, scene_id=scene_id, weather=tr.weather, times=log.times,
-                recorded=log.recorded, traffic=counted, t0=tr.start_time, hz=config.hz, seed=tr.seed,
-                jpeg_quality=config.jpeg_quality, renderer=renderer, gt=gt)
-    return {"scene": f"scenes/{scene_id}/scene.json", "area": area.area_id, "split": area.split,
-            "traversal": tr.index, "start_time": tr.start_time, "weather": tr.weather, "lane": tr.lane,
-            "frames": len(log.poses), "distance_m": round(log.distance_m, 2)}
+    write_scene(
+        folder,
+        world,
+        log.poses,
+        scene_id=scene_id,
+        weather=tr.weather,
+        times=log.times,
+        recorded=log.recorded,
+        traffic=counted,
+        t0=tr.start_time,
+        hz=config.hz,
+        seed=tr.seed,
+        jpeg_quality=config.jpeg_quality,
+        renderer=renderer,
+        gt=gt,
+    )
+    return {
+        "scene": f"scenes/{scene_id}/scene.json",
+        "area": area.area_id,
+        "split": area.split,
+        "traversal": tr.index,
+        "start_time": tr.start_time,
+        "weather": tr.weather,
+        "lane": tr.lane,
+        "frames": len(log.poses),
+        "distance_m": round(log.distance_m, 2),
+    }
 
 
 def _write_splits(out: Path, areas: list[Area], split: SplitLine, records: list[dict]) -> None:
@@ -326,10 +403,17 @@ def _manifest(world: World, config: DatasetConfig, areas: list[Area], split: Spl
         "km_driven": round(sum(r["distance_m"] for r in records) / 1000, 3),
         "time_span": [min(r["start_time"] for r in records), max(r["start_time"] for r in records)],
         "split_line": split.describe(),
-        "splits": {s: {"areas": sum(a.split == s for a in areas),
-                       "frames": sum(r["frames"] for r in records if r["split"] == s)} for s in ("train", "test")},
+        "splits": {
+            s: {
+                "areas": sum(a.split == s for a in areas),
+                "frames": sum(r["frames"] for r in records if r["split"] == s),
+            }
+            for s in ("train", "test")
+        },
         "weather_frames": {w: weather_frames.get(w, 0) for w in WEATHERS},
-        "areas": {a.area_id: {"split": a.split, "centre": [round(c, 2) for c in a.centre], **per_area[a.area_id]}
-                  for a in areas},
+        "areas": {
+            a.area_id: {"split": a.split, "centre": [round(c, 2) for c in a.centre], **per_area[a.area_id]}
+            for a in areas
+        },
         "traversals": records,
     }

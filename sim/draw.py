@@ -30,11 +30,24 @@ CROSSING = "#e8511e"
 
 def _palette() -> Image.Image:
     """Class colours, black and white, and blends of each with the background and the road grey."""
+
     def rgb(h: str) -> tuple[int, int, int]:
         return int(h[1:3], 16), int(h[3:5], 16), int(h[5:7], 16)
 
-    inks = [rgb(c) for c in (BOUNDARY, SOLID_DIVIDER, DASHED_DIVIDER, CROSSING, SURFACE, "#000000", "#d0d0d0",
-                              "#606060", "#303030")]
+    inks = [
+        rgb(c)
+        for c in (
+            BOUNDARY,
+            SOLID_DIVIDER,
+            DASHED_DIVIDER,
+            CROSSING,
+            SURFACE,
+            "#000000",
+            "#d0d0d0",
+            "#606060",
+            "#303030",
+        )
+    ]
     bases = [rgb(BACKGROUND), rgb(SURFACE), rgb("#d0d0d0")]
     colours = set(inks) | set(bases)
     for ink in inks:
@@ -118,12 +131,26 @@ def draw_world(
         Line2D([], [], color=DASHED_DIVIDER, linewidth=2, linestyle="--", label=f"divider, dashed ({len(dashed)})"),
         Patch(facecolor=CROSSING, label=f"crossing ({len(world.crossings)})"),
     ]
-    legend = ax.legend(handles=handles, loc="upper right", fontsize=fontsize, framealpha=0.9,
-                       facecolor="#d0d0d0", title=title or world.map_id, title_fontsize=fontsize * 1.1)
+    legend = ax.legend(
+        handles=handles,
+        loc="upper right",
+        fontsize=fontsize,
+        framealpha=0.9,
+        facecolor="#d0d0d0",
+        title=title or world.map_id,
+        title_fontsize=fontsize * 1.1,
+    )
     legend.get_frame().set_edgecolor("#606060")
     if world.attribution:
-        ax.text(x1 - pad * 0.2, y0 + pad * 0.2, world.attribution, ha="right", va="bottom",
-                fontsize=fontsize * 0.6, color="#303030")
+        ax.text(
+            x1 - pad * 0.2,
+            y0 + pad * 0.2,
+            world.attribution,
+            ha="right",
+            va="bottom",
+            fontsize=fontsize * 0.6,
+            color="#303030",
+        )
 
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi, facecolor=BACKGROUND)
@@ -140,9 +167,12 @@ def main(argv: list[str] | None = None) -> None:
     import argparse
 
     parser = argparse.ArgumentParser(prog="python -m sim.draw", description=main.__doc__)
-    parser.add_argument("source", choices=["berlin", "procedural", "sumo"],
-                        help="berlin: the cached/fetched berlin-se network; procedural: generate_city; "
-                             "sumo: any .net.xml given with --net")
+    parser.add_argument(
+        "source",
+        choices=["berlin", "procedural", "sumo"],
+        help="berlin: the cached/fetched berlin-se network; procedural: generate_city; "
+        "sumo: any .net.xml given with --net",
+    )
     parser.add_argument("out", type=Path, help="PNG to write")
     parser.add_argument("--net", type=Path, help="the .net.xml for source=sumo")
     parser.add_argument("--seed", type=int, default=0, help="procedural: seed")

@@ -43,8 +43,16 @@ STEP_M = 0.5  # resampling step of lane paths
 
 # Body shapes and paints of other road users: (length, width, height), RGB.
 _SHAPES = ((4.4, 1.8, 1.45), (4.7, 1.85, 1.5), (4.9, 1.95, 1.7), (3.8, 1.7, 1.5), (6.5, 2.2, 2.6), (9.0, 2.5, 3.0))
-_PAINTS = ((20, 20, 22), (200, 200, 198), (120, 122, 128), (150, 20, 25), (25, 50, 120), (235, 235, 230),
-           (60, 70, 60), (170, 120, 40))
+_PAINTS = (
+    (20, 20, 22),
+    (200, 200, 198),
+    (120, 122, 128),
+    (150, 20, 25),
+    (25, 50, 120),
+    (235, 235, 230),
+    (60, 70, 60),
+    (170, 120, 40),
+)
 
 
 @dataclass(frozen=True, eq=False)
@@ -151,8 +159,15 @@ def _bend(a: np.ndarray, ta: np.ndarray, b: np.ndarray, tb: np.ndarray, step: fl
     return (1 - t) ** 2 * a + 2 * (1 - t) * t * ctrl + t**2 * b
 
 
-def route_path(world: World, edges: Sequence[int], lane: int = 0, *, lane_width_m: float = LANE_WIDTH_M,
-               junction_m: float = 9.0, extra_right_m: float = 0.0) -> RoutePath:
+def route_path(
+    world: World,
+    edges: Sequence[int],
+    lane: int = 0,
+    *,
+    lane_width_m: float = LANE_WIDTH_M,
+    junction_m: float = 9.0,
+    extra_right_m: float = 0.0,
+) -> RoutePath:
     """The path of a car in lane ``lane`` (from the inside, clamped per edge) along ``edges``.
 
     Edge centrelines end at the junction node, offset to their own side of the street, so between
@@ -163,8 +178,9 @@ def route_path(world: World, edges: Sequence[int], lane: int = 0, *, lane_width_
     for k in edges:
         e = world.edges[k]
         ln = min(max(lane, 0), e.lanes - 1)
-        lines.append((_offset_right(e.centerline, (ln + 0.5 - e.lanes / 2) * lane_width_m + extra_right_m),
-                      e.speed_mps))
+        lines.append(
+            (_offset_right(e.centerline, (ln + 0.5 - e.lanes / 2) * lane_width_m + extra_right_m), e.speed_mps)
+        )
     pts: list[np.ndarray] = []
     lim: list[np.ndarray] = []
     for i, (p, speed) in enumerate(lines):
@@ -217,9 +233,17 @@ class DriveLog:
         return float(self.s[-1] - self.s[0])
 
 
-def drive(path: RoutePath, *, duration_s: float = 20.0, hz: float = 2.0, start_s: float = 0.0,
-          speed_factor: float = 0.9, rng: np.random.Generator | None = None,
-          pose_noise_m: float = 0.0, pose_noise_deg: float = 0.0) -> DriveLog:
+def drive(
+    path: RoutePath,
+    *,
+    duration_s: float = 20.0,
+    hz: float = 2.0,
+    start_s: float = 0.0,
+    speed_factor: float = 0.9,
+    rng: np.random.Generator | None = None,
+    pose_noise_m: float = 0.0,
+    pose_noise_deg: float = 0.0,
+) -> DriveLog:
     """Drive along ``path`` from ``start_s`` and record keyframes at ``hz`` for ``duration_s`` (or to the end).
 
     ``recorded`` poses carry Gaussian localisation noise (σ ``pose_noise_m`` per axis, ``pose_noise_deg`` in
@@ -277,8 +301,17 @@ class Traffic:
     __call__ = vehicles_at
 
 
-def make_traffic(world: World, rng: np.random.Generator, ego: RoutePath, ego_lane: int, ego_log: DriveLog, *,
-                 moving: int = 6, parked: int = 3, radius_m: float = 80.0) -> Traffic:
+def make_traffic(
+    world: World,
+    rng: np.random.Generator,
+    ego: RoutePath,
+    ego_lane: int,
+    ego_log: DriveLog,
+    *,
+    moving: int = 6,
+    parked: int = 3,
+    radius_m: float = 80.0,
+) -> Traffic:
     """Vehicles on the graph around the ego's drive: ``moving`` in other lanes/roads, ``parked`` at curbs.
 
     Moving cars never share the ego's lane on the ego's own edges, so nobody drives through the ego;
@@ -287,8 +320,11 @@ def make_traffic(world: World, rng: np.random.Generator, ego: RoutePath, ego_lan
     if not world.edges:
         return Traffic()
     centre = ego.points[len(ego.points) // 2]
-    near = [k for k, e in enumerate(world.edges)
-            if np.min(np.linalg.norm(e.centerline - centre, axis=1)) < radius_m + ego.length_m / 2]
+    near = [
+        k
+        for k, e in enumerate(world.edges)
+        if np.min(np.linalg.norm(e.centerline - centre, axis=1)) < radius_m + ego.length_m / 2
+    ]
     near = near or list(range(len(world.edges)))
     ego_edges = set(ego.edges)
     ego_speed = ego_log.distance_m / max(float(ego_log.times[-1]), 1e-6) if len(ego_log.times) > 1 else 8.0
@@ -337,8 +373,15 @@ DEFAULT_WEATHER_MIX = {"clear": 0.5, "rain": 0.2, "night": 0.2, "night-rain": 0.
 EPOCH_S = 1_767_225_600.0  # 2026-01-01T00:00Z: simulated time starts here
 
 
-def traversal_schedule(areas: Sequence[str], traversals: int, rng: np.random.Generator, *, days: float = 28.0,
-                       weather_mix: dict[str, float] | None = None, max_lanes: int = 4) -> list[Traversal]:
+def traversal_schedule(
+    areas: Sequence[str],
+    traversals: int,
+    rng: np.random.Generator,
+    *,
+    days: float = 28.0,
+    weather_mix: dict[str, float] | None = None,
+    max_lanes: int = 4,
+) -> list[Traversal]:
     """``traversals`` drives through each area spread over ``days`` simulated days, sorted by time.
 
     The hour of day follows the weather: night drives between 20:00 and 05:00, day drives 07:00–18:00.
@@ -356,8 +399,11 @@ def traversal_schedule(areas: Sequence[str], traversals: int, rng: np.random.Gen
             day = float(rng.uniform(0, days))
             hour = rng.uniform(20, 29) % 24 if weather.startswith("night") else rng.uniform(7, 18)
             t = EPOCH_S + math.floor(day) * 86400 + hour * 3600
-            out.append(Traversal(area, j, round(t, 3), weather, int(rng.integers(0, max_lanes)),
-                                 int(rng.integers(0, 2**31 - 1))))
+            out.append(
+                Traversal(
+                    area, j, round(t, 3), weather, int(rng.integers(0, max_lanes)), int(rng.integers(0, 2**31 - 1))
+                )
+            )
     out.sort(key=lambda tr: tr.start_time)
     # Number traversals of an area in time order.
     count: dict[str, int] = {}

@@ -45,8 +45,9 @@ def straight_road(lanes_per_direction: int = 2) -> World:
     for k in range(1, lanes_per_direction):
         dividers += [Line(_to_map(s, k * LANE_WIDTH_M), dashed=True), Line(_to_map(s, -k * LANE_WIDTH_M), dashed=True)]
     boundaries = [Line(_to_map(s, half)), Line(_to_map(s, -half))]
-    surface = _to_map(np.array([-HALF_LENGTH_M, HALF_LENGTH_M, HALF_LENGTH_M, -HALF_LENGTH_M]),
-                      np.array([-half, -half, half, half]))
+    surface = _to_map(
+        np.array([-HALF_LENGTH_M, HALF_LENGTH_M, HALF_LENGTH_M, -HALF_LENGTH_M]), np.array([-half, -half, half, half])
+    )
     c0, c1 = CROSSING_S_M - CROSSING_WIDTH_M / 2, CROSSING_S_M + CROSSING_WIDTH_M / 2
     crossing = _to_map(np.array([c0, c1, c1, c0]), np.array([-half, -half, half, half]))
     # Each directed edge runs along the middle of its own carriageway (right-hand traffic).
@@ -55,8 +56,15 @@ def straight_road(lanes_per_direction: int = 2) -> World:
         RoadEdge("west", "east", _to_map(s, -mid), lanes=lanes_per_direction, speed_mps=13.9),
         RoadEdge("east", "west", _to_map(s[::-1], mid), lanes=lanes_per_direction, speed_mps=13.9),
     ]
-    return World(EXAMPLE_MAP_ID, dividers=dividers, crossings=[crossing], boundaries=boundaries,
-                 road_surface=[surface], edges=edges, attribution="synthetic example (NMP project)")
+    return World(
+        EXAMPLE_MAP_ID,
+        dividers=dividers,
+        crossings=[crossing],
+        boundaries=boundaries,
+        road_surface=[surface],
+        edges=edges,
+        attribution="synthetic example (NMP project)",
+    )
 
 
 def example_drive(frames: int = 12, hz: float = 2.0, speed_mps: float = 8.0, start_s: float = -20.0) -> list[Pose]:
@@ -92,8 +100,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     world = straight_road()
     args.out.mkdir(parents=True, exist_ok=True)
     world.save(args.out / "world.json")
-    write_scene(args.out, world, example_drive(args.frames), scene_id=f"straight-road-{args.weather}",
-                weather=args.weather, traffic=example_traffic, seed=args.seed)
+    write_scene(
+        args.out,
+        world,
+        example_drive(args.frames),
+        scene_id=f"straight-road-{args.weather}",
+        weather=args.weather,
+        traffic=example_traffic,
+        seed=args.seed,
+    )
     print(f"wrote {args.out}")
     return 0
 

@@ -44,7 +44,11 @@ class GtRasterizer:
     """Rasterises one world at many poses; builds the spatial index once."""
 
     def __init__(
-        self, world: World, *, line_px: int = 5, crossing_style: Literal["fill", "outline"] = "fill",
+        self,
+        world: World,
+        *,
+        line_px: int = 5,
+        crossing_style: Literal["fill", "outline"] = "fill",
         subpixel: int = 4,
     ) -> None:
         if crossing_style not in ("fill", "outline"):

@@ -67,14 +67,66 @@ class Lighting:
 
 
 LIGHTING: dict[str, Lighting] = {
-    "clear": Lighting(1.0, (0.38, 0.40, 0.45), (0.80, 0.86, 0.94), (0.36, 0.55, 0.86), (0.78, 0.83, 0.9),
-                      400.0, 0.0, 0.0, 0.0, 0.006, 0.01, False, 0),
-    "rain": Lighting(0.0, (0.62, 0.64, 0.68), (0.64, 0.66, 0.69), (0.42, 0.44, 0.48), (0.60, 0.62, 0.65),
-                     90.0, 1.0, 0.8, 0.6, 0.012, 0.02, False, 5),
-    "night": Lighting(0.0, (0.035, 0.04, 0.055), (0.07, 0.06, 0.06), (0.01, 0.012, 0.025), (0.05, 0.045, 0.045),
-                      160.0, 0.0, 0.3, 0.3, 0.03, 0.05, True, 0),
-    "night-rain": Lighting(0.0, (0.03, 0.035, 0.045), (0.08, 0.07, 0.065), (0.012, 0.014, 0.022),
-                           (0.06, 0.055, 0.055), 70.0, 1.0, 0.9, 0.8, 0.035, 0.06, True, 5),
+    "clear": Lighting(
+        1.0,
+        (0.38, 0.40, 0.45),
+        (0.80, 0.86, 0.94),
+        (0.36, 0.55, 0.86),
+        (0.78, 0.83, 0.9),
+        400.0,
+        0.0,
+        0.0,
+        0.0,
+        0.006,
+        0.01,
+        False,
+        0,
+    ),
+    "rain": Lighting(
+        0.0,
+        (0.62, 0.64, 0.68),
+        (0.64, 0.66, 0.69),
+        (0.42, 0.44, 0.48),
+        (0.60, 0.62, 0.65),
+        90.0,
+        1.0,
+        0.8,
+        0.6,
+        0.012,
+        0.02,
+        False,
+        5,
+    ),
+    "night": Lighting(
+        0.0,
+        (0.035, 0.04, 0.055),
+        (0.07, 0.06, 0.06),
+        (0.01, 0.012, 0.025),
+        (0.05, 0.045, 0.045),
+        160.0,
+        0.0,
+        0.3,
+        0.3,
+        0.03,
+        0.05,
+        True,
+        0,
+    ),
+    "night-rain": Lighting(
+        0.0,
+        (0.03, 0.035, 0.045),
+        (0.08, 0.07, 0.065),
+        (0.012, 0.014, 0.022),
+        (0.06, 0.055, 0.055),
+        70.0,
+        1.0,
+        0.9,
+        0.8,
+        0.035,
+        0.06,
+        True,
+        5,
+    ),
 }
 assert set(LIGHTING) == set(WEATHERS)
 
@@ -96,12 +148,22 @@ class _Box:
 def _boxes(v: Vehicle) -> list[_Box]:
     body_top = 0.62 * v.height
     color = np.asarray(v.color, dtype=np.float32) / 255
-    body = _Box(np.array([v.x, v.y, (0.18 + body_top) / 2]),
-                np.array([v.length / 2, v.width / 2, (body_top - 0.18) / 2]), v.yaw, color, "body")
+    body = _Box(
+        np.array([v.x, v.y, (0.18 + body_top) / 2]),
+        np.array([v.length / 2, v.width / 2, (body_top - 0.18) / 2]),
+        v.yaw,
+        color,
+        "body",
+    )
     c, s = math.cos(v.yaw), math.sin(v.yaw)
     back = -0.08 * v.length  # cabin sits a little behind the middle
-    cabin = _Box(np.array([v.x + c * back, v.y + s * back, (body_top + v.height) / 2]),
-                 np.array([0.28 * v.length, 0.44 * v.width, (v.height - body_top) / 2]), v.yaw, color, "cabin")
+    cabin = _Box(
+        np.array([v.x + c * back, v.y + s * back, (body_top + v.height) / 2]),
+        np.array([0.28 * v.length, 0.44 * v.width, (v.height - body_top) / 2]),
+        v.yaw,
+        color,
+        "cabin",
+    )
     return [body, cabin]
 
 
@@ -111,8 +173,9 @@ _POST_GREY = np.array([0.32, 0.33, 0.34], dtype=np.float32)
 def _lamp_post(xy: np.ndarray) -> list[_Box]:
     """A street lamp: a thin mast and a lamp head at ``_LAMP_HEIGHT_M`` (it lights the road at night)."""
     x, y = float(xy[0]), float(xy[1])
-    mast = _Box(np.array([x, y, _LAMP_HEIGHT_M / 2]), np.array([0.08, 0.08, _LAMP_HEIGHT_M / 2]), 0.0,
-                _POST_GREY, "post")
+    mast = _Box(
+        np.array([x, y, _LAMP_HEIGHT_M / 2]), np.array([0.08, 0.08, _LAMP_HEIGHT_M / 2]), 0.0, _POST_GREY, "post"
+    )
     head = _Box(np.array([x, y, _LAMP_HEIGHT_M]), np.array([0.3, 0.3, 0.09]), 0.0, _POST_GREY, "lamp")
     return [mast, head]
 
@@ -145,8 +208,14 @@ class Renderer:
     """
 
     def __init__(
-        self, world: World, cameras: Sequence[Camera], *, supersample: int = 1, range_m: float = 60.0,
-        texture: WorldTexture | None = None, seed: int = 0,
+        self,
+        world: World,
+        cameras: Sequence[Camera],
+        *,
+        supersample: int = 1,
+        range_m: float = 60.0,
+        texture: WorldTexture | None = None,
+        seed: int = 0,
     ) -> None:
         self.world, self.cameras, self.ss, self.range_m = world, list(cameras), supersample, range_m
         self.texture = texture or WorldTexture(world, seed=seed)
@@ -160,7 +229,12 @@ class Renderer:
 
     # ------------------------------------------------------------------ public
     def render(
-        self, pose: Pose, *, weather: str = "clear", vehicles: Sequence[Vehicle] = (), seed: int = 0,
+        self,
+        pose: Pose,
+        *,
+        weather: str = "clear",
+        vehicles: Sequence[Vehicle] = (),
+        seed: int = 0,
     ) -> dict[str, np.ndarray]:
         """Images of every camera at ``pose``: name → ``H × W × 3`` uint8."""
         if weather not in LIGHTING:
@@ -240,8 +314,9 @@ class Renderer:
         bx = np.flatnonzero(np.isfinite(t_box) & (t_box < t_ground))
         if bx.size:
             p = o + d[bx] * t_box[bx, None]
-            color[bx] = self._shade_boxes(p, d[bx], boxes, box_id[bx], box_axis[bx], box_sign[bx], box_local[bx],
-                                          light, pose, lamps)
+            color[bx] = self._shade_boxes(
+                p, d[bx], boxes, box_id[bx], box_axis[bx], box_sign[bx], box_local[bx], light, pose, lamps
+            )
         sky = np.flatnonzero(~np.isfinite(t_hit))
         if sky.size:
             color[sky] = self._shade_sky(d[sky], light)
@@ -265,8 +340,14 @@ class Renderer:
         signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
         cb, sb = math.cos(b.yaw), math.sin(b.yaw)
         local = signs * b.half
-        corners = np.stack([b.centre[0] + cb * local[:, 0] - sb * local[:, 1],
-                            b.centre[1] + sb * local[:, 0] + cb * local[:, 1], b.centre[2] + local[:, 2]], axis=-1)
+        corners = np.stack(
+            [
+                b.centre[0] + cb * local[:, 0] - sb * local[:, 1],
+                b.centre[1] + sb * local[:, 0] + cb * local[:, 1],
+                b.centre[2] + local[:, 2],
+            ],
+            axis=-1,
+        )
         ego = np.c_[pose.global_to_ego(corners[:, :2]), corners[:, 2]]
         uv, depth = project(cam, ego)
         if (depth <= 0.05).all():
@@ -367,8 +448,10 @@ class Renderer:
             n_local = np.zeros((sel.size, 3))
             n_local[np.arange(sel.size), ax] = sg
             cb, sb = math.cos(b.yaw), math.sin(b.yaw)
-            n_map = np.stack([cb * n_local[:, 0] - sb * n_local[:, 1], sb * n_local[:, 0] + cb * n_local[:, 1],
-                              n_local[:, 2]], axis=-1)
+            n_map = np.stack(
+                [cb * n_local[:, 0] - sb * n_local[:, 1], sb * n_local[:, 0] + cb * n_local[:, 1], n_local[:, 2]],
+                axis=-1,
+            )
             hx, hy, hz = b.half
             zq = q[:, 2]  # relative to box centre
             if b.part == "cabin":
@@ -387,8 +470,13 @@ class Renderer:
             elif b.part == "body":
                 low = zq < -hz * 0.45  # bumper / wheels band
                 alb[low] = 0.07
-                lamp_zone = (ax == 0) & (np.abs(q[:, 1]) > hy - 0.45) & (np.abs(q[:, 1]) < hy - 0.1) \
-                    & (zq > hz * 0.05) & (zq < hz * 0.55)
+                lamp_zone = (
+                    (ax == 0)
+                    & (np.abs(q[:, 1]) > hy - 0.45)
+                    & (np.abs(q[:, 1]) < hy - 0.1)
+                    & (zq > hz * 0.05)
+                    & (zq < hz * 0.55)
+                )
                 front = lamp_zone & (sg > 0)
                 rear = lamp_zone & (sg < 0)
                 alb[front] = (0.85, 0.85, 0.8)
@@ -431,7 +519,7 @@ class Renderer:
                 if x0 >= x1 or y0 >= y1:
                     continue
                 yy, xx = np.mgrid[y0:y1, x0:x1]
-                m = 0.6 * np.exp(-(((xx - cx) ** 2 + (yy - cy) ** 2) / rad**2) ** 2)[..., None].astype(np.float32)
+                m = 0.6 * np.exp(-((((xx - cx) ** 2 + (yy - cy) ** 2) / rad**2) ** 2))[..., None].astype(np.float32)
                 img[y0:y1, x0:x1] = img[y0:y1, x0:x1] * (1 - m) + mean * m
         if light.blur_px > 0:
             im = Image.fromarray((np.clip(img, 0, 1) * 255).astype(np.uint8))

@@ -106,8 +106,22 @@ U_TURN = "t"  # SUMO's <connection dir> of a turnaround
 #: SUMO vehicle classes that drive on a road carriageway; a lane open to none of them is not road.
 ROAD_VCLASSES = frozenset(
     {
-        "private", "emergency", "authority", "army", "vip", "passenger", "hov", "taxi", "bus", "coach",
-        "delivery", "truck", "trailer", "motorcycle", "moped", "evehicle",
+        "private",
+        "emergency",
+        "authority",
+        "army",
+        "vip",
+        "passenger",
+        "hov",
+        "taxi",
+        "bus",
+        "coach",
+        "delivery",
+        "truck",
+        "trailer",
+        "motorcycle",
+        "moped",
+        "evehicle",
     }
 )
 
@@ -302,8 +316,13 @@ def parse_sumo_net(path: str | os.PathLike[str]) -> SumoNet:
                     elif tag == "edge":
                         eid = rd.required(el, "id", "<edge>")
                         function = el.get("function", "normal")
-                        edge = SumoEdge(eid, function, el.get("from"), el.get("to"),
-                                        crossing_edges=tuple(el.get("crossingEdges", "").split()))
+                        edge = SumoEdge(
+                            eid,
+                            function,
+                            el.get("from"),
+                            el.get("to"),
+                            crossing_edges=tuple(el.get("crossingEdges", "").split()),
+                        )
                         if function == "normal" and (edge.from_node is None or edge.to_node is None):
                             missing = "from" if edge.from_node is None else "to"
                             raise rd.error(f"<edge id='{eid}'>", f"missing attribute '{missing}'")
@@ -319,11 +338,14 @@ def parse_sumo_net(path: str | os.PathLike[str]) -> SumoNet:
                     jid = rd.required(el, "id", "<junction>")
                     where = f"<junction id='{jid}'>"
                     shape = el.get("shape")
-                    junctions.append(SumoJunction(
-                        jid, el.get("type", ""),
-                        rd.points(shape, "shape", where) if shape else None,
-                        tuple(el.get("incLanes", "").split()) + tuple(el.get("intLanes", "").split()),
-                    ))
+                    junctions.append(
+                        SumoJunction(
+                            jid,
+                            el.get("type", ""),
+                            rd.points(shape, "shape", where) if shape else None,
+                            tuple(el.get("incLanes", "").split()) + tuple(el.get("intLanes", "").split()),
+                        )
+                    )
                     el.clear()
                 elif tag == "location":
                     location = _location(rd, el)
@@ -403,8 +425,9 @@ def _location(rd: _Reader, el: ET.Element) -> NetLocation:
         if len(vals) != 4:
             raise rd.error(where, f"attribute 'convBoundary' is not 'x0,y0,x1,y1': {conv!r}")
         boundary = vals
-    return NetLocation((float(off[0, 0]), float(off[0, 1])) if len(off) else (0.0, 0.0), boundary,
-                       el.get("projParameter", ""))
+    return NetLocation(
+        (float(off[0, 0]), float(off[0, 1])) if len(off) else (0.0, 0.0), boundary, el.get("projParameter", "")
+    )
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -525,8 +548,15 @@ def net_to_world(net: SumoNet, *, map_id: str, attribution: str = "", all_u_turn
 
     if not graph:
         raise NetFormatError(f"{net.path}: no normal <edge> has a lane open to road vehicles")
-    return World(map_id=map_id, dividers=dividers, crossings=crossings, boundaries=boundaries,
-                 road_surface=road_surface, edges=graph, attribution=attribution)
+    return World(
+        map_id=map_id,
+        dividers=dividers,
+        crossings=crossings,
+        boundaries=boundaries,
+        road_surface=road_surface,
+        edges=graph,
+        attribution=attribution,
+    )
 
 
 def _junction_surface(j: SumoJunction, own: list[Polygon], stats: ImportStats) -> list[Polygon]:
@@ -719,8 +749,15 @@ def load_sumo_net(path: str | os.PathLike[str], *, map_id: str | None = None, at
         attribution = OSM_ATTRIBUTION if net.osm_derived else ""
     world = net_to_world(net, map_id=map_id or _default_map_id(net.path), attribution=attribution)
     s = net.stats
-    log.info("%s: %d edges, %d lanes (%d not road, %d degenerate), %d crossings skipped", net.path, s.edges,
-             s.lanes, s.non_road_lanes, s.degenerate_lanes, s.skipped_crossings)
+    log.info(
+        "%s: %d edges, %d lanes (%d not road, %d degenerate), %d crossings skipped",
+        net.path,
+        s.edges,
+        s.lanes,
+        s.non_road_lanes,
+        s.degenerate_lanes,
+        s.skipped_crossings,
+    )
     return world
 
 
@@ -743,8 +780,17 @@ def fetch_berlin_net(cache_dir: str | os.PathLike[str] | None = None, *, timeout
         return target
     target.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=cache, prefix="sumo-wheel-") as tmp:
-        cmd = [sys.executable, "-m", "pip", "download", "--no-deps", "--only-binary=:all:",
-               f"eclipse-sumo=={SUMO_VERSION}", "-d", tmp]
+        cmd = [
+            sys.executable,
+            "-m",
+            "pip",
+            "download",
+            "--no-deps",
+            "--only-binary=:all:",
+            f"eclipse-sumo=={SUMO_VERSION}",
+            "-d",
+            tmp,
+        ]
         log.info("downloading eclipse-sumo %s (~150 MB) to extract the Berlin network", SUMO_VERSION)
         try:
             proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, check=False)

@@ -99,8 +99,6 @@ def surface_to_world_parts(
         np.asarray(part.exterior.coords, dtype=np.float64)[:-1] for poly in cleaned for part in hole_free_parts(poly)
     ]
     boundaries = [
-        Line(np.asarray(ring.coords, dtype=np.float64))
-        for poly in cleaned
-        for ring in (poly.exterior, *poly.interiors)
+        Line(np.asarray(ring.coords, dtype=np.float64)) for poly in cleaned for ring in (poly.exterior, *poly.interiors)
     ]
     return surface, road_surface, boundaries

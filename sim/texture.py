@@ -29,12 +29,16 @@ __all__ = ["Mosaic", "WorldTexture", "value_noise", "zebra_stripes"]
 # Material ids drawn into the id raster, in painting order.
 GRASS, SIDEWALK, ASPHALT, CURB, PAINT = range(5)
 #                      R    G    B   mirror
-_PALETTE = np.array([[84, 104, 58, 10],     # grass / verge
-                     [150, 148, 142, 60],   # concrete sidewalk
-                     [78, 78, 80, 150],     # asphalt
-                     [176, 174, 168, 70],   # curb stone
-                     [222, 222, 214, 110]],  # lane and crossing paint
-                    dtype=np.float32)
+_PALETTE = np.array(
+    [
+        [84, 104, 58, 10],  # grass / verge
+        [150, 148, 142, 60],  # concrete sidewalk
+        [78, 78, 80, 150],  # asphalt
+        [176, 174, 168, 70],  # curb stone
+        [222, 222, 214, 110],
+    ],  # lane and crossing paint
+    dtype=np.float32,
+)
 _PALETTE_U8 = _PALETTE.astype(np.uint8)
 _GRAIN_U8 = np.array([10, 9, 5, 12, 8], dtype=np.uint8)  # per-texel noise σ per material (0–255)
 
@@ -165,8 +169,14 @@ class WorldTexture:
     """Cached, mip-mapped ground texture of one world."""
 
     def __init__(
-        self, world: World, *, texel_m: float = 0.0625, tile_texels: int = 512, levels: int = 7,
-        cache_tiles: int = 64, seed: int = 0,
+        self,
+        world: World,
+        *,
+        texel_m: float = 0.0625,
+        tile_texels: int = 512,
+        levels: int = 7,
+        cache_tiles: int = 64,
+        seed: int = 0,
     ) -> None:
         if tile_texels % (1 << (levels - 1)):
             raise ValueError("tile_texels must be divisible by 2**(levels-1)")

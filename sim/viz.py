@@ -16,15 +16,16 @@ GRID_LAYOUT = (("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"), ("CAM_BACK_RI
 _CLASS_COLOURS = np.array([[255, 90, 60], [60, 200, 255], [255, 230, 80]], dtype=np.uint8)
 
 
-def camera_grid(images: Mapping[str, np.ndarray], layout: Sequence[Sequence[str]] = GRID_LAYOUT,
-                label: bool = True) -> np.ndarray:
+def camera_grid(
+    images: Mapping[str, np.ndarray], layout: Sequence[Sequence[str]] = GRID_LAYOUT, label: bool = True
+) -> np.ndarray:
     """Tile camera images ``H × W × 3`` into a grid (names not in ``images`` are left black)."""
     h, w = next(iter(images.values())).shape[:2]
     grid = np.zeros((h * len(layout), w * max(len(r) for r in layout), 3), dtype=np.uint8)
     for i, row in enumerate(layout):
         for j, name in enumerate(row):
             if name in images:
-                grid[i * h:(i + 1) * h, j * w:(j + 1) * w] = images[name]
+                grid[i * h : (i + 1) * h, j * w : (j + 1) * w] = images[name]
     if label:
         im = Image.fromarray(grid)
         draw = ImageDraw.Draw(im)

@@ -69,8 +69,13 @@ class World:
             "crossings": [p.round(3).tolist() for p in self.crossings],
             "road_surface": [p.round(3).tolist() for p in self.road_surface],
             "edges": [
-                {"start": e.start, "end": e.end, "centerline": e.centerline.round(3).tolist(),
-                 "lanes": e.lanes, "speed_mps": e.speed_mps}
+                {
+                    "start": e.start,
+                    "end": e.end,
+                    "centerline": e.centerline.round(3).tolist(),
+                    "lanes": e.lanes,
+                    "speed_mps": e.speed_mps,
+                }
                 for e in self.edges
             ],
         }
@@ -91,8 +96,9 @@ class World:
             crossings=[np.asarray(p, dtype=np.float64) for p in doc["crossings"]],
             road_surface=[np.asarray(p, dtype=np.float64) for p in doc["road_surface"]],
             edges=[
-                RoadEdge(e["start"], e["end"], np.asarray(e["centerline"], dtype=np.float64), e["lanes"],
-                         e["speed_mps"])
+                RoadEdge(
+                    e["start"], e["end"], np.asarray(e["centerline"], dtype=np.float64), e["lanes"], e["speed_mps"]
+                )
                 for e in doc["edges"]
             ],
         )

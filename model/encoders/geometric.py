@@ -68,8 +68,11 @@ class GeometricEncoder(BevEncoder):
         self.heights = tuple(float(z) for z in heights)
         self.min_depth_m = min_depth_m
         self.backbone = ImageBackbone(
-            widths=backbone_widths, out_channels=image_channels, stride=stride,
-            norm_layer=norm_layer, act_layer=act_layer,
+            widths=backbone_widths,
+            out_channels=image_channels,
+            stride=stride,
+            norm_layer=norm_layer,
+            act_layer=act_layer,
         )
         # Derived from the BEV spec, so not part of the state dict.
         self.register_buffer("points", bev_points(bev, self.heights), persistent=False)
@@ -97,7 +100,9 @@ class GeometricEncoder(BevEncoder):
         sampled = F.grid_sample(
             rearrange(features, "b n c h w -> (b n) c h w"),
             rearrange(grid, "b n p i -> (b n) 1 p i"),
-            mode="bilinear", padding_mode="zeros", align_corners=False,
+            mode="bilinear",
+            padding_mode="zeros",
+            align_corners=False,
         )
         sampled = rearrange(sampled, "(b n) c 1 p -> b n c p", b=b, n=n)
         mask = rearrange(valid, "b n p -> b n 1 p").to(sampled.dtype)

@@ -101,7 +101,11 @@ class C2PAttention(nn.Module):
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         out = self.proj(rearrange(out, "n heads t d -> n t (heads d)"))
         out = rearrange(
-            out, "(b nh nw) (wh ww) c -> b c (nh wh) (nw ww)",
-            b=b, nh=(h + pad_h) // self.window, wh=self.window, ww=self.window,
+            out,
+            "(b nh nw) (wh ww) c -> b c (nh wh) (nw ww)",
+            b=b,
+            nh=(h + pad_h) // self.window,
+            wh=self.window,
+            ww=self.window,
         )
         return current + out[..., :h, :w]

@@ -86,8 +86,9 @@ class PriorFusion(nn.Module):
     def forward(self, current: Tensor, prior: Tensor) -> FusionOutput:
         """``B×C×H×W`` current ``o`` and local prior ``p_{t-1}`` (zeros = empty) → :class:`FusionOutput`."""
         if prior.shape != current.shape:
-            raise ValueError(f"prior must have the shape of the current features {tuple(current.shape)}, "
-                             f"got {tuple(prior.shape)}")
+            raise ValueError(
+                f"prior must have the shape of the current features {tuple(current.shape)}, got {tuple(prior.shape)}"
+            )
         pos_c = None if self.pe_current is None else self.pe_current()
         pos_p = None if self.pe_prior is None else self.pe_prior()
         refined = current if self.c2p is None else self.c2p(current, prior, pos_current=pos_c, pos_prior=pos_p)

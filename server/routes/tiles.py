@@ -122,9 +122,7 @@ async def write_tiles(
     check_media_type(content_type, BATCH_MEDIA_TYPE, TILE_MEDIA_TYPE)
     body = await _decoded_body(request, content_encoding, settings.max_body_bytes)
     entries = await run_in_threadpool(tile_service.parse_batch_write, body, settings.max_batch_tiles)
-    return await run_in_threadpool(
-        partial(tile_service.write_batch, store, metrics, map_id, entries, writer=writer)
-    )
+    return await run_in_threadpool(partial(tile_service.write_batch, store, metrics, map_id, entries, writer=writer))
 
 
 _TILE_READ_RESPONSES = {
@@ -190,8 +188,16 @@ async def put_tile(
     data = await _decoded_body(request, content_encoding, settings.max_body_bytes)
     version, created = await run_in_threadpool(
         partial(
-            tile_service.write_tile, store, metrics, map_id, key, data,
-            if_match=if_match, if_none_match=if_none_match, writer=writer, idempotency_key=idempotency_key,
+            tile_service.write_tile,
+            store,
+            metrics,
+            map_id,
+            key,
+            data,
+            if_match=if_match,
+            if_none_match=if_none_match,
+            writer=writer,
+            idempotency_key=idempotency_key,
         )
     )
     result = BatchWriteResult(tx=key.tx, ty=key.ty, status=201 if created else 200, etag=version.etag)

@@ -125,8 +125,15 @@ def _fsync_up(path: Path, top: Path) -> None:
 def _commit_from_row(row: tuple) -> Commit:
     seq, map_id, tx, ty, base_etag, etag, writer, time, sha256 = row
     return Commit(
-        seq=seq, map_id=map_id, tx=tx, ty=ty, base_etag=base_etag, etag=etag, writer=writer,
-        time=datetime.fromtimestamp(time, UTC), sha256=sha256,
+        seq=seq,
+        map_id=map_id,
+        tx=tx,
+        ty=ty,
+        base_etag=base_etag,
+        etag=etag,
+        writer=writer,
+        time=datetime.fromtimestamp(time, UTC),
+        sha256=sha256,
     )
 
 
@@ -264,9 +271,13 @@ class ZarrTileStore(TileStore):
             # Zarr nodes first, then the row: a crash in between leaves nodes without a row, which
             # the next create overwrites (no row ⇒ no commits ⇒ nothing to lose).
             t, c = config.tile_cells, config.channels
-            group = self._root_group.create_group(map_id, overwrite=True, attributes={
-                "nmp": {"map_id": map_id, "config": config.model_dump()},
-            })
+            group = self._root_group.create_group(
+                map_id,
+                overwrite=True,
+                attributes={
+                    "nmp": {"map_id": map_id, "config": config.model_dump()},
+                },
+            )
             group.create_array(
                 ARRAY_NAME,
                 shape=(c, _TILES_PER_SIDE * t, _TILES_PER_SIDE * t),
@@ -275,18 +286,20 @@ class ZarrTileStore(TileStore):
                 fill_value=0,
                 compressors=ZstdCodec(level=self._zstd_level),
                 dimension_names=("channel", "y", "x"),
-                attributes={"nmp": {
-                    "layout": LAYOUT,
-                    "resolution_m": config.resolution_m,
-                    "tile_cells": t,
-                    "channels": c,
-                    "tile_origin_offset": OFFSET,
-                    "tile_to_chunk": "tile (tx, ty) is chunk (0, ty + tile_origin_offset, tx + tile_origin_offset)",
-                    "cell_origin_offset": OFFSET * t,
-                    "cell_to_index": "global cell (i, j) is index [:, i + cell_origin_offset, j + cell_origin_offset]",
-                    "axes": "y = cell row i (north), x = cell column j (east); metres = index × resolution_m",
-                    "missing_chunk": "the empty prior (all zeros), never written",
-                }},
+                attributes={
+                    "nmp": {
+                        "layout": LAYOUT,
+                        "resolution_m": config.resolution_m,
+                        "tile_cells": t,
+                        "channels": c,
+                        "tile_origin_offset": OFFSET,
+                        "tile_to_chunk": "tile (tx, ty) is chunk (0, ty + tile_origin_offset, tx + tile_origin_offset)",
+                        "cell_origin_offset": OFFSET * t,
+                        "cell_to_index": "global cell (i, j) is index [:, i + cell_origin_offset, j + cell_origin_offset]",
+                        "axes": "y = cell row i (north), x = cell column j (east); metres = index × resolution_m",
+                        "missing_chunk": "the empty prior (all zeros), never written",
+                    }
+                },
             )
             map_dir = self.root / map_id
             _fsync_up(map_dir / ARRAY_NAME / "zarr.json", self.root)
@@ -393,8 +406,19 @@ class ZarrTileStore(TileStore):
             intent_id = db.execute(
                 "INSERT INTO intents (map_id, tx, ty, version, base_etag, etag, sha256, writer, time,"
                 " idempotency_key, payload) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                (write.map_id, write.key.tx, write.key.ty, write.version, write.base_etag, write.etag, write.sha256,
-                 write.writer, write.time.timestamp(), write.idempotency_key, write.data),
+                (
+                    write.map_id,
+                    write.key.tx,
+                    write.key.ty,
+                    write.version,
+                    write.base_etag,
+                    write.etag,
+                    write.sha256,
+                    write.writer,
+                    write.time.timestamp(),
+                    write.idempotency_key,
+                    write.data,
+                ),
             ).lastrowid
         try:
             self._roll_forward(intent_id, write)  # (3) and (4)
@@ -417,8 +441,17 @@ class ZarrTileStore(TileStore):
             db.execute(
                 "INSERT INTO commits (map_id, tx, ty, base_etag, etag, writer, time, sha256, idempotency_key)"
                 " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                (write.map_id, write.key.tx, write.key.ty, write.base_etag, write.etag, write.writer,
-                 write.time.timestamp(), write.sha256, write.idempotency_key),
+                (
+                    write.map_id,
+                    write.key.tx,
+                    write.key.ty,
+                    write.base_etag,
+                    write.etag,
+                    write.writer,
+                    write.time.timestamp(),
+                    write.sha256,
+                    write.idempotency_key,
+                ),
             )
             db.execute(
                 "INSERT INTO heads (map_id, tx, ty, version, etag, sha256, nbytes) VALUES (?, ?, ?, ?, ?, ?, ?)"
@@ -438,8 +471,16 @@ class ZarrTileStore(TileStore):
             raise StorageError(f"intent {intent_id} vanished")
         map_id, tx, ty, version, base_etag, etag, sha, writer, time, idem, payload = rows[0]
         return PendingWrite(
-            map_id=map_id, key=TileKey(tx, ty), data=bytes(payload), sha256=sha, version=version, etag=etag,
-            base_etag=base_etag, writer=writer, idempotency_key=idem, time=datetime.fromtimestamp(time, UTC),
+            map_id=map_id,
+            key=TileKey(tx, ty),
+            data=bytes(payload),
+            sha256=sha,
+            version=version,
+            etag=etag,
+            base_etag=base_etag,
+            writer=writer,
+            idempotency_key=idem,
+            time=datetime.fromtimestamp(time, UTC),
         )
 
     def _settle(self, map_id: str, key: TileKey) -> None:

@@ -66,8 +66,20 @@ class LiveServer:
 
     def command(self) -> list[str]:
         return [
-            sys.executable, "-m", "server", "--store", str(self.store), "--backend", self.backend,
-            "--host", self.host, "--port", str(self.port), "--log-level", self.log_level, *self.extra_args,
+            sys.executable,
+            "-m",
+            "server",
+            "--store",
+            str(self.store),
+            "--backend",
+            self.backend,
+            "--host",
+            self.host,
+            "--port",
+            str(self.port),
+            "--log-level",
+            self.log_level,
+            *self.extra_args,
         ]
 
     def start(self) -> LiveServer:

@@ -59,7 +59,6 @@ async def client(api_store: MemoryTileStore) -> AsyncIterator[httpx.AsyncClient]
         yield client
 
 
-
 def error(r: httpx.Response, status: int, code: str | None = None) -> ErrorBody:
     assert r.status_code == status, r.text
     assert r.headers["content-type"].startswith("application/json")
@@ -240,7 +239,8 @@ async def test_oversize_and_media_types(client: httpx.AsyncClient) -> None:
 async def test_zstd_request_body(client: httpx.AsyncClient) -> None:
     etag = await create(client)
     r = await client.put(
-        URL, content=compress(tile_bytes(6)),
+        URL,
+        content=compress(tile_bytes(6)),
         headers={"If-Match": etag, "Content-Encoding": "zstd", "Content-Type": TILE_MEDIA_TYPE},
     )
     assert r.status_code == 200
@@ -307,7 +307,9 @@ async def test_batch_read(client: httpx.AsyncClient) -> None:
     raw_items, payloads = decode_batch(r.content)
     items = [BatchReadItem.model_validate(i) for i in raw_items]
     assert [(i.tx, i.ty, i.status, i.etag) for i in items] == [
-        (b.tx, b.ty, 200, etag_b), (missing.tx, missing.ty, 404, None), (a.tx, a.ty, 304, etag_a),
+        (b.tx, b.ty, 200, etag_b),
+        (missing.tx, missing.ty, 404, None),
+        (a.tx, a.ty, 304, etag_a),
     ]
     assert payloads == [tile_bytes(2), b"", b""]
     zr = await client.post(batch_read_path(MAP), json=request, headers={"Accept-Encoding": "zstd"})
@@ -334,7 +336,8 @@ async def test_batch_write_per_tile_results(client: httpx.AsyncClient, api_store
     ]
     payloads = [tile_bytes(1), tile_bytes(2), tile_bytes(3), tile_bytes(4), b"\0" * 10]
     r = await client.post(
-        batch_write_path(MAP), content=encode_batch(items, payloads),
+        batch_write_path(MAP),
+        content=encode_batch(items, payloads),
         headers={"Content-Type": BATCH_MEDIA_TYPE, WRITER_HEADER: "batcher"},
     )
     assert r.status_code == 200, r.text

@@ -20,7 +20,7 @@ def test_etag_format_is_a_quoted_strong_tag() -> None:
     ("value", "expected"),
     [
         ("*", "*"),
-        (' * ', "*"),
+        (" * ", "*"),
         ('"a"', (EntityTag("a"),)),
         ('W/"a", "b"', (EntityTag("a", weak=True), EntityTag("b"))),
         (' "a" ,, "b" ', (EntityTag("a"), EntityTag("b"))),
@@ -31,7 +31,7 @@ def test_parse(value: str, expected: object) -> None:
     assert parse_etags(value) == expected
 
 
-@pytest.mark.parametrize("value", ["a", '"a', 'a"', '"a" "b"', "w/\"a\"", "", " , ", '"a", *', '"a b"'])
+@pytest.mark.parametrize("value", ["a", '"a', 'a"', '"a" "b"', 'w/"a"', "", " , ", '"a", *', '"a b"'])
 def test_parse_rejects_malformed(value: str) -> None:
     with pytest.raises(InvalidPrecondition):
         parse_etags(value)

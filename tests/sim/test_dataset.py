@@ -11,8 +11,17 @@ from sim.example import straight_road
 from sim.world import World
 
 # The example road is 120 m long: short scenes and a small split margin make it big enough.
-SMALL = DatasetConfig(areas=2, traversals=2, scene_seconds=1.0, split_margin_m=3.0, test_fraction=0.5,
-                      moving_vehicles=1, parked_vehicles=1, height=32, width=88)
+SMALL = DatasetConfig(
+    areas=2,
+    traversals=2,
+    scene_seconds=1.0,
+    split_margin_m=3.0,
+    test_fraction=0.5,
+    moving_vehicles=1,
+    parked_vehicles=1,
+    height=32,
+    width=88,
+)
 
 
 @pytest.fixture(scope="module")
@@ -80,8 +89,20 @@ def test_cli_bad_scene_exits_2_with_message(tmp_path, capsys, dataset: Path):
 def test_cli_draw_gt_and_map(tmp_path, dataset: Path):
     scene = dataset / json.loads((dataset / "splits.json").read_text())["test"][0]
     assert main(["draw-gt", str(scene), str(tmp_path / "gt.png"), "--frame", "1"]) == 0
-    assert main(["draw-gt", str(scene), str(tmp_path / "gt2.png"), "--world", str(dataset / "world.json"),
-                 "--range", "100x100"]) == 0
+    assert (
+        main(
+            [
+                "draw-gt",
+                str(scene),
+                str(tmp_path / "gt2.png"),
+                "--world",
+                str(dataset / "world.json"),
+                "--range",
+                "100x100",
+            ]
+        )
+        == 0
+    )
     assert main(["draw-gt", str(scene), str(tmp_path / "gt3.png"), "--frame", "9"]) == 2
     assert main(["draw-map", str(dataset / "world.json"), str(tmp_path / "map.png"), "--size", "300"]) == 0
     assert (tmp_path / "map.png").stat().st_size > 0
@@ -90,14 +111,47 @@ def test_cli_draw_gt_and_map(tmp_path, dataset: Path):
 def test_cli_dataset_from_world_json(tmp_path, capsys):
     world = tmp_path / "world.json"
     straight_road().save(world)
-    args = ["dataset", "--world", str(world), "--out", str(tmp_path / "ds"), "--areas", "2", "--traversals", "2",
-            "--scene-seconds", "0.5", "--split-margin-m", "3", "--test-fraction", "0.5", "--height", "32",
-            "--width", "88", "--vehicles", "0", "--parked", "0", "--quiet"]
+    args = [
+        "dataset",
+        "--world",
+        str(world),
+        "--out",
+        str(tmp_path / "ds"),
+        "--areas",
+        "2",
+        "--traversals",
+        "2",
+        "--scene-seconds",
+        "0.5",
+        "--split-margin-m",
+        "3",
+        "--test-fraction",
+        "0.5",
+        "--height",
+        "32",
+        "--width",
+        "88",
+        "--vehicles",
+        "0",
+        "--parked",
+        "0",
+        "--quiet",
+    ]
     assert main(args) == 0
     assert "4 scenes, 4 frames" in capsys.readouterr().out
     assert main([*args[:2], str(tmp_path / "nope.json"), *args[3:]]) == 2
     assert "no such world file" in capsys.readouterr().err
-    too_long = ["dataset", "--world", str(world), "--out", str(tmp_path / "ds2"), "--scene-seconds", "10",
-                "--areas", "2", "--quiet"]
+    too_long = [
+        "dataset",
+        "--world",
+        str(world),
+        "--out",
+        str(tmp_path / "ds2"),
+        "--scene-seconds",
+        "10",
+        "--areas",
+        "2",
+        "--quiet",
+    ]
     assert main(too_long) == 2  # 10 s drives do not fit on either half of a 120 m road
     assert "could not place" in capsys.readouterr().err

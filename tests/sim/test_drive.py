@@ -17,17 +17,22 @@ from sim.world import RoadEdge, World
 
 def _corner_world() -> World:
     """An L of two one-way edges: east along y = -1.75, then north along x = 101.75 (right-hand traffic)."""
-    return World("corner", edges=[
-        RoadEdge("a", "b", np.array([[0.0, -1.75], [101.75, -1.75]]), lanes=1, speed_mps=10.0),
-        RoadEdge("b", "c", np.array([[101.75, -1.75], [101.75, 100.0]]), lanes=1, speed_mps=10.0),
-    ])
+    return World(
+        "corner",
+        edges=[
+            RoadEdge("a", "b", np.array([[0.0, -1.75], [101.75, -1.75]]), lanes=1, speed_mps=10.0),
+            RoadEdge("b", "c", np.array([[101.75, -1.75], [101.75, 100.0]]), lanes=1, speed_mps=10.0),
+        ],
+    )
 
 
 def test_lane_offsets_keep_right():
     world = straight_road()  # eastbound edge runs along the middle of its two lanes
     east = next(k for k, e in enumerate(world.edges) if e.start == "west")
-    inner, outer = route_path(world, [east], 0, lane_width_m=LANE_WIDTH_M), route_path(world, [east], 1,
-                                                                                      lane_width_m=LANE_WIDTH_M)
+    inner, outer = (
+        route_path(world, [east], 0, lane_width_m=LANE_WIDTH_M),
+        route_path(world, [east], 1, lane_width_m=LANE_WIDTH_M),
+    )
     mid = world.edges[east].centerline.mean(axis=0)
     # The road is rotated 10°: its right-hand normal is (sin 10°, −cos 10°).
     right = np.array([math.sin(math.radians(10)), -math.cos(math.radians(10))])

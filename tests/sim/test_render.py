@@ -17,8 +17,11 @@ def scene():
     crossing = np.array([[10.0, -7.0], [14.0, -7.0], [14.0, 7.0], [10.0, 7.0]])
     xs = np.array([-80.0, 80.0])
     world = World(
-        "t", dividers=[Line(np.stack([xs, [0, 0]], 1))], crossings=[crossing],
-        boundaries=[Line(np.stack([xs, [7, 7]], 1)), Line(np.stack([xs, [-7, -7]], 1))], road_surface=[road],
+        "t",
+        dividers=[Line(np.stack([xs, [0, 0]], 1))],
+        crossings=[crossing],
+        boundaries=[Line(np.stack([xs, [7, 7]], 1)), Line(np.stack([xs, [-7, -7]], 1))],
+        road_surface=[road],
         edges=[RoadEdge("a", "b", np.stack([xs, [-3.5, -3.5]], 1))],
     )
     front = nuscenes_rig()[0]
@@ -57,7 +60,7 @@ def test_vehicle_occludes_ground_nearest_wins(scene):
     uv, _ = project(cam, np.array([[9.0 - 2.3, 0.0, 0.5]]))  # the blue car's rear face, body height
     u, v = np.round(uv[0]).astype(int)
     img = renderer.render(pose, vehicles=[far_red, near_blue], seed=2)[cam.name].astype(int)
-    r, g, b = img[v - 1:v + 2, u - 1:u + 2].reshape(-1, 3).mean(axis=0)
+    r, g, b = img[v - 1 : v + 2, u - 1 : u + 2].reshape(-1, 3).mean(axis=0)
     assert b > r + 40 and b > g + 40
     uv, _ = project(cam, np.array([[20.0 - 2.3, 0.0, 0.5]]))
     u2, v2 = np.round(uv[0]).astype(int)
