@@ -295,7 +295,7 @@ class ZarrTileStore(TileStore):
                         "tile_origin_offset": OFFSET,
                         "tile_to_chunk": "tile (tx, ty) is chunk (0, ty + tile_origin_offset, tx + tile_origin_offset)",
                         "cell_origin_offset": OFFSET * t,
-                        "cell_to_index": "global cell (i, j) is index [:, i + cell_origin_offset, j + cell_origin_offset]",
+                        "cell_to_index": "cell (i, j) is index [:, i + cell_origin_offset, j + cell_origin_offset]",
                         "axes": "y = cell row i (north), x = cell column j (east); metres = index × resolution_m",
                         "missing_chunk": "the empty prior (all zeros), never written",
                     }
