@@ -66,7 +66,7 @@ class Uploader:
         reapply: Reapply,
         *,
         max_pending: int = 48,
-        flush_interval_s: float = 0.5,
+        flush_interval_s: float = 2.0,
         batch_max: int = 16,
         max_backoff_s: float = 4.0,
     ) -> None:
