@@ -12,7 +12,14 @@ from model.checkpoints import (
     save_checkpoint,
 )
 from model.decoder import MapDecoder
-from model.encoders import BevEncoder, GeometricEncoder, available_encoders, build_encoder, register_encoder
+from model.encoders import (
+    BevEncoder,
+    GeometricEncoder,
+    LSSEncoder,
+    available_encoders,
+    build_encoder,
+    register_encoder,
+)
 from model.fusion import (
     PRIOR_LIMIT,
     C2PAttention,
@@ -35,6 +42,7 @@ __all__ = [
     "ConvGRU",
     "FusionOutput",
     "GeometricEncoder",
+    "LSSEncoder",
     "LoadedModel",
     "MapDecoder",
     "MapLoss",

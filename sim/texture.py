@@ -41,6 +41,11 @@ _PALETTE = np.array(
 )
 _PALETTE_U8 = _PALETTE.astype(np.uint8)
 _GRAIN_U8 = np.array([10, 9, 5, 12, 8], dtype=np.uint8)  # per-texel noise σ per material (0–255)
+# 256-entry lookup tables (material id → R, G, B, mirror, grain) for ``Image.point``.
+_LUTS = [
+    [int(v) for v in np.pad(channel, (0, 256 - len(channel)))]
+    for channel in (*_PALETTE_U8.T, _GRAIN_U8)
+]
 
 LANE_PAINT_M = 0.15
 CURB_M = 0.3
@@ -160,9 +165,18 @@ class Mosaic:
         r = np.clip(r, 0, h - 1.001)
         ci, ri = c.astype(np.int64), r.astype(np.int64)
         fc, fr = (c - ci).astype(np.float32)[:, None], (r - ri).astype(np.float32)[:, None]
-        t00, t01 = tex[ri, ci].astype(np.float32), tex[ri, ci + 1].astype(np.float32)
-        t10, t11 = tex[ri + 1, ci].astype(np.float32), tex[ri + 1, ci + 1].astype(np.float32)
-        return (t00 * (1 - fc) + t01 * fc) * (1 - fr) + (t10 * (1 - fc) + t11 * fc) * fr
+        # One RGBA texel is one uint32: a flat ``take`` gathers it ~4× faster than 2-D fancy indexing.
+        texels = np.ascontiguousarray(tex).view(np.uint32).reshape(-1)
+        i = ri * w + ci
+
+        def at(k: np.ndarray) -> np.ndarray:
+            return texels.take(k).view(np.uint8).reshape(-1, 4).astype(np.float32)
+
+        top = at(i) + (at(i + 1) - at(i)) * fc if False else None  # placeholder
+        t00, t01, t10, t11 = at(i), at(i + 1), at(i + w), at(i + w + 1)
+        top = t00 + (t01 - t00) * fc
+        bottom = t10 + (t11 - t10) * fc
+        return top + (bottom - top) * fr
 
 
 class WorldTexture:
@@ -223,11 +237,11 @@ class WorldTexture:
                 draw_polylines(draw, shapes, to_px, round(width_m / fine), fill=material)
             else:
                 draw_polygons(draw, shapes, to_px, fill=material)
-        mat = np.asarray(ids)
         # Colour at 2× and box-filter down (PIL's reduce is a C box filter): anti-aliased texels.
-        rgb = np.asarray(Image.fromarray(_PALETTE_U8[mat, :3]).reduce(2), dtype=np.float32)
-        mirror = Image.fromarray(_PALETTE_U8[mat, 3]).reduce(2)
-        grain = np.asarray(Image.fromarray(_GRAIN_U8[mat]).reduce(2), dtype=np.float32)
+        # Material → colour through PIL lookup tables (C), not a numpy gather over 4 M texels.
+        red, green, blue, mirror, grain = (ids.point(lut).reduce(2) for lut in _LUTS)
+        rgb = np.asarray(Image.merge("RGB", (red, green, blue)), dtype=np.float32)
+        grain = np.asarray(grain, dtype=np.float32)
         # Large blotches (repairs, dirt, wear), world-anchored so tiles join without seams, on a coarse
         # lattice upsampled (cheap); fine grain per texel from a per-tile seeded generator.
         m = n // 4

@@ -2,10 +2,12 @@
 
 from model.encoders.base import BevEncoder, available_encoders, build_encoder, check_camera_inputs, register_encoder
 from model.encoders.geometric import GeometricEncoder
+from model.encoders.lss import LSSEncoder
 
 __all__ = [
     "BevEncoder",
     "GeometricEncoder",
+    "LSSEncoder",
     "available_encoders",
     "build_encoder",
     "check_camera_inputs",

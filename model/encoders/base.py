@@ -3,7 +3,7 @@
 An encoder lifts surround-camera images to ego-aligned BEV features ``o`` (``B×C×H×W``) on the
 prior grid of a :class:`contract.geometry.BevSpec` (rows = ego y ascending, columns = ego x
 ascending, 0.3 m cells by default).  Every lifting strategy (geometric/IPM sampling here, an
-LSS-style depth encoder later) implements :class:`BevEncoder` in its own module and registers
+LSS-style depth encoder in ``lss.py``) implements :class:`BevEncoder` in its own module and registers
 itself under a name, so :class:`model.nmp.NMPConfig` can select it with a string::
 
     @register_encoder("lss")
