@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from client.errors import ServerUnavailable
+from client.errors import RequestRejected, ServerUnavailable
 from client.tiles import FetchedTile, TileClient
 from contract.geometry import TileKey
 
@@ -108,6 +108,10 @@ class TileCache:
             self.offline_misses += len(keys)
             log.debug("fetch of %d tiles failed, using the empty prior: %s", len(keys), exc)
             fetched = {}
+        except RequestRejected as exc:
+            if exc.status != 404:
+                raise
+            fetched = {}  # the map layer does not exist (yet): its every tile is the empty prior
         finally:
             for k, f in futs.items():
                 self._inflight.pop(k, None)

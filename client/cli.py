@@ -83,6 +83,13 @@ def _report(summary: dict, path: Path) -> None:
     print(f"wrote {path}", file=sys.stderr)
 
 
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="nmp-client", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -109,7 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     f = sub.add_parser("fleet", help="replay scenes with N vehicles at once, then audit the commit log")
     f.add_argument("scenes", type=Path, nargs="+", help="scene.json files; vehicle i drives scenes[i % len]")
-    f.add_argument("--vehicles", type=int, default=8, help="number of vehicles (default: %(default)s)")
+    f.add_argument("--vehicles", type=_positive_int, default=8, help="number of vehicles (default: %(default)s)")
     f.add_argument("--pictures", action="store_true", help="also write per-frame PNGs for every vehicle")
     common(f)
     f.set_defaults(func=cmd_fleet)

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from client.cache import CachedTile, TileCache
-from client.errors import ServerUnavailable
+from client.errors import RequestRejected, ServerUnavailable
 from client.tiles import TileClient, TileWrite
 from contract.geometry import Pose, TileKey
 
@@ -165,6 +165,20 @@ class Uploader:
         except ServerUnavailable as exc:
             self._went_offline(exc)
             return False
+        except RequestRejected as exc:
+            if exc.status == 404:  # no such map layer (a new or wiped store): create it, retry
+                log.warning("map %r missing on the server: creating it", self.client.map_id)
+                try:
+                    await self.client.ensure_map()
+                except ServerUnavailable as exc2:
+                    self._went_offline(exc2)
+                    return False
+                return True
+            log.error("server rejected a batch of %d tiles: %s; dropping their local changes", len(dirty), exc)
+            for t in dirty:
+                self.stats.rejected += 1
+                self._drop_pending(t)
+            return True
         conflicted: list[CachedTile] = []
         for t in dirty:
             res = results.get(t.key)

@@ -10,6 +10,7 @@ images ──► encoder ──► o ──► fuse(o, p_{t-1}) ──► p_t �
 from __future__ import annotations
 
 import asyncio
+import logging
 import math
 import time
 from collections import deque
@@ -18,10 +19,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from client.cache import TileCache
+from client.errors import ServerUnavailable
 from client.inference import CameraBatch, FrozenModel
 from client.tiles import TileClient
 from client.uploader import Observation, Uploader
 from contract.geometry import BevSpec, GridSpec, Pose, TileKey, footprint_tiles, read_prior, write_prior
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -69,7 +73,12 @@ class Vehicle:
         self._track: deque[tuple[float, Pose]] = deque(maxlen=2)
 
     async def start(self) -> None:
-        await self.client.ensure_map()
+        """Create the map layer if needed and start uploading; an unreachable server is not fatal."""
+        try:
+            await self.client.ensure_map()
+        except ServerUnavailable as exc:
+            # Drive on the empty prior; the uploader creates the map once the server answers.
+            log.warning("tile service unreachable at start, driving offline: %s", exc)
         self.uploader.start()
 
     async def close(self, *, drain_timeout_s: float = 30.0) -> bool:

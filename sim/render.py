@@ -17,6 +17,7 @@ Everything random is drawn from the ``seed`` passed to :meth:`Renderer.render`.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -323,8 +324,8 @@ class Renderer:
 
         # Atmospheric perspective.
         fin = np.isfinite(t_hit)
-        f = 1.0 - np.exp(-t_hit[fin] / light.fog_m)
-        color[fin] = color[fin] * (1 - f[:, None]) + np.asarray(light.fog, dtype=np.float32) * f[:, None]
+        f = (1.0 - np.exp(-t_hit[fin] / light.fog_m)).astype(np.float32)[:, None]
+        color[fin] = color[fin] * (1 - f) + np.asarray(light.fog, dtype=np.float32) * f
 
         img = color.reshape(h, w, 3)
         if self.ss > 1:
@@ -524,9 +525,18 @@ class Renderer:
         if light.blur_px > 0:
             im = Image.fromarray((np.clip(img, 0, 1) * 255).astype(np.uint8))
             img = np.asarray(im.filter(ImageFilter.GaussianBlur(light.blur_px)), dtype=np.float32) / 255
-        yy, xx = np.mgrid[0:h, 0:w]
-        rr = ((xx - w / 2) / (w / 2)) ** 2 + ((yy - h / 2) / (h / 2)) ** 2
-        img = img * (1 - 0.18 * rr[..., None]) * rng.uniform(0.93, 1.07)
+        img = img * _vignette(h, w) * np.float32(rng.uniform(0.93, 1.07))
         sigma = np.sqrt(light.read_noise**2 + light.shot_noise**2 * np.clip(img, 0, 1))
-        img = img + rng.normal(0.0, 1.0, img.shape) * sigma
+        # float32 throughout: the noise is far coarser than float32 resolution, and it halves the cost.
+        img = img + rng.standard_normal(img.shape, dtype=np.float32) * sigma
         return (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+@functools.lru_cache(maxsize=8)
+def _vignette(h: int, w: int) -> np.ndarray:
+    """Lens fall-off ``(h, w, 1)`` float32: 1 at the centre, 0.82 in the corners."""
+    yy, xx = np.mgrid[0:h, 0:w]
+    rr = ((xx - w / 2) / (w / 2)) ** 2 + ((yy - h / 2) / (h / 2)) ** 2
+    out = (1 - 0.18 * rr[..., None]).astype(np.float32)
+    out.flags.writeable = False
+    return out

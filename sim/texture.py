@@ -70,9 +70,25 @@ def value_noise(x: np.ndarray, y: np.ndarray, cell_m: float, seed: int = 0) -> n
     ix, iy = np.floor(fx), np.floor(fy)
     tx, ty = fx - ix, fy - iy
     tx, ty = tx * tx * (3 - 2 * tx), ty * ty * (3 - 2 * ty)  # smoothstep: no creases along lattice lines
-    a, b = _hash2(ix, iy, seed), _hash2(ix + 1, iy, seed)
-    c, d = _hash2(ix, iy + 1, seed), _hash2(ix + 1, iy + 1, seed)
+    a, b, c, d = _corner_hashes(ix, iy, seed)
     return ((a * (1 - tx) + b * tx) * (1 - ty) + (c * (1 - tx) + d * tx) * ty).astype(np.float32)
+
+
+def _corner_hashes(ix: np.ndarray, iy: np.ndarray, seed: int) -> tuple[np.ndarray, ...]:
+    """``_hash2`` at the four lattice corners ``(ix, iy)``, ``(ix+1, iy)``, ``(ix, iy+1)``, ``(ix+1, iy+1)``.
+
+    Points are many and the lattice cells they fall in few (the ground around the car, a tile), so
+    hash the covering block of the lattice once and gather from it: the same values, several times cheaper.
+    """
+    if ix.size:
+        x0, x1, y0, y1 = ix.min(), ix.max(), iy.min(), iy.max()
+        nx, ny = x1 - x0 + 2, y1 - y0 + 2
+        if np.isfinite([nx, ny]).all() and nx * ny < ix.size:
+            table = _hash2(np.arange(x0, x1 + 2)[None, :], np.arange(y0, y1 + 2)[:, None], seed).ravel()
+            k = ((iy - y0) * nx + (ix - x0)).astype(np.int64)
+            n = int(nx)
+            return table.take(k), table.take(k + 1), table.take(k + n), table.take(k + n + 1)
+    return _hash2(ix, iy, seed), _hash2(ix + 1, iy, seed), _hash2(ix, iy + 1, seed), _hash2(ix + 1, iy + 1, seed)
 
 
 class _RoadSegments:
@@ -172,7 +188,6 @@ class Mosaic:
         def at(k: np.ndarray) -> np.ndarray:
             return texels.take(k).view(np.uint8).reshape(-1, 4).astype(np.float32)
 
-        top = at(i) + (at(i + 1) - at(i)) * fc if False else None  # placeholder
         t00, t01, t10, t11 = at(i), at(i + 1), at(i + w), at(i + w + 1)
         top = t00 + (t01 - t00) * fc
         bottom = t10 + (t11 - t10) * fc

@@ -130,3 +130,15 @@ async def test_upload_queue_is_bounded_while_offline(service, tiny_model, camera
     outage.down = False
     await drain(car)
     np.testing.assert_array_equal(await stored(car.client, TileKey(0, 0)), car.cache.get(TileKey(0, 0)).view)
+
+
+async def test_a_vehicle_started_while_the_service_is_down_creates_the_map_later(service, tiny_model, cameras):
+    outage, http = await service()
+    outage.down = True
+    car = Vehicle(tiny_model, tile_client(http, "car-a"))
+    await car.start()  # no exception: the car drives offline
+    await car.step(cameras, Pose(5.0, 5.0, 0.0), timestamp=0.0)
+    outage.down = False
+    assert await car.close(drain_timeout_s=10.0)
+    assert car.uploader.stats.tiles_committed == 1
+    assert (await car.client.map_info()).tiles == 1

@@ -1,0 +1,160 @@
+"""Readers over the ``nmp-sim dataset`` layout: scenes, splits, frames as model inputs, GT masks.
+
+``splits.json`` (see :mod:`sim.dataset`) gives ``train`` (train areas), ``test_prior`` (the first
+traversal of each test area: replayed to build the prior, not scored) and ``test`` (the later
+traversals of test areas, scored), each in chronological order.  ``manifest.json`` says which
+area and traversal (0 = the first in time) each scene is.  Everything else comes from the scene
+files through :mod:`contract.scene`, exactly as the client reads them.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+
+from contract.geometry import Pose
+from contract.scene import LoadedScene, load_gt, load_scene
+
+__all__ = ["FrameInputs", "FrameRef", "SimDataset", "collate", "load_frame"]
+
+
+@dataclass(frozen=True)
+class FrameRef:
+    """One keyframe of one traversal; ``traversal`` counts the area's earlier drives (0 = first)."""
+
+    scene: str
+    index: int
+    area: str
+    traversal: int
+    weather: str
+    timestamp: float
+
+
+@dataclass(frozen=True)
+class FrameInputs:
+    """One frame as the model takes it (no batch dimension) plus its GT and pose."""
+
+    images: torch.Tensor  # N × 3 × h × w float in [0, 1]
+    intrinsics: torch.Tensor  # N × 3 × 3, pixels of the original image
+    sensor2ego: torch.Tensor  # N × 4 × 4
+    image_size: torch.Tensor  # N × 2 original (width, height)
+    gt: np.ndarray  # 3 × 2H × 2W bool (divider, crossing, boundary)
+    pose: Pose
+
+
+class SimDataset:
+    """A dataset folder: ``splits.json``, ``manifest.json`` and the scenes they name."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+        try:
+            self.splits: dict = json.loads((self.root / "splits.json").read_text())
+            self.manifest: dict = json.loads((self.root / "manifest.json").read_text())
+        except FileNotFoundError as exc:
+            raise FileNotFoundError(f"{self.root}: not an nmp-sim dataset folder ({exc.filename} missing)") from None
+        self._records = {r["scene"]: r for r in self.manifest["traversals"]}
+        self._scenes: dict[str, LoadedScene] = {}
+
+    @property
+    def map_id(self) -> str:
+        return self.manifest["map_id"]
+
+    def record(self, scene: str) -> dict:
+        """The manifest entry of a scene: area, split, traversal, start_time, weather, frames."""
+        return self._records[scene]
+
+    def scene(self, rel: str) -> LoadedScene:
+        if rel not in self._scenes:
+            self._scenes[rel] = load_scene(self.root / rel, check_files=False)
+        return self._scenes[rel]
+
+    def scenes(self, split: str) -> list[str]:
+        """Scene paths of ``split`` (``train``, ``test_prior``, ``test``, ``chronological``), in time order."""
+        if split not in self.splits or not isinstance(self.splits[split], list):
+            raise KeyError(f"{self.root}/splits.json has no scene list {split!r}")
+        return list(self.splits[split])
+
+    def eval_scenes(self, areas: str = "test") -> tuple[list[str], set[str]]:
+        """Scenes to replay in time order and the subset to score.
+
+        ``areas="test"``: the geography split's test areas (``test_prior`` replayed, ``test`` scored).
+        ``areas="all"``: every area of a held-out dataset; each area's first traversal builds the prior.
+        """
+        if areas == "test":
+            scored = set(self.scenes("test"))
+            replay = scored | set(self.scenes("test_prior"))
+        else:
+            replay = set(self.scenes("chronological"))
+            scored = {s for s in replay if self.record(s)["traversal"] > 0}
+        return [s for s in self.scenes("chronological") if s in replay], scored
+
+    def frames(self, scenes: Sequence[str]) -> list[FrameRef]:
+        """Every keyframe of ``scenes``, scene by scene in the order given."""
+        out = []
+        for rel in scenes:
+            rec = self.record(rel)
+            for k, frame in enumerate(self.scene(rel).scene.frames):
+                out.append(FrameRef(rel, k, rec["area"], rec["traversal"], frame.weather, frame.timestamp))
+        return out
+
+    def streams(self, scenes: Sequence[str]) -> list[list[FrameRef]]:
+        """Per area, the frames of its traversals in time order: the sequences stage 2 drives."""
+        by_area: dict[str, list[str]] = {}
+        for rel in sorted(scenes, key=lambda s: self.record(s)["start_time"]):
+            by_area.setdefault(self.record(rel)["area"], []).append(rel)
+        return [self.frames(rels) for _, rels in sorted(by_area.items())]
+
+    @cached_property
+    def image_hw(self) -> tuple[int, int]:
+        cam = self.scene(self.scenes("chronological")[0]).scene.cameras[0]
+        return cam.height, cam.width
+
+
+def _load_rgb(path: Path, hw: tuple[int, int] | None) -> np.ndarray:
+    with Image.open(path) as im:
+        im = im.convert("RGB")
+        if hw is not None and (im.height, im.width) != tuple(hw):
+            im = im.resize((hw[1], hw[0]), Image.BILINEAR)
+        return np.asarray(im)
+
+
+def load_frame(dataset: SimDataset, ref: FrameRef, *, image_hw: tuple[int, int] | None = None) -> FrameInputs:
+    """Images (optionally resized to ``image_hw``; intrinsics stay in original pixels), calibration, GT, pose."""
+    loaded = dataset.scene(ref.scene)
+    frame = loaded.scene.frames[ref.index]
+    cams = loaded.scene.cameras
+    images = np.stack([_load_rgb(loaded.image_path(frame, c.name), image_hw) for c in cams])
+    gt_path = loaded.gt_path(frame)
+    if gt_path is None:
+        raise ValueError(f"{loaded.root / 'scene.json'}: frames[{ref.index}] has no GT; training needs it")
+    return FrameInputs(
+        images=torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0),
+        intrinsics=torch.tensor([c.intrinsics for c in cams], dtype=torch.float32),
+        sensor2ego=torch.tensor([c.sensor2ego for c in cams], dtype=torch.float32),
+        image_size=torch.tensor([[c.width, c.height] for c in cams], dtype=torch.float32),
+        gt=load_gt(gt_path),
+        pose=frame.pose(),
+    )
+
+
+def collate(frames: Sequence[FrameInputs]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Stack frames into ``(images, intrinsics, sensor2ego, image_size, gt)`` with a batch dimension."""
+    return (
+        torch.stack([f.images for f in frames]),
+        torch.stack([f.intrinsics for f in frames]),
+        torch.stack([f.sensor2ego for f in frames]),
+        torch.stack([f.image_size for f in frames]),
+        torch.from_numpy(np.stack([f.gt for f in frames])),
+    )
+
+
+def batches(items: Sequence, size: int) -> Iterator[list]:
+    for k in range(0, len(items), size):
+        yield list(items[k : k + size])

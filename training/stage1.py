@@ -1,0 +1,119 @@
+"""Stage 1 (paper §4): train a base model (encoder + decoder, no fusion) on single frames of the train split."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from contract.scene import CLASSES
+from model import CheckpointMeta, MapLoss, NMPModel, load_checkpoint, save_checkpoint
+from training.config import BaseModelSpec, ExperimentConfig, LossSpec
+from training.data import FrameRef, SimDataset, batches, collate, load_frame
+from training.progress import bar
+from training.state import Run, epoch_rng, seed_everything, warmup_cosine
+
+__all__ = ["class_weights", "make_loss", "train_stage1"]
+
+
+def class_weights(dataset: SimDataset, refs: Sequence[FrameRef], spec: LossSpec, *, sample: int = 200) -> list[float]:
+    """Per-class loss weights: the configured ones, or ``(f_mean / f_k) ** power`` normalised to mean 1."""
+    if spec.class_weight != "auto":
+        return [float(w) for w in spec.class_weight]
+    picks = np.linspace(0, len(refs) - 1, min(sample, len(refs))).round().astype(int)
+    on = np.zeros(len(CLASSES))
+    total = 0
+    for k in picks:
+        gt = load_frame(dataset, refs[k]).gt
+        on += gt.reshape(len(CLASSES), -1).sum(axis=1)
+        total += gt[0].size
+    freq = np.maximum(on / max(total, 1), 1e-4)
+    w = (freq.mean() / freq) ** spec.class_weight_power
+    return [round(float(v), 4) for v in w / w.mean()]
+
+
+def make_loss(spec: LossSpec, weights: Sequence[float]) -> MapLoss:
+    return MapLoss(pos_weight=spec.pos_weight, class_weight=weights, focal_gamma=spec.focal_gamma)
+
+
+def train_frames(dataset: SimDataset, max_frames: int | None) -> list[FrameRef]:
+    refs = dataset.frames(dataset.scenes("train"))
+    if max_frames is not None and len(refs) > max_frames:
+        picks = np.linspace(0, len(refs) - 1, max_frames).round().astype(int)
+        refs = [refs[k] for k in picks]
+    return refs
+
+
+def train_stage1(config: ExperimentConfig, base: BaseModelSpec, *, progress: bool = True) -> Path:
+    """Train (or resume, or skip when finished) the base model ``base``; returns its checkpoint path."""
+    spec = config.stage1
+    run = Run(config.run_dir(base.name, "stage1"), f"{base.name}-stage1")
+    if run.done:
+        run.log.info("stage 1 of %s already complete: %s", base.name, run.model_path)
+        return run.model_path
+    seed_everything(config.seed)
+    dataset = SimDataset(config.data.path)
+    refs = train_frames(dataset, spec.max_frames)
+    weights = class_weights(dataset, refs, config.loss)
+    model = NMPModel(config.model.nmp_config(base, "baseline"))
+    loss_fn = make_loss(config.loss, weights)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=spec.lr, weight_decay=spec.weight_decay)
+    steps_per_epoch = -(-len(refs) // spec.batch_size)
+    scheduler = warmup_cosine(optimizer, spec.warmup_steps, spec.epochs * steps_per_epoch)
+    start, history = run.resume(model, optimizer, scheduler)
+    run.log.info(
+        "stage 1 %s: encoder %s, %d train frames from %d scenes, %d epochs × %d steps, class weights %s",
+        base.name,
+        base.encoder,
+        len(refs),
+        len(dataset.scenes("train")),
+        spec.epochs,
+        steps_per_epoch,
+        weights,
+    )
+    for epoch in range(start, spec.epochs):
+        rng = epoch_rng(config.seed, epoch, stream=1)
+        order = [refs[k] for k in rng.permutation(len(refs))]
+        model.train()
+        t0, losses = time.perf_counter(), []
+        with bar(total=len(order), desc=f"{base.name} stage 1 epoch {epoch + 1}/{spec.epochs}", enabled=progress) as pb:
+            for chunk in batches(order, spec.batch_size):
+                images, intrinsics, sensor2ego, image_size, gt = collate([load_frame(dataset, r) for r in chunk])
+                out = model(images, intrinsics, sensor2ego, image_size=image_size)
+                loss = loss_fn(out.logits, gt)
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(model.parameters(), spec.grad_clip)
+                optimizer.step()
+                scheduler.step()
+                losses.append(loss.item())
+                pb.update(len(chunk))
+                pb.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}")
+        seconds = time.perf_counter() - t0
+        history[str(epoch)] = {"loss": float(np.mean(losses)), "seconds": round(seconds, 1)}
+        run.log.info("epoch %d/%d: loss %.4f, %.1f s", epoch + 1, spec.epochs, np.mean(losses), seconds)
+        run.end_epoch(epoch, model, optimizer, scheduler, history)
+    meta = CheckpointMeta(
+        trained=True,
+        description=f"{base.name} base model (stage 1, no prior): {config.name} config, dataset {dataset.root.name}",
+        extra={
+            "stage": 1,
+            "experiment": config.name,
+            "base": base.name,
+            "dataset": dataset.manifest.get("map_id"),
+            "train_frames": len(refs),
+            "epochs": spec.epochs,
+            "class_weight": weights,
+            "history": history,
+        },
+    )
+    save_checkpoint(run.model_path, model.eval(), meta=meta)
+    run.log.info("stage 1 %s done: %s", base.name, run.model_path)
+    return run.model_path
+
+
+def load_stage1(config: ExperimentConfig, base: BaseModelSpec) -> NMPModel:
+    return load_checkpoint(config.run_dir(base.name, "stage1") / "model.pt").model

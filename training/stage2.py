@@ -1,0 +1,191 @@
+"""Stage 2 (paper §4): freeze the encoder, train PE + C2P + ConvGRU + decoder on multi-traversal sequences.
+
+Each epoch starts from the empty global prior.  ``streams`` areas are driven side by side: a
+batch is the next frame of each, in the time order of that area's traversals, so a frame of
+traversal ``k`` reads the prior that traversals ``0..k-1`` (and its own earlier frames) wrote.
+Per frame: ``p_{t-1}`` = read the global prior at the pose (contract geometry, float16 tiles,
+exactly as the client does), ``p_t = fuse(o, p_{t-1})``, loss on ``decode(p_t)`` over the whole
+BEV, then ``p_t`` is written back *detached* (no gradient through time, as in the paper).
+``o`` comes from a cache of the frozen encoder's features.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from contract.geometry import GridSpec
+from model import CheckpointMeta, NMPModel, load_checkpoint, save_checkpoint
+from training.config import BaseModelSpec, ExperimentConfig
+from training.data import FrameRef, SimDataset
+from training.features import FeatureCache
+from training.prior import GlobalPrior
+from training.progress import bar
+from training.stage1 import make_loss
+from training.state import Run, epoch_rng, seed_everything, warmup_cosine
+
+__all__ = ["TILE_CELLS", "block_dropout", "lockstep", "nmp_from_base", "train_stage2"]
+
+TILE_CELLS = 128
+"""Tile side of the in-memory prior: the tile server's default (DESIGN §2)."""
+
+
+def lockstep(streams: Sequence[Sequence[FrameRef]], width: int) -> Iterator[list[FrameRef]]:
+    """Drive ``width`` streams side by side; a finished stream's slot takes the next waiting stream."""
+    waiting = deque(streams)
+    slots: list[Iterator[FrameRef]] = []
+    while waiting and len(slots) < width:
+        slots.append(iter(waiting.popleft()))
+    while slots:
+        step, alive = [], []
+        for it in slots:
+            ref = next(it, None)
+            while ref is None and waiting:
+                it = iter(waiting.popleft())
+                ref = next(it, None)
+            if ref is not None:
+                step.append(ref)
+                alive.append(it)
+        slots = alive
+        if step:
+            yield step
+
+
+def block_dropout(current: torch.Tensor, fraction: float, block: int, generator: torch.Generator) -> torch.Tensor:
+    """Zero a random ``fraction`` of ``block × block`` cell blocks of ``B×C×H×W`` features (a blinded view)."""
+    if fraction <= 0:
+        return current
+    b, _, h, w = current.shape
+    gh, gw = -(-h // block), -(-w // block)
+    keep = (torch.rand(b, 1, gh, gw, generator=generator) >= fraction).to(current.dtype)
+    keep = keep.repeat_interleave(block, dim=2).repeat_interleave(block, dim=3)[..., :h, :w]
+    return current * keep
+
+
+def nmp_from_base(config: ExperimentConfig, base: BaseModelSpec, base_model: NMPModel, *, init_decoder: bool) -> NMPModel:
+    """The stage-2 model: the base model's encoder (frozen) and, optionally, its decoder as the start."""
+    model = NMPModel(config.model.nmp_config(base, config.model.nmp_preset))
+    model.encoder.load_state_dict(base_model.encoder.state_dict(), strict=True)
+    if init_decoder:
+        model.decoder.load_state_dict(base_model.decoder.state_dict(), strict=True)
+    model.freeze_base_encoder()
+    return model
+
+
+def feature_folder(config: ExperimentConfig, base: str, data: str, part: str) -> Path:
+    return config.out_dir / "features" / base / data / part
+
+
+def train_stage2(config: ExperimentConfig, base: BaseModelSpec, *, progress: bool = True) -> Path:
+    """Train (or resume, or skip when finished) the NMP fusion on top of ``base``'s frozen encoder."""
+    spec = config.stage2
+    run = Run(config.run_dir(base.name, "stage2"), f"{base.name}-stage2")
+    if run.done:
+        run.log.info("stage 2 of %s already complete: %s", base.name, run.model_path)
+        return run.model_path
+    seed_everything(config.seed)
+    stage1 = load_checkpoint(config.run_dir(base.name, "stage1") / "model.pt")
+    weights = stage1.meta.extra["class_weight"]
+    model = nmp_from_base(config, base, stage1.model, init_decoder=spec.init_decoder_from_base)
+    dataset = SimDataset(config.data.path)
+    scenes = dataset.scenes("train")
+    t0 = time.perf_counter()
+    cache = FeatureCache.build(
+        feature_folder(config, base.name, config.data.name, "train"),
+        model,
+        dataset,
+        dataset.frames(scenes),
+        progress=progress,
+        desc=f"{base.name} encoding train frames",
+    )
+    run.log.info("feature cache of %d train frames ready in %.1f s", len(cache), time.perf_counter() - t0)
+    streams = dataset.streams(scenes)
+    map_id = dataset.map_id
+    cfg = model.config
+    prior = GlobalPrior(GridSpec(cfg.bev.resolution_m, TILE_CELLS, cfg.channels), cfg.bev)
+    loss_fn = make_loss(config.loss, weights)
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=spec.lr, weight_decay=spec.weight_decay)
+    steps_per_epoch = sum(1 for _ in lockstep(streams, spec.streams))
+    scheduler = warmup_cosine(optimizer, spec.warmup_steps, spec.epochs * steps_per_epoch)
+    start, history = run.resume(model, optimizer, scheduler)
+    run.log.info(
+        "stage 2 %s (%s): %d areas, %d frames, %d streams side by side, %d steps/epoch, %d epochs",
+        base.name,
+        config.model.nmp_preset,
+        len(streams),
+        len(cache),
+        spec.streams,
+        steps_per_epoch,
+        spec.epochs,
+    )
+    for epoch in range(start, spec.epochs):
+        rng = epoch_rng(config.seed, epoch, stream=2)
+        gen = torch.Generator().manual_seed(int(rng.integers(2**31)))
+        order = [streams[k] for k in rng.permutation(len(streams))]
+        prior.reset()
+        model.train()
+        t0 = time.perf_counter()
+        losses: dict[str, list[float]] = {"first": [], "later": []}
+        gates: list[float] = []
+        with bar(total=len(cache), desc=f"{base.name} stage 2 epoch {epoch + 1}/{spec.epochs}", enabled=progress) as pb:
+            for refs in lockstep(order, spec.streams):
+                poses = [cache.pose(r) for r in refs]
+                current = torch.from_numpy(np.stack([cache.features(r) for r in refs]).astype(np.float32))
+                current = block_dropout(current, spec.current_dropout, spec.dropout_block_cells, gen)
+                before = torch.from_numpy(np.stack([prior.read(map_id, p) for p in poses]))
+                gt = torch.from_numpy(np.stack([cache.gt(r) for r in refs]))
+                fused = model.fuse(current, before)
+                logits = model.decode(fused.prior_next)
+                per_frame = torch.stack([loss_fn(logits[i : i + 1], gt[i : i + 1]) for i in range(len(refs))])
+                loss = per_frame.mean()
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(params, spec.grad_clip)
+                optimizer.step()
+                scheduler.step()
+                after = fused.prior_next.detach().numpy()
+                for i, (ref, pose) in enumerate(zip(refs, poses)):
+                    prior.write(map_id, pose, after[i])
+                    losses["first" if ref.traversal == 0 else "later"].append(per_frame[i].item())
+                if fused.update_gate is not None:
+                    gates.append(fused.update_gate.detach().mean().item())
+                pb.update(len(refs))
+                pb.set_postfix(loss=f"{loss.item():.4f}", tiles=len(prior))
+        seconds = time.perf_counter() - t0
+        stats = {
+            "loss": float(np.mean(losses["first"] + losses["later"])),
+            "loss_first_traversal": float(np.mean(losses["first"])) if losses["first"] else None,
+            "loss_later_traversals": float(np.mean(losses["later"])) if losses["later"] else None,
+            "mean_update_gate": float(np.mean(gates)) if gates else None,
+            "prior_tiles": len(prior),
+            "seconds": round(seconds, 1),
+        }
+        history[str(epoch)] = stats
+        run.log.info("epoch %d/%d: %s", epoch + 1, spec.epochs, stats)
+        run.end_epoch(epoch, model, optimizer, scheduler, history)
+    meta = CheckpointMeta(
+        trained=True,
+        description=(
+            f"{base.name} base model + NMP ({config.model.nmp_preset}; stage 2 on a frozen encoder): "
+            f"{config.name} config, dataset {dataset.root.name}"
+        ),
+        extra={
+            "stage": 2,
+            "experiment": config.name,
+            "base": base.name,
+            "preset": config.model.nmp_preset,
+            "train_frames": len(cache),
+            "epochs": spec.epochs,
+            "class_weight": weights,
+            "history": history,
+        },
+    )
+    save_checkpoint(run.model_path, model.eval(), meta=meta)
+    run.log.info("stage 2 %s done: %s", base.name, run.model_path)
+    return run.model_path
