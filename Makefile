@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: demo test fleet lint clean
+.PHONY: demo test fleet lint clean reproduce reproduce-tiny
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -24,6 +24,16 @@ test: $(STAMP)
 
 fleet: $(STAMP)
 	$(BIN)/nmp-client fleet examples/straight-road/scene.json --vehicles 8 --out out/fleet
+
+# Issue 4 / paper Table 1 on our data: render the datasets, train both base models and their NMP fusion,
+# evaluate baseline vs +NMP, write results/full/ and ship model/checkpoints/*.pt + MODEL_CARD.md.
+# Resumable: rerun after an interruption and finished steps are skipped.
+reproduce: $(STAMP)
+	$(BIN)/nmp-train all --config configs/full.toml
+
+# The same pipeline at CI size (seconds), into out/train-tiny/.
+reproduce-tiny: $(STAMP)
+	$(BIN)/nmp-train all --config configs/tiny.toml
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -1,10 +1,14 @@
-"""Per-frame CPU latency of the base model vs base + NMP fusion at the default sizes; prints one line.
+"""Per-frame CPU latency of each base model vs base + NMP fusion on the same inputs (acceptance C4).
 
-    .venv/bin/python benchmarks/model_latency.py [--iters 10] [--threads N]
+    .venv/bin/python benchmarks/model_latency.py [--config configs/full.toml] [--iters 20] [--threads N]
 
-Default sizes: 6 cameras at 128×352, BEV 60 m × 30 m at 0.3 m (100×200 cells), C = 64.
-Both models share the same encoder and decoder architecture; the prior is a random one (a
-second traversal), so every fusion branch does real work.
+The architectures are the ones an experiment config trains and ships (default ``configs/full.toml``):
+6 cameras at the dataset's image size, BEV 60 m × 30 m at 0.3 m, the config's C and fusion sizes.
+For every base model, the baseline (encoder → decoder) and base + NMP (encoder → PE + C2P +
+ConvGRU → decoder) see the same images and the same random non-empty prior (a second traversal,
+so every fusion branch does real work).  The two are timed alternately, frame by frame, so a
+noisy neighbour slows both alike; the median of ``--iters`` frames is reported, after warm-up.
+Weights are fresh: latency does not depend on their values.
 """
 
 from __future__ import annotations
@@ -12,45 +16,68 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from pathlib import Path
 
 import torch
 
-from model import NMPConfig, NMPModel
+from model import NMPModel
 from model.testing import random_frame
+from training.config import load_config
+
+REPO = Path(__file__).resolve().parents[1]
 
 
-def median_ms(model: NMPModel, inputs: tuple[torch.Tensor, ...], prior: torch.Tensor, iters: int) -> float:
+def _frame_ms(model: NMPModel, inputs: tuple[torch.Tensor, ...], prior: torch.Tensor) -> float:
     images, intrinsics, sensor2ego = inputs
-    times = []
-    with torch.inference_mode():
-        for k in range(iters + 2):  # two warm-up frames
-            start = time.perf_counter()
-            model(images, intrinsics, sensor2ego, prior, image_size=(1600, 900))
-            if k >= 2:
-                times.append(time.perf_counter() - start)
-    return 1e3 * statistics.median(times)
+    start = time.perf_counter()
+    model(images, intrinsics, sensor2ego, prior, image_size=(images.shape[-1], images.shape[-2]))
+    return 1e3 * (time.perf_counter() - start)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--iters", type=int, default=10, help="timed frames per model (median reported)")
+    parser.add_argument("--config", type=Path, default=REPO / "configs" / "full.toml", help="experiment config")
+    parser.add_argument("--iters", type=int, default=20, help="timed frames per model (median reported)")
+    parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
+    parser.add_argument("--base", action="append", help="only these base models (names in the config)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    torch.manual_seed(0)
-    base = NMPModel(NMPConfig.preset("baseline")).eval()
-    nmp = NMPModel(NMPConfig.preset("nmp")).eval()
-    inputs = random_frame(1)
-    prior = torch.rand(1, *nmp.prior_shape) * 2 - 1
-    base_ms = median_ms(base, inputs, prior, args.iters)
-    nmp_ms = median_ms(nmp, inputs, prior, args.iters)
-    h, w = nmp.bev.shape
+    config = load_config(args.config)
+    gen = config.data.generate
+    image_hw = (gen.height, gen.width) if gen else (128, 352)
     print(
-        f"CPU x{torch.get_num_threads()} threads, 6x128x352 -> {h}x{w} BEV, C={nmp.config.channels}: "
-        f"base {base_ms:.1f} ms/frame, base+NMP {nmp_ms:.1f} ms/frame (fusion +{nmp_ms - base_ms:.1f} ms), "
-        f"median of {args.iters}"
+        f"CPU x{torch.get_num_threads()} threads, config {config.name}: 6x{image_hw[0]}x{image_hw[1]} images, "
+        f"C={config.model.channels}, fusion {config.model.nmp_preset}; median of {args.iters} frames"
     )
+    torch.manual_seed(0)
+    inputs = random_frame(1, image_hw=image_hw, original_size=(image_hw[1], image_hw[0]))
+    for base in config.bases:
+        if args.base and base.name not in args.base:
+            continue
+        baseline = NMPModel(config.model.nmp_config(base, "baseline")).eval()
+        nmp = NMPModel(config.model.nmp_config(base, config.model.nmp_preset)).eval()
+        prior = torch.rand(1, *nmp.prior_shape) * 2 - 1
+        times: dict[str, list[float]] = {"base": [], "nmp": [], "fusion": []}
+        current = torch.randn(1, *nmp.prior_shape)
+        with torch.inference_mode():
+            for k in range(args.warmup + args.iters):
+                b = _frame_ms(baseline, inputs, prior)
+                n = _frame_ms(nmp, inputs, prior)
+                t = time.perf_counter()
+                nmp.fuse(current, prior)
+                f = 1e3 * (time.perf_counter() - t)
+                if k >= args.warmup:
+                    times["base"].append(b)
+                    times["nmp"].append(n)
+                    times["fusion"].append(f)
+        base_ms, nmp_ms, fusion_ms = (statistics.median(times[k]) for k in ("base", "nmp", "fusion"))
+        print(
+            f"  {base.name:10s} ({base.encoder}): base {base_ms:7.1f} ms/frame, base+NMP {nmp_ms:7.1f} ms/frame, "
+            f"NMP adds {nmp_ms - base_ms:+6.1f} ms ({100 * (nmp_ms - base_ms) / base_ms:+.1f} %); "
+            f"fusion alone {fusion_ms:.1f} ms ({100 * fusion_ms / base_ms:.1f} % of base)"
+        )
 
 
 if __name__ == "__main__":

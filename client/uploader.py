@@ -79,7 +79,8 @@ class Uploader:
         self.max_backoff_s = max_backoff_s
         self.observations: dict[int, Observation] = {}
         self.stats = UploadStats()
-        self._wake = asyncio.Event()
+        self._wake = asyncio.Event()  # a frame submitted work
+        self._stop = asyncio.Event()  # close() was called
         self._task: asyncio.Task | None = None
         self._closing = False
         self._outage = False
@@ -117,27 +118,29 @@ class Uploader:
 
     async def _run(self) -> None:
         while not self._closing:
-            await self._nap(self.flush_interval_s)  # woken early by submit()
-            await self._nap(self.flush_interval_s)  # then let a few frames coalesce
+            await self._nap(self.flush_interval_s, self._wake)  # until a frame submits (or a timeout)
+            self._wake.clear()
+            await self._nap(self.flush_interval_s, self._stop)  # let a few more frames coalesce
             while self.cache.dirty_tiles() and not self._closing:
                 if not await self.flush_once():
-                    await self._nap(self._backoff)
+                    await self._nap(self._backoff, self._stop)
                     break
 
-    async def _nap(self, seconds: float) -> None:
-        """Sleep up to ``seconds``; ``submit`` and ``close`` cut it short."""
+    @staticmethod
+    async def _nap(seconds: float, event: asyncio.Event) -> None:
+        """Sleep up to ``seconds``, or until ``event`` is set."""
         # asyncio.timeout rather than wait_for: on 3.11, wait_for can swallow a cancellation.
         try:
             async with asyncio.timeout(seconds):
-                await self._wake.wait()
+                await event.wait()
         except TimeoutError:
             pass
-        self._wake.clear()
 
     async def close(self, *, drain_timeout_s: float = 30.0) -> bool:
         """Stop the loop after trying to commit everything; True if nothing is left pending."""
         if self._task is not None:
             self._closing = True
+            self._stop.set()
             self._wake.set()
             await self._task  # it finishes its current request, then sees _closing
             self._task = None

@@ -64,6 +64,7 @@ class NMPConfig(BaseModel):
     c2p_dim: int = Field(64, ge=1, description="C2P projection width (paper: 256)")
     c2p_heads: int = Field(8, ge=1)
     c2p_window: int = Field(10, ge=1, description="C2P window side in cells (10 = 3 m at 0.3 m)")
+    gru_separable: bool = Field(False, description="depthwise-separable 3×3 convolutions in the ConvGRU (cheaper)")
     decoder_channels: int = Field(16, ge=1, description="decoder width at the 2H×2W GT resolution")
 
     @field_validator("encoder_kwargs")
@@ -148,6 +149,7 @@ class NMPModel(nn.Module):
             c2p_dim=cfg.c2p_dim,
             c2p_heads=cfg.c2p_heads,
             c2p_window=cfg.c2p_window,
+            gru_separable=cfg.gru_separable,
         )
         self.decoder = MapDecoder(
             in_channels=cfg.channels, num_classes=len(CLASSES), upsampled_channels=cfg.decoder_channels

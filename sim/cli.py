@@ -2,7 +2,7 @@
 
 Subcommands::
 
-    nmp-sim dataset --world procedural[:SEED] | sumo:NET.xml | berlin | WORLD.json --out DIR ...
+    nmp-sim dataset --world procedural[:SEED] | sumo:NET.xml | berlin | WORLD.json --out DIR [--workers N] ...
     nmp-sim example --out examples/straight-road
     nmp-sim draw-map WORLD.json out.png
     nmp-sim draw-frame SCENE.json --frame K out.png        (the six cameras as one grid)
@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -90,10 +91,15 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
         pose_noise_deg=args.pose_noise_deg,
         **({"weather_mix": mix} if mix else {}),
     )
-    manifest = write_dataset(world, args.out, config, progress=not args.quiet)
+    if args.workers is not None and args.workers < 1:
+        raise CliError(f"--workers {args.workers}: need at least 1")
+    start = time.perf_counter()
+    manifest = write_dataset(world, args.out, config, progress=not args.quiet, workers=args.workers)
+    seconds = time.perf_counter() - start
     print(
         f"{args.out}: {manifest['scenes']} scenes, {manifest['frames']} frames, "
-        f"{manifest['km_driven']} km, weather {manifest['weather_frames']}"
+        f"{manifest['km_driven']} km, weather {manifest['weather_frames']}; "
+        f"{seconds:.0f} s, {manifest['frames'] / seconds:.2f} frames/s"
     )
     return 0
 
@@ -186,6 +192,12 @@ def _parser() -> argparse.ArgumentParser:
         help="relative frequencies of the four weathers (default 0.5 0.2 0.2 0.1)",
     )
     d.add_argument("--seed", type=int, default=0)
+    d.add_argument(
+        "--workers",
+        type=int,
+        help="render processes, one area at a time each (default: the CPUs available, at most 4); "
+        "the output is the same for any number",
+    )
     d.add_argument("--quiet", action="store_true", help="no progress bar")
     d.set_defaults(run=_cmd_dataset)
 

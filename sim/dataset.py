@@ -23,10 +23,15 @@ from __future__ import annotations
 
 import json
 import math
+import multiprocessing
+import os
+import queue
 from collections import Counter, defaultdict
 from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from PIL import Image
@@ -48,9 +53,13 @@ from sim.drive import (
 )
 from sim.gt import GT_BEV, GtRasterizer
 from sim.render import Renderer, Vehicle
+from sim.texture import WorldTexture
 from sim.world import World
 
-__all__ = ["Area", "DatasetConfig", "SplitLine", "plan_areas", "write_dataset", "write_scene"]
+__all__ = ["Area", "DatasetConfig", "SplitLine", "default_workers", "plan_areas", "write_dataset", "write_scene"]
+
+if TYPE_CHECKING:
+    from multiprocessing.queues import Queue
 
 MANIFEST_VERSION = 1
 
@@ -274,37 +283,138 @@ def write_scene(
     return scene
 
 
-def write_dataset(world: World, out: Path, config: DatasetConfig = DatasetConfig(), *, progress: bool = True) -> dict:
-    """Plan and render a whole dataset into ``out``; returns the manifest (also written to ``manifest.json``)."""
+def default_workers() -> int:
+    """Worker processes for :func:`write_dataset`: the CPUs this process may use, at most 4."""
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cpus = os.cpu_count() or 1
+    return max(1, min(cpus, 4))
+
+
+def write_dataset(
+    world: World,
+    out: Path,
+    config: DatasetConfig = DatasetConfig(),
+    *,
+    progress: bool = True,
+    workers: int | None = None,
+) -> dict:
+    """Plan and render a whole dataset into ``out``; returns the manifest (also written to ``manifest.json``).
+
+    ``workers`` processes (default :func:`default_workers`; 1 renders in this process) take one area
+    each at a time, so a worker's texture cache stays warm over that area's traversals.  Every scene
+    is a function of the world, the config and its traversal only, and the parent merges the records
+    in area order: the dataset is byte-identical whatever the number of workers.
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(config.seed)
     areas, split = plan_areas(world, config, rng)
-    by_id = {a.area_id: a for a in areas}
-    max_lanes = max(e.lanes for e in world.edges)
     schedule = traversal_schedule(
         [a.area_id for a in areas],
         config.traversals,
         rng,
         days=config.days,
         weather_mix=config.weather_mix,
-        max_lanes=max_lanes,
+        max_lanes=max(e.lanes for e in world.edges),
     )
     world.save(out / "world.json")
-    cameras = nuscenes_rig(config.height, config.width)
-    renderer = Renderer(world, cameras, supersample=config.supersample, seed=config.seed)
-    gt = GtRasterizer(world)
-    frames_per_scene = int(math.floor(config.scene_seconds * config.hz + 1e-9))
-    records = []
-    bar = tqdm(total=len(schedule) * frames_per_scene, unit="frame", desc="rendering", disable=not progress)
     # Render area by area (the texture cache then stays warm); the schedule only sets the timestamps.
-    for tr in sorted(schedule, key=lambda tr: (tr.area, tr.start_time)):
-        records.append(_write_traversal(out, world, by_id[tr.area], tr, config, renderer, gt, bar))
-    bar.close()
+    tasks = [
+        (area, sorted((tr for tr in schedule if tr.area == area.area_id), key=lambda tr: tr.start_time))
+        for area in areas
+    ]
+    workers = min(default_workers() if workers is None else max(1, workers), len(tasks))
+    frames_per_scene = int(math.floor(config.scene_seconds * config.hz + 1e-9))
+    bar = tqdm(total=len(schedule) * frames_per_scene, unit="frame", desc="rendering", disable=not progress)
+    try:
+        if workers == 1:
+            worker = _AreaWorker(world, out, config, on_scene=bar.update)
+            per_area = [worker.render_area(area, trs) for area, trs in tasks]
+        else:
+            per_area = _render_in_pool(world, out, config, tasks, workers, bar)
+    finally:
+        bar.close()
+    records = [r for area_records in per_area for r in area_records]
     manifest = _manifest(world, config, areas, split, records)
     _write_splits(out, areas, split, records)
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
     return manifest
+
+
+class _AreaWorker:
+    """Renders areas of one world; holds the renderer (and so its texture cache) between them."""
+
+    def __init__(
+        self, world: World, out: Path, config: DatasetConfig, on_scene: Callable[[int], object] | None = None
+    ) -> None:
+        self.world, self.out, self.config, self.on_scene = world, out, config, on_scene
+        cameras = nuscenes_rig(config.height, config.width)
+        # An area's drives sweep ~60 tiles of 32 m; keep a few areas' worth so a traversal never
+        # evicts the tiles the next one starts on (LRU over a sequential sweep would).
+        texture = WorldTexture(world, seed=config.seed, cache_tiles=192)
+        self.renderer = Renderer(world, cameras, supersample=config.supersample, seed=config.seed, texture=texture)
+        self.gt = GtRasterizer(world)
+
+    def render_area(self, area: Area, traversals: Sequence[Traversal]) -> list[dict]:
+        records = []
+        for tr in traversals:
+            records.append(_write_traversal(self.out, self.world, area, tr, self.config, self.renderer, self.gt))
+            if self.on_scene is not None:
+                self.on_scene(records[-1]["frames"])
+        return records
+
+
+# Worker-process state, set once per process by _init_worker (the world is pickled once per worker).
+_WORKER: _AreaWorker | None = None
+
+
+def _init_worker(world: World, out: Path, config: DatasetConfig, done: Queue[int]) -> None:
+    global _WORKER
+    _WORKER = _AreaWorker(world, out, config, on_scene=done.put)
+
+
+def _render_area_in_worker(area: Area, traversals: list[Traversal]) -> list[dict]:
+    assert _WORKER is not None, "_init_worker did not run"
+    return _WORKER.render_area(area, traversals)
+
+
+def _render_in_pool(
+    world: World,
+    out: Path,
+    config: DatasetConfig,
+    tasks: list[tuple[Area, list[Traversal]]],
+    workers: int,
+    bar: tqdm,
+) -> list[list[dict]]:
+    """Render ``tasks`` (one per area) in ``workers`` spawned processes; results in task order."""
+    ctx = multiprocessing.get_context("spawn")  # fork is unsafe with threads (tqdm, torch) in the parent
+    done = ctx.Queue()  # frames of every finished scene, for the progress bar
+
+    def drain() -> None:
+        while True:
+            try:
+                bar.update(done.get_nowait())
+            except queue.Empty:
+                return
+
+    with ProcessPoolExecutor(
+        workers, mp_context=ctx, initializer=_init_worker, initargs=(world, out, config, done)
+    ) as pool:
+        futures = [pool.submit(_render_area_in_worker, area, trs) for area, trs in tasks]
+        try:
+            pending = set(futures)
+            while pending:
+                finished, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+                drain()
+                for f in finished:
+                    f.result()  # raise a worker's error now, not after every other area has rendered
+        except BaseException:
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+    drain()
+    return [f.result() for f in futures]
 
 
 def _write_traversal(
@@ -315,7 +425,6 @@ def _write_traversal(
     config: DatasetConfig,
     renderer: Renderer,
     gt: GtRasterizer,
-    bar: tqdm,
 ) -> dict:
     rng = np.random.default_rng(tr.seed)
     path: RoutePath = route_path(world, area.edges, tr.lane)
@@ -331,21 +440,15 @@ def _write_traversal(
     )
     traffic = make_traffic(world, rng, path, tr.lane, log, moving=config.moving_vehicles, parked=config.parked_vehicles)
     scene_id = f"{area.area_id}-t{tr.index:02d}"
-    folder = out / "scenes" / scene_id
-
-    def counted(t: float) -> list[Vehicle]:
-        bar.update(1)
-        return traffic(t)
-
     write_scene(
-        folder,
+        out / "scenes" / scene_id,
         world,
         log.poses,
         scene_id=scene_id,
         weather=tr.weather,
         times=log.times,
         recorded=log.recorded,
-        traffic=counted,
+        traffic=traffic,
         t0=tr.start_time,
         hz=config.hz,
         seed=tr.seed,

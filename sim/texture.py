@@ -42,10 +42,7 @@ _PALETTE = np.array(
 _PALETTE_U8 = _PALETTE.astype(np.uint8)
 _GRAIN_U8 = np.array([10, 9, 5, 12, 8], dtype=np.uint8)  # per-texel noise σ per material (0–255)
 # 256-entry lookup tables (material id → R, G, B, mirror, grain) for ``Image.point``.
-_LUTS = [
-    [int(v) for v in np.pad(channel, (0, 256 - len(channel)))]
-    for channel in (*_PALETTE_U8.T, _GRAIN_U8)
-]
+_LUTS = [[int(v) for v in np.pad(channel, (0, 256 - len(channel)))] for channel in (*_PALETTE_U8.T, _GRAIN_U8)]
 
 LANE_PAINT_M = 0.15
 CURB_M = 0.3

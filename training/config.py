@@ -55,6 +55,7 @@ class GenerateSpec(_Strict):
     height: int = Field(128, gt=0)
     width: int = Field(352, gt=0)
     seed: int = 0
+    workers: int | None = Field(None, ge=1, description="render processes (None: nmp-sim's default)")
 
     def argv(self, out: Path) -> list[str]:
         """The equivalent ``nmp-sim dataset`` command line (recorded in logs and the model card)."""
@@ -86,6 +87,7 @@ class GenerateSpec(_Strict):
             str(self.width),
             "--seed",
             str(self.seed),
+            *(["--workers", str(self.workers)] if self.workers else []),
             "--quiet",
         ]
 
@@ -119,6 +121,7 @@ class ModelSpec(_Strict):
     c2p_dim: int = 64
     c2p_heads: int = 8
     c2p_window: int = 10
+    gru_separable: bool = False
     bev_x_range: tuple[float, float] = (-30.0, 30.0)
     bev_y_range: tuple[float, float] = (-15.0, 15.0)
     resolution_m: float = 0.3
@@ -136,6 +139,7 @@ class ModelSpec(_Strict):
             c2p_dim=self.c2p_dim,
             c2p_heads=self.c2p_heads,
             c2p_window=self.c2p_window,
+            gru_separable=self.gru_separable,
             bev=BevSpec(self.bev_x_range, self.bev_y_range, self.resolution_m),
         )
 
@@ -196,7 +200,8 @@ class ExperimentConfig(_Strict):
     name: str = Field(pattern=r"^[a-z0-9][a-z0-9._-]*$")
     seed: int = 0
     threads: int | None = Field(None, ge=1, description="torch intra-op threads (None: torch's default)")
-    out_dir: Path = Field(description="runs, logs, features and results")
+    out_dir: Path = Field(description="runs, logs and feature caches")
+    results_dir: Path = Field(description="metrics, tables and plots (default <out_dir>/results)")
     ship_dir: Path | None = Field(None, description="copy the trained checkpoints here (model/checkpoints for full)")
     data: DataSpec
     model: ModelSpec = Field(default_factory=ModelSpec)
@@ -205,6 +210,13 @@ class ExperimentConfig(_Strict):
     stage1: Stage1Spec = Field(default_factory=Stage1Spec)
     stage2: Stage2Spec = Field(default_factory=Stage2Spec)
     eval: EvalSpec = Field(default_factory=EvalSpec)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _default_results_dir(cls, raw: Any) -> Any:
+        if isinstance(raw, dict) and raw.get("results_dir") is None and raw.get("out_dir") is not None:
+            raw = {**raw, "results_dir": Path(raw["out_dir"]) / "results"}
+        return raw
 
     @model_validator(mode="after")
     def _check(self) -> ExperimentConfig:
@@ -223,10 +235,6 @@ class ExperimentConfig(_Strict):
             if b.name == name:
                 return b
         raise KeyError(f"no base model {name!r} in config {self.name!r}; have {[b.name for b in self.bases]}")
-
-    @property
-    def results_dir(self) -> Path:
-        return self.out_dir / "results"
 
     def run_dir(self, base: str, stage: str) -> Path:
         return self.out_dir / "runs" / f"{base}-{stage}"

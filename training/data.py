@@ -111,6 +111,14 @@ class SimDataset:
             by_area.setdefault(self.record(rel)["area"], []).append(rel)
         return [self.frames(rels) for _, rels in sorted(by_area.items())]
 
+    def gt(self, ref: FrameRef) -> np.ndarray:
+        """``3×2H×2W`` bool GT masks of a frame (no images loaded)."""
+        loaded = self.scene(ref.scene)
+        path = loaded.gt_path(loaded.scene.frames[ref.index])
+        if path is None:
+            raise ValueError(f"{loaded.root / 'scene.json'}: frames[{ref.index}] has no GT; training needs it")
+        return load_gt(path)
+
     @cached_property
     def image_hw(self) -> tuple[int, int]:
         cam = self.scene(self.scenes("chronological")[0]).scene.cameras[0]
@@ -131,20 +139,19 @@ def load_frame(dataset: SimDataset, ref: FrameRef, *, image_hw: tuple[int, int] 
     frame = loaded.scene.frames[ref.index]
     cams = loaded.scene.cameras
     images = np.stack([_load_rgb(loaded.image_path(frame, c.name), image_hw) for c in cams])
-    gt_path = loaded.gt_path(frame)
-    if gt_path is None:
-        raise ValueError(f"{loaded.root / 'scene.json'}: frames[{ref.index}] has no GT; training needs it")
     return FrameInputs(
         images=torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0),
         intrinsics=torch.tensor([c.intrinsics for c in cams], dtype=torch.float32),
         sensor2ego=torch.tensor([c.sensor2ego for c in cams], dtype=torch.float32),
         image_size=torch.tensor([[c.width, c.height] for c in cams], dtype=torch.float32),
-        gt=load_gt(gt_path),
+        gt=dataset.gt(ref),
         pose=frame.pose(),
     )
 
 
-def collate(frames: Sequence[FrameInputs]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def collate(
+    frames: Sequence[FrameInputs],
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Stack frames into ``(images, intrinsics, sensor2ego, image_size, gt)`` with a batch dimension."""
     return (
         torch.stack([f.images for f in frames]),

@@ -19,11 +19,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from contract.geometry import Pose
 from model import NMPModel
 from training.data import FrameRef, SimDataset, batches, collate, load_frame
+from training.progress import bar
 
 __all__ = ["FeatureCache", "encoder_digest"]
 
@@ -103,7 +103,7 @@ class FeatureCache:
         poses = np.zeros((len(refs), 3), dtype=np.float64)
         was_training = model.training
         model.eval()
-        bar = tqdm(total=len(refs), desc=desc, unit="frame", disable=not progress)
+        pb = bar(total=len(refs), desc=desc, enabled=progress)
         k = 0
         with torch.inference_mode():
             for chunk in batches(list(refs), batch_size):
@@ -115,8 +115,8 @@ class FeatureCache:
                 gt[k : k + n] = np.packbits(masks.numpy().reshape(n, -1), axis=1)
                 poses[k : k + n] = [(f.pose.x, f.pose.y, f.pose.yaw) for f in inputs]
                 k += n
-                bar.update(n)
-        bar.close()
+                pb.update(n)
+        pb.close()
         model.train(was_training)
         feats.flush()
         del feats

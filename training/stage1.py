@@ -27,7 +27,7 @@ def class_weights(dataset: SimDataset, refs: Sequence[FrameRef], spec: LossSpec,
     on = np.zeros(len(CLASSES))
     total = 0
     for k in picks:
-        gt = load_frame(dataset, refs[k]).gt
+        gt = dataset.gt(refs[k])
         on += gt.reshape(len(CLASSES), -1).sum(axis=1)
         total += gt[0].size
     freq = np.maximum(on / max(total, 1), 1e-4)

@@ -67,7 +67,9 @@ def block_dropout(current: torch.Tensor, fraction: float, block: int, generator:
     return current * keep
 
 
-def nmp_from_base(config: ExperimentConfig, base: BaseModelSpec, base_model: NMPModel, *, init_decoder: bool) -> NMPModel:
+def nmp_from_base(
+    config: ExperimentConfig, base: BaseModelSpec, base_model: NMPModel, *, init_decoder: bool
+) -> NMPModel:
     """The stage-2 model: the base model's encoder (frozen) and, optionally, its decoder as the start."""
     model = NMPModel(config.model.nmp_config(base, config.model.nmp_preset))
     model.encoder.load_state_dict(base_model.encoder.state_dict(), strict=True)

@@ -117,7 +117,9 @@ class LSSEncoder(BevEncoder):
         self.context_channels = context_channels
         self.z_range_m = (float(z_range_m[0]), float(z_range_m[1]))
         self.register_buffer(
-            "depths", depth_bin_centres((float(depth_range_m[0]), float(depth_range_m[1])), depth_bins), persistent=False
+            "depths",
+            depth_bin_centres((float(depth_range_m[0]), float(depth_range_m[1])), depth_bins),
+            persistent=False,
         )
         self.backbone = ImageBackbone(
             widths=backbone_widths,
@@ -160,7 +162,12 @@ class LSSEncoder(BevEncoder):
         row = torch.floor((points[..., 1] - y0) / r).long()
         z = points[..., 2]
         keep = (
-            (col >= 0) & (col < width) & (row >= 0) & (row < height) & (z >= self.z_range_m[0]) & (z < self.z_range_m[1])
+            (col >= 0)
+            & (col < width)
+            & (row >= 0)
+            & (row < height)
+            & (z >= self.z_range_m[0])
+            & (z < self.z_range_m[1])
         )
         batch = torch.arange(b, device=points.device).view(b, 1, 1, 1, 1).expand_as(col)
         index = ((batch * height + row) * width + col)[keep]  # M flat cell indices

@@ -5,6 +5,10 @@
     p̃_t = tanh(Conv([r_t ⊙ p_{t-1}, o'], w_h)) candidate
     p_t = (1 − z_t) ⊙ p_{t-1} + z_t ⊙ p̃_t
 
+``separable=True`` factorises each 3×3 convolution into a depthwise 3×3 and a pointwise 1×1
+(MobileNet-style): the same receptive field at about a sixth of the multiply-adds for C = 64,
+which is what keeps the fusion a small fraction of a CPU-sized base model (benchmarks/model_latency.py).
+
 Bounded state: ``p̃_t ∈ (−1, 1)`` and ``p_t`` is a convex blend, so ``|p_t| ≤ max(|p_{t-1}|, 1)``;
 starting from the empty prior (zeros) the prior stays in ``[−1, 1]``, well inside float16 tiles.
 """
@@ -28,26 +32,37 @@ class ConvGRUOutput(NamedTuple):
     """``B×C×H×W`` ``z_t`` in ``(0, 1)``: 0 keeps the prior, 1 takes the candidate (for visualisation)."""
 
 
+def _gate_conv(in_channels: int, out_channels: int, kernel_size: int, separable: bool) -> nn.Module:
+    if not separable:
+        return nn.Conv2d(in_channels, out_channels, kernel_size, padding=kernel_size // 2)
+    return nn.Sequential(
+        nn.Conv2d(in_channels, in_channels, kernel_size, padding=kernel_size // 2, groups=in_channels, bias=False),
+        nn.Conv2d(in_channels, out_channels, 1),
+    )
+
+
 class ConvGRU(nn.Module):
     """ConvGRU cell with hidden state = prior ``p_{t-1}`` and input = refined current features ``o'``.
 
     Args:
         channels: ``C`` of both the input and the hidden state.
         kernel_size: side of the gate and candidate convolutions (paper: 3).
+        separable: depthwise ``k×k`` + pointwise ``1×1`` instead of full ``k×k`` convolutions.
     """
 
-    def __init__(self, *, channels: int, kernel_size: int = 3) -> None:
+    def __init__(self, *, channels: int, kernel_size: int = 3, separable: bool = False) -> None:
         super().__init__()
-        pad = kernel_size // 2
-        self.conv_z = nn.Conv2d(2 * channels, channels, kernel_size, padding=pad)
-        self.conv_r = nn.Conv2d(2 * channels, channels, kernel_size, padding=pad)
-        self.conv_h = nn.Conv2d(2 * channels, channels, kernel_size, padding=pad)
+        self.conv_z = _gate_conv(2 * channels, channels, kernel_size, separable)
+        self.conv_r = _gate_conv(2 * channels, channels, kernel_size, separable)
+        self.conv_h = _gate_conv(2 * channels, channels, kernel_size, separable)
         self._init_weights()
 
     def _init_weights(self) -> None:
         self.apply(init_weights)
-        for conv in (self.conv_z, self.conv_r, self.conv_h):  # gates are sigmoid/tanh, not ReLU
-            nn.init.xavier_uniform_(conv.weight)
+        for gate in (self.conv_z, self.conv_r, self.conv_h):  # gates are sigmoid/tanh, not ReLU
+            for conv in gate.modules():
+                if isinstance(conv, nn.Conv2d) and conv.groups == 1:
+                    nn.init.xavier_uniform_(conv.weight)
 
     def forward(
         self,

@@ -52,6 +52,7 @@ class PriorFusion(nn.Module):
         update: how ``p_t`` is formed from ``o'`` and ``p_{t-1}`` (see module docstring).
         ma_alpha: ``α`` of the moving average.
         c2p_dim, c2p_heads, c2p_window: see :class:`C2PAttention`.
+        gru_separable: depthwise-separable ConvGRU convolutions (see :class:`ConvGRU`).
     """
 
     def __init__(
@@ -67,6 +68,7 @@ class PriorFusion(nn.Module):
         c2p_dim: int = 64,
         c2p_heads: int = 8,
         c2p_window: int = 10,
+        gru_separable: bool = False,
     ) -> None:
         super().__init__()
         if update not in ("gru", "moving_average", "none"):
@@ -80,7 +82,7 @@ class PriorFusion(nn.Module):
         self.c2p = (
             C2PAttention(channels=channels, dim=c2p_dim, num_heads=c2p_heads, window=c2p_window) if use_c2p else None
         )
-        self.gru = ConvGRU(channels=channels) if update == "gru" else None
+        self.gru = ConvGRU(channels=channels, separable=gru_separable) if update == "gru" else None
         self.moving_average = MovingAverageFusion(ma_alpha) if update == "moving_average" else None
 
     def forward(self, current: Tensor, prior: Tensor) -> FusionOutput:

@@ -109,3 +109,14 @@ def test_prior_fusion_rejects_unused_positional_embeddings_and_bad_priors() -> N
     fusion = PriorFusion(channels=4, height=10, width=10)
     with pytest.raises(ValueError, match="shape"):
         fusion(torch.zeros(1, 4, 10, 10), torch.zeros(1, 4, 10, 9))
+
+
+def test_separable_convgru_is_bounded_cheaper_and_trains() -> None:
+    full, separable = ConvGRU(channels=16), ConvGRU(channels=16, separable=True)
+    count = lambda m: sum(p.numel() for p in m.parameters())  # noqa: E731
+    assert count(separable) < count(full) / 4
+    x, h = 100 * torch.randn(2, 16, 6, 7), torch.rand(2, 16, 6, 7) * 2 - 1
+    out = separable(x, h, pos_x=torch.randn(1, 16, 6, 7), pos_h=torch.randn(1, 16, 6, 7))
+    assert out.hidden.shape == h.shape and out.hidden.abs().max() <= 1.0
+    (out.hidden.sum() + out.update_gate.sum()).backward()
+    _assert_all_parameters_have_gradients(separable)

@@ -1,4 +1,8 @@
+import hashlib
 import json
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -70,9 +74,15 @@ def test_world_too_small_is_a_clear_error():
         plan_areas(straight_road(), DatasetConfig(areas=2, traversals=2), np.random.default_rng(0))
 
 
-def test_cli_bad_scene_exits_2_with_message(tmp_path, capsys, dataset: Path):
+def _scene_copy(dataset: Path, tmp_path: Path) -> Path:
+    """A private copy of the first training scene, to break without touching the shared dataset."""
     scene = dataset / json.loads((dataset / "splits.json").read_text())["train"][0]
-    broken = tmp_path / "scene.json"
+    return shutil.copytree(scene.parent, tmp_path / "scene") / "scene.json"
+
+
+def test_cli_bad_scene_exits_2_with_message(tmp_path, capsys, dataset: Path):
+    scene = _scene_copy(dataset, tmp_path)
+    broken = tmp_path / "scene" / "nan.json"
     doc = json.loads(scene.read_text())
     doc["frames"][0]["ego2global"][0][3] = "NaN"
     broken.write_text(json.dumps(doc).replace('"NaN"', "NaN"))
@@ -83,7 +93,57 @@ def test_cli_bad_scene_exits_2_with_message(tmp_path, capsys, dataset: Path):
     assert main(["draw-frame", str(scene), str(tmp_path / "y.png")]) == 0
     (scene.parent / load_scene(scene).scene.frames[0].images["CAM_BACK"]).unlink()
     assert main(["draw-frame", str(scene), str(tmp_path / "z.png")]) == 2
-    assert "frames[0].images.CAM_BACK" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "frames[0].images.CAM_BACK" in err and str(scene) in err and "Traceback" not in err
+
+
+def test_cli_bad_inputs_in_a_real_process(tmp_path, dataset: Path):
+    """B5 through ``python -m sim.cli``: a corrupt net.xml, a missing image, a NaN pose: one line, exit 2."""
+    net = tmp_path / "cut.net.xml"
+    net.write_text('<net version="1.20">\n  <edge id="e1" from="A" to="B">\n    <lane id="e1_0" index="0" ')
+    scene = _scene_copy(dataset, tmp_path)
+    doc = json.loads(scene.read_text())
+    (scene.parent / doc["frames"][1]["images"]["CAM_FRONT"]).unlink()
+    nan_pose = scene.parent / "nan.json"
+    doc["frames"][0]["ego2global"][1][3] = "NaN"
+    nan_pose.write_text(json.dumps(doc).replace('"NaN"', "NaN"))
+    cases = [
+        (["dataset", "--world", f"sumo:{net}", "--out", str(tmp_path / "ds"), "--quiet"], [str(net), "line 3"]),
+        (["draw-map", f"sumo:{net}", str(tmp_path / "map.png")], [str(net), "not well-formed XML"]),
+        (["draw-frame", str(scene), str(tmp_path / "f.png")], [str(scene), "frames[1].images.CAM_FRONT"]),
+        (["draw-gt", str(nan_pose), str(tmp_path / "g.png")], [str(nan_pose), "frames[0].ego2global"]),
+    ]
+    for args, expected in cases:
+        proc = subprocess.run([sys.executable, "-m", "sim.cli", *args], capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 2, (args, proc.stderr)
+        assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+        assert all(e in proc.stderr for e in expected), (expected, proc.stderr)
+
+
+def _tree_digest(root: Path) -> dict[str, str]:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*"))
+            if p.is_file()}
+
+
+def test_workers_give_byte_identical_output(tmp_path, dataset: Path):
+    """Two worker processes write exactly what one process writes (the fixture: ``workers=1``)."""
+    out = tmp_path / "two"
+    write_dataset(straight_road(), out, SMALL, progress=False, workers=2)
+    assert _tree_digest(out) == _tree_digest(dataset)
+
+
+def test_generated_scene_replays_with_nmp_client(tmp_path, dataset: Path):
+    """B4: one scene schema for both: ``nmp-client replay`` runs a generated scene and scores it against its GT."""
+    splits = json.loads((dataset / "splits.json").read_text())
+    scene = dataset / splits["test_prior"][0]
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "client.cli", "replay", str(scene), "--out", str(out), "--store", str(tmp_path / "store"),
+           "--no-pictures"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == len(load_scene(scene).scene.frames)
+    assert {"iou_divider", "iou_crossing", "iou_boundary", "miou"} <= set(summary["metrics"])
 
 
 def test_cli_draw_gt_and_map(tmp_path, dataset: Path):

@@ -1,0 +1,75 @@
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from contract.geometry import BevSpec, GridSpec, Pose, read_prior
+from training.config import ConfigError, load_config
+from training.data import FrameRef
+from training.prior import GlobalPrior
+from training.stage2 import block_dropout, lockstep
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _refs(area: str, n: int) -> list[FrameRef]:
+    return [FrameRef(f"{area}.json", k, area, 0, "clear", float(k)) for k in range(n)]
+
+
+def test_lockstep_drives_streams_side_by_side_and_refills_slots() -> None:
+    a, b, c = _refs("a", 3), _refs("b", 1), _refs("c", 2)
+    steps = list(lockstep([a, b, c], width=2))
+    assert [[r.area for r in s] for s in steps] == [["a", "b"], ["a", "c"], ["a", "c"]]
+    assert sum(len(s) for s in steps) == 6
+    # Within each stream the order is kept.
+    assert [r.index for s in steps for r in s if r.area == "a"] == [0, 1, 2]
+
+
+def test_block_dropout_zeroes_whole_blocks() -> None:
+    x = torch.ones(2, 3, 20, 30)
+    out = block_dropout(x, 0.5, 10, torch.Generator().manual_seed(0))
+    blocks = out[:, 0].reshape(2, 2, 10, 3, 10).permute(0, 1, 3, 2, 4).reshape(2, 6, 100)
+    assert set(blocks.mean(dim=-1).unique().tolist()) <= {0.0, 1.0}  # each block all kept or all zero
+    assert 0 < out.mean() < 1
+    assert torch.equal(block_dropout(x, 0.0, 10, torch.Generator()), x)
+
+
+def test_global_prior_round_trip_and_reset() -> None:
+    bev = BevSpec((-6.0, 6.0), (-3.0, 3.0), 0.3)
+    grid = GridSpec(0.3, 16, 4)
+    prior = GlobalPrior(grid, bev)
+    pose = Pose(10.0, -5.0, 0.3)
+    assert not prior.read("m", pose).any()  # empty prior
+    feats = np.random.default_rng(0).uniform(-1, 1, (4, *bev.shape)).astype(np.float32)
+    prior.write("m", pose, feats)
+    back = prior.read("m", pose)
+    inner = np.s_[:, 2:-2, 2:-2]  # bilinear read of a rotated write: compare away from the edges
+    assert np.abs(back[inner] - feats[inner]).mean() < 0.35
+    assert np.corrcoef(back[inner].ravel(), feats[inner].ravel())[0, 1] > 0.8
+    assert not prior.read("other-map", pose).any()  # maps do not share tiles
+    # The same geometry as the client: read_prior over the stored tiles gives the same array.
+    tiles = {k: t for (m, k), t in prior._tiles.items() if m == "m"}
+    np.testing.assert_array_equal(read_prior(tiles, pose, bev, grid), back)
+    prior.reset()
+    assert len(prior) == 0 and not prior.read("m", pose).any()
+
+
+def test_the_shipped_configs_load() -> None:
+    for name in ("tiny", "full"):
+        config = load_config(REPO / "configs" / f"{name}.toml")
+        assert {b.encoder for b in config.bases} == {"geometric", "lss"}
+
+
+def test_config_errors_name_the_key(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text((REPO / "configs" / "tiny.toml").read_text().replace("[stage1]", "[stage1]\nepochz = 3"))
+    with pytest.raises(ConfigError, match="stage1.epochz"):
+        load_config(bad)
+    bad.write_text("name = 'x'\nout_dir = 'o'\n[data]\npath = 'd'\n[[bases]]\nname = 'g'\nencoder = 'nope'\n")
+    with pytest.raises(ConfigError, match="unknown encoder"):
+        load_config(bad)
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_config(tmp_path / "missing.toml")
