@@ -67,16 +67,19 @@ class TileClient:
         self.grid = grid
         self.writer = writer
         self.traffic = Traffic()
+        self.outages = 0  # failed requests (connection errors, 5xx), whoever made them
 
     async def _request(self, method: str, url: str, **kw) -> httpx.Response:
         headers = {api.WRITER_HEADER: self.writer, **kw.pop("headers", {})}
         try:
             resp = await self.http.request(method, url, headers=headers, **kw)
         except httpx.TransportError as exc:
+            self.outages += 1
             raise ServerUnavailable(f"{method} {url}: {exc.__class__.__name__}: {exc}") from exc
         self.traffic.requests += 1
         self.traffic.bytes_down += resp.num_bytes_downloaded  # on the wire, before zstd decoding
         if resp.status_code >= 500:
+            self.outages += 1
             raise ServerUnavailable(f"{method} {url}: HTTP {resp.status_code}: {_error_detail(resp)}")
         return resp
 

@@ -85,6 +85,7 @@ class Uploader:
         self._closing = False
         self._outage = False
         self._recovering = False
+        self._outages_seen = 0
         self._backoff = 0.0
 
     # -- frame loop side -------------------------------------------------------------------------
@@ -157,6 +158,8 @@ class Uploader:
         dirty = self.cache.dirty_tiles()[: self.batch_max]
         if not dirty:
             return True
+        if self.client.outages > self._outages_seen:  # the frame loop's fetches may have seen it first
+            self._outages_seen, self._recovering = self.client.outages, True
         snapshots = {t.key: (t.view, list(t.pending), t.etag) for t in dirty}
         writes = [
             TileWrite(t.key, snap[0], snap[2], idempotency_key=self._idempotency_key(t, snap[1], snap[2]))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 import math
 import subprocess
@@ -68,11 +69,12 @@ async def test_replay_survives_a_server_outage_and_flushes_on_return(tmp_path, s
     server.start()
     try:
 
-        def outage(k: int) -> None:
+        async def outage(k: int) -> None:
             if k == 2:
                 server.stop()
             elif k == 7:
                 server.start()
+            await asyncio.sleep(0.2)  # with ~0.3 s of inference, about real time (2 Hz): the uploader meets the outage too
 
         async with httpx.AsyncClient(base_url=server.url, timeout=10.0) as http:
             options = ReplayOptions(out_dir=tmp_path / "out", pictures=False, progress=False, on_frame=outage)
@@ -81,7 +83,7 @@ async def test_replay_survives_a_server_outage_and_flushes_on_return(tmp_path, s
     finally:
         server.stop()
     assert summary["frames"] == 12
-    assert summary["uploads"]["offline_errors"] > 0 or summary["cache"]["offline"] > 0
+    assert summary["uploads"]["offline_errors"] > 0 and summary["cache"]["offline"] > 0
     assert summary["uploads"]["committed_after_outage"] > 0
     assert summary["all_uploads_committed"] and summary["pending_tiles_at_exit"] == 0
     assert {c["etag"] for c in log} >= set(summary["acked_etags"])

@@ -121,8 +121,11 @@ def test_cli_bad_inputs_in_a_real_process(tmp_path, dataset: Path):
 
 
 def _tree_digest(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*"))
-            if p.is_file()}
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 def test_workers_give_byte_identical_output(tmp_path, dataset: Path):
@@ -137,8 +140,18 @@ def test_generated_scene_replays_with_nmp_client(tmp_path, dataset: Path):
     splits = json.loads((dataset / "splits.json").read_text())
     scene = dataset / splits["test_prior"][0]
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "client.cli", "replay", str(scene), "--out", str(out), "--store", str(tmp_path / "store"),
-           "--no-pictures"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "client.cli",
+        "replay",
+        str(scene),
+        "--out",
+        str(out),
+        "--store",
+        str(tmp_path / "store"),
+        "--no-pictures",
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
