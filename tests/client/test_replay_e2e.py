@@ -74,7 +74,9 @@ async def test_replay_survives_a_server_outage_and_flushes_on_return(tmp_path, s
                 server.stop()
             elif k == 7:
                 server.start()
-            await asyncio.sleep(0.2)  # with ~0.3 s of inference, about real time (2 Hz): the uploader meets the outage too
+            await asyncio.sleep(
+                0.2
+            )  # with ~0.3 s of inference, about real time (2 Hz): the uploader meets the outage too
 
         async with httpx.AsyncClient(base_url=server.url, timeout=10.0) as http:
             options = ReplayOptions(out_dir=tmp_path / "out", pictures=False, progress=False, on_frame=outage)
