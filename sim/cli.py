@@ -72,6 +72,8 @@ def _frame(loaded: LoadedScene, k: int, path: Path):
 def _cmd_dataset(args: argparse.Namespace) -> int:
     from sim.dataset import DatasetConfig, write_dataset
 
+    if args.workers is not None and args.workers < 1:
+        raise CliError(f"--workers {args.workers}: need at least 1")
     world = load_world(args.world)
     mix = dict(zip(WEATHERS, args.weather_mix, strict=True)) if args.weather_mix else None
     config = DatasetConfig(
@@ -91,8 +93,6 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
         pose_noise_deg=args.pose_noise_deg,
         **({"weather_mix": mix} if mix else {}),
     )
-    if args.workers is not None and args.workers < 1:
-        raise CliError(f"--workers {args.workers}: need at least 1")
     start = time.perf_counter()
     manifest = write_dataset(world, args.out, config, progress=not args.quiet, workers=args.workers)
     seconds = time.perf_counter() - start
@@ -179,8 +179,8 @@ def _parser() -> argparse.ArgumentParser:
     )
     d.add_argument("--vehicles", type=int, default=6, help="moving vehicles around each drive")
     d.add_argument("--parked", type=int, default=3, help="parked vehicles around each drive")
-    d.add_argument("--height", type=int, default=128)
-    d.add_argument("--width", type=int, default=352)
+    d.add_argument("--height", type=int, default=128, help="camera image height in pixels")
+    d.add_argument("--width", type=int, default=352, help="camera image width in pixels")
     d.add_argument("--supersample", type=int, default=1, help="rays per pixel along each axis")
     d.add_argument("--pose-noise-m", type=float, default=0.0, help="σ of localisation noise in scene.json poses")
     d.add_argument("--pose-noise-deg", type=float, default=0.0, help="σ of yaw noise in scene.json poses")

@@ -527,14 +527,14 @@ class Renderer:
             img = np.asarray(im.filter(ImageFilter.GaussianBlur(light.blur_px)), dtype=np.float32) / 255
         img = img * _vignette(h, w) * np.float32(rng.uniform(0.93, 1.07))
         sigma = np.sqrt(light.read_noise**2 + light.shot_noise**2 * np.clip(img, 0, 1))
-        # float32 throughout: the noise is far coarser than float32 resolution, and it halves the cost.
+        # Drawn and added in float32 (no float64 copies of the image): the noise is far coarser than its resolution.
         img = img + rng.standard_normal(img.shape, dtype=np.float32) * sigma
         return (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
 
 
 @functools.lru_cache(maxsize=8)
 def _vignette(h: int, w: int) -> np.ndarray:
-    """Lens fall-off ``(h, w, 1)`` float32: 1 at the centre, 0.82 in the corners."""
+    """Lens fall-off ``(h, w, 1)`` float32: 1 at the centre, 0.82 at the edge midpoints, 0.64 in the corners."""
     yy, xx = np.mgrid[0:h, 0:w]
     rr = ((xx - w / 2) / (w / 2)) ** 2 + ((yy - h / 2) / (h / 2)) ** 2
     out = (1 - 0.18 * rr[..., None]).astype(np.float32)

@@ -250,7 +250,7 @@ class WorldTexture:
             else:
                 draw_polygons(draw, shapes, to_px, fill=material)
         # Colour at 2× and box-filter down (PIL's reduce is a C box filter): anti-aliased texels.
-        # Material → colour through PIL lookup tables (C), not a numpy gather over 4 M texels.
+        # Material → colour through PIL lookup tables (C), not a numpy gather over 1 M texels.
         red, green, blue, mirror, grain = (ids.point(lut).reduce(2) for lut in _LUTS)
         rgb = np.asarray(Image.merge("RGB", (red, green, blue)), dtype=np.float32)
         grain = np.asarray(grain, dtype=np.float32)

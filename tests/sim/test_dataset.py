@@ -31,7 +31,7 @@ SMALL = DatasetConfig(
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("ds")
-    write_dataset(straight_road(), out, SMALL, progress=False)
+    write_dataset(straight_road(), out, SMALL, progress=False, workers=1)
     return out
 
 
@@ -132,7 +132,9 @@ def test_workers_give_byte_identical_output(tmp_path, dataset: Path):
     """Two worker processes write exactly what one process writes (the fixture: ``workers=1``)."""
     out = tmp_path / "two"
     write_dataset(straight_road(), out, SMALL, progress=False, workers=2)
-    assert _tree_digest(out) == _tree_digest(dataset)
+    one, two = _tree_digest(dataset), _tree_digest(out)
+    assert sum(name.endswith(".jpg") for name in one) == 4 * 2 * 6  # scenes × frames × cameras
+    assert two == one
 
 
 def test_generated_scene_replays_with_nmp_client(tmp_path, dataset: Path):
