@@ -161,10 +161,10 @@ class Uploader:
         if self.client.outages > self._outages_seen:  # the frame loop's fetches may have seen it first
             self._outages_seen, self._recovering = self.client.outages, True
         snapshots = {t.key: (t.view, list(t.pending), t.etag) for t in dirty}
-        writes = [
-            TileWrite(t.key, snap[0], snap[2], idempotency_key=self._idempotency_key(t, snap[1], snap[2]))
-            for t, snap in ((t, snapshots[t.key]) for t in dirty)
-        ]
+        writes = []
+        for t in dirty:
+            view, pending, etag = snapshots[t.key]
+            writes.append(TileWrite(t.key, view, etag, idempotency_key=self._idempotency_key(t, pending, etag)))
         self.stats.flushes += 1
         try:
             results = await self.client.write(writes)
