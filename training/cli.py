@@ -22,6 +22,7 @@ from pathlib import Path
 import torch
 
 from training.config import ConfigError, ExperimentConfig, load_config
+from training.state import StaleRunError
 
 __all__ = ["add_common_arguments", "config_from_args", "main"]
 
@@ -105,7 +106,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args.argv = argv
     try:
         return args.run(args)
-    except (ConfigError, FileNotFoundError, KeyError) as exc:
+    except (ConfigError, FileNotFoundError, KeyError, StaleRunError) as exc:
         print(f"nmp-train {args.command}: {exc}", file=sys.stderr)
         return 2
 

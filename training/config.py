@@ -165,7 +165,9 @@ class Stage1Spec(_Strict):
     lr: float = Field(2e-3, gt=0)
     weight_decay: float = Field(1e-4, ge=0)
     warmup_steps: int = Field(20, ge=0)
-    max_frames: int | None = Field(None, ge=1, description="use at most this many train frames (evenly spaced)")
+    frames_per_epoch: int | None = Field(
+        None, ge=1, description="train on this many frames per epoch, a fresh random subset each epoch (None: all)"
+    )
     grad_clip: float = Field(5.0, gt=0)
 
 
@@ -194,6 +196,9 @@ class EvalSpec(_Strict):
     heldout: list[DataSpec] = Field(default_factory=list, description="more datasets (e.g. held-out cities)")
     far_m: float = Field(15.0, ge=0, description="cells with |x| beyond this count as far range")
     empty_prior_control: bool = Field(True, description="also score the NMP model with the prior always empty")
+    controlled_traversals: bool = Field(
+        True, description="mIoU of each area's last traversal with priors from 0…K earlier ones (main dataset)"
+    )
 
 
 class ExperimentConfig(_Strict):
@@ -234,7 +239,7 @@ class ExperimentConfig(_Strict):
         for b in self.bases:
             if b.name == name:
                 return b
-        raise KeyError(f"no base model {name!r} in config {self.name!r}; have {[b.name for b in self.bases]}")
+        raise ConfigError(f"no base model {name!r} in config {self.name!r}; have {[b.name for b in self.bases]}")
 
     def run_dir(self, base: str, stage: str) -> Path:
         return self.out_dir / "runs" / f"{base}-{stage}"

@@ -1,6 +1,6 @@
 """``nmp-eval``: baseline vs +NMP of every trained base model, chronologically, prior starting empty.
 
-    nmp-eval --config configs/full.toml [--out-dir DIR]
+    nmp-eval --config configs/full.toml [--out-dir DIR] [--base NAME ...]
 
 Needs the finished stage-1 and stage-2 runs of the config (``nmp-train all`` or ``stage1`` + ``stage2``).
 Writes ``metrics.json``, ``results.md`` and the plots to ``<out_dir>/results`` and prints the table.
@@ -21,13 +21,14 @@ __all__ = ["main"]
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="nmp-eval", description=__doc__.splitlines()[0])
     add_common_arguments(ap)
+    ap.add_argument("--base", action="append", help="only this base model (repeatable; default: all in the config)")
     args = ap.parse_args(argv)
     from training.evaluate import evaluate_experiment
     from training.report import markdown_table, write_results
 
     try:
         config = config_from_args(args)
-        results = evaluate_experiment(config, progress=not args.no_progress)
+        results = evaluate_experiment(config, bases=args.base, progress=not args.no_progress)
     except (ConfigError, FileNotFoundError, KeyError) as exc:
         print(f"nmp-eval: {exc}", file=sys.stderr)
         return 2

@@ -11,6 +11,7 @@ import matplotlib
 
 matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from contract.scene import CLASSES  # noqa: E402
 
@@ -51,6 +52,29 @@ def markdown_table(results: dict[str, Any]) -> str:
                 lines.append(f"| {base} | {_LABEL[method]} | " + " | ".join(row) + " |")
             cov = [_fmt(100 * r["by_traversals"].get(str(k), {}).get("prior_coverage", float("nan"))) for k in ks]
             lines.append(f"| {base} | prior coverage % | " + " | ".join(cov) + " |")
+        controlled = {b: r["by_prior_traversals"] for b, r in per_base.items() if r.get("by_prior_traversals")}
+        if controlled:
+            ks = sorted({int(k) for c in controlled.values() for k in c if k.isdigit()})
+            lines += [
+                "",
+                "Controlled (C2): each test area's last traversal, scored after replaying its first k traversals "
+                "into an empty prior (same frames for every k):",
+                "",
+                "| base model | method | " + " | ".join(f"k={k}" for k in ks) + " |",
+                "|---|---|" + "---|" * len(ks),
+            ]
+            for base, c in controlled.items():
+                lines.append(
+                    f"| {base} | +NMP | "
+                    + " | ".join(_fmt(c.get(str(k), {}).get("nmp", {}).get("miou")) for k in ks)
+                    + " |"
+                )
+                if "baseline" in c:
+                    lines.append(
+                        f"| {base} | baseline (no prior) | "
+                        + " | ".join([_fmt(c["baseline"]["miou"])] * len(ks))
+                        + " |"
+                    )
         lines += ["", "mIoU by weather and by range (scored frames):", ""]
         lines += ["| base model | group | baseline | +NMP | gain |", "|---|---|---|---|---|"]
         for base, r in per_base.items():
@@ -71,8 +95,22 @@ def markdown_table(results: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _save_curve(fig: plt.Figure, ax: plt.Axes, xlabel: str, title: str, path: Path) -> Path:
+    """Label an mIoU-vs-traversals axis (integer ticks), save the figure, close it."""
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("mIoU (%)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def plot_results(results: dict[str, Any], out: Path) -> list[Path]:
-    """``miou_vs_traversals.png`` (C2) and ``per_class.png`` per dataset; returns the files written."""
+    """Per dataset: ``miou_vs_traversals``, ``miou_vs_prior_traversals`` (controlled, C2), ``per_class`` PNGs."""
     written = []
     for data, per_base in results["datasets"].items():
         fig, ax = plt.subplots(figsize=(6.4, 4.0))
@@ -82,16 +120,24 @@ def plot_results(results: dict[str, Any], out: Path) -> list[Path]:
             for method, style in (("baseline", "--"), ("nmp", "-")):
                 ys = [r["by_traversals"][str(x)][method]["miou"] for x in xs]
                 ax.plot(xs, ys, style, marker="o", color=color, label=f"{base} {_LABEL[method]}")
-        ax.set_xlabel("earlier traversals of the area")
-        ax.set_ylabel("mIoU (%)")
-        ax.set_title(f"mIoU vs earlier traversals ({data})")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-        fig.tight_layout()
-        path = out / f"miou_vs_traversals_{data}.png"
-        fig.savefig(path, dpi=120)
-        plt.close(fig)
-        written.append(path)
+        xlabel = "earlier traversals of the area (frames grouped by traversal index)"
+        written.append(
+            _save_curve(fig, ax, xlabel, f"mIoU vs earlier traversals ({data})", out / f"miou_vs_traversals_{data}.png")
+        )
+
+        controlled = {b: r["by_prior_traversals"] for b, r in per_base.items() if r.get("by_prior_traversals")}
+        if controlled:
+            fig, ax = plt.subplots(figsize=(6.4, 4.0))
+            for k, (base, c) in enumerate(controlled.items()):
+                xs = sorted(int(t) for t in c if t.isdigit())
+                ax.plot(
+                    xs, [c[str(x)]["nmp"]["miou"] for x in xs], "-", marker="o", color=f"C{k}", label=f"{base} +NMP"
+                )
+                if "baseline" in c:
+                    ax.axhline(c["baseline"]["miou"], ls="--", color=f"C{k}", label=f"{base} baseline")
+            xlabel = "traversals replayed into the prior before the scored one"
+            path = out / f"miou_vs_prior_traversals_{data}.png"
+            written.append(_save_curve(fig, ax, xlabel, f"Same frames, growing prior ({data})", path))
 
         fig, ax = plt.subplots(figsize=(7.0, 4.0))
         labels = [*CLASSES, "mIoU"]

@@ -39,44 +39,49 @@ def make_loss(spec: LossSpec, weights: Sequence[float]) -> MapLoss:
     return MapLoss(pos_weight=spec.pos_weight, class_weight=weights, focal_gamma=spec.focal_gamma)
 
 
-def train_frames(dataset: SimDataset, max_frames: int | None) -> list[FrameRef]:
-    refs = dataset.frames(dataset.scenes("train"))
-    if max_frames is not None and len(refs) > max_frames:
-        picks = np.linspace(0, len(refs) - 1, max_frames).round().astype(int)
-        refs = [refs[k] for k in picks]
-    return refs
+def stage1_settings(config: ExperimentConfig, base: BaseModelSpec) -> dict:
+    """What a stage-1 run depends on (a changed value makes an existing run stale)."""
+    return {
+        "seed": config.seed,
+        "data": str(config.data.path),
+        "model": config.model.nmp_config(base, "baseline").model_dump(mode="json"),
+        "loss": config.loss.model_dump(mode="json"),
+        "stage1": config.stage1.model_dump(mode="json"),
+    }
 
 
 def train_stage1(config: ExperimentConfig, base: BaseModelSpec, *, progress: bool = True) -> Path:
     """Train (or resume, or skip when finished) the base model ``base``; returns its checkpoint path."""
     spec = config.stage1
-    run = Run(config.run_dir(base.name, "stage1"), f"{base.name}-stage1")
+    run = Run(config.run_dir(base.name, "stage1"), f"{base.name}-stage1", stage1_settings(config, base))
     if run.done:
         run.log.info("stage 1 of %s already complete: %s", base.name, run.model_path)
         return run.model_path
     seed_everything(config.seed)
     dataset = SimDataset(config.data.path)
-    refs = train_frames(dataset, spec.max_frames)
+    refs = dataset.frames(dataset.scenes("train"))
+    per_epoch = min(len(refs), spec.frames_per_epoch or len(refs))
     weights = class_weights(dataset, refs, config.loss)
     model = NMPModel(config.model.nmp_config(base, "baseline"))
     loss_fn = make_loss(config.loss, weights)
     optimizer = torch.optim.AdamW(model.parameters(), lr=spec.lr, weight_decay=spec.weight_decay)
-    steps_per_epoch = -(-len(refs) // spec.batch_size)
+    steps_per_epoch = -(-per_epoch // spec.batch_size)
     scheduler = warmup_cosine(optimizer, spec.warmup_steps, spec.epochs * steps_per_epoch)
     start, history = run.resume(model, optimizer, scheduler)
     run.log.info(
-        "stage 1 %s: encoder %s, %d train frames from %d scenes, %d epochs × %d steps, class weights %s",
+        "stage 1 %s: encoder %s, %d train frames from %d scenes, %d per epoch, %d epochs × %d steps, class weights %s",
         base.name,
         base.encoder,
         len(refs),
         len(dataset.scenes("train")),
+        per_epoch,
         spec.epochs,
         steps_per_epoch,
         weights,
     )
     for epoch in range(start, spec.epochs):
         rng = epoch_rng(config.seed, epoch, stream=1)
-        order = [refs[k] for k in rng.permutation(len(refs))]
+        order = [refs[k] for k in rng.permutation(len(refs))[:per_epoch]]
         model.train()
         t0, losses = time.perf_counter(), []
         with bar(total=len(order), desc=f"{base.name} stage 1 epoch {epoch + 1}/{spec.epochs}", enabled=progress) as pb:

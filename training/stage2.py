@@ -26,7 +26,7 @@ from training.data import FrameRef, SimDataset
 from training.features import FeatureCache
 from training.prior import GlobalPrior
 from training.progress import bar
-from training.stage1 import make_loss
+from training.stage1 import make_loss, stage1_settings
 from training.state import Run, epoch_rng, seed_everything, warmup_cosine
 
 __all__ = ["TILE_CELLS", "block_dropout", "lockstep", "nmp_from_base", "train_stage2"]
@@ -86,7 +86,12 @@ def feature_folder(config: ExperimentConfig, base: str, data: str, part: str) ->
 def train_stage2(config: ExperimentConfig, base: BaseModelSpec, *, progress: bool = True) -> Path:
     """Train (or resume, or skip when finished) the NMP fusion on top of ``base``'s frozen encoder."""
     spec = config.stage2
-    run = Run(config.run_dir(base.name, "stage2"), f"{base.name}-stage2")
+    settings = {
+        **stage1_settings(config, base),
+        "model": config.model.nmp_config(base, config.model.nmp_preset).model_dump(mode="json"),
+        "stage2": spec.model_dump(mode="json"),
+    }
+    run = Run(config.run_dir(base.name, "stage2"), f"{base.name}-stage2", settings)
     if run.done:
         run.log.info("stage 2 of %s already complete: %s", base.name, run.model_path)
         return run.model_path

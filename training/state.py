@@ -8,6 +8,7 @@ run resumed after epoch ``k`` continues exactly as the uninterrupted run would h
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import os
@@ -18,7 +19,16 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["Run", "epoch_rng", "load_state", "run_logger", "save_state", "seed_everything", "warmup_cosine"]
+__all__ = [
+    "Run",
+    "StaleRunError",
+    "epoch_rng",
+    "load_state",
+    "run_logger",
+    "save_state",
+    "seed_everything",
+    "warmup_cosine",
+]
 
 
 def seed_everything(seed: int) -> None:
@@ -74,6 +84,10 @@ def run_logger(name: str, log_file: Path) -> logging.Logger:
     return logger
 
 
+class StaleRunError(RuntimeError):
+    """A run folder holds a run of different settings than the config asks for."""
+
+
 class Run:
     """One resumable training run in ``folder``: per-epoch state, the log, the final checkpoint.
 
@@ -81,12 +95,27 @@ class Run:
     (0 for a fresh run); ``end_epoch`` saves it; ``done`` says whether ``model.pt`` exists.
     """
 
-    def __init__(self, folder: Path, name: str) -> None:
+    def __init__(self, folder: Path, name: str, settings: dict[str, Any] | None = None) -> None:
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
         self.log = run_logger(name, self.folder / "train.log")
         self.state_path = self.folder / "state.pt"
         self.model_path = self.folder / "model.pt"
+        if settings is not None:
+            self._check_settings(settings)
+
+    def _check_settings(self, settings: dict[str, Any]) -> None:
+        """Refuse to resume (or reuse) a run made with other settings: that would mix two experiments."""
+        path = self.folder / "settings.json"
+        text = json.dumps(settings, indent=1, sort_keys=True, default=str)
+        if path.is_file() and path.read_text() != text:
+            old = json.loads(path.read_text())
+            changed = sorted(k for k in set(old) | set(settings) if old.get(k) != json.loads(text).get(k))
+            raise StaleRunError(
+                f"{self.folder} was made with other settings (changed: {', '.join(changed)}); "
+                "delete that folder or choose another out_dir"
+            )
+        path.write_text(text)
 
     @property
     def done(self) -> bool:

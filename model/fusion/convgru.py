@@ -18,6 +18,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from model.layers import init_weights
@@ -85,7 +86,14 @@ class ConvGRU(nn.Module):
             :class:`ConvGRUOutput` with ``p_t`` and ``z_t``.
         """
         gate_in = torch.cat([h if pos_h is None else h + pos_h, x if pos_x is None else x + pos_x], dim=1)
-        z = torch.sigmoid(self.conv_z(gate_in))
-        r = torch.sigmoid(self.conv_r(gate_in))
+        if isinstance(self.conv_z, nn.Conv2d):
+            # Both gates read the same input: one convolution with their weights stacked is the same
+            # arithmetic in one pass over the input (cheaper on CPU than two).
+            weight = torch.cat([self.conv_z.weight, self.conv_r.weight])
+            bias = torch.cat([self.conv_z.bias, self.conv_r.bias])
+            z, r = torch.sigmoid(F.conv2d(gate_in, weight, bias, padding=self.conv_z.padding)).chunk(2, dim=1)
+        else:
+            z = torch.sigmoid(self.conv_z(gate_in))
+            r = torch.sigmoid(self.conv_r(gate_in))
         candidate = torch.tanh(self.conv_h(torch.cat([r * h, x], dim=1)))
         return ConvGRUOutput(hidden=(1 - z) * h + z * candidate, update_gate=z)

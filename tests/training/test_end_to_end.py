@@ -58,10 +58,14 @@ def test_results_are_written_and_well_formed(tiny) -> None:
             assert set(s) == {"iou_divider", "iou_crossing", "iou_boundary", "miou", "frames"}
         assert [int(k) for k in r["by_traversals"]] == [0, 1, 2]  # 3 traversals per area
         assert set(r["gain"]) == {"iou_divider", "iou_crossing", "iou_boundary", "miou"}
+        # The controlled C2 curve: the last traversal after 0, 1, 2 earlier ones; the baseline on the same frames.
+        curve = r["by_prior_traversals"]
+        assert {"0", "1", "2", "baseline", "nmp_empty_prior"} == set(curve)
+        assert len({curve[k]["nmp"]["frames"] for k in "012"} | {curve["baseline"]["frames"]}) == 1
     assert {"stage 1 geometric", "stage 2 lss", "evaluation", "total"} <= set(metrics["timings"])
     table = (results / "results.md").read_text()
-    assert "| geometric | +NMP |" in table and "| lss | gain of +NMP |" in table
-    for png in ("miou_vs_traversals_straight.png", "per_class_straight.png"):
+    assert "| geometric | +NMP |" in table and "| lss | gain of +NMP |" in table and "Controlled (C2)" in table
+    for png in ("miou_vs_traversals_straight.png", "miou_vs_prior_traversals_straight.png", "per_class_straight.png"):
         assert (results / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert (out / "pipeline.log").is_file() and (out / "runs" / "lss-stage2" / "train.log").is_file()
 
