@@ -7,7 +7,7 @@ Pixel centres sit at integer coordinates (OpenCV), so pixel ``k`` covers ``[k - 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from einops import rearrange
@@ -17,6 +17,12 @@ __all__ = ["ImageSize", "image_size_tensor", "project_to_image"]
 
 ImageSize = tuple[int, int] | Sequence[int] | Tensor
 """``(width, height)`` in pixels shared by all cameras, or a ``B×N×2`` tensor per camera."""
+
+
+def per_camera(module: Callable[[Tensor], Tensor], images: Tensor) -> Tensor:
+    """Apply an image module to every camera: ``B×N×c×h×w`` → ``B×N×c'×h'×w'``."""
+    out = module(rearrange(images, "b n c h w -> (b n) c h w"))
+    return rearrange(out, "(b n) c h w -> b n c h w", b=images.shape[0])
 
 
 def image_size_tensor(image_size: ImageSize | None, images: Tensor) -> Tensor:

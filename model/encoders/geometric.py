@@ -19,7 +19,7 @@ from torch import Tensor, nn
 from contract.geometry import BevSpec
 from model.encoders.backbone import ImageBackbone
 from model.encoders.base import BevEncoder, register_encoder
-from model.encoders.camera import ImageSize, image_size_tensor, project_to_image
+from model.encoders.camera import ImageSize, image_size_tensor, per_camera, project_to_image
 from model.layers import ConvNormAct, LayerType, init_weights
 
 __all__ = ["GeometricEncoder", "bev_points"]
@@ -122,7 +122,5 @@ class GeometricEncoder(BevEncoder):
     ) -> Tensor:
         """``B×N×3×h×w`` images in ``[0, 1]`` → ``B×C×H×W`` BEV features (see :class:`BevEncoder`)."""
         size = image_size_tensor(image_size, images)
-        b = images.shape[0]
-        features = self.backbone(rearrange(images, "b n c h w -> (b n) c h w"))
-        features = rearrange(features, "(b n) c h w -> b n c h w", b=b)
+        features = per_camera(self.backbone, images)
         return self.head(self.lift(features, intrinsics.float(), sensor2ego.float(), size))

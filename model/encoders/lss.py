@@ -22,7 +22,7 @@ from torch import Tensor, nn
 from contract.geometry import BevSpec
 from model.encoders.backbone import ImageBackbone
 from model.encoders.base import BevEncoder, register_encoder
-from model.encoders.camera import ImageSize, image_size_tensor
+from model.encoders.camera import ImageSize, image_size_tensor, per_camera
 from model.layers import ConvNormAct, LayerType, init_weights
 
 __all__ = ["LSSEncoder", "depth_bin_centres", "frustum_points"]
@@ -188,9 +188,7 @@ class LSSEncoder(BevEncoder):
     ) -> Tensor:
         """``B×N×3×h×w`` images in ``[0, 1]`` → ``B×C×H×W`` BEV features (see :class:`BevEncoder`)."""
         size = image_size_tensor(image_size, images)
-        b = images.shape[0]
-        features = self.depth_context(self.backbone(rearrange(images, "b n c h w -> (b n) c h w")))
-        features = rearrange(features, "(b n) c h w -> b n c h w", b=b)
+        features = per_camera(lambda x: self.depth_context(self.backbone(x)), images)
         depth = features[:, :, : self.depth_bins].softmax(dim=2)
         context = features[:, :, self.depth_bins :]
         points = frustum_points(self.depths, features.shape[-2:], intrinsics.float(), sensor2ego.float(), size)
