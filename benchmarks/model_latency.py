@@ -6,7 +6,7 @@ The architectures are the ones an experiment config trains and ships (default ``
 6 cameras at the dataset's image size, BEV 60 m × 30 m at 0.3 m, the config's C and fusion sizes.
 For every base model, the baseline (encoder → decoder) and base + NMP (encoder → PE + C2P +
 ConvGRU → decoder) see the same images and the same random non-empty prior (a second traversal,
-so every fusion branch does real work).  The two are timed alternately, frame by frame, so a
+so every fusion branch does real work).  The two are timed alternately, frame by frame, in alternating order, so a
 noisy neighbour slows both alike; the median of ``--iters`` frames is reported, after warm-up.
 Weights are fresh: latency does not depend on their values.
 """
@@ -63,8 +63,12 @@ def main() -> None:
         current = torch.randn(1, *nmp.prior_shape)
         with torch.inference_mode():
             for k in range(args.warmup + args.iters):
-                b = _frame_ms(baseline, inputs, prior)
-                n = _frame_ms(nmp, inputs, prior)
+                if k % 2:  # ABBA order: neither model always runs on the other's warm caches
+                    n = _frame_ms(nmp, inputs, prior)
+                    b = _frame_ms(baseline, inputs, prior)
+                else:
+                    b = _frame_ms(baseline, inputs, prior)
+                    n = _frame_ms(nmp, inputs, prior)
                 t = time.perf_counter()
                 nmp.fuse(current, prior)
                 f = 1e3 * (time.perf_counter() - t)

@@ -76,7 +76,7 @@ class FrozenModel:
 
     @torch.inference_mode()
     def decode(self, features: np.ndarray) -> np.ndarray:
-        """C × H × W → class probabilities 3 × 2H × 2W."""
+        """C × H × W → class probabilities 3 × sH × sW (s = the config's gt_scale)."""
         return torch.sigmoid(self.net.decode(torch.from_numpy(features)[None]))[0].numpy()
 
     def run(self, cams: CameraBatch, prior: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

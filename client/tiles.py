@@ -93,7 +93,11 @@ class TileClient:
             "PUT", api.map_path(self.map_id), content=body, headers={"Content-Type": "application/json"}
         )
         if resp.status_code == 409:
-            raise MapConfigMismatch(409, f"map {self.map_id!r} exists with another grid: {_error_detail(resp)}")
+            raise MapConfigMismatch(
+                409,
+                f"map {self.map_id!r} exists with another grid: {_error_detail(resp)} (it was written by another"
+                " model; a prior only means something to the model that wrote it: use a fresh store or map id)",
+            )
         if resp.status_code not in (200, 201):
             raise RequestRejected(resp.status_code, _error_detail(resp))
         return await self.map_info()

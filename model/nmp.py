@@ -65,7 +65,8 @@ class NMPConfig(BaseModel):
     c2p_heads: int = Field(8, ge=1)
     c2p_window: int = Field(10, ge=1, description="C2P window side in cells (10 = 3 m at 0.3 m)")
     gru_separable: bool = Field(False, description="depthwise-separable 3×3 convolutions in the ConvGRU (cheaper)")
-    decoder_channels: int = Field(16, ge=1, description="decoder width at the 2H×2W GT resolution")
+    decoder_channels: int = Field(16, ge=1, description="decoder width at the GT resolution")
+    gt_scale: int = Field(2, ge=1, description="GT cells per BEV cell along each axis (decoder upsampling)")
 
     @field_validator("encoder_kwargs")
     @classmethod
@@ -106,13 +107,13 @@ class NMPConfig(BaseModel):
 
     @property
     def gt_bev(self) -> BevSpec:
-        """The decoder's output grid: the BEV footprint at half the prior resolution (0.15 m)."""
-        return self.bev.scaled(2)
+        """The decoder's output grid: the BEV footprint ``gt_scale``× finer (0.15 m for 0.3 m × 2 or 0.6 m × 4)."""
+        return self.bev.scaled(self.gt_scale)
 
 
 class NMPOutput(NamedTuple):
     logits: Tensor
-    """``B×3×2H×2W`` logits of divider, crossing, boundary on the GT raster."""
+    """``B×3×sH×sW`` logits of divider, crossing, boundary on the GT raster (``s = gt_scale``)."""
     prior_next: Tensor
     """``B×C×H×W`` updated local prior ``p_t`` to write back to the tiles."""
     current: Tensor
@@ -152,7 +153,10 @@ class NMPModel(nn.Module):
             gru_separable=cfg.gru_separable,
         )
         self.decoder = MapDecoder(
-            in_channels=cfg.channels, num_classes=len(CLASSES), upsampled_channels=cfg.decoder_channels
+            in_channels=cfg.channels,
+            num_classes=len(CLASSES),
+            upsampled_channels=cfg.decoder_channels,
+            scale=cfg.gt_scale,
         )
         self._encoder_frozen = False
 
@@ -195,7 +199,7 @@ class NMPModel(nn.Module):
         return self.fusion(current, prior)
 
     def decode(self, features: Tensor) -> Tensor:
-        """``B×C×H×W`` features (``p_t``) → ``B×3×2H×2W`` logits (divider, crossing, boundary)."""
+        """``B×C×H×W`` features (``p_t``) → ``B×3×sH×sW`` logits (divider, crossing, boundary)."""
         return self.decoder(features)
 
     def forward(

@@ -124,7 +124,8 @@ class ModelSpec(_Strict):
     gru_separable: bool = False
     bev_x_range: tuple[float, float] = (-30.0, 30.0)
     bev_y_range: tuple[float, float] = (-15.0, 15.0)
-    resolution_m: float = 0.3
+    resolution_m: float = Field(0.3, gt=0, description="BEV cell = prior map cell (metres)")
+    gt_scale: int = Field(2, ge=1, description="GT cells per BEV cell along each axis (the GT raster is 0.15 m)")
     nmp_preset: str = Field("nmp", description="fusion ablation of the stage-2 model (model.PRESETS)")
 
     def nmp_config(self, base: BaseModelSpec, preset: str) -> NMPConfig:
@@ -141,6 +142,7 @@ class ModelSpec(_Strict):
             c2p_window=self.c2p_window,
             gru_separable=self.gru_separable,
             bev=BevSpec(self.bev_x_range, self.bev_y_range, self.resolution_m),
+            gt_scale=self.gt_scale,
         )
 
 

@@ -170,12 +170,12 @@ def write_model_card(
     path: Path, *, config: Any, results: dict[str, Any], shipped: dict[str, str], command: str
 ) -> None:
     """``MODEL_CARD.md`` next to the shipped checkpoints: what they are, how made, how good, where not to trust."""
-    main = results["datasets"][config.data.name]
     gen = config.data.generate
     lines = [
         "# Model card: shipped NMP checkpoints",
         "",
         f"Made by `{command}` (experiment `{config.name}`, seed {config.seed}); every number below is from that run.",
+        "For the shipped experiment that command is `make reproduce` (resumable; see docs/training.md).",
         "",
         "## Files",
         "",
@@ -191,7 +191,8 @@ def write_model_card(
         "## Architecture",
         "",
         f"BEV {config.model.bev_x_range[1] - config.model.bev_x_range[0]:g} m × "
-        f"{config.model.bev_y_range[1] - config.model.bev_y_range[0]:g} m at {config.model.resolution_m} m, "
+        f"{config.model.bev_y_range[1] - config.model.bev_y_range[0]:g} m at {config.model.resolution_m} m per cell "
+        f"(the prior map's resolution), decoded {config.model.gt_scale}× finer; "
         f"C = {config.model.channels}; fusion preset `{config.model.nmp_preset}` (PE + C2P {config.model.c2p_dim}-d, "
         f"{config.model.c2p_heads} heads, {config.model.c2p_window}×{config.model.c2p_window} windows + ConvGRU).",
         "",
@@ -215,10 +216,13 @@ def write_model_card(
         f"Stage 1: {config.stage1.epochs} epochs, batch {config.stage1.batch_size}, AdamW lr {config.stage1.lr}. "
         f"Stage 2: {config.stage2.epochs} epochs, {config.stage2.streams} areas side by side, lr {config.stage2.lr}.",
         "",
-        "## Evaluation (geography-disjoint test areas, chronological, prior starting empty)",
+        "## Evaluation (chronological, prior starting empty)",
+        "",
+        f"`{config.data.name}`: the geography-disjoint test areas of the training city. "
+        + "".join(f"`{h.name}`: a city none of the training data comes from, every area. " for h in config.eval.heldout),
         "",
     ]
-    lines += markdown_table({"experiment": config.name, "datasets": {config.data.name: main}}).splitlines()[2:]
+    lines += markdown_table({"experiment": config.name, "datasets": results["datasets"]}).splitlines()[2:]
     lines += [
         "",
         "## Limitations",

@@ -5,6 +5,9 @@ For every BEV cell centre at each of a few heights ``z`` above the ego ground pl
 cameras that see it (in front of the camera, inside the image).  A validity channel per height
 (``1`` = at least one camera sees the point) tells the BEV head where there is no evidence.
 No learned depth: it is exact for things on the ground plane, which is where map elements live.
+
+``lift_scale = s`` samples on an ``s``× finer grid and lets the head's first convolution (stride
+``s``) summarise each output cell's ``s×s`` samples, so a coarse BEV does not alias thin markings.
 """
 
 from __future__ import annotations
@@ -47,6 +50,7 @@ class GeometricEncoder(BevEncoder):
         heights: heights above the ego ground plane (metres) at which cell centres are sampled.
         backbone_widths: channels of the backbone's three stages.
         min_depth_m: minimum depth along the optical axis for a point to count as seen.
+        lift_scale: sample ``lift_scale × lift_scale`` points per BEV cell (see module docstring).
     """
 
     def __init__(
@@ -59,13 +63,17 @@ class GeometricEncoder(BevEncoder):
         heights: Sequence[float] = (0.0,),
         backbone_widths: Sequence[int] = (16, 32, 64),
         min_depth_m: float = 0.5,
+        lift_scale: int = 1,
         norm_layer: LayerType = nn.BatchNorm2d,
         act_layer: LayerType = nn.ReLU,
     ) -> None:
         super().__init__(bev=bev, out_channels=out_channels)
         if not heights:
             raise ValueError("heights must name at least one height")
+        if lift_scale < 1:
+            raise ValueError(f"lift_scale must be positive, got {lift_scale}")
         self.heights = tuple(float(z) for z in heights)
+        self.lift_bev = bev.scaled(lift_scale)
         self.min_depth_m = min_depth_m
         self.backbone = ImageBackbone(
             widths=backbone_widths,
@@ -75,11 +83,11 @@ class GeometricEncoder(BevEncoder):
             act_layer=act_layer,
         )
         # Derived from the BEV spec, so not part of the state dict.
-        self.register_buffer("points", bev_points(bev, self.heights), persistent=False)
+        self.register_buffer("points", bev_points(self.lift_bev, self.heights), persistent=False)
         lifted = len(self.heights) * (image_channels + 1)
         layers = {"norm_layer": norm_layer, "act_layer": act_layer}
         self.head = nn.Sequential(
-            ConvNormAct(lifted, out_channels, **layers),
+            ConvNormAct(lifted, out_channels, kernel_size=max(3, 2 * lift_scale - 1), stride=lift_scale, **layers),
             ConvNormAct(out_channels, out_channels, **layers),
             nn.Conv2d(out_channels, out_channels, 1),
         )
@@ -93,7 +101,7 @@ class GeometricEncoder(BevEncoder):
             intrinsics, sensor2ego, image_size: as in :func:`~model.encoders.camera.project_to_image`.
 
         Returns:
-            ``B×(Z·(Cf+1))×H×W``: per height, the mean feature then the validity channel.
+            ``B×(Z·(Cf+1))×sH×sW``: per height, the mean feature then the validity channel (``s = lift_scale``).
         """
         b, n = features.shape[:2]
         grid, valid = project_to_image(self.points, intrinsics, sensor2ego, image_size, min_depth_m=self.min_depth_m)
@@ -109,7 +117,7 @@ class GeometricEncoder(BevEncoder):
         count = mask.sum(dim=1)  # B×1×P: cameras that see each point
         mean = (sampled * mask).sum(dim=1) / count.clamp(min=1.0)
         lifted = torch.cat([mean, (count > 0).to(mean.dtype)], dim=1)
-        h, w = self.bev.shape
+        h, w = self.lift_bev.shape
         return rearrange(lifted, "b c (z h w) -> b (z c) h w", z=len(self.heights), h=h, w=w)
 
     def forward(

@@ -9,6 +9,9 @@ depth is learned, not assumed to be the ground plane: the segmentation loss teac
 
 A per-cell *evidence* channel (the summed depth probability) tells the BEV head how much
 image support each cell got, as the validity channel does for the geometric encoder.
+
+``lift_scale = s`` splats onto an ``s``× finer grid and lets the head's first convolution
+(stride ``s``) summarise each output cell, so a coarse BEV keeps where inside a cell a marking is.
 """
 
 from __future__ import annotations
@@ -94,6 +97,7 @@ class LSSEncoder(BevEncoder):
         stride: image backbone stride (8 keeps the frustum small; 4 is finer).
         backbone_widths: channels of the backbone's three stages.
         image_channels: channels of the backbone output that the depth/context head reads.
+        lift_scale: splat onto a ``lift_scale``× finer grid (see module docstring).
     """
 
     def __init__(
@@ -108,13 +112,17 @@ class LSSEncoder(BevEncoder):
         stride: int = 8,
         backbone_widths: Sequence[int] = (16, 32, 64),
         image_channels: int = 64,
+        lift_scale: int = 1,
         norm_layer: LayerType = nn.BatchNorm2d,
         act_layer: LayerType = nn.ReLU,
     ) -> None:
         super().__init__(bev=bev, out_channels=out_channels)
         if len(depth_range_m) != 2 or len(z_range_m) != 2 or not z_range_m[0] < z_range_m[1]:
             raise ValueError(f"depth_range_m and z_range_m must be (low, high), got {depth_range_m}, {z_range_m}")
+        if lift_scale < 1:
+            raise ValueError(f"lift_scale must be positive, got {lift_scale}")
         self.context_channels = context_channels
+        self.splat_bev = bev.scaled(lift_scale)
         self.z_range_m = (float(z_range_m[0]), float(z_range_m[1]))
         self.register_buffer(
             "depths",
@@ -132,7 +140,8 @@ class LSSEncoder(BevEncoder):
         self.depth_context = nn.Conv2d(image_channels, depth_bins + context_channels, 1)
         layers = {"norm_layer": norm_layer, "act_layer": act_layer}
         self.head = nn.Sequential(
-            ConvNormAct(context_channels + 1, out_channels, **layers),
+            ConvNormAct(context_channels + 1, out_channels, kernel_size=max(3, 2 * lift_scale - 1),
+                        stride=lift_scale, **layers),
             ConvNormAct(out_channels, out_channels, **layers),
             nn.Conv2d(out_channels, out_channels, 1),
         )
@@ -152,12 +161,12 @@ class LSSEncoder(BevEncoder):
             context: ``B×N×Cc×h'×w'`` context features.
 
         Returns:
-            ``B×(Cc+1)×H×W``: the pooled context, then the pooled depth probability (evidence).
+            ``B×(Cc+1)×sH×sW``: the pooled context, then the pooled depth probability (evidence).
         """
         b = points.shape[0]
-        height, width = self.bev.shape
-        r = self.bev.resolution_m
-        (x0, _), (y0, _) = self.bev.x_range, self.bev.y_range
+        height, width = self.splat_bev.shape
+        r = self.splat_bev.resolution_m
+        (x0, _), (y0, _) = self.splat_bev.x_range, self.splat_bev.y_range
         col = torch.floor((points[..., 0] - x0) / r).long()
         row = torch.floor((points[..., 1] - y0) / r).long()
         z = points[..., 2]

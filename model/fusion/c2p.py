@@ -55,8 +55,8 @@ class C2PAttention(nn.Module):
         self.apply(init_weights)
 
     def _windows(self, x: Tensor) -> Tensor:
-        """``B×C×Hp×Wp → (B·nh·nw)×(window²)×C``."""
-        return rearrange(x, "b c (nh wh) (nw ww) -> (b nh nw) (wh ww) c", wh=self.window, ww=self.window)
+        """``B×Hp×Wp×D → (B·nh·nw)×(window²)×D``."""
+        return rearrange(x, "b (nh wh) (nw ww) d -> (b nh nw) (wh ww) d", wh=self.window, ww=self.window)
 
     def forward(
         self,
@@ -79,24 +79,24 @@ class C2PAttention(nn.Module):
         b, c, h, w = current.shape
         pad_h, pad_w = -h % self.window, -w % self.window
 
-        def windows(x: Tensor | None) -> Tensor | None:
-            if x is None:
-                return None
-            x = x.expand(b, -1, -1, -1)
-            return self._windows(F.pad(x, (0, pad_w, 0, pad_h)) if pad_h or pad_w else x)
+        # Norms and projections act per cell, so they run on the whole grid in B×H×W×C layout (a free
+        # view of a channels-last tensor); only q, k, v are cut into windows.
+        def cells(x: Tensor | None) -> Tensor | float:
+            return 0.0 if x is None else x.permute(0, 2, 3, 1)
 
-        cur, pri = windows(current), windows(prior)
-        pos_c, pos_p = windows(pos_current), windows(pos_prior)
-        q_in = self.norm_current(cur) + (0 if pos_c is None else pos_c)
-        v_in = self.norm_prior(pri)
-        k_in = v_in + (0 if pos_p is None else pos_p)
-        q, k, v = (
-            rearrange(t, "n t (heads d) -> n heads t d", heads=self.num_heads)
-            for t in (self.to_q(q_in), self.to_k(k_in), self.to_v(v_in))
-        )
+        q_in = self.norm_current(cells(current)) + cells(pos_current)
+        v_in = self.norm_prior(cells(prior))
+        k_in = v_in + cells(pos_prior)
+
+        def windows(t: Tensor) -> Tensor:
+            t = t.expand(b, -1, -1, -1)
+            t = F.pad(t, (0, 0, 0, pad_w, 0, pad_h)) if pad_h or pad_w else t
+            return rearrange(self._windows(t), "n t (heads d) -> n heads t d", heads=self.num_heads)
+
+        q, k, v = (windows(t) for t in (self.to_q(q_in), self.to_k(k_in), self.to_v(v_in)))
         mask = None
         if pad_h or pad_w:  # padded prior cells must not be attended to
-            real = F.pad(current.new_ones(1, 1, h, w, dtype=torch.bool), (0, pad_w, 0, pad_h), value=False)
+            real = F.pad(current.new_ones(1, h, w, 1, dtype=torch.bool), (0, 0, 0, pad_w, 0, pad_h), value=False)
             mask = repeat(self._windows(real), "n t 1 -> (b n) 1 1 t", b=b)
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         out = self.proj(rearrange(out, "n heads t d -> n t (heads d)"))

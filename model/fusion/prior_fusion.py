@@ -101,4 +101,6 @@ class PriorFusion(nn.Module):
             prior_next = self.moving_average(refined, prior)
         else:
             prior_next = refined
-        return FusionOutput(prior_next.clamp(-PRIOR_LIMIT, PRIOR_LIMIT), refined, gate)
+        # Contiguous NCHW out, whatever layout the parts computed in: callers hand p_t to numpy and the tiles.
+        prior_next = prior_next.clamp(-PRIOR_LIMIT, PRIOR_LIMIT).contiguous()
+        return FusionOutput(prior_next, refined, gate)

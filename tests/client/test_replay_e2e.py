@@ -18,7 +18,7 @@ from client.fleet import run_fleet
 from client.inference import FrozenModel
 from client.replay import ReplayOptions, replay_scene
 from contract.scene import load_scene
-from model import NMPConfig, NMPModel
+from model import NMPConfig, NMPModel, default_model
 
 pytestmark = pytest.mark.e2e
 
@@ -42,14 +42,16 @@ def small_model() -> FrozenModel:
 def test_cli_replay_twice_reads_the_prior_the_first_run_wrote(tmp_path):
     """A1: the main job — embedded server, persistent store, every output; run 2 starts on run 1's prior."""
     store = tmp_path / "store"
+    trained = default_model().meta.trained  # the shipped checkpoint, or fresh weights when none ships
     summaries = []
     for run in ("run-1", "run-2"):
         out = tmp_path / run
         cmd = [sys.executable, "-m", "client.cli", "replay", str(EXAMPLE), "--store", str(store), "--out", str(out)]
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
         assert proc.returncode == 0, proc.stderr[-3000:]
-        assert "UNTRAINED" in proc.stderr  # no checkpoint ships yet: the CLI must say so
+        assert ("UNTRAINED" in proc.stderr) == (not trained)  # the CLI warns exactly when the weights are fresh
         summary = json.loads((out / "summary.json").read_text())
+        assert summary["weights"]["trained"] == trained
         frames = summary["frames"]
         assert frames == 12 and len(list((out / "frames").glob("*.png"))) == frames
         assert len(list((out / "predictions").glob("*.png"))) == frames

@@ -20,12 +20,16 @@ def test_round_trip_gives_identical_outputs(tmp_path: Path, frame) -> None:
     path = save_checkpoint(tmp_path / "ckpt" / "nmp.pt", model, meta=meta)
     loaded, config, loaded_meta = load_checkpoint(path)
     assert config == model.config and loaded_meta == meta and not loaded.training
+    original, restored = model.state_dict(), loaded.state_dict()
+    assert original.keys() == restored.keys()
+    assert all(torch.equal(original[k], restored[k]) for k in original)  # bit-identical weights and buffers
     prior = torch.rand(2, *model.prior_shape) * 2 - 1
     with torch.no_grad():
         a = model(*frame, prior, image_size=TINY_ORIGINAL_SIZE)
         b = loaded(*frame, prior, image_size=TINY_ORIGINAL_SIZE)
+    # Same weights, same inputs; CPU kernels may still sum in another order under load (seen once in ~8 runs).
     for x, y in zip(a, b, strict=True):
-        assert torch.equal(x, y)
+        torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-6)
     assert not list(tmp_path.glob("ckpt/.*"))  # no temp file left behind
 
 

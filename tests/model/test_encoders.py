@@ -32,6 +32,17 @@ def test_geometric_output_shape_and_finite(frame, stride: int, heights: tuple[fl
     assert torch.isfinite(out).all()
 
 
+def test_geometric_lift_scale_samples_finer_and_outputs_the_coarse_grid(frame) -> None:
+    images, intrinsics, sensor2ego = frame
+    coarse = BevSpec(TINY_BEV.x_range, TINY_BEV.y_range, 2 * TINY_BEV.resolution_m)
+    encoder = GeometricEncoder(bev=coarse, out_channels=6, image_channels=8, stride=8, lift_scale=2)
+    assert encoder.points.shape[0] == TINY_BEV.height * TINY_BEV.width  # 2×2 samples per coarse cell
+    out = encoder(images, intrinsics, sensor2ego, image_size=TINY_ORIGINAL_SIZE)
+    assert out.shape == (2, 6, *coarse.shape)
+    with pytest.raises(ValueError, match="lift_scale"):
+        GeometricEncoder(bev=coarse, out_channels=6, lift_scale=0)
+
+
 def test_point_straight_ahead_projects_to_centre_column_and_point_behind_is_invalid() -> None:
     intrinsics, sensor2ego, size = _front_camera()
     points = torch.tensor([[10.0, 0.0, 0.0], [10.0, 0.0, 1.5], [-10.0, 0.0, 0.0], [10.0, 30.0, 0.0]])

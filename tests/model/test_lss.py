@@ -42,6 +42,17 @@ def test_output_shape_finite_and_every_parameter_gets_a_gradient(frame, stride: 
     assert not missing
 
 
+def test_lift_scale_splats_finer_and_outputs_the_coarse_grid(frame) -> None:
+    images, intrinsics, sensor2ego = frame
+    coarse = BevSpec(TINY_BEV.x_range, TINY_BEV.y_range, 2 * TINY_BEV.resolution_m)
+    encoder = LSSEncoder(bev=coarse, out_channels=6, lift_scale=2, **LSS_KWARGS)
+    assert encoder.splat_bev == TINY_BEV
+    out = encoder(images, intrinsics, sensor2ego, image_size=TINY_ORIGINAL_SIZE)
+    assert out.shape == (2, 6, *coarse.shape)
+    with pytest.raises(ValueError, match="lift_scale"):
+        LSSEncoder(bev=coarse, out_channels=6, lift_scale=0)
+
+
 def test_frustum_centre_pixel_lies_on_the_optical_axis_at_each_depth() -> None:
     intrinsics, sensor2ego, size = _front_camera()
     depths = torch.tensor([5.0, 10.0])

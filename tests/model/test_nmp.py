@@ -3,6 +3,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from contract.geometry import BevSpec
 from model import PRESETS, NMPConfig, NMPModel
 from model.testing import TINY_BEV, TINY_ORIGINAL_SIZE, tiny_config
 
@@ -23,6 +24,15 @@ def test_forward_shapes_and_finite(frame, preset: str) -> None:
     assert (out.update_gate is not None) == (preset in ("gru", "nmp"))
     for t in (out.logits, out.prior_next, out.current):
         assert torch.isfinite(t).all()
+
+
+def test_gt_scale_sets_the_decoder_output_grid(frame) -> None:
+    coarse = BevSpec(TINY_BEV.x_range, TINY_BEV.y_range, 2 * TINY_BEV.resolution_m)
+    model = NMPModel(tiny_config("nmp", bev=coarse, gt_scale=4, encoder_kwargs={"image_channels": 8, "lift_scale": 2}))
+    assert model.config.gt_bev == TINY_BEV.scaled(2)  # 0.6 m × 4 = the same 0.15 m raster
+    out = model(*frame, _random_prior(model), image_size=TINY_ORIGINAL_SIZE)
+    assert out.logits.shape == (2, 3, *TINY_BEV.scaled(2).shape)
+    assert out.prior_next.shape[-2:] == coarse.shape
 
 
 @pytest.mark.parametrize("preset", ABLATIONS)
