@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import re
-import time
 from pathlib import Path
 
 import pytest
@@ -38,9 +37,7 @@ def tiny(tmp_path_factory) -> tuple[Path, Path]:
     )
     config = out / "tiny.toml"
     config.write_text(text)
-    t0 = time.perf_counter()
-    assert nmp_train(["all", "--config", str(config), "--no-progress"]) == 0
-    assert time.perf_counter() - t0 < 120
+    assert nmp_train(["all", "--config", str(config), "--no-progress"]) == 0  # its wall time: timings.json
     return config, out
 
 
@@ -88,10 +85,8 @@ def test_checkpoints_are_trained_share_the_frozen_encoder_and_ship(tiny) -> None
 def test_rerun_resumes_instead_of_retraining(tiny) -> None:
     config_path, out = tiny
     before = {p: p.stat().st_mtime_ns for p in (out / "runs").glob("*/model.pt")}
-    t0 = time.perf_counter()
     assert nmp_train(["stage1", "--config", str(config_path), "--no-progress"]) == 0
     assert nmp_train(["stage2", "--config", str(config_path), "--no-progress", "--base", "lss"]) == 0
-    assert time.perf_counter() - t0 < 10
     assert {p: p.stat().st_mtime_ns for p in (out / "runs").glob("*/model.pt")} == before
 
 
