@@ -3,12 +3,14 @@
     .venv/bin/python benchmarks/model_latency.py [--config configs/full.toml] [--iters 20] [--threads N]
 
 The architectures are the ones an experiment config trains and ships (default ``configs/full.toml``):
-6 cameras at the dataset's image size, BEV 60 m × 30 m at 0.3 m, the config's C and fusion sizes.
+6 cameras at the dataset's image size, the config's BEV, C and fusion sizes; the shipped
+checkpoints (the config's ``ship_dir``) when they are there, else fresh weights of the same shapes.
 For every base model, the baseline (encoder → decoder) and base + NMP (encoder → PE + C2P +
 ConvGRU → decoder) see the same images and the same random non-empty prior (a second traversal,
-so every fusion branch does real work).  The two are timed alternately, frame by frame, in alternating order, so a
-noisy neighbour slows both alike; the median of ``--iters`` frames is reported, after warm-up.
-Weights are fresh: latency does not depend on their values.
+so every fusion branch does real work).  The two are timed frame by frame in alternating order
+(ABBA), so a noisy neighbour slows both alike; medians of ``--iters`` frames are reported after
+warm-up, and the overhead as the median over the back-to-back pairs (robust to a machine whose
+speed drifts, as a shared one does).
 """
 
 from __future__ import annotations
@@ -20,9 +22,9 @@ from pathlib import Path
 
 import torch
 
-from model import NMPModel
+from model import NMPModel, load_checkpoint
 from model.testing import random_frame
-from training.config import load_config
+from training.config import BaseModelSpec, ExperimentConfig, load_config
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -32,6 +34,18 @@ def _frame_ms(model: NMPModel, inputs: tuple[torch.Tensor, ...], prior: torch.Te
     start = time.perf_counter()
     model(images, intrinsics, sensor2ego, prior, image_size=(images.shape[-1], images.shape[-2]))
     return 1e3 * (time.perf_counter() - start)
+
+
+def _model(config: ExperimentConfig, base: BaseModelSpec, preset: str, shipped_as: str | None) -> NMPModel:
+    """The shipped checkpoint of this base model and preset, or fresh weights of the same architecture."""
+    path = config.ship_dir / shipped_as if config.ship_dir and shipped_as else None
+    if path is not None and path.is_file():
+        model = load_checkpoint(path).model
+        if model.config == config.model.nmp_config(base, preset):
+            print(f"  {base.name} {preset}: {path.relative_to(REPO) if path.is_relative_to(REPO) else path}")
+            return model.eval()
+    print(f"  {base.name} {preset}: fresh weights (no matching shipped checkpoint)")
+    return NMPModel(config.model.nmp_config(base, preset)).eval()
 
 
 def main() -> None:
@@ -56,8 +70,8 @@ def main() -> None:
     for base in config.bases:
         if args.base and base.name not in args.base:
             continue
-        baseline = NMPModel(config.model.nmp_config(base, "baseline")).eval()
-        nmp = NMPModel(config.model.nmp_config(base, config.model.nmp_preset)).eval()
+        baseline = _model(config, base, "baseline", base.ship_baseline_as)
+        nmp = _model(config, base, config.model.nmp_preset, base.ship_nmp_as)
         prior = torch.rand(1, *nmp.prior_shape) * 2 - 1
         times: dict[str, list[float]] = {"base": [], "nmp": [], "fusion": []}
         current = torch.randn(1, *nmp.prior_shape)
@@ -77,9 +91,12 @@ def main() -> None:
                     times["nmp"].append(n)
                     times["fusion"].append(f)
         base_ms, nmp_ms, fusion_ms = (statistics.median(times[k]) for k in ("base", "nmp", "fusion"))
+        # The overhead of each pair of back-to-back frames: robust to the machine speeding up or slowing down.
+        paired = sorted(100 * (n - b) / b for b, n in zip(times["base"], times["nmp"], strict=True))
+        q1, q2, q3 = statistics.quantiles(paired, n=4)
         print(
-            f"  {base.name:10s} ({base.encoder}): base {base_ms:7.1f} ms/frame, base+NMP {nmp_ms:7.1f} ms/frame, "
-            f"NMP adds {nmp_ms - base_ms:+6.1f} ms ({100 * (nmp_ms - base_ms) / base_ms:+.1f} %); "
+            f"  {base.name:10s} ({base.encoder}): base {base_ms:7.1f} ms/frame, base+NMP {nmp_ms:7.1f} ms/frame "
+            f"(medians); NMP adds {q2:+.1f} % (median of paired frames; quartiles {q1:+.1f} … {q3:+.1f} %); "
             f"fusion alone {fusion_ms:.1f} ms ({100 * fusion_ms / base_ms:.1f} % of base)"
         )
 

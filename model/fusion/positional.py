@@ -25,5 +25,8 @@ class PositionalEmbedding(nn.Module):
         nn.init.trunc_normal_(self.weight, std=self.init_std)
 
     def forward(self) -> Tensor:
-        """The embedding as ``1×C×H×W``, ready to broadcast over a batch."""
-        return self.weight.unsqueeze(0)
+        """The embedding as ``1×C×H×W``, ready to broadcast over a batch.
+
+        Channels-last in memory, the layout the fusion computes in: adding tensors of two layouts is slow on CPU.
+        """
+        return self.weight.unsqueeze(0).contiguous(memory_format=torch.channels_last)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from typing import Literal, NamedTuple
 
+import torch
 from torch import Tensor, nn
 
 from model.fusion.c2p import C2PAttention
@@ -91,6 +92,8 @@ class PriorFusion(nn.Module):
             raise ValueError(
                 f"prior must have the shape of the current features {tuple(current.shape)}, got {tuple(prior.shape)}"
             )
+        # One layout for every part (channels-last: the convolutions' fast one, and a free B×H×W×C view for C2P).
+        current, prior = (x.contiguous(memory_format=torch.channels_last) for x in (current, prior))
         pos_c = None if self.pe_current is None else self.pe_current()
         pos_p = None if self.pe_prior is None else self.pe_prior()
         refined = current if self.c2p is None else self.c2p(current, prior, pos_current=pos_c, pos_prior=pos_p)
