@@ -30,7 +30,7 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class FrameResult:
-    probabilities: np.ndarray  # 3 × sH × sW (s = the config's gt_scale) in [0, 1]: divider, crossing, boundary at the GT resolution
+    probabilities: np.ndarray  # 3 × sH × sW in [0, 1] (s = gt_scale): divider, crossing, boundary at the GT resolution
     prior: np.ndarray  # C × H × W: p_{t-1} as read from the tiles
     updated: np.ndarray  # C × H × W: p_t as written back
     tiles: list[TileKey]

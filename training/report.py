@@ -219,7 +219,7 @@ def write_model_card(
         "## Evaluation (chronological, prior starting empty)",
         "",
         f"`{config.data.name}`: the geography-disjoint test areas of the training city. "
-        + "".join(f"`{h.name}`: a city none of the training data comes from, every area. " for h in config.eval.heldout),
+        + "".join(f"`{h.name}`: a city no training data comes from, every area. " for h in config.eval.heldout),
         "",
     ]
     lines += markdown_table({"experiment": config.name, "datasets": results["datasets"]}).splitlines()[2:]

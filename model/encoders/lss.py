@@ -140,8 +140,9 @@ class LSSEncoder(BevEncoder):
         self.depth_context = nn.Conv2d(image_channels, depth_bins + context_channels, 1)
         layers = {"norm_layer": norm_layer, "act_layer": act_layer}
         self.head = nn.Sequential(
-            ConvNormAct(context_channels + 1, out_channels, kernel_size=max(3, 2 * lift_scale - 1),
-                        stride=lift_scale, **layers),
+            ConvNormAct(
+                context_channels + 1, out_channels, kernel_size=max(3, 2 * lift_scale - 1), stride=lift_scale, **layers
+            ),
             ConvNormAct(out_channels, out_channels, **layers),
             nn.Conv2d(out_channels, out_channels, 1),
         )
