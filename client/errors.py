@@ -3,7 +3,7 @@
 ClientError
 ├── ServerUnavailable   – no answer, a connection error or a 5xx: retry later, keep working offline
 ├── RequestRejected     – a 4xx that retrying will not fix (bad payload, unknown map, ...)
-│   └── MapConfigMismatch – the server's map layer has another grid than the model needs
+│   └── MapConfigMismatch – the server's map layer has another grid or model than this one
 └── ReplayError         – a scene or option the replay cannot run with
 """
 
@@ -28,7 +28,7 @@ class RequestRejected(ClientError):
 
 
 class MapConfigMismatch(RequestRejected):
-    """The map exists with a different resolution, tile size or channel count."""
+    """The map exists with a different resolution, tile size, channel count or model."""
 
 
 class ReplayError(ClientError):

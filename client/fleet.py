@@ -51,7 +51,9 @@ async def run_fleet(
         audits = {}
         for map_id in sorted(maps):
             acked = [e for v in per_vehicle if v["map_id"] == map_id for e in v["acked_etags"]]
-            audits[map_id] = await audit_log(TileClient(http, map_id, model.grid(tile_cells)), acked)
+            audits[map_id] = await audit_log(
+                TileClient(http, map_id, model.grid(tile_cells), model_id=model.model_id), acked
+            )
 
     def total(key: str) -> int:
         return sum(v[key] for v in per_vehicle)

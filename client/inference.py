@@ -12,7 +12,7 @@ from client.errors import ReplayError
 from contract.geometry import BevSpec, GridSpec
 from contract.scene import Frame, LoadedScene, load_image
 from model import NMPModel
-from model.checkpoints import default_model
+from model.checkpoints import default_model, model_digest
 
 
 @dataclass(frozen=True)
@@ -51,6 +51,7 @@ class FrozenModel:
             p.requires_grad_(False)
         self.trained = trained
         self.description = description
+        self.model_id = model_digest(self.net)  # the map layers this model reads and writes carry it
 
     @property
     def bev(self) -> BevSpec:

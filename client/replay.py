@@ -56,7 +56,9 @@ async def replay_scene(
 ) -> dict[str, Any]:
     """Run every frame of ``loaded`` in order; returns the summary (also written to ``out_dir/summary.json``)."""
     scene = loaded.scene
-    client = TileClient(http, scene.map_id, model.grid(options.tile_cells), writer=options.writer)
+    client = TileClient(
+        http, scene.map_id, model.grid(options.tile_cells), writer=options.writer, model_id=model.model_id
+    )
     vehicle = Vehicle(model, client, compute_lock=compute_lock)
     out = options.out_dir
     if out is not None:

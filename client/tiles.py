@@ -61,11 +61,20 @@ def _error_detail(resp: httpx.Response) -> str:
 class TileClient:
     """Tile access for one map layer."""
 
-    def __init__(self, http: httpx.AsyncClient, map_id: str, grid: GridSpec, *, writer: str = "anonymous") -> None:
+    def __init__(
+        self,
+        http: httpx.AsyncClient,
+        map_id: str,
+        grid: GridSpec,
+        *,
+        writer: str = "anonymous",
+        model_id: str | None = None,
+    ) -> None:
         self.http = http
         self.map_id = map_id
         self.grid = grid
         self.writer = writer
+        self.model_id = model_id  # which model's features the layer holds (None: not checked)
         self.traffic = Traffic()
         self.outages = 0  # failed requests (connection errors, 5xx), whoever made them
 
@@ -84,9 +93,11 @@ class TileClient:
         return resp
 
     async def ensure_map(self) -> api.MapInfo:
-        """Create the map layer for this grid (a no-op when it exists with the same grid)."""
+        """Create the map layer for this grid and model (a no-op when it exists with the same ones)."""
         g = self.grid
-        config = api.MapConfig(resolution_m=g.resolution_m, tile_cells=g.tile_cells, channels=g.channels)
+        config = api.MapConfig(
+            resolution_m=g.resolution_m, tile_cells=g.tile_cells, channels=g.channels, model=self.model_id
+        )
         body = config.model_dump_json().encode()
         self.traffic.bytes_up += len(body)
         resp = await self._request(
@@ -95,8 +106,8 @@ class TileClient:
         if resp.status_code == 409:
             raise MapConfigMismatch(
                 409,
-                f"map {self.map_id!r} exists with another grid: {_error_detail(resp)} (it was written by another"
-                " model; a prior only means something to the model that wrote it: use a fresh store or map id)",
+                f"map {self.map_id!r} exists with another grid or model: {_error_detail(resp)} (a prior only"
+                " means something to the model that wrote it: use a fresh store or map id for this model)",
             )
         if resp.status_code not in (200, 201):
             raise RequestRejected(resp.status_code, _error_detail(resp))

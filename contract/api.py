@@ -60,6 +60,12 @@ class MapConfig(BaseModel):
     tile_cells: int = Field(128, ge=4, le=1024, description="cells per tile side (T)")
     channels: int = Field(64, ge=1, le=1024, description="feature channels (C)")
     dtype: Literal["float16"] = "float16"
+    model: str | None = Field(
+        None,
+        max_length=128,
+        description="identity of the model whose features the layer holds (model.model_digest): a neural prior"
+        " only means something to the model that wrote it, so another model is refused like another grid",
+    )
 
     def grid(self) -> GridSpec:
         return GridSpec(self.resolution_m, self.tile_cells, self.channels)

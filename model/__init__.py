@@ -9,6 +9,7 @@ from model.checkpoints import (
     LoadedModel,
     default_model,
     load_checkpoint,
+    model_digest,
     save_checkpoint,
 )
 from model.decoder import MapDecoder
@@ -56,6 +57,7 @@ __all__ = [
     "build_encoder",
     "default_model",
     "load_checkpoint",
+    "model_digest",
     "register_encoder",
     "save_checkpoint",
 ]

@@ -12,6 +12,7 @@ The shipped checkpoint lives at ``model/checkpoints/nmp.pt`` (package data).
 
 from __future__ import annotations
 
+import hashlib
 import os
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -29,13 +30,31 @@ __all__ = [
     "LoadedModel",
     "default_model",
     "load_checkpoint",
+    "model_digest",
     "save_checkpoint",
+    "state_digest",
 ]
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
 DEFAULT_CHECKPOINT = CHECKPOINT_DIR / "nmp.pt"
 DEFAULT_SEED = 0
 _FORMAT, _VERSION = "nmp-checkpoint", 1
+
+
+def state_digest(module: torch.nn.Module) -> str:
+    """SHA-256 (hex) of a module's weights and buffers, by name: equal exactly when the numbers are equal."""
+    h = hashlib.sha256()
+    for name, t in sorted(module.state_dict().items()):
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def model_digest(model: NMPModel) -> str:
+    """Short identity of a model (config + weights), e.g. ``nmp-3f2a…``: which model's features a map layer holds."""
+    h = hashlib.sha256(model.config.model_dump_json().encode())
+    h.update(state_digest(model).encode())
+    return f"nmp-{h.hexdigest()[:16]}"
 
 
 class CheckpointError(ValueError):

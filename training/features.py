@@ -11,7 +11,6 @@ every stage-2 epoch into fusion + decoder work only.  Layout of a cache folder::
 
 from __future__ import annotations
 
-import hashlib
 import json
 from collections.abc import Sequence
 from dataclasses import asdict
@@ -22,6 +21,7 @@ import torch
 
 from contract.geometry import Pose
 from model import NMPModel
+from model.checkpoints import state_digest
 from training.data import FrameRef, SimDataset, batches, collate, load_frame
 from training.progress import bar
 
@@ -30,11 +30,7 @@ __all__ = ["FeatureCache", "encoder_digest"]
 
 def encoder_digest(model: NMPModel) -> str:
     """SHA-256 of the encoder's weights and buffers: which frozen encoder made a cache."""
-    h = hashlib.sha256()
-    for name, t in sorted(model.encoder.state_dict().items()):
-        h.update(name.encode())
-        h.update(t.detach().cpu().contiguous().numpy().tobytes())
-    return h.hexdigest()
+    return state_digest(model.encoder)
 
 
 class FeatureCache:

@@ -67,6 +67,16 @@ class TileStoreSuite:
             store.create_map(MAP, CONFIG.model_copy(update={"channels": 8}))
         assert store.map_config(MAP) == CONFIG
 
+    def test_a_layer_of_another_model_conflicts(self, store: TileStore) -> None:
+        # A neural prior only means something to the model that wrote it: same grid, other model = conflict.
+        written_by_a = CONFIG.model_copy(update={"model": "nmp-aaaa"})
+        store.create_map(MAP, written_by_a)
+        assert store.create_map(MAP, written_by_a) is False
+        for other in ("nmp-bbbb", None):
+            with pytest.raises(MapConfigConflict):
+                store.create_map(MAP, CONFIG.model_copy(update={"model": other}))
+        assert store.map_config(MAP) == written_by_a
+
     def test_unknown_map(self, store: TileStore) -> None:
         assert store.get_map("nope") is None
         assert store.map_config("nope") is None

@@ -17,6 +17,7 @@ from client.embedded import EmbeddedServer
 from client.fleet import run_fleet
 from client.inference import FrozenModel
 from client.replay import ReplayOptions, replay_scene
+from contract import api
 from contract.scene import load_scene
 from model import NMPConfig, NMPModel, default_model
 
@@ -140,3 +141,29 @@ def test_cli_names_the_file_and_field_of_a_bad_scene(tmp_path, edit, field):
     assert proc.returncode == 2
     assert str(path) in proc.stderr and field in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_cli_refuses_a_map_layer_written_by_another_model(tmp_path):
+    """A prior means something only to the model that wrote it: same grid, other model → exit 3, layer untouched."""
+    scene = load_scene(EXAMPLE).scene
+    grid = FrozenModel(default_model().model, trained=True).grid()
+    other = api.MapConfig(resolution_m=grid.resolution_m, tile_cells=grid.tile_cells, channels=grid.channels)
+    with EmbeddedServer(tmp_path / "store", log_path=tmp_path / "server.log") as url:
+        created = httpx.put(f"{url}{api.map_path(scene.map_id)}", json={**other.model_dump(), "model": "nmp-other"})
+        assert created.status_code == 201
+        cmd = [
+            sys.executable,
+            "-m",
+            "client.cli",
+            "replay",
+            str(EXAMPLE),
+            "--server",
+            url,
+            "--out",
+            str(tmp_path / "o"),
+        ]
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        info = httpx.get(f"{url}{api.map_path(scene.map_id)}").json()
+    assert proc.returncode == 3, proc.stderr[-2000:]
+    assert "another grid or model" in proc.stderr and "Traceback" not in proc.stderr
+    assert info["config"]["model"] == "nmp-other" and info["commits"] == 0

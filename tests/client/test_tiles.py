@@ -87,3 +87,18 @@ async def test_map_with_another_grid_is_a_config_mismatch():
     client = client_for(lambda r: httpx.Response(409, json={"error": "map_config_conflict", "detail": "channels 64"}))
     with pytest.raises(MapConfigMismatch):
         await client.ensure_map()
+
+
+async def test_ensure_map_names_the_model_whose_features_the_layer_holds():
+    sent = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        if request.method == "PUT":
+            sent.append(json.loads(request.content))
+            return httpx.Response(201, json={})
+        config = {**sent[-1]}
+        return httpx.Response(200, json={"map_id": "berlin-se", "config": config, "tiles": 0, "bytes": 0, "commits": 0})
+
+    http = httpx.AsyncClient(transport=httpx.MockTransport(handler), base_url="http://nmp")
+    info = await TileClient(http, "berlin-se", GRID, model_id="nmp-0123456789abcdef").ensure_map()
+    assert sent[0]["model"] == "nmp-0123456789abcdef" and info.config.model == "nmp-0123456789abcdef"

@@ -5,7 +5,15 @@ from pathlib import Path
 import pytest
 import torch
 
-from model import CheckpointError, CheckpointMeta, NMPModel, default_model, load_checkpoint, save_checkpoint
+from model import (
+    CheckpointError,
+    CheckpointMeta,
+    NMPModel,
+    default_model,
+    load_checkpoint,
+    model_digest,
+    save_checkpoint,
+)
 from model.checkpoints import DEFAULT_CHECKPOINT
 from model.testing import TINY_ORIGINAL_SIZE, tiny_config
 
@@ -76,3 +84,14 @@ def test_default_model_loads_the_checkpoint_when_present(tmp_path: Path) -> None
 
 def test_default_location_is_inside_the_package() -> None:
     assert DEFAULT_CHECKPOINT.parent.name == "checkpoints" and DEFAULT_CHECKPOINT.parent.parent.name == "model"
+
+
+def test_model_digest_follows_the_weights_and_the_config(tmp_path: Path) -> None:
+    model = NMPModel(tiny_config("nmp"))
+    digest = model_digest(model)
+    assert digest.startswith("nmp-") and len(digest) == 20
+    assert model_digest(load_checkpoint(save_checkpoint(tmp_path / "m.pt", model)).model) == digest
+    with torch.no_grad():
+        next(model.parameters()).add_(1e-3)
+    assert model_digest(model) != digest
+    assert model_digest(NMPModel(tiny_config("gru"))) != model_digest(NMPModel(tiny_config("nmp")))

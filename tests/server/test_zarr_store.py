@@ -46,11 +46,13 @@ def _crash_after(step: str):
 def test_everything_persists_across_reopen(root: Path) -> None:
     with ZarrTileStore(root) as store:
         store.create_map(MAP, CONFIG)
+        store.create_map("by-a-model", CONFIG.model_copy(update={"model": "nmp-0123456789abcdef"}))
         v1, _ = store.put(MAP, KEY, tile_bytes(1), if_none_match=True, writer="w", idempotency_key="k")
         v2, _ = store.put(MAP, KEY, tile_bytes(2), if_match=v1.etag)
     with ZarrTileStore(root) as store:
         assert store.recovery.intents_rolled_forward == 0
         assert store.map_config(MAP) == CONFIG
+        assert store.map_config("by-a-model").model == "nmp-0123456789abcdef"
         got = store.get(MAP, KEY)
         assert got is not None and got.data == tile_bytes(2) and got.etag == v2.etag
         assert [c.etag for c in store.commits(MAP)] == [v1.etag, v2.etag]
