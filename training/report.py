@@ -149,8 +149,9 @@ def plot_results(results: dict[str, Any], out: Path) -> list[Path]:
             ax.bar([i + j * width for i in range(len(labels))], vals, width, label=f"{base} {_LABEL[method]}")
         ax.set_xticks([i + 0.4 - width / 2 for i in range(len(labels))], labels)
         ax.set_ylabel("IoU (%)")
+        ax.set_ylim(0, 100)  # room above the bars for the legend
         ax.set_title(f"IoU per class ({data})")
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=7, ncol=2, loc="upper left")
         fig.tight_layout()
         path = out / f"per_class_{data}.png"
         fig.savefig(path, dpi=120)
