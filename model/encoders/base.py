@@ -22,8 +22,46 @@ from torch import Tensor, nn
 
 from contract.geometry import BevSpec
 from model.encoders.camera import ImageSize
+from model.layers import ConvNormAct, LayerType, init_weights
 
-__all__ = ["BevEncoder", "available_encoders", "build_encoder", "check_camera_inputs", "register_encoder"]
+__all__ = [
+    "BevEncoder",
+    "available_encoders",
+    "bev_head",
+    "build_encoder",
+    "check_camera_inputs",
+    "lift_grid",
+    "register_encoder",
+]
+
+
+def lift_grid(bev: BevSpec, lift_scale: int) -> BevSpec:
+    """The grid an encoder lifts onto: ``bev`` ``lift_scale``× finer (its head then strides back to ``bev``)."""
+    if lift_scale < 1:
+        raise ValueError(f"lift_scale must be positive, got {lift_scale}")
+    return bev.scaled(lift_scale)
+
+
+def bev_head(
+    in_channels: int,
+    out_channels: int,
+    *,
+    lift_scale: int = 1,
+    norm_layer: LayerType = nn.BatchNorm2d,
+    act_layer: LayerType = nn.ReLU,
+) -> nn.Sequential:
+    """Lifted features on the :func:`lift_grid` → ``C`` channels on the BEV grid: two convs and a 1×1.
+
+    The first conv strides by ``lift_scale``, summarising each output cell's ``lift_scale²`` lifted cells.
+    """
+    layers = {"norm_layer": norm_layer, "act_layer": act_layer}
+    head = nn.Sequential(
+        ConvNormAct(in_channels, out_channels, kernel_size=max(3, 2 * lift_scale - 1), stride=lift_scale, **layers),
+        ConvNormAct(out_channels, out_channels, **layers),
+        nn.Conv2d(out_channels, out_channels, 1),
+    )
+    head.apply(init_weights)
+    return head
 
 
 class BevEncoder(nn.Module, ABC):

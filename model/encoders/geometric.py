@@ -21,9 +21,9 @@ from torch import Tensor, nn
 
 from contract.geometry import BevSpec
 from model.encoders.backbone import ImageBackbone
-from model.encoders.base import BevEncoder, register_encoder
+from model.encoders.base import BevEncoder, bev_head, lift_grid, register_encoder
 from model.encoders.camera import ImageSize, image_size_tensor, per_camera, project_to_image
-from model.layers import ConvNormAct, LayerType, init_weights
+from model.layers import LayerType
 
 __all__ = ["GeometricEncoder", "bev_points"]
 
@@ -70,10 +70,8 @@ class GeometricEncoder(BevEncoder):
         super().__init__(bev=bev, out_channels=out_channels)
         if not heights:
             raise ValueError("heights must name at least one height")
-        if lift_scale < 1:
-            raise ValueError(f"lift_scale must be positive, got {lift_scale}")
         self.heights = tuple(float(z) for z in heights)
-        self.lift_bev = bev.scaled(lift_scale)
+        self.lift_bev = lift_grid(bev, lift_scale)
         self.min_depth_m = min_depth_m
         self.backbone = ImageBackbone(
             widths=backbone_widths,
@@ -85,13 +83,7 @@ class GeometricEncoder(BevEncoder):
         # Derived from the BEV spec, so not part of the state dict.
         self.register_buffer("points", bev_points(self.lift_bev, self.heights), persistent=False)
         lifted = len(self.heights) * (image_channels + 1)
-        layers = {"norm_layer": norm_layer, "act_layer": act_layer}
-        self.head = nn.Sequential(
-            ConvNormAct(lifted, out_channels, kernel_size=max(3, 2 * lift_scale - 1), stride=lift_scale, **layers),
-            ConvNormAct(out_channels, out_channels, **layers),
-            nn.Conv2d(out_channels, out_channels, 1),
-        )
-        self.head.apply(init_weights)
+        self.head = bev_head(lifted, out_channels, lift_scale=lift_scale, norm_layer=norm_layer, act_layer=act_layer)
 
     def lift(self, features: Tensor, intrinsics: Tensor, sensor2ego: Tensor, image_size: Tensor) -> Tensor:
         """Sample image features at the BEV points and average over the cameras that see them.

@@ -24,9 +24,9 @@ from torch import Tensor, nn
 
 from contract.geometry import BevSpec
 from model.encoders.backbone import ImageBackbone
-from model.encoders.base import BevEncoder, register_encoder
+from model.encoders.base import BevEncoder, bev_head, lift_grid, register_encoder
 from model.encoders.camera import ImageSize, image_size_tensor, per_camera
-from model.layers import ConvNormAct, LayerType, init_weights
+from model.layers import LayerType, init_weights
 
 __all__ = ["LSSEncoder", "depth_bin_centres", "frustum_points"]
 
@@ -119,10 +119,8 @@ class LSSEncoder(BevEncoder):
         super().__init__(bev=bev, out_channels=out_channels)
         if len(depth_range_m) != 2 or len(z_range_m) != 2 or not z_range_m[0] < z_range_m[1]:
             raise ValueError(f"depth_range_m and z_range_m must be (low, high), got {depth_range_m}, {z_range_m}")
-        if lift_scale < 1:
-            raise ValueError(f"lift_scale must be positive, got {lift_scale}")
         self.context_channels = context_channels
-        self.splat_bev = bev.scaled(lift_scale)
+        self.splat_bev = lift_grid(bev, lift_scale)
         self.z_range_m = (float(z_range_m[0]), float(z_range_m[1]))
         self.register_buffer(
             "depths",
@@ -138,16 +136,10 @@ class LSSEncoder(BevEncoder):
         )
         # One 1×1 conv gives both: D depth logits, then the context vector (as in LSS's CamEncode).
         self.depth_context = nn.Conv2d(image_channels, depth_bins + context_channels, 1)
-        layers = {"norm_layer": norm_layer, "act_layer": act_layer}
-        self.head = nn.Sequential(
-            ConvNormAct(
-                context_channels + 1, out_channels, kernel_size=max(3, 2 * lift_scale - 1), stride=lift_scale, **layers
-            ),
-            ConvNormAct(out_channels, out_channels, **layers),
-            nn.Conv2d(out_channels, out_channels, 1),
+        self.head = bev_head(
+            context_channels + 1, out_channels, lift_scale=lift_scale, norm_layer=norm_layer, act_layer=act_layer
         )
         self.depth_context.apply(init_weights)
-        self.head.apply(init_weights)
 
     @property
     def depth_bins(self) -> int:
