@@ -115,7 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=cmd_replay)
 
     f = sub.add_parser("fleet", help="replay scenes with N vehicles at once, then audit the commit log")
-    f.add_argument("scenes", type=Path, nargs="+", help="scene.json files; vehicle i drives scenes[i % len]")
+    f.add_argument("scenes", type=Path, nargs="+", help="scene.json files; vehicle i drives scenes[i %% len]")
     f.add_argument("--vehicles", type=_positive_int, default=8, help="number of vehicles (default: %(default)s)")
     f.add_argument("--pictures", action="store_true", help="also write per-frame PNGs for every vehicle")
     common(f)
