@@ -36,13 +36,13 @@ __all__ = ["PRESETS", "NMPConfig", "NMPModel", "NMPOutput"]
 PRESETS: dict[str, dict[str, Any]] = {
     "baseline": {"use_pe": False, "use_c2p": False, "fusion": "none"},
     "moving_average": {"use_pe": False, "use_c2p": False, "fusion": "moving_average"},
-    "gru": {"use_pe": False, "use_c2p": False, "fusion": "gru"},
-    "gru_pe": {"use_pe": True, "use_c2p": False, "fusion": "gru"},
     "c2p": {"use_pe": False, "use_c2p": True, "fusion": "none"},
+    "c2p_pe": {"use_pe": True, "use_c2p": True, "fusion": "none"},
+    "gru": {"use_pe": False, "use_c2p": False, "fusion": "gru"},
     "c2p_gru": {"use_pe": False, "use_c2p": True, "fusion": "gru"},
     "nmp": {"use_pe": True, "use_c2p": True, "fusion": "gru"},
 }
-"""Named fusion ablations (paper Table 7): the switches of :class:`NMPConfig`."""
+"""Named fusion ablations (paper Table 6, in its row order after the baseline): the switches of :class:`NMPConfig`."""
 
 
 class NMPConfig(BaseModel):
@@ -65,6 +65,11 @@ class NMPConfig(BaseModel):
     c2p_heads: int = Field(8, ge=1)
     c2p_window: int = Field(10, ge=1, description="C2P window side in cells (10 = 3 m at 0.3 m)")
     gru_separable: bool = Field(False, description="depthwise-separable 3×3 convolutions in the ConvGRU (cheaper)")
+    empty_state: bool = Field(
+        False,
+        description="replace empty prior cells (all channels 0: never mapped, or no map) by a learned 'no prior' "
+        "vector before the fusion, so a car without a map is in distribution (default off: older checkpoints)",
+    )
     decoder_channels: int = Field(16, ge=1, description="decoder width at the GT resolution")
     gt_scale: int = Field(2, ge=1, description="GT cells per BEV cell along each axis (decoder upsampling)")
 
@@ -151,6 +156,7 @@ class NMPModel(nn.Module):
             c2p_heads=cfg.c2p_heads,
             c2p_window=cfg.c2p_window,
             gru_separable=cfg.gru_separable,
+            empty_state=cfg.empty_state,
         )
         self.decoder = MapDecoder(
             in_channels=cfg.channels,

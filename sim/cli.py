@@ -71,6 +71,7 @@ def _frame(loaded: LoadedScene, k: int, path: Path):
 
 def _cmd_dataset(args: argparse.Namespace) -> int:
     from sim.dataset import DatasetConfig, write_dataset
+    from sim.localization import PoseError
 
     if args.workers is not None and args.workers < 1:
         raise CliError(f"--workers {args.workers}: need at least 1")
@@ -89,8 +90,14 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
         split_margin_m=args.split_margin_m,
         moving_vehicles=args.vehicles,
         parked_vehicles=args.parked,
-        pose_noise_m=args.pose_noise_m,
-        pose_noise_deg=args.pose_noise_deg,
+        pose_error=PoseError(
+            offset_m=args.pose_offset_m,
+            offset_deg=args.pose_offset_deg,
+            drift_m=args.pose_drift_m,
+            drift_deg=args.pose_drift_deg,
+            jitter_m=args.pose_noise_m,
+            jitter_deg=args.pose_noise_deg,
+        ),
         **({"weather_mix": mix} if mix else {}),
     )
     start = time.perf_counter()
@@ -182,8 +189,14 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--height", type=int, default=128, help="camera image height in pixels")
     d.add_argument("--width", type=int, default=352, help="camera image width in pixels")
     d.add_argument("--supersample", type=int, default=1, help="rays per pixel along each axis")
-    d.add_argument("--pose-noise-m", type=float, default=0.0, help="σ of localisation noise in scene.json poses")
-    d.add_argument("--pose-noise-deg", type=float, default=0.0, help="σ of yaw noise in scene.json poses")
+    # Localisation error of the poses in scene.json (sim.localization); images and GT use the true pose.
+    pe = d.add_argument_group("localisation error (what the car believes; default exact)")
+    pe.add_argument("--pose-offset-m", type=float, default=0.0, help="σ of a per-traversal x/y offset (m)")
+    pe.add_argument("--pose-offset-deg", type=float, default=0.0, help="σ of a per-traversal yaw offset (°)")
+    pe.add_argument("--pose-drift-m", type=float, default=0.0, help="random-walk σ in x/y after 1 s (m/√s)")
+    pe.add_argument("--pose-drift-deg", type=float, default=0.0, help="random-walk σ in yaw after 1 s (°/√s)")
+    pe.add_argument("--pose-noise-m", type=float, default=0.0, help="σ of independent per-frame x/y jitter (m)")
+    pe.add_argument("--pose-noise-deg", type=float, default=0.0, help="σ of independent per-frame yaw jitter (°)")
     d.add_argument(
         "--weather-mix",
         type=float,

@@ -52,6 +52,7 @@ from sim.drive import (
     traversal_schedule,
 )
 from sim.gt import GT_BEV, GtRasterizer
+from sim.localization import PoseError
 from sim.render import Renderer, Vehicle
 from sim.texture import WorldTexture
 from sim.world import World
@@ -81,8 +82,7 @@ class DatasetConfig:
     width: int = 352
     supersample: int = 1
     jpeg_quality: int = 90
-    pose_noise_m: float = 0.0
-    pose_noise_deg: float = 0.0
+    pose_error: PoseError = field(default_factory=PoseError)
     weather_mix: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_WEATHER_MIX))
     seed: int = 0
 
@@ -435,8 +435,7 @@ def _write_traversal(
         start_s=area.start_s + rng.uniform(-1.5, 1.5),
         speed_factor=float(rng.uniform(0.75, 0.98)),
         rng=rng,
-        pose_noise_m=config.pose_noise_m,
-        pose_noise_deg=config.pose_noise_deg,
+        pose_error=config.pose_error,
     )
     traffic = make_traffic(world, rng, path, tr.lane, log, moving=config.moving_vehicles, parked=config.parked_vehicles)
     scene_id = f"{area.area_id}-t{tr.index:02d}"
@@ -500,7 +499,7 @@ def _manifest(world: World, config: DatasetConfig, areas: list[Area], split: Spl
         "map_id": world.map_id,
         "world": "world.json",
         "attribution": world.attribution,
-        "config": asdict(config),
+        "config": {**asdict(config), "pose_error": config.pose_error.model_dump()},
         "scenes": len(records),
         "frames": frames,
         "km_driven": round(sum(r["distance_m"] for r in records) / 1000, 3),

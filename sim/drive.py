@@ -19,6 +19,7 @@ import numpy as np
 
 from contract.geometry import Pose
 from contract.scene import WEATHERS
+from sim.localization import PoseError, perturb_poses
 from sim.render import Vehicle
 from sim.world import World
 
@@ -241,13 +242,13 @@ def drive(
     start_s: float = 0.0,
     speed_factor: float = 0.9,
     rng: np.random.Generator | None = None,
-    pose_noise_m: float = 0.0,
-    pose_noise_deg: float = 0.0,
+    pose_error: PoseError | None = None,
 ) -> DriveLog:
     """Drive along ``path`` from ``start_s`` and record keyframes at ``hz`` for ``duration_s`` (or to the end).
 
-    ``recorded`` poses carry Gaussian localisation noise (σ ``pose_noise_m`` per axis, ``pose_noise_deg`` in
-    yaw); ``poses`` are the truth that images and GT are made from.
+    ``recorded`` poses carry the localisation error ``pose_error`` (:mod:`sim.localization`: a per-drive
+    offset, a slow random walk and per-frame jitter, drawn from ``rng``); ``poses`` are the truth that
+    images and GT are made from.
     """
     v = speed_profile(path, speed_factor)
     n = int(math.floor(duration_s * hz + 1e-9))
@@ -263,10 +264,8 @@ def drive(
     xy, heading = path.at(s_arr)
     poses = [Pose(float(p[0]), float(p[1]), float(h)) for p, h in zip(xy, heading, strict=True)]
     recorded = poses
-    if rng is not None and (pose_noise_m > 0 or pose_noise_deg > 0):
-        nxy = rng.normal(0, pose_noise_m, (len(poses), 2))
-        nyaw = rng.normal(0, math.radians(pose_noise_deg), len(poses))
-        recorded = [Pose(p.x + a, p.y + b, p.yaw + c) for p, (a, b), c in zip(poses, nxy, nyaw, strict=True)]
+    if rng is not None and pose_error is not None and not pose_error.exact:
+        recorded = perturb_poses(poses, times, pose_error, rng)
     return DriveLog(times, poses, recorded, s_arr)
 
 

@@ -9,6 +9,12 @@
              "moving_average"  p_t = α·o' + (1 − α)·p_{t-1}
              "none"            p_t = o'                     (replace, as the tile write-back does)
 
+``empty_state``: cells of ``p_{t-1}`` that hold nothing (all ``C`` channels exactly 0: never mapped,
+or no map at all during an outage) are replaced by one learned vector ``e`` before C2P and the
+update.  A zero prior is otherwise ambiguous (a GRU state of 0 is also "features near 0") and, after
+training on full priors, out of distribution: the car without a map would do worse than the base
+model.  With ``e`` the fusion can tell "no prior here" apart and learn to pass ``o`` through.
+
 With nothing switched on this is the identity (``p_t = o' = o``): the baseline base model.
 ``p_t`` is what gets decoded and written back to the float16 tiles, so it is clamped to
 ``±PRIOR_LIMIT`` (a no-op for the GRU, whose state stays in ``[−1, 1]`` from an empty start).
@@ -54,6 +60,7 @@ class PriorFusion(nn.Module):
         ma_alpha: ``α`` of the moving average.
         c2p_dim, c2p_heads, c2p_window: see :class:`C2PAttention`.
         gru_separable: depthwise-separable ConvGRU convolutions (see :class:`ConvGRU`).
+        empty_state: a learned vector for empty prior cells (see module docstring).
     """
 
     def __init__(
@@ -70,6 +77,7 @@ class PriorFusion(nn.Module):
         c2p_heads: int = 8,
         c2p_window: int = 10,
         gru_separable: bool = False,
+        empty_state: bool = False,
     ) -> None:
         super().__init__()
         if update not in ("gru", "moving_average", "none"):
@@ -85,6 +93,9 @@ class PriorFusion(nn.Module):
         )
         self.gru = ConvGRU(channels=channels, separable=gru_separable) if update == "gru" else None
         self.moving_average = MovingAverageFusion(ma_alpha) if update == "moving_average" else None
+        uses_prior = use_c2p or update != "none"
+        # Small: the GRU keeps p in [-1, 1], and e should start near "nothing" and move only as it learns to.
+        self.empty = nn.Parameter(torch.zeros(1, channels, 1, 1)) if empty_state and uses_prior else None
 
     def forward(self, current: Tensor, prior: Tensor) -> FusionOutput:
         """``B×C×H×W`` current ``o`` and local prior ``p_{t-1}`` (zeros = empty) → :class:`FusionOutput`."""
@@ -92,6 +103,9 @@ class PriorFusion(nn.Module):
             raise ValueError(
                 f"prior must have the shape of the current features {tuple(current.shape)}, got {tuple(prior.shape)}"
             )
+        if self.empty is not None:
+            empty = (prior == 0).all(dim=1, keepdim=True)
+            prior = torch.where(empty, self.empty.to(prior.dtype), prior)
         # One layout for every part (channels-last: the convolutions' fast one, and a free B×H×W×C view for C2P).
         current, prior = (x.contiguous(memory_format=torch.channels_last) for x in (current, prior))
         pos_c = None if self.pe_current is None else self.pe_current()

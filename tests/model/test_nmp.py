@@ -7,7 +7,7 @@ from contract.geometry import BevSpec
 from model import PRESETS, NMPConfig, NMPModel
 from model.testing import TINY_BEV, TINY_ORIGINAL_SIZE, tiny_config
 
-ABLATIONS = ["baseline", "moving_average", "gru", "c2p", "nmp"]
+ABLATIONS = ["baseline", "moving_average", "c2p", "c2p_pe", "gru", "c2p_gru", "nmp"]
 
 
 def _random_prior(model: NMPModel, batch_size: int = 2) -> torch.Tensor:
@@ -21,7 +21,7 @@ def test_forward_shapes_and_finite(frame, preset: str) -> None:
     h, w = TINY_BEV.shape
     assert out.logits.shape == (2, 3, 2 * h, 2 * w)
     assert out.prior_next.shape == out.current.shape == (2, 16, h, w)
-    assert (out.update_gate is not None) == (preset in ("gru", "nmp"))
+    assert (out.update_gate is not None) == (preset in ("gru", "c2p_gru", "nmp"))
     for t in (out.logits, out.prior_next, out.current):
         assert torch.isfinite(t).all()
 
@@ -132,3 +132,30 @@ def test_window_padding_in_the_full_model(frame) -> None:
     model = NMPModel(tiny_config("nmp", c2p_window=7))  # 20×40 is not a multiple of 7
     out = model(*frame, _random_prior(model), image_size=TINY_ORIGINAL_SIZE)
     assert torch.isfinite(out.logits).all()
+
+
+@pytest.mark.parametrize("preset", ["gru", "c2p", "nmp"])
+def test_empty_state_replaces_exactly_the_empty_cells(frame, preset: str) -> None:
+    """An empty cell reads as the learned vector ``e``; a mapped cell reads as itself."""
+    with_e = NMPModel(tiny_config(preset, empty_state=True)).eval()
+    without = NMPModel(tiny_config(preset)).eval()
+    without.load_state_dict({k: v for k, v in with_e.state_dict().items() if k != "fusion.empty"}, strict=True)
+    with torch.no_grad():
+        with_e.fusion.empty.normal_(0, 0.3)
+        current = with_e.encode(*frame, image_size=TINY_ORIGINAL_SIZE)
+        prior = _random_prior(with_e)
+        prior[..., :, : prior.shape[-1] // 2] = 0  # the rear half never mapped
+        expected = torch.where((prior == 0).all(dim=1, keepdim=True), with_e.fusion.empty, prior)
+        torch.testing.assert_close(with_e.fuse(current, prior).prior_next, without.fuse(current, expected).prior_next)
+
+
+def test_empty_state_learns_from_a_partly_empty_prior(frame) -> None:
+    model = NMPModel(tiny_config("nmp", empty_state=True)).train()
+    prior = _random_prior(model)
+    prior[..., : prior.shape[-2] // 2, :] = 0
+    model(*frame, prior, image_size=TINY_ORIGINAL_SIZE).logits.mean().backward()
+    assert model.fusion.empty.grad is not None and model.fusion.empty.grad.abs().sum() > 0
+
+
+def test_baseline_has_no_empty_state_even_when_asked() -> None:
+    assert NMPModel(tiny_config("baseline", empty_state=True)).fusion.empty is None

@@ -12,6 +12,7 @@ from sim.drive import (
     traversal_schedule,
 )
 from sim.example import LANE_WIDTH_M, straight_road
+from sim.localization import PoseError
 from sim.world import RoadEdge, World
 
 
@@ -58,7 +59,8 @@ def test_route_turns_smoothly_and_slows_in_the_corner():
 
 def test_pose_noise_only_in_recorded_poses():
     path = route_path(_corner_world(), [0])
-    log = drive(path, duration_s=3.0, rng=np.random.default_rng(1), pose_noise_m=0.2, pose_noise_deg=0.5)
+    error = PoseError(jitter_m=0.2, jitter_deg=0.5)
+    log = drive(path, duration_s=3.0, rng=np.random.default_rng(1), pose_error=error)
     assert all(abs(p.y + 1.75) < 1e-9 for p in log.poses)
     assert any(abs(p.y + 1.75) > 1e-3 for p in log.recorded)
 
