@@ -54,7 +54,8 @@ def commits_path(map_id: str) -> str:
 class MapConfig(BaseModel):
     """Configuration of a map layer (the body of ``PUT /v1/maps/{map_id}``)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # strict: "16" for tile_cells is an error, not 16 (request bodies say what they mean).
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
     resolution_m: float = Field(0.3, gt=0, le=100, description="metres per prior cell")
     tile_cells: int = Field(128, ge=4, le=1024, description="cells per tile side (T)")
@@ -115,13 +116,14 @@ class CommitLog(BaseModel):
 
 
 class BatchReadTile(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
     tx: int
     ty: int
     if_none_match: str | None = Field(None, description="an ETag the client holds: 304 if still current")
 
 
 class BatchReadRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
     tiles: list[BatchReadTile] = Field(max_length=256)
 
 
@@ -137,7 +139,7 @@ class BatchReadItem(BaseModel):
 class BatchWriteItem(BaseModel):
     """Header item of a batch-write request; exactly one of ``if_match`` / ``if_none_match`` is required."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
     tx: int
     ty: int
     if_match: str | None = None

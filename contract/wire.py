@@ -77,22 +77,26 @@ def decode_batch(body: bytes) -> tuple[list[dict[str, Any]], list[bytes]]:
     (n,) = struct.unpack_from("<I", body, 4)
     if 8 + n > len(body):
         raise WireError(f"batch header length {n} runs past the end of the body")
+    shape = "{'tiles': [{..., 'length': n}, ...]}"
     try:
         header = json.loads(body[8 : 8 + n])
-        items = header["tiles"]
-        lengths = [int(item["length"]) for item in items]
-    except (ValueError, KeyError, TypeError) as exc:
-        raise WireError(
-            f"batch header is not valid JSON of the form {{'tiles': [{{..., 'length': n}}]}}: {exc}"
-        ) from exc
-    if any(length < 0 for length in lengths):
-        raise WireError("batch item lengths must be non-negative")
+    except (ValueError, RecursionError) as exc:  # RecursionError: a header nested thousands deep
+        raise WireError(f"batch header is not valid JSON of the form {shape}: {str(exc)[:200]}") from None
+    items = header.get("tiles") if isinstance(header, dict) else None
+    if not isinstance(items, list) or not all(isinstance(item, dict) for item in items):
+        raise WireError(f"batch header must be a JSON object of the form {shape}")
+    lengths = [item.get("length") for item in items]
+    for i, length in enumerate(lengths):
+        # Exactly an integer: 1e400 parses as inf, 2.0 or "2" would be silently coerced.
+        if type(length) is not int or length < 0:
+            raise WireError(f"batch item {i}: 'length' must be a non-negative integer, got {length!r}"[:300])
+    carried = len(body) - 8 - n
+    if sum(lengths) != carried:
+        raise WireError(f"batch payloads add up to {sum(lengths)} bytes but the body carries {carried}")
     offset, payloads = 8 + n, []
     for length in lengths:
         payloads.append(body[offset : offset + length])
         offset += length
-    if offset != len(body):
-        raise WireError(f"batch payloads add up to {offset - 8 - n} bytes but the body carries {len(body) - 8 - n}")
     return items, payloads
 
 

@@ -16,6 +16,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from contract.api import ErrorBody
 from server import __version__
 from server.errors import NmpServerError
+from server.guard import RequestGuard, error_response
 from server.metrics import Metrics, MetricsMiddleware
 from server.routes import maps, ops, tiles
 from server.settings import ServerSettings, get_settings
@@ -60,6 +61,8 @@ def create_app(settings: ServerSettings | None = None, *, store: TileStore | Non
     if store is not None:  # usable without the lifespan too (e.g. httpx.ASGITransport in tests)
         app.state.store = store
     app.state.metrics = Metrics()
+    # Added first, so it runs inside the metrics: body limits, upload cap, unexpected errors (server/guard.py).
+    app.add_middleware(RequestGuard, settings=settings)
     app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
     _install_error_handlers(app)
     app.include_router(ops.router)
@@ -75,10 +78,12 @@ def _error_response(status: int, body: ErrorBody, headers: dict[str, str] | None
 def _install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(NmpServerError)
     async def nmp_error(request: Request, exc: NmpServerError) -> JSONResponse:
-        if exc.status_code >= 500:
+        if exc.status_code == 500:
             log.error("%s %s: %s", request.method, request.url.path, exc.detail, exc_info=exc)
-        headers = {"ETag": exc.etag} if exc.etag and exc.status_code == 412 else None
-        return _error_response(exc.status_code, exc.body(), headers)
+        elif exc.status_code > 500:
+            # A full disk or a write left unsettled is news, not a bug: one line, no traceback.
+            log.warning("%s %s: %d %s: %s", request.method, request.url.path, exc.status_code, exc.code, exc.detail)
+        return error_response(exc)
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -92,7 +97,4 @@ def _install_error_handlers(app: FastAPI) -> None:
         code = _HTTP_CODES.get(exc.status_code, "http_error")
         return _error_response(exc.status_code, ErrorBody(error=code, detail=str(exc.detail)), exc.headers)
 
-    @app.exception_handler(Exception)
-    async def unexpected(request: Request, exc: Exception) -> JSONResponse:
-        log.error("%s %s failed", request.method, request.url.path, exc_info=exc)
-        return _error_response(500, ErrorBody(error="internal_error", detail=f"{type(exc).__name__}: {exc}"))
+    # Unexpected exceptions are answered by RequestGuard (a handler for Exception would re-raise them).

@@ -11,9 +11,26 @@ import uvicorn
 
 from server import __version__
 from server.app import create_app
+from server.protocol import connection_budget, install_repeat_filter, protocol_class, raise_open_file_limit
 from server.settings import ServerSettings
 
 STARTUP_LINE = "nmp-server {version}: listening on http://{host}:{port} (backend={backend}, store={store})"
+
+# Settings that are also options (``--max-json-body-bytes`` …), with their argument types.
+_LIMIT_OPTIONS: dict[str, type] = {
+    "max_body_bytes": int,
+    "max_batch_body_bytes": int,
+    "max_json_body_bytes": int,
+    "max_batch_tiles": int,
+    "max_concurrent_uploads": int,
+    "upload_wait_s": float,
+    "max_header_bytes": int,
+    "header_timeout_s": float,
+    "body_timeout_s": float,
+    "keepalive_timeout_s": float,
+    "max_connections": int,
+    "write_timeout_s": float,
+}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -26,7 +43,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", choices=["zarr", "memory"], help="'memory' keeps nothing across restarts")
     p.add_argument("--host", help="interface to bind; default 127.0.0.1")
     p.add_argument("--port", type=int, help="TCP port; 0 picks a free one (printed at startup); default 8000")
-    p.add_argument("--max-body-bytes", type=int, help="largest request body after decoding; default 64 MiB")
+    limits = p.add_argument_group("limits", "bounds on what one client can make the server hold (docs/api.md#limits)")
+    for name, kind in _LIMIT_OPTIONS.items():
+        field = ServerSettings.model_fields[name]
+        shown = "" if field.default is None else f"; default {field.default}"
+        limits.add_argument("--" + name.replace("_", "-"), type=kind, help=f"{field.description}{shown}")
     p.add_argument("--log-level", choices=["critical", "error", "warning", "info", "debug"])
     p.add_argument("--access-log", action="store_true", default=None, help="log every request")
     p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
@@ -51,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
         "backend": args.backend,
         "host": args.host,
         "port": args.port,
-        "max_body_bytes": args.max_body_bytes,
+        **{name: getattr(args, name) for name in _LIMIT_OPTIONS},
         "log_level": args.log_level,
         "access_log": args.access_log,
     }
@@ -64,15 +85,25 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     host, port = sock.getsockname()[:2]
     shown = f"[{host}]" if ":" in host else host
+    # Connections past the open-file limit would make every accept fail (and log a traceback).
+    max_connections = connection_budget(settings.max_connections, raise_open_file_limit(), settings.worker_threads)
+    if max_connections < settings.max_connections:
+        logging.getLogger("server").warning(
+            "max_connections lowered from %d to %d by the open-file limit", settings.max_connections, max_connections
+        )
     server = uvicorn.Server(
         uvicorn.Config(
             create_app(settings),
+            http=protocol_class(header_timeout_s=settings.header_timeout_s, max_connections=max_connections),
+            timeout_keep_alive=settings.keepalive_timeout_s,  # type: ignore[arg-type]  # a float works
+            h11_max_incomplete_event_size=settings.max_header_bytes,
             log_level=settings.log_level,
             access_log=settings.access_log,
             lifespan="on",
             timeout_graceful_shutdown=5,
         )
     )
+    install_repeat_filter()  # after uvicorn.Config, which installs uvicorn's log handlers
     store = "memory" if settings.backend == "memory" else settings.store.resolve()
     print(
         STARTUP_LINE.format(version=__version__, host=shown, port=port, backend=settings.backend, store=store),

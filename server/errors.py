@@ -15,14 +15,23 @@ are caught, never leaked to a client as a bare 500 traceback.
     │   ├── InvalidTile                 invalid_tile           (wrong size, NaN/Inf)
     │   ├── TileOutOfRange              tile_out_of_range
     │   ├── InvalidPrecondition         invalid_precondition   (If-Match syntax)
-    │   └── InvalidBatch                invalid_batch          (batch framing)
+    │   ├── InvalidBatch                invalid_batch          (batch framing)
+    │   └── InvalidMapId            422 invalid_map_id         (a name the store uses for its own files)
+    ├── RequestTimeout              408 request_timeout        (the body stalled)
     ├── MapConfigConflict           409 map_config_conflict
     ├── PreconditionFailed          412 precondition_failed    (carries the current ETag)
     ├── PayloadTooLarge             413 payload_too_large
     ├── UnsupportedMediaType        415 unsupported_media_type
     ├── IdempotencyKeyReused        422 idempotency_key_reused (carries the committed ETag)
     ├── PreconditionRequired        428 precondition_required
-    └── StorageError                500 storage_error
+    ├── ServerBusy                  503 server_busy            (too many uploads in flight; Retry-After)
+    └── StorageError                500 storage_error          (the metadata contradicts itself: a bug)
+        ├── StorageUnavailable      503 storage_unavailable    (I/O failed; nothing was stored; Retry-After)
+        ├── OutcomeUnknown          503 outcome_unknown        (intent durable, not committed: it may still)
+        └── InsufficientStorage     507 insufficient_storage   (disk full; nothing was stored; Retry-After)
+
+A retry of an ``outcome_unknown`` write with the same Idempotency-Key returns the real outcome
+once the store can settle it (until then, ``outcome_unknown`` again).
 """
 
 from __future__ import annotations
@@ -35,6 +44,7 @@ class NmpServerError(Exception):
 
     status_code: int = 500
     code: str = "internal_error"
+    retry_after: int | None = None  # seconds, sent as Retry-After (503, 507)
 
     def __init__(self, detail: str, *, etag: str | None = None) -> None:
         super().__init__(detail)
@@ -84,6 +94,18 @@ class InvalidPrecondition(InvalidRequest):
 
 class InvalidBatch(InvalidRequest):
     code = "invalid_batch"
+
+
+class InvalidMapId(InvalidRequest):
+    """A map id that names one of the store's own files (``zarr.json``, ``nmp-meta.sqlite3-wal``, …)."""
+
+    status_code = 422
+    code = "invalid_map_id"
+
+
+class RequestTimeout(NmpServerError):
+    status_code = 408
+    code = "request_timeout"
 
 
 class MapConfigConflict(NmpServerError):
@@ -143,3 +165,38 @@ class PreconditionRequired(NmpServerError):
 class StorageError(NmpServerError):
     status_code = 500
     code = "storage_error"
+
+
+class ServerBusy(NmpServerError):
+    """Too many uploads in flight (or connections busy): nothing was read or stored; retry shortly."""
+
+    status_code = 503
+    code = "server_busy"
+    retry_after = 1
+
+
+class StorageUnavailable(StorageError):
+    """The store could not read or write (I/O error, a pending write it cannot settle); nothing was stored."""
+
+    status_code = 503
+    code = "storage_unavailable"
+    retry_after = 5
+
+
+class OutcomeUnknown(StorageError):
+    """The write's intent is durable but it did not commit yet: it may still commit (roll-forward).
+
+    Retry with the same Idempotency-Key to learn the outcome.
+    """
+
+    status_code = 503
+    code = "outcome_unknown"
+    retry_after = 5
+
+
+class InsufficientStorage(StorageError):
+    """The disk (or the metadata database) is full; nothing was stored."""
+
+    status_code = 507
+    code = "insufficient_storage"
+    retry_after = 30

@@ -2,10 +2,16 @@
 
 from __future__ import annotations
 
+from typing import TypeVar
+
+from fastapi.exceptions import RequestValidationError
+from pydantic import BaseModel, ValidationError
 from starlette.requests import Request
 
 from contract.wire import WireError, WireTooLarge, decompress
 from server.errors import InvalidRequest, PayloadTooLarge, UnsupportedMediaType
+
+M = TypeVar("M", bound=BaseModel)
 
 _MAX_HEADER_ID = 255
 
@@ -76,7 +82,26 @@ def header_id(value: str | None, header: str, default: str | None) -> str | None
     """A short printable-ASCII identifier from a request header (writer id, idempotency key)."""
     if value is None:
         return default
-    value = value.strip()
-    if not value or len(value) > _MAX_HEADER_ID or not (value.isascii() and value.isprintable()):
-        raise InvalidRequest(f"{header} must be 1 to {_MAX_HEADER_ID} printable ASCII characters, got {value!r}")
+    return check_identifier(value.strip(), header)
+
+
+def check_identifier(value: str, what: str) -> str:
+    """1 to 255 printable ASCII characters, no space at either end: what a header can carry (batch items too)."""
+    if (
+        not value
+        or len(value) > _MAX_HEADER_ID
+        or not (value.isascii() and value.isprintable())
+        or value != value.strip()
+    ):
+        shown = value if len(value) <= 80 else value[:80] + "…"
+        raise InvalidRequest(f"{what} must be 1 to {_MAX_HEADER_ID} printable ASCII characters, got {shown!r}")
     return value
+
+
+def parse_json_body(model: type[M], body: bytes) -> M:
+    """Validate a JSON body (blocking: run it in a worker thread); 422 ``invalid_request`` as FastAPI's own."""
+    try:
+        return model.model_validate_json(body)
+    except ValidationError as exc:
+        errors = [{**e, "loc": ("body", *e["loc"])} for e in exc.errors(include_url=False, include_context=False)]
+        raise RequestValidationError(errors) from None

@@ -8,6 +8,15 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 # The *_created timestamp series double the exposition for no use here (process-wide setting).
 disable_created_metrics()
 
+# Any token is a valid HTTP method: label the known ones, lump the rest, so a client cannot mint series.
+_METHODS = frozenset({"GET", "HEAD", "PUT", "POST", "DELETE", "OPTIONS", "PATCH"})
+CLIENT_CLOSED = "499"  # nginx's code for "the client went away before the answer"
+CLIENT_GONE = "nmp.client_gone"  # scope key that server/guard.py sets when the client disconnected
+
+
+def method_label(method: str) -> str:
+    return method if method in _METHODS else "other"
+
 
 class Metrics:
     def __init__(self) -> None:
@@ -67,4 +76,5 @@ class MetricsMiddleware:
             await self.app(scope, receive, send_and_record)
         finally:
             route = getattr(scope.get("route"), "path", None) or "unmatched"
-            self.metrics.requests.labels(route, scope["method"], str(status)).inc()
+            code = CLIENT_CLOSED if scope.get(CLIENT_GONE) else str(status)
+            self.metrics.requests.labels(route, method_label(scope["method"]), code).inc()

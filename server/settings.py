@@ -21,13 +21,43 @@ class ServerSettings(BaseSettings):
     backend: Literal["zarr", "memory"] = Field("zarr", description="'memory' keeps nothing across restarts")
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535, description="0 picks a free port")
-    max_body_bytes: int = Field(64 * MiB, gt=0, description="largest request body, after zstd decoding")
+    max_body_bytes: int = Field(64 * MiB, gt=0, description="largest single-tile PUT body, after zstd decoding")
+    max_batch_body_bytes: int | None = Field(
+        None, gt=0, description="largest batch-write body, after zstd decoding (unset: max_body_bytes)"
+    )
+    max_json_body_bytes: int = Field(
+        1 * MiB, gt=0, description="largest JSON body (map creation, batch read) and any other request's body"
+    )
     max_batch_tiles: int = Field(256, ge=1, description="most tiles in one batch read or write")
+    max_concurrent_uploads: int = Field(
+        16, ge=1, description="tile uploads (PUT, batch write) in flight at once; memory is about 2-3x body per upload"
+    )
+    upload_wait_s: float = Field(10.0, ge=0, description="how long an upload waits for a slot before 503 server_busy")
+    max_header_bytes: int = Field(16 * 1024, ge=1024, description="largest request line + headers (h11)")
+    header_timeout_s: float = Field(
+        10.0, gt=0, description="a connection must send a complete request head within this (slowloris), else closed"
+    )
+    body_timeout_s: float = Field(30.0, gt=0, description="a request body may stall this long at most, else 408")
+    keepalive_timeout_s: float = Field(5.0, gt=0, description="idle keep-alive connections are closed after this")
+    max_connections: int = Field(
+        4096,
+        ge=16,
+        description="open connections at most (bounded further by the open-file limit); past it the oldest idle "
+        "connection is closed, or, with none idle, the new one gets 503",
+    )
+    write_timeout_s: float = Field(
+        30.0, gt=0, description="a write not finished by then is answered 503 outcome_unknown (it may still commit)"
+    )
     worker_threads: int = Field(
         64, ge=4, description="threads for blocking store calls; requests waiting on a busy tile's lock hold one each"
     )
     log_level: Literal["critical", "error", "warning", "info", "debug"] = "info"
     access_log: bool = Field(False, description="log every request (uvicorn access log)")
+
+    @property
+    def batch_body_limit(self) -> int:
+        """The batch-write body limit in effect (``max_batch_body_bytes``, else ``max_body_bytes``)."""
+        return self.max_batch_body_bytes or self.max_body_bytes
 
 
 @lru_cache

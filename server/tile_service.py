@@ -10,14 +10,48 @@ from dataclasses import dataclass, field
 
 from pydantic import ValidationError
 
-from contract.api import BatchReadItem, BatchReadRequest, BatchWriteItem, BatchWriteResponse, BatchWriteResult
+from contract.api import (
+    BatchReadItem,
+    BatchReadRequest,
+    BatchWriteItem,
+    BatchWriteResponse,
+    BatchWriteResult,
+    MapConfig,
+)
 from contract.geometry import TileKey
 from contract.wire import WireError, compress, decode_batch
 from server.conditional import Preconditions, coded_etag
-from server.errors import InvalidBatch, NmpServerError, PreconditionFailed, TileNotFound, TileOutOfRange
+from server.errors import (
+    InsufficientStorage,
+    InvalidBatch,
+    InvalidRequest,
+    NmpServerError,
+    OutcomeUnknown,
+    PreconditionFailed,
+    StorageUnavailable,
+    TileNotFound,
+    TileOutOfRange,
+)
+from server.httpio import check_identifier
 from server.metrics import Metrics
+from server.settings import ServerSettings
 from server.storage import TileStore, TileVersion
 from server.storage.base import check_tile_key
+
+# Room for a one-tile batch header (item JSON, magic, length) beside the payload.
+_BATCH_HEADER_ROOM = 4096
+
+
+def check_tiles_fit(config: MapConfig, settings: ServerSettings) -> None:
+    """422 for a map whose every tile write would be a 413 (a tile larger than the body limits)."""
+    nbytes = config.grid().tile_nbytes
+    limit = min(settings.max_body_bytes, settings.batch_body_limit - _BATCH_HEADER_ROOM)
+    if nbytes > limit:
+        c, t = config.channels, config.tile_cells
+        raise InvalidRequest(
+            f"a tile of this map would be {nbytes} bytes ({c}×{t}×{t} float16), more than the server accepts in one "
+            f"write ({limit} bytes): use fewer channels or smaller tiles"
+        )
 
 
 @dataclass(frozen=True)
@@ -123,12 +157,27 @@ def parse_batch_write(body: bytes, max_tiles: int) -> list[tuple[BatchWriteItem,
     items = []
     for i, raw in enumerate(raw_items):
         try:
-            items.append(BatchWriteItem.model_validate(raw))
+            item = BatchWriteItem.model_validate(raw)
         except ValidationError as exc:
             first = exc.errors()[0]
             where = ".".join(str(p) for p in first["loc"])
             raise InvalidBatch(f"batch item {i}: {where}: {first['msg']}") from None
+        if item.idempotency_key is not None:  # the rules of the Idempotency-Key header
+            try:
+                check_identifier(item.idempotency_key, "idempotency_key")
+            except InvalidRequest as exc:
+                raise InvalidBatch(f"batch item {i}: {exc.detail}") from None
+        items.append(item)
     return list(zip(items, payloads))
+
+
+_RETRY_AFTER = {e.status_code: e.retry_after for e in (StorageUnavailable, OutcomeUnknown, InsufficientStorage)}
+
+
+def retry_after(response: BatchWriteResponse) -> int | None:
+    """The ``Retry-After`` of a batch whose tiles failed for now (503, 507), or None."""
+    waits = [_RETRY_AFTER[r.status] for r in response.tiles if r.status in _RETRY_AFTER]
+    return max(waits, default=None)  # type: ignore[type-var]
 
 
 def write_batch(

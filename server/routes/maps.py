@@ -9,10 +9,14 @@ from starlette.concurrency import run_in_threadpool
 
 from contract.api import API_PREFIX, CommitLog, ErrorBody, MapConfig, MapInfo, MapList, map_path
 from contract.geometry import TileKey
-from server.deps import MapConfigDep, MapId, StoreDep
+from server import tile_service
+from server.deps import MapConfigDep, MapId, SettingsDep, StoreDep
 from server.errors import InvalidRequest, MapNotFound
+from server.storage.base import check_tile_key
 
 router = APIRouter(prefix=f"{API_PREFIX}/maps", tags=["maps"])
+
+_MAX_SEQ = (1 << 63) - 1  # SQLite's largest INTEGER; commit sequence numbers are below it
 
 _ERRORS = {
     404: {"model": ErrorBody, "description": "no such map"},
@@ -25,8 +29,11 @@ _ERRORS = {
     status_code=200,
     responses={201: {"model": MapInfo, "description": "created"}, 409: {"model": ErrorBody}, **_ERRORS},
 )
-async def put_map(map_id: MapId, config: MapConfig, store: StoreDep, response: Response) -> MapInfo:
+async def put_map(
+    map_id: MapId, config: MapConfig, store: StoreDep, settings: SettingsDep, response: Response
+) -> MapInfo:
     """Create a map layer; the same config again is a no-op (200), a different one is 409."""
+    tile_service.check_tiles_fit(config, settings)
     created = await run_in_threadpool(store.create_map, map_id, config)
     if created:
         response.status_code = 201
@@ -57,12 +64,14 @@ def list_commits(
     tx: Annotated[int | None, Query(description="only this tile (with ty)")] = None,
     ty: Annotated[int | None, Query(description="only this tile (with tx)")] = None,
     writer: Annotated[str | None, Query(description="only this writer id")] = None,
-    after: Annotated[int, Query(ge=0, description="only commits with seq > after")] = 0,
+    after: Annotated[int, Query(ge=0, le=_MAX_SEQ, description="only commits with seq > after")] = 0,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
 ) -> CommitLog:
     """The commit log, oldest first; page with ``after=next_after``."""
     if (tx is None) != (ty is None):
         raise InvalidRequest("give both tx and ty to select one tile, or neither")
     tile = None if tx is None or ty is None else TileKey(tx, ty)
+    if tile is not None:
+        check_tile_key(tile)  # 400 for 2**63 too, before SQLite sees an integer it cannot hold
     commits = store.commits(map_id, tile=tile, writer=writer, after=after, limit=limit)
     return CommitLog(map_id=map_id, commits=commits, next_after=commits[-1].seq if len(commits) == limit else None)

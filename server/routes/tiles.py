@@ -12,6 +12,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Header, Query, Request, Response
 from fastapi.responses import JSONResponse
+from pydantic import BaseModel
 from starlette.concurrency import run_in_threadpool
 
 from contract.api import (
@@ -30,13 +31,35 @@ from contract.wire import compress, encode_batch
 from server import tile_service
 from server.deps import IdempotencyKeyDep, MapConfigDep, MapId, MetricsDep, SettingsDep, StoreDep, TileKeyDep, WriterDep
 from server.errors import InvalidRequest
-from server.httpio import accepts_zstd, check_media_type, decode_content, read_body
-from server.storage import TileRange
+from server.guard import run_write
+from server.httpio import accepts_zstd, check_media_type, decode_content, parse_json_body, read_body
+from server.metrics import Metrics
+from server.settings import ServerSettings
+from server.storage import TileRange, TileStore
 
 router = APIRouter(prefix=f"{API_PREFIX}/maps/{{map_id}}", tags=["tiles"])
 
 _CACHE_HEADERS = {"Vary": "Accept-Encoding", "Cache-Control": "no-cache"}
 _BINARY = {"schema": {"type": "string", "format": "binary"}}
+JSON_MEDIA_TYPE = "application/json"
+
+
+def _json_request_body(model: type[BaseModel]) -> dict:
+    """OpenAPI ``requestBody`` of a JSON body that a route parses itself (off the event loop)."""
+    schema = model.model_json_schema()
+    defs = schema.pop("$defs", {})
+
+    def inline(node: object) -> object:  # the schema stands alone inside the operation: no $defs refs
+        if isinstance(node, dict):
+            ref = node.get("$ref", "")
+            if ref.startswith("#/$defs/"):
+                return inline(defs[ref.removeprefix("#/$defs/")])
+            return {k: inline(v) for k, v in node.items()}
+        if isinstance(node, list):
+            return [inline(v) for v in node]
+        return node
+
+    return {"requestBody": {"required": True, "content": {JSON_MEDIA_TYPE: {"schema": inline(schema)}}}}
 
 
 def _errors(*codes: int) -> dict:
@@ -79,17 +102,37 @@ def _parse_bbox(text: str) -> tuple[float, float, float, float]:
 @router.post(
     "/tiles:read",
     response_class=Response,
-    responses={200: {"content": {BATCH_MEDIA_TYPE: _BINARY}, "description": "batch body"}, **_errors(400, 404, 422)},
+    responses={
+        200: {"content": {BATCH_MEDIA_TYPE: _BINARY}, "description": "batch body"},
+        **_errors(400, 404, 413, 415, 422),
+    },
+    openapi_extra=_json_request_body(BatchReadRequest),
 )
-def read_tiles(
+async def read_tiles(
     map_id: MapId,
-    request: BatchReadRequest,
+    raw: Request,
     store: StoreDep,
     settings: SettingsDep,
     metrics: MetricsDep,
     accept_encoding: Annotated[str | None, Header()] = None,
+    content_type: Annotated[str | None, Header()] = None,
 ) -> Response:
     """Many tiles in one round trip: JSON request → batch body (docs/api.md)."""
+    check_media_type(content_type, JSON_MEDIA_TYPE)
+    # Read within the JSON limit, then parse in a worker thread: a big body must not stall the loop.
+    body = await read_body(raw, settings.max_json_body_bytes)
+    request = await run_in_threadpool(parse_json_body, BatchReadRequest, body)
+    return await run_in_threadpool(_read_tiles, map_id, request, store, settings, metrics, accept_encoding)
+
+
+def _read_tiles(
+    map_id: str,
+    request: BatchReadRequest,
+    store: TileStore,
+    settings: ServerSettings,
+    metrics: Metrics,
+    accept_encoding: str | None,
+) -> Response:
     if len(request.tiles) > settings.max_batch_tiles:
         raise InvalidRequest(f"a batch may carry at most {settings.max_batch_tiles} tiles, got {len(request.tiles)}")
     items, payloads = tile_service.read_batch(store, map_id, request)
@@ -111,6 +154,7 @@ async def write_tiles(
     map_id: MapId,
     _config: MapConfigDep,
     request: Request,
+    response: Response,  # for Retry-After
     store: StoreDep,
     settings: SettingsDep,
     metrics: MetricsDep,
@@ -120,9 +164,14 @@ async def write_tiles(
 ) -> BatchWriteResponse:
     """Many tile writes in one round trip; each tile succeeds or fails on its own (per-tile status)."""
     check_media_type(content_type, BATCH_MEDIA_TYPE, TILE_MEDIA_TYPE)
-    body = await _decoded_body(request, content_encoding, settings.max_body_bytes)
+    body = await _decoded_body(request, content_encoding, settings.batch_body_limit)
     entries = await run_in_threadpool(tile_service.parse_batch_write, body, settings.max_batch_tiles)
-    return await run_in_threadpool(partial(tile_service.write_batch, store, metrics, map_id, entries, writer=writer))
+    done = await run_write(
+        partial(tile_service.write_batch, store, metrics, map_id, entries, writer=writer), settings.write_timeout_s
+    )
+    if (retry := tile_service.retry_after(done)) is not None:  # a tile's write failed for now (503, 507)
+        response.headers["Retry-After"] = str(retry)
+    return done
 
 
 _TILE_READ_RESPONSES = {
@@ -186,7 +235,7 @@ async def put_tile(
     """Replace (``If-Match``) or create (``If-None-Match: *``) the tile; 412 with the current ETag when stale."""
     check_media_type(content_type, TILE_MEDIA_TYPE)
     data = await _decoded_body(request, content_encoding, settings.max_body_bytes)
-    version, created = await run_in_threadpool(
+    version, created = await run_write(
         partial(
             tile_service.write_tile,
             store,
@@ -198,7 +247,8 @@ async def put_tile(
             if_none_match=if_none_match,
             writer=writer,
             idempotency_key=idempotency_key,
-        )
+        ),
+        settings.write_timeout_s,
     )
     result = BatchWriteResult(tx=key.tx, ty=key.ty, status=201 if created else 200, etag=version.etag)
     headers = {"ETag": version.etag}

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import re
 import threading
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
@@ -25,11 +26,11 @@ from datetime import UTC, datetime
 
 import numpy as np
 
-from contract.api import Commit, MapConfig, MapInfo
+from contract.api import MAP_ID_PATTERN, Commit, MapConfig, MapInfo
 from contract.geometry import GridSpec, TileKey
 from contract.wire import WireError, decode_tile
 from server.conditional import Preconditions, make_etag
-from server.errors import IdempotencyKeyReused, InvalidTile, MapNotFound, TileOutOfRange
+from server.errors import IdempotencyKeyReused, InvalidMapId, InvalidTile, MapNotFound, TileOutOfRange
 
 __all__ = [
     "TILE_COORD_LIMIT",
@@ -39,6 +40,7 @@ __all__ = [
     "TileRange",
     "TileStore",
     "TileVersion",
+    "check_map_id",
     "check_tile_key",
     "validate_payload",
 ]
@@ -82,7 +84,7 @@ class TileRange:
     def from_bbox(cls, grid: GridSpec, x0: float, y0: float, x1: float, y1: float) -> TileRange:
         """Tiles intersecting the map-frame box ``[x0, x1] × [y0, y1]`` in metres (as ``tiles_in_bbox``)."""
         s = grid.tile_size_m
-        return cls(math.floor(x0 / s), math.floor(y0 / s), math.floor(x1 / s), math.floor(y1 / s))
+        return cls(_tile_index(x0, s), _tile_index(y0, s), _tile_index(x1, s), _tile_index(y1, s))
 
     def __contains__(self, key: object) -> bool:
         return isinstance(key, TileKey) and self.tx0 <= key.tx <= self.tx1 and self.ty0 <= key.ty <= self.ty1
@@ -111,6 +113,32 @@ class PendingWrite:
     writer: str
     idempotency_key: str | None
     time: datetime
+
+
+def _tile_index(metres: float, tile_size_m: float) -> int:
+    """``floor(metres / tile size)``, clamped to one tile past the coordinate range.
+
+    No tile lies further out, and 1e300 m must not become an integer SQLite cannot hold (or inf).
+    """
+    return math.floor(min(max(metres / tile_size_m, -TILE_COORD_LIMIT - 1.0), float(TILE_COORD_LIMIT)))
+
+
+# Names the Zarr backend keeps beside the map groups at the store root: the metadata database and
+# its SQLite side files (-wal, -shm, -journal), Zarr metadata documents, LocalStore temp files.  A
+# map id that matched one would overwrite or shadow the store's own files.
+_RESERVED_PREFIXES = ("nmp-",)
+_RESERVED_SUFFIXES = (".json", ".partial", ".sqlite3", "-journal", "-wal", "-shm", ".lock")
+
+
+def check_map_id(map_id: str) -> None:
+    """Refuse (422 ``invalid_map_id``) a map id that names one of the store's own files; every backend does."""
+    if not re.fullmatch(MAP_ID_PATTERN, map_id):
+        raise InvalidMapId(f"map id {map_id!r} must match {MAP_ID_PATTERN}")
+    if map_id.startswith(_RESERVED_PREFIXES) or map_id.endswith(_RESERVED_SUFFIXES):
+        raise InvalidMapId(
+            f"map id {map_id!r} is reserved: ids starting with {' or '.join(_RESERVED_PREFIXES)} or ending in "
+            f"{', '.join(_RESERVED_SUFFIXES)} name the store's own files"
+        )
 
 
 def check_tile_key(key: TileKey) -> None:

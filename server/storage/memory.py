@@ -7,7 +7,15 @@ import threading
 from contract.api import Commit, MapConfig, MapInfo
 from contract.geometry import TileKey
 from server.errors import MapConfigConflict
-from server.storage.base import HeadRecord, PendingWrite, TileHead, TileRange, TileStore, TileVersion
+from server.storage.base import (
+    HeadRecord,
+    PendingWrite,
+    TileHead,
+    TileRange,
+    TileStore,
+    TileVersion,
+    check_map_id,
+)
 
 
 class _Tile:
@@ -32,6 +40,7 @@ class MemoryTileStore(TileStore):
         return False
 
     def create_map(self, map_id: str, config: MapConfig) -> bool:
+        check_map_id(map_id)  # the same ids as the Zarr backend, so that a map can move between them
         with self._lock:
             existing = self._configs.get(map_id)
             if existing is not None:

@@ -25,9 +25,12 @@ commits it) and deletes orphan ``*.partial`` files, before any request is served
 
 from __future__ import annotations
 
+import errno
 import fcntl
+import hashlib
 import logging
 import os
+import shutil
 import sqlite3
 import threading
 from collections.abc import Iterator
@@ -44,7 +47,14 @@ from zarr.storage import LocalStore
 from contract.api import Commit, MapConfig, MapInfo
 from contract.geometry import TileKey
 from contract.wire import encode_tile
-from server.errors import MapConfigConflict, StorageError
+from server.errors import (
+    InsufficientStorage,
+    MapConfigConflict,
+    NmpServerError,
+    OutcomeUnknown,
+    StorageError,
+    StorageUnavailable,
+)
 from server.storage.base import (
     TILE_COORD_LIMIT,
     HeadRecord,
@@ -53,6 +63,7 @@ from server.storage.base import (
     TileRange,
     TileStore,
     TileVersion,
+    check_map_id,
     validate_payload,
 )
 
@@ -103,6 +114,19 @@ class RecoveryReport:
 
     intents_rolled_forward: int = 0
     partial_files_removed: int = 0
+    intents_pending: int = 0  # could not be rolled forward yet (disk full, I/O error): settled on next access
+
+
+def _storage_failure(exc: BaseException, doing: str) -> StorageError:
+    """A failed disk or SQLite operation as the error a client can act on: 507 when full, else 503."""
+    if isinstance(exc, StorageError):  # already classified: add what we were doing
+        return type(exc)(f"{doing}: {exc.detail}")
+    full = (isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)) or (
+        isinstance(exc, sqlite3.Error) and getattr(exc, "sqlite_errorcode", None) == sqlite3.SQLITE_FULL
+    )
+    if full:
+        return InsufficientStorage(f"{doing}: the store is out of space ({exc}); nothing was stored")
+    return StorageUnavailable(f"{doing}: {type(exc).__name__}: {exc}")
 
 
 def _fsync(path: Path) -> None:
@@ -151,6 +175,7 @@ class ZarrTileStore(TileStore):
         self._configs: dict[str, MapConfig] = {}
         self._arrays: dict[str, zarr.Array] = {}
         self._unsettled: dict[tuple[str, TileKey], int] = {}  # intents whose apply failed at runtime
+        self._unsettled_keys: dict[tuple[str, TileKey], str | None] = {}  # their idempotency keys
         self._db: sqlite3.Connection | None = None
         try:
             self._zstore = LocalStore(self.root)
@@ -207,7 +232,8 @@ class ZarrTileStore(TileStore):
         if version not in (0, _SCHEMA_VERSION):
             raise StorageError(f"{self.root / META_FILENAME} has schema version {version}, expected {_SCHEMA_VERSION}")
         db.executescript(_SCHEMA)
-        db.execute(f"PRAGMA user_version={_SCHEMA_VERSION}")
+        if version != _SCHEMA_VERSION:  # a write: skipped when current, so a full disk does not stop a start
+            db.execute(f"PRAGMA user_version={_SCHEMA_VERSION}")
         return db
 
     def close(self) -> None:
@@ -229,7 +255,7 @@ class ZarrTileStore(TileStore):
             try:
                 return self._connection().execute(sql, args).fetchall()
             except sqlite3.Error as exc:
-                raise StorageError(f"metadata query failed: {exc}") from exc
+                raise _storage_failure(exc, "metadata query failed") from exc
 
     @contextmanager
     def _transaction(self) -> Iterator[sqlite3.Connection]:
@@ -244,7 +270,14 @@ class ZarrTileStore(TileStore):
                     raise
                 db.execute("COMMIT")
             except sqlite3.Error as exc:
-                raise StorageError(f"metadata transaction failed: {exc}") from exc
+                # A COMMIT that failed (disk full) can leave the transaction open: every later BEGIN
+                # would fail "within a transaction" until a restart.
+                if db.in_transaction:
+                    try:
+                        db.execute("ROLLBACK")
+                    except sqlite3.Error:
+                        pass
+                raise _storage_failure(exc, "metadata transaction failed") from exc
 
     # -- maps ----------------------------------------------------------------------------------
 
@@ -260,6 +293,7 @@ class ZarrTileStore(TileStore):
         return array.with_config({"write_empty_chunks": True})
 
     def create_map(self, map_id: str, config: MapConfig) -> bool:
+        check_map_id(map_id)  # never a name of the store's own files (zarr.json, nmp-meta.sqlite3-wal, …)
         with self._maps_lock:
             existing = self._configs.get(map_id)
             if existing is not None:
@@ -268,50 +302,71 @@ class ZarrTileStore(TileStore):
                         f"map {map_id!r} exists with {existing.model_dump()}, not {config.model_dump()}"
                     )
                 return False
-            # Zarr nodes first, then the row: a crash in between leaves nodes without a row, which
-            # the next create overwrites (no row ⇒ no commits ⇒ nothing to lose).
-            t, c = config.tile_cells, config.channels
-            group = self._root_group.create_group(
-                map_id,
-                overwrite=True,
-                attributes={
-                    "nmp": {"map_id": map_id, "config": config.model_dump()},
-                },
-            )
-            group.create_array(
-                ARRAY_NAME,
-                shape=(c, _TILES_PER_SIDE * t, _TILES_PER_SIDE * t),
-                chunks=(c, t, t),
-                dtype="float16",
-                fill_value=0,
-                compressors=ZstdCodec(level=self._zstd_level),
-                dimension_names=("channel", "y", "x"),
-                attributes={
-                    "nmp": {
-                        "layout": LAYOUT,
-                        "resolution_m": config.resolution_m,
-                        "tile_cells": t,
-                        "channels": c,
-                        "tile_origin_offset": OFFSET,
-                        "tile_to_chunk": "tile (tx, ty) is chunk (0, ty + tile_origin_offset, tx + tile_origin_offset)",
-                        "cell_origin_offset": OFFSET * t,
-                        "cell_to_index": "cell (i, j) is index [:, i + cell_origin_offset, j + cell_origin_offset]",
-                        "axes": "y = cell row i (north), x = cell column j (east); metres = index × resolution_m",
-                        "missing_chunk": "the empty prior (all zeros), never written",
-                    }
-                },
-            )
             map_dir = self.root / map_id
-            _fsync_up(map_dir / ARRAY_NAME / "zarr.json", self.root)
-            _fsync(map_dir / "zarr.json")
-            with self._transaction() as db:
-                db.execute(
-                    "INSERT INTO maps (map_id, config, created) VALUES (?, ?, ?)",
-                    (map_id, config.model_dump_json(), datetime.now(UTC).timestamp()),
-                )
-            self._arrays[map_id] = self._open_array(map_id)
+            fresh = not map_dir.exists()
+            try:
+                array = self._create_map_nodes(map_id, config)
+                with self._transaction() as db:
+                    db.execute(
+                        "INSERT INTO maps (map_id, config, created) VALUES (?, ?, ?)",
+                        (map_id, config.model_dump_json(), datetime.now(UTC).timestamp()),
+                    )
+            except Exception as exc:
+                # No row ⇒ no map: leave no folder behind either (unless the row might have committed).
+                if fresh and not self._map_row_may_exist(map_id):
+                    shutil.rmtree(map_dir, ignore_errors=True)
+                raise _storage_failure(exc, f"creating map {map_id!r} failed") from exc
+            self._arrays[map_id] = array
             self._configs[map_id] = config  # last: a map is visible to requests once it is complete
             return True
+
+    def _map_row_may_exist(self, map_id: str) -> bool:
+        try:
+            return bool(self._query("SELECT 1 FROM maps WHERE map_id = ?", (map_id,)))
+        except NmpServerError:
+            return True  # cannot tell: keep the folder rather than risk a row without its array
+
+    def _create_map_nodes(self, map_id: str, config: MapConfig) -> zarr.Array:
+        """The map's group and array, fsynced and opened.
+
+        Nodes before the row: a crash in between leaves nodes without a row, which the next create
+        overwrites (no row ⇒ no commits ⇒ nothing to lose).
+        """
+        t, c = config.tile_cells, config.channels
+        group = self._root_group.create_group(
+            map_id,
+            overwrite=True,
+            attributes={
+                "nmp": {"map_id": map_id, "config": config.model_dump()},
+            },
+        )
+        group.create_array(
+            ARRAY_NAME,
+            shape=(c, _TILES_PER_SIDE * t, _TILES_PER_SIDE * t),
+            chunks=(c, t, t),
+            dtype="float16",
+            fill_value=0,
+            compressors=ZstdCodec(level=self._zstd_level),
+            dimension_names=("channel", "y", "x"),
+            attributes={
+                "nmp": {
+                    "layout": LAYOUT,
+                    "resolution_m": config.resolution_m,
+                    "tile_cells": t,
+                    "channels": c,
+                    "tile_origin_offset": OFFSET,
+                    "tile_to_chunk": "tile (tx, ty) is chunk (0, ty + tile_origin_offset, tx + tile_origin_offset)",
+                    "cell_origin_offset": OFFSET * t,
+                    "cell_to_index": "cell (i, j) is index [:, i + cell_origin_offset, j + cell_origin_offset]",
+                    "axes": "y = cell row i (north), x = cell column j (east); metres = index × resolution_m",
+                    "missing_chunk": "the empty prior (all zeros), never written",
+                }
+            },
+        )
+        map_dir = self.root / map_id
+        _fsync_up(map_dir / ARRAY_NAME / "zarr.json", self.root)
+        _fsync(map_dir / "zarr.json")
+        return self._open_array(map_id)
 
     def map_config(self, map_id: str) -> MapConfig | None:
         return self._configs.get(map_id)
@@ -338,16 +393,36 @@ class ZarrTileStore(TileStore):
         try:
             return encode_tile(self._arrays[map_id][self._region(map_id, key)])
         except Exception as exc:
-            raise StorageError(f"reading tile {key} of map {map_id!r} failed: {exc}") from exc
+            raise _storage_failure(exc, f"reading tile {key} of map {map_id!r} failed") from exc
 
     def get(self, map_id: str, key: TileKey) -> TileVersion | None:
         self.require_config(map_id)
         # Under the tile's lock: between a chunk write and its commit, bytes and head disagree.
         with self._tile_locks.hold(map_id, key):
-            head = self._head_record(map_id, key)
+            try:
+                self._settle(map_id, key)
+            except NmpServerError:
+                # A write the store cannot finish yet (disk full): serve the last committed version,
+                # if the chunk still holds it, rather than fail the read.
+                return self._last_committed(map_id, key)
+            head = self._head_row(map_id, key)
             if head is None:
                 return None
             return TileVersion(self._read_chunk(map_id, key), head.etag, head.sha256)
+
+    def _last_committed(self, map_id: str, key: TileKey) -> TileVersion | None:
+        """The head version of a tile whose pending intent could not be settled, checked by its hash."""
+        head = self._head_row(map_id, key)
+        if head is None:
+            return None  # only the pending write would create it
+        data = self._read_chunk(map_id, key)
+        if hashlib.sha256(data).hexdigest() != head.sha256:
+            # The chunk already holds the pending write's bytes; its commit is what failed.
+            raise StorageUnavailable(
+                f"tile {key} of map {map_id!r} has a write that the store cannot complete yet, and its chunk "
+                "no longer holds the last committed version: retry later"
+            )
+        return TileVersion(data, head.etag, head.sha256)
 
     def head(self, map_id: str, key: TileKey) -> str | None:
         self.require_config(map_id)
@@ -388,13 +463,16 @@ class ZarrTileStore(TileStore):
 
     def _head_record(self, map_id: str, key: TileKey) -> HeadRecord | None:
         self._settle(map_id, key)
+        return self._head_row(map_id, key)
+
+    def _head_row(self, map_id: str, key: TileKey) -> HeadRecord | None:
         rows = self._query(
             "SELECT version, etag, sha256 FROM heads WHERE map_id = ? AND ty = ? AND tx = ?", (map_id, key.ty, key.tx)
         )
         return HeadRecord(*rows[0]) if rows else None
 
     def _commit_by_idempotency_key(self, map_id: str, key: TileKey, idempotency_key: str) -> Commit | None:
-        self._settle(map_id, key)
+        self._settle(map_id, key, idempotency_key=idempotency_key)
         rows = self._query(
             f"SELECT {_COMMIT_COLUMNS} FROM commits WHERE map_id = ? AND tx = ? AND ty = ? AND idempotency_key = ?",
             (map_id, key.tx, key.ty, idempotency_key),
@@ -402,7 +480,8 @@ class ZarrTileStore(TileStore):
         return _commit_from_row(rows[0]) if rows else None
 
     def _apply(self, write: PendingWrite) -> None:
-        with self._transaction() as db:  # (2) the intent, durable before the chunk is touched
+        # (2) the intent, durable before the chunk is touched.  If this fails (507, 503) nothing is stored.
+        with self._transaction() as db:
             intent_id = db.execute(
                 "INSERT INTO intents (map_id, tx, ty, version, base_etag, etag, sha256, writer, time,"
                 " idempotency_key, payload) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
@@ -424,8 +503,14 @@ class ZarrTileStore(TileStore):
             self._roll_forward(intent_id, write)  # (3) and (4)
         except Exception as exc:
             # The intent stays; the next access to this tile (or the next start) rolls it forward.
+            # So the write may yet commit: the client must not be told it failed.
             self._unsettled[(write.map_id, write.key)] = intent_id
-            raise StorageError(f"writing tile {write.key} of map {write.map_id!r} failed: {exc}") from exc
+            self._unsettled_keys[(write.map_id, write.key)] = write.idempotency_key
+            cause = _storage_failure(exc, "completing the write failed").detail
+            raise OutcomeUnknown(
+                f"tile {write.key} of map {write.map_id!r}: the write was recorded but not committed ({cause}); "
+                "it commits when the store can: retry with the same Idempotency-Key to learn the outcome"
+            ) from exc
 
     def _roll_forward(self, intent_id: int, write: PendingWrite) -> None:
         """Steps (3) and (4): idempotent, so recovery can repeat them after a crash at any point."""
@@ -483,11 +568,26 @@ class ZarrTileStore(TileStore):
             time=datetime.fromtimestamp(time, UTC),
         )
 
-    def _settle(self, map_id: str, key: TileKey) -> None:
+    def _settle(self, map_id: str, key: TileKey, *, idempotency_key: str | None = None) -> None:
+        """Roll forward the tile's intent whose apply failed earlier, if any (tile lock held).
+
+        Raises 503 ``outcome_unknown`` if it still fails and the caller is the retry of that very write
+        (same idempotency key); otherwise 507/503: the caller's own request stored nothing.
+        """
         intent_id = self._unsettled.get((map_id, key))
-        if intent_id is not None:
+        if intent_id is None:
+            return
+        try:
             self._recover_intent(intent_id)
-            del self._unsettled[(map_id, key)]
+        except Exception as exc:
+            if type(exc) is StorageError:
+                raise  # the metadata contradicts itself: not a passing condition
+            failure = _storage_failure(exc, f"tile {key} of map {map_id!r} has a write the store cannot complete")
+            if idempotency_key is not None and self._unsettled_keys.get((map_id, key)) == idempotency_key:
+                raise OutcomeUnknown(f"{failure.detail}: that write is still pending, retry later") from exc
+            raise failure from exc
+        del self._unsettled[(map_id, key)]
+        self._unsettled_keys.pop((map_id, key), None)
 
     def _recover_intent(self, intent_id: int) -> None:
         write = self._load_intent(intent_id)
@@ -506,15 +606,30 @@ class ZarrTileStore(TileStore):
         self._roll_forward(intent_id, write)
 
     def _recover(self) -> RecoveryReport:
-        intents = [row[0] for row in self._query("SELECT id FROM intents ORDER BY id")]
-        for intent_id in intents:
-            self._recover_intent(intent_id)
         # LocalStore's temp files of writes that a kill interrupted; zarr listings would return them.
+        # First: on a full disk they may be the space the roll-forward needs.
         removed = 0
         for partial in self.root.rglob("*.partial"):
-            partial.unlink(missing_ok=True)
-            removed += 1
-        return RecoveryReport(intents_rolled_forward=len(intents), partial_files_removed=removed)
+            if partial.is_file():
+                partial.unlink(missing_ok=True)
+                removed += 1
+        done = pending = 0
+        for intent_id, map_id, tx, ty, idem in self._query(
+            "SELECT id, map_id, tx, ty, idempotency_key FROM intents ORDER BY id"
+        ):
+            try:
+                self._recover_intent(intent_id)
+                done += 1
+            except Exception as exc:
+                if type(exc) is StorageError:
+                    raise  # the metadata contradicts itself: refuse to guess
+                # A full or failing disk must not keep the server from serving reads: the tile keeps
+                # its last committed version and the intent is retried on its next access.
+                log.warning("intent %d of tile (%d, %d) of %r stays pending: %s", intent_id, tx, ty, map_id, exc)
+                self._unsettled[(map_id, TileKey(tx, ty))] = intent_id
+                self._unsettled_keys[(map_id, TileKey(tx, ty))] = idem
+                pending += 1
+        return RecoveryReport(intents_rolled_forward=done, partial_files_removed=removed, intents_pending=pending)
 
 
 def read_tile_with_zarr(store: str | Path, map_id: str, key: TileKey) -> np.ndarray:
