@@ -4,6 +4,12 @@ Per tile it keeps ``base`` (the last version the server acknowledged or sent, wi
 ``local`` = ``base`` with this vehicle's pending observations applied, in order.  Inference reads
 ``local``; the uploader writes ``local`` conditionally on ``base``'s ETag, and on a conflict
 replaces ``base`` with the server's version and re-applies the pending observations (rebase).
+
+:class:`TileCache` is the one owner of that state: the vehicle and the uploader change a tile
+only through its methods (:meth:`~TileCache.add_observation`, :meth:`~TileCache.uploads`,
+:meth:`~TileCache.committed`, :meth:`~TileCache.unanswered`, :meth:`~TileCache.settled`,
+:meth:`~TileCache.rebased`, :meth:`~TileCache.squash`, :meth:`~TileCache.drop_pending`), so the
+rules (what a commit releases, what a rebase keeps) live in one place.
 """
 
 from __future__ import annotations
@@ -11,7 +17,7 @@ from __future__ import annotations
 import asyncio
 import logging
 from collections import OrderedDict
-from collections.abc import Iterable
+from collections.abc import Collection, Iterable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,15 +29,44 @@ from contract.geometry import TileKey
 log = logging.getLogger(__name__)
 
 
+@dataclass(frozen=True)
+class PendingObservation:
+    """One of this vehicle's observations in a tile's ``local`` content, not yet committed to that tile."""
+
+    seq: int
+    # Its features were dropped to bound memory (the upload queue overflowed): it is still in
+    # ``local`` and goes out with the next write, but a rebase cannot re-apply it.
+    squashed: bool = False
+
+
+@dataclass(frozen=True)
+class TileUpload:
+    """One conditional write of a dirty tile: a snapshot, so frames may change the tile meanwhile."""
+
+    key: TileKey
+    tile: np.ndarray  # C × T × T: ``local`` when the snapshot was taken
+    base_etag: str | None  # the version it replaces (None: create)
+    pending: tuple[PendingObservation, ...]  # what ``tile`` adds on top of that version
+
+    @property
+    def seqs(self) -> list[int]:
+        return [p.seq for p in self.pending]
+
+
 @dataclass
 class CachedTile:
+    """One tile's state; read it freely, change it only through :class:`TileCache`."""
+
     key: TileKey
     base: np.ndarray | None = None  # the server's content; None = empty prior
     etag: str | None = None  # ETag of ``base``; None = not on the server as far as we know
     confirmed: bool = False  # base/etag come from a server answer (False: assumed empty while offline)
     local: np.ndarray | None = None  # base + pending; None = identical to base
-    pending: list[int] = field(default_factory=list)  # observation seqs applied on top of base, in order
+    pending: list[PendingObservation] = field(default_factory=list)  # applied on top of base, in order
     revision: int = 0  # bumped whenever ``view`` changes under a reader (fetch, rebase)
+    # Writes of this tile on base ``etag`` that got no answer (connection lost, 5xx): they may have
+    # committed.  Before a rebase the uploader looks their observations up in the commit log.
+    unanswered: list[TileUpload] = field(default_factory=list)
 
     @property
     def view(self) -> np.ndarray | None:
@@ -40,6 +75,16 @@ class CachedTile:
     @property
     def dirty(self) -> bool:
         return bool(self.pending)
+
+    @property
+    def seqs(self) -> list[int]:
+        """Seqs of the pending observations, squashed ones included."""
+        return [p.seq for p in self.pending]
+
+    @property
+    def reapplicable(self) -> list[int]:
+        """Seqs of the pending observations a rebase can re-apply (not squashed)."""
+        return [p.seq for p in self.pending if not p.squashed]
 
 
 class TileCache:
@@ -142,3 +187,91 @@ class TileCache:
     async def drain_prefetch(self) -> None:
         if self._prefetch_tasks:
             await asyncio.gather(*self._prefetch_tasks, return_exceptions=True)
+
+    # -- the vehicle's side: observations ---------------------------------------------------------
+
+    def add_observation(self, seq: int, written: Mapping[TileKey, np.ndarray]) -> None:
+        """Observation ``seq`` produced these new local contents (``C × T × T`` each): they become pending."""
+        for key, tile in written.items():
+            t = self.tiles.get(key)
+            if t is None:
+                t = self.tiles[key] = CachedTile(key)
+            t.local = tile
+            t.pending.append(PendingObservation(seq))
+
+    def squash(self, seq: int, keys: Iterable[TileKey]) -> None:
+        """Observation ``seq`` lost its features: it stays in these tiles' content, marked unrebaseable."""
+        for key in keys:
+            if (t := self.tiles.get(key)) is not None:
+                t.pending = [PendingObservation(p.seq, True) if p.seq == seq else p for p in t.pending]
+
+    # -- the uploader's side: writes and their outcomes -------------------------------------------
+
+    def uploads(self, limit: int) -> list[TileUpload]:
+        """Snapshots of up to ``limit`` dirty tiles, for one batch write."""
+        out = []
+        for t in self.dirty_tiles()[:limit]:
+            assert t.local is not None, "a dirty tile has local content"
+            out.append(TileUpload(t.key, t.local, t.etag, tuple(t.pending)))
+        return out
+
+    def committed(self, upload: TileUpload, etag: str | None) -> list[int]:
+        """``upload`` was acknowledged as ``etag``: its content is the new base; returns the seqs it committed."""
+        t = self._tile(upload.key)
+        done = set(upload.seqs)
+        t.base, t.etag, t.confirmed = upload.tile, etag, True
+        t.pending = [p for p in t.pending if p.seq not in done]
+        if not t.pending:
+            t.local = None
+        # Nothing else can have committed on the base this write replaced (the log is a chain):
+        # every unanswered write on that base is now known not to have committed.
+        t.unanswered.clear()
+        return upload.seqs
+
+    def unanswered(self, upload: TileUpload) -> None:
+        """``upload`` got no answer: it may or may not have committed."""
+        self._tile(upload.key).unanswered.append(upload)
+
+    def settled(self, key: TileKey, in_log: Collection[int]) -> list[int]:
+        """The commit log shows these pending seqs already committed to the tile (a lost answer).
+
+        They leave ``pending`` — a rebase must not apply them again — and the tile's unanswered
+        writes are resolved.  ``base`` stays as it was: the caller rebases next (the write that
+        committed them replaced ``base``, so a write on ``base`` can only get 412).  Returns the
+        seqs removed.
+        """
+        t = self._tile(key)
+        found = [p.seq for p in t.pending if p.seq in in_log]
+        t.pending = [p for p in t.pending if p.seq not in in_log]
+        t.unanswered.clear()
+        return found
+
+    def rebased(self, key: TileKey, base: np.ndarray | None, etag: str | None, local: np.ndarray | None) -> int:
+        """The server's version (``base``, ``etag``) with the re-applied observations (``local``) installed.
+
+        Squashed observations cannot be re-applied, so they leave ``pending``: their content is
+        gone from this tile.  Returns how many were dropped that way.
+        """
+        t = self._tile(key)
+        dropped = sum(p.squashed for p in t.pending)
+        t.base, t.etag, t.confirmed = base, etag, True
+        t.pending = [p for p in t.pending if not p.squashed]
+        t.local = local if t.pending else None
+        t.unanswered.clear()
+        t.revision += 1
+        return dropped
+
+    def drop_pending(self, key: TileKey) -> list[int]:
+        """The server refused the tile's write for good: forget its local changes; returns their seqs."""
+        t = self._tile(key)
+        dropped = t.seqs
+        t.pending, t.local = [], None
+        t.unanswered.clear()
+        t.revision += 1
+        return dropped
+
+    def _tile(self, key: TileKey) -> CachedTile:
+        t = self.tiles.get(key)
+        if t is None:
+            raise KeyError(f"tile {key} is not in the cache")  # dirty tiles are never evicted
+        return t

@@ -1,4 +1,4 @@
-"""Fleet replay: many vehicles at once against one server, then the lost-update audit of the commit log."""
+"""Fleet replay: many vehicles at once against one server, then the audit of the commit log (client/audit.py)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import httpx
 
 from client.audit import audit_log
 from client.inference import FrozenModel
-from client.replay import ReplayOptions, public_summary, replay_scene
+from client.replay import FrameHook, ReplayOptions, public_summary, replay_scene
 from client.tiles import TileClient
 from contract.scene import LoadedScene
 
@@ -26,11 +26,21 @@ async def run_fleet(
     pictures: bool = False,
     progress: bool = True,
     tile_cells: int = 128,
+    on_frame: FrameHook | None = None,
+    uploader_options: dict[str, Any] | None = None,
+    drain_timeout_s: float = 30.0,
 ) -> dict[str, Any]:
     """Vehicle ``i`` replays ``scenes[i % len(scenes)]`` as writer ``vehicle-i``; all run concurrently.
 
     The model weights are shared; one lock serialises inference (the CPU is the bottleneck
-    anyway), while fetches, uploads and rebases of all vehicles interleave freely.
+    anyway), while fetches, uploads and rebases of all vehicles interleave freely.  ``on_frame``,
+    ``uploader_options`` and ``drain_timeout_s`` go to every vehicle's replay (tests pace the
+    frames and shorten the flush interval with them).
+
+    The audit (``summary["audit"]``, ``audit_ok``) checks each map's log: chains without forks,
+    bytes equal to the head commit, no acknowledged write lost, and every observation a vehicle
+    saw committed in each tile it touched exactly once (``lost_observations``,
+    ``duplicated_observations``).
     """
     compute_lock = asyncio.Lock()
     limits = httpx.Limits(max_connections=4 * vehicles, max_keepalive_connections=2 * vehicles)
@@ -43,6 +53,9 @@ async def run_fleet(
                 pictures=pictures,
                 progress=progress,
                 tile_cells=tile_cells,
+                on_frame=on_frame,
+                uploader=uploader_options,
+                drain_timeout_s=drain_timeout_s,
             )
             return await replay_scene(scenes[i % len(scenes)], model, http, options, compute_lock=compute_lock)
 
@@ -51,8 +64,9 @@ async def run_fleet(
         audits = {}
         for map_id in sorted(maps):
             acked = [e for v in per_vehicle if v["map_id"] == map_id for e in v["acked_etags"]]
+            observed = [v["acked_observations"] for v in per_vehicle if v["map_id"] == map_id]
             audits[map_id] = await audit_log(
-                TileClient(http, map_id, model.grid(tile_cells), model_id=model.model_id), acked
+                TileClient(http, map_id, model.grid(tile_cells), model_id=model.model_id), acked, observed
             )
 
     def total(key: str) -> int:
@@ -72,6 +86,9 @@ async def run_fleet(
         },
         "all_uploads_committed": all(v["all_uploads_committed"] for v in per_vehicle),
         "lost_updates": sum(a.lost_updates for a in audits.values()),
+        "lost_observations": sum(a.lost_observations for a in audits.values()),
+        "duplicated_observations": sum(a.duplicated_observations for a in audits.values()),
+        "lost_answers_found_in_log": sum(v["uploads"]["found_in_log"] for v in per_vehicle),
         "audit": {m: a.model_dump() for m, a in audits.items()},
         "audit_ok": all(a.ok for a in audits.values()),
         "per_vehicle": [public_summary(v) for v in per_vehicle],

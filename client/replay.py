@@ -32,6 +32,7 @@ class ReplayOptions:
     drain_timeout_s: float = 30.0
     tile_cells: int = 128
     on_frame: FrameHook | None = None  # called after each frame (tests use it to stop the server)
+    uploader: dict[str, Any] | None = None  # Uploader options, e.g. flush_interval_s (tests shorten it)
 
 
 def percentiles_ms(values: list[float]) -> dict[str, float]:
@@ -59,7 +60,7 @@ async def replay_scene(
     client = TileClient(
         http, scene.map_id, model.grid(options.tile_cells), writer=options.writer, model_id=model.model_id
     )
-    vehicle = Vehicle(model, client, compute_lock=compute_lock)
+    vehicle = Vehicle(model, client, compute_lock=compute_lock, uploader_options=options.uploader)
     out = options.out_dir
     if out is not None:
         for sub in ("predictions", "frames"):
@@ -127,6 +128,7 @@ async def replay_scene(
         "tile_wait_ms": percentiles_ms(vehicle.stats.waits_s),
         "recomputed_after_rebase": vehicle.stats.recomputed,
         "acked_etags": traffic.acked_etags,
+        "acked_observations": vehicle.uploader.acknowledged_ids(),  # tile → ObservationIds, for the audit
     }
     if ious.frames:
         summary["metrics"] = ious.summary()
@@ -135,6 +137,9 @@ async def replay_scene(
     return summary
 
 
+_AUDIT_ONLY = ("acked_etags", "acked_observations")
+
+
 def public_summary(summary: dict[str, Any]) -> dict[str, Any]:
     """The summary without the bookkeeping that only the fleet audit needs."""
-    return {k: v for k, v in summary.items() if k != "acked_etags"}
+    return {k: v for k, v in summary.items() if k not in _AUDIT_ONLY}

@@ -30,12 +30,17 @@ class FetchedTile:
 
 @dataclass(frozen=True)
 class TileWrite:
-    """One conditional write: ``base_etag`` None means create-only (``If-None-Match: *``)."""
+    """One conditional write: ``base_etag`` None means create-only (``If-None-Match: *``).
+
+    ``observations`` (``"<run>:<ranges>"``, ``contract.observations``) names the writer's
+    observations the bytes add on top of ``base_etag``; the server records it in the commit.
+    """
 
     key: TileKey
     tile: np.ndarray
     base_etag: str | None
     idempotency_key: str | None = None
+    observations: str | None = None
 
 
 @dataclass
@@ -162,6 +167,7 @@ class TileClient:
                 if_match=w.base_etag,
                 if_none_match=None if w.base_etag is not None else "*",
                 idempotency_key=w.idempotency_key,
+                observations=w.observations,
                 length=0,
             ).model_dump(exclude={"length"})
             items.append(item)
@@ -183,9 +189,11 @@ class TileClient:
                 self.traffic.conflicts += 1
         return out
 
-    async def commits(self, key: TileKey | None = None) -> list[api.Commit]:
-        """The whole commit log of this map (optionally of one tile), following pages."""
-        params: dict[str, int] = {} if key is None else {"tx": key.tx, "ty": key.ty}
+    async def commits(self, key: TileKey | None = None, *, run: str | None = None) -> list[api.Commit]:
+        """The whole commit log of this map (optionally of one tile, or of one vehicle run), following pages."""
+        params: dict[str, int | str] = {} if key is None else {"tx": key.tx, "ty": key.ty}
+        if run is not None:
+            params["run"] = run
         out: list[api.Commit] = []
         after: int | None = 0
         while after is not None:

@@ -106,10 +106,7 @@ class Vehicle:
 
         written = write_prior(updated, pose, self.bev, self.grid, self.cache.views(keys))
         seq = self._seq = self._seq + 1
-        for key, tile in written.items():
-            t = self.cache.get(key)
-            t.local = tile
-            t.pending.append(seq)
+        self.cache.add_observation(seq, written)
         self.uploader.submit(Observation(seq, pose, current.astype(np.float16), frozenset(written)))
 
         latency = time.perf_counter() - t0

@@ -10,11 +10,12 @@ fails on its own, with the same conditional rules as the single-tile request.
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
 from contract.geometry import GridSpec, TileKey
+from contract.observations import MAX_OBSERVATIONS_TEXT, RUN_PATTERN, canonical_observations
 
 API_PREFIX = "/v1"
 MAP_ID_PATTERN = r"^[a-z0-9][a-z0-9._-]{0,63}$"
@@ -25,6 +26,13 @@ WRITER_HEADER = "X-NMP-Writer"
 # An opaque client-chosen id per logical write: a retried PUT whose first try did commit gets
 # that commit back instead of a 412 (so a lost response never makes the client re-apply).
 IDEMPOTENCY_HEADER = "Idempotency-Key"
+# Which of the writer's observations the written bytes add, "<run>:<ranges>" (contract/observations.py):
+# recorded in the commit, so every observation's application is in the log exactly once.
+OBSERVATIONS_HEADER = "X-NMP-Observations"
+OBSERVATION_RUN_PATTERN = RUN_PATTERN
+
+# Observation ids in their canonical text form (validated and normalised on input).
+ObservationText = Annotated[str, Field(max_length=MAX_OBSERVATIONS_TEXT), AfterValidator(canonical_observations)]
 
 
 def map_path(map_id: str) -> str:
@@ -107,6 +115,11 @@ class Commit(BaseModel):
     writer: str
     time: datetime
     sha256: str = Field(description="hex SHA-256 of the stored payload bytes")
+    observations: str | None = Field(
+        None,
+        description="the writer's observations these bytes add, '<run>:<ranges>' (e.g. '3f9a0c2be4d1:1-5,7');"
+        " None when the write named none",
+    )
 
 
 class CommitLog(BaseModel):
@@ -145,6 +158,9 @@ class BatchWriteItem(BaseModel):
     if_match: str | None = None
     if_none_match: Literal["*"] | None = None
     idempotency_key: str | None = None
+    observations: ObservationText | None = Field(
+        None, description="the writer's observations the payload adds, '<run>:<ranges>' (as X-NMP-Observations)"
+    )
     length: int = Field(ge=0)
 
 

@@ -10,8 +10,10 @@ from typing import Annotated
 
 from fastapi import Depends, Header, Path, Request
 
-from contract.api import IDEMPOTENCY_HEADER, MAP_ID_PATTERN, WRITER_HEADER, MapConfig
+from contract.api import IDEMPOTENCY_HEADER, MAP_ID_PATTERN, OBSERVATIONS_HEADER, WRITER_HEADER, MapConfig
 from contract.geometry import TileKey
+from contract.observations import canonical_observations
+from server.errors import InvalidRequest
 from server.httpio import header_id
 from server.metrics import Metrics
 from server.settings import ServerSettings
@@ -60,7 +62,18 @@ async def idempotency_key(value: Annotated[str | None, Header(alias=IDEMPOTENCY_
     return header_id(value, IDEMPOTENCY_HEADER, None)
 
 
+async def observations_header(value: Annotated[str | None, Header(alias=OBSERVATIONS_HEADER)] = None) -> str | None:
+    """The write's observation ids, ``"<run>:<ranges>"``, canonical; 400 when malformed."""
+    if value is None:
+        return None
+    try:
+        return canonical_observations(value.strip())
+    except ValueError as exc:
+        raise InvalidRequest(f"{OBSERVATIONS_HEADER}: {exc}") from None
+
+
 MapConfigDep = Annotated[MapConfig, Depends(existing_map)]
 TileKeyDep = Annotated[TileKey, Depends(tile_key)]
 WriterDep = Annotated[str, Depends(writer_id)]
 IdempotencyKeyDep = Annotated[str | None, Depends(idempotency_key)]
+ObservationsDep = Annotated[str | None, Depends(observations_header)]

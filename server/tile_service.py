@@ -100,8 +100,9 @@ def write_tile(
     if_none_match: str | None,
     writer: str,
     idempotency_key: str | None,
+    observations: str | None = None,
 ) -> tuple[TileVersion, bool]:
-    """``store.put`` with its metrics."""
+    """``store.put`` with its metrics; ``observations`` (``"<run>:<ranges>"``) goes into the commit."""
     start = time.perf_counter()
     try:
         version, created = store.put(
@@ -112,6 +113,7 @@ def write_tile(
             if_none_match=if_none_match,
             writer=writer,
             idempotency_key=idempotency_key,
+            observations=observations,
         )
     except PreconditionFailed:
         metrics.conflicts.inc()
@@ -204,6 +206,7 @@ def write_batch(
                 if_none_match=item.if_none_match,
                 writer=writer,
                 idempotency_key=item.idempotency_key,
+                observations=item.observations,
             )
             results.append(BatchWriteResult(tx=key.tx, ty=key.ty, status=201 if created else 200, etag=version.etag))
         except NmpServerError as exc:

@@ -7,7 +7,16 @@ from typing import Annotated
 from fastapi import APIRouter, Query, Response
 from starlette.concurrency import run_in_threadpool
 
-from contract.api import API_PREFIX, CommitLog, ErrorBody, MapConfig, MapInfo, MapList, map_path
+from contract.api import (
+    API_PREFIX,
+    OBSERVATION_RUN_PATTERN,
+    CommitLog,
+    ErrorBody,
+    MapConfig,
+    MapInfo,
+    MapList,
+    map_path,
+)
 from contract.geometry import TileKey
 from server import tile_service
 from server.deps import MapConfigDep, MapId, SettingsDep, StoreDep
@@ -64,6 +73,10 @@ def list_commits(
     tx: Annotated[int | None, Query(description="only this tile (with ty)")] = None,
     ty: Annotated[int | None, Query(description="only this tile (with tx)")] = None,
     writer: Annotated[str | None, Query(description="only this writer id")] = None,
+    run: Annotated[
+        str | None,
+        Query(pattern=OBSERVATION_RUN_PATTERN, description="only commits of observations of this vehicle run"),
+    ] = None,
     after: Annotated[int, Query(ge=0, le=_MAX_SEQ, description="only commits with seq > after")] = 0,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
 ) -> CommitLog:
@@ -73,5 +86,5 @@ def list_commits(
     tile = None if tx is None or ty is None else TileKey(tx, ty)
     if tile is not None:
         check_tile_key(tile)  # 400 for 2**63 too, before SQLite sees an integer it cannot hold
-    commits = store.commits(map_id, tile=tile, writer=writer, after=after, limit=limit)
+    commits = store.commits(map_id, tile=tile, writer=writer, run=run, after=after, limit=limit)
     return CommitLog(map_id=map_id, commits=commits, next_after=commits[-1].seq if len(commits) == limit else None)

@@ -29,7 +29,17 @@ from contract.api import (
 )
 from contract.wire import compress, encode_batch
 from server import tile_service
-from server.deps import IdempotencyKeyDep, MapConfigDep, MapId, MetricsDep, SettingsDep, StoreDep, TileKeyDep, WriterDep
+from server.deps import (
+    IdempotencyKeyDep,
+    MapConfigDep,
+    MapId,
+    MetricsDep,
+    ObservationsDep,
+    SettingsDep,
+    StoreDep,
+    TileKeyDep,
+    WriterDep,
+)
 from server.errors import InvalidRequest
 from server.guard import run_write
 from server.httpio import accepts_zstd, check_media_type, decode_content, parse_json_body, read_body
@@ -227,6 +237,7 @@ async def put_tile(
     metrics: MetricsDep,
     writer: WriterDep,
     idempotency_key: IdempotencyKeyDep,
+    observations: ObservationsDep,
     if_match: Annotated[str | None, Header()] = None,
     if_none_match: Annotated[str | None, Header()] = None,
     content_type: Annotated[str | None, Header()] = None,
@@ -247,6 +258,7 @@ async def put_tile(
             if_none_match=if_none_match,
             writer=writer,
             idempotency_key=idempotency_key,
+            observations=observations,
         ),
         settings.write_timeout_s,
     )

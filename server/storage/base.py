@@ -28,9 +28,17 @@ import numpy as np
 
 from contract.api import MAP_ID_PATTERN, Commit, MapConfig, MapInfo
 from contract.geometry import GridSpec, TileKey
+from contract.observations import canonical_observations
 from contract.wire import WireError, decode_tile
 from server.conditional import Preconditions, make_etag
-from server.errors import IdempotencyKeyReused, InvalidMapId, InvalidTile, MapNotFound, TileOutOfRange
+from server.errors import (
+    IdempotencyKeyReused,
+    InvalidMapId,
+    InvalidRequest,
+    InvalidTile,
+    MapNotFound,
+    TileOutOfRange,
+)
 
 __all__ = [
     "TILE_COORD_LIMIT",
@@ -113,6 +121,7 @@ class PendingWrite:
     writer: str
     idempotency_key: str | None
     time: datetime
+    observations: str | None = None  # canonical "<run>:<ranges>": the writer's observations these bytes add
 
 
 def _tile_index(metres: float, tile_size_m: float) -> int:
@@ -258,10 +267,15 @@ class TileStore(ABC):
         *,
         tile: TileKey | None = None,
         writer: str | None = None,
+        run: str | None = None,
         after: int = 0,
         limit: int = 100,
     ) -> list[Commit]:
-        """Commits with ``seq > after`` (optionally of one tile / one writer), oldest first, at most ``limit``."""
+        """Commits with ``seq > after``, oldest first, at most ``limit``.
+
+        Optionally only those of one tile, one writer, or whose observations belong to vehicle run
+        ``run`` (how a client that lost a write's answer finds out whether it committed).
+        """
 
     def put(
         self,
@@ -273,6 +287,7 @@ class TileStore(ABC):
         if_none_match: str | bool | None = None,
         writer: str = "anonymous",
         idempotency_key: str | None = None,
+        observations: str | None = None,
     ) -> tuple[TileVersion, bool]:
         """Conditionally write a tile; returns the new version and whether the tile was created.
 
@@ -281,8 +296,10 @@ class TileStore(ABC):
             if_none_match: an ``If-None-Match`` field value; ``True`` means ``*`` (create only).
             idempotency_key: if a commit with this key already exists for this tile, that commit
                 is returned (same ETag, ``created`` as then) instead of evaluating the conditions.
+            observations: ``"<run>:<ranges>"`` (``contract.observations``), recorded in the commit.
         Raises:
-            MapNotFound, TileOutOfRange, InvalidTile, InvalidPrecondition: nothing was stored.
+            MapNotFound, TileOutOfRange, InvalidTile, InvalidPrecondition, InvalidRequest (malformed
+                observations): nothing was stored.
             PreconditionRequired: neither condition given.  PreconditionFailed: stale or existing.
             IdempotencyKeyReused: the key committed different bytes to this tile.
         """
@@ -292,6 +309,11 @@ class TileStore(ABC):
         if not conditions.present:
             conditions.check_write(None)  # raises PreconditionRequired
         validate_payload(data, config)
+        if observations is not None:
+            try:
+                observations = canonical_observations(observations)
+            except ValueError as exc:
+                raise InvalidRequest(str(exc)) from None
         sha = hashlib.sha256(data).hexdigest()
         with self._tile_locks.hold(map_id, key):
             if idempotency_key is not None:
@@ -318,6 +340,7 @@ class TileStore(ABC):
                 writer=writer,
                 idempotency_key=idempotency_key,
                 time=datetime.now(UTC),
+                observations=observations,
             )
             self._apply(write)
         return TileVersion(write.data, write.etag, sha), head is None

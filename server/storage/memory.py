@@ -100,6 +100,7 @@ class MemoryTileStore(TileStore):
         *,
         tile: TileKey | None = None,
         writer: str | None = None,
+        run: str | None = None,
         after: int = 0,
         limit: int = 100,
     ) -> list[Commit]:
@@ -111,6 +112,8 @@ class MemoryTileStore(TileStore):
             if c.seq <= after or (tile is not None and (c.tx, c.ty) != (tile.tx, tile.ty)):
                 continue
             if writer is not None and c.writer != writer:
+                continue
+            if run is not None and not (c.observations or "").startswith(f"{run}:"):
                 continue
             out.append(c)
             if len(out) >= limit:
@@ -137,6 +140,7 @@ class MemoryTileStore(TileStore):
                 writer=write.writer,
                 time=write.time,
                 sha256=write.sha256,
+                observations=write.observations,
             )
             record = HeadRecord(write.version, write.etag, write.sha256)
             self._tiles[write.map_id][write.key] = _Tile(record, write.data)

@@ -90,7 +90,7 @@ CREATE TABLE IF NOT EXISTS commits (
     seq INTEGER PRIMARY KEY AUTOINCREMENT,
     map_id TEXT NOT NULL, tx INTEGER NOT NULL, ty INTEGER NOT NULL,
     base_etag TEXT, etag TEXT NOT NULL, writer TEXT NOT NULL, time REAL NOT NULL,
-    sha256 TEXT NOT NULL, idempotency_key TEXT
+    sha256 TEXT NOT NULL, idempotency_key TEXT, observations TEXT
 );
 CREATE INDEX IF NOT EXISTS commits_by_map ON commits (map_id, seq);
 CREATE INDEX IF NOT EXISTS commits_by_tile ON commits (map_id, tx, ty, seq);
@@ -101,11 +101,15 @@ CREATE TABLE IF NOT EXISTS intents (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
     map_id TEXT NOT NULL, tx INTEGER NOT NULL, ty INTEGER NOT NULL,
     version INTEGER NOT NULL, base_etag TEXT, etag TEXT NOT NULL, sha256 TEXT NOT NULL,
-    writer TEXT NOT NULL, time REAL NOT NULL, idempotency_key TEXT, payload BLOB NOT NULL
+    writer TEXT NOT NULL, time REAL NOT NULL, idempotency_key TEXT, payload BLOB NOT NULL, observations TEXT
 );
 """
-_SCHEMA_VERSION = 1
-_COMMIT_COLUMNS = "seq, map_id, tx, ty, base_etag, etag, writer, time, sha256"
+# 1: the first schema.  2: commits and intents record the writer's observation ids ("<run>:<ranges>").
+_SCHEMA_VERSION = 2
+# Columns newer than a store's tables: CREATE TABLE IF NOT EXISTS leaves an existing table as it
+# is, so opening an older store adds them (NULL in old rows: "the write named no observations").
+_ADDED_COLUMNS = (("commits", "observations", "TEXT"), ("intents", "observations", "TEXT"))
+_COMMIT_COLUMNS = "seq, map_id, tx, ty, base_etag, etag, writer, time, sha256, observations"
 
 
 @dataclass(frozen=True)
@@ -147,7 +151,7 @@ def _fsync_up(path: Path, top: Path) -> None:
 
 
 def _commit_from_row(row: tuple) -> Commit:
-    seq, map_id, tx, ty, base_etag, etag, writer, time, sha256 = row
+    seq, map_id, tx, ty, base_etag, etag, writer, time, sha256, observations = row
     return Commit(
         seq=seq,
         map_id=map_id,
@@ -158,6 +162,7 @@ def _commit_from_row(row: tuple) -> Commit:
         writer=writer,
         time=datetime.fromtimestamp(time, UTC),
         sha256=sha256,
+        observations=observations,
     )
 
 
@@ -229,9 +234,15 @@ class ZarrTileStore(TileStore):
         db.execute("PRAGMA synchronous=FULL")  # a commit that returned is on disk
         db.execute("PRAGMA foreign_keys=ON")
         (version,) = db.execute("PRAGMA user_version").fetchone()
-        if version not in (0, _SCHEMA_VERSION):
-            raise StorageError(f"{self.root / META_FILENAME} has schema version {version}, expected {_SCHEMA_VERSION}")
+        if version not in range(_SCHEMA_VERSION + 1):
+            raise StorageError(
+                f"{self.root / META_FILENAME} has schema version {version}, expected at most {_SCHEMA_VERSION}"
+                " (written by a newer server?)"
+            )
         db.executescript(_SCHEMA)
+        for table, column, kind in _ADDED_COLUMNS:  # idempotent: a crash between two of them is harmless
+            if column not in {row[1] for row in db.execute(f"PRAGMA table_info({table})")}:
+                db.execute(f"ALTER TABLE {table} ADD COLUMN {column} {kind}")
         if version != _SCHEMA_VERSION:  # a write: skipped when current, so a full disk does not stop a start
             db.execute(f"PRAGMA user_version={_SCHEMA_VERSION}")
         return db
@@ -445,6 +456,7 @@ class ZarrTileStore(TileStore):
         *,
         tile: TileKey | None = None,
         writer: str | None = None,
+        run: str | None = None,
         after: int = 0,
         limit: int = 100,
     ) -> list[Commit]:
@@ -457,6 +469,9 @@ class ZarrTileStore(TileStore):
         if writer is not None:
             sql += " AND writer = ?"
             args += (writer,)
+        if run is not None:  # "<run>:" is a prefix of the canonical text; substr is exact (LIKE ignores case)
+            sql += " AND substr(observations, 1, ?) = ?"
+            args += (len(run) + 1, f"{run}:")
         return [_commit_from_row(r) for r in self._query(sql + " ORDER BY seq LIMIT ?", (*args, limit))]
 
     # -- tiles: the write protocol (tile lock held) --------------------------------------------
@@ -484,7 +499,7 @@ class ZarrTileStore(TileStore):
         with self._transaction() as db:
             intent_id = db.execute(
                 "INSERT INTO intents (map_id, tx, ty, version, base_etag, etag, sha256, writer, time,"
-                " idempotency_key, payload) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                " idempotency_key, payload, observations) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (
                     write.map_id,
                     write.key.tx,
@@ -497,6 +512,7 @@ class ZarrTileStore(TileStore):
                     write.time.timestamp(),
                     write.idempotency_key,
                     write.data,
+                    write.observations,
                 ),
             ).lastrowid
         try:
@@ -524,8 +540,8 @@ class ZarrTileStore(TileStore):
         _fsync_up(chunk, chunk.parent if replacing else self.root / write.map_id)
         with self._transaction() as db:
             db.execute(
-                "INSERT INTO commits (map_id, tx, ty, base_etag, etag, writer, time, sha256, idempotency_key)"
-                " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                "INSERT INTO commits (map_id, tx, ty, base_etag, etag, writer, time, sha256, idempotency_key,"
+                " observations) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (
                     write.map_id,
                     write.key.tx,
@@ -536,6 +552,7 @@ class ZarrTileStore(TileStore):
                     write.time.timestamp(),
                     write.sha256,
                     write.idempotency_key,
+                    write.observations,
                 ),
             )
             db.execute(
@@ -548,13 +565,13 @@ class ZarrTileStore(TileStore):
 
     def _load_intent(self, intent_id: int) -> PendingWrite:
         rows = self._query(
-            "SELECT map_id, tx, ty, version, base_etag, etag, sha256, writer, time, idempotency_key, payload"
-            " FROM intents WHERE id = ?",
+            "SELECT map_id, tx, ty, version, base_etag, etag, sha256, writer, time, idempotency_key, payload,"
+            " observations FROM intents WHERE id = ?",
             (intent_id,),
         )
         if not rows:
             raise StorageError(f"intent {intent_id} vanished")
-        map_id, tx, ty, version, base_etag, etag, sha, writer, time, idem, payload = rows[0]
+        map_id, tx, ty, version, base_etag, etag, sha, writer, time, idem, payload, observations = rows[0]
         return PendingWrite(
             map_id=map_id,
             key=TileKey(tx, ty),
@@ -566,6 +583,7 @@ class ZarrTileStore(TileStore):
             writer=writer,
             idempotency_key=idem,
             time=datetime.fromtimestamp(time, UTC),
+            observations=observations,
         )
 
     def _settle(self, map_id: str, key: TileKey, *, idempotency_key: str | None = None) -> None:

@@ -23,6 +23,7 @@ from contract.wire import decode_tile, encode_tile
 from server.errors import (
     IdempotencyKeyReused,
     InvalidPrecondition,
+    InvalidRequest,
     InvalidTile,
     MapConfigConflict,
     MapNotFound,
@@ -254,6 +255,29 @@ class TileStoreSuite:
         rest = map_store.commits(MAP, after=page[-1].seq)
         assert [c.seq for c in page + rest] == [c.seq for c in map_store.commits(MAP)]
         assert all((c.tx, c.ty, c.map_id) == (KEY.tx, KEY.ty, MAP) for c in log)
+
+    # -- observation ids (exactly-once bookkeeping) ---------------------------------------------
+
+    def test_commits_record_the_observations_of_the_write(self, map_store: TileStore) -> None:
+        v1, _ = map_store.put(MAP, KEY, tile_bytes(1), if_none_match=True, observations="run1:3,1-2,7")
+        map_store.put(MAP, KEY, tile_bytes(2), if_match=v1.etag)  # a write naming none
+        log = map_store.commits(MAP, tile=KEY)
+        assert [c.observations for c in log] == ["run1:1-3,7", None]  # canonical: sorted, merged
+
+    def test_commits_of_one_run(self, map_store: TileStore) -> None:
+        v, _ = map_store.put(MAP, KEY, tile_bytes(1), if_none_match=True, observations="r1:1")
+        v, _ = map_store.put(MAP, KEY, tile_bytes(2), if_match=v.etag, observations="r10:1")
+        map_store.put(MAP, KEY, tile_bytes(3), if_match=v.etag)
+        map_store.put(MAP, TileKey(5, 5), tile_bytes(4), if_none_match=True, observations="r1:2")
+        assert [c.observations for c in map_store.commits(MAP, run="r1")] == ["r1:1", "r1:2"]
+        assert [c.observations for c in map_store.commits(MAP, run="r1", tile=KEY)] == ["r1:1"]
+        assert map_store.commits(MAP, run="r") == [] and map_store.commits(MAP, run="R1") == []  # exact
+
+    @pytest.mark.parametrize("bad", ["", "1-3", "run:", "run:3-1", "run:a", "bad run:1", "r:1,,2"])
+    def test_malformed_observations_are_refused(self, map_store: TileStore, bad: str) -> None:
+        with pytest.raises(InvalidRequest):
+            map_store.put(MAP, KEY, tile_bytes(1), if_none_match=True, observations=bad)
+        assert map_store.get(MAP, KEY) is None and map_store.commits(MAP) == []
 
     # -- concurrency ---------------------------------------------------------------------------
 

@@ -1,0 +1,129 @@
+"""Exactly once: a write whose answer is lost must not make the vehicle apply its observations twice.
+
+The service is the real app in-process (``conftest.service``); a transport drops the answer of a
+batch write *after* the server committed it, as a SIGKILL between commit and response does.
+"""
+
+from __future__ import annotations
+
+import httpx
+import numpy as np
+
+from client.audit import audit_log
+from client.vehicle import Vehicle
+from contract.geometry import Pose, TileKey
+from contract.observations import ObservationIds
+
+from .conftest import tile_client
+from .test_vehicle import drain, make_vehicle, stored
+
+KEY = TileKey(0, 0)
+# Two frames of one car, both footprints inside tile (0, 0), overlapping: the second fuses on the first.
+POSES = (Pose(5.0, 5.0, 0.0), Pose(5.5, 5.2, 0.05))
+
+
+class LoseWriteAnswers(httpx.AsyncBaseTransport):
+    """Forwards everything; the next ``lose`` batch writes reach the server, but their answers are dropped.
+
+    With ``before=True`` the request is dropped instead (the server never sees it).
+    """
+
+    def __init__(self, inner: httpx.AsyncBaseTransport) -> None:
+        self.inner = inner
+        self.lose = 0
+        self.before = False
+
+    async def handle_async_request(self, request: httpx.Request) -> httpx.Response:
+        losing = self.lose > 0 and request.url.path.endswith("tiles:write")
+        if losing:
+            self.lose -= 1
+            if self.before:
+                raise httpx.WriteError("connection reset while sending (test)", request=request)
+        response = await self.inner.handle_async_request(request)
+        if losing:
+            await response.aread()  # the server has committed by now
+            raise httpx.ReadError("connection reset before the answer (test)", request=request)
+        return response
+
+
+async def lossy_vehicle(service, model, writer: str) -> tuple[Vehicle, LoseWriteAnswers]:
+    outage, http = await service()
+    lossy = LoseWriteAnswers(outage.inner)
+    outage.inner = lossy  # in front of the app, behind the test's request log
+    return await make_vehicle(http, model, writer), lossy
+
+
+async def reference_tile(service, model, cameras) -> np.ndarray:
+    """What the tile holds when every answer arrives: frame 1 committed, then frame 2 on top of it."""
+    _, http = await service()
+    car = await make_vehicle(http, model, "car-ref")
+    for k, pose in enumerate(POSES):
+        await car.step(cameras, pose, timestamp=0.5 * k)
+        await drain(car)
+    return await stored(car.client, KEY)
+
+
+async def test_a_lost_answer_then_new_frames_applies_each_observation_once(service, tiny_model, cameras):
+    """The retry carries another Idempotency-Key (frame 2 arrived), gets 412, and must not re-fuse frame 1."""
+    expected = await reference_tile(service, tiny_model, cameras)
+    car, lossy = await lossy_vehicle(service, tiny_model, "car-a")
+    await car.step(cameras, POSES[0], timestamp=0.0)
+    lossy.lose = 1
+    assert not await car.uploader.flush_once()  # committed on the server, answer lost
+    await car.step(cameras, POSES[1], timestamp=0.5)  # pending now: frames 1 and 2
+    await drain(car)  # 412 → the log shows frame 1 committed → rebase re-applies frame 2 only
+
+    report = await audit_log(car.client, car.client.traffic.acked_etags, [car.uploader.acknowledged_ids()])
+    assert report.duplicated_observations == 0, "frame 1 was fused into the tile twice"
+    assert report.acked_observations == 2 and report.lost_observations == 0 and report.ok
+    log = await car.client.commits(KEY)
+    run = car.uploader.run
+    assert [c.observations for c in log] == [f"{run}:1", f"{run}:2"]
+    # The bytes, independently of any bookkeeping: as if no answer had been lost.
+    np.testing.assert_allclose(await stored(car.client, KEY), expected, atol=2e-3)
+    stats = car.uploader.stats
+    assert stats.unanswered == 1 and stats.found_in_log == 1 and stats.conflicts == 1
+    assert stats.observations_reapplied == 1, "only frame 2 is re-applied on the version that holds frame 1"
+
+
+async def test_a_request_lost_before_the_server_saw_it_is_not_taken_as_committed(service, tiny_model, cameras):
+    """The log lookup must not mark observations done that no commit holds."""
+    expected = await reference_tile(service, tiny_model, cameras)
+    car, lossy = await lossy_vehicle(service, tiny_model, "car-a")
+    await car.step(cameras, POSES[0], timestamp=0.0)
+    lossy.lose, lossy.before = 1, True
+    assert not await car.uploader.flush_once()  # never reached the server
+    await car.step(cameras, POSES[1], timestamp=0.5)
+    await drain(car)  # creates the tile with frames 1 and 2: no conflict at all
+
+    assert car.uploader.stats.unanswered == 1 and car.uploader.stats.found_in_log == 0
+    log = await car.client.commits(KEY)
+    assert [c.observations for c in log] == [f"{car.uploader.run}:1-2"]
+    np.testing.assert_allclose(await stored(car.client, KEY), expected, atol=2e-3)
+
+
+async def test_a_lost_answer_under_another_cars_commit_is_found_and_not_reapplied(service, tiny_model, cameras):
+    """Car B builds on A's unacknowledged commit; A's rebase re-applies only what the log does not hold."""
+    outage, http = await service()
+    lossy = LoseWriteAnswers(outage.inner)
+    outage.inner = lossy
+    car_a = await make_vehicle(http, tiny_model, "car-a")
+    car_b = Vehicle(tiny_model, tile_client(http, "car-b"))
+    await car_a.step(cameras, POSES[0], timestamp=0.0)
+    lossy.lose = 1
+    assert not await car_a.uploader.flush_once()
+    await car_b.step(cameras, Pose(8.0, 12.0, 0.0), timestamp=0.0)  # B reads A's commit, adds its own
+    await drain(car_b)
+    await car_a.step(cameras, POSES[1], timestamp=0.5)
+    await drain(car_a)
+
+    acked = [car_a.uploader.acknowledged_ids(), car_b.uploader.acknowledged_ids()]
+    acked_etags = car_a.client.traffic.acked_etags + car_b.client.traffic.acked_etags
+    report = await audit_log(car_a.client, acked_etags, acked)
+    assert report.duplicated_observations == 0 and report.lost_observations == 0 and report.ok
+    assert report.acked_observations == 3  # A's frames 1 and 2, B's frame 1, all in tile (0, 0)
+    log = await car_a.client.commits(KEY)
+    assert [c.writer for c in log] == ["car-a", "car-b", "car-a"]
+    ids = [ObservationIds.parse(c.observations) for c in log]
+    assert [list(i) for i in ids] == [[1], [1], [2]] and ids[0].run == ids[2].run != ids[1].run
+    assert car_a.uploader.stats.found_in_log == 1
