@@ -1,7 +1,9 @@
 """``nmp-client``: replay recorded drives through the vehicle runtime, one car or a fleet.
 
 Without ``--server`` an embedded tile server is started on 127.0.0.1 over a persistent local
-Zarr store (``--store``, default ``.nmp/store``), so a second run reads the prior the first wrote.
+Zarr store (``--store``, default ``.nmp/store``), so a second run reads the prior the first wrote;
+it mints its own tokens.  An external server takes ``--token`` (or ``NMP_CLIENT_TOKEN``), or
+``--signing-key`` to mint one token per vehicle (a test harness holding the operator's key).
 """
 
 from __future__ import annotations
@@ -10,7 +12,9 @@ import argparse
 import asyncio
 import json
 import logging
+import os
 import sys
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -22,20 +26,35 @@ from client.fleet import run_fleet
 from client.inference import load_frozen_model
 from client.replay import ReplayOptions, public_summary, replay_scene
 from contract.scene import SceneError, load_scene
+from contract.tokens import TokenFormatError, mint_token
 
 DEFAULT_STORE = Path(".nmp/store")
 
 
+TokenFor = Callable[[str], str] | None  # writer → its bearer token
+
+
 @contextmanager
-def _server(url: str | None, store: Path, out: Path):
-    if url:
-        yield url.rstrip("/")
+def _server(args, out: Path) -> Iterator[tuple[str, TokenFor]]:
+    """The base URL and where each writer's token comes from: an external server, or an embedded one."""
+    if args.server:
+        yield args.server.rstrip("/"), _external_tokens(args)
         return
     out.mkdir(parents=True, exist_ok=True)
-    server = EmbeddedServer(store, log_path=out / "server.log")
-    print(f"embedded tile server on {server.url} over store {store} (log: {out / 'server.log'})", file=sys.stderr)
+    server = EmbeddedServer(args.store, log_path=out / "server.log")
+    print(f"embedded tile server on {server.url} over store {args.store} (log: {out / 'server.log'})", file=sys.stderr)
     with server as base_url:
-        yield base_url
+        yield base_url, server.token
+
+
+def _external_tokens(args) -> TokenFor:
+    token = args.token or os.environ.get("NMP_CLIENT_TOKEN")
+    if args.signing_key is not None:
+        pem = args.signing_key.read_bytes()
+        return lambda writer: mint_token(pem, subject=writer, scopes="write", ttl_s=86400).token
+    if token:
+        return lambda writer: token  # every writer shares its subject
+    return None
 
 
 def _model(args):
@@ -54,13 +73,13 @@ def cmd_replay(args) -> int:
     model = _model(args)
     out = args.out or Path("out") / loaded.scene.scene_id
 
-    async def go(url: str) -> dict:
+    async def go(url: str, token: str | None) -> dict:
         async with httpx.AsyncClient(base_url=url, timeout=60.0) as http:
-            options = ReplayOptions(out_dir=out, writer=args.writer, pictures=not args.no_pictures)
+            options = ReplayOptions(out_dir=out, writer=args.writer, token=token, pictures=not args.no_pictures)
             return await replay_scene(loaded, model, http, options)
 
-    with _server(args.server, args.store, out) as url:
-        summary = asyncio.run(go(url))
+    with _server(args, out) as (url, token_for):
+        summary = asyncio.run(go(url, None if token_for is None else token_for(args.writer)))
     _report(public_summary(summary), out / "summary.json")
     return 0
 
@@ -69,9 +88,18 @@ def cmd_fleet(args) -> int:
     scenes = [load_scene(p) for p in args.scenes]
     model = _model(args)
     out = args.out or Path("out") / "fleet"
-    with _server(args.server, args.store, out) as url:
+    with _server(args, out) as (url, token_for):
         summary = asyncio.run(
-            run_fleet(scenes, args.vehicles, model, url, out_dir=out, pictures=args.pictures, progress=True)
+            run_fleet(
+                scenes,
+                args.vehicles,
+                model,
+                url,
+                out_dir=out,
+                pictures=args.pictures,
+                progress=True,
+                token_for=token_for,
+            )
         )
     brief = {k: v for k, v in summary.items() if k != "per_vehicle"}
     _report(brief, out / "fleet_summary.json")
@@ -106,10 +134,25 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument(
             "--checkpoint", type=Path, help="model checkpoint (default: the one shipped in model/checkpoints)"
         )
+        auth = sp.add_mutually_exclusive_group()
+        auth.add_argument(
+            "--token", help="bearer token for --server (default: $NMP_CLIENT_TOKEN; the embedded server mints its own)"
+        )
+        auth.add_argument(
+            "--signing-key",
+            type=Path,
+            help="for --server: mint each vehicle a token with this Ed25519 private key (a test harness; a real"
+            " vehicle gets a --token)",
+        )
 
     r = sub.add_parser("replay", help="replay one scene.json through one vehicle")
     r.add_argument("scene", type=Path, help="path to scene.json")
-    r.add_argument("--writer", default="vehicle-0", help="writer id recorded in the commit log (default: %(default)s)")
+    r.add_argument(
+        "--writer",
+        default="vehicle-0",
+        help="the vehicle's id: the subject of the token the embedded server (or --signing-key) mints, which the"
+        " commit log records (default: %(default)s)",
+    )
     r.add_argument("--no-pictures", action="store_true", help="skip the per-frame PNGs")
     common(r)
     r.set_defaults(func=cmd_replay)
@@ -130,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     try:
         return args.func(args)
-    except SceneError as exc:
+    except (SceneError, TokenFormatError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except ClientError as exc:

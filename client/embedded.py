@@ -1,7 +1,10 @@
 """The embedded default: a real tile server on loopback over a persistent local Zarr store.
 
 It is a separate process (``python -m server``), so the client still talks to it over HTTP
-exactly as it would to the cloud service, and never imports the server.
+exactly as it would to the cloud service, and never imports the server.  It needs no set-up:
+each :class:`EmbeddedServer` makes its own Ed25519 key pair (in memory; the server gets only
+the public key) and mints the tokens its vehicles use (:meth:`EmbeddedServer.token`), so the
+server runs with authentication on, as in production.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from pathlib import Path
 import httpx
 
 from client.errors import ServerUnavailable
+from contract.tokens import DEFAULT_AUDIENCE, generate_key_pair, mint_token
 
 
 def free_port() -> int:
@@ -33,6 +37,15 @@ class EmbeddedServer:
         self.url = f"http://127.0.0.1:{self.port}"
         self.log_path = log_path
         self.proc: subprocess.Popen | None = None
+        # One key pair per instance, so that tokens stay valid across stop()/start() of the same server.
+        self._signing_key, self._public_key = generate_key_pair()
+
+    def token(self, subject: str = "vehicle-0", scope: str = "write", ttl_s: float = 7 * 86400) -> str:
+        """A bearer token this server accepts, for ``subject`` (the writer its commit log records)."""
+        return mint_token(self._signing_key, subject=subject, scopes=scope, ttl_s=ttl_s).token
+
+    def auth_headers(self, subject: str = "vehicle-0", scope: str = "write") -> dict[str, str]:
+        return {"Authorization": f"Bearer {self.token(subject, scope)}"}
 
     def start(self, timeout_s: float = 60.0) -> str:
         self.store.mkdir(parents=True, exist_ok=True)
@@ -48,7 +61,13 @@ class EmbeddedServer:
             "--port",
             str(self.port),
         ]
-        self.proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+        env = {k: v for k, v in os.environ.items() if not k.startswith("NMP_SERVER_AUTH")}
+        env.update(
+            NMP_SERVER_AUTH="true",
+            NMP_SERVER_AUTH_PUBLIC_KEY=self._public_key.decode(),
+            NMP_SERVER_AUTH_AUDIENCE=DEFAULT_AUDIENCE,
+        )
+        self.proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
         log.close()
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:

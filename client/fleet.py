@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +27,7 @@ async def run_fleet(
     pictures: bool = False,
     progress: bool = True,
     tile_cells: int = 128,
+    token_for: Callable[[str], str] | None = None,
     on_frame: FrameHook | None = None,
     uploader_options: dict[str, Any] | None = None,
     drain_timeout_s: float = 30.0,
@@ -33,7 +35,8 @@ async def run_fleet(
     """Vehicle ``i`` replays ``scenes[i % len(scenes)]`` as writer ``vehicle-i``; all run concurrently.
 
     The model weights are shared; one lock serialises inference (the CPU is the bottleneck
-    anyway), while fetches, uploads and rebases of all vehicles interleave freely.  ``on_frame``,
+    anyway), while fetches, uploads and rebases of all vehicles interleave freely.
+    ``token_for(writer)`` gives each vehicle (and the audit) its bearer token.  ``on_frame``,
     ``uploader_options`` and ``drain_timeout_s`` go to every vehicle's replay (tests pace the
     frames and shorten the flush interval with them).
 
@@ -50,6 +53,7 @@ async def run_fleet(
             options = ReplayOptions(
                 out_dir=None if out_dir is None else out_dir / f"vehicle-{i:02d}",
                 writer=f"vehicle-{i:02d}",
+                token=None if token_for is None else token_for(f"vehicle-{i:02d}"),
                 pictures=pictures,
                 progress=progress,
                 tile_cells=tile_cells,
@@ -66,7 +70,15 @@ async def run_fleet(
             acked = [e for v in per_vehicle if v["map_id"] == map_id for e in v["acked_etags"]]
             observed = [v["acked_observations"] for v in per_vehicle if v["map_id"] == map_id]
             audits[map_id] = await audit_log(
-                TileClient(http, map_id, model.grid(tile_cells), model_id=model.model_id), acked, observed
+                TileClient(
+                    http,
+                    map_id,
+                    model.grid(tile_cells),
+                    model_id=model.model_id,
+                    token=None if token_for is None else token_for("fleet-audit"),
+                ),
+                acked,
+                observed,
             )
 
     def total(key: str) -> int:

@@ -27,6 +27,7 @@ FrameHook = Callable[[int], Awaitable[None] | None]
 class ReplayOptions:
     out_dir: Path | None = None
     writer: str = "vehicle-0"
+    token: str | None = None  # bearer token (its subject is the writer the server records)
     pictures: bool = True
     progress: bool = True
     drain_timeout_s: float = 30.0
@@ -58,7 +59,12 @@ async def replay_scene(
     """Run every frame of ``loaded`` in order; returns the summary (also written to ``out_dir/summary.json``)."""
     scene = loaded.scene
     client = TileClient(
-        http, scene.map_id, model.grid(options.tile_cells), writer=options.writer, model_id=model.model_id
+        http,
+        scene.map_id,
+        model.grid(options.tile_cells),
+        writer=options.writer,
+        model_id=model.model_id,
+        token=options.token,
     )
     vehicle = Vehicle(model, client, compute_lock=compute_lock, uploader_options=options.uploader)
     out = options.out_dir

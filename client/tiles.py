@@ -1,7 +1,7 @@
 """The HTTP tile client: the REST contract (``contract.api``) spoken over an injected ``httpx.AsyncClient``.
 
 Unit tests pass an ``httpx.AsyncClient(transport=httpx.MockTransport(...))``; the vehicle passes a
-real one.  Transport failures and 5xx become :class:`ServerUnavailable`, other 4xx
+real one.  Transport failures, 5xx and 429 become :class:`ServerUnavailable`, other 4xx
 :class:`RequestRejected`, so callers only handle the client's own errors.
 """
 
@@ -74,17 +74,21 @@ class TileClient:
         *,
         writer: str = "anonymous",
         model_id: str | None = None,
+        token: str | None = None,
     ) -> None:
         self.http = http
         self.map_id = map_id
         self.grid = grid
-        self.writer = writer
+        self.writer = writer  # what the server records only when it runs without auth; else the token's subject
+        self.token = token  # bearer token (nmp-server token issue); None: whatever ``http`` sends
         self.model_id = model_id  # which model's features the layer holds (None: not checked)
         self.traffic = Traffic()
         self.outages = 0  # failed requests (connection errors, 5xx), whoever made them
 
     async def _request(self, method: str, url: str, **kw) -> httpx.Response:
         headers = {api.WRITER_HEADER: self.writer, **kw.pop("headers", {})}
+        if self.token is not None:
+            headers["Authorization"] = f"Bearer {self.token}"
         try:
             resp = await self.http.request(method, url, headers=headers, **kw)
         except httpx.TransportError as exc:
@@ -92,7 +96,7 @@ class TileClient:
             raise ServerUnavailable(f"{method} {url}: {exc.__class__.__name__}: {exc}") from exc
         self.traffic.requests += 1
         self.traffic.bytes_down += resp.num_bytes_downloaded  # on the wire, before zstd decoding
-        if resp.status_code >= 500:
+        if resp.status_code >= 500 or resp.status_code == 429:  # 429: rate-limited, so back off and retry too
             self.outages += 1
             raise ServerUnavailable(f"{method} {url}: HTTP {resp.status_code}: {_error_detail(resp)}")
         return resp

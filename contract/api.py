@@ -196,3 +196,79 @@ class Health(BaseModel):
     backend: str = Field(description="storage backend, e.g. 'ZarrTileStore'")
     durable: bool = Field(description="whether acknowledged writes survive a restart")
     maps: int = Field(description="map layers in the store")
+
+
+# -- administration: revocations and quarantine (docs/api.md "Authentication"; admin scope) -------
+
+ADMIN_PREFIX = f"{API_PREFIX}/admin"
+REVOCATIONS_PATH = f"{ADMIN_PREFIX}/revocations"
+QUARANTINE_PATH = f"{ADMIN_PREFIX}/quarantine"
+
+
+class RevokedToken(BaseModel):
+    jti: str = Field(min_length=1, max_length=255)
+    expires_at: float | None = Field(None, description="the token's exp (unix s), when known: the entry can go after")
+    revoked_at: float
+    reason: str | None = None
+
+
+class RevokedSubject(BaseModel):
+    subject: str = Field(min_length=1, max_length=255)
+    before: float = Field(description="tokens of this subject issued at or before this time (unix s) are revoked")
+    reason: str | None = None
+
+
+class Revocations(BaseModel):
+    """The revocation list every replica reads (also the file's format)."""
+
+    tokens: list[RevokedToken] = Field(default_factory=list)
+    subjects: list[RevokedSubject] = Field(default_factory=list)
+
+
+class RevokeRequest(BaseModel):
+    """Revoke one token (``jti``) or every token issued so far to a ``subject``: exactly one of them."""
+
+    model_config = ConfigDict(extra="forbid")
+    jti: str | None = Field(None, min_length=1, max_length=255)
+    subject: str | None = Field(None, min_length=1, max_length=255)
+    expires_at: float | None = None
+    reason: str | None = Field(None, max_length=1000)
+
+
+class QuarantineRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    subject: str = Field(min_length=1, max_length=255, description="the writer to undo")
+    maps: list[str] | None = Field(None, description="only these maps (default: every map)")
+    dry_run: bool = Field(False, description="report what would be restored; change nothing, revoke nothing")
+    revoke: bool = Field(True, description="revoke the subject's tokens first (so it cannot write on)")
+    reason: str | None = Field(None, max_length=1000)
+
+
+class QuarantinedTile(BaseModel):
+    """What quarantine did to one tile the writer had written."""
+
+    tx: int
+    ty: int
+    action: Literal["restored", "would_restore", "already_restored", "built_upon", "unrestorable", "conflict"]
+    undone: list[int] = Field(default_factory=list, description="seqs of the writer's commits this restore undoes")
+    restored_to: str | None = Field(None, description="ETag of the version restored; None: the empty prior")
+    etag: str | None = Field(None, description="the restoring commit's new ETag")
+    built_upon: list[int] = Field(
+        default_factory=list, description="seqs of the writer's commits that other writers built on (left as they are)"
+    )
+    built_by: list[str] = Field(default_factory=list, description="the writers who built on them")
+    detail: str = ""
+
+
+class QuarantineMapReport(BaseModel):
+    map_id: str
+    commits: list[Commit] = Field(description="every commit of the writer in this map")
+    tiles: list[QuarantinedTile]
+
+
+class QuarantineReport(BaseModel):
+    subject: str
+    writer: str = Field(description="writer id of the restoring commits, quarantine:<operator>")
+    dry_run: bool
+    revoked: RevokedSubject | None = None
+    maps: list[QuarantineMapReport]

@@ -9,16 +9,18 @@ from contextlib import asynccontextmanager
 import anyio.to_thread
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
+from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from contract.api import ErrorBody
+from contract.api import IDEMPOTENCY_HEADER, WRITER_HEADER, ErrorBody
 from server import __version__
+from server.auth import load_authenticator
 from server.errors import NmpServerError
 from server.guard import RequestGuard, error_response
 from server.metrics import Metrics, MetricsMiddleware
-from server.routes import maps, ops, tiles
+from server.routes import admin, maps, ops, tiles
 from server.settings import ServerSettings, get_settings
 from server.storage import TileStore, open_store
 
@@ -41,6 +43,8 @@ def create_app(settings: ServerSettings | None = None, *, store: TileStore | Non
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         owned = store is None
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.worker_threads
+        if getattr(app.state, "auth", None) is None:  # keys are read (or generated) before the store opens
+            app.state.auth = await run_in_threadpool(load_authenticator, settings)
         app.state.store = await run_in_threadpool(open_store, settings) if owned else store
         opened = app.state.store
         recovery = getattr(opened, "recovery", None)
@@ -60,6 +64,16 @@ def create_app(settings: ServerSettings | None = None, *, store: TileStore | Non
     app.state.settings = settings
     if store is not None:  # usable without the lifespan too (e.g. httpx.ASGITransport in tests)
         app.state.store = store
+        app.state.auth = load_authenticator(settings)
+    if settings.cors_origins:  # off by default: no web page may call the API
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_origins,
+            allow_methods=["GET", "HEAD", "POST", "PUT"],
+            allow_headers=["Authorization", "Content-Type", "Content-Encoding", "If-Match", "If-None-Match"]
+            + [IDEMPOTENCY_HEADER, WRITER_HEADER],
+            expose_headers=["ETag", "Location", "Retry-After", "WWW-Authenticate"],
+        )
     app.state.metrics = Metrics()
     # Added first, so it runs inside the metrics: body limits, upload cap, unexpected errors (server/guard.py).
     app.add_middleware(RequestGuard, settings=settings)
@@ -68,6 +82,7 @@ def create_app(settings: ServerSettings | None = None, *, store: TileStore | Non
     app.include_router(ops.router)
     app.include_router(maps.router)
     app.include_router(tiles.router)
+    app.include_router(admin.router)
     return app
 
 
@@ -83,7 +98,10 @@ def _install_error_handlers(app: FastAPI) -> None:
         elif exc.status_code > 500:
             # A full disk or a write left unsettled is news, not a bug: one line, no traceback.
             log.warning("%s %s: %d %s: %s", request.method, request.url.path, exc.status_code, exc.code, exc.detail)
-        return error_response(exc)
+        response = error_response(exc)
+        if exc.www_authenticate:  # RFC 6750 §3: the challenge of a 401 (and of a 403 for a missing scope)
+            response.headers["WWW-Authenticate"] = exc.www_authenticate
+        return response
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:

@@ -9,7 +9,8 @@ import sys
 
 import uvicorn
 
-from server import __version__
+from server import __version__, admin_cli
+from server.admin_cli import COMMANDS, COMMANDS_EPILOG, add_auth_arguments, auth_arguments
 from server.app import create_app
 from server.protocol import connection_budget, install_repeat_filter, protocol_class, raise_open_file_limit
 from server.settings import ServerSettings
@@ -48,6 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
         field = ServerSettings.model_fields[name]
         shown = "" if field.default is None else f"; default {field.default}"
         limits.add_argument("--" + name.replace("_", "-"), type=kind, help=f"{field.description}{shown}")
+    add_auth_arguments(p)
+    p.epilog = COMMANDS_EPILOG
     p.add_argument("--log-level", choices=["critical", "error", "warning", "info", "debug"])
     p.add_argument("--access-log", action="store_true", default=None, help="log every request")
     p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
@@ -66,6 +69,9 @@ def bind_socket(host: str, port: int) -> socket.socket:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] in COMMANDS:  # keygen, token, quarantine; anything else serves
+        return admin_cli.main(argv)
     args = build_parser().parse_args(argv)
     given = {
         "store": args.store,
@@ -73,6 +79,7 @@ def main(argv: list[str] | None = None) -> int:
         "host": args.host,
         "port": args.port,
         **{name: getattr(args, name) for name in _LIMIT_OPTIONS},
+        **auth_arguments(args),
         "log_level": args.log_level,
         "access_log": args.access_log,
     }

@@ -13,6 +13,7 @@ from fastapi import Depends, Header, Path, Request
 from contract.api import IDEMPOTENCY_HEADER, MAP_ID_PATTERN, OBSERVATIONS_HEADER, WRITER_HEADER, MapConfig
 from contract.geometry import TileKey
 from contract.observations import canonical_observations
+from server.auth import WritePrincipalDep
 from server.errors import InvalidRequest
 from server.httpio import header_id
 from server.metrics import Metrics
@@ -54,8 +55,12 @@ async def tile_key(
     return key
 
 
-async def writer_id(value: Annotated[str | None, Header(alias=WRITER_HEADER)] = None) -> str:
-    return header_id(value, WRITER_HEADER, "anonymous") or "anonymous"
+async def writer_id(
+    principal: WritePrincipalDep, value: Annotated[str | None, Header(alias=WRITER_HEADER)] = None
+) -> str:
+    """Who the commit log records: the token's subject; the client's claim only when auth is off."""
+    claimed = header_id(value, WRITER_HEADER, "anonymous") or "anonymous"  # checked either way
+    return principal.subject if principal is not None else claimed
 
 
 async def idempotency_key(value: Annotated[str | None, Header(alias=IDEMPOTENCY_HEADER)] = None) -> str | None:

@@ -17,6 +17,8 @@ are caught, never leaked to a client as a bare 500 traceback.
     │   ├── InvalidPrecondition         invalid_precondition   (If-Match syntax)
     │   ├── InvalidBatch                invalid_batch          (batch framing)
     │   └── InvalidMapId            422 invalid_map_id         (a name the store uses for its own files)
+    ├── Unauthorized                401 unauthorized           (no, bad, expired or revoked token; WWW-Authenticate)
+    ├── Forbidden                   403 insufficient_scope / forbidden_origin
     ├── RequestTimeout              408 request_timeout        (the body stalled)
     ├── MapConfigConflict           409 map_config_conflict
     ├── PreconditionFailed          412 precondition_failed    (carries the current ETag)
@@ -24,6 +26,7 @@ are caught, never leaked to a client as a bare 500 traceback.
     ├── UnsupportedMediaType        415 unsupported_media_type
     ├── IdempotencyKeyReused        422 idempotency_key_reused (carries the committed ETag)
     ├── PreconditionRequired        428 precondition_required
+    ├── RateLimited                 429 rate_limited           (per token subject; Retry-After)
     ├── ServerBusy                  503 server_busy            (too many uploads in flight; Retry-After)
     └── StorageError                500 storage_error          (the metadata contradicts itself: a bug)
         ├── StorageUnavailable      503 storage_unavailable    (I/O failed; nothing was stored; Retry-After)
@@ -36,6 +39,8 @@ once the store can settle it (until then, ``outcome_unknown`` again).
 
 from __future__ import annotations
 
+import math
+
 from contract.api import ErrorBody
 
 
@@ -45,6 +50,7 @@ class NmpServerError(Exception):
     status_code: int = 500
     code: str = "internal_error"
     retry_after: int | None = None  # seconds, sent as Retry-After (503, 507)
+    www_authenticate: str | None = None  # sent as WWW-Authenticate (401, 403 of a token)
 
     def __init__(self, detail: str, *, etag: str | None = None) -> None:
         super().__init__(detail)
@@ -101,6 +107,38 @@ class InvalidMapId(InvalidRequest):
 
     status_code = 422
     code = "invalid_map_id"
+
+
+class Unauthorized(NmpServerError):
+    """No token where one is needed, or one that is not valid (RFC 6750 §3: with a WWW-Authenticate challenge)."""
+
+    status_code = 401
+    code = "unauthorized"
+
+    def __init__(self, detail: str, *, error: str | None = "invalid_token") -> None:
+        super().__init__(detail)
+        # RFC 6750 §3.1: no error code when the request carried no token at all
+        self.www_authenticate = 'Bearer realm="nmp"' + (
+            f', error="{error}", error_description="{_quoted(detail)}"' if error else ""
+        )
+
+
+class Forbidden(NmpServerError):
+    """A valid token without the scope the request needs, or a write from a foreign web page."""
+
+    status_code = 403
+    code = "forbidden"
+
+    def __init__(self, detail: str, *, code: str = "forbidden", scope: str | None = None) -> None:
+        super().__init__(detail)
+        self.code = code
+        if scope is not None:
+            self.www_authenticate = f'Bearer realm="nmp", error="insufficient_scope", scope="{scope}"'
+
+
+def _quoted(text: str) -> str:
+    """A header quoted-string's content: printable ASCII without quote or backslash."""
+    return "".join(c for c in text if c.isascii() and c.isprintable() and c not in '"\\')
 
 
 class RequestTimeout(NmpServerError):
@@ -160,6 +198,15 @@ class PreconditionRequired(NmpServerError):
             or "a tile write must be conditional: send If-Match: <etag> to replace a version, "
             "or If-None-Match: * to create the tile"
         )
+
+
+class RateLimited(NmpServerError):
+    status_code = 429
+    code = "rate_limited"
+
+    def __init__(self, detail: str, *, retry_after_s: float) -> None:
+        super().__init__(detail)
+        self.retry_after = max(1, math.ceil(retry_after_s))
 
 
 class StorageError(NmpServerError):

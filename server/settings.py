@@ -54,6 +54,36 @@ class ServerSettings(BaseSettings):
     log_level: Literal["critical", "error", "warning", "info", "debug"] = "info"
     access_log: bool = Field(False, description="log every request (uvicorn access log)")
 
+    # -- who may read and write (server/auth.py, docs/api.md "Authentication") --
+    auth: bool = Field(
+        True, description="require bearer tokens; false is for local development only (anyone may write)"
+    )
+    auth_reads: Literal["token", "open"] = Field(
+        "token", description="'token': reads need a token with read scope; 'open': anyone may read"
+    )
+    auth_public_key: str | None = Field(None, description="PEM of the Ed25519 public key(s) that verify tokens")
+    auth_public_key_file: Path | None = Field(
+        None, description="file with the PEM of the Ed25519 public key(s) that verify tokens (several: key rotation)"
+    )
+    auth_dir: Path | None = Field(
+        None,
+        description="where a key pair is generated when no public key is configured, and the default revocation"
+        " list; default <store>/_nmp_auth",
+    )
+    auth_revocations_file: Path | None = Field(
+        None, description="revoked token ids and subjects, read by every replica; default <auth_dir>/revoked.json"
+    )
+    auth_audience: str = Field("nmp-tile-service", description="the 'aud' a token must carry")
+    auth_leeway_s: float = Field(30.0, ge=0, description="clock skew allowed on 'exp' and 'iat'")
+    cors_origins: list[str] = Field(
+        default_factory=list, description="web origins allowed to call the API (CORS); none by default"
+    )
+    rate_limit_writes_per_s: float = Field(0.0, ge=0, description="write requests per second per token subject; 0: off")
+    rate_limit_burst: int = Field(20, ge=1, description="writes a subject may send at once before the rate applies")
+    history_versions: int = Field(
+        8, ge=0, description="previous versions of each tile whose bytes are kept (what quarantine can restore)"
+    )
+
     @property
     def batch_body_limit(self) -> int:
         """The batch-write body limit in effect (``max_batch_body_bytes``, else ``max_body_bytes``)."""

@@ -19,11 +19,12 @@ from contract.api import (
 )
 from contract.geometry import TileKey
 from server import tile_service
+from server.auth import AUTH_ERRORS, ReadAccess, WriteAccess
 from server.deps import MapConfigDep, MapId, SettingsDep, StoreDep
 from server.errors import InvalidRequest, MapNotFound
 from server.storage.base import check_tile_key
 
-router = APIRouter(prefix=f"{API_PREFIX}/maps", tags=["maps"])
+router = APIRouter(prefix=f"{API_PREFIX}/maps", tags=["maps"], responses=AUTH_ERRORS)
 
 _MAX_SEQ = (1 << 63) - 1  # SQLite's largest INTEGER; commit sequence numbers are below it
 
@@ -36,6 +37,7 @@ _ERRORS = {
 @router.put(
     "/{map_id}",
     status_code=200,
+    dependencies=[WriteAccess],
     responses={201: {"model": MapInfo, "description": "created"}, 409: {"model": ErrorBody}, **_ERRORS},
 )
 async def put_map(
@@ -52,12 +54,12 @@ async def put_map(
     return info
 
 
-@router.get("")
+@router.get("", dependencies=[ReadAccess])
 def list_maps(store: StoreDep) -> MapList:
     return MapList(maps=store.list_maps())
 
 
-@router.get("/{map_id}", responses=_ERRORS)
+@router.get("/{map_id}", responses=_ERRORS, dependencies=[ReadAccess])
 def get_map(map_id: MapId, store: StoreDep) -> MapInfo:
     info = store.get_map(map_id)
     if info is None:
@@ -65,7 +67,7 @@ def get_map(map_id: MapId, store: StoreDep) -> MapInfo:
     return info
 
 
-@router.get("/{map_id}/commits", responses=_ERRORS)
+@router.get("/{map_id}/commits", responses=_ERRORS, dependencies=[ReadAccess])
 def list_commits(
     map_id: MapId,
     _config: MapConfigDep,

@@ -29,6 +29,7 @@ from contract.api import (
 )
 from contract.wire import compress, encode_batch
 from server import tile_service
+from server.auth import AUTH_ERRORS, ReadAccess, WriteAccess
 from server.deps import (
     IdempotencyKeyDep,
     MapConfigDep,
@@ -47,7 +48,7 @@ from server.metrics import Metrics
 from server.settings import ServerSettings
 from server.storage import TileRange, TileStore
 
-router = APIRouter(prefix=f"{API_PREFIX}/maps/{{map_id}}", tags=["tiles"])
+router = APIRouter(prefix=f"{API_PREFIX}/maps/{{map_id}}", tags=["tiles"], responses=AUTH_ERRORS)
 
 _CACHE_HEADERS = {"Vary": "Accept-Encoding", "Cache-Control": "no-cache"}
 _BINARY = {"schema": {"type": "string", "format": "binary"}}
@@ -76,7 +77,7 @@ def _errors(*codes: int) -> dict:
     return {code: {"model": ErrorBody} for code in codes}
 
 
-@router.get("/tiles", responses=_errors(400, 404, 422))
+@router.get("/tiles", responses=_errors(400, 404, 422), dependencies=[ReadAccess])
 def list_tiles(
     map_id: MapId,
     config: MapConfigDep,
@@ -112,6 +113,7 @@ def _parse_bbox(text: str) -> tuple[float, float, float, float]:
 @router.post(
     "/tiles:read",
     response_class=Response,
+    dependencies=[ReadAccess],
     responses={
         200: {"content": {BATCH_MEDIA_TYPE: _BINARY}, "description": "batch body"},
         **_errors(400, 404, 413, 415, 422),
@@ -157,6 +159,7 @@ def _read_tiles(
 
 @router.post(
     "/tiles:write",
+    dependencies=[WriteAccess],
     responses=_errors(400, 404, 413, 415, 422),
     openapi_extra={"requestBody": {"required": True, "content": {BATCH_MEDIA_TYPE: _BINARY}}},
 )
@@ -191,8 +194,20 @@ _TILE_READ_RESPONSES = {
 }
 
 
-@router.get("/tiles/{tx}/{ty}", response_class=Response, responses=_TILE_READ_RESPONSES, operation_id="get_tile")
-@router.head("/tiles/{tx}/{ty}", response_class=Response, responses=_TILE_READ_RESPONSES, operation_id="head_tile")
+@router.get(
+    "/tiles/{tx}/{ty}",
+    response_class=Response,
+    responses=_TILE_READ_RESPONSES,
+    operation_id="get_tile",
+    dependencies=[ReadAccess],
+)
+@router.head(
+    "/tiles/{tx}/{ty}",
+    response_class=Response,
+    responses=_TILE_READ_RESPONSES,
+    operation_id="head_tile",
+    dependencies=[ReadAccess],
+)
 def get_tile(
     map_id: MapId,
     _config: MapConfigDep,
@@ -221,6 +236,7 @@ def get_tile(
 @router.put(
     "/tiles/{tx}/{ty}",
     status_code=200,
+    dependencies=[WriteAccess],
     responses={
         201: {"model": BatchWriteResult, "description": "created"},
         **_errors(400, 404, 412, 413, 415, 422, 428),

@@ -28,5 +28,5 @@ __all__ = [
 def open_store(settings: ServerSettings) -> TileStore:
     """The backend the settings name, opened (the Zarr store recovers from any crash here)."""
     if settings.backend == "memory":
-        return MemoryTileStore()
-    return ZarrTileStore(settings.store)
+        return MemoryTileStore(history_versions=settings.history_versions)
+    return ZarrTileStore(settings.store, history_versions=settings.history_versions)

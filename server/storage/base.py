@@ -192,8 +192,10 @@ class _TileLocks:
 class TileStore(ABC):
     """Versioned tile storage for map layers.  Thread-safe; every method blocks (call it off the event loop)."""
 
-    def __init__(self) -> None:
+    def __init__(self, *, history_versions: int = 0) -> None:
         self._tile_locks = _TileLocks()
+        # Bytes of this many versions before the current one are kept per tile (quarantine restores them).
+        self.history_versions = history_versions
 
     # -- capabilities and lifecycle ------------------------------------------------------------
 
@@ -255,6 +257,12 @@ class TileStore(ABC):
     @abstractmethod
     def head(self, map_id: str, key: TileKey) -> str | None:
         """The tile's current ETag, or None."""
+
+    def version(self, map_id: str, key: TileKey, etag: str) -> TileVersion | None:
+        """The tile's version ``etag`` if its bytes are still kept (the current one, or one of the last
+        :attr:`history_versions` before it), else None.  A backend without history keeps only the current."""
+        current = self.get(map_id, key)
+        return current if current is not None and current.etag == etag else None
 
     @abstractmethod
     def list_tiles(self, map_id: str, bbox: TileRange | None = None) -> list[TileHead]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+from collections import deque
 
 from contract.api import Commit, MapConfig, MapInfo
 from contract.geometry import TileKey
@@ -26,13 +27,14 @@ class _Tile:
 
 
 class MemoryTileStore(TileStore):
-    def __init__(self) -> None:
-        super().__init__()
+    def __init__(self, *, history_versions: int = 8) -> None:
+        super().__init__(history_versions=history_versions)
         self._lock = threading.Lock()  # guards the dicts; tile writes are serialised by the base's tile locks
         self._configs: dict[str, MapConfig] = {}
         self._tiles: dict[str, dict[TileKey, _Tile]] = {}
         self._log: dict[str, list[Commit]] = {}
         self._by_key: dict[tuple[str, TileKey, str], Commit] = {}
+        self._history: dict[tuple[str, TileKey], deque[_Tile]] = {}  # replaced versions, newest last
         self._seq = 0
 
     @property
@@ -83,6 +85,16 @@ class MemoryTileStore(TileStore):
         self.require_config(map_id)
         tile = self._tiles[map_id].get(key)
         return None if tile is None else tile.record.etag
+
+    def version(self, map_id: str, key: TileKey, etag: str) -> TileVersion | None:
+        self.require_config(map_id)
+        with self._lock:
+            current = self._tiles[map_id].get(key)
+            kept = [current, *self._history.get((map_id, key), ())] if current is not None else []
+        for tile in kept:
+            if tile.record.etag == etag:
+                return TileVersion(tile.data, tile.record.etag, tile.record.sha256)
+        return None
 
     def list_tiles(self, map_id: str, bbox: TileRange | None = None) -> list[TileHead]:
         self.require_config(map_id)
@@ -143,6 +155,10 @@ class MemoryTileStore(TileStore):
                 observations=write.observations,
             )
             record = HeadRecord(write.version, write.etag, write.sha256)
+            replaced = self._tiles[write.map_id].get(write.key)
+            if replaced is not None and self.history_versions:
+                key = (write.map_id, write.key)
+                self._history.setdefault(key, deque(maxlen=self.history_versions)).append(replaced)
             self._tiles[write.map_id][write.key] = _Tile(record, write.data)
             self._log[write.map_id].append(commit)
             if write.idempotency_key is not None:

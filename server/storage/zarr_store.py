@@ -6,7 +6,7 @@ Layout of the store directory (docs/storage.md has the full story)::
     <store>/<map_id>/zarr.json         one group per map; attributes["nmp"]["config"]
     <store>/<map_id>/prior/zarr.json   one array per map layer, shape C × N·T × N·T, float16, fill 0
     <store>/<map_id>/prior/c/0/<cy>/<cx>   one chunk (C, T, T) per written tile, zstd
-    <store>/nmp-meta.sqlite3           maps, heads (current ETag per tile), commits, intents (WAL)
+    <store>/nmp-meta.sqlite3           maps, heads (current ETag per tile), commits, intents, versions (WAL)
 
 Tile ``(tx, ty)`` is chunk ``(0, ty + OFFSET, tx + OFFSET)`` with ``OFFSET`` = ``TILE_COORD_LIMIT``
 (stored as ``tile_origin_offset`` in the array attributes), because Zarr indices start at 0 and
@@ -17,7 +17,8 @@ A write, under the tile's lock (crash-safety argument in docs/storage.md):
 1. check the conditions against the head row in SQLite (done by :meth:`TileStore.put`);
 2. durably insert an *intent* row carrying the payload;
 3. write the chunk through zarr (``LocalStore``: temp file + rename) and fsync it and its folders;
-4. in one SQLite transaction append the commit, move the head, delete the intent; then ack.
+4. in one SQLite transaction append the commit, move the head, delete the intent, keep the bytes
+   in ``versions`` (the newest ``history_versions + 1`` per tile: what quarantine can restore); then ack.
 
 Opening the store rolls every intent forward (rewrites its chunk from the stored payload and
 commits it) and deletes orphan ``*.partial`` files, before any request is served.
@@ -103,6 +104,12 @@ CREATE TABLE IF NOT EXISTS intents (
     version INTEGER NOT NULL, base_etag TEXT, etag TEXT NOT NULL, sha256 TEXT NOT NULL,
     writer TEXT NOT NULL, time REAL NOT NULL, idempotency_key TEXT, payload BLOB NOT NULL, observations TEXT
 );
+CREATE TABLE IF NOT EXISTS versions (
+    id INTEGER PRIMARY KEY,
+    map_id TEXT NOT NULL, tx INTEGER NOT NULL, ty INTEGER NOT NULL,
+    version INTEGER NOT NULL, etag TEXT NOT NULL, sha256 TEXT NOT NULL, payload BLOB NOT NULL
+);
+CREATE UNIQUE INDEX IF NOT EXISTS versions_by_tile ON versions (map_id, tx, ty, version);
 """
 # 1: the first schema.  2: commits and intents record the writer's observation ids ("<run>:<ranges>").
 _SCHEMA_VERSION = 2
@@ -169,8 +176,8 @@ def _commit_from_row(row: tuple) -> Commit:
 class ZarrTileStore(TileStore):
     """Zarr v3 on local disk + SQLite metadata.  Opening it recovers from any crash; one process per store."""
 
-    def __init__(self, root: str | Path, *, zstd_level: int = 3) -> None:
-        super().__init__()
+    def __init__(self, root: str | Path, *, zstd_level: int = 3, history_versions: int = 8) -> None:
+        super().__init__(history_versions=history_versions)
         self.root = Path(root).resolve()
         self.root.mkdir(parents=True, exist_ok=True)
         self._zstd_level = zstd_level
@@ -440,6 +447,16 @@ class ZarrTileStore(TileStore):
         rows = self._query("SELECT etag FROM heads WHERE map_id = ? AND ty = ? AND tx = ?", (map_id, key.ty, key.tx))
         return rows[0][0] if rows else None
 
+    def version(self, map_id: str, key: TileKey, etag: str) -> TileVersion | None:
+        self.require_config(map_id)
+        rows = self._query(
+            "SELECT payload, sha256 FROM versions WHERE map_id = ? AND tx = ? AND ty = ? AND etag = ?",
+            (map_id, key.tx, key.ty, etag),
+        )
+        if rows:
+            return TileVersion(bytes(rows[0][0]), etag, rows[0][1])
+        return super().version(map_id, key, etag)  # the current version of a store written before history
+
     def list_tiles(self, map_id: str, bbox: TileRange | None = None) -> list[TileHead]:
         self.require_config(map_id)
         sql = "SELECT tx, ty, etag, sha256, nbytes FROM heads WHERE map_id = ?"
@@ -562,6 +579,21 @@ class ZarrTileStore(TileStore):
                 (write.map_id, write.key.tx, write.key.ty, write.version, write.etag, write.sha256, len(write.data)),
             )
             db.execute("DELETE FROM intents WHERE id = ?", (intent_id,))
+            self._keep_version(db, write)
+
+    def _keep_version(self, db: sqlite3.Connection, write: PendingWrite) -> None:
+        """Keep the committed bytes; drop versions more than ``history_versions`` before it (same transaction)."""
+        tile = (write.map_id, write.key.tx, write.key.ty)
+        if self.history_versions:
+            db.execute(
+                "INSERT OR REPLACE INTO versions (map_id, tx, ty, version, etag, sha256, payload)"
+                " VALUES (?, ?, ?, ?, ?, ?, ?)",
+                (*tile, write.version, write.etag, write.sha256, write.data),
+            )
+        db.execute(
+            "DELETE FROM versions WHERE map_id = ? AND tx = ? AND ty = ? AND version < ?",
+            (*tile, write.version - self.history_versions),
+        )
 
     def _load_intent(self, intent_id: int) -> PendingWrite:
         rows = self._query(

@@ -5,6 +5,10 @@
     server.kill()        # SIGKILL: no shutdown, no flush — a crash
     server.start()       # same store, same port
     server.stop()        # SIGTERM, graceful
+    server.client(subject="car-7", scope="write")   # an httpx.Client with a token of that subject
+
+The server runs as configured by default: tokens required, with the key pair it generates in
+``<store>/_nmp_auth``; :meth:`LiveServer.token` signs with that key.
 
 The ``live_server`` pytest fixture (``tests/conftest.py``) yields one of these, started.
 """
@@ -21,9 +25,15 @@ from pathlib import Path
 
 import httpx
 
-from contract.api import HEALTH_PATH
+from contract.api import HEALTH_PATH, TILE_MEDIA_TYPE
+from contract.tokens import mint_token
 
 _LISTENING = re.compile(r"listening on http://(\S+):(\d+) ")
+
+
+def _default_content_type(request: httpx.Request) -> None:
+    if request.method in ("PUT", "POST") and "content-type" not in request.headers:
+        request.headers["Content-Type"] = TILE_MEDIA_TYPE
 
 
 class LiveServer:
@@ -143,8 +153,24 @@ class LiveServer:
         (self.kill if kill else self.stop)()
         return self.start()
 
-    def client(self, **kwargs) -> httpx.Client:
-        return httpx.Client(base_url=self.url, **kwargs)
+    def token(self, subject: str = "test-client", scope: str = "admin", *, ttl_s: float = 3600) -> str:
+        """A token signed with the key the server generated in its store (it must have started once)."""
+        key = (self.store / "_nmp_auth" / "signing-key.pem").read_bytes()
+        return mint_token(key, subject=subject, scopes=scope, ttl_s=ttl_s).token
+
+    def auth_headers(self, subject: str = "test-client", scope: str = "admin") -> dict[str, str]:
+        return {"Authorization": f"Bearer {self.token(subject, scope)}"}
+
+    def client(self, *, subject: str = "test-client", scope: str = "admin", **kwargs) -> httpx.Client:
+        """An ``httpx.Client`` for this server that sends a token of ``subject``.
+
+        Bare-bytes writes get ``Content-Type: application/octet-stream``, as every client of ours sends
+        (the server refuses a write without one: a browser's simple request).
+        """
+        headers = {**self.auth_headers(subject, scope), **kwargs.pop("headers", {})}
+        hooks = kwargs.pop("event_hooks", {})
+        hooks.setdefault("request", []).append(_default_content_type)
+        return httpx.Client(base_url=self.url, headers=headers, event_hooks=hooks, **kwargs)
 
     def log_tail(self, lines: int = 40) -> str:
         if not self.log_path.exists():

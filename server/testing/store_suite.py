@@ -256,6 +256,22 @@ class TileStoreSuite:
         assert [c.seq for c in page + rest] == [c.seq for c in map_store.commits(MAP)]
         assert all((c.tx, c.ty, c.map_id) == (KEY.tx, KEY.ty, MAP) for c in log)
 
+    def test_version_history_keeps_the_last_versions_bytes(self, map_store: TileStore) -> None:
+        kept = map_store.history_versions
+        assert kept >= 1  # quarantine restores from it (server/quarantine.py)
+        v, _ = map_store.put(MAP, KEY, tile_bytes(0), if_none_match=True)
+        versions = [v]
+        for i in range(1, kept + 3):
+            v, _ = map_store.put(MAP, KEY, tile_bytes(i), if_match=v.etag)
+            versions.append(v)
+        for i, old in enumerate(versions):
+            got = map_store.version(MAP, KEY, old.etag)
+            if i >= len(versions) - 1 - kept:  # the current one and `kept` before it
+                assert got is not None and got.data == tile_bytes(i) and got.sha256 == old.sha256
+            else:
+                assert got is None
+        assert map_store.version(MAP, TileKey(9, 9), versions[-1].etag) is None
+
     # -- observation ids (exactly-once bookkeeping) ---------------------------------------------
 
     def test_commits_record_the_observations_of_the_write(self, map_store: TileStore) -> None:

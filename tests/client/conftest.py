@@ -65,17 +65,23 @@ def cameras() -> CameraBatch:
 
 
 @pytest.fixture
-async def service():
-    """A factory of fresh in-process tile services: ``outage, http = await service()``."""
+async def service(tmp_path):
+    """A factory of fresh in-process tile services: ``outage, http = await service()``.
+
+    Tokens are required, as in production: :func:`tile_client` gives each writer its own.
+    """
     from contextlib import AsyncExitStack
 
     from server.app import create_app
+    from server.settings import ServerSettings
     from server.storage import MemoryTileStore
+    from server.testing.auth import auth_settings
 
     async with AsyncExitStack() as stack:
 
         async def make() -> tuple[Outage, httpx.AsyncClient]:
-            app = create_app(store=MemoryTileStore())
+            settings = ServerSettings(backend="memory", **auth_settings(tmp_path / "revoked.json"))
+            app = create_app(settings, store=MemoryTileStore())
             await stack.enter_async_context(app.router.lifespan_context(app))
             outage = Outage(httpx.ASGITransport(app=app))
             http = await stack.enter_async_context(httpx.AsyncClient(transport=outage, base_url="http://tiles.test"))
@@ -85,4 +91,6 @@ async def service():
 
 
 def tile_client(http: httpx.AsyncClient, writer: str, map_id: str = "test-map") -> TileClient:
-    return TileClient(http, map_id, TINY_GRID, writer=writer)
+    from server.testing.auth import token
+
+    return TileClient(http, map_id, TINY_GRID, writer=writer, token=token(writer, "write"))

@@ -81,10 +81,10 @@ async def test_replay_survives_a_server_outage_and_flushes_on_return(tmp_path, s
                 0.2
             )  # with ~0.3 s of inference, about real time (2 Hz): the uploader meets the outage too
 
-        async with httpx.AsyncClient(base_url=server.url, timeout=10.0) as http:
+        async with httpx.AsyncClient(base_url=server.url, timeout=10.0, headers=server.auth_headers()) as http:
             options = ReplayOptions(out_dir=tmp_path / "out", pictures=False, progress=False, on_frame=outage)
             summary = await replay_scene(loaded, small_model, http, options)
-            log = httpx.get(f"{server.url}/v1/maps/{loaded.scene.map_id}/commits").json()["commits"]
+            log = (await http.get(f"/v1/maps/{loaded.scene.map_id}/commits")).json()["commits"]
     finally:
         server.stop()
     assert summary["frames"] == 12
@@ -97,8 +97,11 @@ async def test_replay_survives_a_server_outage_and_flushes_on_return(tmp_path, s
 async def test_fleet_of_eight_conflicts_rebases_and_loses_nothing(tmp_path, small_model):
     """A7: eight vehicles on one road at once: conflicts and rebases happen, the log audit finds no lost update."""
     loaded = load_scene(EXAMPLE)
-    with EmbeddedServer(tmp_path / "store", log_path=tmp_path / "server.log") as url:
-        summary = await run_fleet([loaded], 8, small_model, url, out_dir=tmp_path / "fleet", progress=False)
+    server = EmbeddedServer(tmp_path / "store", log_path=tmp_path / "server.log")
+    with server as url:
+        summary = await run_fleet(
+            [loaded], 8, small_model, url, out_dir=tmp_path / "fleet", progress=False, token_for=server.token
+        )
     assert summary["frames"] == 8 * 12
     assert summary["conflicts"] > 0 and summary["rebases"] > 0
     audit = summary["audit"][loaded.scene.map_id]
@@ -148,8 +151,13 @@ def test_cli_refuses_a_map_layer_written_by_another_model(tmp_path):
     scene = load_scene(EXAMPLE).scene
     grid = FrozenModel(default_model().model, trained=True).grid()
     other = api.MapConfig(resolution_m=grid.resolution_m, tile_cells=grid.tile_cells, channels=grid.channels)
-    with EmbeddedServer(tmp_path / "store", log_path=tmp_path / "server.log") as url:
-        created = httpx.put(f"{url}{api.map_path(scene.map_id)}", json={**other.model_dump(), "model": "nmp-other"})
+    server = EmbeddedServer(tmp_path / "store", log_path=tmp_path / "server.log")
+    with server as url:
+        created = httpx.put(
+            f"{url}{api.map_path(scene.map_id)}",
+            json={**other.model_dump(), "model": "nmp-other"},
+            headers=server.auth_headers(),
+        )
         assert created.status_code == 201
         cmd = [
             sys.executable,
@@ -161,9 +169,11 @@ def test_cli_refuses_a_map_layer_written_by_another_model(tmp_path):
             url,
             "--out",
             str(tmp_path / "o"),
+            "--token",
+            server.token(),
         ]
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-        info = httpx.get(f"{url}{api.map_path(scene.map_id)}").json()
+        info = httpx.get(f"{url}{api.map_path(scene.map_id)}", headers=server.auth_headers()).json()
     assert proc.returncode == 3, proc.stderr[-2000:]
     assert "another grid or model" in proc.stderr and "Traceback" not in proc.stderr
     assert info["config"]["model"] == "nmp-other" and info["commits"] == 0

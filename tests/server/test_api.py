@@ -34,6 +34,7 @@ from contract.wire import compress, decode_batch, encode_batch
 from server.app import create_app
 from server.settings import ServerSettings
 from server.storage import MemoryTileStore
+from server.testing.auth import auth_settings, bearer
 from server.testing.store_suite import CONFIG, MAP, tile_bytes
 
 KEY = TileKey(-2, 3)
@@ -50,12 +51,26 @@ def api_store() -> MemoryTileStore:
     return store
 
 
+async def _as_our_clients_do(request: httpx.Request) -> None:
+    # Writes need a Content-Type (a browser's form post has none): our clients always send one, and
+    # these tests send bare bytes.  Refusing the missing one is tested in test_auth.py.
+    if request.method in ("PUT", "POST") and "content-type" not in request.headers:
+        request.headers["Content-Type"] = TILE_MEDIA_TYPE
+
+
 @pytest.fixture
-async def client(api_store: MemoryTileStore) -> AsyncIterator[httpx.AsyncClient]:
-    """The app over an in-memory store, reached through httpx's ASGI transport (no sockets)."""
-    settings = ServerSettings(backend="memory", max_body_bytes=SMALL_LIMIT, max_batch_tiles=16)
+async def client(api_store: MemoryTileStore, tmp_path) -> AsyncIterator[httpx.AsyncClient]:
+    """The app over an in-memory store, reached through httpx's ASGI transport (no sockets), with a write token."""
+    settings = ServerSettings(
+        backend="memory", max_body_bytes=SMALL_LIMIT, max_batch_tiles=16, **auth_settings(tmp_path / "revoked.json")
+    )
     transport = httpx.ASGITransport(app=create_app(settings, store=api_store))
-    async with httpx.AsyncClient(transport=transport, base_url="http://nmp.test") as client:
+    async with httpx.AsyncClient(
+        transport=transport,
+        base_url="http://nmp.test",
+        headers=bearer("anonymous", "write"),
+        event_hooks={"request": [_as_our_clients_do]},
+    ) as client:
         yield client
 
 
@@ -183,7 +198,7 @@ async def test_conditional_writes(client: httpx.AsyncClient) -> None:
 
 
 async def test_create_returns_201_with_location(client: httpx.AsyncClient) -> None:
-    r = await client.put(URL, content=tile_bytes(1), headers={"If-None-Match": "*", WRITER_HEADER: "car-7"})
+    r = await client.put(URL, content=tile_bytes(1), headers={"If-None-Match": "*", **bearer("car-7", "write")})
     assert r.status_code == 201 and r.headers["Location"] == URL and r.json()["etag"] == r.headers["ETag"]
     log = CommitLog.model_validate((await client.get(commits_path(MAP))).json())
     assert [(c.writer, c.base_etag, c.etag) for c in log.commits] == [("car-7", None, r.headers["ETag"])]
@@ -279,7 +294,7 @@ async def test_listing_by_bbox_in_metres(client: httpx.AsyncClient) -> None:
 async def test_commit_log_pages_and_filters(client: httpx.AsyncClient) -> None:
     etag = await create(client)
     for i in range(4):
-        r = await client.put(URL, content=tile_bytes(i), headers={"If-Match": etag, WRITER_HEADER: f"w{i % 2}"})
+        r = await client.put(URL, content=tile_bytes(i), headers={"If-Match": etag, **bearer(f"w{i % 2}", "write")})
         etag = r.headers["ETag"]
     await create(client, 1, tile_path(MAP, TileKey(7, 7)))
     page = CommitLog.model_validate((await client.get(commits_path(MAP), params={"limit": 2})).json())
@@ -338,7 +353,7 @@ async def test_batch_write_per_tile_results(client: httpx.AsyncClient, api_store
     r = await client.post(
         batch_write_path(MAP),
         content=encode_batch(items, payloads),
-        headers={"Content-Type": BATCH_MEDIA_TYPE, WRITER_HEADER: "batcher"},
+        headers={"Content-Type": BATCH_MEDIA_TYPE, **bearer("batcher", "write")},
     )
     assert r.status_code == 200, r.text
     results = BatchWriteResponse.model_validate(r.json()).tiles

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import zarr
 
-from contract.api import WRITER_HEADER, Commit, CommitLog, ErrorBody, commits_path, map_path, tile_path
+from contract.api import Commit, CommitLog, ErrorBody, commits_path, map_path, tile_path
 from contract.geometry import TileKey
 from contract.wire import decode_tile, encode_tile
 from server.storage import read_tile_with_zarr
@@ -47,7 +47,8 @@ def http(server: LiveServer) -> Iterator[httpx.Client]:
 
 
 def make_map(http: httpx.Client, map_id: str) -> str:
-    assert http.put(map_path(map_id), json=CONFIG).status_code in (200, 201)
+    r = http.put(map_path(map_id), json=CONFIG)
+    assert r.status_code in (200, 201), r.text
     return map_id
 
 
@@ -80,7 +81,7 @@ def assert_chain(commits: list[Commit]) -> None:
 # -- A2 ------------------------------------------------------------------------------------------
 
 
-def test_conditional_requests_follow_rfc_9110(http: httpx.Client) -> None:
+def test_conditional_requests_follow_rfc_9110(http: httpx.Client, server: LiveServer) -> None:
     m = make_map(http, "a2-conditional")
     url = tile_path(m, TileKey(-1, 4))
 
@@ -107,7 +108,7 @@ def test_conditional_requests_follow_rfc_9110(http: httpx.Client) -> None:
     assert r.status_code == 412 and r.headers["ETag"] == v1 and r.json()["etag"] == v1
     r = http.put(url, content=payload(2), headers={"If-Match": f"W/{v1}"})  # If-Match compares strongly
     assert r.status_code == 412
-    r = http.put(url, content=payload(2), headers={"If-Match": v1, WRITER_HEADER: "car-2"})
+    r = http.put(url, content=payload(2), headers={"If-Match": v1, **server.auth_headers("car-2", "write")})
     assert r.status_code == 200
     v2 = r.headers["ETag"]
     r = http.put(url, content=payload(3), headers={"If-Match": v1})  # stale
@@ -118,7 +119,7 @@ def test_conditional_requests_follow_rfc_9110(http: httpx.Client) -> None:
 
     log = all_commits(http, m)
     assert [(c.base_etag, c.etag) for c in log] == [(None, v1), (v1, v2)]
-    assert log[1].writer == "car-2" and log[0].writer == "anonymous"
+    assert log[1].writer == "car-2" and log[0].writer == "test-client"  # the tokens' subjects
 
     # refusals are JSON, leave the tile alone, and the connection stays usable
     for body, status in ((b"\0" * (BODY_LIMIT + 1), 413), (payload(1)[:-2], 400)):
@@ -160,7 +161,7 @@ def test_concurrent_read_modify_write_loses_no_update(http: httpx.Client, server
 
     def writer(n: int) -> None:
         try:
-            with server.client(timeout=30.0, headers={WRITER_HEADER: f"car-{n}", **IDENTITY}) as client:
+            with server.client(timeout=30.0, subject=f"car-{n}", scope="write", headers=IDENTITY) as client:
                 start.wait()
                 done = 0
                 while done < increments:
@@ -213,7 +214,7 @@ class _CrashWriter(threading.Thread):
 
     def run(self) -> None:
         try:
-            with self.server.client(timeout=5.0, headers={WRITER_HEADER: self.name, **IDENTITY}) as client:
+            with self.server.client(timeout=5.0, subject=self.name, scope="write", headers=IDENTITY) as client:
                 while not self.stop.is_set():
                     for key in self.own:
                         data = encode_tile(self.rng.standard_normal(SHAPE))
