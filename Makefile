@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: demo test fleet lint clean reproduce reproduce-tiny
+.PHONY: demo test fleet lint clean paper paper-table1 paper-table4 paper-table6 reproduce reproduce-tiny
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -25,13 +25,18 @@ test: $(STAMP)
 fleet: $(STAMP)
 	$(BIN)/nmp-client fleet examples/straight-road/scene.json --vehicles 8 --out out/fleet
 
-# Issue 4 / paper Table 1 on our data: render the datasets, train both base models and their NMP fusion,
-# evaluate baseline vs +NMP, write results/full/ and ship model/checkpoints/*.pt + MODEL_CARD.md.
-# Resumable: rerun after an interruption and finished steps are skipped.
-reproduce: $(STAMP)
-	$(BIN)/nmp-train all --config configs/full.toml
+# The paper's tables on our data (docs/training.md): results/paper/<table>/ and the shipped checkpoints.
+# Resumable: finished datasets, runs, evaluations and current tables are skipped (commit results/paper as
+# each table lands, and a fresh machine continues from there).
+paper: $(STAMP)
+	$(BIN)/nmp-train paper --config configs/paper.toml
 
-# The same pipeline at CI size (seconds), into out/train-tiny/.
+paper-table1 paper-table4 paper-table6: paper-table%: $(STAMP)
+	$(BIN)/nmp-train paper --config configs/paper.toml --table table$*
+
+reproduce: paper
+
+# The same pipeline at CI size (a few minutes), into out/train-tiny/.
 reproduce-tiny: $(STAMP)
 	$(BIN)/nmp-train all --config configs/tiny.toml
 

@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/model_latency.py [--config configs/full.toml] [--iters 20] [--threads N]
 
-The architectures are the ones an experiment config trains and ships (default ``configs/full.toml``):
+The architectures are the ones an experiment config trains and ships (default ``configs/paper.toml``):
 6 cameras at the dataset's image size, the config's BEV, C and fusion sizes; the shipped
 checkpoints (the config's ``ship_dir``) when they are there, else fresh weights of the same shapes.
 For every base model, the baseline (encoder → decoder) and base + NMP (encoder → PE + C2P +
@@ -50,7 +50,7 @@ def _model(config: ExperimentConfig, base: BaseModelSpec, preset: str, shipped_a
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--config", type=Path, default=REPO / "configs" / "full.toml", help="experiment config")
+    parser.add_argument("--config", type=Path, default=REPO / "configs" / "paper.toml", help="experiment config")
     parser.add_argument("--iters", type=int, default=20, help="timed frames per model (median reported)")
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")

@@ -77,19 +77,10 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
         raise CliError(f"--workers {args.workers}: need at least 1")
     world = load_world(args.world)
     mix = dict(zip(WEATHERS, args.weather_mix, strict=True)) if args.weather_mix else None
+    fields = ("areas", "traversals", "scene_seconds", "days", "test_fraction", "split_margin_m")
+    fields += ("moving_vehicles", "parked_vehicles", "height", "width", "supersample", "seed")
     config = DatasetConfig(
-        areas=args.areas,
-        traversals=args.traversals,
-        scene_seconds=args.scene_seconds,
-        days=args.days,
-        height=args.height,
-        width=args.width,
-        supersample=args.supersample,
-        seed=args.seed,
-        test_fraction=args.test_fraction,
-        split_margin_m=args.split_margin_m,
-        moving_vehicles=args.vehicles,
-        parked_vehicles=args.parked,
+        **{name: getattr(args, name) for name in fields},
         pose_error=PoseError(
             offset_m=args.pose_offset_m,
             offset_deg=args.pose_offset_deg,
@@ -158,6 +149,8 @@ def _cmd_draw_gt(args: argparse.Namespace) -> int:
 
 
 def _parser() -> argparse.ArgumentParser:
+    from sim.dataset import DatasetConfig
+
     ap = argparse.ArgumentParser(prog="nmp-sim", description="Simulated driving data for the neural map prior.")
     sub = ap.add_subparsers(dest="command", required=True)
 
@@ -173,22 +166,21 @@ def _parser() -> argparse.ArgumentParser:
         help="procedural[:SEED], procedural-irregular[:SEED], sumo:NET.xml, berlin, or a world.json",
     )
     d.add_argument("--out", type=Path, required=True, help="dataset folder")
-    d.add_argument("--areas", type=int, default=20, help="areas (stretches of road), train and test together")
-    d.add_argument("--traversals", type=int, default=5, help="drives through each area")
-    d.add_argument("--scene-seconds", type=float, default=20.0, help="length of each drive (keyframes at 2 Hz)")
-    d.add_argument("--days", type=float, default=28.0, help="simulated days the traversals are spread over")
-    d.add_argument("--test-fraction", type=float, default=0.25, help="share of areas in the (east) test part")
-    d.add_argument(
-        "--split-margin-m",
-        type=float,
-        default=35.0,
-        help="gap between train and test areas on either side of the split line",
-    )
-    d.add_argument("--vehicles", type=int, default=6, help="moving vehicles around each drive")
-    d.add_argument("--parked", type=int, default=3, help="parked vehicles around each drive")
-    d.add_argument("--height", type=int, default=128, help="camera image height in pixels")
-    d.add_argument("--width", type=int, default=352, help="camera image width in pixels")
-    d.add_argument("--supersample", type=int, default=1, help="rays per pixel along each axis")
+    for flag, name in (
+        ("--areas", "areas"),
+        ("--traversals", "traversals"),
+        ("--scene-seconds", "scene_seconds"),
+        ("--days", "days"),
+        ("--test-fraction", "test_fraction"),
+        ("--split-margin-m", "split_margin_m"),
+        ("--vehicles", "moving_vehicles"),
+        ("--parked", "parked_vehicles"),
+        ("--height", "height"),
+        ("--width", "width"),
+        ("--supersample", "supersample"),
+    ):
+        f = DatasetConfig.model_fields[name]  # one definition of each parameter: sim.dataset.DatasetConfig
+        d.add_argument(flag, dest=name, type=f.annotation, default=f.default, help=f.description)
     # Localisation error of the poses in scene.json (sim.localization); images and GT use the true pose.
     pe = d.add_argument_group("localisation error (what the car believes; default exact)")
     pe.add_argument("--pose-offset-m", type=float, default=0.0, help="σ of a per-traversal x/y offset (m)")

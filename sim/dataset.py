@@ -29,12 +29,13 @@ import queue
 from collections import Counter, defaultdict
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 from PIL import Image
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 from tqdm import tqdm
 
 from contract.geometry import Pose
@@ -65,34 +66,41 @@ if TYPE_CHECKING:
 MANIFEST_VERSION = 1
 
 
-@dataclass(frozen=True)
-class DatasetConfig:
-    """What to generate.  Times in seconds, distances in metres, images ``height × width`` pixels."""
+class DatasetConfig(BaseModel):
+    """What to generate.  Times in seconds, distances in metres, images ``height × width`` pixels.
 
-    areas: int = 20
-    traversals: int = 5
-    scene_seconds: float = 20.0
-    hz: float = 2.0
-    days: float = 28.0
-    test_fraction: float = 0.25
-    split_margin_m: float = 35.0
-    moving_vehicles: int = 6
-    parked_vehicles: int = 3
-    height: int = 128
-    width: int = 352
-    supersample: int = 1
-    jpeg_quality: int = 90
-    pose_error: PoseError = field(default_factory=PoseError)
-    weather_mix: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_WEATHER_MIX))
+    The one definition of a dataset's parameters: ``nmp-sim dataset`` takes its defaults and help
+    from these fields, and a training config's ``[data.generate]`` section is this model plus a world.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    areas: int = Field(20, ge=2, description="areas (stretches of road), train and test together")
+    traversals: int = Field(5, ge=2, description="drives through each area (a prior needs a past)")
+    scene_seconds: float = Field(20.0, gt=0, description="length of each drive (s)")
+    hz: float = Field(2.0, gt=0, description="keyframes per second")
+    days: float = Field(28.0, gt=0, description="simulated days the traversals are spread over")
+    test_fraction: float = Field(0.25, gt=0, lt=1, description="share of areas in the (east) test part")
+    split_margin_m: float = Field(35.0, ge=0, description="gap between train and test areas at the split line (m)")
+    moving_vehicles: int = Field(6, ge=0, description="moving vehicles around each drive")
+    parked_vehicles: int = Field(3, ge=0, description="parked vehicles around each drive")
+    height: int = Field(128, gt=0, description="camera image height in pixels")
+    width: int = Field(352, gt=0, description="camera image width in pixels")
+    supersample: int = Field(1, ge=1, description="rays per pixel along each axis")
+    jpeg_quality: int = Field(90, ge=1, le=100)
+    pose_error: PoseError = Field(
+        default_factory=PoseError, description="localisation error of the poses in scene.json (sim.localization)"
+    )
+    weather_mix: dict[str, float] = Field(
+        default_factory=lambda: dict(DEFAULT_WEATHER_MIX), description="weather → relative frequency"
+    )
     seed: int = 0
 
-    def __post_init__(self) -> None:
-        if self.areas < 2 or self.traversals < 2:
-            raise ValueError("need at least 2 areas (train and test) and 2 traversals (a prior needs a past)")
-        if not 0 < self.test_fraction < 1:
-            raise ValueError(f"test_fraction must be in (0, 1), got {self.test_fraction}")
+    @model_validator(mode="after")
+    def _keyframes(self) -> DatasetConfig:
         if self.scene_seconds * self.hz < 1:
             raise ValueError("scene_seconds × hz must give at least one keyframe")
+        return self
 
 
 @dataclass(frozen=True)
@@ -295,7 +303,7 @@ def default_workers() -> int:
 def write_dataset(
     world: World,
     out: Path,
-    config: DatasetConfig = DatasetConfig(),
+    config: DatasetConfig | None = None,
     *,
     progress: bool = True,
     workers: int | None = None,
@@ -307,6 +315,7 @@ def write_dataset(
     is a function of the world, the config and its traversal only, and the parent merges the records
     in area order: the dataset is byte-identical whatever the number of workers.
     """
+    config = DatasetConfig() if config is None else config
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(config.seed)
@@ -499,7 +508,7 @@ def _manifest(world: World, config: DatasetConfig, areas: list[Area], split: Spl
         "map_id": world.map_id,
         "world": "world.json",
         "attribution": world.attribution,
-        "config": {**asdict(config), "pose_error": config.pose_error.model_dump()},
+        "config": config.model_dump(mode="json"),
         "scenes": len(records),
         "frames": frames,
         "km_driven": round(sum(r["distance_m"] for r in records) / 1000, 3),

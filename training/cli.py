@@ -1,14 +1,15 @@
-"""``nmp-train``: train the base models and their NMP fusion from a TOML experiment file.
+"""``nmp-train``: the paper's tables on our data, and the training steps one by one, from a TOML experiment file.
 
 Subcommands::
 
-    nmp-train all    --config configs/full.toml     data → stage 1 → stage 2 → evaluation → results, checkpoints
-    nmp-train data   --config configs/full.toml     render the datasets the config names (if missing)
-    nmp-train stage1 --config configs/full.toml [--base geometric]
-    nmp-train stage2 --config configs/full.toml [--base geometric]
+    nmp-train paper  --config configs/paper.toml [--table table1 ...]   make results/paper/<table>/ (resumable)
+    nmp-train all    --config configs/paper.toml                        every table (= make paper)
+    nmp-train data   --config configs/paper.toml                        render the datasets the config names
+    nmp-train stage1 --config configs/paper.toml [--base geometric]
+    nmp-train stage2 --config configs/paper.toml [--base geometric] [--preset baseline] [--seed 1]
 
-Every step resumes: finished runs are skipped, an interrupted one continues from its last epoch.
-Parsing only: the work is in :mod:`training.pipeline`, :mod:`training.stage1`, :mod:`training.stage2`.
+Every step resumes: finished runs, evaluations and current tables are skipped, an interrupted run
+continues from its last epoch.  Parsing only: the work is in :mod:`training.pipeline`.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ __all__ = ["add_common_arguments", "config_from_args", "main"]
 
 
 def add_common_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", type=Path, required=True, help="experiment TOML file (configs/tiny.toml, full.toml)")
+    p.add_argument("--config", type=Path, required=True, help="experiment TOML file (configs/paper.toml, configs/tiny.toml)")
     p.add_argument("--out-dir", type=Path, help="override out_dir of the config (runs, features, results)")
     p.add_argument("--threads", type=int, help="torch intra-op threads (overrides the config)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (logs only)")
@@ -46,14 +47,15 @@ def _bases(config: ExperimentConfig, name: str | None):
     return config.bases if name is None else [config.base(name)]
 
 
-def _cmd_all(args: argparse.Namespace) -> int:
-    from training.pipeline import run_all
-    from training.report import markdown_table
+def _cmd_tables(args: argparse.Namespace) -> int:
+    from training.pipeline import run_tables
 
     config = config_from_args(args)
-    results = run_all(config, progress=not args.no_progress, command=" ".join(["nmp-train", *args.argv]))
-    print(markdown_table(results))
-    print(f"results in {config.results_dir}")
+    tables = getattr(args, "table", None)
+    made = run_tables(config, tables, progress=not args.no_progress, command=" ".join(["nmp-train", *args.argv]))
+    for table, record in made.items():
+        print(f"{table}: {config.results_dir / table / 'results.md'}")
+        print("\n".join(record.get("targets", [])))
     return 0
 
 
@@ -71,9 +73,11 @@ def _cmd_stage(args: argparse.Namespace) -> int:
     from training.stage2 import train_stage2
 
     config = config_from_args(args)
-    train = train_stage1 if args.command == "stage1" else train_stage2
     for base in _bases(config, args.base):
-        print(train(config, base, progress=not args.no_progress))
+        if args.command == "stage1":
+            print(train_stage1(config, base, progress=not args.no_progress))
+        else:
+            print(train_stage2(config, base, preset=args.preset, seed=args.seed, progress=not args.no_progress))
     return 0
 
 
@@ -83,9 +87,15 @@ def _parser() -> argparse.ArgumentParser:
         description="Train NMP base models (stage 1) and their prior fusion (stage 2) from a TOML experiment file.",
     )
     sub = ap.add_subparsers(dest="command", required=True)
-    a = sub.add_parser("all", help="the whole experiment: data, both stages for every base model, evaluation")
+    from training.pipeline import TABLES
+
+    p = sub.add_parser("paper", help="make the paper's tables (results/paper/<table>/), skipping current ones")
+    add_common_arguments(p)
+    p.add_argument("--table", action="append", choices=TABLES, help="only this table (repeatable; default: all)")
+    p.set_defaults(run=_cmd_tables)
+    a = sub.add_parser("all", help="every table of the config: data, both stages, evaluations, checkpoints")
     add_common_arguments(a)
-    a.set_defaults(run=_cmd_all)
+    a.set_defaults(run=_cmd_tables)
     d = sub.add_parser("data", help="render the datasets the config names, if missing")
     add_common_arguments(d)
     d.set_defaults(run=_cmd_data)
@@ -96,6 +106,9 @@ def _parser() -> argparse.ArgumentParser:
         s = sub.add_parser(name, help=text)
         add_common_arguments(s)
         s.add_argument("--base", help="only this base model (a name in [[bases]])")
+        if name == "stage2":
+            s.add_argument("--preset", help="fusion preset (model.PRESETS; 'baseline' = the matched baseline)")
+            s.add_argument("--seed", type=int, help="stage-2 seed (default: the config's seed)")
         s.set_defaults(run=_cmd_stage)
     return ap
 

@@ -10,7 +10,7 @@ files through :mod:`contract.scene`, exactly as the client reads them.
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -21,8 +21,9 @@ from PIL import Image
 
 from contract.geometry import Pose
 from contract.scene import LoadedScene, load_gt, load_scene
+from sim.localization import PoseError, perturb_poses, traversal_rng
 
-__all__ = ["FrameInputs", "FrameRef", "SimDataset", "collate", "load_frame"]
+__all__ = ["FrameInputs", "FrameRef", "SimDataset", "believed_poses", "collate", "load_frame"]
 
 
 @dataclass(frozen=True)
@@ -123,6 +124,26 @@ class SimDataset:
     def image_hw(self) -> tuple[int, int]:
         cam = self.scene(self.scenes("chronological")[0]).scene.cameras[0]
         return cam.height, cam.width
+
+
+def believed_poses(
+    true_pose: Callable[[FrameRef], Pose], refs: Sequence[FrameRef], error: PoseError, seed: int
+) -> dict[FrameRef, Pose]:
+    """The pose each frame *believes* (:mod:`sim.localization`), one error draw per traversal and ``seed``.
+
+    What reads and writes the prior; images and GT stay at the true pose (``true_pose``).
+    """
+    by_scene: dict[str, list[FrameRef]] = {}
+    for ref in refs:
+        by_scene.setdefault(ref.scene, []).append(ref)
+    out: dict[FrameRef, Pose] = {}
+    for scene, frames in by_scene.items():
+        frames = sorted(frames, key=lambda r: r.index)
+        poses = perturb_poses(
+            [true_pose(r) for r in frames], [r.timestamp for r in frames], error, traversal_rng(seed, scene)
+        )
+        out.update(zip(frames, poses, strict=True))
+    return out
 
 
 def _load_rgb(path: Path, hw: tuple[int, int] | None) -> np.ndarray:

@@ -1,40 +1,116 @@
-"""Evaluation (DESIGN §8, paper Table 1): baseline vs +NMP from the same frozen base model.
+"""Evaluation (DESIGN §8, paper Tables 1 and 4): the stage-1 base, the matched baseline and +NMP on the same frames.
 
-Per dataset and base model, the evaluation scenes are replayed in chronological order with the
-global prior starting empty.  Every frame is encoded once (the two models share the frozen
-encoder, checked by weight digest); the baseline decodes ``o``, the NMP model reads the prior,
-fuses, decodes ``p_t`` and writes ``p_t`` back.  The control ``nmp_empty_prior`` runs the same NMP
-model with the prior always empty: it separates what the prior brings from what the retrained
-decoder brings.  IoU per class sums intersections and unions over every scored frame.
+Per dataset and base model the evaluation scenes are replayed in chronological order (refused if
+they are not) with the global prior starting empty.  Every frame is encoded once: all models of a
+base share its frozen encoder (checked by weight digest).  Methods, each scored on the same frames:
 
-Scored frames (the ``test`` split, or every later traversal of a held-out dataset) make the main
-table; all replayed frames are also grouped by how many earlier traversals of their area exist
-(0 = the first drive, whose prior is only what it wrote itself a moment ago).
+=================  ==============================================================================
+``base``           the stage-1 model (encoder + decoder), no prior
+``baseline``       the matched baseline: stage 2 with the fusion off (same epochs, dropout, data)
+``nmp``            +NMP, inter-trip: the prior accumulates over every earlier traversal
+``nmp_intra``      +NMP, intra-trip: the prior reset at the start of every traversal (paper Table 4)
+``nmp_no_prior``   +NMP with the prior always empty: a car on an unmapped road, or the client's
+                   outage path (it drives on the empty prior)
+=================  ==============================================================================
+
+The prior is read and written at the pose the car *believes* (:mod:`sim.localization`, one
+error draw per traversal), while images and GT stay at the true pose.  A frame reads the prior
+*before* its own observation is written (:func:`replay`): nothing of a frame reaches the prior it
+is scored with.  IoU per class sums intersections and unions over every scored frame.
+
+Groups: ``all`` (the scored frames: the ``test`` split, or every later traversal of a held-out
+dataset), ``first_drive`` (each area's first traversal, whose prior is only what it wrote itself),
+per traversal index, weather and near/far range, and the controlled curve (the last traversal of
+each area after ``k`` earlier ones, same frames for every ``k``).
 """
 
 from __future__ import annotations
 
 import time
 from collections import defaultdict
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from contract.geometry import GridSpec
+from contract.geometry import GridSpec, Pose
 from evaluation import IoUAccumulator
 from model import NMPModel, load_checkpoint
-from training.config import BaseModelSpec, DataSpec, ExperimentConfig
-from training.data import FrameRef, SimDataset, batches
+from sim.localization import PoseError
+from training.data import FrameRef, SimDataset, batches, believed_poses
 from training.features import FeatureCache, encoder_digest
 from training.prior import GlobalPrior
 from training.progress import bar
-from training.stage2 import TILE_CELLS, feature_folder
+from training.stage2 import TILE_CELLS
 
-__all__ = ["METHODS", "evaluate_base", "evaluate_experiment"]
+__all__ = [
+    "METHODS",
+    "ModelSet",
+    "OutOfOrderError",
+    "check_time_order",
+    "evaluate_models",
+    "replay",
+]
 
-METHODS = ("baseline", "nmp", "nmp_empty_prior")
+METHODS = ("base", "baseline", "nmp", "nmp_intra", "nmp_no_prior")
+
+Step = Callable[[FrameRef], tuple[np.ndarray, torch.Tensor]]
+
+
+class OutOfOrderError(ValueError):
+    """Frames handed to a replay with the prior are not in time order (a future frame would leak)."""
+
+
+@dataclass(frozen=True)
+class ModelSet:
+    """The models of one base and seed: stage 1, the matched baseline, and +NMP (one frozen encoder)."""
+
+    base: NMPModel
+    baseline: NMPModel
+    nmp: NMPModel
+
+    def __post_init__(self) -> None:
+        digests = {encoder_digest(m) for m in (self.base, self.baseline, self.nmp)}
+        if len(digests) != 1:
+            raise ValueError("the three models must share one frozen encoder (stage 2 freezes the stage-1 encoder)")
+        if self.baseline.config.uses_prior or not self.nmp.config.uses_prior:
+            raise ValueError("baseline must be a model without prior fusion and nmp one with it")
+
+    @classmethod
+    def load(cls, base: Path, baseline: Path, nmp: Path) -> ModelSet:
+        return cls(*(load_checkpoint(p).model.eval() for p in (base, baseline, nmp)))
+
+
+def check_time_order(dataset: SimDataset, refs: Sequence[FrameRef]) -> None:
+    """Refuse frames out of time order: replaying them would let a later drive's map reach an earlier frame."""
+    last: tuple[float, float] | None = None
+    for ref in refs:
+        key = (float(dataset.record(ref.scene)["start_time"]), float(ref.timestamp))
+        if last is not None and key < last:
+            raise OutOfOrderError(
+                f"frame {ref.scene}[{ref.index}] (t={ref.timestamp}) comes after a later frame; "
+                "evaluation with a prior replays frames in time order only"
+            )
+        last = key
+
+
+def replay(
+    refs: Iterable[FrameRef], step: Step, prior: GlobalPrior, *, reset_per_traversal: bool = False
+) -> Iterable[tuple[FrameRef, np.ndarray, torch.Tensor]]:
+    """Run ``step`` frame by frame (``(ref, p_{t-1}, logits)`` each); the prior is reset at the start,
+    and with ``reset_per_traversal`` at the start of every traversal (intra-trip only)."""
+    prior.reset()
+    scene = None
+    for ref in refs:
+        if reset_per_traversal and ref.scene != scene:
+            prior.reset()
+        scene = ref.scene
+        before, logits = step(ref)
+        yield ref, before, logits
+    prior.reset()
 
 
 def _far_columns(model: NMPModel, far_m: float) -> np.ndarray:
@@ -43,88 +119,65 @@ def _far_columns(model: NMPModel, far_m: float) -> np.ndarray:
     return np.abs(xs) >= far_m
 
 
-def controlled_table(acc: dict[tuple[str, str], IoUAccumulator]) -> dict[str, Any]:
-    """``{"k": {"nmp": summary}, …, "baseline": summary}`` of the controlled curve (baseline: the same frames)."""
-    ks = sorted(int(g.split(":")[1]) for m, g in acc if m == "nmp" and g.startswith("prior:") and g != "prior:target")
-    table: dict[str, Any] = {str(k): {"nmp": acc[("nmp", f"prior:{k}")].summary()} for k in ks}
-    for method in ("baseline", "nmp_empty_prior"):
-        if (method, "prior:target") in acc:
-            table[method] = acc[(method, "prior:target")].summary()
-    return table
-
-
 def controlled_curve(
-    dataset: SimDataset,
-    replay: list[str],
-    nmp_step: Callable[[FrameRef], tuple[np.ndarray, torch.Tensor]],
-    prior: GlobalPrior,
-    *,
-    score_fn: Callable[[str, FrameRef, torch.Tensor], None],
+    dataset: SimDataset, replayed: list[str], step: Step, prior: GlobalPrior, score: Callable[..., None]
 ) -> None:
-    """mIoU against the number of earlier traversals with everything else held fixed (acceptance C2).
+    """For every area, its *last* traversal scored after replaying its first ``k`` into an empty prior.
 
-    For every area, its *last* traversal is the target; for ``k = 0 … K`` the prior is reset, the
-    area's first ``k`` traversals are replayed to build it, then the target is run and scored as
-    ``nmp`` in group ``prior:k``.  The frames, weather and traffic scored are the same for every
-    ``k`` (unlike grouping frames by their traversal index), so the curve shows the prior alone.
+    The frames, weather and traffic scored are the same for every ``k`` (unlike grouping frames by
+    traversal index), so the curve shows the prior alone.
     """
     by_area: dict[str, list[str]] = defaultdict(list)
-    for rel in replay:
+    for rel in replayed:
         by_area[dataset.record(rel)["area"]].append(rel)
     for scenes in by_area.values():
         target = dataset.frames(scenes[-1:])
         for k in range(len(scenes)):
-            prior.reset()
-            for ref in dataset.frames(scenes[:k]):
-                nmp_step(ref)
-            for ref in target:
-                score_fn(f"prior:{k}", ref, nmp_step(ref)[1])
-    prior.reset()
+            for ref, _, logits in replay([*dataset.frames(scenes[:k]), *target], step, prior):
+                if ref.scene == scenes[-1]:
+                    score("nmp", f"prior:{k}", ref, logits)
 
 
-def evaluate_base(
-    config: ExperimentConfig,
-    base: BaseModelSpec,
-    data: DataSpec,
+def evaluate_models(
+    models: ModelSet,
+    dataset: SimDataset,
+    cache: FeatureCache,
+    refs: list[FrameRef],
+    scored: set[str],
     *,
-    controlled_traversals: bool = False,
+    pose_errors: Sequence[PoseError] = (PoseError(),),
+    seed: int = 0,
+    threshold: float = 0.5,
+    far_m: float = 15.0,
+    controlled: bool = False,
     progress: bool = True,
-) -> dict[str, Any]:
-    """Score ``base``'s baseline and +NMP models on ``data``; returns the JSON-able results."""
-    baseline = load_checkpoint(config.run_dir(base.name, "stage1") / "model.pt").model
-    nmp = load_checkpoint(config.run_dir(base.name, "stage2") / "model.pt").model
-    if encoder_digest(baseline) != encoder_digest(nmp):
-        raise ValueError(f"{base.name}: the +NMP model's encoder differs from the baseline's; stage 2 must freeze it")
-    dataset = SimDataset(data.path)
-    replay, scored = dataset.eval_scenes(data.areas)
-    refs = dataset.frames(replay)
-    cache = FeatureCache.build(
-        feature_folder(config, base.name, data.name, "eval"),
-        nmp,
-        dataset,
-        refs,
-        progress=progress,
-        desc=f"{base.name} encoding {data.name} frames",
-    )
-    cfg = nmp.config
+    desc: str = "eval",
+) -> dict[str, dict[str, Any]]:
+    """Score every method on ``refs`` (chronological); returns ``{pose error label: results}``.
+
+    Methods without a prior are the same at every pose error and are computed once; ``nmp_intra``
+    and the controlled curve only at exact poses.
+    """
+    check_time_order(dataset, refs)
+    cfg = models.nmp.config
     prior = GlobalPrior(GridSpec(cfg.bev.resolution_m, TILE_CELLS, cfg.channels), cfg.bev)
-    far = _far_columns(nmp, config.eval.far_m)
-    methods = [m for m in METHODS if m != "nmp_empty_prior" or config.eval.empty_prior_control]
-    acc: dict[tuple[str, str], IoUAccumulator] = defaultdict(IoUAccumulator)
-    coverage: dict[int, list[float]] = defaultdict(list)
-    threshold = config.eval.threshold
+    far = _far_columns(models.nmp, far_m)
     last_traversal: dict[str, int] = {}
     for ref in refs:
         last_traversal[ref.area] = max(last_traversal.get(ref.area, 0), ref.traversal)
+    acc: dict[tuple[str, str], IoUAccumulator] = defaultdict(IoUAccumulator)
+    coverage: dict[int, list[float]] = defaultdict(list)
 
-    def score(method: str, ref: FrameRef, logits: torch.Tensor) -> None:
+    def score(method: str, group: str | None, ref: FrameRef, logits: torch.Tensor) -> None:
         pred = (torch.sigmoid(logits) > threshold).numpy()
         gt = cache.gt(ref)
-        if method.startswith("prior:"):  # the controlled curve: its own groups only
-            acc[("nmp", method)].add(pred, gt)
+        if group is not None:  # the controlled curve: its own groups only
+            acc[(method, group)].add(pred, gt)
             return
-        if ref.traversal == last_traversal.get(ref.area):
-            acc[(method, "prior:target")].add(pred, gt)  # the controlled curve's frames, without the prior
+        if ref.traversal == last_traversal[ref.area]:
+            acc[(method, "prior:target")].add(pred, gt)  # the controlled curve's frames
+        if ref.traversal == 0:
+            acc[(method, "first_drive")].add(pred, gt)
         acc[(method, f"traversals:{ref.traversal}")].add(pred, gt)
         if ref.scene in scored:
             acc[(method, "all")].add(pred, gt)
@@ -132,76 +185,100 @@ def evaluate_base(
             acc[(method, "range:near")].add(pred[..., ~far], gt[..., ~far])
             acc[(method, "range:far")].add(pred[..., far], gt[..., far])
 
-    def nmp_step(ref: FrameRef) -> tuple[np.ndarray, torch.Tensor]:
-        """Read the prior at the frame's pose, fuse, write ``p_t`` back; ``(p_{t-1}, logits)``."""
-        pose = cache.pose(ref)
-        current = torch.from_numpy(cache.features(ref).astype(np.float32))[None]
-        before = prior.read(dataset.map_id, pose)
-        fused = nmp.fuse(current, torch.from_numpy(before)[None])
-        prior.write(dataset.map_id, pose, fused.prior_next[0].numpy())
-        return before, nmp.decode(fused.prior_next)[0]
+    def make_step(poses: dict[FrameRef, Pose]) -> Step:
+        def step(ref: FrameRef) -> tuple[np.ndarray, torch.Tensor]:
+            """Read the prior at the believed pose, fuse, write ``p_t`` back: ``(p_{t-1}, logits)``."""
+            current = torch.from_numpy(cache.features(ref).astype(np.float32))[None]
+            before = prior.read(dataset.map_id, poses[ref])
+            fused = models.nmp.fuse(current, torch.from_numpy(before)[None])
+            prior.write(dataset.map_id, poses[ref], fused.prior_next[0].numpy())
+            return before, models.nmp.decode(fused.prior_next)[0]
 
+        return step
+
+    out: dict[str, dict[str, Any]] = {}
+    passes = 3 + 2 + (len(pose_errors) - 1)
     t0 = time.perf_counter()
-    with torch.inference_mode(), bar(total=2 * len(refs), desc=f"{base.name} eval {data.name}", enabled=progress) as pb:
-        # Without the prior the order does not matter: batch the baseline and the empty-prior control.
+    with torch.inference_mode(), bar(total=passes * len(refs), desc=desc, enabled=progress) as pb:
+        # Without a prior the order does not matter: batch them.
         for chunk in batches(refs, 8):
             current = torch.from_numpy(np.stack([cache.features(r) for r in chunk]).astype(np.float32))
-            outputs = {"baseline": baseline.decode(current)}
-            if "nmp_empty_prior" in methods:
-                outputs["nmp_empty_prior"] = nmp.decode(nmp.fuse(current, torch.zeros_like(current)).prior_next)
-            for method, logits in outputs.items():
-                for ref, row in zip(chunk, logits):
-                    score(method, ref, row)
-            pb.update(len(chunk))
-        # With the prior: one frame at a time, in time order, each reading what the earlier ones wrote.
-        for ref in refs:
-            before, logits = nmp_step(ref)
-            coverage[ref.traversal].append(float((np.abs(before).sum(axis=0) > 0).mean()))
-            score("nmp", ref, logits)
-            pb.update(1)
-        if controlled_traversals:
-            controlled_curve(dataset, replay, nmp_step, prior, score_fn=score)
-    seconds = time.perf_counter() - t0
+            logits = {
+                "base": models.base.decode(current),
+                "baseline": models.baseline.decode(models.baseline.fuse(current, torch.zeros_like(current)).prior_next),
+                "nmp_no_prior": models.nmp.decode(models.nmp.fuse(current, torch.zeros_like(current)).prior_next),
+            }
+            for method, rows in logits.items():
+                for ref, row in zip(chunk, rows):
+                    score(method, None, ref, row)
+            pb.update(3 * len(chunk))
+        shared = dict(acc)
+        for error in pose_errors:
+            acc = defaultdict(IoUAccumulator, {k: v for k, v in shared.items()})
+            coverage = defaultdict(list)
+            step = make_step(believed_poses(cache.pose, refs, error, seed))
+            for ref, before, logits in replay(refs, step, prior):
+                coverage[ref.traversal].append(float((np.abs(before).sum(axis=0) > 0).mean()))
+                score("nmp", None, ref, logits)
+                pb.update(1)
+            if error.exact:
+                for ref, _, logits in replay(refs, step, prior, reset_per_traversal=True):
+                    score("nmp_intra", None, ref, logits)
+                    pb.update(1)
+                if controlled:
+                    controlled_curve(dataset, list(dict.fromkeys(r.scene for r in refs)), step, prior, score)
+            out[error.label] = _summarise(acc, coverage, error, len(refs), controlled and error.exact)
+    seconds = round(time.perf_counter() - t0, 1)
+    for result in out.values():
+        result["seconds"] = seconds
+    return out
 
+
+def _summarise(
+    acc: dict[tuple[str, str], IoUAccumulator],
+    coverage: dict[int, list[float]],
+    error: PoseError,
+    replayed: int,
+    controlled: bool,
+) -> dict[str, Any]:
     def table(group: str) -> dict[str, Any]:
         return {m: acc[(m, group)].summary() for m in METHODS if (m, group) in acc}
 
-    group_names = sorted({g for _, g in acc})
-    by = defaultdict(dict)
-    for g in group_names:
+    by: dict[str, dict[str, Any]] = defaultdict(dict)
+    for _, g in acc:
         kind, _, value = g.partition(":")
-        if value:
+        if value and kind != "prior":
             by[kind][value] = table(g)
     by_traversal = dict(sorted(by.get("traversals", {}).items(), key=lambda kv: int(kv[0])))
     for k, row in by_traversal.items():
-        row["prior_coverage"] = round(float(np.mean(coverage[int(k)])), 4)
+        row["prior_coverage"] = round(float(np.mean(coverage[int(k)])), 4) if coverage[int(k)] else None
+    curve = None
+    if controlled:
+        ks = sorted(int(g.split(":")[1]) for m, g in acc if m == "nmp" and g.startswith("prior:") and g[6:].isdigit())
+        curve = {str(k): {"nmp": acc[("nmp", f"prior:{k}")].summary()} for k in ks}
+        curve.update({m: acc[(m, "prior:target")].summary() for m in METHODS if (m, "prior:target") in acc})
+    methods = table("all")
+    first = table("first_drive")
     result = {
-        "dataset": str(data.path),
-        "areas": data.areas,
-        "map_id": dataset.map_id,
-        "replayed_frames": len(refs),
+        "pose_error": error.model_dump(),
+        "replayed_frames": replayed,
         "scored_frames": acc[("baseline", "all")].frames,
-        "methods": table("all"),
+        "methods": methods,
+        "first_drive": first,
         "by_traversals": by_traversal,
         "by_weather": by.get("weather", {}),
-        "by_range": {**by.get("range", {}), "far_m": config.eval.far_m},
-        "by_prior_traversals": controlled_table(acc) if controlled_traversals else None,
-        "seconds": round(seconds, 1),
+        "by_range": by.get("range", {}),
+        "by_prior_traversals": curve,
     }
-    base_m, nmp_m = result["methods"]["baseline"], result["methods"]["nmp"]
-    result["gain"] = {k: round(nmp_m[k] - base_m[k], 3) for k in base_m if k != "frames"}
+
+    def gain(rows: dict[str, Any], of: str, over: str) -> dict[str, float] | None:
+        if of not in rows or over not in rows:
+            return None
+        return {k: round(rows[of][k] - rows[over][k], 3) for k in rows[over] if k != "frames"}
+
+    result["gain"] = gain(methods, "nmp", "baseline")  # the fair one: matched baseline
+    result["gain_over_stage1"] = gain(methods, "nmp", "base")
+    result["gain_inter_over_intra"] = gain(methods, "nmp", "nmp_intra")
+    result["no_prior_vs_baseline"] = gain(methods, "nmp_no_prior", "baseline")
+    result["first_drive_vs_baseline"] = gain(first, "nmp", "baseline")
     return result
-
-
-def evaluate_experiment(
-    config: ExperimentConfig, *, bases: list[str] | None = None, progress: bool = True
-) -> dict[str, Any]:
-    """Every base model (or those named) on the main dataset's test areas and on each held-out dataset."""
-    chosen = config.bases if bases is None else [config.base(b) for b in bases]
-    out: dict[str, Any] = {"experiment": config.name, "datasets": {}}
-    for data in [config.data, *config.eval.heldout]:
-        controlled = config.eval.controlled_traversals and data is config.data
-        out["datasets"][data.name] = {
-            b.name: evaluate_base(config, b, data, controlled_traversals=controlled, progress=progress) for b in chosen
-        }
-    return out

@@ -1,28 +1,85 @@
-"""The whole experiment in order: data → stage 1 per base → stage 2 per base → evaluation → results, checkpoints.
+"""``make paper``: the paper's tables on our data, each a resumable step that writes ``results/paper/<table>/``.
 
-Each step skips work that is already done (a complete dataset, a finished run, a valid feature
-cache), so rerunning the command after an interruption resumes where it stopped.
+::
+
+    data ─► stage 1 per base (shared) ─► stage 2 runs ─► evaluations (cached) ─► tables ─► shipped checkpoints
+
+=========  ===============================================================================================
+``table1`` stage-1 base, matched baseline and +NMP (+NMP without a prior as its own row) per base model,
+           dataset and localisation error level; mean ± std over the stage-2 seeds (paper Table 1)
+``table4`` intra-trip (prior reset every traversal) vs inter-trip (accumulated), same runs (Table 4)
+``table6`` the fusion ablation on one base, seed 0, same budget each (Table 6)
+=========  ===============================================================================================
+
+Every step skips finished work: a complete dataset, a finished run (``training.state.Run``), an
+evaluation whose models and data are unchanged (``<out_dir>/eval/*.json``), and a table whose
+``results.json`` records the digest of the current config and code.  So an interrupted ``make
+paper`` continues where it stopped, also on a fresh machine once the finished tables are committed.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
+import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from training.config import DataSpec, ExperimentConfig
-from training.evaluate import evaluate_experiment
-from training.report import write_model_card, write_results
+from sim.localization import PoseError
+from training.config import BaseModelSpec, DataSpec, ExperimentConfig
+from training.data import SimDataset
+from training.evaluate import ModelSet, evaluate_models
+from training.features import FeatureCache
+from training.report import write_model_card, write_table
 from training.stage1 import train_stage1
-from training.stage2 import train_stage2
+from training.stage2 import feature_folder, stage2_name, train_stage2
 from training.state import run_logger
 
-__all__ = ["ensure_data", "run_all", "ship_checkpoints"]
+__all__ = ["TABLES", "code_digest", "config_digest", "ensure_data", "run_tables", "table_digest"]
+
+TABLES = ("table1", "table4", "table6")
+
+# The sources a table's numbers depend on (report formatting and CLIs are not among them).
+_CODE = ("contract", "model", "sim", "evaluation", "training")
+_NOT_CODE = {"training/report.py", "training/cli.py", "training/eval_cli.py"}
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def code_digest(root: Path = ROOT) -> str:
+    """SHA-256 over the Python sources that produce the numbers (paths and contents, sorted)."""
+    h = hashlib.sha256()
+    for pkg in _CODE:
+        for path in sorted((root / pkg).rglob("*.py")):
+            rel = path.relative_to(root).as_posix()
+            if rel not in _NOT_CODE:
+                h.update(rel.encode() + b"\0" + path.read_bytes() + b"\0")
+    return h.hexdigest()[:16]
+
+
+def config_digest(config: ExperimentConfig) -> str:
+    return hashlib.sha256(config.model_dump_json().encode()).hexdigest()[:16]
+
+
+def table_digest(config: ExperimentConfig, table: str) -> str:
+    return hashlib.sha256(f"{table}:{config_digest(config)}:{code_digest()}".encode()).hexdigest()[:16]
+
+
+def git_commit() -> str:
+    """The commit the code ran at (``+dirty`` when the sources differ from it)."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True)
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--", *_CODE], cwd=ROOT, capture_output=True, text=True, check=True
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
 
 
 def ensure_data(data: DataSpec, *, log=None) -> Path:
@@ -31,66 +88,227 @@ def ensure_data(data: DataSpec, *, log=None) -> Path:
         return data.path
     if data.generate is None:
         raise FileNotFoundError(f"dataset {data.path} is missing and the config has no [generate] section for it")
-    from sim.cli import main as nmp_sim
+    from sim.cli import load_world
+    from sim.dataset import write_dataset
 
-    argv = data.generate.argv(data.path)
     if log is not None:
-        log.info("generating dataset: nmp-sim %s", " ".join(argv))
+        log.info("generating dataset %s: world %s, %s", data.path, data.generate.world, data.generate.dataset)
     if data.path.exists():
         shutil.rmtree(data.path)  # an interrupted render: start it again
-    if nmp_sim(argv) != 0:
-        raise RuntimeError(f"nmp-sim {' '.join(argv)} failed")
+    write_dataset(
+        load_world(data.generate.world), data.path, data.generate.dataset, progress=False, workers=data.generate.workers
+    )
     return data.path
 
 
-def ship_checkpoints(config: ExperimentConfig, results: dict[str, Any], command: str) -> dict[str, str]:
-    """Copy the trained checkpoints named in the config into ``ship_dir`` and write ``MODEL_CARD.md`` there."""
-    if config.ship_dir is None:
-        return {}
-    config.ship_dir.mkdir(parents=True, exist_ok=True)
-    shipped: dict[str, str] = {}
-    for base in config.bases:
-        for stage, name, what in (
-            ("stage1", base.ship_baseline_as, f"{base.name} base model, no prior (the baseline)"),
-            ("stage2", base.ship_nmp_as, f"{base.name} base model + NMP ({config.model.nmp_preset})"),
-        ):
-            if name:
-                shutil.copyfile(config.run_dir(base.name, stage) / "model.pt", config.ship_dir / name)
-                shipped[name] = what
-    write_model_card(
-        config.ship_dir / "MODEL_CARD.md", config=config, results=results, shipped=shipped, command=command
-    )
-    return shipped
+def _file_digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
 
 
-def run_all(config: ExperimentConfig, *, progress: bool = True, command: str = "") -> dict[str, Any]:
-    """Run every step; returns the results (also in ``<out_dir>/results``)."""
-    if config.threads:
-        torch.set_num_threads(config.threads)
-    log = run_logger(f"{config.name}-pipeline", config.out_dir / "pipeline.log")
-    command = command or " ".join(["nmp-train", *sys.argv[1:]])
-    log.info("experiment %s: %s", config.name, command)
-    timings: dict[str, float] = {}
+class Pipeline:
+    """One experiment's runs and evaluations, each computed once and cached on disk."""
 
-    def timed(step: str, fn, *args, **kwargs):
+    def __init__(self, config: ExperimentConfig, *, progress: bool = True) -> None:
+        self.config = config
+        self.progress = progress
+        self.log = run_logger(f"{config.name}-pipeline", config.out_dir / "pipeline.log")
+        self.timings: dict[str, float] = {}
+
+    def timed(self, step: str, fn: Callable, *args, **kwargs):
         t0 = time.perf_counter()
         value = fn(*args, **kwargs)
-        timings[step] = round(time.perf_counter() - t0, 1)
-        log.info("%s: %.1f s", step, timings[step])
+        seconds = round(time.perf_counter() - t0, 1)
+        self.timings[step] = round(self.timings.get(step, 0.0) + seconds, 1)
+        if seconds > 1:
+            self.log.info("%s: %.1f s", step, seconds)
         return value
 
-    for data in [config.data, *config.eval.heldout]:
-        timed(f"data {data.name}", ensure_data, data, log=log)
-    for base in config.bases:
-        timed(f"stage 1 {base.name}", train_stage1, config, base, progress=progress)
-    for base in config.bases:
-        timed(f"stage 2 {base.name}", train_stage2, config, base, progress=progress)
-    results = timed("evaluation", evaluate_experiment, config, progress=progress)
-    timings["total"] = round(sum(timings.values()), 1)
-    results["timings"] = timings
-    results["threads"] = torch.get_num_threads()
-    files = write_results(results, config.results_dir)
-    shipped = ship_checkpoints(config, results, command)
-    log.info("results: %s; shipped: %s", [str(f) for f in files], sorted(shipped))
-    (config.results_dir / "timings.json").write_text(json.dumps(timings, indent=1))
-    return results
+    @property
+    def datasets(self) -> list[DataSpec]:
+        return [self.config.data, *self.config.eval.heldout]
+
+    def prepare(self) -> None:
+        for data in self.datasets:
+            self.timed(f"data {data.name}", ensure_data, data, log=self.log)
+        for base in self.config.bases:
+            self.timed(f"stage 1 {base.name}", train_stage1, self.config, base, progress=self.progress)
+
+    def stage2(self, base: BaseModelSpec, preset: str, seed: int) -> Path:
+        return self.timed(
+            f"stage 2 {base.name} {preset} s{seed}",
+            train_stage2,
+            self.config,
+            base,
+            preset=preset,
+            seed=seed,
+            progress=self.progress,
+        )
+
+    def run_path(self, base: BaseModelSpec, stage: str) -> Path:
+        return self.config.run_dir(base.name, stage) / "model.pt"
+
+    def evaluate(
+        self, base: BaseModelSpec, preset: str, seed: int, data: DataSpec, levels: list[PoseError], controlled: bool
+    ) -> dict[str, Any]:
+        """Results of ``{stage 1, matched baseline of seed, preset of seed}`` on ``data`` (cached)."""
+        paths = (
+            self.run_path(base, "stage1"),
+            self.stage2(base, "baseline", seed),
+            self.stage2(base, preset, seed),
+        )
+        key = {
+            "models": [_file_digest(p) for p in paths],
+            "data": _file_digest(data.path / "manifest.json"),
+            "levels": [e.model_dump() for e in levels],
+            "controlled": controlled,
+            "seed": seed,
+            "eval": self.config.eval.model_dump(mode="json", exclude={"heldout"}),
+        }
+        digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+        cached = self.config.out_dir / "eval" / f"{base.name}-{preset}-s{seed}-{data.name}.json"
+        if cached.is_file():
+            old = json.loads(cached.read_text())
+            if old.get("digest") == digest:
+                return old["levels"]
+        models = ModelSet.load(*paths)
+        dataset = SimDataset(data.path)
+        replay, scored = dataset.eval_scenes(data.areas)
+        refs = dataset.frames(replay)
+        cache = self.timed(
+            f"encode {base.name} {data.name}",
+            FeatureCache.build,
+            feature_folder(self.config, base.name, data.name, "eval"),
+            models.nmp,
+            dataset,
+            refs,
+            progress=self.progress,
+            desc=f"{base.name} encoding {data.name} frames",
+        )
+        result = self.timed(
+            f"evaluate {base.name} {data.name}",
+            evaluate_models,
+            models,
+            dataset,
+            cache,
+            refs,
+            scored,
+            pose_errors=levels,
+            seed=seed,
+            threshold=self.config.eval.threshold,
+            far_m=self.config.eval.far_m,
+            controlled=controlled,
+            progress=self.progress,
+            desc=f"{base.name} {preset} s{seed} eval {data.name}",
+        )
+        for r in result.values():
+            r.update(dataset=str(data.path), areas=data.areas, map_id=dataset.map_id)
+        cached.parent.mkdir(parents=True, exist_ok=True)
+        cached.write_text(json.dumps({"digest": digest, "key": key, "levels": result}, indent=1))
+        self.log.info("evaluated %s %s s%d on %s", base.name, preset, seed, data.name)
+        return result
+
+    # ---- tables -------------------------------------------------------------------------------------------
+
+    def table1(self) -> dict[str, Any]:
+        """``{dataset: {base: {level: {seed: results}}}}`` for the config's NMP preset."""
+        cfg = self.config
+        levels = [PoseError.level(m, d) for m, d in cfg.paper.pose_errors]
+        out: dict[str, Any] = {}
+        for seed in cfg.paper.seeds:
+            for base in cfg.bases:
+                for data in self.datasets:
+                    controlled = cfg.eval.controlled_traversals and data is cfg.data and seed == cfg.paper.seeds[0]
+                    res = self.evaluate(base, cfg.model.nmp_preset, seed, data, levels, controlled)
+                    for label, r in res.items():
+                        out.setdefault(data.name, {}).setdefault(base.name, {}).setdefault(label, {})[str(seed)] = r
+        return out
+
+    def table4(self) -> dict[str, Any]:
+        return self.table1()  # the same evaluations: intra-trip is scored at exact poses beside inter-trip
+
+    def table6(self) -> dict[str, Any]:
+        cfg = self.config
+        base = cfg.base(cfg.paper.ablation_base)
+        seed = cfg.paper.seeds[0]
+        out: dict[str, Any] = {}
+        for preset in cfg.paper.ablation_presets:
+            for data in self.datasets:
+                res = self.evaluate(base, preset, seed, data, [PoseError()], False)
+                out.setdefault(data.name, {})[preset] = res["exact"]
+        return out
+
+    def ship(self) -> dict[str, str]:
+        """Copy the seed-0 models named in the config into ``ship_dir``; returns ``{file: what}``."""
+        cfg = self.config
+        if cfg.ship_dir is None:
+            return {}
+        cfg.ship_dir.mkdir(parents=True, exist_ok=True)
+        seed = cfg.paper.seeds[0]
+        shipped: dict[str, str] = {}
+        for base in cfg.bases:
+            for stage, name, what in (
+                ("stage1", base.ship_base_as, f"{base.name} base model (stage 1), no prior"),
+                (stage2_name(cfg, "baseline", seed), base.ship_baseline_as, f"{base.name} matched baseline"),
+                (stage2_name(cfg, cfg.model.nmp_preset, seed), base.ship_nmp_as, f"{base.name} + NMP"),
+            ):
+                if name:
+                    shutil.copyfile(cfg.run_dir(base.name, stage) / "model.pt", cfg.ship_dir / name)
+                    shipped[name] = f"{what} (seed {seed})"
+        return shipped
+
+
+def _table_done(path: Path, digest: str) -> bool:
+    try:
+        return json.loads((path / "results.json").read_text()).get("digest") == digest
+    except (OSError, ValueError):
+        return False
+
+
+def run_tables(
+    config: ExperimentConfig, tables: list[str] | None = None, *, progress: bool = True, command: str = ""
+) -> dict[str, Any]:
+    """Make each table (default: all) unless ``results_dir/<table>/results.json`` is current; returns them."""
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    tables = list(TABLES) if tables is None else tables
+    unknown = sorted(set(tables) - set(TABLES))
+    if unknown:
+        raise KeyError(f"unknown tables {unknown}; have {list(TABLES)}")
+    command = command or " ".join(["nmp-train", *sys.argv[1:]])
+    pipe = Pipeline(config, progress=progress)
+    pipe.log.info("experiment %s: %s (tables %s)", config.name, command, tables)
+    made: dict[str, Any] = {}
+    for table in tables:
+        folder = config.results_dir / table
+        digest = table_digest(config, table)
+        if _table_done(folder, digest):
+            pipe.log.info("%s is current (digest %s): skipped", table, digest)
+            made[table] = json.loads((folder / "results.json").read_text())
+            continue
+        t0 = time.perf_counter()
+        pipe.timings = {}
+        pipe.prepare()
+        data = getattr(pipe, table)()
+        record = {
+            "table": table,
+            "digest": digest,
+            "commit": git_commit(),
+            "config": config.name,
+            "config_digest": config_digest(config),
+            "code_digest": code_digest(),
+            "command": command,
+            "seeds": config.paper.seeds,
+            "threads": torch.get_num_threads(),
+            "seconds": round(time.perf_counter() - t0, 1),
+            "timings": pipe.timings,
+            "results": data,
+        }
+        write_table(table, record, folder, config)
+        made[table] = record
+        pipe.log.info("%s written to %s in %.0f s", table, folder, record["seconds"])
+        if table == "table1":
+            shipped = pipe.ship()
+            if shipped:
+                write_model_card(config.ship_dir / "MODEL_CARD.md", config=config, table1=record, shipped=shipped)
+                pipe.log.info("shipped %s", sorted(shipped))
+    return made

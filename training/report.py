@@ -1,4 +1,8 @@
-"""Results as files: ``metrics.json``, a Markdown table (paper Table 1 layout), PNG plots, the model card."""
+"""The tables as files: ``results.json`` (with commit and digests), ``results.md``, PNG plots; the model card.
+
+Every number printed here is read from the record that :mod:`training.pipeline` measured; the
+targets of issue 8 are checked against it and stated as met or missed with the numbers.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import matplotlib
+import numpy as np
 
 matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt  # noqa: E402
@@ -15,177 +20,378 @@ from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from contract.scene import CLASSES  # noqa: E402
 
-__all__ = ["markdown_table", "plot_results", "write_model_card", "write_results"]
+__all__ = ["LABEL", "evaluation_markdown", "mean_std", "write_model_card", "write_table"]
 
-_LABEL = {"baseline": "baseline", "nmp": "+NMP", "nmp_empty_prior": "+NMP, empty prior (control)"}
+LABEL = {
+    "base": "base (stage 1)",
+    "baseline": "matched baseline",
+    "nmp": "+NMP",
+    "nmp_intra": "+NMP intra-trip",
+    "nmp_no_prior": "+NMP, no prior",
+}
+METRICS = [*(f"iou_{c}" for c in CLASSES), "miou"]
+NO_PRIOR_MARGIN = 0.5  # issue 8: +NMP without a prior ≥ matched baseline − 0.5 mIoU
+NOISE_TARGET = 4.0  # issue 8: at 0.5 m / 0.5°, +NMP ≥ matched baseline + 4 mIoU
+INTER_TARGET = 3.0  # issue 8: inter-trip ≥ intra-trip + 3 mIoU
+
+
+def mean_std(values: list[float | None]) -> tuple[float, float]:
+    """Mean and sample standard deviation (0 for one value; NaN for none)."""
+    arr = np.asarray([v for v in values if v is not None and not math.isnan(v)], dtype=np.float64)
+    if arr.size == 0:
+        return float("nan"), float("nan")
+    return float(arr.mean()), float(arr.std(ddof=1)) if arr.size > 1 else 0.0
 
 
 def _fmt(v: float | None) -> str:
     return "–" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.2f}"
 
 
-def markdown_table(results: dict[str, Any]) -> str:
-    """Per dataset: per-class IoU and mIoU of every method per base model, and the gain of +NMP."""
-    lines = [f"# Results: {results['experiment']}", ""]
-    for data, per_base in results["datasets"].items():
-        first = next(iter(per_base.values()))
+def _ms(values: list[float | None]) -> str:
+    m, s = mean_std(values)
+    if math.isnan(m):
+        return "–"
+    return f"{m:.2f}" if len(values) == 1 else f"{m:.2f} ± {s:.2f}"
+
+
+def _seeds(per_seed: dict[str, Any], method: str, metric: str = "miou", group: str = "methods") -> list:
+    return [r[group].get(method, {}).get(metric) for r in per_seed.values()]
+
+
+def _header(record: dict[str, Any], title: str) -> list[str]:
+    return [
+        f"# {title}",
+        "",
+        f"Made by `{record['command']}` at commit `{record['commit']}` (config `{record['config']}` digest "
+        f"`{record['config_digest']}`, code digest `{record['code_digest']}`, table digest `{record['digest']}`), "
+        f"{record['threads']} threads, {record['seconds'] / 60:.1f} min. Stage-2 seeds: {record['seeds']} "
+        "(mean ± sample std where there are several). IoU in %, 0.15 m raster, summed over the scored frames; "
+        "prior starting empty, frames replayed in time order.",
+        "",
+    ]
+
+
+def _first(results: dict[str, Any]) -> dict[str, Any]:
+    return next(iter(results.values()))
+
+
+# ---- Table 1 ---------------------------------------------------------------------------------------------
+
+
+def _table1(record: dict[str, Any]) -> tuple[str, list[str]]:
+    lines = _header(record, "Table 1 — does the prior help? (fair: against a matched baseline)")
+    targets: list[str] = []
+    for data, per_base in record["results"].items():
+        exact = {b: levels["exact"] for b, levels in per_base.items()}
+        any_r = _first(_first(exact))
         lines += [
-            f"## {data} ({first['areas']} areas of `{first['map_id']}`, {first['scored_frames']} scored frames, "
-            f"{first['replayed_frames']} replayed in time order, prior starting empty)",
+            f"## {data} ({any_r['areas']} areas of `{any_r['map_id']}`, {any_r['scored_frames']} scored frames of "
+            f"{any_r['replayed_frames']} replayed)",
+            "",
+            "Exact poses:",
             "",
             "| base model | method | " + " | ".join(CLASSES) + " | mIoU |",
             "|---|---|" + "---|" * (len(CLASSES) + 1),
         ]
-        for base, r in per_base.items():
-            for method, s in r["methods"].items():
-                cells = [_fmt(s[f"iou_{c}"]) for c in CLASSES] + [_fmt(s["miou"])]
-                lines.append(f"| {base} | {_LABEL.get(method, method)} | " + " | ".join(cells) + " |")
-            g = r["gain"]
-            cells = [f"{g[f'iou_{c}']:+.2f}" for c in CLASSES] + [f"**{g['miou']:+.2f}**"]
-            lines.append(f"| {base} | gain of +NMP | " + " | ".join(cells) + " |")
-        lines += ["", "mIoU by the number of earlier traversals of the area (all replayed frames):", ""]
-        ks = sorted({int(k) for r in per_base.values() for k in r["by_traversals"]})
-        lines += ["| base model | method | " + " | ".join(str(k) for k in ks) + " |", "|---|---|" + "---|" * len(ks)]
-        for base, r in per_base.items():
+        for base, per_seed in exact.items():
+            for method in ("base", "baseline", "nmp", "nmp_no_prior"):
+                cells = [_ms(_seeds(per_seed, method, m)) for m in METRICS]
+                lines.append(f"| {base} | {LABEL[method]} | " + " | ".join(cells) + " |")
+            gains = [_ms([r["gain"][m] for r in per_seed.values()]) for m in METRICS]
+            lines.append(f"| {base} | **gain over matched baseline** | " + " | ".join(gains) + " |")
+            no_prior, _ = mean_std([r["no_prior_vs_baseline"]["miou"] for r in per_seed.values()])
+            first, _ = mean_std([(r["first_drive_vs_baseline"] or {}).get("miou") for r in per_seed.values()])
+            ok = no_prior >= -NO_PRIOR_MARGIN
+            targets.append(
+                f"- {data}, {base}: +NMP without a prior vs matched baseline {no_prior:+.2f} mIoU "
+                f"(target ≥ −{NO_PRIOR_MARGIN}): **{'met' if ok else 'missed'}**; first drive (traversal 0, "
+                f"intra-trip prior only) {first:+.2f}."
+            )
+        levels = list(_first(per_base))
+        lines += [
+            "",
+            "mIoU by localisation error (per-traversal offset σ, plus drift and jitter; sim/localization.py):",
+            "",
+            "| base model | method | " + " | ".join(levels) + " |",
+            "|---|---|" + "---|" * len(levels),
+        ]
+        for base, by_level in per_base.items():
             for method in ("baseline", "nmp"):
-                row = [_fmt(r["by_traversals"].get(str(k), {}).get(method, {}).get("miou")) for k in ks]
-                lines.append(f"| {base} | {_LABEL[method]} | " + " | ".join(row) + " |")
-            cov = [_fmt(100 * r["by_traversals"].get(str(k), {}).get("prior_coverage", float("nan"))) for k in ks]
-            lines.append(f"| {base} | prior coverage % | " + " | ".join(cov) + " |")
-        controlled = {b: r["by_prior_traversals"] for b, r in per_base.items() if r.get("by_prior_traversals")}
-        if controlled:
-            ks = sorted({int(k) for c in controlled.values() for k in c if k.isdigit()})
+                row = [_ms(_seeds(by_level[lv], method)) for lv in levels]
+                lines.append(f"| {base} | {LABEL[method]} | " + " | ".join(row) + " |")
+            row = [_ms([r["gain"]["miou"] for r in by_level[lv].values()]) for lv in levels]
+            lines.append(f"| {base} | gain | " + " | ".join(row) + " |")
+            noisy = next((lv for lv in levels if lv.startswith("0.5 m")), None)
+            if noisy:
+                g, _ = mean_std([r["gain"]["miou"] for r in by_level[noisy].values()])
+                targets.append(
+                    f"- {data}, {base}: gain at {noisy} {g:+.2f} mIoU (target ≥ +{NOISE_TARGET:g}): "
+                    f"**{'met' if g >= NOISE_TARGET else 'missed'}**."
+                )
+        lines += ["", "First drive of each area (traversal 0: the prior holds only what this drive wrote):", ""]
+        lines += ["| base model | matched baseline | +NMP | +NMP, no prior |", "|---|---|---|---|"]
+        for base, per_seed in exact.items():
+            cells = [_ms(_seeds(per_seed, m, group="first_drive")) for m in ("baseline", "nmp", "nmp_no_prior")]
+            lines.append(f"| {base} | " + " | ".join(cells) + " |")
+        curve = {b: _first(p)["by_prior_traversals"] for b, p in exact.items() if _first(p).get("by_prior_traversals")}
+        if curve:
+            ks = sorted({int(k) for c in curve.values() for k in c if k.isdigit()})
             lines += [
                 "",
-                "Controlled (C2): each test area's last traversal, scored after replaying its first k traversals "
-                "into an empty prior (same frames for every k):",
+                "Controlled curve (first seed): each area's last traversal after replaying its first k into an "
+                "empty prior (the same frames for every k):",
                 "",
-                "| base model | method | " + " | ".join(f"k={k}" for k in ks) + " |",
-                "|---|---|" + "---|" * len(ks),
+                "| base model | " + " | ".join(f"k={k}" for k in ks) + " | matched baseline |",
+                "|---|" + "---|" * (len(ks) + 1),
             ]
-            for base, c in controlled.items():
-                lines.append(
-                    f"| {base} | +NMP | "
-                    + " | ".join(_fmt(c.get(str(k), {}).get("nmp", {}).get("miou")) for k in ks)
-                    + " |"
-                )
-                if "baseline" in c:
-                    lines.append(
-                        f"| {base} | baseline (no prior) | "
-                        + " | ".join([_fmt(c["baseline"]["miou"])] * len(ks))
-                        + " |"
-                    )
-        lines += ["", "mIoU by weather and by range (scored frames):", ""]
-        lines += ["| base model | group | baseline | +NMP | gain |", "|---|---|---|---|---|"]
-        for base, r in per_base.items():
-            for kind in ("by_weather", "by_range"):
-                for group, row in r[kind].items():
-                    if not isinstance(row, dict):
-                        continue
-                    b, n = row["baseline"]["miou"], row["nmp"]["miou"]
-                    lines.append(
-                        f"| {base} | {kind[3:]} {group} ({row['baseline']['frames']} frames) | {_fmt(b)} | {_fmt(n)} "
-                        f"| {n - b:+.2f} |"
-                    )
+            for base, c in curve.items():
+                cells = [_fmt(c[str(k)]["nmp"]["miou"]) for k in ks] + [_fmt(c.get("baseline", {}).get("miou"))]
+                lines.append(f"| {base} | " + " | ".join(cells) + " |")
         lines.append("")
-    if "timings" in results:
-        lines += ["## Timings (wall clock, seconds)", "", "| step | seconds |", "|---|---|"]
-        lines += [f"| {k} | {v:.0f} |" for k, v in results["timings"].items()]
-        lines.append("")
-    return "\n".join(lines)
+    lines += ["## Targets (issue 8)", "", *targets, "", _timings(record)]
+    return "\n".join(lines), targets
 
 
-def _save_curve(fig: plt.Figure, ax: plt.Axes, xlabel: str, title: str, path: Path) -> Path:
-    """Label an mIoU-vs-traversals axis (integer ticks), save the figure, close it."""
-    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel("mIoU (%)")
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+def _plot_table1(record: dict[str, Any], folder: Path) -> list[Path]:
+    written = []
+    datasets = list(record["results"])
+    bases = list(record["results"][datasets[0]])
+    methods = ("base", "baseline", "nmp", "nmp_no_prior")
+    fig, axes = plt.subplots(1, len(datasets), figsize=(4.2 * len(datasets), 3.8), squeeze=False, sharey=True)
+    for ax, data in zip(axes[0], datasets):
+        width = 0.8 / len(methods)
+        for j, method in enumerate(methods):
+            stats = [mean_std(_seeds(record["results"][data][b]["exact"], method)) for b in bases]
+            ax.bar(
+                [i + j * width for i in range(len(bases))],
+                [m for m, _ in stats],
+                width,
+                yerr=[s for _, s in stats],
+                capsize=3,
+                label=LABEL[method],
+            )
+        ax.set_xticks([i + 0.4 - width / 2 for i in range(len(bases))], bases)
+        ax.set_title(data)
+        ax.grid(axis="y", alpha=0.3)
+    axes[0][0].set_ylabel("mIoU (%)")
+    axes[0][0].legend(fontsize=7, loc="lower left")
+    fig.suptitle("Table 1: exact poses (error bars: std over seeds)")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    written.append(_save(fig, folder / "table1.png"))
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for k, base in enumerate(bases):
+        for data, style in zip(datasets, ("-", "--", ":")):
+            levels = record["results"][data][base]
+            xs = [r["pose_error"]["offset_m"] for r in (_first(v) for v in levels.values())]
+            ys = [mean_std([r["gain"]["miou"] for r in v.values()])[0] for v in levels.values()]
+            ax.plot(xs, ys, style, marker="o", color=f"C{k}", label=f"{base}, {data}")
+    ax.axhline(NOISE_TARGET, color="grey", lw=0.8, ls="-.", label=f"target at 0.5 m (+{NOISE_TARGET:g})")
+    ax.set_xlabel("localisation error: per-traversal offset σ (m, and degrees)")
+    ax.set_ylabel("+NMP − matched baseline (mIoU)")
+    ax.set_title("Gain under localisation error")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    written.append(_save(fig, folder / "table1_pose_error.png"))
+
+    main = datasets[0]
+    curves = {b: _first(record["results"][main][b]["exact"]).get("by_prior_traversals") for b in bases}
+    if any(curves.values()):
+        fig, ax = plt.subplots(figsize=(6.4, 4.0))
+        for k, (base, c) in enumerate(curves.items()):
+            if not c:
+                continue
+            xs = sorted(int(t) for t in c if t.isdigit())
+            ax.plot(xs, [c[str(x)]["nmp"]["miou"] for x in xs], "-", marker="o", color=f"C{k}", label=f"{base} +NMP")
+            ax.axhline(c["baseline"]["miou"], ls="--", color=f"C{k}", label=f"{base} matched baseline")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.set_xlabel("earlier traversals replayed into the prior")
+        ax.set_ylabel("mIoU (%)")
+        ax.set_title(f"Same frames, growing prior ({main})")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        written.append(_save(fig, folder / f"miou_vs_prior_traversals_{main}.png"))
+    return written
+
+
+# ---- Table 4 ---------------------------------------------------------------------------------------------
+
+
+def _table4(record: dict[str, Any]) -> tuple[str, list[str]]:
+    lines = _header(record, "Table 4 — intra-trip vs inter-trip prior")
+    lines += [
+        "Intra-trip: the prior is reset at the start of every traversal (only the drive's own earlier frames). "
+        "Inter-trip: the prior accumulated over every earlier traversal of the area. Exact poses.",
+        "",
+    ]
+    targets = []
+    for data, per_base in record["results"].items():
+        lines += [f"## {data}", "", "| base model | method | " + " | ".join(CLASSES) + " | mIoU |"]
+        lines.append("|---|---|" + "---|" * (len(CLASSES) + 1))
+        for base, levels in per_base.items():
+            per_seed = levels["exact"]
+            for method in ("baseline", "nmp_intra", "nmp"):
+                label = "+NMP inter-trip" if method == "nmp" else LABEL[method]
+                lines.append(
+                    f"| {base} | {label} | " + " | ".join(_ms(_seeds(per_seed, method, m)) for m in METRICS) + " |"
+                )
+            d, _ = mean_std([r["gain_inter_over_intra"]["miou"] for r in per_seed.values()])
+            intra, _ = mean_std(
+                [r["methods"]["nmp_intra"]["miou"] - r["methods"]["baseline"]["miou"] for r in per_seed.values()]
+            )
+            lines.append(f"| {base} | inter − intra | | | | **{d:+.2f}** |")
+            targets.append(
+                f"- {data}, {base}: intra-trip over matched baseline {intra:+.2f}; inter-trip over intra-trip {d:+.2f} "
+                f"mIoU (target ≥ +{INTER_TARGET:g}): **{'met' if d >= INTER_TARGET else 'missed'}**."
+            )
+        lines.append("")
+    lines += ["## Targets (issue 8)", "", *targets, ""]
+    return "\n".join(lines), targets
+
+
+def _plot_table4(record: dict[str, Any], folder: Path) -> list[Path]:
+    datasets = list(record["results"])
+    bases = list(record["results"][datasets[0]])
+    methods = ("baseline", "nmp_intra", "nmp")
+    fig, axes = plt.subplots(1, len(datasets), figsize=(4.2 * len(datasets), 3.8), squeeze=False, sharey=True)
+    for ax, data in zip(axes[0], datasets):
+        width = 0.8 / len(methods)
+        for j, method in enumerate(methods):
+            stats = [mean_std(_seeds(record["results"][data][b]["exact"], method)) for b in bases]
+            ax.bar(
+                [i + j * width for i in range(len(bases))],
+                [m for m, _ in stats],
+                width,
+                yerr=[s for _, s in stats],
+                capsize=3,
+                label="+NMP inter-trip" if method == "nmp" else LABEL[method],
+            )
+        ax.set_xticks([i + 0.4 - width / 2 for i in range(len(bases))], bases)
+        ax.set_title(data)
+        ax.grid(axis="y", alpha=0.3)
+    axes[0][0].set_ylabel("mIoU (%)")
+    axes[0][0].legend(fontsize=7, loc="lower left")
+    fig.suptitle("Table 4: intra- vs inter-trip")
+    fig.tight_layout()
+    return [_save(fig, folder / "table4.png")]
+
+
+# ---- Table 6 ---------------------------------------------------------------------------------------------
+
+_PRESET = {
+    "moving_average": "MA",
+    "c2p": "C2P",
+    "c2p_pe": "C2P + local PE",
+    "gru": "GRU",
+    "c2p_gru": "C2P + GRU",
+    "nmp": "C2P + local PE + GRU",
+}
+
+
+def _table6(record: dict[str, Any]) -> tuple[str, list[str]]:
+    lines = _header(record, "Table 6 — fusion ablation")
+    lines += ["Every row: stage 2 with the same epochs, data and dropout on the same frozen encoder; exact poses.", ""]
+    targets = []
+    for data, per_preset in record["results"].items():
+        lines += [f"## {data}", "", "| fusion | " + " | ".join(CLASSES) + " | mIoU | gain |"]
+        lines.append("|---|" + "---|" * (len(CLASSES) + 2))
+        first = _first(per_preset)["methods"]
+        lines.append("| matched baseline | " + " | ".join(_fmt(first["baseline"][m]) for m in METRICS) + " | – |")
+        for preset, r in per_preset.items():
+            cells = [_fmt(r["methods"]["nmp"][m]) for m in METRICS]
+            lines.append(f"| {_PRESET.get(preset, preset)} | " + " | ".join(cells) + f" | {r['gain']['miou']:+.2f} |")
+        best = max(per_preset, key=lambda p: per_preset[p]["methods"]["nmp"]["miou"])
+        targets.append(
+            f"- {data}: best fusion {_PRESET.get(best, best)} ({per_preset[best]['methods']['nmp']['miou']:.2f}); "
+            + (
+                "the full model is best."
+                if best == "nmp"
+                else "**the full model is not the best** (see docs/training.md)."
+            )
+        )
+        lines.append("")
+    lines += ["## Findings", "", *targets, ""]
+    return "\n".join(lines), targets
+
+
+def _plot_table6(record: dict[str, Any], folder: Path) -> list[Path]:
+    datasets = list(record["results"])
+    presets = list(record["results"][datasets[0]])
+    fig, ax = plt.subplots(figsize=(7.5, 4.0))
+    width = 0.8 / len(datasets)
+    for j, data in enumerate(datasets):
+        vals = [record["results"][data][p]["gain"]["miou"] for p in presets]
+        ax.bar([i + j * width for i in range(len(presets))], vals, width, label=data)
+    ax.set_xticks([i + 0.4 - width / 2 for i in range(len(presets))], [_PRESET.get(p, p) for p in presets], fontsize=7)
+    ax.set_ylabel("mIoU gain over matched baseline")
+    ax.set_title("Table 6: fusion ablation")
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return [_save(fig, folder / "table6.png")]
+
+
+_TABLES = {"table1": (_table1, _plot_table1), "table4": (_table4, _plot_table4), "table6": (_table6, _plot_table6)}
+
+
+def _save(fig: plt.Figure, path: Path) -> Path:
+    fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
 
 
-def plot_results(results: dict[str, Any], out: Path) -> list[Path]:
-    """Per dataset: ``miou_vs_traversals``, ``miou_vs_prior_traversals`` (controlled, C2), ``per_class`` PNGs."""
-    written = []
-    for data, per_base in results["datasets"].items():
-        fig, ax = plt.subplots(figsize=(6.4, 4.0))
-        for k, (base, r) in enumerate(per_base.items()):
-            color = f"C{k}"
-            xs = sorted(int(t) for t in r["by_traversals"])
-            for method, style in (("baseline", "--"), ("nmp", "-")):
-                ys = [r["by_traversals"][str(x)][method]["miou"] for x in xs]
-                ax.plot(xs, ys, style, marker="o", color=color, label=f"{base} {_LABEL[method]}")
-        xlabel = "earlier traversals of the area (frames grouped by traversal index)"
-        written.append(
-            _save_curve(fig, ax, xlabel, f"mIoU vs earlier traversals ({data})", out / f"miou_vs_traversals_{data}.png")
-        )
-
-        controlled = {b: r["by_prior_traversals"] for b, r in per_base.items() if r.get("by_prior_traversals")}
-        if controlled:
-            fig, ax = plt.subplots(figsize=(6.4, 4.0))
-            for k, (base, c) in enumerate(controlled.items()):
-                xs = sorted(int(t) for t in c if t.isdigit())
-                ax.plot(
-                    xs, [c[str(x)]["nmp"]["miou"] for x in xs], "-", marker="o", color=f"C{k}", label=f"{base} +NMP"
-                )
-                if "baseline" in c:
-                    ax.axhline(c["baseline"]["miou"], ls="--", color=f"C{k}", label=f"{base} baseline")
-            xlabel = "traversals replayed into the prior before the scored one"
-            path = out / f"miou_vs_prior_traversals_{data}.png"
-            written.append(_save_curve(fig, ax, xlabel, f"Same frames, growing prior ({data})", path))
-
-        fig, ax = plt.subplots(figsize=(7.0, 4.0))
-        labels = [*CLASSES, "mIoU"]
-        bars = [(base, m) for base, r in per_base.items() for m in r["methods"]]
-        width = 0.8 / max(1, len(bars))
-        for j, (base, method) in enumerate(bars):
-            s = per_base[base]["methods"][method]
-            vals = [s[f"iou_{c}"] for c in CLASSES] + [s["miou"]]
-            ax.bar([i + j * width for i in range(len(labels))], vals, width, label=f"{base} {_LABEL[method]}")
-        ax.set_xticks([i + 0.4 - width / 2 for i in range(len(labels))], labels)
-        ax.set_ylabel("IoU (%)")
-        ax.set_ylim(0, 100)  # room above the bars for the legend
-        ax.set_title(f"IoU per class ({data})")
-        ax.legend(fontsize=7, ncol=2, loc="upper left")
-        fig.tight_layout()
-        path = out / f"per_class_{data}.png"
-        fig.savefig(path, dpi=120)
-        plt.close(fig)
-        written.append(path)
-    return written
+def _timings(record: dict[str, Any]) -> str:
+    rows = [f"| {k} | {v:.0f} |" for k, v in record["timings"].items()]
+    return "\n".join(
+        [
+            "## Timings (wall clock, seconds; steps already done are not counted)",
+            "",
+            "| step | s |",
+            "|---|---|",
+            *rows,
+            "",
+        ]
+    )
 
 
-def write_results(results: dict[str, Any], out: Path) -> list[Path]:
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "metrics.json").write_text(json.dumps(results, indent=1, allow_nan=True))
-    (out / "results.md").write_text(markdown_table(results))
-    return [out / "metrics.json", out / "results.md", *plot_results(results, out)]
+def write_table(table: str, record: dict[str, Any], folder: Path, config: Any) -> list[Path]:
+    """``results.json`` (the record), ``results.md`` and the plots of one table."""
+    folder.mkdir(parents=True, exist_ok=True)
+    markdown, targets = _TABLES[table][0](record)
+    record["targets"] = targets
+    (folder / "results.json").write_text(json.dumps(record, indent=1, allow_nan=True))
+    (folder / "results.md").write_text(markdown)
+    return [folder / "results.json", folder / "results.md", *_TABLES[table][1](record, folder)]
 
 
-def write_model_card(
-    path: Path, *, config: Any, results: dict[str, Any], shipped: dict[str, str], command: str
-) -> None:
+def evaluation_markdown(results: dict[str, dict[str, Any]], title: str) -> str:
+    """One evaluation (``{level: results}`` of :func:`training.evaluate.evaluate_models`) as a Markdown table."""
+    lines = [f"# {title}", "", "| pose error | method | " + " | ".join(CLASSES) + " | mIoU |"]
+    lines.append("|---|---|" + "---|" * (len(CLASSES) + 1))
+    for level, r in results.items():
+        for method, s in r["methods"].items():
+            lines.append(f"| {level} | {LABEL[method]} | " + " | ".join(_fmt(s[m]) for m in METRICS) + " |")
+        lines.append(f"| {level} | gain over matched baseline | | | | **{r['gain']['miou']:+.2f}** |")
+    return "\n".join(lines) + "\n"
+
+
+def write_model_card(path: Path, *, config: Any, table1: dict[str, Any], shipped: dict[str, str]) -> None:
     """``MODEL_CARD.md`` next to the shipped checkpoints: what they are, how made, how good, where not to trust."""
     gen = config.data.generate
     lines = [
         "# Model card: shipped NMP checkpoints",
         "",
-        f"Made by `{command}` (experiment `{config.name}`, seed {config.seed}); every number below is from that run.",
-        "For the shipped experiment that command is `make reproduce` (resumable; see docs/training.md).",
+        f"Trained by `make paper` (`{table1['command']}`, experiment `{config.name}`) at commit "
+        f"`{table1['commit']}` (config digest `{table1['config_digest']}`, code digest `{table1['code_digest']}`). "
+        f"The files are the first stage-2 seed ({config.paper.seeds[0]}) of results/paper/table1.",
         "",
         "## Files",
         "",
         "| file | what | load with |",
         "|---|---|---|",
-    ]
-    for name, what in shipped.items():
-        lines.append(f"| `{name}` | {what} | `model.load_checkpoint(path)` |")
-    lines += [
+        *(f"| `{name}` | {what} | `model.load_checkpoint(path)` |" for name, what in shipped.items()),
         "",
         "`nmp.pt` is what `model.default_model()` and the client load by default.",
         "",
@@ -193,46 +399,51 @@ def write_model_card(
         "",
         f"BEV {config.model.bev_x_range[1] - config.model.bev_x_range[0]:g} m × "
         f"{config.model.bev_y_range[1] - config.model.bev_y_range[0]:g} m at {config.model.resolution_m} m per cell "
-        f"(the prior map's resolution), decoded {config.model.gt_scale}× finer; "
-        f"C = {config.model.channels}; fusion preset `{config.model.nmp_preset}` (PE + C2P {config.model.c2p_dim}-d, "
-        f"{config.model.c2p_heads} heads, {config.model.c2p_window}×{config.model.c2p_window} windows + ConvGRU).",
+        f"(the prior map's resolution), decoded {config.model.gt_scale}× finer; C = {config.model.channels}; fusion "
+        f"`{config.model.nmp_preset}` (PE + C2P {config.model.c2p_dim}-d, {config.model.c2p_heads} heads, "
+        f"{config.model.c2p_window}×{config.model.c2p_window} windows + ConvGRU)"
+        + ("; a learned 'no prior' state for empty cells." if config.model.empty_state else "."),
         "",
-    ]
-    for b in config.bases:
-        lines.append(f"- `{b.name}`: encoder `{b.encoder}` {json.dumps(b.encoder_kwargs) if b.encoder_kwargs else ''}")
-    lines += [
+        *(f"- `{b.name}`: encoder `{b.encoder}` {json.dumps(b.encoder_kwargs)}" for b in config.bases),
         "",
         "## Training data",
         "",
         f"Simulated (`nmp-sim dataset`): `{config.data.path}`"
         + (
-            f", world `{gen.world}`, {gen.areas} areas × {gen.traversals} traversals "
-            f"of {gen.scene_seconds:g} s at 2 Hz, "
-            f"images {gen.height}×{gen.width}, mixed weather (clear/rain/night/night-rain), traffic."
+            f", world `{gen.world}`, {gen.areas} areas × {gen.traversals} traversals of {gen.scene_seconds:g} s at "
+            f"2 Hz, images {gen.height}×{gen.width}, mixed weather (clear/rain/night/night-rain), traffic."
             if gen
             else "."
         ),
-        "Stage 1: single frames of the train areas. Stage 2: the encoder frozen; PE, C2P, ConvGRU and the "
-        "decoder trained on each train area's traversals in time order, the prior detached and reset every epoch.",
-        f"Stage 1: {config.stage1.epochs} epochs, batch {config.stage1.batch_size}, AdamW lr {config.stage1.lr}. "
-        f"Stage 2: {config.stage2.epochs} epochs, {config.stage2.streams} areas side by side, lr {config.stage2.lr}.",
+        f"Stage 1: single frames of the train areas, {config.stage1.epochs} epochs. Stage 2 (matched baseline and "
+        f"+NMP alike): the encoder frozen, {config.stage2.epochs} epochs over each train area's traversals in time "
+        f"order, {config.stage2.current_dropout:.0%} of BEV blocks of the current features dropped, "
+        f"{config.stage2.prior_dropout:.0%} of traversals driven without a prior; the prior detached, reset every "
+        "epoch.",
         "",
-        "## Evaluation (chronological, prior starting empty)",
+        "## Evaluation",
         "",
-        f"`{config.data.name}`: the geography-disjoint test areas of the training city. "
-        + "".join(f"`{h.name}`: a city no training data comes from, every area. " for h in config.eval.heldout),
+        "See results/paper/table1/results.md (all datasets, seeds, localisation error levels). Exact poses, "
+        "first seed:",
         "",
+        "| data | base model | method | mIoU |",
+        "|---|---|---|---|",
     ]
-    lines += markdown_table({"experiment": config.name, "datasets": results["datasets"]}).splitlines()[2:]
+    seed = str(config.paper.seeds[0])
+    for data, per_base in table1["results"].items():
+        for base, levels in per_base.items():
+            r = levels["exact"][seed]
+            for method in ("base", "baseline", "nmp", "nmp_no_prior"):
+                lines.append(f"| {data} | {base} | {LABEL[method]} | {_fmt(r['methods'][method]['miou'])} |")
     lines += [
         "",
         "## Limitations",
         "",
-        "- Trained and tested on simulated cameras only (procedural or SUMO road geometry, a ray-cast renderer). "
-        "Real images look different; expect a large domain gap.",
-        "- Small CPU-sized networks; absolute IoU is far below published nuScenes numbers and is not comparable.",
-        "- The prior is only as good as the poses: the simulated poses are exact unless pose noise was configured.",
-        "- Thresholded at 0.5; no calibration was done.",
+        "- Trained and tested on simulated cameras only (procedural and SUMO/OSM road geometry, a ray-cast "
+        "renderer). Real images look different; expect a large domain gap.",
+        "- Small CPU-sized networks; absolute IoU is not comparable with published nuScenes numbers.",
+        "- A neural prior means something only to the model that wrote it: a map layer names its model, and "
+        "these files refuse a layer written by another.",
         "",
     ]
     path.write_text("\n".join(lines))

@@ -16,7 +16,12 @@ from training.data import FrameRef, SimDataset, batches, collate, load_frame
 from training.progress import bar
 from training.state import Run, epoch_rng, seed_everything, warmup_cosine
 
-__all__ = ["class_weights", "make_loss", "train_stage1"]
+__all__ = ["FUSION_FIELDS", "class_weights", "make_loss", "train_stage1"]
+
+FUSION_FIELDS = frozenset(
+    {"use_pe", "use_c2p", "fusion", "ma_alpha", "c2p_dim", "c2p_heads", "c2p_window", "gru_separable", "empty_state"}
+)
+"""Fields of :class:`model.NMPConfig` that only the fusion (stage 2) reads."""
 
 
 def class_weights(dataset: SimDataset, refs: Sequence[FrameRef], spec: LossSpec, *, sample: int = 200) -> list[float]:
@@ -44,7 +49,11 @@ def stage1_settings(config: ExperimentConfig, base: BaseModelSpec) -> dict:
     return {
         "seed": config.seed,
         "data": str(config.data.path),
-        "model": config.model.nmp_config(base, "baseline").model_dump(mode="json"),
+        # The base model alone: fusion fields and new fields at their defaults do not make a stage-1 run stale,
+        # so every fusion ablation and stage-2 seed shares one stage 1.
+        "model": config.model.nmp_config(base, "baseline").model_dump(
+            mode="json", exclude=FUSION_FIELDS, exclude_defaults=True
+        ),
         "loss": config.loss.model_dump(mode="json"),
         "stage1": config.stage1.model_dump(mode="json"),
     }

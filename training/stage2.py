@@ -22,14 +22,14 @@ import torch
 from contract.geometry import GridSpec
 from model import CheckpointMeta, NMPModel, load_checkpoint, save_checkpoint
 from training.config import BaseModelSpec, ExperimentConfig
-from training.data import FrameRef, SimDataset
+from training.data import FrameRef, SimDataset, believed_poses
 from training.features import FeatureCache
 from training.prior import GlobalPrior
 from training.progress import bar
 from training.stage1 import make_loss, stage1_settings
 from training.state import Run, epoch_rng, seed_everything, warmup_cosine
 
-__all__ = ["TILE_CELLS", "block_dropout", "lockstep", "nmp_from_base", "train_stage2"]
+__all__ = ["TILE_CELLS", "blind_scenes", "block_dropout", "lockstep", "nmp_from_base", "stage2_name", "train_stage2"]
 
 TILE_CELLS = 128
 """Tile side of the in-memory prior: the tile server's default (DESIGN §2)."""
@@ -68,10 +68,10 @@ def block_dropout(current: torch.Tensor, fraction: float, block: int, generator:
 
 
 def nmp_from_base(
-    config: ExperimentConfig, base: BaseModelSpec, base_model: NMPModel, *, init_decoder: bool
+    config: ExperimentConfig, base: BaseModelSpec, base_model: NMPModel, *, init_decoder: bool, preset: str
 ) -> NMPModel:
     """The stage-2 model: the base model's encoder (frozen) and, optionally, its decoder as the start."""
-    model = NMPModel(config.model.nmp_config(base, config.model.nmp_preset))
+    model = NMPModel(config.model.nmp_config(base, preset))
     model.encoder.load_state_dict(base_model.encoder.state_dict(), strict=True)
     if init_decoder:
         model.decoder.load_state_dict(base_model.decoder.state_dict(), strict=True)
@@ -83,22 +83,50 @@ def feature_folder(config: ExperimentConfig, base: str, data: str, part: str) ->
     return config.out_dir / "features" / base / data / part
 
 
-def train_stage2(config: ExperimentConfig, base: BaseModelSpec, *, progress: bool = True) -> Path:
-    """Train (or resume, or skip when finished) the NMP fusion on top of ``base``'s frozen encoder."""
+def stage2_name(config: ExperimentConfig, preset: str | None = None, seed: int | None = None) -> str:
+    """Run folder name of a stage-2 run: ``stage2`` for the config's own preset and seed, else with both."""
+    preset = preset or config.model.nmp_preset
+    seed = config.seed if seed is None else seed
+    return "stage2" if (preset, seed) == (config.model.nmp_preset, config.seed) else f"stage2-{preset}-s{seed}"
+
+
+def blind_scenes(scenes: Sequence[str], fraction: float, rng: np.random.Generator) -> set[str]:
+    """The traversals of one epoch driven without a prior: each independently with probability ``fraction``."""
+    return {s for s in scenes if rng.random() < fraction}
+
+
+def train_stage2(
+    config: ExperimentConfig,
+    base: BaseModelSpec,
+    *,
+    preset: str | None = None,
+    seed: int | None = None,
+    progress: bool = True,
+) -> Path:
+    """Train (or resume, or skip when finished) a stage-2 model on top of ``base``'s frozen encoder.
+
+    ``preset`` (default ``config.model.nmp_preset``) picks the fusion; ``"baseline"`` is the matched
+    baseline: the same epochs, block dropout, data and decoder fine-tuning with the fusion off.
+    ``seed`` (default ``config.seed``) seeds stage 2 only: every seed shares one stage 1.
+    """
     spec = config.stage2
+    preset = preset or config.model.nmp_preset
+    seed = config.seed if seed is None else seed
     settings = {
         **stage1_settings(config, base),
-        "model": config.model.nmp_config(base, config.model.nmp_preset).model_dump(mode="json"),
+        "model": config.model.nmp_config(base, preset).model_dump(mode="json"),
         "stage2": spec.model_dump(mode="json"),
+        "stage2_seed": seed,
     }
-    run = Run(config.run_dir(base.name, "stage2"), f"{base.name}-stage2", settings)
+    name = stage2_name(config, preset, seed)
+    run = Run(config.run_dir(base.name, name), f"{base.name}-{name}", settings)
     if run.done:
-        run.log.info("stage 2 of %s already complete: %s", base.name, run.model_path)
+        run.log.info("%s of %s already complete: %s", name, base.name, run.model_path)
         return run.model_path
-    seed_everything(config.seed)
+    seed_everything(seed)
     stage1 = load_checkpoint(config.run_dir(base.name, "stage1") / "model.pt")
     weights = stage1.meta.extra["class_weight"]
-    model = nmp_from_base(config, base, stage1.model, init_decoder=spec.init_decoder_from_base)
+    model = nmp_from_base(config, base, stage1.model, init_decoder=spec.init_decoder_from_base, preset=preset)
     dataset = SimDataset(config.data.path)
     scenes = dataset.scenes("train")
     t0 = time.perf_counter()
@@ -112,6 +140,7 @@ def train_stage2(config: ExperimentConfig, base: BaseModelSpec, *, progress: boo
     )
     run.log.info("feature cache of %d train frames ready in %.1f s", len(cache), time.perf_counter() - t0)
     streams = dataset.streams(scenes)
+    believed = believed_poses(cache.pose, dataset.frames(scenes), spec.pose_error, seed)
     map_id = dataset.map_id
     cfg = model.config
     prior = GlobalPrior(GridSpec(cfg.bev.resolution_m, TILE_CELLS, cfg.channels), cfg.bev)
@@ -121,10 +150,12 @@ def train_stage2(config: ExperimentConfig, base: BaseModelSpec, *, progress: boo
     steps_per_epoch = sum(1 for _ in lockstep(streams, spec.streams))
     scheduler = warmup_cosine(optimizer, spec.warmup_steps, spec.epochs * steps_per_epoch)
     start, history = run.resume(model, optimizer, scheduler)
+    empty = np.zeros(model.prior_shape, dtype=np.float32)
     run.log.info(
-        "stage 2 %s (%s): %d areas, %d frames, %d streams side by side, %d steps/epoch, %d epochs",
+        "stage 2 %s (%s, seed %d): %d areas, %d frames, %d streams side by side, %d steps/epoch, %d epochs",
         base.name,
-        config.model.nmp_preset,
+        preset,
+        seed,
         len(streams),
         len(cache),
         spec.streams,
@@ -132,20 +163,23 @@ def train_stage2(config: ExperimentConfig, base: BaseModelSpec, *, progress: boo
         spec.epochs,
     )
     for epoch in range(start, spec.epochs):
-        rng = epoch_rng(config.seed, epoch, stream=2)
+        rng = epoch_rng(seed, epoch, stream=2)
         gen = torch.Generator().manual_seed(int(rng.integers(2**31)))
         order = [streams[k] for k in rng.permutation(len(streams))]
+        blind = blind_scenes(scenes, spec.prior_dropout, rng)
         prior.reset()
         model.train()
         t0 = time.perf_counter()
-        losses: dict[str, list[float]] = {"first": [], "later": []}
+        losses: dict[str, list[float]] = {"first": [], "later": [], "blind": []}
         gates: list[float] = []
         with bar(total=len(cache), desc=f"{base.name} stage 2 epoch {epoch + 1}/{spec.epochs}", enabled=progress) as pb:
             for refs in lockstep(order, spec.streams):
-                poses = [cache.pose(r) for r in refs]
+                poses = [believed[r] for r in refs]
                 current = torch.from_numpy(np.stack([cache.features(r) for r in refs]).astype(np.float32))
                 current = block_dropout(current, spec.current_dropout, spec.dropout_block_cells, gen)
-                before = torch.from_numpy(np.stack([prior.read(map_id, p) for p in poses]))
+                before = torch.from_numpy(
+                    np.stack([empty if r.scene in blind else prior.read(map_id, p) for r, p in zip(refs, poses)])
+                )
                 gt = torch.from_numpy(np.stack([cache.gt(r) for r in refs]))
                 fused = model.fuse(current, before)
                 logits = model.decode(fused.prior_next)
@@ -158,7 +192,11 @@ def train_stage2(config: ExperimentConfig, base: BaseModelSpec, *, progress: boo
                 scheduler.step()
                 after = fused.prior_next.detach().numpy()
                 for i, (ref, pose) in enumerate(zip(refs, poses)):
-                    prior.write(map_id, pose, after[i])
+                    if ref.scene in blind:  # offline: nothing reaches the map
+                        losses["blind"].append(per_frame[i].item())
+                        continue
+                    if cfg.uses_prior:
+                        prior.write(map_id, pose, after[i])
                     losses["first" if ref.traversal == 0 else "later"].append(per_frame[i].item())
                 if fused.update_gate is not None:
                     gates.append(fused.update_gate.detach().mean().item())
@@ -166,9 +204,11 @@ def train_stage2(config: ExperimentConfig, base: BaseModelSpec, *, progress: boo
                 pb.set_postfix(loss=f"{loss.item():.4f}", tiles=len(prior))
         seconds = time.perf_counter() - t0
         stats = {
-            "loss": float(np.mean(losses["first"] + losses["later"])),
+            "loss": float(np.mean(losses["first"] + losses["later"] + losses["blind"])),
             "loss_first_traversal": float(np.mean(losses["first"])) if losses["first"] else None,
             "loss_later_traversals": float(np.mean(losses["later"])) if losses["later"] else None,
+            "loss_blind": float(np.mean(losses["blind"])) if losses["blind"] else None,
+            "blind_traversals": len(blind),
             "mean_update_gate": float(np.mean(gates)) if gates else None,
             "prior_tiles": len(prior),
             "seconds": round(seconds, 1),
@@ -179,14 +219,15 @@ def train_stage2(config: ExperimentConfig, base: BaseModelSpec, *, progress: boo
     meta = CheckpointMeta(
         trained=True,
         description=(
-            f"{base.name} base model + NMP ({config.model.nmp_preset}; stage 2 on a frozen encoder): "
+            f"{base.name} base model, stage 2 ({preset}, seed {seed}) on a frozen encoder: "
             f"{config.name} config, dataset {dataset.root.name}"
         ),
         extra={
             "stage": 2,
             "experiment": config.name,
             "base": base.name,
-            "preset": config.model.nmp_preset,
+            "preset": preset,
+            "seed": seed,
             "train_frames": len(cache),
             "epochs": spec.epochs,
             "class_weight": weights,
@@ -194,5 +235,5 @@ def train_stage2(config: ExperimentConfig, base: BaseModelSpec, *, progress: boo
         },
     )
     save_checkpoint(run.model_path, model.eval(), meta=meta)
-    run.log.info("stage 2 %s done: %s", base.name, run.model_path)
+    run.log.info("%s %s done: %s", name, base.name, run.model_path)
     return run.model_path

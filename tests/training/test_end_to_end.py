@@ -1,4 +1,5 @@
-"""The tiny configuration end to end: render a dataset, both stages for both encoders, evaluation, shipping.
+"""The tiny configuration end to end (= ``make paper`` at CI size): data, both stages for both encoders and
+every seed and preset, the evaluations, the three tables, shipping, and resuming.
 
 Checks that the outputs exist and are well-formed, not what the metrics are (a CI-sized run
 learns little).
@@ -18,6 +19,7 @@ from training.cli import main as nmp_train
 from training.config import load_config
 from training.eval_cli import main as nmp_eval
 from training.features import encoder_digest
+from training.pipeline import TABLES, table_digest
 from training.stage1 import train_stage1
 from training.state import Run
 
@@ -33,70 +35,100 @@ def tiny(tmp_path_factory) -> tuple[Path, Path]:
     text = text.replace('path = "out/train-tiny/data"', f'path = "{out / "data"}"')
     text = text.replace('"examples/straight-road/world.json"', f'"{REPO / "examples/straight-road/world.json"}"')
     text = re.sub(
-        r'(\[\[bases\]\]\nname = "geometric")', r'\1\nship_baseline_as = "geo-base.pt"\nship_nmp_as = "nmp.pt"', text
+        r'(\[\[bases\]\]\nname = "geometric")',
+        r'\1\nship_base_as = "geo-base.pt"\nship_baseline_as = "geo-baseline.pt"\nship_nmp_as = "nmp.pt"',
+        text,
     )
     config = out / "tiny.toml"
     config.write_text(text)
-    assert nmp_train(["all", "--config", str(config), "--no-progress"]) == 0  # its wall time: timings.json
+    assert nmp_train(["all", "--config", str(config), "--no-progress"]) == 0  # its wall time: results.json
     return config, out
 
 
-def test_results_are_written_and_well_formed(tiny) -> None:
+METHODS = {"base", "baseline", "nmp", "nmp_intra", "nmp_no_prior"}
+SUMMARY = {"iou_divider", "iou_crossing", "iou_boundary", "miou", "frames"}
+
+
+def test_every_table_is_written_with_its_provenance(tiny) -> None:
+    config_path, out = tiny
+    config = load_config(config_path)
+    for table in TABLES:
+        folder = out / "results" / table
+        record = json.loads((folder / "results.json").read_text())
+        assert record["digest"] == table_digest(config, table)
+        assert record["commit"] and record["config_digest"] and record["code_digest"]
+        assert (folder / "results.md").read_text().startswith("# Table")
+        assert record["targets"], "every table states its targets or findings"
+        for png in folder.glob("*.png"):
+            assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert list(folder.glob("*.png"))
+
+
+def test_table1_has_every_seed_level_method_and_the_fair_gain(tiny) -> None:
     _, out = tiny
-    results = out / "results"
-    metrics = json.loads((results / "metrics.json").read_text())
-    assert set(metrics["datasets"]) == {"straight"}
-    per_base = metrics["datasets"]["straight"]
-    assert set(per_base) == {"geometric", "lss"}
-    for r in per_base.values():
-        assert set(r["methods"]) == {"baseline", "nmp", "nmp_empty_prior"}
-        assert r["scored_frames"] > 0 and r["replayed_frames"] > r["scored_frames"]
-        for s in r["methods"].values():
-            assert set(s) == {"iou_divider", "iou_crossing", "iou_boundary", "miou", "frames"}
-        assert [int(k) for k in r["by_traversals"]] == [0, 1, 2]  # 3 traversals per area
-        assert set(r["gain"]) == {"iou_divider", "iou_crossing", "iou_boundary", "miou"}
-        # The controlled C2 curve: the last traversal after 0, 1, 2 earlier ones; the baseline on the same frames.
-        curve = r["by_prior_traversals"]
-        assert {"0", "1", "2", "baseline", "nmp_empty_prior"} == set(curve)
+    t1 = json.loads((out / "results" / "table1" / "results.json").read_text())["results"]
+    assert set(t1) == {"straight"} and set(t1["straight"]) == {"geometric", "lss"}
+    for levels in t1["straight"].values():
+        assert set(levels) == {"exact", "0.5 m / 0.5°"}
+        for label, per_seed in levels.items():
+            assert set(per_seed) == {"0", "1"}
+            for r in per_seed.values():
+                want = METHODS if label == "exact" else METHODS - {"nmp_intra"}
+                assert set(r["methods"]) == want
+                assert all(set(s) == SUMMARY for s in r["methods"].values())
+                assert r["scored_frames"] > 0 and r["replayed_frames"] > r["scored_frames"]
+                # the fair gain is against the matched baseline, not stage 1
+                g = r["methods"]["nmp"]["miou"] - r["methods"]["baseline"]["miou"]
+                assert r["gain"]["miou"] == pytest.approx(g, abs=1e-3)
+                assert [int(k) for k in r["by_traversals"]] == [0, 1, 2]
+        curve = levels["exact"]["0"]["by_prior_traversals"]
+        assert {"0", "1", "2", "baseline", "nmp_no_prior"} <= set(curve)
         assert len({curve[k]["nmp"]["frames"] for k in "012"} | {curve["baseline"]["frames"]}) == 1
-    assert {"stage 1 geometric", "stage 2 lss", "evaluation", "total"} <= set(metrics["timings"])
-    table = (results / "results.md").read_text()
-    assert "| geometric | +NMP |" in table and "| lss | gain of +NMP |" in table and "Controlled (C2)" in table
-    for png in ("miou_vs_traversals_straight.png", "miou_vs_prior_traversals_straight.png", "per_class_straight.png"):
-        assert (results / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert (out / "pipeline.log").is_file() and (out / "runs" / "lss-stage2" / "train.log").is_file()
 
 
-def test_checkpoints_are_trained_share_the_frozen_encoder_and_ship(tiny) -> None:
+def test_stage2_runs_share_stage1_and_ship(tiny) -> None:
     _, out = tiny
+    runs = out / "runs"
     for base in ("geometric", "lss"):
-        stage1 = load_checkpoint(out / "runs" / f"{base}-stage1" / "model.pt")
-        stage2 = load_checkpoint(out / "runs" / f"{base}-stage2" / "model.pt")
-        assert stage1.meta.trained and stage2.meta.trained
-        assert not stage1.config.uses_prior and stage2.config.uses_prior
-        assert stage2.config.encoder == base
-        assert encoder_digest(stage1.model) == encoder_digest(stage2.model)
+        stage1 = load_checkpoint(runs / f"{base}-stage1" / "model.pt")
+        assert stage1.meta.trained and not stage1.config.uses_prior
+        for name in ("stage2", "stage2-nmp-s1", "stage2-baseline-s0", "stage2-baseline-s1"):
+            stage2 = load_checkpoint(runs / f"{base}-{name}" / "model.pt")
+            assert stage2.meta.trained and stage2.config.uses_prior == ("baseline" not in name)
+            assert encoder_digest(stage1.model) == encoder_digest(stage2.model)
+    assert (runs / "geometric-stage2-moving_average-s0" / "model.pt").is_file()  # the ablation
     ship = out / "ship"
-    assert sorted(p.name for p in ship.iterdir()) == ["MODEL_CARD.md", "geo-base.pt", "nmp.pt"]
+    assert sorted(p.name for p in ship.iterdir()) == ["MODEL_CARD.md", "geo-base.pt", "geo-baseline.pt", "nmp.pt"]
     assert load_checkpoint(ship / "nmp.pt").meta.trained
-    assert "| geometric | +NMP |" in (ship / "MODEL_CARD.md").read_text()
+    card = (ship / "MODEL_CARD.md").read_text()
+    assert "| straight | geometric | +NMP |" in card and "commit" in card
 
 
-def test_rerun_resumes_instead_of_retraining(tiny) -> None:
+def test_rerun_skips_current_tables_and_finished_runs(tiny) -> None:
     config_path, out = tiny
-    before = {p: p.stat().st_mtime_ns for p in (out / "runs").glob("*/model.pt")}
-    assert nmp_train(["stage1", "--config", str(config_path), "--no-progress"]) == 0
-    assert nmp_train(["stage2", "--config", str(config_path), "--no-progress", "--base", "lss"]) == 0
-    assert {p: p.stat().st_mtime_ns for p in (out / "runs").glob("*/model.pt")} == before
+    before = {p: p.stat().st_mtime_ns for p in (*out.glob("runs/*/model.pt"), *out.glob("results/*/results.json"))}
+    assert nmp_train(["paper", "--config", str(config_path), "--no-progress"]) == 0
+    assert nmp_train(["stage2", "--config", str(config_path), "--no-progress", "--base", "lss", "--seed", "1"]) == 0
+    after = {p: p.stat().st_mtime_ns for p in (*out.glob("runs/*/model.pt"), *out.glob("results/*/results.json"))}
+    assert after == before
 
 
-def test_nmp_eval_reproduces_the_metrics(tiny) -> None:
-    config_path, out = tiny
-    first = json.loads((out / "results" / "metrics.json").read_text())
-    assert nmp_eval(["--config", str(config_path), "--no-progress"]) == 0
-    second = json.loads((out / "results" / "metrics.json").read_text())
-    for base in ("geometric", "lss"):
-        assert first["datasets"]["straight"][base]["methods"] == second["datasets"]["straight"][base]["methods"]
+def test_nmp_eval_by_path_reproduces_table1(tiny, tmp_path) -> None:
+    _, out = tiny
+    runs = out / "runs"
+    t1 = json.loads((out / "results" / "table1" / "results.json").read_text())["results"]
+    argv = ["--data", str(out / "data"), "--out", str(tmp_path / "eval"), "--cache", str(tmp_path / "cache")]
+    argv += [
+        "--stage1",
+        str(runs / "lss-stage1" / "model.pt"),
+        "--baseline",
+        str(runs / "lss-stage2-baseline-s0" / "model.pt"),
+    ]
+    argv += ["--nmp", str(runs / "lss-stage2" / "model.pt"), "--no-progress"]
+    assert nmp_eval(argv) == 0
+    again = json.loads((tmp_path / "eval" / "metrics.json").read_text())["levels"]["exact"]
+    assert again["methods"] == t1["straight"]["lss"]["exact"]["0"]["methods"]
+    assert nmp_eval([*argv[:-1], "--stage1", str(tmp_path / "missing.pt")]) == 2
 
 
 def test_a_run_killed_after_an_epoch_resumes_to_the_same_weights(tiny, tmp_path, monkeypatch) -> None:

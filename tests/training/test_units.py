@@ -58,7 +58,7 @@ def test_global_prior_round_trip_and_reset() -> None:
 
 
 def test_the_shipped_configs_load() -> None:
-    for name in ("tiny", "full"):
+    for name in ("tiny", "paper", "pilot"):
         config = load_config(REPO / "configs" / f"{name}.toml")
         assert {b.encoder for b in config.bases} == {"geometric", "lss"}
 

@@ -1,0 +1,50 @@
+"""The IoU that makes every headline number, against examples computed by hand."""
+
+import math
+
+import numpy as np
+import pytest
+
+from evaluation import IoUAccumulator
+
+
+def _masks(divider, crossing, boundary) -> np.ndarray:
+    return np.array([divider, crossing, boundary], dtype=bool)
+
+
+def test_iou_per_class_by_hand() -> None:
+    acc = IoUAccumulator()
+    pred = _masks([[1, 1, 0, 0]], [[1, 0, 0, 0]], [[0, 0, 0, 0]])
+    gt = _masks([[1, 0, 1, 0]], [[1, 0, 0, 0]], [[0, 0, 1, 1]])
+    acc.add(pred, gt)
+    iou = acc.iou()
+    # divider: ∩ = 1 (cell 0), ∪ = 3 (cells 0, 1, 2); crossing: 1 / 1; boundary: 0 / 2
+    assert iou == pytest.approx({"divider": 100 / 3, "crossing": 100.0, "boundary": 0.0})
+    assert acc.miou() == pytest.approx((100 / 3 + 100 + 0) / 3)
+    assert acc.summary()["frames"] == 1
+
+
+def test_intersections_and_unions_are_summed_over_frames_not_averaged() -> None:
+    acc = IoUAccumulator()
+    empty = [[0, 0, 0, 0]]
+    # frame 1: divider 1/1; frame 2: divider 0/3 → summed 1/4 = 25 % (a per-frame mean would say 50 %)
+    acc.add(_masks([[1, 0, 0, 0]], empty, empty), _masks([[1, 0, 0, 0]], empty, empty))
+    acc.add(_masks([[0, 1, 1, 0]], empty, empty), _masks([[0, 0, 0, 1]], empty, empty))
+    assert acc.iou()["divider"] == pytest.approx(25.0)
+
+
+def test_a_class_absent_from_gt() -> None:
+    """Absent from GT and never predicted: no IoU (NaN) and left out of mIoU; predicted anyway: IoU 0."""
+    acc = IoUAccumulator()
+    gt = _masks([[1, 1, 0, 0]], [[0, 0, 0, 0]], [[0, 0, 1, 0]])
+    acc.add(_masks([[1, 1, 0, 0]], [[0, 0, 0, 0]], [[0, 0, 1, 0]]), gt)
+    assert math.isnan(acc.iou()["crossing"])
+    assert acc.miou() == pytest.approx(100.0)  # the mean of divider and boundary only
+    acc.add(_masks([[0, 0, 0, 0]], [[1, 0, 0, 0]], [[0, 0, 0, 0]]), _masks([[0] * 4], [[0] * 4], [[0] * 4]))
+    assert acc.iou()["crossing"] == 0.0  # a false positive of an absent class counts against it
+    assert acc.miou() == pytest.approx(200 / 3)
+
+
+def test_shape_mismatch_is_refused() -> None:
+    with pytest.raises(ValueError, match="differ in shape"):
+        IoUAccumulator().add(np.zeros((3, 2, 2), bool), np.zeros((3, 2, 3), bool))
