@@ -36,8 +36,13 @@ services:
       - http://server:8080
       - --out
       - /out/fleet
+      # The server made its signing key in the store (no key configured); this simulated fleet, run by
+      # the operator, mints each vehicle a token with it. Real vehicles get tokens from nmp-server token issue.
+      - --signing-key
+      - /data/store/_nmp_auth/signing-key.pem
     volumes:
       - ./out:/out
+      - nmp-store:/data:ro
     profiles: ["fleet"]
 
 volumes:

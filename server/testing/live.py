@@ -159,6 +159,9 @@ class LiveServer:
         return mint_token(key, subject=subject, scopes=scope, ttl_s=ttl_s).token
 
     def auth_headers(self, subject: str = "test-client", scope: str = "admin") -> dict[str, str]:
+        """An ``Authorization`` header; none when the server made no key (it runs with ``NMP_SERVER_AUTH=false``)."""
+        if not (self.store / "_nmp_auth" / "signing-key.pem").exists():
+            return {}
         return {"Authorization": f"Bearer {self.token(subject, scope)}"}
 
     def client(self, *, subject: str = "test-client", scope: str = "admin", **kwargs) -> httpx.Client:

@@ -102,3 +102,23 @@ async def test_ensure_map_names_the_model_whose_features_the_layer_holds():
     http = httpx.AsyncClient(transport=httpx.MockTransport(handler), base_url="http://nmp")
     info = await TileClient(http, "berlin-se", GRID, model_id="nmp-0123456789abcdef").ensure_map()
     assert sent[0]["model"] == "nmp-0123456789abcdef" and info.config.model == "nmp-0123456789abcdef"
+
+
+async def test_every_request_carries_the_bearer_token():
+    seen = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        seen.append(request.headers.get("authorization"))
+        return httpx.Response(200, json={"map_id": "berlin-se", "tiles": []})
+
+    http = httpx.AsyncClient(transport=httpx.MockTransport(handler), base_url="http://tiles.test")
+    await TileClient(http, "berlin-se", GRID, token="abc.def.ghi").listing()
+    await TileClient(http, "berlin-se", GRID).listing()  # no token: none sent
+    assert seen == ["Bearer abc.def.ghi", None]
+
+
+async def test_a_rate_limited_request_is_retried_later_not_rejected():
+    client = client_for(lambda r: httpx.Response(429, json={"error": "rate_limited", "detail": "slow down"}))
+    with pytest.raises(ServerUnavailable, match="429"):
+        await client.read([TileKey(0, 0)])
+    assert client.outages == 1

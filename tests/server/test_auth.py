@@ -314,6 +314,14 @@ async def test_admin_endpoints_need_admin_scope(client: httpx.AsyncClient) -> No
     assert (await client.get(REVOCATIONS_PATH, headers=bearer())).json() == {"tokens": [], "subjects": []}
 
 
+def test_an_unreadable_revocation_list_stops_the_server_from_starting(tmp_path: Path, store: MemoryTileStore) -> None:
+    """Failing open would let every revoked token back in."""
+    revoked = tmp_path / "revoked.json"
+    revoked.write_text("{not json")
+    with pytest.raises(RuntimeError, match="revocation list"):
+        create_app(ServerSettings(backend="memory", **auth_settings(revoked)), store=store)
+
+
 def test_every_v1_route_declares_its_access() -> None:
     """A route added without read_access / write_access / admin_access would be open to anyone."""
     levels = {read_access: "read", write_access: "write", admin_access: "admin"}
@@ -364,7 +372,9 @@ async def test_a_write_that_a_web_page_could_send_without_preflight_is_415(
         batch_write_path(MAP), content=batch(), headers={k: v for k, v in headers.items() if k != "If-None-Match"}
     )
     assert_refused(r, 415, "unsupported_media_type")
-    assert store.commits(MAP) == []
+    r = await client.put(map_path("other"), content=CONFIG.model_dump_json(), headers=headers)  # JSON in disguise
+    assert_refused(r, 415, "unsupported_media_type")
+    assert store.commits(MAP) == [] and store.map_ids() == [MAP]
 
 
 async def test_cors_is_off_by_default_and_on_for_the_listed_origins(make_client: Factory) -> None:
