@@ -29,7 +29,9 @@ __all__ = ["add_common_arguments", "config_from_args", "main"]
 
 
 def add_common_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", type=Path, required=True, help="experiment TOML file (configs/paper.toml, configs/tiny.toml)")
+    p.add_argument(
+        "--config", type=Path, required=True, help="experiment TOML file (configs/paper.toml, configs/tiny.toml)"
+    )
     p.add_argument("--out-dir", type=Path, help="override out_dir of the config (runs, features, results)")
     p.add_argument("--threads", type=int, help="torch intra-op threads (overrides the config)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (logs only)")

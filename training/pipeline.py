@@ -12,9 +12,11 @@
 =========  ===============================================================================================
 
 Every step skips finished work: a complete dataset, a finished run (``training.state.Run``), an
-evaluation whose models and data are unchanged (``<out_dir>/eval/*.json``), and a table whose
-``results.json`` records the digest of the current config and code.  So an interrupted ``make
-paper`` continues where it stopped, also on a fresh machine once the finished tables are committed.
+evaluation step whose inputs are unchanged (``results/paper/steps/*.json``, keyed by the runs'
+settings, the data spec, the levels and the code digest), and a table whose ``results.json``
+records the digest of the current config and code.  Steps and tables are small files meant to be
+committed as they land: on a fresh machine ``make paper`` then trains only what no committed step
+covers, so an interrupted run continues where it stopped.
 """
 
 from __future__ import annotations
@@ -37,8 +39,8 @@ from training.data import SimDataset
 from training.evaluate import ModelSet, evaluate_models
 from training.features import FeatureCache
 from training.report import write_model_card, write_table
-from training.stage1 import train_stage1
-from training.stage2 import feature_folder, stage2_name, train_stage2
+from training.stage1 import stage1_settings, train_stage1
+from training.stage2 import feature_folder, stage2_name, stage2_settings, train_stage2
 from training.state import run_logger
 
 __all__ = ["TABLES", "code_digest", "config_digest", "ensure_data", "run_tables", "table_digest"]
@@ -113,6 +115,7 @@ class Pipeline:
         self.progress = progress
         self.log = run_logger(f"{config.name}-pipeline", config.out_dir / "pipeline.log")
         self.timings: dict[str, float] = {}
+        self.code = code_digest()
 
     def timed(self, step: str, fn: Callable, *args, **kwargs):
         t0 = time.perf_counter()
@@ -127,11 +130,12 @@ class Pipeline:
     def datasets(self) -> list[DataSpec]:
         return [self.config.data, *self.config.eval.heldout]
 
-    def prepare(self) -> None:
-        for data in self.datasets:
-            self.timed(f"data {data.name}", ensure_data, data, log=self.log)
-        for base in self.config.bases:
-            self.timed(f"stage 1 {base.name}", train_stage1, self.config, base, progress=self.progress)
+    def data(self, data: DataSpec) -> Path:
+        return self.timed(f"data {data.name}", ensure_data, data, log=self.log)
+
+    def train_stage1(self, base: BaseModelSpec) -> Path:
+        self.data(self.config.data)
+        return self.timed(f"stage 1 {base.name}", train_stage1, self.config, base, progress=self.progress)
 
     def stage2(self, base: BaseModelSpec, preset: str, seed: int) -> Path:
         return self.timed(
@@ -150,26 +154,45 @@ class Pipeline:
     def evaluate(
         self, base: BaseModelSpec, preset: str, seed: int, data: DataSpec, levels: list[PoseError], controlled: bool
     ) -> dict[str, Any]:
-        """Results of ``{stage 1, matched baseline of seed, preset of seed}`` on ``data`` (cached)."""
+        """Results of ``{stage 1, matched baseline of seed, preset of seed}`` on ``data``.
+
+        A step of its own: ``results_dir/steps/<base>-<preset>-s<seed>-<data>.json`` is keyed by what the
+        numbers depend on (the runs' settings, the data, the levels, the code), not by checkpoint files, so a
+        committed step is reused on a fresh machine without training its models again.
+        """
+        cfg = self.config
+        key = {
+            "runs": [
+                stage1_settings(cfg, base),
+                stage2_settings(cfg, base, "baseline", seed),
+                stage2_settings(cfg, base, preset, seed),
+            ],
+            # a generated dataset is a function of its spec (sim.dataset renders it byte-identically)
+            "data": {
+                "name": data.name,
+                "areas": data.areas,
+                "generate": data.generate.model_dump(mode="json", exclude={"workers"}) if data.generate else None,
+                "manifest": None if data.generate else _file_digest(data.path / "manifest.json"),
+            },
+            "levels": [e.model_dump() for e in levels],
+            "controlled": controlled,
+            "seed": seed,
+            "eval": cfg.eval.model_dump(mode="json", exclude={"heldout"}),
+            "code": self.code,
+        }
+        digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
+        cached = cfg.results_dir / "steps" / f"{base.name}-{preset}-s{seed}-{data.name}.json"
+        if cached.is_file():
+            old = json.loads(cached.read_text())
+            if old.get("digest") == digest:
+                return old["levels"]
+        self.data(data)
+        self.train_stage1(base)
         paths = (
             self.run_path(base, "stage1"),
             self.stage2(base, "baseline", seed),
             self.stage2(base, preset, seed),
         )
-        key = {
-            "models": [_file_digest(p) for p in paths],
-            "data": _file_digest(data.path / "manifest.json"),
-            "levels": [e.model_dump() for e in levels],
-            "controlled": controlled,
-            "seed": seed,
-            "eval": self.config.eval.model_dump(mode="json", exclude={"heldout"}),
-        }
-        digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
-        cached = self.config.out_dir / "eval" / f"{base.name}-{preset}-s{seed}-{data.name}.json"
-        if cached.is_file():
-            old = json.loads(cached.read_text())
-            if old.get("digest") == digest:
-                return old["levels"]
         models = ModelSet.load(*paths)
         dataset = SimDataset(data.path)
         replay, scored = dataset.eval_scenes(data.areas)
@@ -203,7 +226,8 @@ class Pipeline:
         for r in result.values():
             r.update(dataset=str(data.path), areas=data.areas, map_id=dataset.map_id)
         cached.parent.mkdir(parents=True, exist_ok=True)
-        cached.write_text(json.dumps({"digest": digest, "key": key, "levels": result}, indent=1))
+        step = {"digest": digest, "commit": git_commit(), "key": key, "levels": result}
+        cached.write_text(json.dumps(step, indent=1, default=str, allow_nan=True))
         self.log.info("evaluated %s %s s%d on %s", base.name, preset, seed, data.name)
         return result
 
@@ -252,6 +276,9 @@ class Pipeline:
                 (stage2_name(cfg, cfg.model.nmp_preset, seed), base.ship_nmp_as, f"{base.name} + NMP"),
             ):
                 if name:
+                    self.train_stage1(base)
+                    for preset in ("baseline", cfg.model.nmp_preset):
+                        self.stage2(base, preset, seed)  # present already unless the steps came from a commit
                     shutil.copyfile(cfg.run_dir(base.name, stage) / "model.pt", cfg.ship_dir / name)
                     shipped[name] = f"{what} (seed {seed})"
         return shipped
@@ -287,7 +314,6 @@ def run_tables(
             continue
         t0 = time.perf_counter()
         pipe.timings = {}
-        pipe.prepare()
         data = getattr(pipe, table)()
         record = {
             "table": table,

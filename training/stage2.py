@@ -29,7 +29,16 @@ from training.progress import bar
 from training.stage1 import make_loss, stage1_settings
 from training.state import Run, epoch_rng, seed_everything, warmup_cosine
 
-__all__ = ["TILE_CELLS", "blind_scenes", "block_dropout", "lockstep", "nmp_from_base", "stage2_name", "train_stage2"]
+__all__ = [
+    "TILE_CELLS",
+    "blind_scenes",
+    "block_dropout",
+    "lockstep",
+    "nmp_from_base",
+    "stage2_name",
+    "stage2_settings",
+    "train_stage2",
+]
 
 TILE_CELLS = 128
 """Tile side of the in-memory prior: the tile server's default (DESIGN §2)."""
@@ -95,6 +104,16 @@ def blind_scenes(scenes: Sequence[str], fraction: float, rng: np.random.Generato
     return {s for s in scenes if rng.random() < fraction}
 
 
+def stage2_settings(config: ExperimentConfig, base: BaseModelSpec, preset: str, seed: int) -> dict:
+    """What a stage-2 run depends on (a changed value makes an existing run stale)."""
+    return {
+        **stage1_settings(config, base),
+        "model": config.model.nmp_config(base, preset).model_dump(mode="json"),
+        "stage2": config.stage2.model_dump(mode="json"),
+        "stage2_seed": seed,
+    }
+
+
 def train_stage2(
     config: ExperimentConfig,
     base: BaseModelSpec,
@@ -112,14 +131,8 @@ def train_stage2(
     spec = config.stage2
     preset = preset or config.model.nmp_preset
     seed = config.seed if seed is None else seed
-    settings = {
-        **stage1_settings(config, base),
-        "model": config.model.nmp_config(base, preset).model_dump(mode="json"),
-        "stage2": spec.model_dump(mode="json"),
-        "stage2_seed": seed,
-    }
     name = stage2_name(config, preset, seed)
-    run = Run(config.run_dir(base.name, name), f"{base.name}-{name}", settings)
+    run = Run(config.run_dir(base.name, name), f"{base.name}-{name}", stage2_settings(config, base, preset, seed))
     if run.done:
         run.log.info("%s of %s already complete: %s", name, base.name, run.model_path)
         return run.model_path

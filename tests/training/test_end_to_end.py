@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 from pathlib import Path
 
 import pytest
@@ -151,3 +152,19 @@ def test_a_run_killed_after_an_epoch_resumes_to_the_same_weights(tiny, tmp_path,
     uninterrupted = load_checkpoint(out / "runs" / "geometric-stage1" / "model.pt").model.state_dict()
     for name, t in uninterrupted.items():
         torch.testing.assert_close(resumed[name], t, msg=name)
+
+
+def test_committed_steps_are_reused_on_a_fresh_machine(tiny, tmp_path) -> None:
+    """A fresh clone has results/ (committed) but no runs, features or data: assembling a table trains nothing."""
+    config_path, out = tiny
+    fresh = tmp_path / "fresh"
+    shutil.copytree(out / "results", fresh / "results")
+    (fresh / "results" / "table4" / "results.json").unlink()  # a table whose steps are all committed
+    text = config_path.read_text().replace(f'out_dir = "{out}"', f'out_dir = "{fresh}"')
+    text = text.replace(f'path = "{out / "data"}"', f'path = "{fresh / "data"}"')
+    config = fresh / "tiny.toml"
+    config.write_text(text)
+    assert nmp_train(["paper", "--config", str(config), "--table", "table4", "--no-progress"]) == 0
+    assert not (fresh / "runs").exists() and not (fresh / "data").exists()
+    again = json.loads((fresh / "results" / "table4" / "results.json").read_text())
+    assert again["results"] == json.loads((out / "results" / "table4" / "results.json").read_text())["results"]
