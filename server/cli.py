@@ -12,7 +12,7 @@ import uvicorn
 from server import __version__, admin_cli
 from server.admin_cli import COMMANDS, COMMANDS_EPILOG, add_auth_arguments, auth_arguments
 from server.app import create_app
-from server.protocol import connection_budget, install_repeat_filter, protocol_class, raise_open_file_limit
+from server.protocol import connection_budget, install_repeat_filter, raise_open_file_limit, uvicorn_config
 from server.settings import ServerSettings
 
 STARTUP_LINE = "nmp-server {version}: listening on http://{host}:{port} (backend={backend}, store={store})"
@@ -98,18 +98,7 @@ def main(argv: list[str] | None = None) -> int:
         logging.getLogger("server").warning(
             "max_connections lowered from %d to %d by the open-file limit", settings.max_connections, max_connections
         )
-    server = uvicorn.Server(
-        uvicorn.Config(
-            create_app(settings),
-            http=protocol_class(header_timeout_s=settings.header_timeout_s, max_connections=max_connections),
-            timeout_keep_alive=settings.keepalive_timeout_s,  # type: ignore[arg-type]  # a float works
-            h11_max_incomplete_event_size=settings.max_header_bytes,
-            log_level=settings.log_level,
-            access_log=settings.access_log,
-            lifespan="on",
-            timeout_graceful_shutdown=5,
-        )
-    )
+    server = uvicorn.Server(uvicorn_config(create_app(settings), settings, max_connections=max_connections))
     install_repeat_filter()  # after uvicorn.Config, which installs uvicorn's log handlers
     store = "memory" if settings.backend == "memory" else settings.store.resolve()
     print(

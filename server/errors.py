@@ -16,7 +16,8 @@ are caught, never leaked to a client as a bare 500 traceback.
     │   ├── TileOutOfRange              tile_out_of_range
     │   ├── InvalidPrecondition         invalid_precondition   (If-Match syntax)
     │   ├── InvalidBatch                invalid_batch          (batch framing)
-    │   └── InvalidMapId            422 invalid_map_id         (a name the store uses for its own files)
+    │   └── UnprocessableRequest    422 invalid_request        (well-formed, but cannot be done: a map too big)
+    │       └── InvalidMapId            invalid_map_id         (a name the store uses for its own files)
     ├── Unauthorized                401 unauthorized           (no, bad, expired or revoked token; WWW-Authenticate)
     ├── Forbidden                   403 insufficient_scope / forbidden_origin
     ├── RequestTimeout              408 request_timeout        (the body stalled)
@@ -102,10 +103,15 @@ class InvalidBatch(InvalidRequest):
     code = "invalid_batch"
 
 
-class InvalidMapId(InvalidRequest):
-    """A map id that names one of the store's own files (``zarr.json``, ``nmp-meta.sqlite3-wal``, …)."""
+class UnprocessableRequest(InvalidRequest):
+    """A well-formed request that cannot be carried out as asked (e.g. a map whose tiles exceed the body limit)."""
 
     status_code = 422
+
+
+class InvalidMapId(UnprocessableRequest):
+    """A map id that names one of the store's own files (``zarr.json``, ``nmp-meta.sqlite3-wal``, …)."""
+
     code = "invalid_map_id"
 
 

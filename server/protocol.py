@@ -8,6 +8,8 @@ of uvicorn's ``H11Protocol`` that adds:
 
 * a **head timeout**: from a connection's start, or the end of its previous response, a complete
   request head must arrive within ``header_timeout_s``; else 408 (when part of one arrived) and close;
+* a **head size limit** that holds for complete heads too (h11's ``max_incomplete_event_size``
+  only bounds a head still arriving): over ``max_header_bytes`` is 431 and close;
 * a **connection cap**: past ``max_connections`` the connection idle longest (waiting for a request
   head: a slowloris, or a keep-alive between requests) is closed to make room; when none is idle
   the new connection gets 503 ``server_busy`` and is closed;
@@ -29,7 +31,10 @@ from collections import OrderedDict
 from typing import Any, ClassVar
 
 import h11
+import uvicorn
 from uvicorn.protocols.http.h11_impl import H11Protocol
+
+from server.settings import ServerSettings
 
 log = logging.getLogger(__name__)
 
@@ -54,6 +59,7 @@ class GuardedH11Protocol(H11Protocol):
     """One HTTP/1.1 connection; see the module docstring.  Configure through :func:`protocol_class`."""
 
     header_timeout_s: ClassVar[float] = 10.0
+    max_header_bytes: ClassVar[int] = 16 * 1024
     max_connections: ClassVar[int] = 4096
     # The connections of one server that wait for a request head, longest-waiting first.
     idle: ClassVar[OrderedDict[GuardedH11Protocol, None]] = OrderedDict()
@@ -65,6 +71,8 @@ class GuardedH11Protocol(H11Protocol):
         self._head_timer: Any = None  # asyncio.TimerHandle while waiting for a request head
         self._waiting_from: object = None  # the cycle current when the wait began
         self._partial_head = False
+        self._head_start = bytearray()  # the first bytes of the head being waited for (at most the limit)
+        self._head_fits = False  # its end was seen within max_header_bytes
         self._refused = False
 
     # -- asyncio.Protocol ----------------------------------------------------------------------
@@ -81,6 +89,12 @@ class GuardedH11Protocol(H11Protocol):
             return  # read and dropped, so that closing does not reset the connection
         if self._head_timer is not None:
             self._partial_head = True
+            if self._head_too_large(data):
+                detail = f"the request line and headers exceed {self.max_header_bytes} bytes"
+                self.transport.write(raw_error(431, "request_header_too_large", detail))
+                self._stop_waiting()
+                self._close()
+                return
         super().data_received(data)
         if self._head_timer is not None and self.cycle is not self._waiting_from:
             self._stop_waiting()  # a request head arrived: the connection is busy now
@@ -108,8 +122,21 @@ class GuardedH11Protocol(H11Protocol):
         self._stop_waiting()
         self._waiting_from = self.cycle
         self._partial_head = False
+        self._head_start.clear()
+        self._head_fits = False
         self.idle[self] = None
         self._head_timer = self.loop.call_later(self.header_timeout_s, self._head_timed_out)
+
+    def _head_too_large(self, data: bytes) -> bool:
+        if self._head_fits:
+            return False
+        room = self.max_header_bytes + 4 - len(self._head_start)
+        self._head_start += data[: max(room, 0)]
+        ends = [i for i in (self._head_start.find(b"\r\n\r\n"), self._head_start.find(b"\n\n")) if i >= 0]
+        if ends:
+            self._head_fits = min(ends) <= self.max_header_bytes
+            return not self._head_fits
+        return len(self._head_start) > self.max_header_bytes
 
     def _stop_waiting(self) -> None:
         if self._head_timer is not None:
@@ -157,18 +184,37 @@ class GuardedH11Protocol(H11Protocol):
         self.loop.call_later(_SHED_LINGER_S, self.transport.close)
 
 
-def protocol_class(*, header_timeout_s: float, max_connections: int) -> type[GuardedH11Protocol]:
+def protocol_class(*, header_timeout_s: float, max_header_bytes: int, max_connections: int) -> type[GuardedH11Protocol]:
     """A protocol class for ``uvicorn.Config(http=...)`` with its own limits and idle registry (one per server)."""
     return type(
         "NmpH11Protocol",
         (GuardedH11Protocol,),
         {
             "header_timeout_s": header_timeout_s,
+            "max_header_bytes": max_header_bytes,
             "max_connections": max_connections,
             "idle": OrderedDict(),
             "evicted": [0],
             "shed": [0],
         },
+    )
+
+
+def uvicorn_config(app: Any, settings: ServerSettings, *, max_connections: int | None = None) -> uvicorn.Config:
+    """How ``nmp-server`` runs ``app``: the guarded protocol and the connection limits of ``settings``."""
+    return uvicorn.Config(
+        app,
+        http=protocol_class(
+            header_timeout_s=settings.header_timeout_s,
+            max_header_bytes=settings.max_header_bytes,
+            max_connections=max_connections or settings.max_connections,
+        ),
+        timeout_keep_alive=settings.keepalive_timeout_s,  # type: ignore[arg-type]  # a float works
+        h11_max_incomplete_event_size=settings.max_header_bytes,
+        log_level=settings.log_level,
+        access_log=settings.access_log,
+        lifespan="on",
+        timeout_graceful_shutdown=5,
     )
 
 

@@ -31,6 +31,7 @@ from server.errors import (
     StorageUnavailable,
     TileNotFound,
     TileOutOfRange,
+    UnprocessableRequest,
 )
 from server.httpio import check_identifier
 from server.metrics import Metrics
@@ -48,7 +49,7 @@ def check_tiles_fit(config: MapConfig, settings: ServerSettings) -> None:
     limit = min(settings.max_body_bytes, settings.batch_body_limit - _BATCH_HEADER_ROOM)
     if nbytes > limit:
         c, t = config.channels, config.tile_cells
-        raise InvalidRequest(
+        raise UnprocessableRequest(
             f"a tile of this map would be {nbytes} bytes ({c}×{t}×{t} float16), more than the server accepts in one "
             f"write ({limit} bytes): use fewer channels or smaller tiles"
         )

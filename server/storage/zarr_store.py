@@ -284,7 +284,8 @@ class ZarrTileStore(TileStore):
                 try:
                     yield db
                 except BaseException:
-                    db.execute("ROLLBACK")
+                    if db.in_transaction:  # SQLite may have rolled back already (SQLITE_FULL does)
+                        db.execute("ROLLBACK")
                     raise
                 db.execute("COMMIT")
             except sqlite3.Error as exc:
@@ -434,13 +435,20 @@ class ZarrTileStore(TileStore):
         if head is None:
             return None  # only the pending write would create it
         data = self._read_chunk(map_id, key)
-        if hashlib.sha256(data).hexdigest() != head.sha256:
-            # The chunk already holds the pending write's bytes; its commit is what failed.
+        if hashlib.sha256(data).hexdigest() == head.sha256:
+            return TileVersion(data, head.etag, head.sha256)
+        # The chunk already holds the pending write's bytes (its commit is what failed): the bytes of
+        # the head version may still be in the history (``versions``).  Not self.version(): it locks.
+        kept = self._query(
+            "SELECT payload FROM versions WHERE map_id = ? AND tx = ? AND ty = ? AND etag = ? AND sha256 = ?",
+            (map_id, key.tx, key.ty, head.etag, head.sha256),
+        )
+        if not kept:
             raise StorageUnavailable(
                 f"tile {key} of map {map_id!r} has a write that the store cannot complete yet, and its chunk "
                 "no longer holds the last committed version: retry later"
             )
-        return TileVersion(data, head.etag, head.sha256)
+        return TileVersion(bytes(kept[0][0]), head.etag, head.sha256)
 
     def head(self, map_id: str, key: TileKey) -> str | None:
         self.require_config(map_id)
