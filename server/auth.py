@@ -62,7 +62,6 @@ AUTH_DIRNAME = "_nmp_auth"  # in the store directory; not a valid map id, so no 
 SIGNING_KEY_FILENAME = "signing-key.pem"
 PUBLIC_KEY_FILENAME = "signing-key.pub.pem"
 REVOCATIONS_FILENAME = "revoked.json"
-REALM = "nmp"
 # What a web page may send cross-origin without a CORS preflight (the Fetch standard's
 # "CORS-safelisted" request content types); a write must not look like one.
 _SIMPLE_MEDIA_TYPES = {"text/plain", "application/x-www-form-urlencoded", "multipart/form-data"}
@@ -113,7 +112,7 @@ def parse_public_keys(pem: bytes) -> dict[str, Ed25519PublicKey]:
 
 def write_private_key(path: Path, pem: bytes, *, exclusive: bool = True) -> bool:
     """Write a private key readable by its owner only; with ``exclusive`` never replace one (False if it exists)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
+    path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     try:
