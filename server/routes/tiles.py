@@ -194,20 +194,11 @@ _TILE_READ_RESPONSES = {
 }
 
 
-@router.get(
-    "/tiles/{tx}/{ty}",
-    response_class=Response,
-    responses=_TILE_READ_RESPONSES,
-    operation_id="get_tile",
-    dependencies=[ReadAccess],
-)
-@router.head(
-    "/tiles/{tx}/{ty}",
-    response_class=Response,
-    responses=_TILE_READ_RESPONSES,
-    operation_id="head_tile",
-    dependencies=[ReadAccess],
-)
+_TILE_READ = {"response_class": Response, "responses": _TILE_READ_RESPONSES, "dependencies": [ReadAccess]}
+
+
+@router.get("/tiles/{tx}/{ty}", operation_id="get_tile", **_TILE_READ)
+@router.head("/tiles/{tx}/{ty}", operation_id="head_tile", **_TILE_READ)
 def get_tile(
     map_id: MapId,
     _config: MapConfigDep,
