@@ -9,13 +9,14 @@ Only the server verifies them (``server/auth.py``).  A token::
               "scope": "write", "jti": "<32 hex>", "iat": 1797335824.987, "exp": 1799927824.987}
 
 ``scope`` is space-separated (RFC 9068) from :data:`SCOPES`; each scope implies the ones before it
-(``admin`` ⊃ ``write`` ⊃ ``read``).  ``iat`` keeps sub-second precision (a NumericDate may be
-non-integer) so that a token issued right after a subject's revocation is not caught by it.
+(``admin`` ⊃ ``write`` ⊃ ``read``).  ``iat`` keeps millisecond precision (a NumericDate may be
+non-integer), rounded down, because a subject's revocation voids the tokens issued before it.
 """
 
 from __future__ import annotations
 
 import hashlib
+import math
 import re
 import time
 import uuid
@@ -132,7 +133,7 @@ def mint_token(
     if not ttl_s > 0:
         raise TokenFormatError(f"a token's lifetime must be positive, got {ttl_s}")
     key = load_private_key(private_key_pem)
-    issued = round(time.time() if now is None else now, 3)
+    issued = math.floor((time.time() if now is None else now) * 1000) / 1000  # down: never after the truth
     claims = {
         "iss": ISSUER,
         "aud": audience,

@@ -190,7 +190,8 @@ class RevocationList:
     most once per ``reload_interval_s``, so a revocation takes effect on other replicas within
     that interval.  Writes (the CLI, the admin endpoint) hold an ``flock`` on a side file, then
     replace the file atomically.  A subject revocation voids every token of that subject *issued*
-    before it; tokens issued afterwards (a re-enrolled vehicle) are valid.
+    before it (and within the clock-skew allowance after it); tokens issued later (a re-enrolled
+    vehicle) are valid.
     """
 
     def __init__(self, path: Path, *, reload_interval_s: float = 1.0) -> None:
@@ -238,14 +239,19 @@ class RevocationList:
                 except RuntimeError as exc:
                     log.error("%s; keeping the previous list", exc)
 
-    def revoked(self, principal: Principal) -> str | None:
-        """Why the token is revoked, or None."""
+    def revoked(self, principal: Principal, *, skew_s: float = 0.0) -> str | None:
+        """Why the token is revoked, or None.
+
+        A subject's revocation also voids tokens issued up to ``skew_s`` after it: the clock of the
+        machine that issued a token may run ahead of the one that revoked (fail closed; a re-enrolled
+        vehicle gets its new token after that).
+        """
         self.refresh()
         token = self._tokens.get(principal.jti)
         if token is not None:
             return f"token {principal.jti} was revoked" + (f" ({token.reason})" if token.reason else "")
         subject = self._subjects.get(principal.subject)
-        if subject is not None and principal.issued_at <= subject.before:
+        if subject is not None and principal.issued_at <= subject.before + skew_s:
             return f"tokens of {principal.subject!r} issued before {subject.before:.3f} were revoked" + (
                 f" ({subject.reason})" if subject.reason else ""
             )
@@ -393,7 +399,7 @@ class Authenticator:
         except (jwt.InvalidTokenError, TokenFormatError, TypeError, ValueError) as exc:
             raise Unauthorized(f"the token is not valid: {exc}") from None
         assert self.revocations is not None
-        why = self.revocations.revoked(principal)
+        why = self.revocations.revoked(principal, skew_s=self.leeway_s)
         if why is not None:
             raise Unauthorized(why)
         return principal

@@ -218,7 +218,8 @@ async def test_the_expiry_message_says_so(client: httpx.AsyncClient) -> None:
     assert "expired" in r.json()["detail"]
 
 
-async def test_revoked_tokens_are_401(client: httpx.AsyncClient, store: MemoryTileStore) -> None:
+async def test_revoked_tokens_are_401(make_client: Factory, store: MemoryTileStore) -> None:
+    client = make_client(auth_leeway_s=0.5)  # the clock-skew allowance a re-enrolment must wait out
     victim = mint_token(TEST_SIGNING_KEY, subject="car-1", scopes="write")
     other = mint_token(TEST_SIGNING_KEY, subject="car-1", scopes="write")
     admin_headers = {**bearer(), "Content-Type": "application/json"}
@@ -233,6 +234,8 @@ async def test_revoked_tokens_are_401(client: httpx.AsyncClient, store: MemoryTi
     # a subject: every token issued until now, and only those
     await client.post(REVOCATIONS_PATH, json={"subject": "car-1"}, headers=admin_headers)
     assert_401(await client.get(tiles_path(MAP), headers={"Authorization": f"Bearer {other.token}"}))
+    assert_401(await client.get(tiles_path(MAP), headers=bearer("car-1", "write")))  # within the skew allowance
+    time.sleep(0.6)
     fresh = bearer("car-1", "write")  # re-enrolled after the revocation
     assert (await client.get(tiles_path(MAP), headers=fresh)).status_code == 200
     assert [c.writer for c in store.commits(MAP)] == ["car-1"]
