@@ -31,6 +31,7 @@ async def run_fleet(
     on_frame: FrameHook | None = None,
     uploader_options: dict[str, Any] | None = None,
     drain_timeout_s: float = 30.0,
+    transport: httpx.AsyncBaseTransport | None = None,
 ) -> dict[str, Any]:
     """Vehicle ``i`` replays ``scenes[i % len(scenes)]`` as writer ``vehicle-i``; all run concurrently.
 
@@ -38,7 +39,8 @@ async def run_fleet(
     anyway), while fetches, uploads and rebases of all vehicles interleave freely.
     ``token_for(writer)`` gives each vehicle (and the audit) its bearer token.  ``on_frame``,
     ``uploader_options`` and ``drain_timeout_s`` go to every vehicle's replay (tests pace the
-    frames and shorten the flush interval with them).
+    frames and shorten the flush interval with them); ``transport`` replaces httpx's own (tests
+    watch the requests with it).
 
     The audit (``summary["audit"]``, ``audit_ok``) checks each map's log: chains without forks,
     bytes equal to the head commit, no acknowledged write lost, and every observation a vehicle
@@ -47,7 +49,8 @@ async def run_fleet(
     """
     compute_lock = asyncio.Lock()
     limits = httpx.Limits(max_connections=4 * vehicles, max_keepalive_connections=2 * vehicles)
-    async with httpx.AsyncClient(base_url=base_url, timeout=60.0, limits=limits) as http:
+    transport = transport or httpx.AsyncHTTPTransport(limits=limits)
+    async with httpx.AsyncClient(base_url=base_url, timeout=60.0, transport=transport) as http:
 
         async def one(i: int) -> dict[str, Any]:
             options = ReplayOptions(

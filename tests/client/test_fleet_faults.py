@@ -1,8 +1,11 @@
 """A fleet against a server that is SIGKILLed again and again: nothing lost, nothing applied twice.
 
 Eight vehicles replay a small scene at once against a real ``python -m server`` process; a thread
-SIGKILLs it at random moments and restarts it on the same store.  Writes whose answers die with
-the server are settled through the commit log (client/uploader.py).  Afterwards the fleet audit
+SIGKILLs it at random moments and restarts it on the same store.  Each kill comes after a random
+uptime, at the next moment a batch write is in flight plus a random few milliseconds (so that
+kills meet writes, some after their commit and before their answer: the case that used to
+apply observations twice).  Writes whose answers die with the server are settled through the
+commit log (client/uploader.py).  Afterwards the fleet audit
 must find no lost update, no lost or duplicated observation, no fork, and every tile read with
 plain zarr must equal its head commit.
 
@@ -68,19 +71,46 @@ def small_scene(root: Path, frames: int) -> LoadedScene:
     return load_scene(root / "scene.json")
 
 
+class WatchWrites(httpx.AsyncBaseTransport):
+    """httpx's transport, counting the batch writes in flight (read by the chaos thread)."""
+
+    def __init__(self) -> None:
+        self.inner = httpx.AsyncHTTPTransport(limits=httpx.Limits(max_connections=4 * VEHICLES))
+        self.in_flight = 0
+
+    async def handle_async_request(self, request: httpx.Request) -> httpx.Response:
+        if not request.url.path.endswith("tiles:write"):
+            return await self.inner.handle_async_request(request)
+        self.in_flight += 1
+        try:
+            response = await self.inner.handle_async_request(request)
+            await response.aread()  # in flight until the whole answer is here
+            return response
+        finally:
+            self.in_flight -= 1
+
+    async def aclose(self) -> None:
+        await self.inner.aclose()
+
+
 class Chaos(threading.Thread):
     """SIGKILL the server ``kills`` times at random moments, restarting it on the same store after each."""
 
-    def __init__(self, server: LiveServer, kills: int, seed: int) -> None:
+    def __init__(self, server: LiveServer, writes: WatchWrites, kills: int, seed: int) -> None:
         super().__init__(daemon=True)
-        self.server, self.kills, self.rng = server, kills, random.Random(seed)
-        self.done = 0
+        self.server, self.writes, self.kills, self.rng = server, writes, kills, random.Random(seed)
+        self.done = self.mid_write = 0
         self.error: BaseException | None = None
 
     def run(self) -> None:
         try:
             for _ in range(self.kills):
-                time.sleep(self.rng.uniform(0.4, 1.4))  # up this long, then killed wherever it is
+                time.sleep(self.rng.uniform(0.3, 1.0))  # up at least this long
+                deadline = time.monotonic() + 1.0  # then the next write in flight, if one comes soon
+                while not self.writes.in_flight and time.monotonic() < deadline:
+                    time.sleep(0.001)
+                time.sleep(self.rng.uniform(0.0, 0.02))  # somewhere in it: before, during or after its commits
+                self.mid_write += self.writes.in_flight > 0
                 self.server.kill()
                 self.done += 1
                 time.sleep(self.rng.uniform(0.0, 0.3))  # down a little longer than the restart takes
@@ -105,7 +135,8 @@ async def test_fleet_through_repeated_sigkills_loses_nothing_and_applies_nothing
     loaded = small_scene(tmp_path, FRAMES)
     # Authentication is not what this test is about: the server runs without it.
     server = LiveServer(tmp_path / "store", env={"NMP_SERVER_AUTH": "false"}).start()
-    chaos = Chaos(server, KILLS, SEED)
+    writes = WatchWrites()
+    chaos = Chaos(server, writes, KILLS, SEED)
     started = time.perf_counter()
 
     async def pace(frame: int) -> None:
@@ -125,6 +156,7 @@ async def test_fleet_through_repeated_sigkills_loses_nothing_and_applies_nothing
             on_frame=pace,
             uploader_options={"flush_interval_s": 0.3, "max_backoff_s": 1.0},
             drain_timeout_s=90.0,
+            transport=writes,
         )
         elapsed = time.perf_counter() - started
         log = all_commits(server.url, loaded.scene.map_id)
@@ -137,6 +169,7 @@ async def test_fleet_through_repeated_sigkills_loses_nothing_and_applies_nothing
     report = {
         "seed": SEED,
         "kills": chaos.done,
+        "kills_with_a_write_in_flight": chaos.mid_write,
         "seconds": round(elapsed, 1),
         "commits": audit["commits"],
         "tiles": audit["tiles"],
