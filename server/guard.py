@@ -4,7 +4,9 @@ An ASGI middleware just outside FastAPI's exception handlers (and inside the met
 
 * a body larger than its endpoint's limit is refused with 413 before it is read (``Content-Length``)
   or as soon as the stream passes the limit (chunked), whoever reads it (our routes or FastAPI's
-  JSON parser), and the connection is closed rather than drained;
+  JSON parser).  Before answering, the rest of the body is read and dropped for up to
+  ``DRAIN_S`` (a "lingering close": most clients send their whole body before they read, and
+  would see a reset instead of the 413); if it does not end by then, the connection is closed;
 * a body that stops arriving for ``body_timeout_s`` gets 408 instead of holding a task forever;
 * at most ``max_concurrent_uploads`` tile uploads (single PUTs and batch writes) are in flight: the
   next one waits up to ``upload_wait_s`` for a slot *before its body is read*, then gets 503
@@ -40,6 +42,9 @@ from server.settings import ServerSettings
 log = logging.getLogger(__name__)
 
 T = TypeVar("T")
+
+# How long a refused request's unread body is read and dropped before the answer (memory stays flat).
+DRAIN_S = 1.0
 
 _TILE_PUT = re.compile(rf"^{re.escape(API_PREFIX)}/maps/[^/]+/tiles/[^/]+/[^/]+$")
 _BATCH_WRITE = re.compile(rf"^{re.escape(API_PREFIX)}/maps/[^/]+/tiles:write$")
@@ -114,12 +119,12 @@ class _Exchange:
             self.client_gone = True
         elif message["type"] == "http.request":
             self.received += len(message.get("body", b""))
+            self.body_done = not message.get("more_body", False)
             if self.received > self.policy.limit:
                 self.abort = PayloadTooLarge(
                     f"request body exceeds the limit of {self.policy.limit} bytes for this endpoint"
                 )
                 raise _BodyAbort
-            self.body_done = not message.get("more_body", False)
         return message
 
     async def send(self, message: Message) -> None:
@@ -152,14 +157,14 @@ class RequestGuard:
         declared = _declared_length(scope)
         if declared is not None and declared > policy.limit:
             exc = PayloadTooLarge(f"request body of {declared} bytes exceeds the limit of {policy.limit} bytes")
-            await error_response(exc, close=True)(scope, receive, send)
+            await self._refuse(exc, scope, receive, send)
             return
         if policy.upload and not await self._take_upload_slot():
             busy = ServerBusy(
                 f"{self.settings.max_concurrent_uploads} uploads are in flight and none finished within "
                 f"{self.settings.upload_wait_s:g} s: retry later"
             )
-            await error_response(busy, close=True)(scope, receive, send)
+            await self._refuse(busy, scope, receive, send)
             return
         exchange = _Exchange(receive, send, policy, self.settings.body_timeout_s)
         try:
@@ -167,6 +172,12 @@ class RequestGuard:
         finally:
             if policy.upload:
                 self.uploads.release()
+
+    @staticmethod
+    async def _refuse(exc: NmpServerError, scope: Scope, receive: Receive, send: Send, *, read: bool = False) -> None:
+        """Answer ``exc`` to a request whose body was not (all) ``read``: drop the rest first, close if it goes on."""
+        ended = read or await _drain(receive)
+        await error_response(exc, close=not ended)(scope, receive, send)
 
     async def _take_upload_slot(self) -> bool:
         try:
@@ -194,11 +205,27 @@ class RequestGuard:
                 await error_response(internal)(scope, exchange._receive, exchange._send)
                 return
         if exchange.abort is not None and not exchange.started and not exchange.client_gone:
-            # The unread rest of the body would have to be drained: close instead.
-            await error_response(exchange.abort, close=True)(scope, exchange._receive, exchange._send)
+            if isinstance(exchange.abort, RequestTimeout):  # a stalled body will not end: close at once
+                await error_response(exchange.abort, close=True)(scope, exchange._receive, exchange._send)
+            else:
+                await self._refuse(exchange.abort, scope, exchange._receive, exchange._send, read=exchange.body_done)
         elif exchange.client_gone:
             scope[CLIENT_GONE] = True
             log.debug("%s %s: client disconnected", scope["method"], scope["path"])
+
+
+async def _drain(receive: Receive) -> bool:
+    """Read and drop a request's remaining body for at most :data:`DRAIN_S`; True if it ended."""
+    try:
+        async with asyncio.timeout(DRAIN_S):
+            while True:
+                message = await receive()
+                if message["type"] != "http.request":
+                    return False  # the client went away
+                if not message.get("more_body", False):
+                    return True
+    except TimeoutError:
+        return False
 
 
 async def run_write(fn: Callable[[], T], timeout_s: float) -> T:

@@ -25,6 +25,7 @@ from __future__ import annotations
 import http
 import json
 import logging
+import re
 import resource
 import time
 from collections import OrderedDict
@@ -237,6 +238,9 @@ def connection_budget(max_connections: int, open_file_limit: int, worker_threads
     return max(16, min(max_connections, open_file_limit - reserve))
 
 
+_DIGITS = re.compile(r"\d+")
+
+
 class RepeatFilter(logging.Filter):
     """Passes the first record of each message per ``interval_s`` and counts the rest (no log floods)."""
 
@@ -244,7 +248,7 @@ class RepeatFilter(logging.Filter):
         super().__init__()
         self.interval_s = interval_s
         self.max_keys = max_keys
-        self._seen: dict[tuple[str, str], list[float]] = {}  # (logger, template) → [last shown, suppressed]
+        self._seen: dict[tuple[str, str], list[float]] = {}  # (logger, message) → [last shown, suppressed]
 
     def filter(self, record: logging.LogRecord) -> bool:
         decided = getattr(record, "_nmp_repeat", None)
@@ -254,7 +258,8 @@ class RepeatFilter(logging.Filter):
         return passed
 
     def _decide(self, record: logging.LogRecord) -> bool:
-        key = (record.name, str(record.msg))
+        # The message with its numbers masked: one tile after another is a repeat, another error is not.
+        key = (record.name, _DIGITS.sub("#", record.getMessage())[:200])
         now = time.monotonic()
         entry = self._seen.get(key)
         if entry is not None and now - entry[0] < self.interval_s:

@@ -32,7 +32,9 @@ class ServerSettings(BaseSettings):
     max_concurrent_uploads: int = Field(
         16, ge=1, description="tile uploads (PUT, batch write) in flight at once; memory is about 2-3x body per upload"
     )
-    upload_wait_s: float = Field(10.0, ge=0, description="how long an upload waits for a slot before 503 server_busy")
+    upload_wait_s: float = Field(
+        30.0, ge=0, description="how long an upload waits for a slot (its body unread) before 503 server_busy"
+    )
     max_header_bytes: int = Field(16 * 1024, ge=1024, description="largest request line + headers (h11)")
     header_timeout_s: float = Field(
         10.0, gt=0, description="a connection must send a complete request head within this (slowloris), else closed"

@@ -39,6 +39,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
+from time import sleep  # (not `import time`: commit rows have a `time` field)
 
 import numpy as np
 import zarr
@@ -138,6 +139,17 @@ def _storage_failure(exc: BaseException, doing: str) -> StorageError:
     if full:
         return InsufficientStorage(f"{doing}: the store is out of space ({exc}); nothing was stored")
     return StorageUnavailable(f"{doing}: {type(exc).__name__}: {exc}")
+
+
+def _remove_tree(path: Path, tries: int = 5) -> None:
+    """Remove a half-made map folder.  Zarr writes a node's metadata files concurrently: when one
+    fails, the others may still be landing (and recreate their folders), so look again after a moment."""
+    for _ in range(tries):
+        shutil.rmtree(path, ignore_errors=True)
+        sleep(0.05)
+        if not path.exists():
+            return
+    log.warning("could not remove %s after a failed map creation", path)
 
 
 def _fsync(path: Path) -> None:
@@ -331,10 +343,12 @@ class ZarrTileStore(TileStore):
                         (map_id, config.model_dump_json(), datetime.now(UTC).timestamp()),
                     )
             except Exception as exc:
-                # No row ⇒ no map: leave no folder behind either (unless the row might have committed).
-                if fresh and not self._map_row_may_exist(map_id):
-                    shutil.rmtree(map_dir, ignore_errors=True)
-                raise _storage_failure(exc, f"creating map {map_id!r} failed") from exc
+                failure = _storage_failure(exc, f"creating map {map_id!r} failed")
+                # No row ⇒ no map: leave no folder behind either.  A full disk rolls the insert back;
+                # only another failure (an I/O error at COMMIT) needs a look whether the row made it.
+                if fresh and (isinstance(failure, InsufficientStorage) or not self._map_row_may_exist(map_id)):
+                    _remove_tree(map_dir)
+                raise failure from exc
             self._arrays[map_id] = array
             self._configs[map_id] = config  # last: a map is visible to requests once it is complete
             return True

@@ -12,6 +12,7 @@ import asyncio
 import hashlib
 import json
 import logging
+import resource
 import socket
 import struct
 import threading
@@ -23,6 +24,7 @@ from typing import Any
 import httpx
 import pytest
 
+import server.guard
 from contract.api import (
     BATCH_MEDIA_TYPE,
     IDEMPOTENCY_HEADER,
@@ -36,7 +38,10 @@ from contract.api import (
 )
 from contract.geometry import TileKey
 from contract.wire import BATCH_MAGIC, encode_batch
+from server import tile_service
 from server.app import create_app
+from server.errors import InvalidBatch
+from server.protocol import RepeatFilter, connection_budget, raise_open_file_limit
 from server.settings import ServerSettings
 from server.storage import MemoryTileStore, ZarrTileStore
 from server.testing.inprocess import ThreadedServer
@@ -58,6 +63,12 @@ def hostile_settings(**overrides: Any) -> ServerSettings:
         "auth": False,  # these tests are about input, not tokens (a setting only where auth exists)
     }
     return ServerSettings(**{**base, **overrides})
+
+
+@pytest.fixture(autouse=True)
+def short_drain(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Refused bodies are dropped for 1 s before the answer; 0.2 s keeps these tests quick."""
+    monkeypatch.setattr(server.guard, "DRAIN_S", 0.2)
 
 
 @pytest.fixture
@@ -304,16 +315,20 @@ async def test_batch_reads_are_strictly_typed(client: httpx.AsyncClient) -> None
 class Exchange:
     """A raw ASGI request: the messages the app sent, and how much of the body it pulled."""
 
-    def __init__(self, chunks: list[bytes], *, then_block: bool = False, disconnect: bool = False) -> None:
+    def __init__(
+        self, chunks: list[bytes], *, then_block: bool = False, disconnect: bool = False, pace_s: float = 0.0
+    ) -> None:
         self.chunks = list(chunks)
         self.then_block = then_block
         self.disconnect = disconnect
+        self.pace_s = pace_s  # a client on a slow link: one chunk per pace_s
         self.pulled = 0
         self.sent: list[dict] = []
         self.release = asyncio.Event()
 
     async def receive(self) -> dict:
         if self.chunks:
+            await asyncio.sleep(self.pace_s)
             chunk = self.chunks.pop(0)
             self.pulled += len(chunk)
             more = bool(self.chunks) or self.then_block or self.disconnect
@@ -374,24 +389,34 @@ def app(zarr_store: ZarrTileStore) -> Any:
     ],
 )
 async def test_a_declared_oversize_body_is_refused_unread(app: Any, method: str, path: str, limit: int) -> None:
-    """The 100 MB tiles:read of issue 9 took 12.9 s and 1.6 GB: now it is refused on its Content-Length."""
-    exchange = Exchange([b"x" * 65536] * 4)
+    """The 100 MB tiles:read of issue 9 took 12.9 s and 1.6 GB: now it is refused on its Content-Length.
+
+    The body is never buffered: what arrives within the drain time is dropped (so that the client,
+    which sends before it reads, sees the 413); one that keeps coming gets ``Connection: close``.
+    """
     headers = {"content-length": str(100 << 20), "content-type": "application/json"}
-    await app(scope(method, path, headers), exchange.receive, exchange.send)
-    assert exchange.status == 413 and exchange.pulled == 0
-    assert exchange.json["error"] == "payload_too_large" and str(limit) in exchange.json["detail"]
-    assert exchange.headers["connection"] == "close"  # the unread body is not drained
+    endless = Exchange([b"x" * 65536] * 4, then_block=True)
+    start = time.monotonic()
+    await app(scope(method, path, headers), endless.receive, endless.send)
+    assert endless.status == 413 and endless.json["error"] == "payload_too_large"
+    assert str(limit) in endless.json["detail"] and endless.headers["connection"] == "close"
+    assert time.monotonic() - start < 3
+    short = Exchange([b"x" * 65536] * 4)  # a client whose (lying) body ends: the connection stays
+    await app(scope(method, path, headers), short.receive, short.send)
+    assert short.status == 413 and "connection" not in short.headers
 
 
 @pytest.mark.parametrize("path", [batch_read_path(MAP), map_path("new-map"), tile_path(MAP, KEY)])
 async def test_a_streamed_oversize_body_is_cut_at_the_limit(app: Any, zarr_store: ZarrTileStore, path: str) -> None:
     before = snapshot(zarr_store)
-    exchange = Exchange([b"[" * 8192] * 1000)  # 8 MB without Content-Length (chunked)
+    exchange = Exchange([b"[" * 8192] * 1000, pace_s=0.002)  # 8 MB without Content-Length (chunked), slowly
     method = "POST" if path.endswith(":read") else "PUT"
     media = TILE_MEDIA_TYPE if "/tiles/" in path else "application/json"
+    start = time.monotonic()
     await app(scope(method, path, {"content-type": media, "if-none-match": "*"}), exchange.receive, exchange.send)
     assert exchange.status == 413 and exchange.json["error"] == "payload_too_large"
-    assert exchange.pulled <= LIMIT + 8192
+    assert exchange.headers["connection"] == "close"  # still sending after the drain time: cut off
+    assert exchange.pulled < 4 << 20 and time.monotonic() - start < 4  # not read to its end
     assert snapshot(zarr_store) == before
 
 
@@ -423,8 +448,9 @@ async def test_uploads_past_the_cap_get_503_before_their_body_is_read(zarr_store
     await asyncio.sleep(0.05)
     third = Exchange([tile_bytes(1)])
     await app(scope("PUT", tile_path(MAP, TileKey(9, 0)), headers), third.receive, third.send)
-    assert third.status == 503 and third.json["error"] == "server_busy" and third.pulled == 0
-    assert third.headers["retry-after"] == "1"
+    assert third.status == 503 and third.json["error"] == "server_busy"
+    assert third.headers["retry-after"] == "1" and "connection" not in third.headers  # its body was dropped
+    assert zarr_store.head(MAP, TileKey(9, 0)) is None
     for e in stalled:
         e.release.set()
     await asyncio.gather(*tasks)
@@ -628,6 +654,27 @@ def test_with_every_connection_busy_a_new_one_gets_503() -> None:
         finally:
             for s in busy:
                 s.close()
+
+
+def test_repeated_log_lines_are_collapsed() -> None:
+    records = [logging.LogRecord("uvicorn.error", logging.ERROR, __file__, 1, "accept failed: %s", ("EMFILE",), None)]
+    records += [logging.makeLogRecord(vars(records[0])) for _ in range(999)]
+    flt = RepeatFilter(interval_s=60)
+    assert sum(flt.filter(r) for r in records) == 1
+    other = logging.LogRecord("server", logging.WARNING, __file__, 1, "another message", (), None)
+    assert flt.filter(other)
+
+
+def test_connections_leave_descriptors_for_the_store() -> None:
+    assert connection_budget(4096, 20_000, 64) == 4096
+    assert connection_budget(4096, 1024, 64) == 1024 - 256
+    assert connection_budget(4096, 100, 64) == 16  # never below a usable minimum
+    assert raise_open_file_limit() == resource.getrlimit(resource.RLIMIT_NOFILE)[0]
+
+
+def test_a_deeply_nested_batch_header_is_invalid_not_a_recursion_error() -> None:
+    with pytest.raises(InvalidBatch, match="not valid JSON"):
+        tile_service.parse_batch_write(batch_body(b"[" * 100_000), 16)
 
 
 # -- 8. the CLIs ---------------------------------------------------------------------------------------

@@ -173,6 +173,23 @@ async def test_a_chunk_that_cannot_be_written_is_outcome_unknown_then_learned(
     assert [c.etag for c in store.commits(MAP)] == [v1, r.headers["ETag"]]
 
 
+async def test_a_batch_learns_a_pending_outcome_by_its_idempotency_keys(
+    client: httpx.AsyncClient, store: ZarrTileStore, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    v1 = (await put(client, 1, None)).headers["ETag"]
+    item = {"tx": KEY.tx, "ty": KEY.ty, "if_match": v1, "idempotency_key": "batch-k2"}
+    body = encode_batch([item], [tile_bytes(2)])
+    headers = {"Content-Type": BATCH_MEDIA_TYPE}
+    with chunks_full(monkeypatch):
+        r = await client.post(batch_write_path(MAP), content=body, headers=headers)
+        assert r.status_code == 200 and int(r.headers["Retry-After"]) > 0
+        assert r.json()["tiles"][0]["status"] == 503 and r.json()["tiles"][0]["error"].startswith("outcome_unknown")
+    again = await client.post(batch_write_path(MAP), content=body, headers=headers)
+    result = again.json()["tiles"][0]
+    assert result["status"] == 200 and "Retry-After" not in again.headers
+    assert [c.etag for c in store.commits(MAP)] == [v1, result["etag"]]  # applied once
+
+
 async def test_a_failed_fsync_after_the_rename_never_pairs_bytes_with_the_wrong_etag(
     client: httpx.AsyncClient, store: ZarrTileStore, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -315,9 +332,9 @@ def test_disk_full_on_a_tmpfs(tmpfs: Path, tmp_path: Path) -> None:
                     assert "Retry-After" in r.headers
             assert any(s in (503, 507) for s in statuses), statuses
             created = http.put(map_path("another"), json=config)
-            assert created.status_code in (201, 507) and not (
-                created.status_code == 507 and (server.store / "another").exists()
-            )
+            assert created.status_code in (201, 507), created.text
+            left = created.status_code == 507 and (server.store / "another").exists()
+            assert not left, f"{created.text}\n{server.log_tail()}"  # a failed creation leaves no folder
             for k in keys:  # reads keep serving a committed version, with its own ETag
                 r = http.get(tile_path(MAP, k), headers={"Accept-Encoding": "identity"})
                 if r.status_code == 200:
