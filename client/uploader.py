@@ -272,6 +272,10 @@ class Uploader:
     def _acknowledge(self, key: TileKey, seqs: list[int]) -> None:
         """These observations are committed to ``key``: record it, and release what no tile needs any more."""
         self.acknowledged.setdefault(key, []).extend(seqs)
+        self._release(key, seqs)
+
+    def _release(self, key: TileKey, seqs: list[int]) -> None:
+        """``key`` no longer needs these observations; an observation no tile needs is forgotten."""
         for seq in seqs:
             obs = self.observations.get(seq)
             if obs is not None:
@@ -286,11 +290,7 @@ class Uploader:
         self.stats.tiles_committed += 1
 
     def _drop_pending(self, key: TileKey) -> None:
-        for seq in self.cache.drop_pending(key):
-            if (obs := self.observations.get(seq)) is not None:
-                obs.outstanding.discard(key)
-                if not obs.outstanding:
-                    del self.observations[seq]
+        self._release(key, self.cache.drop_pending(key))
 
     async def _settle_unanswered(self, keys: list[TileKey]) -> None:
         """Before rebasing: learn from the commit log which pending observations an unanswered write committed.

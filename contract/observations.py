@@ -30,8 +30,8 @@ __all__ = ["MAX_OBSERVATIONS_TEXT", "RUN_PATTERN", "ObservationIds", "canonical_
 RUN_PATTERN = r"^[A-Za-z0-9._-]{1,64}$"
 MAX_OBSERVATIONS_TEXT = 4096  # characters; a tile's pending observations are a few contiguous runs
 _MAX_SEQ = (1 << 63) - 1
-_RUN = re.compile(RUN_PATTERN)
-_RANGE = re.compile(r"^(\d{1,19})(?:-(\d{1,19}))?$")
+_RUN = re.compile(r"[A-Za-z0-9._-]{1,64}")  # RUN_PATTERN, for fullmatch (``$`` would admit a final newline)
+_RANGE = re.compile(r"([0-9]{1,19})(?:-([0-9]{1,19}))?")  # ASCII digits only: \d admits other scripts' digits
 
 Range = tuple[int, int]  # inclusive (lo, hi)
 
@@ -55,7 +55,7 @@ class ObservationIds:
     ranges: tuple[Range, ...]
 
     def __post_init__(self) -> None:
-        if not _RUN.match(self.run):
+        if not _RUN.fullmatch(self.run):
             raise ValueError(f"observation run must be 1 to 64 of [A-Za-z0-9._-], got {self.run!r}")
         if any(not 0 <= lo <= hi <= _MAX_SEQ for lo, hi in self.ranges):
             raise ValueError(f"observation seqs must be 0 … 2^63-1 with lo <= hi, got {self.ranges!r}")
@@ -75,7 +75,7 @@ class ObservationIds:
             raise ValueError(f"observation ids must look like '<run>:<ranges>', e.g. 'a1b2:1-5,7', got {text!r}")
         ranges = []
         for part in rest.split(","):
-            m = _RANGE.match(part)
+            m = _RANGE.fullmatch(part)
             if m is None:
                 raise ValueError(f"observation range must be N or N-M, got {part!r} in {text!r}")
             lo = int(m.group(1))

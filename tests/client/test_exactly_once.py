@@ -127,19 +127,3 @@ async def test_a_lost_answer_under_another_cars_commit_is_found_and_not_reapplie
     ids = [ObservationIds.parse(c.observations) for c in log]
     assert [list(i) for i in ids] == [[1], [1], [2]] and ids[0].run == ids[2].run != ids[1].run
     assert car_a.uploader.stats.found_in_log == 1
-
-
-async def test_squashed_observations_are_still_named_in_the_commit(service, tiny_model, cameras):
-    """Offline past the queue bound: the squashed frames are in the tile's bytes, so the commit names them."""
-    outage, http = await service()
-    car = await make_vehicle(http, tiny_model, "car-a", max_pending=2)
-    outage.down = True
-    for k in range(5):
-        await car.step(cameras, Pose(5.0 + k, 5.0, 0.0), timestamp=0.5 * k)
-    assert car.uploader.stats.squashed == 3
-    outage.down = False
-    await drain(car)
-    log = await car.client.commits(KEY)
-    assert [c.observations for c in log] == [f"{car.uploader.run}:1-5"]
-    report = await audit_log(car.client, car.client.traffic.acked_etags, [car.uploader.acknowledged_ids()])
-    assert report.acked_observations == 5 and report.ok

@@ -1,13 +1,13 @@
 """A fleet against a server that is SIGKILLed again and again: nothing lost, nothing applied twice.
 
-Eight vehicles replay a small scene at once against a real ``python -m server`` process; a thread
-SIGKILLs it at random moments and restarts it on the same store.  Each kill comes after a random
-uptime, at the next moment a batch write is in flight plus a random few milliseconds (so that
-kills meet writes, some after their commit and before their answer: the case that used to
-apply observations twice).  Writes whose answers die with the server are settled through the
-commit log (client/uploader.py).  Afterwards the fleet audit
-must find no lost update, no lost or duplicated observation, no fork, and every tile read with
-plain zarr must equal its head commit.
+Eight vehicles replay a small scene at once against a real ``python -m server`` process (tokens
+on, one per vehicle); a thread SIGKILLs it at random moments and restarts it on the same store.
+Each kill comes after a random uptime, at the next moment a batch write is in flight plus a
+random 0–80 ms (so that kills meet writes, some after their commit and before their answer: the
+case that used to apply observations twice).  Writes whose answers die with the server are
+settled through the commit log (client/uploader.py).  Afterwards the fleet audit must find no
+lost update, no lost or duplicated observation, no fork, and every tile read with plain zarr
+must equal its head commit.  With the log lookup disabled, 6 of 6 runs here found duplicates.
 
 Sized for CI (2 cores): the tiny untrained model of ``conftest.py`` (10 × 10 BEV cells, C = 8,
 64-cell tiles of 64 KiB), frames paced at about 4 Hz, flushes every ~0.3 s so that kills meet writes.
@@ -37,6 +37,7 @@ from contract.scene import Frame, LoadedScene, Scene, load_scene
 from contract.wire import encode_tile
 from server.storage import read_tile_with_zarr
 from server.testing import LiveServer
+from server.testing.auth import TEST_PUBLIC_KEY, bearer, token
 
 pytestmark = pytest.mark.e2e
 
@@ -109,7 +110,8 @@ class Chaos(threading.Thread):
                 deadline = time.monotonic() + 1.0  # then the next write in flight, if one comes soon
                 while not self.writes.in_flight and time.monotonic() < deadline:
                     time.sleep(0.001)
-                time.sleep(self.rng.uniform(0.0, 0.02))  # somewhere in it: before, during or after its commits
+                # Somewhere in it: before, during or after its commits (a write takes ~10-40 ms here).
+                time.sleep(self.rng.uniform(0.0, 0.08))
                 self.mid_write += self.writes.in_flight > 0
                 self.server.kill()
                 self.done += 1
@@ -121,7 +123,7 @@ class Chaos(threading.Thread):
 
 def all_commits(url: str, map_id: str) -> list:
     out, after = [], 0
-    with httpx.Client(base_url=url, timeout=30.0) as http:
+    with httpx.Client(base_url=url, timeout=30.0, headers=bearer("fault-test", "read")) as http:
         while after is not None:
             page = CommitLog.model_validate_json(http.get(commits_path(map_id), params={"after": after}).content)
             out.extend(page.commits)
@@ -133,8 +135,9 @@ async def test_fleet_through_repeated_sigkills_loses_nothing_and_applies_nothing
     tmp_path: Path, tiny_model: FrozenModel
 ) -> None:
     loaded = small_scene(tmp_path, FRAMES)
-    # Authentication is not what this test is about: the server runs without it.
-    server = LiveServer(tmp_path / "store", env={"NMP_SERVER_AUTH": "false"}).start()
+    # As in production: tokens required, each vehicle's own (the log's writer is its subject).
+    auth = {"NMP_SERVER_AUTH": "true", "NMP_SERVER_AUTH_PUBLIC_KEY": TEST_PUBLIC_KEY.decode()}
+    server = LiveServer(tmp_path / "store", env=auth).start()
     writes = WatchWrites()
     chaos = Chaos(server, writes, KILLS, SEED)
     started = time.perf_counter()
@@ -157,6 +160,7 @@ async def test_fleet_through_repeated_sigkills_loses_nothing_and_applies_nothing
             uploader_options={"flush_interval_s": 0.3, "max_backoff_s": 1.0},
             drain_timeout_s=90.0,
             transport=writes,
+            token_for=lambda writer: token(writer, "write"),
         )
         elapsed = time.perf_counter() - started
         log = all_commits(server.url, loaded.scene.map_id)
@@ -197,6 +201,7 @@ async def test_fleet_through_repeated_sigkills_loses_nothing_and_applies_nothing
     for c in sorted(log, key=lambda c: c.seq):
         heads[TileKey(c.tx, c.ty)] = c.sha256
     assert len(heads) == audit["tiles"] > 0
+    assert {c.writer for c in log} == {f"vehicle-{i:02d}" for i in range(VEHICLES)}
     for key, sha in heads.items():
         tile = read_tile_with_zarr(server.store, loaded.scene.map_id, key)
         assert hashlib.sha256(encode_tile(tile)).hexdigest() == sha, (key, report)

@@ -130,6 +130,9 @@ async def test_upload_queue_is_bounded_while_offline(service, tiny_model, camera
     outage.down = False
     await drain(car)
     np.testing.assert_array_equal(await stored(car.client, TileKey(0, 0)), car.cache.get(TileKey(0, 0)).view)
+    # The squashed frames are in the tile's bytes, so the commit names them too (exactly once).
+    log = await car.client.commits(TileKey(0, 0))
+    assert [c.observations for c in log] == [f"{car.uploader.run}:1-5"]
 
 
 async def test_a_vehicle_started_while_the_service_is_down_creates_the_map_later(service, tiny_model, cameras):

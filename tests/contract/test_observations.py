@@ -13,7 +13,11 @@ def test_parse_and_print_are_canonical():
 
 
 @pytest.mark.parametrize(
-    "bad", ["", "r", "r:", ":1", "r:1-", "r:-1", "r:2-1", "r:1,,2", "r:1 ", "a b:1", "r:99999999999999999999", "r:1.5"]
+    "bad",
+    [
+        *("", "r", "r:", ":1", "r:1-", "r:-1", "r:2-1", "r:1,,2", "r:1 ", "a b:1", "r:99999999999999999999", "r:1.5"),
+        *("r\n:1", "r:1\n", "r:\u0661\u0662", "r:9223372036854775808"),  # newline, Arabic-Indic digits, 2^63
+    ],
 )
 def test_malformed_text_is_refused(bad):
     with pytest.raises(ValueError):
