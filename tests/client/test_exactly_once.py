@@ -6,11 +6,14 @@ batch write *after* the server committed it, as a SIGKILL between commit and res
 
 from __future__ import annotations
 
+import json
+
 import httpx
 import numpy as np
 
 from client.audit import audit_log
 from client.vehicle import Vehicle
+from contract.api import BatchWriteResponse
 from contract.geometry import Pose, TileKey
 from contract.observations import ObservationIds
 
@@ -127,3 +130,44 @@ async def test_a_lost_answer_under_another_cars_commit_is_found_and_not_reapplie
     ids = [ObservationIds.parse(c.observations) for c in log]
     assert [list(i) for i in ids] == [[1], [1], [2]] and ids[0].run == ids[2].run != ids[1].run
     assert car_a.uploader.stats.found_in_log == 1
+
+
+class AnswerOutcomeUnknown(httpx.AsyncBaseTransport):
+    """Forwards everything; the next batch write commits, but its tiles come back 503 ``outcome_unknown``.
+
+    What the server says when a write's intent is durable but it could not confirm the commit.
+    """
+
+    def __init__(self, inner: httpx.AsyncBaseTransport) -> None:
+        self.inner = inner
+        self.armed = False
+
+    async def handle_async_request(self, request: httpx.Request) -> httpx.Response:
+        response = await self.inner.handle_async_request(request)
+        if not (self.armed and request.url.path.endswith("tiles:write")):
+            return response
+        self.armed = False
+        body = BatchWriteResponse.model_validate_json(await response.aread())
+        for r in body.tiles:
+            r.status, r.etag, r.error = 503, None, "outcome_unknown: the write may still commit (test)"
+        return httpx.Response(200, json=json.loads(body.model_dump_json()), headers={"Retry-After": "1"})
+
+
+async def test_a_per_tile_outcome_unknown_is_kept_and_settled_through_the_log(service, tiny_model, cameras):
+    """A 5xx for one tile of a batch is not a refusal: keep the observations, retry, and never apply them twice."""
+    expected = await reference_tile(service, tiny_model, cameras)
+    outage, http = await service()
+    unknown = AnswerOutcomeUnknown(outage.inner)
+    outage.inner = unknown
+    car = await make_vehicle(http, tiny_model, "car-a")
+    await car.step(cameras, POSES[0], timestamp=0.0)
+    unknown.armed = True
+    assert not await car.uploader.flush_once()  # committed, but answered 503 for the tile
+    assert car.uploader.stats.rejected == 0 and car.cache.get(KEY).dirty, "nothing dropped"
+    await car.step(cameras, POSES[1], timestamp=0.5)
+    await drain(car)
+
+    report = await audit_log(car.client, car.client.traffic.acked_etags, [car.uploader.acknowledged_ids()])
+    assert report.duplicated_observations == 0 and report.lost_observations == 0 and report.acked_observations == 2
+    np.testing.assert_allclose(await stored(car.client, KEY), expected, atol=2e-3)
+    assert car.uploader.stats.unanswered == 1 and car.uploader.stats.found_in_log == 1
