@@ -54,7 +54,13 @@ def _cmd_tables(args: argparse.Namespace) -> int:
 
     config = config_from_args(args)
     tables = getattr(args, "table", None)
-    made = run_tables(config, tables, progress=not args.no_progress, command=" ".join(["nmp-train", *args.argv]))
+    made = run_tables(
+        config,
+        tables,
+        progress=not args.no_progress,
+        command=" ".join(["nmp-train", *args.argv]),
+        partial=getattr(args, "partial", False),
+    )
     for table, record in made.items():
         print(f"{table}: {config.results_dir / table / 'results.md'}")
         print("\n".join(record.get("targets", [])))
@@ -94,6 +100,11 @@ def _parser() -> argparse.ArgumentParser:
     p = sub.add_parser("paper", help="make the paper's tables (results/paper/<table>/), skipping current ones")
     add_common_arguments(p)
     p.add_argument("--table", action="append", choices=TABLES, help="only this table (repeatable; default: all)")
+    p.add_argument(
+        "--partial",
+        action="store_true",
+        help="write the tables from the evaluation steps already made (train and evaluate nothing; ship nothing)",
+    )
     p.set_defaults(run=_cmd_tables)
     a = sub.add_parser("all", help="every table of the config: data, both stages, evaluations, checkpoints")
     add_common_arguments(a)

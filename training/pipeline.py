@@ -110,9 +110,11 @@ def _file_digest(path: Path) -> str:
 class Pipeline:
     """One experiment's runs and evaluations, each computed once and cached on disk."""
 
-    def __init__(self, config: ExperimentConfig, *, progress: bool = True) -> None:
+    def __init__(self, config: ExperimentConfig, *, progress: bool = True, partial: bool = False) -> None:
         self.config = config
         self.progress = progress
+        self.partial = partial  # assemble from the steps there are: train and evaluate nothing
+        self.missing: list[str] = []
         self.log = run_logger(f"{config.name}-pipeline", config.out_dir / "pipeline.log")
         self.timings: dict[str, float] = {}
         self.code = code_digest()
@@ -153,8 +155,8 @@ class Pipeline:
 
     def evaluate(
         self, base: BaseModelSpec, preset: str, seed: int, data: DataSpec, levels: list[PoseError], controlled: bool
-    ) -> dict[str, Any]:
-        """Results of ``{stage 1, matched baseline of seed, preset of seed}`` on ``data``.
+    ) -> dict[str, Any] | None:
+        """Results of ``{stage 1, matched baseline of seed, preset of seed}`` on ``data`` (``None``: partial, missing).
 
         A step of its own: ``results_dir/steps/<base>-<preset>-s<seed>-<data>.json`` is keyed by what the
         numbers depend on (the runs' settings, the data, the levels, the code), not by checkpoint files, so a
@@ -186,6 +188,9 @@ class Pipeline:
             old = json.loads(cached.read_text())
             if old.get("digest") == digest:
                 return old["levels"]
+        if self.partial:
+            self.missing.append(cached.stem)
+            return None
         self.data(data)
         self.train_stage1(base)
         paths = (
@@ -243,7 +248,7 @@ class Pipeline:
                 for data in self.datasets:
                     controlled = cfg.eval.controlled_traversals and data is cfg.data and seed == cfg.paper.seeds[0]
                     res = self.evaluate(base, cfg.model.nmp_preset, seed, data, levels, controlled)
-                    for label, r in res.items():
+                    for label, r in (res or {}).items():
                         out.setdefault(data.name, {}).setdefault(base.name, {}).setdefault(label, {})[str(seed)] = r
         return out
 
@@ -258,7 +263,8 @@ class Pipeline:
         for preset in cfg.paper.ablation_presets:
             for data in self.datasets:
                 res = self.evaluate(base, preset, seed, data, [PoseError()], False)
-                out.setdefault(data.name, {})[preset] = res["exact"]
+                if res is not None:
+                    out.setdefault(data.name, {})[preset] = res["exact"]
         return out
 
     def ship(self) -> dict[str, str]:
@@ -286,15 +292,26 @@ class Pipeline:
 
 def _table_done(path: Path, digest: str) -> bool:
     try:
-        return json.loads((path / "results.json").read_text()).get("digest") == digest
+        record = json.loads((path / "results.json").read_text())
+        return record.get("digest") == digest and record.get("complete", True)
     except (OSError, ValueError):
         return False
 
 
 def run_tables(
-    config: ExperimentConfig, tables: list[str] | None = None, *, progress: bool = True, command: str = ""
+    config: ExperimentConfig,
+    tables: list[str] | None = None,
+    *,
+    progress: bool = True,
+    command: str = "",
+    partial: bool = False,
 ) -> dict[str, Any]:
-    """Make each table (default: all) unless ``results_dir/<table>/results.json`` is current; returns them."""
+    """Make each table (default: all) unless ``results_dir/<table>/results.json`` is current; returns them.
+
+    ``partial``: write each table from the evaluation steps that exist (marked ``complete: false``, with
+    the missing steps named), training and evaluating nothing and shipping nothing; a partial table is
+    never taken as current.
+    """
     if config.threads:
         torch.set_num_threads(config.threads)
     tables = list(TABLES) if tables is None else tables
@@ -302,7 +319,7 @@ def run_tables(
     if unknown:
         raise KeyError(f"unknown tables {unknown}; have {list(TABLES)}")
     command = command or " ".join(["nmp-train", *sys.argv[1:]])
-    pipe = Pipeline(config, progress=progress)
+    pipe = Pipeline(config, progress=progress, partial=partial)
     pipe.log.info("experiment %s: %s (tables %s)", config.name, command, tables)
     made: dict[str, Any] = {}
     for table in tables:
@@ -313,8 +330,11 @@ def run_tables(
             made[table] = json.loads((folder / "results.json").read_text())
             continue
         t0 = time.perf_counter()
-        pipe.timings = {}
+        pipe.timings, pipe.missing = {}, []
         data = getattr(pipe, table)()
+        if partial and not data:
+            pipe.log.info("%s: no evaluation step yet; nothing written", table)
+            continue
         record = {
             "table": table,
             "digest": digest,
@@ -327,12 +347,14 @@ def run_tables(
             "threads": torch.get_num_threads(),
             "seconds": round(time.perf_counter() - t0, 1),
             "timings": pipe.timings,
+            "complete": not pipe.missing,
+            "missing_steps": pipe.missing,
             "results": data,
         }
         write_table(table, record, folder, config)
         made[table] = record
         pipe.log.info("%s written to %s in %.0f s", table, folder, record["seconds"])
-        if table == "table1":
+        if table == "table1" and record["complete"]:
             shipped = pipe.ship()
             if shipped:
                 write_model_card(config.ship_dir / "MODEL_CARD.md", config=config, table1=record, shipped=shipped)

@@ -59,7 +59,7 @@ def _seeds(per_seed: dict[str, Any], method: str, metric: str = "miou", group: s
 
 
 def _header(record: dict[str, Any], title: str) -> list[str]:
-    return [
+    lines = [
         f"# {title}",
         "",
         f"Made by `{record['command']}` at commit `{record['commit']}` (config `{record['config']}` digest "
@@ -69,6 +69,14 @@ def _header(record: dict[str, Any], title: str) -> list[str]:
         "prior starting empty, frames replayed in time order.",
         "",
     ]
+    if not record.get("complete", True):
+        missing = ", ".join(f"`{m}`" for m in record["missing_steps"])
+        lines += [
+            f"> **Partial table** (`--partial`): made from the evaluation steps there were; still to run: {missing}. "
+            "Means and deviations below are over the seeds present.",
+            "",
+        ]
+    return lines
 
 
 def _first(results: dict[str, Any]) -> dict[str, Any]:

@@ -168,3 +168,24 @@ def test_committed_steps_are_reused_on_a_fresh_machine(tiny, tmp_path) -> None:
     assert not (fresh / "runs").exists() and not (fresh / "data").exists()
     again = json.loads((fresh / "results" / "table4" / "results.json").read_text())
     assert again["results"] == json.loads((out / "results" / "table4" / "results.json").read_text())["results"]
+
+
+def test_a_partial_table_is_marked_trains_nothing_and_is_not_current(tiny, tmp_path) -> None:
+    config_path, out = tiny
+    fresh = tmp_path / "partial"
+    shutil.copytree(out / "results" / "steps", fresh / "results" / "steps")
+    for step in (fresh / "results" / "steps").glob("*-s1-*.json"):
+        step.unlink()  # the second seed is still to run
+    text = config_path.read_text().replace(f'out_dir = "{out}"', f'out_dir = "{fresh}"')
+    config = fresh / "tiny.toml"
+    config.write_text(text.replace(f'path = "{out / "data"}"', f'path = "{fresh / "data"}"'))
+    argv = ["paper", "--config", str(config), "--table", "table1", "--partial", "--no-progress"]
+    assert nmp_train(argv) == 0
+    record = json.loads((fresh / "results" / "table1" / "results.json").read_text())
+    assert not record["complete"] and sorted(record["missing_steps"]) == [
+        "geometric-nmp-s1-straight",
+        "lss-nmp-s1-straight",
+    ]
+    assert set(record["results"]["straight"]["lss"]["exact"]) == {"0"}
+    assert "Partial table" in (fresh / "results" / "table1" / "results.md").read_text()
+    assert not (fresh / "runs").exists() and not (fresh / "ship").exists()
