@@ -47,9 +47,10 @@ __all__ = ["TABLES", "code_digest", "config_digest", "ensure_data", "run_tables"
 
 TABLES = ("table1", "table4", "table6")
 
-# The sources a table's numbers depend on (report formatting and CLIs are not among them).
+# The sources a table's numbers depend on. Not among them: reporting, the CLIs, and this orchestration (what it
+# passes to the steps — seeds, levels, settings — is in every step's key).
 _CODE = ("contract", "model", "sim", "evaluation", "training")
-_NOT_CODE = {"training/report.py", "training/cli.py", "training/eval_cli.py"}
+_NOT_CODE = {"training/report.py", "training/cli.py", "training/eval_cli.py", "training/pipeline.py"}
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -238,16 +239,25 @@ class Pipeline:
 
     # ---- tables -------------------------------------------------------------------------------------------
 
+    @property
+    def levels(self) -> list[PoseError]:
+        return [PoseError.level(m, d) for m, d in self.config.paper.pose_errors]
+
+    def controlled(self, data: DataSpec, seed: int) -> bool:
+        """The controlled curve: on the main dataset, for the first seed."""
+        cfg = self.config
+        return cfg.eval.controlled_traversals and data is cfg.data and seed == cfg.paper.seeds[0]
+
     def table1(self) -> dict[str, Any]:
         """``{dataset: {base: {level: {seed: results}}}}`` for the config's NMP preset."""
         cfg = self.config
-        levels = [PoseError.level(m, d) for m, d in cfg.paper.pose_errors]
         out: dict[str, Any] = {}
         for seed in cfg.paper.seeds:
             for base in cfg.bases:
                 for data in self.datasets:
-                    controlled = cfg.eval.controlled_traversals and data is cfg.data and seed == cfg.paper.seeds[0]
-                    res = self.evaluate(base, cfg.model.nmp_preset, seed, data, levels, controlled)
+                    res = self.evaluate(
+                        base, cfg.model.nmp_preset, seed, data, self.levels, self.controlled(data, seed)
+                    )
                     for label, r in (res or {}).items():
                         out.setdefault(data.name, {}).setdefault(base.name, {}).setdefault(label, {})[str(seed)] = r
         return out
@@ -262,7 +272,10 @@ class Pipeline:
         out: dict[str, Any] = {}
         for preset in cfg.paper.ablation_presets:
             for data in self.datasets:
-                res = self.evaluate(base, preset, seed, data, [PoseError()], False)
+                if preset == cfg.model.nmp_preset:  # Table 1's own step (one file per base, preset, seed, data)
+                    res = self.evaluate(base, preset, seed, data, self.levels, self.controlled(data, seed))
+                else:
+                    res = self.evaluate(base, preset, seed, data, [PoseError()], False)
                 if res is not None:
                     out.setdefault(data.name, {})[preset] = res["exact"]
         return out

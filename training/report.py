@@ -160,37 +160,40 @@ def _table1(record: dict[str, Any]) -> tuple[str, list[str]]:
     return "\n".join(lines), targets
 
 
-def _plot_table1(record: dict[str, Any], folder: Path) -> list[Path]:
-    written = []
+def _bars(record: dict[str, Any], methods: dict[str, str], title: str, path: Path) -> Path:
+    """mIoU per base model and method at exact poses, one panel per dataset; error bars: std over seeds."""
     datasets = list(record["results"])
-    bases = list(record["results"][datasets[0]])
-    methods = ("base", "baseline", "nmp", "nmp_no_prior")
+    bases = list(dict.fromkeys(b for d in datasets for b in record["results"][d]))
     fig, axes = plt.subplots(1, len(datasets), figsize=(4.2 * len(datasets), 3.8), squeeze=False, sharey=True)
+    width = 0.8 / len(methods)
     for ax, data in zip(axes[0], datasets):
-        width = 0.8 / len(methods)
-        for j, method in enumerate(methods):
-            stats = [mean_std(_seeds(record["results"][data][b]["exact"], method)) for b in bases]
-            ax.bar(
-                [i + j * width for i in range(len(bases))],
-                [m for m, _ in stats],
-                width,
-                yerr=[s for _, s in stats],
-                capsize=3,
-                label=LABEL[method],
-            )
+        for j, (method, label) in enumerate(methods.items()):
+            per_base = record["results"][data]
+            stats = [mean_std(_seeds(per_base[b]["exact"], method)) if b in per_base else (0.0, 0.0) for b in bases]
+            xs = [i + j * width for i in range(len(bases))]
+            ax.bar(xs, [m for m, _ in stats], width, yerr=[s for _, s in stats], capsize=3, label=label)
         ax.set_xticks([i + 0.4 - width / 2 for i in range(len(bases))], bases)
         ax.set_title(data)
         ax.grid(axis="y", alpha=0.3)
     axes[0][0].set_ylabel("mIoU (%)")
     axes[0][0].legend(fontsize=7, loc="lower left")
-    fig.suptitle("Table 1: exact poses (error bars: std over seeds)")
+    fig.suptitle(title)
     fig.tight_layout()
-    written.append(_save(fig, folder / "table1.png"))
+    return _save(fig, path)
+
+
+def _plot_table1(record: dict[str, Any], folder: Path) -> list[Path]:
+    methods = {m: LABEL[m] for m in ("base", "baseline", "nmp", "nmp_no_prior")}
+    written = [_bars(record, methods, "Table 1: exact poses (error bars: std over seeds)", folder / "table1.png")]
+    datasets = list(record["results"])
+    bases = list(dict.fromkeys(b for d in datasets for b in record["results"][d]))
 
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     for k, base in enumerate(bases):
         for data, style in zip(datasets, ("-", "--", ":")):
-            levels = record["results"][data][base]
+            levels = record["results"][data].get(base)
+            if not levels:
+                continue
             xs = [r["pose_error"]["offset_m"] for r in (_first(v) for v in levels.values())]
             ys = [mean_std([r["gain"]["miou"] for r in v.values()])[0] for v in levels.values()]
             ax.plot(xs, ys, style, marker="o", color=f"C{k}", label=f"{base}, {data}")
@@ -204,7 +207,7 @@ def _plot_table1(record: dict[str, Any], folder: Path) -> list[Path]:
     written.append(_save(fig, folder / "table1_pose_error.png"))
 
     main = datasets[0]
-    curves = {b: _first(record["results"][main][b]["exact"]).get("by_prior_traversals") for b in bases}
+    curves = {b: _first(r["exact"]).get("by_prior_traversals") for b in bases if (r := record["results"][main].get(b))}
     if any(curves.values()):
         fig, ax = plt.subplots(figsize=(6.4, 4.0))
         for k, (base, c) in enumerate(curves.items()):
@@ -260,30 +263,8 @@ def _table4(record: dict[str, Any]) -> tuple[str, list[str]]:
 
 
 def _plot_table4(record: dict[str, Any], folder: Path) -> list[Path]:
-    datasets = list(record["results"])
-    bases = list(record["results"][datasets[0]])
-    methods = ("baseline", "nmp_intra", "nmp")
-    fig, axes = plt.subplots(1, len(datasets), figsize=(4.2 * len(datasets), 3.8), squeeze=False, sharey=True)
-    for ax, data in zip(axes[0], datasets):
-        width = 0.8 / len(methods)
-        for j, method in enumerate(methods):
-            stats = [mean_std(_seeds(record["results"][data][b]["exact"], method)) for b in bases]
-            ax.bar(
-                [i + j * width for i in range(len(bases))],
-                [m for m, _ in stats],
-                width,
-                yerr=[s for _, s in stats],
-                capsize=3,
-                label="+NMP inter-trip" if method == "nmp" else LABEL[method],
-            )
-        ax.set_xticks([i + 0.4 - width / 2 for i in range(len(bases))], bases)
-        ax.set_title(data)
-        ax.grid(axis="y", alpha=0.3)
-    axes[0][0].set_ylabel("mIoU (%)")
-    axes[0][0].legend(fontsize=7, loc="lower left")
-    fig.suptitle("Table 4: intra- vs inter-trip")
-    fig.tight_layout()
-    return [_save(fig, folder / "table4.png")]
+    methods = {"baseline": LABEL["baseline"], "nmp_intra": LABEL["nmp_intra"], "nmp": "+NMP inter-trip"}
+    return [_bars(record, methods, "Table 4: intra- vs inter-trip", folder / "table4.png")]
 
 
 # ---- Table 6 ---------------------------------------------------------------------------------------------

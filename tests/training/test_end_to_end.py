@@ -155,17 +155,18 @@ def test_a_run_killed_after_an_epoch_resumes_to_the_same_weights(tiny, tmp_path,
 
 
 def test_committed_steps_are_reused_on_a_fresh_machine(tiny, tmp_path) -> None:
-    """A fresh clone has results/ (committed) but no runs, features or data: assembling a table trains nothing."""
+    """A fresh clone has results/ (committed) but no runs or features: assembling a table trains nothing.
+
+    (The dataset path stays the same: a run's settings name it, as the relative ``out/data/…`` of a clone does.)
+    """
     config_path, out = tiny
     fresh = tmp_path / "fresh"
     shutil.copytree(out / "results", fresh / "results")
     (fresh / "results" / "table4" / "results.json").unlink()  # a table whose steps are all committed
-    text = config_path.read_text().replace(f'out_dir = "{out}"', f'out_dir = "{fresh}"')
-    text = text.replace(f'path = "{out / "data"}"', f'path = "{fresh / "data"}"')
     config = fresh / "tiny.toml"
-    config.write_text(text)
+    config.write_text(config_path.read_text().replace(f'out_dir = "{out}"', f'out_dir = "{fresh}"'))
     assert nmp_train(["paper", "--config", str(config), "--table", "table4", "--no-progress"]) == 0
-    assert not (fresh / "runs").exists() and not (fresh / "data").exists()
+    assert not (fresh / "runs").exists() and not (fresh / "features").exists()
     again = json.loads((fresh / "results" / "table4" / "results.json").read_text())
     assert again["results"] == json.loads((out / "results" / "table4" / "results.json").read_text())["results"]
 
@@ -176,9 +177,8 @@ def test_a_partial_table_is_marked_trains_nothing_and_is_not_current(tiny, tmp_p
     shutil.copytree(out / "results" / "steps", fresh / "results" / "steps")
     for step in (fresh / "results" / "steps").glob("*-s1-*.json"):
         step.unlink()  # the second seed is still to run
-    text = config_path.read_text().replace(f'out_dir = "{out}"', f'out_dir = "{fresh}"')
     config = fresh / "tiny.toml"
-    config.write_text(text.replace(f'path = "{out / "data"}"', f'path = "{fresh / "data"}"'))
+    config.write_text(config_path.read_text().replace(f'out_dir = "{out}"', f'out_dir = "{fresh}"'))
     argv = ["paper", "--config", str(config), "--table", "table1", "--partial", "--no-progress"]
     assert nmp_train(argv) == 0
     record = json.loads((fresh / "results" / "table1" / "results.json").read_text())
