@@ -78,7 +78,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         for name, path in paths.items():
             if not path.is_file():
-                raise FileNotFoundError(f"--{name} {path}: no such checkpoint")
+                hint = "" if getattr(args, name) else " (make paper ships it; or name a checkpoint with this option)"
+                raise FileNotFoundError(f"--{name} {path}: no such checkpoint{hint}")
         models = ModelSet.load(paths["stage1"], paths["baseline"], paths["nmp"])
         dataset = SimDataset(args.data)
         areas = args.areas
