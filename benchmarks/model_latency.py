@@ -1,6 +1,6 @@
 """Per-frame CPU latency of each base model vs base + NMP fusion on the same inputs (acceptance C4).
 
-    .venv/bin/python benchmarks/model_latency.py [--config configs/full.toml] [--iters 20] [--threads N]
+    .venv/bin/python benchmarks/model_latency.py [--config configs/paper.toml] [--iters 20] [--threads N]
 
 The architectures are the ones an experiment config trains and ships (default ``configs/paper.toml``):
 6 cameras at the dataset's image size, the config's BEV, C and fusion sizes; the shipped
