@@ -21,6 +21,7 @@ covers, so an interrupted run continues where it stopped.
 
 from __future__ import annotations
 
+import ast
 import hashlib
 import json
 import shutil
@@ -47,21 +48,51 @@ __all__ = ["TABLES", "code_digest", "config_digest", "ensure_data", "run_tables"
 
 TABLES = ("table1", "table4", "table6")
 
-# The sources a table's numbers depend on. Not among them: reporting, the CLIs, and this orchestration (what it
-# passes to the steps — seeds, levels, settings — is in every step's key).
-_CODE = ("contract", "model", "sim", "evaluation", "training")
+# The sources a table's numbers depend on: these packages, less reporting, the CLIs and this orchestration (what
+# it passes to the steps — seeds, levels, settings — is in every step's key), plus the modules of the shared
+# contract that they import. The contract's REST and wire modules are left out so that service work does not
+# invalidate the committed results.
+_CODE = ("model", "sim", "evaluation", "training")
 _NOT_CODE = {"training/report.py", "training/cli.py", "training/eval_cli.py", "training/pipeline.py"}
 ROOT = Path(__file__).resolve().parent.parent
+
+
+def _imported_contract(paths: list[Path], root: Path) -> set[Path]:
+    """The ``contract`` modules that ``paths`` import (directly; the contract's own imports are followed too)."""
+    found: set[Path] = set()
+    todo = list(paths)
+    while todo:
+        tree = ast.parse(todo.pop().read_text())
+        for node in ast.walk(tree):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]  # a name may be a module
+            for name in names:
+                if name == "contract" or name.startswith("contract."):
+                    module = root / (name.replace(".", "/") + ".py")
+                    module = module if module.exists() else root / name.replace(".", "/") / "__init__.py"
+                    if module.exists() and module not in found:
+                        found.add(module)
+                        todo.append(module)
+    return found | {root / "contract" / "__init__.py"}
+
+
+def digested_sources(root: Path = ROOT) -> list[Path]:
+    """The Python files whose contents :func:`code_digest` covers, sorted."""
+    paths = [
+        path
+        for pkg in _CODE
+        for path in (root / pkg).rglob("*.py")
+        if path.relative_to(root).as_posix() not in _NOT_CODE
+    ]
+    return sorted(set(paths) | _imported_contract(paths, root))
 
 
 def code_digest(root: Path = ROOT) -> str:
     """SHA-256 over the Python sources that produce the numbers (paths and contents, sorted)."""
     h = hashlib.sha256()
-    for pkg in _CODE:
-        for path in sorted((root / pkg).rglob("*.py")):
-            rel = path.relative_to(root).as_posix()
-            if rel not in _NOT_CODE:
-                h.update(rel.encode() + b"\0" + path.read_bytes() + b"\0")
+    for path in digested_sources(root):
+        h.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
     return h.hexdigest()[:16]
 
 

@@ -73,3 +73,33 @@ def test_config_errors_name_the_key(tmp_path: Path) -> None:
         load_config(bad)
     with pytest.raises(ConfigError, match="cannot read"):
         load_config(tmp_path / "missing.toml")
+
+
+def test_code_digest_follows_the_contract_modules_the_numbers_import(tmp_path: Path) -> None:
+    from training.pipeline import code_digest, digested_sources
+
+    def write(rel: str, text: str) -> None:
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text(text)
+
+    write("contract/__init__.py", "")
+    write("contract/geometry.py", "from contract import units\nX = 1\n")
+    write("contract/units.py", "M = 1\n")
+    write("contract/api.py", "ROUTE = '/v1'\n")
+    write("model/net.py", "from contract.geometry import X\n")
+    write("training/cli.py", "import contract.api\n")  # a CLI: not a source of the numbers
+    listed = {p.relative_to(tmp_path).as_posix() for p in digested_sources(tmp_path)}
+    assert listed == {"contract/__init__.py", "contract/geometry.py", "contract/units.py", "model/net.py"}
+    before = code_digest(tmp_path)
+    write("contract/api.py", "ROUTE = '/v2'\n")
+    assert code_digest(tmp_path) == before  # service work leaves the committed results current
+    write("contract/units.py", "M = 2\n")  # imported through geometry
+    assert code_digest(tmp_path) != before
+
+
+def test_the_repository_digest_covers_geometry_but_not_the_rest_contract() -> None:
+    from training.pipeline import digested_sources
+
+    listed = {p.relative_to(REPO).as_posix() for p in digested_sources(REPO)}
+    assert {"contract/geometry.py", "contract/scene.py", "model/nmp.py", "training/evaluate.py"} <= listed
+    assert not listed & {"contract/api.py", "contract/wire.py", "training/pipeline.py"}
