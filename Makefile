@@ -29,10 +29,10 @@ fleet: $(STAMP)
 # Resumable: finished datasets, runs, evaluations and current tables are skipped (commit results/paper as
 # each table lands, and a fresh machine continues from there).
 paper: $(STAMP)
-	$(BIN)/nmp-train paper --config configs/paper.toml
+	$(BIN)/nmp-train paper --config configs/paper.toml --readme README.md
 
 paper-table1 paper-table4 paper-table6: paper-table%: $(STAMP)
-	$(BIN)/nmp-train paper --config configs/paper.toml --table table$*
+	$(BIN)/nmp-train paper --config configs/paper.toml --table table$* --readme README.md
 
 reproduce: paper
 

@@ -64,6 +64,13 @@ def _cmd_tables(args: argparse.Namespace) -> int:
     for table, record in made.items():
         print(f"{table}: {config.results_dir / table / 'results.md'}")
         print("\n".join(record.get("targets", [])))
+    readme = getattr(args, "readme", None)
+    summary = config.results_dir / "summary.md"
+    if readme is not None and summary.exists():
+        from training.report import splice_summary
+
+        readme.write_text(splice_summary(readme.read_text(), summary.read_text()))
+        print(f"{readme}: summary block rewritten from {summary}")
     return 0
 
 
@@ -104,6 +111,11 @@ def _parser() -> argparse.ArgumentParser:
         "--partial",
         action="store_true",
         help="write the tables from the evaluation steps already made (train and evaluate nothing; ship nothing)",
+    )
+    p.add_argument(
+        "--readme",
+        type=Path,
+        help="rewrite the summary block of this file (README.md) from results_dir/summary.md afterwards",
     )
     p.set_defaults(run=_cmd_tables)
     a = sub.add_parser("all", help="every table of the config: data, both stages, evaluations, checkpoints")

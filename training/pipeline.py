@@ -39,12 +39,12 @@ from training.config import BaseModelSpec, DataSpec, ExperimentConfig
 from training.data import SimDataset
 from training.evaluate import ModelSet, evaluate_models
 from training.features import FeatureCache
-from training.report import write_model_card, write_table
+from training.report import paper_summary, write_model_card, write_table
 from training.stage1 import stage1_settings, train_stage1
 from training.stage2 import feature_folder, stage2_name, stage2_settings, train_stage2
 from training.state import run_logger
 
-__all__ = ["TABLES", "code_digest", "config_digest", "ensure_data", "run_tables", "table_digest"]
+__all__ = ["TABLES", "code_digest", "config_digest", "ensure_data", "run_tables", "table_digest", "write_summary"]
 
 TABLES = ("table1", "table4", "table6")
 
@@ -403,4 +403,20 @@ def run_tables(
             if shipped:
                 write_model_card(config.ship_dir / "MODEL_CARD.md", config=config, table1=record, shipped=shipped)
                 pipe.log.info("shipped %s", sorted(shipped))
+    write_summary(config.results_dir)
     return made
+
+
+def write_summary(results_dir: Path) -> Path | None:
+    """``results_dir/summary.md`` from the tables there (what the README carries); None before Table 1."""
+    records = {}
+    for table in TABLES:
+        try:
+            records[table] = json.loads((results_dir / table / "results.json").read_text())
+        except (OSError, ValueError):
+            continue
+    if "table1" not in records:
+        return None
+    path = results_dir / "summary.md"
+    path.write_text(paper_summary(records))
+    return path

@@ -20,7 +20,15 @@ from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from contract.scene import CLASSES  # noqa: E402
 
-__all__ = ["LABEL", "evaluation_markdown", "mean_std", "write_model_card", "write_table"]
+__all__ = [
+    "LABEL",
+    "evaluation_markdown",
+    "mean_std",
+    "paper_summary",
+    "splice_summary",
+    "write_model_card",
+    "write_table",
+]
 
 LABEL = {
     "base": "base (stage 1)",
@@ -353,6 +361,60 @@ def write_table(table: str, record: dict[str, Any], folder: Path, config: Any) -
     (folder / "results.json").write_text(json.dumps(record, indent=1, allow_nan=True))
     (folder / "results.md").write_text(markdown)
     return [folder / "results.json", folder / "results.md", *_TABLES[table][1](record, folder)]
+
+
+# ---- the summary the README carries --------------------------------------------------------------------
+
+SUMMARY_BEGIN = "<!-- paper summary: written by `nmp-train paper --readme`, from results/paper; do not edit -->"
+SUMMARY_END = "<!-- end of paper summary -->"
+_DATA_LABEL = {"city0": "test areas", "city1-heldout": "held-out city", "berlin": "Berlin import, real roads"}
+
+
+def paper_summary(records: dict[str, dict[str, Any]]) -> str:
+    """The headline tables (means ± std over seeds, exact poses) and every target line, from the table records."""
+    t1 = records["table1"]
+    seeds = t1["seeds"]
+    lines = [
+        f"Made at commit `{t1['commit'][:12]}` (config `{t1['config']}` digest `{t1['config_digest']}`, code digest "
+        f"`{t1['code_digest']}`); stage-2 seeds {seeds}, mean ± std; exact poses; mIoU (%) on the 0.15 m raster."
+        + ("" if t1.get("complete", True) else " **Partial**: " + ", ".join(t1["missing_steps"]) + " still to run."),
+        "",
+        "| data | base model | base (stage 1) | matched baseline | +NMP | gain | +NMP, no prior | +NMP intra-trip |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for data, per_base in t1["results"].items():
+        for base, levels in per_base.items():
+            per_seed = levels["exact"]
+            cells = [_ms(_seeds(per_seed, m)) for m in ("base", "baseline", "nmp")]
+            cells.append(f"**{_ms([r['gain']['miou'] for r in per_seed.values()])}**")
+            cells += [_ms(_seeds(per_seed, m)) for m in ("nmp_no_prior", "nmp_intra")]
+            lines.append(f"| {_DATA_LABEL.get(data, data)} | {base} | " + " | ".join(cells) + " |")
+    lines += ["", "Targets of issue 8 (means over the seeds):", ""]
+    lines += [*t1.get("targets", []), *records.get("table4", {}).get("targets", [])]
+    t6 = records.get("table6")
+    if t6:
+        datasets = list(t6["results"])
+        lines += [
+            "",
+            f"Fusion ablation (Table 6), {t6['config']} seed {seeds[0]}, same budget each; gain in mIoU over the "
+            "matched baseline:",
+            "",
+            "| fusion | " + " | ".join(_DATA_LABEL.get(d, d) for d in datasets) + " |",
+            "|---|" + "---|" * len(datasets),
+        ]
+        for preset in _first(t6["results"]):
+            cells = [f"{t6['results'][d][preset]['gain']['miou']:+.2f}" for d in datasets if preset in t6["results"][d]]
+            lines.append(f"| {_PRESET.get(preset, preset)} | " + " | ".join(cells) + " |")
+        lines += ["", *t6.get("targets", [])]
+    return "\n".join(lines) + "\n"
+
+
+def splice_summary(text: str, summary: str) -> str:
+    """``text`` (a README) with the block between the summary markers replaced by ``summary``."""
+    begin, end = text.find(SUMMARY_BEGIN), text.find(SUMMARY_END)
+    if begin < 0 or end < begin:
+        raise ValueError(f"no summary block: the file needs the lines {SUMMARY_BEGIN!r} and {SUMMARY_END!r}")
+    return text[: begin + len(SUMMARY_BEGIN)] + "\n" + summary + text[end:]
 
 
 def evaluation_markdown(results: dict[str, dict[str, Any]], title: str) -> str:

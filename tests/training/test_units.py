@@ -103,3 +103,24 @@ def test_the_repository_digest_covers_geometry_but_not_the_rest_contract() -> No
     listed = {p.relative_to(REPO).as_posix() for p in digested_sources(REPO)}
     assert {"contract/geometry.py", "contract/scene.py", "model/nmp.py", "training/evaluate.py"} <= listed
     assert not listed & {"contract/api.py", "contract/wire.py", "training/pipeline.py"}
+
+
+def test_readme_carries_the_summary_of_the_committed_tables(tmp_path: Path) -> None:
+    """README's results block is results/paper/summary.md, which is regenerated from the tables' records."""
+    import shutil
+
+    from training.pipeline import write_summary
+    from training.report import SUMMARY_BEGIN, SUMMARY_END, splice_summary
+
+    results = REPO / "results" / "paper"
+    for table in ("table1", "table4", "table6"):
+        if (results / table / "results.json").exists():
+            (tmp_path / table).mkdir()
+            shutil.copy(results / table / "results.json", tmp_path / table / "results.json")
+    summary = write_summary(tmp_path).read_text()
+    assert summary == (results / "summary.md").read_text()
+    readme = (REPO / "README.md").read_text()
+    assert readme.count(SUMMARY_BEGIN) == 1 and splice_summary(readme, summary) == readme
+    with pytest.raises(ValueError):
+        splice_summary("no markers here", summary)
+    assert SUMMARY_END in readme
