@@ -161,6 +161,11 @@ class BatchWriteItem(BaseModel):
     observations: ObservationText | None = Field(
         None, description="the writer's observations the payload adds, '<run>:<ranges>' (as X-NMP-Observations)"
     )
+    payload: Literal["tile", "delta"] = Field(
+        "tile",
+        description="'tile': the full C×T×T float16 payload; 'delta': the changed cells against the version"
+        " if_match names (or the empty prior with if_none_match '*'), committed as a new full version",
+    )
     length: int = Field(ge=0)
 
 

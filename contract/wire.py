@@ -8,12 +8,28 @@ Batch body (``application/x-nmp-tile-batch``), used for multi-tile reads and wri
 
 The header is ``{"tiles": [ {...item, "length": L}, ... ]}``; payloads follow in the order of the
 items, each exactly ``length`` bytes (``length`` 0 for an item without a payload).
+
+Tile delta (the payload of a batch-write item with ``"payload": "delta"``): the cells of a tile that
+changed against a base version, with their new values::
+
+    b"NMPD" | uint8 format | 3 zero bytes | uint32 LE n | mask | [scale | offset] | values
+
+``mask`` is ``ceil(T·T/8)`` bytes, one bit per cell in row-major order (cell ``(i, j)`` is bit
+``i·T + j``, least significant bit first, as ``np.packbits(bitorder="little")``; padding bits
+zero) and ``n`` is the number of set bits.  ``values`` are ``C × n``, channel-major, the cells in
+mask order.  Format 1 (``DELTA_F16``): float16 LE, lossless.  Format 2 (``DELTA_U8``): uint8 ``q``
+after ``C`` float32 LE ``scale`` and ``C`` float32 LE ``offset`` values; the value is
+``float16(offset[c] + q · scale[c])`` computed in float32, so a reader recovers every value within
+``scale[c] / 2`` plus float16 rounding.  Applying a delta (:func:`apply_delta`) copies the base
+(zeros for the empty prior) and replaces the masked cells: the result is a full tile, and the
+sender computes the very same bytes with the same function.
 """
 
 from __future__ import annotations
 
 import json
 import struct
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -23,6 +39,14 @@ from contract.geometry import GridSpec
 
 __all__ = [
     "BATCH_MAGIC",
+    "DELTA_F16",
+    "DELTA_MAGIC",
+    "DELTA_U8",
+    "TileDelta",
+    "apply_delta",
+    "changed_cells",
+    "decode_delta",
+    "encode_delta",
     "WireError",
     "WireTooLarge",
     "compress",
@@ -34,7 +58,10 @@ __all__ = [
 ]
 
 BATCH_MAGIC = b"NMPB"
+DELTA_MAGIC = b"NMPD"
+DELTA_F16, DELTA_U8 = 1, 2
 _TILE_DTYPE = np.dtype("<f2")
+_DELTA_HEAD = struct.Struct("<4sB3xI")  # magic, format, reserved, n
 
 
 class WireError(ValueError):
@@ -117,3 +144,94 @@ def decompress(data: bytes, max_size: int) -> bytes:
     if len(out) > max_size:
         raise WireTooLarge(f"decompressed body exceeds the limit of {max_size} bytes")
     return out
+
+
+# -- tile deltas -----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TileDelta:
+    """Changed cells of one tile: ``mask`` (T × T bool) and their new values (C × n float16)."""
+
+    mask: np.ndarray
+    values: np.ndarray
+
+    def __post_init__(self) -> None:
+        if self.values.shape[1] != int(self.mask.sum()):
+            raise ValueError("one column of values per changed cell")
+
+
+def changed_cells(tile: np.ndarray, base: np.ndarray | None) -> np.ndarray:
+    """T × T mask of the cells where ``tile`` differs from ``base`` (None: the empty prior) in any channel."""
+    if base is None:
+        return (tile != 0).any(axis=0)
+    return (tile != base).any(axis=0)
+
+
+def encode_delta(tile: np.ndarray, mask: np.ndarray, *, quantise: bool = False) -> bytes:
+    """The delta that sets the ``mask`` cells to their values in ``tile`` (C × T × T); ``quantise``: 8 bits."""
+    mask = np.asarray(mask, dtype=bool)
+    values = np.asarray(tile)[:, mask]  # C × n, cells in row-major order
+    bits = np.packbits(mask.reshape(-1), bitorder="little").tobytes()
+    if not quantise:
+        fmt, body = DELTA_F16, [np.ascontiguousarray(values, dtype=_TILE_DTYPE).tobytes()]
+    else:
+        v = values.astype(np.float32)
+        lo = v.min(axis=1) if v.shape[1] else np.zeros(v.shape[0], np.float32)
+        hi = v.max(axis=1) if v.shape[1] else lo
+        scale = ((hi - lo) / 255.0).astype(np.float32)
+        safe = np.where(scale > 0, scale, np.float32(1.0))
+        q = np.clip(np.rint((v - lo[:, None]) / safe[:, None]), 0, 255).astype(np.uint8)
+        fmt, body = DELTA_U8, [scale.astype("<f4").tobytes(), lo.astype("<f4").tobytes(), q.tobytes()]
+    return b"".join([_DELTA_HEAD.pack(DELTA_MAGIC, fmt, values.shape[1]), bits, *body])
+
+
+def decode_delta(data: bytes, grid: GridSpec) -> TileDelta:
+    """Delta bytes → :class:`TileDelta` (values dequantised), validating every field; :class:`WireError` if not."""
+    c, t = grid.channels, grid.tile_cells
+    if len(data) < _DELTA_HEAD.size or data[:4] != DELTA_MAGIC:
+        raise WireError("a tile delta must start with b'NMPD', a format byte, 3 zero bytes and a uint32 cell count")
+    magic, fmt, n = _DELTA_HEAD.unpack_from(data)
+    if data[5:8] != b"\0\0\0":
+        raise WireError("tile delta: the 3 reserved bytes after the format must be zero")
+    if fmt not in (DELTA_F16, DELTA_U8):
+        raise WireError(f"tile delta: unknown format {fmt} (1: float16 values, 2: uint8 with scale and offset)")
+    mask_len = (t * t + 7) // 8
+    tables = 8 * c if fmt == DELTA_U8 else 0
+    if n > t * t:
+        raise WireError(f"tile delta: {n} changed cells, but a tile has {t * t}")
+    expected = _DELTA_HEAD.size + mask_len + tables + c * n * (2 if fmt == DELTA_F16 else 1)
+    if len(data) != expected:
+        raise WireError(
+            f"tile delta of {n} cells ({c} channels, {t}×{t} cells, format {fmt}) must be exactly {expected} bytes,"
+            f" got {len(data)}"
+        )
+    pos = _DELTA_HEAD.size
+    bits = np.frombuffer(data, np.uint8, mask_len, pos)
+    flat = np.unpackbits(bits, bitorder="little")
+    if flat[t * t :].any():
+        raise WireError("tile delta: the mask's padding bits must be zero")
+    mask = flat[: t * t].astype(bool).reshape(t, t)
+    if int(mask.sum()) != n:
+        raise WireError(f"tile delta: the mask has {int(mask.sum())} cells set but the count says {n}")
+    pos += mask_len
+    if fmt == DELTA_F16:
+        values = np.frombuffer(data, _TILE_DTYPE, c * n, pos).reshape(c, n)
+    else:
+        scale = np.frombuffer(data, "<f4", c, pos)
+        offset = np.frombuffer(data, "<f4", c, pos + 4 * c)
+        if not (np.isfinite(scale).all() and np.isfinite(offset).all()) or (scale < 0).any():
+            raise WireError("tile delta: scale and offset must be finite, and scale >= 0")
+        q = np.frombuffer(data, np.uint8, c * n, pos + tables).reshape(c, n)
+        with np.errstate(over="ignore"):
+            values = (offset[:, None] + q.astype(np.float32) * scale[:, None]).astype(_TILE_DTYPE)
+    if not np.isfinite(values).all():
+        raise WireError(f"tile delta contains {int((~np.isfinite(values)).sum())} NaN/Inf values (or float16 overflow)")
+    return TileDelta(mask, values)
+
+
+def apply_delta(base: np.ndarray | None, delta: TileDelta, grid: GridSpec) -> np.ndarray:
+    """The full tile (C × T × T float16): ``base`` (None: the empty prior) with the delta's cells replaced."""
+    tile = np.zeros(grid.tile_shape, _TILE_DTYPE) if base is None else np.array(base, dtype=_TILE_DTYPE)
+    tile[:, delta.mask] = delta.values
+    return tile

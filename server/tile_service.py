@@ -21,6 +21,7 @@ from contract.api import (
 from contract.geometry import TileKey
 from contract.wire import WireError, compress, decode_batch
 from server.conditional import Preconditions, coded_etag
+from server.delta import materialise
 from server.errors import (
     InsufficientStorage,
     InvalidBatch,
@@ -102,10 +103,17 @@ def write_tile(
     writer: str,
     idempotency_key: str | None,
     observations: str | None = None,
+    delta: bool = False,
 ) -> tuple[TileVersion, bool]:
-    """``store.put`` with its metrics; ``observations`` (``"<run>:<ranges>"``) goes into the commit."""
+    """``store.put`` with its metrics; ``observations`` (``"<run>:<ranges>"``) goes into the commit.
+
+    ``delta``: ``data`` is a tile delta against the version ``if_match`` names (server/delta.py).
+    """
     start = time.perf_counter()
+    wire_bytes = len(data)
     try:
+        if delta:
+            data = materialise(store, map_id, key, data, if_match=if_match, if_none_match=if_none_match)
         version, created = store.put(
             map_id,
             key,
@@ -121,7 +129,7 @@ def write_tile(
         raise
     metrics.write_seconds.observe(time.perf_counter() - start)
     metrics.tile_writes.labels("created" if created else "replaced").inc()
-    metrics.tile_bytes_in.inc(len(data))
+    metrics.tile_bytes_in.inc(wire_bytes)
     return version, created
 
 
@@ -208,6 +216,7 @@ def write_batch(
                 writer=writer,
                 idempotency_key=item.idempotency_key,
                 observations=item.observations,
+                delta=item.payload == "delta",
             )
             results.append(BatchWriteResult(tx=key.tx, ty=key.ty, status=201 if created else 200, etag=version.etag))
         except NmpServerError as exc:
