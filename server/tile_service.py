@@ -19,7 +19,7 @@ from contract.api import (
     MapConfig,
 )
 from contract.geometry import TileKey
-from contract.wire import WireError, compress, decode_batch
+from contract.wire import WireError, decode_batch
 from server.conditional import Preconditions, coded_etag
 from server.delta import materialise
 from server.errors import (
@@ -75,20 +75,38 @@ def read_tile(
     if_none_match: str | None,
     zstd: bool,
 ) -> TileRead:
+    """Preconditions are decided on the head's ETag (metadata) before any chunk is read: a 304 reads none.
+
+    The bytes are the store's own representation (for zstd, the stored chunk as it is); if the tile
+    moved between the check and the read, the conditions are decided again on what was read.
+    """
     conditions = Preconditions.parse(if_match, if_none_match)
-    version = store.get(map_id, key)
     coding = "zstd" if zstd else None
-    if version is None:
+    current = store.head(map_id, key)
+    if (early := _conditional_read(conditions, current, coding, map_id, key)) is not None:
+        return early
+    version = store.read(map_id, key, zstd=zstd)
+    if version is None or version.etag != current:
+        if (late := _conditional_read(conditions, version and version.etag, coding, map_id, key)) is not None:
+            return late
+    assert version is not None
+    return TileRead(200, coded_etag(version.etag, coding), coding, version.data)
+
+
+def _conditional_read(
+    conditions: Preconditions, current: str | None, coding: str | None, map_id: str, key: TileKey
+) -> TileRead | None:
+    """404/412 (raised) or 304 for a read of version ``current``; None: send it (200)."""
+    if current is None:
         if conditions.check_read(None) == 412:
             raise PreconditionFailed(None)
         raise TileNotFound(f"tile {key} of map {map_id!r} was never written: it is the empty prior (all zeros)")
-    etag = coded_etag(version.etag, coding)
-    outcome = conditions.check_read(version.etag)
+    outcome = conditions.check_read(current)
     if outcome == 412:
-        raise PreconditionFailed(etag)
+        raise PreconditionFailed(coded_etag(current, coding))
     if outcome == 304:
-        return TileRead(304, etag, coding)
-    return TileRead(200, etag, coding, compress(version.data) if coding else version.data)
+        return TileRead(304, coded_etag(current, coding), coding)
+    return None
 
 
 def write_tile(
@@ -143,15 +161,19 @@ def read_batch(store: TileStore, map_id: str, request: BatchReadRequest) -> tupl
         key = TileKey(tile.tx, tile.ty)
         try:
             check_tile_key(key)
-            version = store.get(map_id, key)
+            current = store.head(map_id, key)  # a 304 needs no chunk
         except TileOutOfRange:
-            version = None  # cannot exist
-        if version is None:
+            current = None  # cannot exist
+        version = None
+        if current is not None and cond.check_read(current) != 304:
+            version = store.get(map_id, key)
+            current = None if version is None else version.etag
+        if current is None:
             item, payload = BatchReadItem(tx=key.tx, ty=key.ty, status=404), b""
-        elif cond.check_read(version.etag) == 304:
-            item, payload = BatchReadItem(tx=key.tx, ty=key.ty, status=304, etag=version.etag), b""
+        elif version is None or cond.check_read(current) == 304:
+            item, payload = BatchReadItem(tx=key.tx, ty=key.ty, status=304, etag=current), b""
         else:
-            item, payload = BatchReadItem(tx=key.tx, ty=key.ty, status=200, etag=version.etag), version.data
+            item, payload = BatchReadItem(tx=key.tx, ty=key.ty, status=200, etag=current), version.data
         items.append(item.model_dump())
         payloads.append(payload)
     return items, payloads

@@ -29,7 +29,7 @@ import numpy as np
 from contract.api import MAP_ID_PATTERN, Commit, MapConfig, MapInfo
 from contract.geometry import GridSpec, TileKey
 from contract.observations import canonical_observations
-from contract.wire import WireError, decode_tile
+from contract.wire import WireError, compress, decode_tile
 from server.conditional import Preconditions, make_etag
 from server.errors import (
     IdempotencyKeyReused,
@@ -48,7 +48,9 @@ __all__ = [
     "TileRange",
     "TileStore",
     "TileVersion",
+    "WriteRequest",
     "check_map_id",
+    "decide_write",
     "check_tile_key",
     "validate_payload",
 ]
@@ -122,6 +124,55 @@ class PendingWrite:
     idempotency_key: str | None
     time: datetime
     observations: str | None = None  # canonical "<run>:<ranges>": the writer's observations these bytes add
+    staged: str | None = None  # a backend's name for where the new bytes already lie durably (Zarr: a staged file)
+
+
+@dataclass(frozen=True)
+class WriteRequest:
+    """A validated write (payload checked, hashed), not yet decided against the tile's current version."""
+
+    map_id: str
+    key: TileKey
+    data: bytes = field(repr=False)
+    sha256: str
+    conditions: Preconditions
+    writer: str
+    idempotency_key: str | None
+    observations: str | None
+
+
+def decide_write(
+    request: WriteRequest, done: Commit | None, head: HeadRecord | None
+) -> PendingWrite | tuple[TileVersion, bool]:
+    """The locking protocol's decision, in one place for every backend (call it with the tile locked).
+
+    ``done`` is the tile's commit that carried the request's idempotency key (if any), ``head`` the
+    tile's current version.  Returns the replayed outcome of an earlier commit with the same key, or
+    the :class:`PendingWrite` to make durable; raises what the conditions say (412, 428).
+    """
+    if done is not None:
+        if done.sha256 != request.sha256:
+            raise IdempotencyKeyReused(
+                f"Idempotency-Key {request.idempotency_key!r} already committed different bytes to tile "
+                f"{request.key} as {done.etag}; use a new key for a new write",
+                etag=done.etag,
+            )
+        return TileVersion(request.data, done.etag, request.sha256), done.base_etag is None
+    request.conditions.check_write(None if head is None else head.etag)
+    version = 1 if head is None else head.version + 1
+    return PendingWrite(
+        map_id=request.map_id,
+        key=request.key,
+        data=request.data,
+        sha256=request.sha256,
+        version=version,
+        etag=make_etag(version, request.sha256),
+        base_etag=None if head is None else head.etag,
+        writer=request.writer,
+        idempotency_key=request.idempotency_key,
+        time=datetime.now(UTC),
+        observations=request.observations,
+    )
 
 
 def _tile_index(metres: float, tile_size_m: float) -> int:
@@ -285,6 +336,17 @@ class TileStore(ABC):
         ``run`` (how a client that lost a write's answer finds out whether it committed).
         """
 
+    def read(self, map_id: str, key: TileKey, *, zstd: bool) -> TileVersion | None:
+        """The tile's current version as sent on the wire: ``data`` zstd-coded when ``zstd``, else the payload.
+
+        A backend that stores chunks compressed returns them as they are (the stored chunk *is* the
+        zstd representation); this default compresses what :meth:`get` returns.
+        """
+        current = self.get(map_id, key)
+        if current is None or not zstd:
+            return current
+        return TileVersion(compress(current.data), current.etag, current.sha256)
+
     def put(
         self,
         map_id: str,
@@ -322,36 +384,33 @@ class TileStore(ABC):
                 observations = canonical_observations(observations)
             except ValueError as exc:
                 raise InvalidRequest(str(exc)) from None
-        sha = hashlib.sha256(data).hexdigest()
-        with self._tile_locks.hold(map_id, key):
-            if idempotency_key is not None:
-                done = self._commit_by_idempotency_key(map_id, key, idempotency_key)
-                if done is not None:
-                    if done.sha256 != sha:
-                        raise IdempotencyKeyReused(
-                            f"Idempotency-Key {idempotency_key!r} already committed different bytes to tile {key} "
-                            f"as {done.etag}; use a new key for a new write",
-                            etag=done.etag,
-                        )
-                    return TileVersion(data, done.etag, sha), done.base_etag is None
-            head = self._head_record(map_id, key)
-            conditions.check_write(None if head is None else head.etag)
-            version = 1 if head is None else head.version + 1
-            write = PendingWrite(
-                map_id=map_id,
-                key=key,
-                data=bytes(data),
-                sha256=sha,
-                version=version,
-                etag=make_etag(version, sha),
-                base_etag=None if head is None else head.etag,
-                writer=writer,
-                idempotency_key=idempotency_key,
-                time=datetime.now(UTC),
-                observations=observations,
-            )
-            self._apply(write)
-        return TileVersion(write.data, write.etag, sha), head is None
+        request = WriteRequest(
+            map_id=map_id,
+            key=key,
+            data=bytes(data),
+            sha256=hashlib.sha256(data).hexdigest(),
+            conditions=conditions,
+            writer=writer,
+            idempotency_key=idempotency_key,
+            observations=observations,
+        )
+        return self._write(request)
+
+    def _write(self, request: WriteRequest) -> tuple[TileVersion, bool]:
+        """Decide and apply a checked write under the tile's lock (this process's ``threading.Lock``).
+
+        A backend whose writers live in several processes overrides this and decides where they all
+        see it (the Zarr backend: inside one SQLite write transaction), with the same :func:`decide_write`.
+        """
+        with self._tile_locks.hold(request.map_id, request.key):
+            done = None
+            if request.idempotency_key is not None:
+                done = self._commit_by_idempotency_key(request.map_id, request.key, request.idempotency_key)
+            decided = decide_write(request, done, None if done else self._head_record(request.map_id, request.key))
+            if isinstance(decided, PendingWrite):
+                self._apply(decided)
+                return TileVersion(decided.data, decided.etag, decided.sha256), decided.base_etag is None
+            return decided
 
     # -- backend primitives, called with the tile's lock held ----------------------------------
 

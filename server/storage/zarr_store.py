@@ -12,48 +12,61 @@ Tile ``(tx, ty)`` is chunk ``(0, ty + OFFSET, tx + OFFSET)`` with ``OFFSET`` = `
 (stored as ``tile_origin_offset`` in the array attributes), because Zarr indices start at 0 and
 tile coordinates may be negative.  A missing chunk reads as the fill value: the empty prior.
 
-A write, under the tile's lock (crash-safety argument in docs/storage.md):
+<store>/nmp-pending/<map>.<tx>.<ty>.<id>  chunk files staged by writes, renamed over their chunk
 
-1. check the conditions against the head row in SQLite (done by :meth:`TileStore.put`);
-2. durably insert an *intent* row carrying the payload;
-3. write the chunk through zarr (``LocalStore``: temp file + rename) and fsync it and its folders;
-4. in one SQLite transaction append the commit, move the head, delete the intent, keep the bytes
-   in ``versions`` (the newest ``history_versions + 1`` per tile: what quarantine can restore); then ack.
+A write (crash-safety argument in docs/storage.md):
 
-Opening the store rolls every intent forward (rewrites its chunk from the stored payload and
-commits it) and deletes orphan ``*.partial`` files, before any request is served.
+1. stage: zstd-encode the payload exactly as zarr would, write it to a new file in ``nmp-pending/``
+   and fsync it (in the writer's own thread, in parallel with other writers);
+2. group commit: one thread takes every write staged meanwhile, fsyncs ``nmp-pending/`` once, and
+   in one SQLite transaction decides each write against its head row (the locking protocol of
+   :func:`~server.storage.base.decide_write`: the write transaction is the per-tile lock that every
+   worker process sees), appends its commit and moves the head to the new version, naming the
+   staged file as its ``source``; one COMMIT (one fsync) makes the whole group durable;
+3. publish: rename each staged file over its chunk (then ack).  A reader of a head whose source
+   still exists reads that file; a write that supersedes a head first publishes the head's source
+   if it still lies staged, so a chunk is only ever replaced by the bytes of its newest head.
+
+When staging or the group commit fails (disk full, I/O error), the write falls back to the intent
+protocol: an ``intents`` row carrying the payload, rolled forward (staged, committed, published)
+when the store can, by any worker.  Opening the store publishes every head's staged source that is
+still there, deletes orphans (staged files no head names, ``*.partial``) and rolls intents forward.
 """
 
 from __future__ import annotations
 
 import errno
 import fcntl
-import hashlib
 import logging
 import os
 import shutil
 import sqlite3
 import threading
-from collections.abc import Iterator
+import uuid
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from time import sleep  # (not `import time`: commit rows have a `time` field)
 
+import numcodecs.zstd
 import numpy as np
 import zarr
+import zarr.storage._local as zarr_local
+import zstandard
 from zarr.codecs import ZstdCodec
+from zarr.core.buffer import default_buffer_prototype
 from zarr.storage import LocalStore
 
 from contract.api import Commit, MapConfig, MapInfo
 from contract.geometry import TileKey
-from contract.wire import encode_tile
 from server.errors import (
     InsufficientStorage,
     MapConfigConflict,
     NmpServerError,
     OutcomeUnknown,
+    PreconditionFailed,
     StorageError,
     StorageUnavailable,
 )
@@ -65,13 +78,16 @@ from server.storage.base import (
     TileRange,
     TileStore,
     TileVersion,
+    WriteRequest,
     check_map_id,
-    validate_payload,
+    decide_write,
 )
 
 log = logging.getLogger(__name__)
 
 META_FILENAME = "nmp-meta.sqlite3"
+PENDING_DIR = "nmp-pending"
+MAPS_LOCK = "nmp-maps.lock"
 ARRAY_NAME = "prior"
 LAYOUT = "nmp-prior-v1"
 OFFSET = TILE_COORD_LIMIT
@@ -111,12 +127,18 @@ CREATE TABLE IF NOT EXISTS versions (
     version INTEGER NOT NULL, etag TEXT NOT NULL, sha256 TEXT NOT NULL, payload BLOB NOT NULL
 );
 CREATE UNIQUE INDEX IF NOT EXISTS versions_by_tile ON versions (map_id, tx, ty, version);
+CREATE INDEX IF NOT EXISTS intents_by_tile ON intents (map_id, tx, ty);
 """
 # 1: the first schema.  2: commits and intents record the writer's observation ids ("<run>:<ranges>").
-_SCHEMA_VERSION = 2
+# 3: heads name the staged file their bytes were written to (``source``; NULL: the chunk holds them).
+_SCHEMA_VERSION = 3
 # Columns newer than a store's tables: CREATE TABLE IF NOT EXISTS leaves an existing table as it
 # is, so opening an older store adds them (NULL in old rows: "the write named no observations").
-_ADDED_COLUMNS = (("commits", "observations", "TEXT"), ("intents", "observations", "TEXT"))
+_ADDED_COLUMNS = (
+    ("commits", "observations", "TEXT"),
+    ("intents", "observations", "TEXT"),
+    ("heads", "source", "TEXT"),
+)
 _COMMIT_COLUMNS = "seq, map_id, tx, ty, base_etag, etag, writer, time, sha256, observations"
 
 
@@ -185,30 +207,127 @@ def _commit_from_row(row: tuple) -> Commit:
     )
 
 
-class ZarrTileStore(TileStore):
-    """Zarr v3 on local disk + SQLite metadata.  Opening it recovers from any crash; one process per store."""
+@dataclass(frozen=True)
+class _Head:
+    """A tile's head row: its current version and, once written by a staged write, the staged file's name."""
 
-    def __init__(self, root: str | Path, *, zstd_level: int = 3, history_versions: int = 8) -> None:
+    version: int
+    etag: str
+    sha256: str
+    source: str | None
+
+    @property
+    def record(self) -> HeadRecord:
+        return HeadRecord(self.version, self.etag, self.sha256)
+
+
+def _staged_name(map_id: str, key: TileKey) -> str:
+    return f"{map_id}.{key.tx}.{key.ty}.{uuid.uuid4().hex}"
+
+
+def _staged_tile(name: str) -> tuple[str, TileKey] | None:
+    """The map and tile a staged file's name belongs to (map ids may contain dots: split from the right)."""
+    parts = name.rsplit(".", 3)
+    if len(parts) != 4:
+        return None
+    map_id, tx, ty, _ = parts
+    try:
+        return map_id, TileKey(int(tx), int(ty))
+    except ValueError:
+        return None
+
+
+class _FallBack(Exception):
+    """A staged write that the group commit could not make durable: it goes the intent way instead."""
+
+
+@dataclass(eq=False)
+class _Staged:
+    """One write waiting for a group commit, and what became of it."""
+
+    request: WriteRequest
+    name: str
+    outcome: object = None  # PendingWrite (committed), a replayed (TileVersion, created), or an exception
+    published: BaseException | None = None  # why publishing the committed write failed, if it did
+    done: bool = field(default=False)
+
+
+class _GroupCommit:
+    """Writers hand in staged writes; whoever finds no commit running commits everything queued, in one go.
+
+    No thread waits for a timer: a write that arrives at an idle store is committed at once, and
+    the writes that arrive while a commit (its fsync) runs share the next one.
+    """
+
+    def __init__(self, commit: Callable[[list[_Staged]], None]) -> None:
+        self._commit = commit
+        self._cv = threading.Condition()
+        self._queue: list[_Staged] = []
+        self._busy = False
+
+    def submit(self, entry: _Staged) -> None:
+        with self._cv:
+            self._queue.append(entry)
+            while not entry.done:
+                if self._busy:
+                    self._cv.wait()
+                    continue
+                batch, self._queue = self._queue, []
+                self._busy = True
+                self._cv.release()
+                try:
+                    self._commit(batch)
+                finally:
+                    self._cv.acquire()
+                    self._busy = False
+                    for e in batch:
+                        e.done = True
+                    self._cv.notify_all()
+
+
+class ZarrTileStore(TileStore):
+    """Zarr v3 on local disk + SQLite metadata.  Opening it recovers from any crash.
+
+    One server per store: opening takes an exclusive ``flock`` on the store folder.  The worker
+    processes of one server (``nmp-server --workers N``) open it with ``worker=True``: their parent
+    holds the lock and has recovered the store; the workers decide every write in SQLite, where
+    they all see it.
+    """
+
+    def __init__(
+        self, root: str | Path, *, zstd_level: int = 3, history_versions: int = 8, worker: bool = False
+    ) -> None:
         super().__init__(history_versions=history_versions)
         self.root = Path(root).resolve()
         self.root.mkdir(parents=True, exist_ok=True)
         self._zstd_level = zstd_level
-        self._lock_fd = self._lock_store_dir()
+        self._worker = worker
+        self._lock_fd = -1 if worker else self._lock_store_dir()
         self._db_lock = threading.Lock()
         self._maps_lock = threading.Lock()
         self._configs: dict[str, MapConfig] = {}
         self._arrays: dict[str, zarr.Array] = {}
+        self._codecs: dict[str, numcodecs.zstd.Zstd] = {}
         self._unsettled: dict[tuple[str, TileKey], int] = {}  # intents whose apply failed at runtime
         self._unsettled_keys: dict[tuple[str, TileKey], str | None] = {}  # their idempotency keys
+        self._settle_lock = threading.RLock()
         self._db: sqlite3.Connection | None = None
+        self._readers = threading.local()  # one read-only connection per thread: reads never wait for a COMMIT
+        self._reader_list: list[sqlite3.Connection] = []
+        self._group = _GroupCommit(self._commit_group)
+        self._pending = self.root / PENDING_DIR
+        self.recovery = RecoveryReport()
         try:
             self._zstore = LocalStore(self.root)
             self._root_group = self._open_root_group()
             self._db = self._open_db()
+            if not self._pending.is_dir():
+                self._pending.mkdir(exist_ok=True)
+                _fsync(self.root)
             for map_id, config_json in self._query("SELECT map_id, config FROM maps"):
-                self._configs[map_id] = MapConfig.model_validate_json(config_json)
-                self._arrays[map_id] = self._open_array(map_id)
-            self.recovery = self._recover()
+                self._load_map(map_id, config_json)
+            if not worker:
+                self.recovery = self._recover()
         except BaseException:
             self.close()
             raise
@@ -271,6 +390,9 @@ class ZarrTileStore(TileStore):
             if self._db is not None:
                 self._db.close()
                 self._db = None
+            for reader in self._reader_list:
+                reader.close()
+            self._reader_list.clear()
         self._release_lock()
 
     # -- SQLite helpers ------------------------------------------------------------------------
@@ -286,6 +408,25 @@ class ZarrTileStore(TileStore):
                 return self._connection().execute(sql, args).fetchall()
             except sqlite3.Error as exc:
                 raise _storage_failure(exc, "metadata query failed") from exc
+
+    def _read(self, sql: str, args: tuple = ()) -> list[tuple]:
+        """A query on this thread's read-only connection (WAL: it sees the last COMMIT, never waits for one)."""
+        db = getattr(self._readers, "db", None)
+        if db is None:
+            if self._db is None:
+                raise StorageError(f"store {self.root} is closed")
+            try:
+                db = sqlite3.connect(self.root / META_FILENAME, isolation_level=None, check_same_thread=False)
+                db.execute("PRAGMA query_only=1")
+            except sqlite3.Error as exc:
+                raise _storage_failure(exc, "opening a metadata connection failed") from exc
+            self._readers.db = db
+            with self._db_lock:
+                self._reader_list.append(db)
+        try:
+            return db.execute(sql, args).fetchall()
+        except sqlite3.Error as exc:
+            raise _storage_failure(exc, "metadata query failed") from exc
 
     @contextmanager
     def _transaction(self) -> Iterator[sqlite3.Connection]:
@@ -323,10 +464,28 @@ class ZarrTileStore(TileStore):
         # A written all-zero tile still gets a chunk: "stored" must mean "has a chunk" for readers too.
         return array.with_config({"write_empty_chunks": True})
 
+    def _load_map(self, map_id: str, config_json: str) -> None:
+        array = self._open_array(map_id)
+        (codec,) = array.compressors  # every map is created with one zstd compressor
+        self._codecs[map_id] = numcodecs.zstd.Zstd(level=codec.level, checksum=codec.checksum)
+        self._arrays[map_id] = array
+        self._configs[map_id] = MapConfig.model_validate_json(config_json)  # last: the map is complete
+
+    @contextmanager
+    def _maps_locked(self) -> Iterator[None]:
+        """Map creation is serialised across the worker processes of a server too (a ``flock`` on a file)."""
+        with self._maps_lock:
+            fd = os.open(self.root / MAPS_LOCK, os.O_RDWR | os.O_CREAT, 0o600)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX)
+                yield
+            finally:
+                os.close(fd)
+
     def create_map(self, map_id: str, config: MapConfig) -> bool:
         check_map_id(map_id)  # never a name of the store's own files (zarr.json, nmp-meta.sqlite3-wal, …)
-        with self._maps_lock:
-            existing = self._configs.get(map_id)
+        with self._maps_locked():
+            existing = self.map_config(map_id)  # another worker may have made it
             if existing is not None:
                 if existing != config:
                     raise MapConfigConflict(
@@ -350,6 +509,7 @@ class ZarrTileStore(TileStore):
                     _remove_tree(map_dir)
                 raise failure from exc
             self._arrays[map_id] = array
+            self._codecs[map_id] = numcodecs.zstd.Zstd(level=self._zstd_level)
             self._configs[map_id] = config  # last: a map is visible to requests once it is complete
             return True
 
@@ -402,76 +562,106 @@ class ZarrTileStore(TileStore):
         return self._open_array(map_id)
 
     def map_config(self, map_id: str) -> MapConfig | None:
-        return self._configs.get(map_id)
+        config = self._configs.get(map_id)
+        if config is None and self._worker:  # made by another worker process since this one opened?
+            rows = self._read("SELECT config FROM maps WHERE map_id = ?", (map_id,))
+            if rows:
+                with self._maps_lock:
+                    if map_id not in self._configs:
+                        self._load_map(map_id, rows[0][0])
+                config = self._configs[map_id]
+        return config
 
     def get_map(self, map_id: str) -> MapInfo | None:
-        config = self._configs.get(map_id)
+        config = self.map_config(map_id)
         if config is None:
             return None
-        ((tiles, nbytes),) = self._query("SELECT count(*), total(nbytes) FROM heads WHERE map_id = ?", (map_id,))
-        ((commits,),) = self._query("SELECT count(*) FROM commits WHERE map_id = ?", (map_id,))
+        ((tiles, nbytes),) = self._read("SELECT count(*), total(nbytes) FROM heads WHERE map_id = ?", (map_id,))
+        ((commits,),) = self._read("SELECT count(*) FROM commits WHERE map_id = ?", (map_id,))
         return MapInfo(map_id=map_id, config=config, tiles=tiles, bytes=int(nbytes), commits=commits)
 
     def map_ids(self) -> list[str]:
+        if self._worker:
+            for (map_id,) in self._read("SELECT map_id FROM maps"):
+                self.map_config(map_id)
         return sorted(self._configs)
 
     # -- tiles: reads --------------------------------------------------------------------------
 
-    def _region(self, map_id: str, key: TileKey) -> tuple[slice, slice, slice]:
-        t = self._configs[map_id].tile_cells
-        i0, j0 = (key.ty + OFFSET) * t, (key.tx + OFFSET) * t
-        return slice(None), slice(i0, i0 + t), slice(j0, j0 + t)
+    def _chunk_path(self, map_id: str, key: TileKey) -> Path:
+        array = self._arrays[map_id]
+        chunk_key = array.metadata.encode_chunk_key((0, key.ty + OFFSET, key.tx + OFFSET))
+        return self.root / self._array_path(map_id) / chunk_key
 
-    def _read_chunk(self, map_id: str, key: TileKey) -> bytes:
-        try:
-            return encode_tile(self._arrays[map_id][self._region(map_id, key)])
-        except Exception as exc:
-            raise _storage_failure(exc, f"reading tile {key} of map {map_id!r} failed") from exc
+    def _head_now(self, map_id: str, key: TileKey) -> _Head | None:
+        rows = self._read(
+            "SELECT version, etag, sha256, source FROM heads WHERE map_id = ? AND ty = ? AND tx = ?",
+            (map_id, key.ty, key.tx),
+        )
+        return _Head(*rows[0]) if rows else None
 
-    def get(self, map_id: str, key: TileKey) -> TileVersion | None:
-        self.require_config(map_id)
-        # Under the tile's lock: between a chunk write and its commit, bytes and head disagree.
-        with self._tile_locks.hold(map_id, key):
-            try:
-                self._settle(map_id, key)
-            except NmpServerError:
-                # A write the store cannot finish yet (disk full): serve the last committed version,
-                # if the chunk still holds it, rather than fail the read.
-                return self._last_committed(map_id, key)
-            head = self._head_row(map_id, key)
+    def _read_stored(self, map_id: str, key: TileKey) -> tuple[_Head, bytes] | None:
+        """The head row and the stored (zstd) chunk bytes of its version; no lock, any worker process.
+
+        A head's bytes are in its staged file until it is published, then in the chunk, and a chunk
+        is only replaced after a newer head committed: so chunk bytes read between two equal
+        readings of the head are that head's.
+        """
+        for _ in range(16):
+            head = self._head_now(map_id, key)
             if head is None:
                 return None
-            return TileVersion(self._read_chunk(map_id, key), head.etag, head.sha256)
+            if head.source is not None:
+                try:
+                    return head, (self._pending / head.source).read_bytes()  # immutable while it exists
+                except FileNotFoundError:
+                    pass  # published meanwhile: the chunk has it
+            try:
+                data = self._chunk_path(map_id, key).read_bytes()
+            except FileNotFoundError:
+                data = None
+            except OSError as exc:
+                raise _storage_failure(exc, f"reading tile {key} of map {map_id!r} failed") from exc
+            again = self._head_now(map_id, key)
+            if again is not None and again.version == head.version:
+                if data is None:
+                    raise StorageError(f"tile {key} of map {map_id!r} has a head ({head.etag}) but no chunk")
+                return head, data
+        raise StorageUnavailable(f"tile {key} of map {map_id!r} changed under 16 reads in a row: retry")
 
-    def _last_committed(self, map_id: str, key: TileKey) -> TileVersion | None:
-        """The head version of a tile whose pending intent could not be settled, checked by its hash."""
-        head = self._head_row(map_id, key)
-        if head is None:
-            return None  # only the pending write would create it
-        data = self._read_chunk(map_id, key)
-        if hashlib.sha256(data).hexdigest() == head.sha256:
-            return TileVersion(data, head.etag, head.sha256)
-        # The chunk already holds the pending write's bytes (its commit is what failed): the bytes of
-        # the head version may still be in the history (``versions``).  Not self.version(): it locks.
-        kept = self._query(
-            "SELECT payload FROM versions WHERE map_id = ? AND tx = ? AND ty = ? AND etag = ? AND sha256 = ?",
-            (map_id, key.tx, key.ty, head.etag, head.sha256),
-        )
-        if not kept:
-            raise StorageUnavailable(
-                f"tile {key} of map {map_id!r} has a write that the store cannot complete yet, and its chunk "
-                "no longer holds the last committed version: retry later"
-            )
-        return TileVersion(bytes(kept[0][0]), head.etag, head.sha256)
+    def _decode(self, map_id: str, stored: bytes) -> bytes:
+        nbytes = self._configs[map_id].grid().tile_nbytes
+        try:
+            data = zstandard.ZstdDecompressor().decompress(stored, max_output_size=nbytes)
+        except zstandard.ZstdError as exc:
+            raise StorageError(f"a stored chunk of map {map_id!r} is not valid zstd: {exc}") from exc
+        if len(data) != nbytes:
+            raise StorageError(f"a stored chunk of map {map_id!r} decodes to {len(data)} bytes, not {nbytes}")
+        return data
+
+    def read(self, map_id: str, key: TileKey, *, zstd: bool) -> TileVersion | None:
+        self.require_config(map_id)
+        try:
+            self._settle(map_id, key)
+        except NmpServerError:
+            pass  # a write the store cannot finish yet (disk full): the head version is still served
+        found = self._read_stored(map_id, key)
+        if found is None:
+            return None
+        head, stored = found
+        return TileVersion(stored if zstd else self._decode(map_id, stored), head.etag, head.sha256)
+
+    def get(self, map_id: str, key: TileKey) -> TileVersion | None:
+        return self.read(map_id, key, zstd=False)
 
     def head(self, map_id: str, key: TileKey) -> str | None:
         self.require_config(map_id)
-        rows = self._query("SELECT etag FROM heads WHERE map_id = ? AND ty = ? AND tx = ?", (map_id, key.ty, key.tx))
-        return rows[0][0] if rows else None
+        head = self._head_now(map_id, key)
+        return None if head is None else head.etag
 
     def version(self, map_id: str, key: TileKey, etag: str) -> TileVersion | None:
         self.require_config(map_id)
-        rows = self._query(
+        rows = self._read(
             "SELECT payload, sha256 FROM versions WHERE map_id = ? AND tx = ? AND ty = ? AND etag = ?",
             (map_id, key.tx, key.ty, etag),
         )
@@ -486,7 +676,7 @@ class ZarrTileStore(TileStore):
         if bbox is not None:
             sql += " AND ty BETWEEN ? AND ? AND tx BETWEEN ? AND ?"
             args += (bbox.ty0, bbox.ty1, bbox.tx0, bbox.tx1)
-        rows = self._query(sql + " ORDER BY ty, tx", args)
+        rows = self._read(sql + " ORDER BY ty, tx", args)
         return [TileHead(TileKey(tx, ty), etag, sha, n) for tx, ty, etag, sha, n in rows]
 
     def commits(
@@ -511,15 +701,201 @@ class ZarrTileStore(TileStore):
         if run is not None:  # "<run>:" is a prefix of the canonical text; substr is exact (LIKE ignores case)
             sql += " AND substr(observations, 1, ?) = ?"
             args += (len(run) + 1, f"{run}:")
-        return [_commit_from_row(r) for r in self._query(sql + " ORDER BY seq LIMIT ?", (*args, limit))]
+        return [_commit_from_row(r) for r in self._read(sql + " ORDER BY seq LIMIT ?", (*args, limit))]
 
-    # -- tiles: the write protocol (tile lock held) --------------------------------------------
+    # -- tiles: the write protocol ------------------------------------------------------------
+
+    def _region(self, map_id: str, key: TileKey) -> tuple[slice, slice, slice]:
+        t = self._configs[map_id].tile_cells
+        i0, j0 = (key.ty + OFFSET) * t, (key.tx + OFFSET) * t
+        return slice(None), slice(i0, i0 + t), slice(j0, j0 + t)
+
+    def _stage(self, map_id: str, key: TileKey, data: bytes) -> str:
+        """Write the tile's chunk (exactly the bytes zarr would write) to a new staged file, fsynced; its name."""
+        name = _staged_name(map_id, key)
+        path = self._pending / name
+        chunk = self._codecs[map_id].encode(data)
+        try:
+            zarr_local._put(path, default_buffer_prototype().buffer.from_bytes(chunk))  # temp file + rename
+            _fsync(path)
+        except BaseException:
+            path.unlink(missing_ok=True)
+            raise
+        return name
+
+    def _unstage(self, name: str | None) -> None:
+        if name is not None:
+            (self._pending / name).unlink(missing_ok=True)
+
+    def _publish(self, map_id: str, key: TileKey, name: str) -> None:
+        """Rename a committed head's staged file over its chunk; a file already published is left alone.
+
+        Atomic (readers see the old chunk or the new one), and idempotent: once a staged file is
+        gone nobody can move it again, so an older version can never land over a newer one.
+        """
+        chunk = self._chunk_path(map_id, key)
+        chunk.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            os.rename(self._pending / name, chunk)
+        except FileNotFoundError:
+            pass  # published already (by its writer, the next writer of the tile, or recovery)
+
+    def _head_in(self, db: sqlite3.Connection, map_id: str, key: TileKey) -> _Head | None:
+        row = db.execute(
+            "SELECT version, etag, sha256, source FROM heads WHERE map_id = ? AND ty = ? AND tx = ?",
+            (map_id, key.ty, key.tx),
+        ).fetchone()
+        return None if row is None else _Head(*row)
+
+    def _commit_in(self, db: sqlite3.Connection, write: PendingWrite, head: _Head | None, batch: set[str]) -> None:
+        """Append ``write``'s commit and make it the head (inside the caller's write transaction).
+
+        The head it replaces must be in its chunk first: its staged file, if still there, is
+        published now (unless it is part of this very group, which is not committed yet).
+        """
+        if head is not None and head.source is not None and head.source not in batch:
+            self._publish(write.map_id, write.key, head.source)
+        db.execute(
+            "INSERT INTO commits (map_id, tx, ty, base_etag, etag, writer, time, sha256, idempotency_key,"
+            " observations) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            (
+                write.map_id,
+                write.key.tx,
+                write.key.ty,
+                write.base_etag,
+                write.etag,
+                write.writer,
+                write.time.timestamp(),
+                write.sha256,
+                write.idempotency_key,
+                write.observations,
+            ),
+        )
+        db.execute(
+            "INSERT INTO heads (map_id, tx, ty, version, etag, sha256, nbytes, source) VALUES (?, ?, ?, ?, ?, ?, ?, ?)"
+            " ON CONFLICT (map_id, ty, tx) DO UPDATE SET version = excluded.version, etag = excluded.etag,"
+            " sha256 = excluded.sha256, nbytes = excluded.nbytes, source = excluded.source",
+            (
+                write.map_id,
+                write.key.tx,
+                write.key.ty,
+                write.version,
+                write.etag,
+                write.sha256,
+                len(write.data),
+                write.staged,
+            ),
+        )
+        self._keep_version(db, write)
+
+    def _write(self, request: WriteRequest) -> tuple[TileVersion, bool]:
+        tile = (request.map_id, request.key)
+        if tile in self._unsettled:
+            return self._write_with_intent(request)
+        # Refuse a stale write before staging a megabyte (decided again, for real, in the group commit).
+        done = None
+        if request.idempotency_key is not None:
+            rows = self._read(
+                f"SELECT {_COMMIT_COLUMNS} FROM commits WHERE map_id = ? AND tx = ? AND ty = ? AND idempotency_key = ?",
+                (request.map_id, request.key.tx, request.key.ty, request.idempotency_key),
+            )
+            done = _commit_from_row(rows[0]) if rows else None
+        head = self._head_now(*tile)
+        early = decide_write(request, done, None if head is None else head.record)
+        if not isinstance(early, PendingWrite):
+            return early  # an earlier commit with this idempotency key
+        try:
+            name = self._stage(request.map_id, request.key, request.data)
+        except Exception as exc:
+            log.info("staging tile %s of %r failed, writing it with an intent: %s", request.key, request.map_id, exc)
+            return self._write_with_intent(request)
+        entry = _Staged(request, name)
+        self._group.submit(entry)
+        outcome = entry.outcome
+        if isinstance(outcome, PendingWrite):
+            if entry.published is not None:
+                cause = _storage_failure(entry.published, "publishing the chunk failed").detail
+                raise OutcomeUnknown(
+                    f"tile {request.key} of map {request.map_id!r}: the write was recorded but not completed "
+                    f"({cause}); retry with the same Idempotency-Key to learn the outcome"
+                ) from entry.published
+            return TileVersion(outcome.data, outcome.etag, outcome.sha256), outcome.base_etag is None
+        self._unstage(name)
+        if isinstance(outcome, _FallBack):
+            return self._write_with_intent(request)
+        if isinstance(outcome, BaseException):
+            raise outcome
+        return outcome  # type: ignore[return-value]  # replayed
+
+    def _commit_group(self, batch: list[_Staged]) -> None:
+        """Decide, commit and publish every staged write of ``batch``: one directory fsync, one COMMIT."""
+        names = {e.name for e in batch}
+        try:
+            _fsync(self._pending)  # the staged files' names are durable before a head names them
+            with self._transaction() as db:
+                for e in batch:
+                    e.outcome = self._decide_in(db, e, names)
+        except Exception as exc:  # nothing of the group committed: each write tries the intent way
+            for e in batch:
+                e.outcome = _FallBack(str(exc))
+            return
+        newest: dict[tuple[str, TileKey], _Staged] = {}
+        for e in batch:
+            if isinstance(e.outcome, PendingWrite):
+                newest[(e.request.map_id, e.request.key)] = e
+        for e in batch:
+            if isinstance(e.outcome, PendingWrite) and newest[(e.request.map_id, e.request.key)] is e:
+                try:
+                    self._roll_forward(None, e.outcome)
+                except Exception as exc:
+                    e.published = exc
+            elif isinstance(e.outcome, PendingWrite):
+                self._unstage(e.name)  # superseded within the group: never to be published
+
+    def _decide_in(self, db: sqlite3.Connection, e: _Staged, batch: set[str]) -> object:
+        """One write of a group, decided inside the write transaction: what :class:`_Staged` ``outcome`` says."""
+        r = e.request
+        pending = db.execute(
+            "SELECT 1 FROM intents WHERE map_id = ? AND tx = ? AND ty = ? LIMIT 1", (r.map_id, r.key.tx, r.key.ty)
+        ).fetchone()
+        if pending is not None:
+            return _FallBack("the tile has a write in the intent protocol: settle it first")
+        done = None
+        if r.idempotency_key is not None:
+            row = db.execute(
+                f"SELECT {_COMMIT_COLUMNS} FROM commits WHERE map_id = ? AND tx = ? AND ty = ? AND idempotency_key = ?",
+                (r.map_id, r.key.tx, r.key.ty, r.idempotency_key),
+            ).fetchone()
+            done = None if row is None else _commit_from_row(row)
+        head = self._head_in(db, r.map_id, r.key)
+        try:
+            decided = decide_write(r, done, None if head is None else head.record)
+        except NmpServerError as exc:
+            return exc
+        if not isinstance(decided, PendingWrite):
+            return decided
+        write = replace(decided, staged=e.name)
+        self._commit_in(db, write, head, batch)
+        return write
+
+    # -- tiles: the intent protocol (when staging or the group commit fails) -------------------
+
+    def _write_with_intent(self, request: WriteRequest) -> tuple[TileVersion, bool]:
+        """The base class's decision under this process's tile lock, applied with an intent (:meth:`_apply`)."""
+        tile = (request.map_id, request.key)
+        if tile not in self._unsettled:  # another worker's intent for this tile is settled like our own
+            rows = self._query(
+                "SELECT id, idempotency_key FROM intents WHERE map_id = ? AND tx = ? AND ty = ? ORDER BY id LIMIT 1",
+                (request.map_id, request.key.tx, request.key.ty),
+            )
+            if rows:
+                with self._settle_lock:
+                    self._unsettled.setdefault(tile, rows[0][0])
+                    self._unsettled_keys.setdefault(tile, rows[0][1])
+        return super()._write(request)
 
     def _head_record(self, map_id: str, key: TileKey) -> HeadRecord | None:
         self._settle(map_id, key)
-        return self._head_row(map_id, key)
-
-    def _head_row(self, map_id: str, key: TileKey) -> HeadRecord | None:
         rows = self._query(
             "SELECT version, etag, sha256 FROM heads WHERE map_id = ? AND ty = ? AND tx = ?", (map_id, key.ty, key.tx)
         )
@@ -534,8 +910,18 @@ class ZarrTileStore(TileStore):
         return _commit_from_row(rows[0]) if rows else None
 
     def _apply(self, write: PendingWrite) -> None:
-        # (2) the intent, durable before the chunk is touched.  If this fails (507, 503) nothing is stored.
+        # (2) the intent, durable before anything else.  If this fails (507, 503) nothing is stored.
         with self._transaction() as db:
+            head = self._head_in(db, write.map_id, write.key)
+            current = None if head is None else head.etag
+            if current != write.base_etag:  # another worker process committed since the check
+                raise PreconditionFailed(current)
+            busy = db.execute(
+                "SELECT 1 FROM intents WHERE map_id = ? AND tx = ? AND ty = ? LIMIT 1",
+                (write.map_id, write.key.tx, write.key.ty),
+            ).fetchone()
+            if busy is not None:
+                raise StorageUnavailable(f"tile {write.key} of map {write.map_id!r} has another write pending")
             intent_id = db.execute(
                 "INSERT INTO intents (map_id, tx, ty, version, base_etag, etag, sha256, writer, time,"
                 " idempotency_key, payload, observations) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
@@ -555,7 +941,7 @@ class ZarrTileStore(TileStore):
                 ),
             ).lastrowid
         try:
-            self._roll_forward(intent_id, write)  # (3) and (4)
+            self._roll_forward(intent_id, write)
         except Exception as exc:
             # The intent stays; the next access to this tile (or the next start) rolls it forward.
             # So the write may yet commit: the client must not be told it failed.
@@ -567,41 +953,35 @@ class ZarrTileStore(TileStore):
                 "it commits when the store can: retry with the same Idempotency-Key to learn the outcome"
             ) from exc
 
-    def _roll_forward(self, intent_id: int, write: PendingWrite) -> None:
-        """Steps (3) and (4): idempotent, so recovery can repeat them after a crash at any point."""
-        tile = validate_payload(write.data, self._configs[write.map_id])
-        array = self._arrays[write.map_id]
-        cy, cx = write.key.ty + OFFSET, write.key.tx + OFFSET
-        chunk = self.root / self._array_path(write.map_id) / array.metadata.encode_chunk_key((0, cy, cx))
-        replacing = chunk.exists()
-        array[self._region(write.map_id, write.key)] = tile
-        # The rename changed the chunk's folder; folders further up only changed if they were created.
-        _fsync_up(chunk, chunk.parent if replacing else self.root / write.map_id)
-        with self._transaction() as db:
-            db.execute(
-                "INSERT INTO commits (map_id, tx, ty, base_etag, etag, writer, time, sha256, idempotency_key,"
-                " observations) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                (
-                    write.map_id,
-                    write.key.tx,
-                    write.key.ty,
-                    write.base_etag,
-                    write.etag,
-                    write.writer,
-                    write.time.timestamp(),
-                    write.sha256,
-                    write.idempotency_key,
-                    write.observations,
-                ),
-            )
-            db.execute(
-                "INSERT INTO heads (map_id, tx, ty, version, etag, sha256, nbytes) VALUES (?, ?, ?, ?, ?, ?, ?)"
-                " ON CONFLICT (map_id, ty, tx) DO UPDATE SET"
-                " version = excluded.version, etag = excluded.etag, sha256 = excluded.sha256, nbytes = excluded.nbytes",
-                (write.map_id, write.key.tx, write.key.ty, write.version, write.etag, write.sha256, len(write.data)),
-            )
-            db.execute("DELETE FROM intents WHERE id = ?", (intent_id,))
-            self._keep_version(db, write)
+    def _roll_forward(self, intent_id: int | None, write: PendingWrite) -> None:
+        """Finish a durable write; idempotent, so recovery (or any worker) can repeat it after a failure.
+
+        With an intent (``intent_id``): stage the chunk from the intent's payload and, in one
+        transaction, delete the intent and commit (unless someone else did already).  Then publish.
+        """
+        if intent_id is not None:
+            name = self._stage(write.map_id, write.key, write.data)
+            try:
+                with self._transaction() as db:
+                    if db.execute("DELETE FROM intents WHERE id = ?", (intent_id,)).rowcount == 0:
+                        raise _FallBack("committed by another worker")
+                    head = self._head_in(db, write.map_id, write.key)
+                    if (None if head is None else head.etag) != write.base_etag:
+                        raise StorageError(
+                            f"intent {intent_id} for tile {write.key} of {write.map_id!r} is based on "
+                            f"{write.base_etag}, but the head is {head and head.etag}: the metadata was "
+                            "modified outside the server"
+                        )
+                    write = replace(write, staged=name)
+                    self._commit_in(db, write, head, set())
+            except _FallBack:
+                self._unstage(name)
+                return
+            except BaseException:
+                self._unstage(name)
+                raise
+        if write.staged is not None:
+            self._publish(write.map_id, write.key, write.staged)
 
     def _keep_version(self, db: sqlite3.Connection, write: PendingWrite) -> None:
         """Keep the committed bytes; drop versions more than ``history_versions`` before it (same transaction)."""
@@ -617,14 +997,14 @@ class ZarrTileStore(TileStore):
             (*tile, write.version - self.history_versions),
         )
 
-    def _load_intent(self, intent_id: int) -> PendingWrite:
+    def _load_intent(self, intent_id: int) -> PendingWrite | None:
         rows = self._query(
             "SELECT map_id, tx, ty, version, base_etag, etag, sha256, writer, time, idempotency_key, payload,"
             " observations FROM intents WHERE id = ?",
             (intent_id,),
         )
         if not rows:
-            raise StorageError(f"intent {intent_id} vanished")
+            return None  # committed meanwhile (by another worker)
         map_id, tx, ty, version, base_etag, etag, sha, writer, time, idem, payload, observations = rows[0]
         return PendingWrite(
             map_id=map_id,
@@ -641,41 +1021,58 @@ class ZarrTileStore(TileStore):
         )
 
     def _settle(self, map_id: str, key: TileKey, *, idempotency_key: str | None = None) -> None:
-        """Roll forward the tile's intent whose apply failed earlier, if any (tile lock held).
+        """Roll forward the tile's intent whose apply failed earlier, if any.
 
         Raises 503 ``outcome_unknown`` if it still fails and the caller is the retry of that very write
         (same idempotency key); otherwise 507/503: the caller's own request stored nothing.
         """
-        intent_id = self._unsettled.get((map_id, key))
-        if intent_id is None:
+        tile = (map_id, key)
+        if tile not in self._unsettled:
             return
-        try:
-            self._recover_intent(intent_id)
-        except Exception as exc:
-            if type(exc) is StorageError:
-                raise  # the metadata contradicts itself: not a passing condition
-            failure = _storage_failure(exc, f"tile {key} of map {map_id!r} has a write the store cannot complete")
-            if idempotency_key is not None and self._unsettled_keys.get((map_id, key)) == idempotency_key:
-                raise OutcomeUnknown(f"{failure.detail}: that write is still pending, retry later") from exc
-            raise failure from exc
-        del self._unsettled[(map_id, key)]
-        self._unsettled_keys.pop((map_id, key), None)
+        with self._settle_lock:  # not the tile lock: a write holds that while it settles
+            intent_id = self._unsettled.get(tile)
+            if intent_id is None:
+                return  # settled by another thread meanwhile
+            try:
+                self._recover_intent(intent_id)
+            except Exception as exc:
+                if type(exc) is StorageError:
+                    raise  # the metadata contradicts itself: not a passing condition
+                failure = _storage_failure(exc, f"tile {key} of map {map_id!r} has a write the store cannot complete")
+                if idempotency_key is not None and self._unsettled_keys.get(tile) == idempotency_key:
+                    raise OutcomeUnknown(f"{failure.detail}: that write is still pending, retry later") from exc
+                raise failure from exc
+            self._unsettled.pop(tile, None)
+            self._unsettled_keys.pop(tile, None)
 
     def _recover_intent(self, intent_id: int) -> None:
         write = self._load_intent(intent_id)
-        if write.map_id not in self._configs:
+        if write is None:
+            return
+        if self.map_config(write.map_id) is None:
             raise StorageError(f"intent {intent_id} is for unknown map {write.map_id!r}")
-        rows = self._query(
-            "SELECT etag FROM heads WHERE map_id = ? AND ty = ? AND tx = ?", (write.map_id, write.key.ty, write.key.tx)
-        )
-        current = rows[0][0] if rows else None
+        head = self._head_now(write.map_id, write.key)
+        current = None if head is None else head.etag
         if current != write.base_etag:
-            # Impossible while one process serialises each tile; refuse to guess rather than fork the chain.
+            # Impossible while writes are decided in SQLite; refuse to guess rather than fork the chain.
             raise StorageError(
                 f"intent {intent_id} for tile {write.key} of {write.map_id!r} is based on {write.base_etag}, "
                 f"but the head is {current}: the metadata was modified outside the server"
             )
         self._roll_forward(intent_id, write)
+
+    def _recover_staged(self) -> int:
+        """Publish every head's staged file still there; delete the staged files no head names."""
+        published = 0
+        for path in self._pending.iterdir():
+            tile = _staged_tile(path.name)
+            head = None if tile is None or tile[0] not in self._configs else self._head_now(*tile)
+            if tile is not None and head is not None and head.source == path.name:
+                self._publish(*tile, path.name)
+                published += 1
+            else:
+                path.unlink(missing_ok=True)  # a write that never committed (or was superseded)
+        return published
 
     def _recover(self) -> RecoveryReport:
         # LocalStore's temp files of writes that a kill interrupted; zarr listings would return them.
@@ -685,7 +1082,8 @@ class ZarrTileStore(TileStore):
             if partial.is_file():
                 partial.unlink(missing_ok=True)
                 removed += 1
-        done = pending = 0
+        done = self._recover_staged()
+        pending = 0
         for intent_id, map_id, tx, ty, idem in self._query(
             "SELECT id, map_id, tx, ty, idempotency_key FROM intents ORDER BY id"
         ):
