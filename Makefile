@@ -4,6 +4,8 @@ PYTHON ?= python3.11
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
+# The official nuScenes devkit in its own venv (it pins numpy<2): the round-trip tests load exports with it.
+NUSCENES_STAMP := .venv-nuscenes/.stamp
 
 .PHONY: demo test fleet lint clean paper paper-table1 paper-table4 paper-table6 reproduce reproduce-tiny
 
@@ -19,7 +21,10 @@ demo: $(STAMP)
 	$(BIN)/nmp-client replay examples/straight-road/scene.json --out out/demo/run-2
 	$(BIN)/python -c "import json; [print(r, json.load(open(f'out/demo/{r}/summary.json'))['prior']) for r in ('run-1', 'run-2')]"
 
-test: $(STAMP)
+$(NUSCENES_STAMP): interop/nuscenes/devkit-requirements.txt $(STAMP)
+	$(BIN)/python -m interop.nuscenes.devkit .venv-nuscenes
+
+test: $(STAMP) $(NUSCENES_STAMP)
 	$(BIN)/python -m pytest
 
 fleet: $(STAMP)
