@@ -43,6 +43,17 @@ def percentiles_ms(values: list[float]) -> dict[str, float]:
     return {f"p{q}": round(float(np.percentile(v, q)), 2) for q in (50, 90, 99)} | {"max": round(float(v.max()), 2)}
 
 
+def percentiles_s(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {}
+    v = np.asarray(values)
+    return {f"p{q}": round(float(np.percentile(v, q)), 2) for q in (50, 95)} | {"max": round(float(v.max()), 2)}
+
+
+def per_km(n: int, km: float) -> int | None:
+    return round(n / km) if km > 0 else None
+
+
 def distance_km(loaded: LoadedScene) -> float:
     poses = [f.pose() for f in loaded.scene.frames]
     return sum(math.hypot(b.x - a.x, b.y - a.y) for a, b in zip(poses, poses[1:])) / 1000.0
@@ -112,17 +123,29 @@ async def replay_scene(
         "weights": {"trained": model.trained, "description": model.description},
         "frames": vehicle.stats.frames,
         "km_driven": round(km, 4),
-        "tiles": {"touched": len(touched), "read": traffic.tiles_read, "written": traffic.tiles_written},
+        "tiles": {
+            "touched": len(touched),
+            "read": traffic.tiles_read,
+            "written": traffic.tiles_written,
+            "written_as_delta": traffic.deltas_written,
+        },
+        "upload_policy": asdict(vehicle.uploader.policy),
         "bytes": {
             "down": traffic.bytes_down,
             "up": traffic.bytes_up,
-            "per_km_down": round(traffic.bytes_down / km) if km > 0 else None,
-            "per_km_up": round(traffic.bytes_up / km) if km > 0 else None,
+            "per_km_down": per_km(traffic.bytes_down, km),
+            "per_km_up": per_km(traffic.bytes_up, km),
+            "by_kind": {
+                kind: asdict(t) | {"per_km_up": per_km(t.up, km), "per_km_down": per_km(t.down, km)}
+                for kind, t in sorted(traffic.by_kind.items())
+            },
         },
         "requests": traffic.requests,
+        "requests_per_km": per_km(traffic.requests, km),
+        "staleness_s": percentiles_s(up.staleness_s),
         "conflicts": up.conflicts,
         "rebases": up.rebases,
-        "uploads": asdict(up),
+        "uploads": {k: v for k, v in asdict(up).items() if k != "staleness_s"},
         "pending_tiles_at_exit": vehicle.uploader.pending_tiles,
         "all_uploads_committed": drained,
         "prior": {

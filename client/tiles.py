@@ -41,6 +41,17 @@ class TileWrite:
     base_etag: str | None
     idempotency_key: str | None = None
     observations: str | None = None
+    # A tile delta (contract/wire.py) that makes ``tile`` of the ``base_etag`` version: sent instead of ``tile``.
+    delta: bytes | None = None
+
+
+@dataclass
+class KindTraffic:
+    """Body bytes and requests of one kind of request (``read``, ``write``, ``commits``, ``map``, ``audit``)."""
+
+    up: int = 0
+    down: int = 0
+    requests: int = 0
 
 
 @dataclass
@@ -52,8 +63,15 @@ class Traffic:
     requests: int = 0
     tiles_read: int = 0
     tiles_written: int = 0
+    deltas_written: int = 0  # of tiles_written, those sent as a delta
     conflicts: int = 0
     acked_etags: list[str] = field(default_factory=list)
+    by_kind: dict[str, KindTraffic] = field(default_factory=dict)
+
+    def count(self, kind: str, up: int, down: int) -> None:
+        k = self.by_kind.setdefault(kind, KindTraffic())
+        k.up, k.down, k.requests = k.up + up, k.down + down, k.requests + 1
+        self.bytes_up, self.bytes_down, self.requests = self.bytes_up + up, self.bytes_down + down, self.requests + 1
 
 
 def _error_detail(resp: httpx.Response) -> str:
@@ -75,6 +93,7 @@ class TileClient:
         writer: str = "anonymous",
         model_id: str | None = None,
         token: str | None = None,
+        compress_writes: bool = False,
     ) -> None:
         self.http = http
         self.map_id = map_id
@@ -82,10 +101,11 @@ class TileClient:
         self.writer = writer  # what the server records only when it runs without auth; else the token's subject
         self.token = token  # bearer token (nmp-server token issue); None: whatever ``http`` sends
         self.model_id = model_id  # which model's features the layer holds (None: not checked)
+        self.compress_writes = compress_writes  # send batch writes with Content-Encoding: zstd
         self.traffic = Traffic()
         self.outages = 0  # failed requests (connection errors, 5xx), whoever made them
 
-    async def _request(self, method: str, url: str, **kw) -> httpx.Response:
+    async def _request(self, method: str, url: str, *, kind: str, **kw) -> httpx.Response:
         headers = {api.WRITER_HEADER: self.writer, **kw.pop("headers", {})}
         if self.token is not None:
             headers["Authorization"] = f"Bearer {self.token}"
@@ -93,9 +113,10 @@ class TileClient:
             resp = await self.http.request(method, url, headers=headers, **kw)
         except httpx.TransportError as exc:
             self.outages += 1
+            self.traffic.count(kind, len(kw.get("content") or b""), 0)  # sent (perhaps in part), no answer
             raise ServerUnavailable(f"{method} {url}: {exc.__class__.__name__}: {exc}") from exc
-        self.traffic.requests += 1
-        self.traffic.bytes_down += resp.num_bytes_downloaded  # on the wire, before zstd decoding
+        # Bodies on the wire: what was sent (after any zstd), what arrived (before zstd decoding).
+        self.traffic.count(kind, len(kw.get("content") or b""), resp.num_bytes_downloaded)
         if resp.status_code >= 500 or resp.status_code == 429:  # 429: rate-limited, so back off and retry too
             self.outages += 1
             raise ServerUnavailable(f"{method} {url}: HTTP {resp.status_code}: {_error_detail(resp)}")
@@ -108,9 +129,8 @@ class TileClient:
             resolution_m=g.resolution_m, tile_cells=g.tile_cells, channels=g.channels, model=self.model_id
         )
         body = config.model_dump_json().encode()
-        self.traffic.bytes_up += len(body)
         resp = await self._request(
-            "PUT", api.map_path(self.map_id), content=body, headers={"Content-Type": "application/json"}
+            "PUT", api.map_path(self.map_id), kind="map", content=body, headers={"Content-Type": "application/json"}
         )
         if resp.status_code == 409:
             raise MapConfigMismatch(
@@ -123,7 +143,7 @@ class TileClient:
         return await self.map_info()
 
     async def map_info(self) -> api.MapInfo:
-        resp = await self._request("GET", api.map_path(self.map_id))
+        resp = await self._request("GET", api.map_path(self.map_id), kind="map")
         if resp.status_code != 200:
             raise RequestRejected(resp.status_code, _error_detail(resp))
         return api.MapInfo.model_validate_json(resp.content)
@@ -139,9 +159,12 @@ class TileClient:
             tiles=[api.BatchReadTile(tx=k.tx, ty=k.ty, if_none_match=known.get(k)) for k in keys]
         )
         body = req.model_dump_json().encode()
-        self.traffic.bytes_up += len(body)
         resp = await self._request(
-            "POST", api.batch_read_path(self.map_id), content=body, headers={"Content-Type": "application/json"}
+            "POST",
+            api.batch_read_path(self.map_id),
+            kind="read",
+            content=body,
+            headers={"Content-Type": "application/json"},
         )
         if resp.status_code != 200:
             raise RequestRejected(resp.status_code, _error_detail(resp))
@@ -172,22 +195,27 @@ class TileClient:
                 if_none_match=None if w.base_etag is not None else "*",
                 idempotency_key=w.idempotency_key,
                 observations=w.observations,
+                payload="tile" if w.delta is None else "delta",
                 length=0,
             ).model_dump(exclude={"length"})
             items.append(item)
-            payloads.append(wire.encode_tile(w.tile))
+            payloads.append(wire.encode_tile(w.tile) if w.delta is None else w.delta)
         body = wire.encode_batch(items, payloads)
-        self.traffic.bytes_up += len(body)
+        headers = {"Content-Type": api.BATCH_MEDIA_TYPE}
+        if self.compress_writes:
+            body, headers["Content-Encoding"] = wire.compress(body), "zstd"
         resp = await self._request(
-            "POST", api.batch_write_path(self.map_id), content=body, headers={"Content-Type": api.BATCH_MEDIA_TYPE}
+            "POST", api.batch_write_path(self.map_id), kind="write", content=body, headers=headers
         )
         if resp.status_code != 200:
             raise RequestRejected(resp.status_code, _error_detail(resp))
         results = api.BatchWriteResponse.model_validate_json(resp.content).tiles
         out = {TileKey(r.tx, r.ty): r for r in results}
+        deltas = {w.key for w in writes if w.delta is not None}
         for r in results:
             if r.status in (200, 201):
                 self.traffic.tiles_written += 1
+                self.traffic.deltas_written += TileKey(r.tx, r.ty) in deltas
                 self.traffic.acked_etags.append(r.etag or "")
             elif r.status == 412:
                 self.traffic.conflicts += 1
@@ -201,7 +229,9 @@ class TileClient:
         out: list[api.Commit] = []
         after: int | None = 0
         while after is not None:
-            resp = await self._request("GET", api.commits_path(self.map_id), params={**params, "after": after})
+            resp = await self._request(
+                "GET", api.commits_path(self.map_id), kind="commits", params={**params, "after": after}
+            )
             if resp.status_code != 200:
                 raise RequestRejected(resp.status_code, _error_detail(resp))
             page = api.CommitLog.model_validate_json(resp.content)
@@ -210,7 +240,7 @@ class TileClient:
         return out
 
     async def listing(self) -> list[api.TileEntry]:
-        resp = await self._request("GET", api.tiles_path(self.map_id))
+        resp = await self._request("GET", api.tiles_path(self.map_id), kind="audit")
         if resp.status_code != 200:
             raise RequestRejected(resp.status_code, _error_detail(resp))
         return api.TileListing.model_validate_json(resp.content).tiles
@@ -218,7 +248,9 @@ class TileClient:
     async def get_bytes(self, key: TileKey) -> tuple[bytes, str] | None:
         """Raw stored bytes and ETag of one tile (None if never written) — for audits."""
         # identity: a zstd-encoded response is another representation, with its own ETag (RFC 9110 §8.8.3)
-        resp = await self._request("GET", api.tile_path(self.map_id, key), headers={"Accept-Encoding": "identity"})
+        resp = await self._request(
+            "GET", api.tile_path(self.map_id, key), kind="audit", headers={"Accept-Encoding": "identity"}
+        )
         if resp.status_code == 404:
             return None
         if resp.status_code != 200:

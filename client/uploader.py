@@ -14,6 +14,14 @@ committing, a 5xx) may have committed: if its retry meets a 412, the uploader fi
 commit log which of the tile's pending observations this run already committed there, and
 re-applies only the others.  So an observation is in each tile it touched exactly once, which
 the fleet audit checks (``client/audit.py``).
+
+Bandwidth (:class:`UploadPolicy`).  By default a dirty tile is held until the car's footprint has
+left it, or until its oldest pending observation is ``max_staleness_s`` old (drive time), so each
+cell goes out about once per pass; it is sent as a *delta* — only the cells that differ from the
+version it is built on (float16 values, or 8 bits per channel with ``quantise``) — in a zstd-coded batch.  The server applies
+the delta to that version and commits the full tile; the uploader computes the same bytes with the
+same function (``contract.wire.apply_delta``), so its cached base is exactly the server's version.
+``FULL_TILES`` is the path before issue 11: every dirty tile, whole, every ``flush_interval_s``.
 """
 
 from __future__ import annotations
@@ -24,7 +32,7 @@ import logging
 import random
 import secrets
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import httpx
 import numpy as np
@@ -32,6 +40,7 @@ import numpy as np
 from client.cache import TileCache, TileUpload
 from client.errors import RequestRejected, ServerUnavailable
 from client.tiles import TileClient, TileWrite
+from contract import wire
 from contract.geometry import Pose, TileKey
 from contract.observations import ObservationIds
 
@@ -46,6 +55,7 @@ class Observation:
     pose: Pose
     current: np.ndarray  # C × H × W float16: the encoder output ``o`` (what a rebase re-fuses)
     keys: frozenset[TileKey]
+    time_s: float = 0.0  # the frame's timestamp (drive time): what staleness is measured from
     outstanding: set[TileKey] = field(default_factory=set)
 
     def __post_init__(self) -> None:
@@ -54,6 +64,21 @@ class Observation:
 
 # (observation, tile contents by key, which of them to update) -> updated contents of those tiles
 Reapply = Callable[[Observation, dict[TileKey, np.ndarray | None], list[TileKey]], dict[TileKey, np.ndarray]]
+
+
+@dataclass(frozen=True)
+class UploadPolicy:
+    """When a dirty tile is sent, and in what form."""
+
+    hold: bool = True  # keep a tile until the car's footprint has left it, or ...
+    max_staleness_s: float = 12.0  # ... its oldest pending observation is this old (drive time, seconds)
+    delta: bool = True  # only the cells that differ from the base version (else the whole tile)
+    quantise: bool = False  # the delta's values in 8 bits per channel (lossy: within scale/2; else float16)
+    compress: bool = True  # zstd on the batch body
+
+
+# The path before issue 11: every dirty tile, whole and uncompressed, every flush interval.
+FULL_TILES = UploadPolicy(hold=False, delta=False, quantise=False, compress=False)
 
 
 @dataclass
@@ -70,6 +95,8 @@ class UploadStats:
     rejected: int = 0
     unanswered: int = 0  # tile writes that got no answer (they may or may not have committed)
     found_in_log: int = 0  # of those, tiles whose commit log showed the write had committed
+    # Drive time (s) from each observation's frame to the commit of the last tile it touched.
+    staleness_s: list[float] = field(default_factory=list)
 
 
 class Uploader:
@@ -91,6 +118,7 @@ class Uploader:
         batch_max: int = 16,
         max_backoff_s: float = 4.0,
         run: str | None = None,
+        policy: UploadPolicy | None = None,
     ) -> None:
         self.client = client
         self.cache = cache
@@ -100,6 +128,8 @@ class Uploader:
         self.batch_max = batch_max
         self.max_backoff_s = max_backoff_s
         self.run = run or secrets.token_hex(6)
+        self.policy = policy or UploadPolicy()
+        client.compress_writes = self.policy.compress
         self.observations: dict[int, Observation] = {}
         self.acknowledged: dict[TileKey, list[int]] = {}
         self.stats = UploadStats()
@@ -111,11 +141,18 @@ class Uploader:
         self._recovering = False
         self._outages_seen = 0
         self._backoff = 0.0
+        self._now = float("-inf")  # drive time of the latest frame
+        self._current: frozenset[TileKey] = frozenset()  # tiles under the car's footprint now
+        # Per tile committed while it still had pending changes: (that commit's ETag, the tile as
+        # built locally).  Cells unchanged since then hold the unquantised values of what was sent,
+        # which are not changes (the base has them quantised).
+        self._sent: dict[TileKey, tuple[str | None, np.ndarray]] = {}
 
     # -- frame loop side -------------------------------------------------------------------------
     def submit(self, obs: Observation) -> None:
         """Register an observation already applied to the cache (the tiles in ``obs.keys`` are dirty)."""
         self.observations[obs.seq] = obs
+        self._now, self._current = max(self._now, obs.time_s), obs.keys
         while len(self.observations) > self.max_pending:
             self._squash_oldest()
         self._wake.set()
@@ -143,23 +180,41 @@ class Uploader:
 
     async def _run(self) -> None:
         while not self._closing:
-            await self._nap(self.flush_interval_s, self._wake)  # until a frame submits (or a timeout)
-            self._wake.clear()
-            await self._nap(self.flush_interval_s, self._stop)  # let a few more frames coalesce
-            while self.cache.dirty_tiles() and not self._closing:
-                if not await self.flush_once():
+            ready: Callable[[TileUpload], bool] | None = None  # None: every dirty tile
+            if self.policy.hold:
+                # Each frame says where the car is; no frame for a while (parked): send everything.
+                if await self._nap(self.policy.max_staleness_s, self._wake):
+                    ready = self._ready
+                self._wake.clear()
+            else:
+                await self._nap(self.flush_interval_s, self._wake)  # until a frame submits (or a timeout)
+                self._wake.clear()
+                await self._nap(self.flush_interval_s, self._stop)  # let a few more frames coalesce
+            while not self._closing and any(ready is None or ready(u) for u in self._snapshots()):
+                if not await self.flush_once(ready):
                     await self._nap(self._backoff, self._stop)
                     break
 
+    def _ready(self, u: TileUpload) -> bool:
+        """Whether a held tile goes out now: the footprint has left it, or its oldest change is stale."""
+        if u.key not in self._current:
+            return True
+        times = [obs.time_s for s in u.seqs if (obs := self.observations.get(s)) is not None]
+        return len(times) < len(u.seqs) or self._now - min(times) >= self.policy.max_staleness_s  # squashed: send
+
+    def _snapshots(self) -> list[TileUpload]:
+        return self.cache.uploads(len(self.cache.tiles))
+
     @staticmethod
-    async def _nap(seconds: float, event: asyncio.Event) -> None:
-        """Sleep up to ``seconds``, or until ``event`` is set."""
+    async def _nap(seconds: float, event: asyncio.Event) -> bool:
+        """Sleep up to ``seconds``, or until ``event`` is set; whether it was."""
         # asyncio.timeout rather than wait_for: on 3.11, wait_for can swallow a cancellation.
         try:
             async with asyncio.timeout(seconds):
                 await event.wait()
         except TimeoutError:
-            pass
+            return False
+        return True
 
     async def close(self, *, drain_timeout_s: float = 30.0) -> bool:
         """Stop the loop after trying to commit everything; True if nothing is left pending."""
@@ -177,13 +232,19 @@ class Uploader:
         return not self.cache.dirty_tiles()
 
     # -- one flush --------------------------------------------------------------------------------
-    async def flush_once(self) -> bool:
-        """Send one batch of dirty tiles and rebase the conflicting ones; False when the server is down."""
-        uploads = self.cache.uploads(self.batch_max)
+    async def flush_once(self, ready: Callable[[TileUpload], bool] | None = None) -> bool:
+        """Send one batch of dirty tiles (those ``ready`` picks; default all) and rebase the conflicting ones.
+
+        False when the server is down.
+        """
+        uploads = [u for u in self._snapshots() if ready is None or ready(u)][: self.batch_max]
         if not uploads:
             return True
         if self.client.outages > self._outages_seen:  # the frame loop's fetches may have seen it first
             self._outages_seen, self._recovering = self.client.outages, True
+        built = {u.key: u.tile for u in uploads}
+        encoded = [self._encode(u) for u in uploads]
+        uploads = [u for u, _ in encoded]  # with the tiles the server will store (a delta's result)
         writes = [
             TileWrite(
                 u.key,
@@ -191,8 +252,9 @@ class Uploader:
                 u.base_etag,
                 idempotency_key=self._idempotency_key(u),
                 observations=str(ObservationIds.of(self.run, u.seqs)),
+                delta=delta,
             )
-            for u in uploads
+            for u, delta in encoded
         ]
         self.stats.flushes += 1
         try:
@@ -224,6 +286,10 @@ class Uploader:
             res = results.get(u.key)
             if res is not None and res.status in (200, 201):
                 self._committed(u, res.etag)
+                if (t := self.cache.get(u.key)) is not None and t.dirty:
+                    self._sent[u.key] = (res.etag, built[u.key])
+                else:
+                    self._sent.pop(u.key, None)
             elif res is not None and res.status == 412:
                 self.stats.conflicts += 1
                 conflicted.append(u.key)
@@ -255,6 +321,22 @@ class Uploader:
             self._recovering = False
         return True
 
+    def _encode(self, u: TileUpload) -> tuple[TileUpload, bytes | None]:
+        """The upload as a delta against its base, with the tile that delta makes (None: send it whole)."""
+        if not self.policy.delta:
+            return u, None
+        t = self.cache.get(u.key)
+        base = t.base if t is not None else None
+        mask = wire.changed_cells(u.tile, base)
+        sent = self._sent.get(u.key)
+        if sent is not None and sent[0] is not None and sent[0] == u.base_etag:
+            mask &= wire.changed_cells(u.tile, sent[1])  # unchanged since that commit: nothing new to send
+        delta = wire.encode_delta(u.tile, mask, quantise=self.policy.quantise)
+        grid = self.client.grid
+        if not self.policy.quantise and len(delta) >= grid.tile_nbytes:
+            return u, None  # almost every cell changed: the whole tile is no larger, and says the same
+        return replace(u, tile=wire.apply_delta(base, wire.decode_delta(delta, grid), grid)), delta
+
     def _idempotency_key(self, u: TileUpload) -> str:
         # Same logical write (same tile, base and pending set) → same key: a retry after a lost
         # response gets the earlier commit back instead of a 412.  Printable ASCII, well under 255.
@@ -272,9 +354,9 @@ class Uploader:
     def _acknowledge(self, key: TileKey, seqs: list[int]) -> None:
         """These observations are committed to ``key``: record it, and release what no tile needs any more."""
         self.acknowledged.setdefault(key, []).extend(seqs)
-        self._release(key, seqs)
+        self._release(key, seqs, committed=True)
 
-    def _release(self, key: TileKey, seqs: list[int]) -> None:
+    def _release(self, key: TileKey, seqs: list[int], *, committed: bool = False) -> None:
         """``key`` no longer needs these observations; an observation no tile needs is forgotten."""
         for seq in seqs:
             obs = self.observations.get(seq)
@@ -282,6 +364,8 @@ class Uploader:
                 obs.outstanding.discard(key)
                 if not obs.outstanding:
                     del self.observations[seq]
+                    if committed:
+                        self.stats.staleness_s.append(max(0.0, self._now - obs.time_s))
 
     def _committed(self, u: TileUpload, etag: str | None) -> None:
         if self._recovering:
@@ -333,6 +417,7 @@ class Uploader:
         for key in keys:
             self.stats.squashed_dropped += bool(self.cache.rebased(key, *bases[key], local=contents[key]))
             self.stats.rebases += 1
+            self._sent.pop(key, None)
 
     def _neighbours(self, keys: list[TileKey]) -> set[TileKey]:
         return {

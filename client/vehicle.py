@@ -107,7 +107,7 @@ class Vehicle:
         written = write_prior(updated, pose, self.bev, self.grid, self.cache.views(keys))
         seq = self._seq = self._seq + 1
         self.cache.add_observation(seq, written)
-        self.uploader.submit(Observation(seq, pose, current.astype(np.float16), frozenset(written)))
+        self.uploader.submit(Observation(seq, pose, current.astype(np.float16), frozenset(written), timestamp))
 
         latency = time.perf_counter() - t0
         self.stats.frames += 1
