@@ -7,6 +7,7 @@ through ``NuScenes`` / ``NuScenesMap`` only and prints JSON that is compared her
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -126,3 +127,29 @@ def test_import_of_the_export_gives_back_frames_poses_and_gt(sim_dataset: Path, 
             assert not (gb[2] & ~_dilate(ga[2])).any() and not (ga[2] & ~_dilate(gb[2])).any()  # boundary ±1 px
             exact_gt += bool((ga == gb).all())
     assert exact_gt > 0  # at least some frames have GT on them and come back bit for bit
+
+
+def test_original_split_comes_from_the_devkit(exported: Path, version: str, devkit_python: Path, tmp_path: Path):
+    lists = devkit.official_splits(devkit_python)
+    assert (len(lists["train"]), len(lists["val"]), len(lists["mini_train"]), len(lists["mini_val"])) == (
+        700,
+        150,
+        8,
+        2,
+    )
+    # The export, its scenes renamed to three mini_train scenes and one mini_val scene.
+    root = tmp_path / "root"
+    shutil.copytree(exported, root)
+    (root / version / "splits.json").unlink()
+    scenes = json.loads((root / version / "scene.json").read_text())
+    names = [*lists["mini_train"][:3], lists["mini_val"][0]]
+    for record, name in zip(sorted(scenes, key=lambda s: s["name"]), names):
+        record["name"] = name
+    (root / version / "scene.json").write_text(json.dumps(scenes))
+    index = import_nuscenes(
+        root, version, tmp_path / "out", splits=["nuscenes"], devkit_python=devkit_python, progress=False
+    )
+    assert [d["path"] for d in index["datasets"]] == ["nuscenes/boston-seaport"]
+    splits = json.loads((tmp_path / "out/nuscenes/boston-seaport/splits.json").read_text())
+    assert sorted(Path(r).parent.name for r in splits["train"]) == sorted(names[:3])
+    assert [Path(r).parent.name for r in splits["test"]] == names[3:] and splits["test_prior"] == []
