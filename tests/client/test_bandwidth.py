@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import asyncio
 
+import httpx
 import numpy as np
 
 from client.uploader import FULL_TILES, UploadPolicy
@@ -84,3 +85,31 @@ async def test_a_delta_carries_only_the_changed_cells_and_the_server_holds_what_
         view = car.cache.get(TileKey(0, 0)).view
         np.testing.assert_array_equal(await stored(car.client, TileKey(0, 0)), view)
         assert car.client.traffic.deltas_written == 2
+
+
+async def test_a_frame_during_a_quantised_write_sends_only_its_own_cells_next(service, tiny_model, cameras):
+    """Committed with a frame pending: the next delta carries that frame's cells, not the last one's rounding."""
+    outage, http = await service()
+    car = await make_vehicle(http, tiny_model, "car-a", policy=UploadPolicy(quantise=True))
+    key = TileKey(0, 0)
+    await car.step(cameras, INSIDE[0], timestamp=0.0)
+    frames: dict[str, np.ndarray] = {}
+    inner = outage.inner
+
+    class FrameDuringWrite(httpx.AsyncBaseTransport):
+        async def handle_async_request(self, request: httpx.Request) -> httpx.Response:
+            if request.url.path.endswith("tiles:write") and not frames:
+                frames["before"] = car.cache.get(key).view.copy()
+                await car.step(cameras, INSIDE[1], timestamp=0.5)  # arrives while the write is in flight
+                frames["after"] = car.cache.get(key).view.copy()
+            return await inner.handle_async_request(request)
+
+    outage.inner = FrameDuringWrite()
+    assert await car.uploader.flush_once() and car.cache.get(key).dirty
+    assert await car.uploader.flush_once() and not car.cache.get(key).dirty
+    last = [r for r in outage.requests if r.url.path.endswith("tiles:write")][-1]
+    _, payloads = wire.decode_batch(wire.decompress(last.content, 1 << 26))
+    mask = wire.decode_delta(payloads[0], TINY_GRID).mask
+    second_frame = wire.changed_cells(frames["after"], frames["before"])
+    assert mask.any() and not (mask & ~second_frame).any(), "cells the second frame did not change were resent"
+    np.testing.assert_array_equal(await stored(car.client, key), car.cache.get(key).view)
