@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import ctypes
 import logging
+import multiprocessing
+import multiprocessing.connection
+import signal
 import socket
 import sys
 
@@ -12,8 +16,10 @@ import uvicorn
 from server import __version__, admin_cli
 from server.admin_cli import COMMANDS, COMMANDS_EPILOG, add_auth_arguments, auth_arguments
 from server.app import create_app
+from server.auth import load_authenticator
 from server.protocol import connection_budget, install_repeat_filter, raise_open_file_limit, uvicorn_config
 from server.settings import ServerSettings
+from server.storage import open_store
 
 STARTUP_LINE = "nmp-server {version}: listening on http://{host}:{port} (backend={backend}, store={store})"
 
@@ -44,6 +50,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", choices=["zarr", "memory"], help="'memory' keeps nothing across restarts")
     p.add_argument("--host", help="interface to bind; default 127.0.0.1")
     p.add_argument("--port", type=int, help="TCP port; 0 picks a free one (printed at startup); default 8000")
+    p.add_argument(
+        "--workers",
+        type=int,
+        help="server processes sharing the socket and the store (zarr backend; writes decided in SQLite); default 1",
+    )
     limits = p.add_argument_group("limits", "bounds on what one client can make the server hold (docs/api.md#limits)")
     for name, kind in _LIMIT_OPTIONS.items():
         field = ServerSettings.model_fields[name]
@@ -78,6 +89,7 @@ def main(argv: list[str] | None = None) -> int:
         "backend": args.backend,
         "host": args.host,
         "port": args.port,
+        "workers": args.workers,
         **{name: getattr(args, name) for name in _LIMIT_OPTIONS},
         **auth_arguments(args),
         "log_level": args.log_level,
@@ -98,12 +110,71 @@ def main(argv: list[str] | None = None) -> int:
         logging.getLogger("server").warning(
             "max_connections lowered from %d to %d by the open-file limit", settings.max_connections, max_connections
         )
+    store = "memory" if settings.backend == "memory" else settings.store.resolve()
+    line = STARTUP_LINE.format(version=__version__, host=shown, port=port, backend=settings.backend, store=store)
+    if settings.workers > 1:
+        return _serve_workers(settings, sock, max_connections, line)
     server = uvicorn.Server(uvicorn_config(create_app(settings), settings, max_connections=max_connections))
     install_repeat_filter()  # after uvicorn.Config, which installs uvicorn's log handlers
-    store = "memory" if settings.backend == "memory" else settings.store.resolve()
-    print(
-        STARTUP_LINE.format(version=__version__, host=shown, port=port, backend=settings.backend, store=store),
-        flush=True,
-    )
+    print(line, flush=True)
     server.run(sockets=[sock])
     return 0 if server.started else 1
+
+
+def _serve_workers(settings: ServerSettings, sock: socket.socket, max_connections: int, line: str) -> int:
+    """``--workers N``: this process holds the store (its lock, its recovery) and N children serve it.
+
+    The children share the listening socket (the kernel hands each connection to one of them) and
+    the store; every write is decided inside a SQLite write transaction, which all of them see.
+    """
+    if settings.backend == "memory":
+        print("nmp-server: --workers needs the zarr backend (each process would have its own memory)", file=sys.stderr)
+        return 2
+    log = logging.getLogger("server")
+    with open_store(settings) as store:  # the lock is held, and the store recovered, before any worker starts
+        load_authenticator(settings)  # a key pair is generated once, here, not raced by the workers
+        log.info(
+            "store open: %s at %s (%s); starting %d workers",
+            store.name,
+            settings.store,
+            store.recovery,
+            settings.workers,
+        )
+        spawn = multiprocessing.get_context("spawn")
+        workers = [
+            spawn.Process(target=_worker, args=(settings.model_dump(mode="json"), sock, max_connections), daemon=True)
+            for _ in range(settings.workers)
+        ]
+        for w in workers:
+            w.start()
+        print(line, flush=True)
+
+        def stop(signum: int, _frame: object) -> None:
+            for w in workers:
+                if w.is_alive():
+                    w.terminate()  # SIGTERM: uvicorn's graceful shutdown in each worker
+
+        signal.signal(signal.SIGTERM, stop)
+        signal.signal(signal.SIGINT, stop)
+        sentinels = {w.sentinel: w for w in workers}
+        multiprocessing.connection.wait(list(sentinels))  # the first worker to exit ends the server
+        stop(signal.SIGTERM, None)
+        for w in workers:
+            w.join(10)
+            if w.is_alive():
+                w.kill()
+    failed = [w.exitcode for w in workers if w.exitcode not in (0, -signal.SIGTERM)]
+    return 1 if failed else 0
+
+
+def _worker(settings_json: dict, sock: socket.socket, max_connections: int) -> None:
+    """One worker process: the app over the shared store and socket; dies with its parent."""
+    ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG: a killed server takes its workers along
+    settings = ServerSettings.model_validate(settings_json)
+    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    with open_store(settings, worker=True) as store:
+        server = uvicorn.Server(
+            uvicorn_config(create_app(settings, store=store), settings, max_connections=max_connections)
+        )
+        install_repeat_filter()
+        server.run(sockets=[sock])

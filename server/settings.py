@@ -50,6 +50,9 @@ class ServerSettings(BaseSettings):
     write_timeout_s: float = Field(
         30.0, gt=0, description="a write not finished by then is answered 503 outcome_unknown (it may still commit)"
     )
+    workers: int = Field(
+        1, ge=1, le=64, description="server processes on one store (zarr backend); each decides writes in SQLite"
+    )
     worker_threads: int = Field(
         64, ge=4, description="threads for blocking store calls; requests waiting on a busy tile's lock hold one each"
     )

@@ -25,8 +25,12 @@ __all__ = [
 ]
 
 
-def open_store(settings: ServerSettings) -> TileStore:
-    """The backend the settings name, opened (the Zarr store recovers from any crash here)."""
+def open_store(settings: ServerSettings, *, worker: bool = False) -> TileStore:
+    """The backend the settings name, opened (the Zarr store recovers from any crash here).
+
+    ``worker``: for a worker process of ``nmp-server --workers N``, whose parent holds the store's
+    lock and has recovered it.
+    """
     if settings.backend == "memory":
         return MemoryTileStore(history_versions=settings.history_versions)
-    return ZarrTileStore(settings.store, history_versions=settings.history_versions)
+    return ZarrTileStore(settings.store, history_versions=settings.history_versions, worker=worker)

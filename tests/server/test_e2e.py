@@ -7,6 +7,7 @@ writes, A8 the store read back by plain zarr.
 from __future__ import annotations
 
 import hashlib
+import os
 import random
 import threading
 import time
@@ -319,3 +320,35 @@ def test_live_server_fixture_restarts_on_the_same_url(live_server: LiveServer) -
     with live_server.client() as http:
         assert http.head(tile_path(m, TileKey(1, 1)), headers=IDENTITY).headers["ETag"] == etag
     assert (live_server.store / "nmp-meta.sqlite3").exists()
+
+
+# -- several worker processes on one store ------------------------------------------------------
+
+
+def _worker_cpu_s(server: LiveServer) -> dict[int, float]:
+    """CPU seconds used so far by each worker process of ``server`` (``--workers``), by pid."""
+    out = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            cmdline = (stat.parent / "cmdline").read_bytes()
+        except OSError:
+            continue
+        if int(fields[1]) == server.process.pid and b"spawn_main" in cmdline:  # ppid; not the resource tracker
+            out[int(stat.parent.name)] = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return out
+
+
+def test_concurrent_read_modify_write_across_workers_loses_no_update(tmp_path: Path) -> None:
+    """The contention test of A3 against ``--workers 3``: the tile's writes are decided where every worker sees them."""
+    server = LiveServer(tmp_path / "store", extra_args=("--workers", "3")).start()
+    try:
+        before = _worker_cpu_s(server)
+        assert len(before) == 3
+        with server.client(timeout=10.0) as http:
+            test_concurrent_read_modify_write_loses_no_update(http, server)
+        after = _worker_cpu_s(server)
+        busy = [pid for pid in before if after.get(pid, 0) - before[pid] > 0.2]
+        assert len(busy) >= 2, (before, after)  # the requests were spread over the workers
+    finally:
+        server.stop()
