@@ -135,6 +135,20 @@ class TileCache:
             self.tiles.setdefault(k, CachedTile(k))
         self._evict()
 
+    def revalidate(self, keys: Iterable[TileKey] | None = None) -> int:
+        """Ask the server again about clean tiles held (all, or ``keys``), e.g. at the start of a drive.
+
+        They stay usable; the next :meth:`ensure` sends their ETags (``if_none_match``), so an
+        unchanged tile costs a 304 item, not its bytes.  Returns how many were marked.
+        """
+        chosen = self.tiles.values() if keys is None else (t for k in keys if (t := self.tiles.get(k)))
+        marked = 0
+        for t in chosen:
+            if t.confirmed and not t.dirty:
+                t.confirmed = False
+                marked += 1
+        return marked
+
     def prefetch(self, keys: Iterable[TileKey]) -> None:
         """Fetch ``keys`` in the background (the frame loop does not wait)."""
         todo = [k for k in keys if k not in self.tiles and k not in self._inflight]
@@ -147,8 +161,10 @@ class TileCache:
         loop = asyncio.get_running_loop()
         futs = {k: loop.create_future() for k in keys}
         self._inflight.update(futs)
+        # Tiles held from an earlier answer are revalidated: unchanged ones come back 304, without bytes.
+        known = {k: t.etag for k in keys if (t := self.tiles.get(k)) is not None and t.etag is not None}
         try:
-            fetched = await self.client.read(keys)
+            fetched = await self.client.read(keys, known)
         except ServerUnavailable as exc:
             self.offline_misses += len(keys)
             log.debug("fetch of %d tiles failed, using the empty prior: %s", len(keys), exc)
@@ -171,10 +187,10 @@ class TileCache:
             t = self.tiles[fetched.key] = CachedTile(fetched.key)
         elif t.dirty:
             return t  # a fetch racing a local change: the uploader's rebase owns this tile now
-        if not fetched.not_modified:
-            t.base, t.etag = fetched.tile, fetched.etag
         t.confirmed = True
-        t.revision += 1
+        if not fetched.not_modified:  # a 304 leaves the view as it was
+            t.base, t.etag = fetched.tile, fetched.etag
+            t.revision += 1
         return t
 
     def _evict(self) -> None:

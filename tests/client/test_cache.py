@@ -68,3 +68,36 @@ def test_a_commit_settles_unanswered_writes_on_its_base_and_drop_forgets_everyth
     cache.add_observation(3, {A: tile(3)})
     assert cache.drop_pending(A) == [3]
     assert not cache.get(A).dirty and (cache.get(A).view == 2).all()
+
+
+class _Revalidating:
+    """A TileClient stand-in: every tile exists at ETag ``"1-a"``; a read naming that ETag gets a 304."""
+
+    def __init__(self) -> None:
+        self.reads: list[dict] = []
+
+    async def read(self, keys, known=None):
+        from client.tiles import FetchedTile
+
+        self.reads.append(dict(known or {}))
+        return {
+            k: FetchedTile(k, '"1-a"', None, not_modified=True)
+            if (known or {}).get(k) == '"1-a"'
+            else FetchedTile(k, '"1-a"', tile(1))
+            for k in keys
+        }
+
+
+async def test_a_second_drive_revalidates_held_tiles_and_costs_304s():
+    client = _Revalidating()
+    cache = TileCache(client)
+    await cache.ensure([A, B])
+    assert client.reads == [{}] and (cache.get(A).view == 1).all()
+    revision = cache.get(A).revision
+    await cache.ensure([A, B])
+    assert len(client.reads) == 1, "held tiles are not fetched again by themselves"
+    assert cache.revalidate() == 2
+    await cache.ensure([A, B])
+    assert client.reads[-1] == {A: '"1-a"', B: '"1-a"'}  # if_none_match for every held tile
+    a = cache.get(A)
+    assert a.confirmed and (a.view == 1).all() and a.revision == revision  # a 304 keeps the view
