@@ -2,11 +2,13 @@
 
 A backend stores maps (a :class:`~contract.api.MapConfig` each), the current version of every
 written tile (bytes + strong ETag + SHA-256), and an append-only commit log.  The optimistic
-locking protocol lives here, once, for every backend (:meth:`TileStore.put`): under the tile's
-lock it checks the conditions against the current version and hands a fully prepared
-:class:`PendingWrite` to the backend's :meth:`TileStore._apply`, which must make it durable
-(bytes, head and commit together) before returning.  Writes to one tile are therefore
-serialised by this process; writes to different tiles run in parallel.
+locking protocol lives here, once, for every backend: :meth:`TileStore.put` validates a write
+into a :class:`WriteRequest`, and :func:`decide_write` checks its conditions against the current
+version and prepares the :class:`PendingWrite`.  Where that decision is made with the tile locked
+is the backend's :meth:`TileStore._write`: by default under this process's per-tile lock, then
+:meth:`TileStore._apply` makes it durable (bytes, head and commit together) before returning; a
+backend with writers in several processes decides inside its own atomic primitive (the Zarr
+backend: a SQLite write transaction).  Writes to different tiles run in parallel.
 
 Missing things are ``None`` (a never-written tile, an unknown map in :meth:`get_map`); reading a
 tile of a map that does not exist raises :class:`~server.errors.MapNotFound`.
