@@ -181,7 +181,7 @@ def main() -> int:
     started = time.perf_counter()
     for world in args.worlds:
         loaded = first_km(load_scene(ensure_scene(args.cache, world, max(2.0, args.km))), args.km)
-        print(f"\n{world}: {len(loaded.scene.frames)} frames, {distance_km(loaded):.2f} km")
+        print(f"\n{world}: {len(loaded.scene.frames)} frames, {distance_km(loaded):.2f} km\n{HEAD}", flush=True)
         for name in args.settings:
             t0 = time.perf_counter()
             with tempfile.TemporaryDirectory(prefix="nmp-bw-") as tmp:
@@ -192,7 +192,8 @@ def main() -> int:
                         qerr[world] = asyncio.run(quantisation_error(server, loaded.scene.map_id, model))
             for k, s in enumerate(drives, 1):
                 results[(world, f"{name} drive {k}")] = row(s)
-            print(f"  {name}: {time.perf_counter() - t0:.0f} s")
+                print(line(f"  {name} drive {k}", results[(world, f"{name} drive {k}")]), flush=True)
+            print(f"  {name}: {time.perf_counter() - t0:.0f} s", flush=True)
         if args.fleet and world == args.worlds[0]:
             scenes = fleet_scenes(loaded, args.fleet, args.fleet_km)
             for name in args.settings:
@@ -213,7 +214,8 @@ def main() -> int:
                             )  # fmt: skip
                         )
                 results[(world, f"{name} fleet x{args.fleet}")] = fleet_row(summary)
-                print(f"  fleet {name}: {time.perf_counter() - t0:.0f} s")
+                print(line(f"  {name} fleet x{args.fleet}", results[(world, f"{name} fleet x{args.fleet}")]))
+                print(f"  fleet {name}: {time.perf_counter() - t0:.0f} s", flush=True)
 
     print(f"\n{HEAD}")
     for world in args.worlds:
