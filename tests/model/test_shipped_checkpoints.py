@@ -1,4 +1,4 @@
-"""The checkpoints in model/checkpoints/ (written by ``make reproduce``): trained, loadable, small, documented."""
+"""The checkpoints in model/checkpoints/ (written by ``make paper``): trained, loadable, small, documented."""
 
 from __future__ import annotations
 
@@ -35,4 +35,4 @@ def test_the_model_card_names_every_checkpoint() -> None:
     card = (CHECKPOINT_DIR / "MODEL_CARD.md").read_text()
     for path in SHIPPED:
         assert f"`{path.name}`" in card
-    assert "mIoU" in card and "make reproduce" in card
+    assert "mIoU" in card and "make paper" in card
