@@ -319,16 +319,20 @@ def run(server: LiveServer, root: Path, args: argparse.Namespace) -> dict[str, l
     data = encode_tile(rng.standard_normal(SHAPE).astype(np.float16))
     with Nginx(root, args.workers) as nginx:
         ng_etags = [httpx.head(nginx.url + p).headers["ETag"] for p in paths["id"]]
-        scripts["conditional GET → 304"] = (
-            wrk_script(
-                root / "304.lua", tiles, [{"If-None-Match": etags[k][0], "Accept-Encoding": "identity"} for k in KEYS]
-            ),
-            wrk_script(root / "304-ng.lua", paths["id"], [{"If-None-Match": e} for e in ng_etags]),
-        )
         for _ in range(args.rounds):
+            # The PUT loads of the round before changed the tiles: revalidate against their current ETags.
+            current = [_head_etag(server.url, k) for k in KEYS]
+            scripts["conditional GET → 304"] = (
+                wrk_script(
+                    root / "304.lua", tiles, [{"If-None-Match": e, "Accept-Encoding": "identity"} for e in current]
+                ),
+                wrk_script(root / "304-ng.lua", paths["id"], [{"If-None-Match": e} for e in ng_etags]),
+            )
             for name, (ours, theirs) in scripts.items():
                 mine = wrk(server.url, ours, args.seconds)
                 ref = wrk(nginx.url, theirs, args.seconds)
+                if "304" in name and mine.mb_s / mine.rate > 0.01:  # MB per answer: bodies, not 304s
+                    raise RuntimeError(f"{name}: {mine.mb_s / mine.rate * 1e6:.0f} bytes per answer, not 304s")
                 results.setdefault(name, []).append((mine, ref))
             for writers, hot in ((1, False), (4, False), (16, False), (16, True)):
                 name = (
@@ -338,6 +342,11 @@ def run(server: LiveServer, root: Path, args: argparse.Namespace) -> dict[str, l
                 ref = None if hot else raw_load(root / "raw", data, writers, args.seconds)
                 results.setdefault(name, []).append((mine, ref))
     return results
+
+
+def _head_etag(url: str, key: TileKey) -> str:
+    """The current identity ETag of a tile."""
+    return httpx.head(url + tile_path(MAP, key), headers={"Accept-Encoding": "identity"}).headers["ETag"]
 
 
 def _raw_zstd(url: str, key: TileKey) -> tuple[bytes, str]:
