@@ -73,7 +73,7 @@ class UploadPolicy:
     hold: bool = True  # keep a tile until the car's footprint has left it, or ...
     max_staleness_s: float = 12.0  # ... its oldest pending observation is this old (drive time, seconds)
     delta: bool = True  # only the cells that differ from the base version (else the whole tile)
-    quantise: bool = False  # the delta's values in 8 bits per channel (lossy: within scale/2; else float16)
+    quantise: bool = True  # the delta's values in 8 bits per channel (lossy: within scale/2; else float16)
     compress: bool = True  # zstd on the batch body
 
 

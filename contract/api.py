@@ -120,6 +120,11 @@ class Commit(BaseModel):
         description="the writer's observations these bytes add, '<run>:<ranges>' (e.g. '3f9a0c2be4d1:1-5,7');"
         " None when the write named none",
     )
+    delta_bytes: int | None = Field(
+        None,
+        description="the write arrived as a tile delta of this many bytes (contract.wire) and was committed as"
+        " the full tile it makes of its base; None for a full-tile write",
+    )
 
 
 class CommitLog(BaseModel):

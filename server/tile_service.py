@@ -141,6 +141,7 @@ def write_tile(
             writer=writer,
             idempotency_key=idempotency_key,
             observations=observations,
+            delta_bytes=wire_bytes if delta else None,
         )
     except PreconditionFailed:
         metrics.conflicts.inc()

@@ -126,6 +126,7 @@ class PendingWrite:
     idempotency_key: str | None
     time: datetime
     observations: str | None = None  # canonical "<run>:<ranges>": the writer's observations these bytes add
+    delta_bytes: int | None = None  # the write travelled as a delta of this size (recorded in the commit)
     staged: str | None = None  # a backend's name for where the new bytes already lie durably (Zarr: a staged file)
 
 
@@ -141,6 +142,7 @@ class WriteRequest:
     writer: str
     idempotency_key: str | None
     observations: str | None
+    delta_bytes: int | None = None
 
 
 def decide_write(
@@ -174,6 +176,7 @@ def decide_write(
         idempotency_key=request.idempotency_key,
         time=datetime.now(UTC),
         observations=request.observations,
+        delta_bytes=request.delta_bytes,
     )
 
 
@@ -360,6 +363,7 @@ class TileStore(ABC):
         writer: str = "anonymous",
         idempotency_key: str | None = None,
         observations: str | None = None,
+        delta_bytes: int | None = None,
     ) -> tuple[TileVersion, bool]:
         """Conditionally write a tile; returns the new version and whether the tile was created.
 
@@ -369,6 +373,7 @@ class TileStore(ABC):
             idempotency_key: if a commit with this key already exists for this tile, that commit
                 is returned (same ETag, ``created`` as then) instead of evaluating the conditions.
             observations: ``"<run>:<ranges>"`` (``contract.observations``), recorded in the commit.
+            delta_bytes: ``data`` was made from a tile delta of this size (server/delta.py); the commit records it.
         Raises:
             MapNotFound, TileOutOfRange, InvalidTile, InvalidPrecondition, InvalidRequest (malformed
                 observations): nothing was stored.
@@ -395,6 +400,7 @@ class TileStore(ABC):
             writer=writer,
             idempotency_key=idempotency_key,
             observations=observations,
+            delta_bytes=delta_bytes,
         )
         return self._write(request)
 

@@ -153,6 +153,7 @@ class MemoryTileStore(TileStore):
                 time=write.time,
                 sha256=write.sha256,
                 observations=write.observations,
+                delta_bytes=write.delta_bytes,
             )
             record = HeadRecord(write.version, write.etag, write.sha256)
             replaced = self._tiles[write.map_id].get(write.key)

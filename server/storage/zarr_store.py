@@ -131,15 +131,18 @@ CREATE INDEX IF NOT EXISTS intents_by_tile ON intents (map_id, tx, ty);
 """
 # 1: the first schema.  2: commits and intents record the writer's observation ids ("<run>:<ranges>").
 # 3: heads name the staged file their bytes were written to (``source``; NULL: the chunk holds them).
-_SCHEMA_VERSION = 3
+# 4: commits and intents record the size of the delta a write travelled as (``delta_bytes``; NULL: a full tile).
+_SCHEMA_VERSION = 4
 # Columns newer than a store's tables: CREATE TABLE IF NOT EXISTS leaves an existing table as it
 # is, so opening an older store adds them (NULL in old rows: "the write named no observations").
 _ADDED_COLUMNS = (
     ("commits", "observations", "TEXT"),
     ("intents", "observations", "TEXT"),
     ("heads", "source", "TEXT"),
+    ("commits", "delta_bytes", "INTEGER"),
+    ("intents", "delta_bytes", "INTEGER"),
 )
-_COMMIT_COLUMNS = "seq, map_id, tx, ty, base_etag, etag, writer, time, sha256, observations"
+_COMMIT_COLUMNS = "seq, map_id, tx, ty, base_etag, etag, writer, time, sha256, observations, delta_bytes"
 
 
 @dataclass(frozen=True)
@@ -192,7 +195,7 @@ def _fsync_up(path: Path, top: Path) -> None:
 
 
 def _commit_from_row(row: tuple) -> Commit:
-    seq, map_id, tx, ty, base_etag, etag, writer, time, sha256, observations = row
+    seq, map_id, tx, ty, base_etag, etag, writer, time, sha256, observations, delta_bytes = row
     return Commit(
         seq=seq,
         map_id=map_id,
@@ -204,6 +207,7 @@ def _commit_from_row(row: tuple) -> Commit:
         time=datetime.fromtimestamp(time, UTC),
         sha256=sha256,
         observations=observations,
+        delta_bytes=delta_bytes,
     )
 
 
@@ -757,7 +761,7 @@ class ZarrTileStore(TileStore):
             self._publish(write.map_id, write.key, head.source)
         db.execute(
             "INSERT INTO commits (map_id, tx, ty, base_etag, etag, writer, time, sha256, idempotency_key,"
-            " observations) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            " observations, delta_bytes) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
             (
                 write.map_id,
                 write.key.tx,
@@ -769,6 +773,7 @@ class ZarrTileStore(TileStore):
                 write.sha256,
                 write.idempotency_key,
                 write.observations,
+                write.delta_bytes,
             ),
         )
         db.execute(
@@ -924,7 +929,7 @@ class ZarrTileStore(TileStore):
                 raise StorageUnavailable(f"tile {write.key} of map {write.map_id!r} has another write pending")
             intent_id = db.execute(
                 "INSERT INTO intents (map_id, tx, ty, version, base_etag, etag, sha256, writer, time,"
-                " idempotency_key, payload, observations) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                " idempotency_key, payload, observations, delta_bytes) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (
                     write.map_id,
                     write.key.tx,
@@ -938,6 +943,7 @@ class ZarrTileStore(TileStore):
                     write.idempotency_key,
                     write.data,
                     write.observations,
+                    write.delta_bytes,
                 ),
             ).lastrowid
         try:
@@ -1000,12 +1006,12 @@ class ZarrTileStore(TileStore):
     def _load_intent(self, intent_id: int) -> PendingWrite | None:
         rows = self._query(
             "SELECT map_id, tx, ty, version, base_etag, etag, sha256, writer, time, idempotency_key, payload,"
-            " observations FROM intents WHERE id = ?",
+            " observations, delta_bytes FROM intents WHERE id = ?",
             (intent_id,),
         )
         if not rows:
             return None  # committed meanwhile (by another worker)
-        map_id, tx, ty, version, base_etag, etag, sha, writer, time, idem, payload, observations = rows[0]
+        map_id, tx, ty, version, base_etag, etag, sha, writer, time, idem, payload, observations, delta_bytes = rows[0]
         return PendingWrite(
             map_id=map_id,
             key=TileKey(tx, ty),
@@ -1018,6 +1024,7 @@ class ZarrTileStore(TileStore):
             idempotency_key=idem,
             time=datetime.fromtimestamp(time, UTC),
             observations=observations,
+            delta_bytes=delta_bytes,
         )
 
     def _settle(self, map_id: str, key: TileKey, *, idempotency_key: str | None = None) -> None:

@@ -80,6 +80,7 @@ async def test_a_delta_commits_the_base_with_the_changed_cells(
     np.testing.assert_array_equal(got[:, ~mask], 1.0)
     log = (await client.get(commits_path(MAP), params={"tx": KEY.tx, "ty": KEY.ty})).json()["commits"]
     assert [c["base_etag"] for c in log] == [None, base] and log[1]["etag"] == etag
+    assert [c["delta_bytes"] for c in log] == [None, len(body)]  # the create was a full tile
     # The stored chunk is the full float16 tile that plain zarr reads.
     array = zarr.open(str(zarr_store.root), mode="r")[f"{MAP}/prior"]
     t, off = array.attrs["nmp"]["tile_cells"], array.attrs["nmp"]["tile_origin_offset"]

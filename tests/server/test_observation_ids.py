@@ -130,13 +130,16 @@ def test_a_store_from_before_observation_ids_opens_and_migrates(tmp_path: Path) 
     with sqlite3.connect(root / META_FILENAME) as db:  # turn it into a schema-1 store
         db.execute("ALTER TABLE commits DROP COLUMN observations")
         db.execute("ALTER TABLE intents DROP COLUMN observations")
+        for table in ("commits", "intents"):  # schema 4's column, newer still
+            db.execute(f"ALTER TABLE {table} DROP COLUMN delta_bytes")
         db.execute("PRAGMA user_version=1")
     with ZarrTileStore(root) as store:
         assert [(c.etag, c.observations) for c in store.commits(MAP)] == [(v1.etag, None)]
         v2, _ = store.put(MAP, KEY, tile_bytes(2), if_match=v1.etag, observations="new:1")
         assert [c.observations for c in store.commits(MAP)] == [None, "new:1"]
+        assert [c.delta_bytes for c in store.commits(MAP)] == [None, None]
         assert store.get(MAP, KEY).etag == v2.etag
     with sqlite3.connect(root / META_FILENAME) as db:
         assert db.execute("PRAGMA user_version").fetchone()[0] >= 2
         for table in ("commits", "intents"):
-            assert "observations" in {row[1] for row in db.execute(f"PRAGMA table_info({table})")}
+            assert {"observations", "delta_bytes"} <= {row[1] for row in db.execute(f"PRAGMA table_info({table})")}
