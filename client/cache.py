@@ -10,21 +10,34 @@ only through its methods (:meth:`~TileCache.add_observation`, :meth:`~TileCache.
 :meth:`~TileCache.committed`, :meth:`~TileCache.unanswered`, :meth:`~TileCache.settled`,
 :meth:`~TileCache.rebased`, :meth:`~TileCache.squash`, :meth:`~TileCache.drop_pending`), so the
 rules (what a commit releases, what a rebase keeps) live in one place.
+
+Between drives the clean tiles can live on disk (:meth:`~TileCache.save`, :meth:`~TileCache.load`):
+one folder per map layer (map id + a digest of grid and model), one file per tile holding its
+ETag and float16 bytes.  Loaded tiles are unconfirmed, so the first :meth:`~TileCache.ensure` of
+each sends its ETag (``if_none_match``): a tile nobody changed costs a 304 item, not its bytes.
 """
 
 from __future__ import annotations
 
 import asyncio
+import hashlib
+import json
 import logging
+import os
+import re
+import struct
+import time
 from collections import OrderedDict
 from collections.abc import Collection, Iterable, Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from client.errors import RequestRejected, ServerUnavailable
 from client.tiles import FetchedTile, TileClient
-from contract.geometry import TileKey
+from contract import api, wire
+from contract.geometry import GridSpec, TileKey
 
 log = logging.getLogger(__name__)
 
@@ -87,6 +100,83 @@ class CachedTile:
         return [p.seq for p in self.pending if not p.squashed]
 
 
+# -- the disk cache: one file per tile ----------------------------------------------------------------
+
+TILE_FILE_MAGIC = b"NMPC"  # then a 4-byte little-endian header length, the JSON header, the float16 payload
+_MAX_HEADER = 4096  # an ETag and a digest: anything longer is not one of our files
+_TILE_FILE = re.compile(r"^(-?[0-9]+)_(-?[0-9]+)\.tile$")
+_TEMP_SUFFIX = ".tmp"
+
+
+def cache_folder(root: Path, map_id: str, grid: GridSpec, model_id: str | None) -> Path:
+    """The folder under ``root`` of one map layer's tiles: its map id and a digest of grid and model.
+
+    Tiles only mean something to the model that wrote them on the grid they were written on, so
+    another grid or model gets another folder and never reads these files.
+    """
+    spec = {
+        "map_id": map_id,
+        "resolution_m": grid.resolution_m,
+        "tile_cells": grid.tile_cells,
+        "channels": grid.channels,
+        "model": model_id,
+    }
+    digest = hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:16]
+    name = map_id if re.fullmatch(api.MAP_ID_PATTERN, map_id) else "map"  # never a path from a scene file
+    return root / f"{name}-{digest}"
+
+
+def tile_file_name(key: TileKey) -> str:
+    return f"{key.tx}_{key.ty}.tile"
+
+
+def encode_tile_file(key: TileKey, etag: str, base: np.ndarray) -> bytes:
+    payload = wire.encode_tile(base)
+    header = {"tx": key.tx, "ty": key.ty, "etag": etag, "sha256": hashlib.sha256(payload).hexdigest()}
+    raw = json.dumps(header).encode()
+    return b"".join([TILE_FILE_MAGIC, struct.pack("<I", len(raw)), raw, payload])
+
+
+def decode_tile_file(data: bytes, key: TileKey, grid: GridSpec) -> tuple[str, np.ndarray]:
+    """A tile file's ETag and (writable) float16 tile; :class:`ValueError` unless it is an intact file of ``key``."""
+    if len(data) < 8 or data[:4] != TILE_FILE_MAGIC:
+        raise ValueError("not a tile cache file (bad magic)")
+    (n,) = struct.unpack_from("<I", data, 4)
+    if n > _MAX_HEADER or 8 + n > len(data):
+        raise ValueError(f"header length {n} does not fit the file ({len(data)} bytes)")
+    header = json.loads(data[8 : 8 + n])  # a JSONDecodeError is a ValueError
+    if not isinstance(header, dict) or not isinstance(header.get("etag"), str) or not header["etag"]:
+        raise ValueError("header has no ETag")
+    if (header.get("tx"), header.get("ty")) != (key.tx, key.ty):
+        raise ValueError(f"file of tile {key} holds tile ({header.get('tx')}, {header.get('ty')})")
+    payload = data[8 + n :]
+    tile = wire.decode_tile(payload, grid)  # exact size for this grid, finite values
+    if hashlib.sha256(payload).hexdigest() != header.get("sha256"):
+        raise ValueError("payload does not match its digest (a flipped bit?)")
+    return header["etag"], tile.copy()
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    """Write ``path`` through a temp file and ``os.replace``: a crash leaves the old file or the new, never half."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}{_TEMP_SUFFIX}")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _remove(path: Path) -> None:
+    try:
+        path.unlink(missing_ok=True)
+    except OSError as exc:
+        log.warning("disk cache: cannot remove %s: %s", path, exc)
+
+
 class TileCache:
     """Tiles around the vehicle, fetched on demand and prefetched ahead; clean tiles evicted LRU."""
 
@@ -99,6 +189,10 @@ class TileCache:
         self.hits = 0
         self.misses = 0
         self.offline_misses = 0
+        self.disk_loaded = 0  # tiles taken from the disk cache at the start of the drive
+        self.disk_saved = 0  # tiles kept on disk at the end of it
+        self.disk_rejected = 0  # corrupt or foreign files skipped (and removed)
+        self._on_disk: dict[TileKey, str] = {}  # ETag of each tile's file as loaded: unchanged ones are not rewritten
 
     def get(self, key: TileKey) -> CachedTile | None:
         return self.tiles.get(key)
@@ -151,7 +245,13 @@ class TileCache:
 
     def prefetch(self, keys: Iterable[TileKey]) -> None:
         """Fetch ``keys`` in the background (the frame loop does not wait)."""
-        todo = [k for k in keys if k not in self.tiles and k not in self._inflight]
+        # Held tiles awaiting revalidation (loaded from disk) go too: their 304 then costs the frame no wait.
+        todo = [
+            k
+            for k in keys
+            if k not in self._inflight
+            and ((t := self.tiles.get(k)) is None or (not t.confirmed and not t.dirty and t.etag is not None))
+        ]
         if todo:
             task = asyncio.get_running_loop().create_task(self._fetch(todo))
             self._prefetch_tasks.add(task)
@@ -203,6 +303,97 @@ class TileCache:
     async def drain_prefetch(self) -> None:
         if self._prefetch_tasks:
             await asyncio.gather(*self._prefetch_tasks, return_exceptions=True)
+
+    # -- the disk cache: between drives -----------------------------------------------------------
+
+    def folder(self, root: Path) -> Path:
+        return cache_folder(Path(root), self.client.map_id, self.client.grid, self.client.model_id)
+
+    def load(self, root: Path) -> int:
+        """Take the tiles of this map layer kept under ``root`` by :meth:`save`, unconfirmed; returns how many.
+
+        At most as many as the cache holds (the most recently used first).  A file that is not an
+        intact tile of this grid (truncated, wrong size, non-finite, unparsable) is skipped with a
+        warning and removed: it is never used as a prior.
+        """
+        folder = self.folder(root)
+        if not folder.is_dir():
+            return 0
+        found: list[tuple[int, TileKey, Path]] = []
+        for path in folder.iterdir():
+            if path.name.endswith(_TEMP_SUFFIX):
+                _remove(path)  # a save that died mid-write
+                continue
+            if (m := _TILE_FILE.match(path.name)) is None:
+                continue
+            try:
+                found.append((path.stat().st_mtime_ns, TileKey(int(m[1]), int(m[2])), path))
+            except OSError:
+                continue
+        found.sort(key=lambda f: f[0], reverse=True)  # newest first: :meth:`save` stamps them in LRU order
+        grid = self.client.grid
+        room = max(0, self.capacity - len(self.tiles))
+        loaded: list[CachedTile] = []
+        for _, key, path in found:
+            if len(loaded) >= room:
+                break
+            if key in self.tiles:
+                continue  # what the cache holds is newer than any file
+            try:
+                if path.stat().st_size > 8 + _MAX_HEADER + grid.tile_nbytes:
+                    raise ValueError("larger than any tile file of this grid")
+                etag, base = decode_tile_file(path.read_bytes(), key, grid)
+            except (OSError, ValueError) as exc:
+                log.warning("disk cache: skipping and removing %s: %s", path, exc)
+                self.disk_rejected += 1
+                _remove(path)
+                continue
+            loaded.append(CachedTile(key, base=base, etag=etag, confirmed=False))
+        for t in reversed(loaded):  # oldest first, as the LRU order wants
+            self.tiles[t.key] = t
+            self._on_disk[t.key] = t.etag
+        self.disk_loaded += len(loaded)
+        return len(loaded)
+
+    def save(self, root: Path) -> int:
+        """Keep this map layer's clean tiles under ``root`` for the next drive; returns how many are there.
+
+        Call it once nothing changes the cache any more (uploads drained).  Dirty tiles are not
+        kept: their bytes are not the server's.  The folder then holds exactly the tiles saved
+        (others' files are removed), so the disk holds no more than the cache.  Disk errors are
+        logged, never raised: a drive does not fail at its end for its cache.
+        """
+        folder = self.folder(root)
+        kept: set[str] = set()
+        # File times say which tile was used last (:meth:`load` takes the newest).  Set them one
+        # microsecond apart: the clock of a file system ticks coarser than a save writes files.
+        stamp = time.time_ns()
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            for t in list(self.tiles.values()):  # LRU order, oldest first
+                # The server's bytes with their ETag, and nothing of ours on top.  Unconfirmed ones
+                # (loaded, not revalidated this drive) qualify too: every loaded tile is revalidated.
+                if t.dirty or t.etag is None or t.base is None:
+                    continue
+                path = folder / tile_file_name(t.key)
+                try:
+                    # The same version as its file (a 304) is not written again: only its time changes.
+                    if self._on_disk.get(t.key) != t.etag or not path.is_file():
+                        _write_atomic(path, encode_tile_file(t.key, t.etag, t.base))
+                    stamp += 1000
+                    os.utime(path, ns=(stamp, stamp))
+                except OSError as exc:
+                    log.warning("disk cache: cannot keep tile %s in %s: %s", t.key, folder, exc)
+                    continue
+                self._on_disk[t.key] = t.etag
+                kept.add(path.name)
+            for path in folder.iterdir():
+                if _TILE_FILE.match(path.name) and path.name not in kept:
+                    _remove(path)  # evicted, dirty or stale: not a version this cache vouches for
+        except OSError as exc:
+            log.warning("disk cache: cannot save to %s: %s", folder, exc)
+        self.disk_saved = len(kept)
+        return len(kept)
 
     # -- the vehicle's side: observations ---------------------------------------------------------
 

@@ -2,8 +2,11 @@
 
 Without ``--server`` an embedded tile server is started on 127.0.0.1 over a persistent local
 Zarr store (``--store``, default ``.nmp/store``), so a second run reads the prior the first wrote;
-it mints its own tokens.  An external server takes ``--token`` (or ``NMP_CLIENT_TOKEN``), or
-``--signing-key`` to mint one token per vehicle (a test harness holding the operator's key).
+it mints its own tokens.  ``replay`` keeps the vehicle's tile cache next to that store
+(``--cache-dir``, default ``.nmp/cache``), so the second run revalidates its tiles (304s)
+instead of downloading them again.  An external server takes ``--token`` (or
+``NMP_CLIENT_TOKEN``), or ``--signing-key`` to mint one token per vehicle (a test harness
+holding the operator's key).
 """
 
 from __future__ import annotations
@@ -72,16 +75,28 @@ def cmd_replay(args) -> int:
     loaded = load_scene(args.scene)
     model = _model(args)
     out = args.out or Path("out") / loaded.scene.scene_id
+    cache_dir = _replay_cache_dir(args)
 
     async def go(url: str, token: str | None) -> dict:
         async with httpx.AsyncClient(base_url=url, timeout=60.0) as http:
-            options = ReplayOptions(out_dir=out, writer=args.writer, token=token, pictures=not args.no_pictures)
+            options = ReplayOptions(
+                out_dir=out, writer=args.writer, token=token, pictures=not args.no_pictures, cache_dir=cache_dir
+            )
             return await replay_scene(loaded, model, http, options)
 
     with _server(args, out) as (url, token_for):
         summary = asyncio.run(go(url, None if token_for is None else token_for(args.writer)))
     _report(public_summary(summary), out / "summary.json")
     return 0
+
+
+def _replay_cache_dir(args) -> Path | None:
+    """``--cache-dir``; by default, with the embedded server, ``cache`` next to its (persistent) store."""
+    if args.no_cache_dir:
+        return None
+    if args.cache_dir is not None:
+        return args.cache_dir
+    return None if args.server else args.store.parent / "cache"
 
 
 def cmd_fleet(args) -> int:
@@ -99,6 +114,7 @@ def cmd_fleet(args) -> int:
                 pictures=args.pictures,
                 progress=True,
                 token_for=token_for,
+                cache_dir=args.cache_dir,
             )
         )
     brief = {k: v for k, v in summary.items() if k != "per_vehicle"}
@@ -154,6 +170,15 @@ def build_parser() -> argparse.ArgumentParser:
         " commit log records (default: %(default)s)",
     )
     r.add_argument("--no-pictures", action="store_true", help="skip the per-frame PNGs")
+    cache = r.add_mutually_exclusive_group()
+    cache.add_argument(
+        "--cache-dir",
+        type=Path,
+        metavar="DIR",
+        help="keep the vehicle's tile cache here between drives, revalidated with If-None-Match (default: 'cache'"
+        " next to --store, i.e. .nmp/cache, with the embedded server; none with --server)",
+    )
+    cache.add_argument("--no-cache-dir", action="store_true", help="start with an empty tile cache, keep nothing")
     common(r)
     r.set_defaults(func=cmd_replay)
 
@@ -161,6 +186,12 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("scenes", type=Path, nargs="+", help="scene.json files; vehicle i drives scenes[i %% len]")
     f.add_argument("--vehicles", type=_positive_int, default=8, help="number of vehicles (default: %(default)s)")
     f.add_argument("--pictures", action="store_true", help="also write per-frame PNGs for every vehicle")
+    f.add_argument(
+        "--cache-dir",
+        type=Path,
+        metavar="DIR",
+        help="keep each vehicle's tile cache in DIR/<writer> between runs (default: none)",
+    )
     common(f)
     f.set_defaults(func=cmd_fleet)
     return p

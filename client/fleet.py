@@ -32,6 +32,7 @@ async def run_fleet(
     uploader_options: dict[str, Any] | None = None,
     drain_timeout_s: float = 30.0,
     transport: httpx.AsyncBaseTransport | None = None,
+    cache_dir: Path | None = None,
 ) -> dict[str, Any]:
     """Vehicle ``i`` replays ``scenes[i % len(scenes)]`` as writer ``vehicle-i``; all run concurrently.
 
@@ -40,7 +41,8 @@ async def run_fleet(
     ``token_for(writer)`` gives each vehicle (and the audit) its bearer token.  ``on_frame``,
     ``uploader_options`` and ``drain_timeout_s`` go to every vehicle's replay (tests pace the
     frames and shorten the flush interval with them); ``transport`` replaces httpx's own (tests
-    watch the requests with it).
+    watch the requests with it).  With ``cache_dir`` each vehicle keeps its tile cache on disk in
+    ``cache_dir/<writer>`` between runs.
 
     The audit (``summary["audit"]``, ``audit_ok``) checks each map's log: chains without forks,
     bytes equal to the head commit, no acknowledged write lost, and every observation a vehicle
@@ -63,6 +65,7 @@ async def run_fleet(
                 on_frame=on_frame,
                 uploader=uploader_options,
                 drain_timeout_s=drain_timeout_s,
+                cache_dir=None if cache_dir is None else cache_dir / f"vehicle-{i:02d}",
             )
             return await replay_scene(scenes[i % len(scenes)], model, http, options, compute_lock=compute_lock)
 
@@ -95,6 +98,8 @@ async def run_fleet(
         "conflicts": total("conflicts"),
         "rebases": total("rebases"),
         "tiles_written": sum(v["tiles"]["written"] for v in per_vehicle),
+        "tiles_read": sum(v["tiles"]["read"] for v in per_vehicle),
+        "tiles_not_modified": sum(v["tiles"]["not_modified"] for v in per_vehicle),
         "bytes": {
             "down": sum(v["bytes"]["down"] for v in per_vehicle),
             "up": sum(v["bytes"]["up"] for v in per_vehicle),

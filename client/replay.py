@@ -34,6 +34,7 @@ class ReplayOptions:
     tile_cells: int = 128
     on_frame: FrameHook | None = None  # called after each frame (tests use it to stop the server)
     uploader: dict[str, Any] | None = None  # Uploader options, e.g. flush_interval_s (tests shorten it)
+    cache_dir: Path | None = None  # keep the tile cache here between drives (None: start empty, keep nothing)
 
 
 def percentiles_ms(values: list[float]) -> dict[str, float]:
@@ -77,7 +78,9 @@ async def replay_scene(
         model_id=model.model_id,
         token=options.token,
     )
-    vehicle = Vehicle(model, client, compute_lock=compute_lock, uploader_options=options.uploader)
+    vehicle = Vehicle(
+        model, client, compute_lock=compute_lock, uploader_options=options.uploader, cache_dir=options.cache_dir
+    )
     out = options.out_dir
     if out is not None:
         for sub in ("predictions", "frames"):
@@ -126,6 +129,7 @@ async def replay_scene(
         "tiles": {
             "touched": len(touched),
             "read": traffic.tiles_read,
+            "not_modified": traffic.tiles_not_modified,
             "written": traffic.tiles_written,
             "written_as_delta": traffic.deltas_written,
         },
@@ -152,7 +156,16 @@ async def replay_scene(
             "frames_with_prior": int(frames_with_prior),
             "mean_coverage": round(float(np.mean(coverage)), 4),
         },
-        "cache": {"hits": vehicle.cache.hits, "misses": vehicle.cache.misses, "offline": vehicle.cache.offline_misses},
+        "cache": {
+            "hits": vehicle.cache.hits,
+            "misses": vehicle.cache.misses,
+            "offline": vehicle.cache.offline_misses,
+            "disk": {
+                "loaded": vehicle.cache.disk_loaded,
+                "saved": vehicle.cache.disk_saved,
+                "rejected": vehicle.cache.disk_rejected,
+            },
+        },
         "latency_ms": percentiles_ms(vehicle.stats.latencies_s),
         "tile_wait_ms": percentiles_ms(vehicle.stats.waits_s),
         "recomputed_after_rebase": vehicle.stats.recomputed,

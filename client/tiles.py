@@ -61,7 +61,8 @@ class Traffic:
     bytes_down: int = 0
     bytes_up: int = 0
     requests: int = 0
-    tiles_read: int = 0
+    tiles_read: int = 0  # batch-read items that came with bytes (200)
+    tiles_not_modified: int = 0  # batch-read items answered 304: a held tile revalidated, no bytes
     tiles_written: int = 0
     deltas_written: int = 0  # of tiles_written, those sent as a delta
     conflicts: int = 0
@@ -178,6 +179,7 @@ class TileClient:
                 self.traffic.tiles_read += 1
             elif item.status == 304:
                 out[key] = FetchedTile(key, item.etag, None, not_modified=True)
+                self.traffic.tiles_not_modified += 1
             else:
                 out[key] = FetchedTile(key, None, None)
         return out

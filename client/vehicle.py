@@ -15,6 +15,7 @@ import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -59,12 +60,14 @@ class Vehicle:
         prefetch_horizon_s: tuple[float, ...] = (1.0, 2.0),
         compute_lock: asyncio.Lock | None = None,
         uploader_options: dict | None = None,
+        cache_dir: Path | None = None,
     ) -> None:
         self.model = model
         self.client = client
         self.grid: GridSpec = client.grid
         self.bev = bev or model.bev
         self.cache = TileCache(client)
+        self.cache_dir = cache_dir  # the tile cache kept on disk between drives (None: none)
         self.uploader = Uploader(client, self.cache, self._reapply, **(uploader_options or {}))
         self.prefetch_horizon_s = prefetch_horizon_s
         self.compute_lock = compute_lock or asyncio.Lock()
@@ -73,7 +76,11 @@ class Vehicle:
         self._track: deque[tuple[float, Pose]] = deque(maxlen=2)
 
     async def start(self) -> None:
-        """Create the map layer if needed and start uploading; an unreachable server is not fatal."""
+        """Load the disk cache, create the map layer if needed, start uploading; an unreachable server is not fatal."""
+        if self.cache_dir is not None:
+            # Loaded tiles are unconfirmed: each is revalidated (If-None-Match) when first needed.
+            loaded = await asyncio.to_thread(self.cache.load, self.cache_dir)
+            log.info("disk cache: %d tiles loaded from %s", loaded, self.cache.folder(self.cache_dir))
         try:
             await self.client.ensure_map()
         except ServerUnavailable as exc:
@@ -82,8 +89,13 @@ class Vehicle:
         self.uploader.start()
 
     async def close(self, *, drain_timeout_s: float = 30.0) -> bool:
+        """Drain prefetches and uploads, then keep the clean tiles on disk; returns whether every upload committed."""
         await self.cache.drain_prefetch()
-        return await self.uploader.close(drain_timeout_s=drain_timeout_s)
+        drained = await self.uploader.close(drain_timeout_s=drain_timeout_s)
+        if self.cache_dir is not None:  # after the drain: more tiles are clean, and nothing changes them now
+            saved = await asyncio.to_thread(self.cache.save, self.cache_dir)
+            log.info("disk cache: %d tiles kept in %s", saved, self.cache.folder(self.cache_dir))
+        return drained
 
     # -- the frame loop ---------------------------------------------------------------------------
     async def step(self, cameras: CameraBatch, pose: Pose, timestamp: float) -> FrameResult:
