@@ -50,8 +50,8 @@ from contract.scene import LoadedScene, load_scene  # noqa: E402
 
 SETTINGS = {
     "full": FULL_TILES,
-    "delta16": UploadPolicy(),
-    "delta8": UploadPolicy(quantise=True),
+    "delta16": UploadPolicy(quantise=False),  # lossless deltas
+    "delta8": UploadPolicy(),  # the default: 8-bit deltas
 }
 TARGET_UP, TARGET_DOWN, TARGET_MIOU, TARGET_STALE = 8.0, 15.0, 0.5, 15.0
 MB = 1e6

@@ -18,6 +18,10 @@ loopback in a temporary folder on the disk of ``--tmp``:
 
 Three interleaved rounds (server, reference, server, reference, …); the table gives medians and
 the median of the per-round ratios.
+
+``--profile DIR`` instead runs each load once under ``py-spy record`` (every server process) and
+prints, per load, the functions where the server spends its time; the raw profiles (collapsed
+stacks, for flamegraph tools or speedscope) stay in DIR.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ import re
 import shutil
 import statistics
 import subprocess
+import sys
 import tempfile
 import textwrap
 import threading
@@ -48,6 +53,7 @@ CONFIG = {"resolution_m": 0.3, "tile_cells": 128, "channels": 32}
 SHAPE = (32, 128, 128)
 KEYS = [TileKey(tx, ty) for ty in range(8) for tx in range(8)]
 OCTETS = {"Content-Type": "application/octet-stream", "Accept-Encoding": "identity"}
+PY_SPY = shutil.which("py-spy") or str(Path(sys.executable).parent / "py-spy")  # the dev extra's, in the venv
 
 
 @dataclass
@@ -266,8 +272,9 @@ def main() -> None:
     p.add_argument("--seconds", type=float, default=4.0, help="length of each load run")
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--tmp", type=Path, default=None, help="folder on the disk to measure (default: the system's)")
+    p.add_argument("--profile", type=Path, default=None, help="profile each load with py-spy into this folder")
     args = p.parse_args()
-    for tool in ("nginx", "wrk"):
+    for tool in ("nginx", "wrk") + ((PY_SPY,) if args.profile else ()):
         if shutil.which(tool) is None:
             raise SystemExit(f"{tool} is needed: apt-get install -y nginx wrk")
     root = Path(tempfile.mkdtemp(prefix="nmp-serving-", dir=args.tmp))
@@ -279,6 +286,9 @@ def main() -> None:
     )
     try:
         server.start()
+        if args.profile:
+            profile(server, root, args)
+            return
         results = run(server, root, args)
     finally:
         server.stop()
@@ -286,10 +296,10 @@ def main() -> None:
     print_table(results, args)
 
 
-def run(server: LiveServer, root: Path, args: argparse.Namespace) -> dict[str, list[tuple[Load, Load | None]]]:
+def seed(server: LiveServer, root: Path) -> None:
+    """The map and its 64 tiles on the server; nginx's copies (identity and zstd bytes) under ``root/www``."""
     rng = np.random.default_rng(0)
     www = root / "www"
-    etags: dict[TileKey, tuple[str, str]] = {}
     with httpx.Client(base_url=server.url, headers=OCTETS, timeout=60) as http:
         made = http.put(map_path(MAP), json=CONFIG, headers={"Content-Type": "application/json"})
         assert made.status_code == 201, made.text
@@ -297,15 +307,18 @@ def run(server: LiveServer, root: Path, args: argparse.Namespace) -> dict[str, l
             data = encode_tile(rng.standard_normal(SHAPE).astype(np.float16))
             r = http.put(tile_path(MAP, k), content=data, headers={"If-None-Match": "*"})
             assert r.status_code == 201, r.text
-            zstd, zstd_etag = _raw_zstd(server.url, k)
+            zstd, _ = _raw_zstd(server.url, k)
             for kind, body in (("id", data), ("zstd", zstd)):
                 f = www / kind / str(k.tx) / str(k.ty)
                 f.parent.mkdir(parents=True, exist_ok=True)
                 f.write_bytes(body)
-            etags[k] = (r.headers["ETag"], zstd_etag)
+
+
+def get_scripts(root: Path) -> dict[str, tuple[Path, Path]]:
+    """The wrk scripts of the GET loads: (against nmp-server, against nginx)."""
     paths = {kind: [f"/{kind}/{k.tx}/{k.ty}" for k in KEYS] for kind in ("id", "zstd")}
     tiles = [tile_path(MAP, k) for k in KEYS]
-    scripts = {
+    return {
         "GET identity": (
             wrk_script(root / "id.lua", tiles, [{"Accept-Encoding": "identity"}] * 64),
             wrk_script(root / "id-ng.lua", paths["id"], [{}] * 64),
@@ -315,18 +328,27 @@ def run(server: LiveServer, root: Path, args: argparse.Namespace) -> dict[str, l
             wrk_script(root / "zstd-ng.lua", paths["zstd"], [{}] * 64),
         ),
     }
+
+
+def revalidation_script(server: LiveServer, root: Path) -> Path:
+    """The 304 load against the tiles' current ETags (the PUT loads change them)."""
+    current = [_head_etag(server.url, k) for k in KEYS]
+    headers = [{"If-None-Match": e, "Accept-Encoding": "identity"} for e in current]
+    return wrk_script(root / "304.lua", [tile_path(MAP, k) for k in KEYS], headers)
+
+
+def run(server: LiveServer, root: Path, args: argparse.Namespace) -> dict[str, list[tuple[Load, Load | None]]]:
+    seed(server, root)
+    scripts = get_scripts(root)
+    paths = [f"/id/{k.tx}/{k.ty}" for k in KEYS]
     results: dict[str, list[tuple[Load, Load | None]]] = {}
-    data = encode_tile(rng.standard_normal(SHAPE).astype(np.float16))
+    data = encode_tile(np.random.default_rng(1).standard_normal(SHAPE).astype(np.float16))
     with Nginx(root, args.workers) as nginx:
-        ng_etags = [httpx.head(nginx.url + p).headers["ETag"] for p in paths["id"]]
+        ng_etags = [httpx.head(nginx.url + p).headers["ETag"] for p in paths]
         for _ in range(args.rounds):
-            # The PUT loads of the round before changed the tiles: revalidate against their current ETags.
-            current = [_head_etag(server.url, k) for k in KEYS]
             scripts["conditional GET → 304"] = (
-                wrk_script(
-                    root / "304.lua", tiles, [{"If-None-Match": e, "Accept-Encoding": "identity"} for e in current]
-                ),
-                wrk_script(root / "304-ng.lua", paths["id"], [{"If-None-Match": e} for e in ng_etags]),
+                revalidation_script(server, root),
+                wrk_script(root / "304-ng.lua", paths, [{"If-None-Match": e} for e in ng_etags]),
             )
             for name, (ours, theirs) in scripts.items():
                 mine = wrk(server.url, ours, args.seconds)
@@ -342,6 +364,67 @@ def run(server: LiveServer, root: Path, args: argparse.Namespace) -> dict[str, l
                 ref = None if hot else raw_load(root / "raw", data, writers, args.seconds)
                 results.setdefault(name, []).append((mine, ref))
     return results
+
+
+def profile(server: LiveServer, root: Path, args: argparse.Namespace, top: int = 12) -> None:
+    """Each load once under py-spy; per load, the functions with the most samples (self and total)."""
+    seed(server, root)
+    args.profile.mkdir(parents=True, exist_ok=True)
+    loads = {name: (lambda s=ours: wrk(server.url, s, args.seconds)) for name, (ours, _) in get_scripts(root).items()}
+    loads["conditional GET → 304"] = lambda: wrk(server.url, revalidation_script(server, root), args.seconds)
+    for writers in (1, 16):
+        loads[f"PUT, {writers} writers"] = lambda w=writers: put_load(server.url, w, False, args.seconds)
+    for name, load in loads.items():
+        out = args.profile / (re.sub(r"\W+", "-", name).strip("-").lower() + ".txt")
+        spy = subprocess.Popen(
+            [
+                PY_SPY,
+                "record",
+                "--pid",
+                str(server.process.pid),
+                "--subprocesses",
+                "--format",
+                "raw",
+                "--duration",
+                f"{args.seconds:g}",
+                "--rate",
+                "250",
+                "--output",
+                str(out),
+                "--nonblocking",
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        time.sleep(0.5)  # py-spy attaches
+        got = load()
+        spy.wait()
+        print(f"\n## {name}: {got.rate:,.0f}/s under the profiler ({out})")
+        print_profile(out, top)
+
+
+def print_profile(path: Path, top: int) -> None:
+    """Shares of samples per function, from py-spy's collapsed stacks ("frame;frame;… count")."""
+    own: dict[str, int] = {}
+    total: dict[str, int] = {}
+    samples = 0
+    for line in path.read_text().splitlines():
+        stack, _, count = line.rpartition(" ")
+        if not stack:
+            continue
+        n = int(count)
+        frames = [re.sub(r" \(/.*/(site-packages|main)/", " (", f) for f in stack.split(";")[1:]]  # no process
+        samples += n
+        if frames:
+            own[frames[-1]] = own.get(frames[-1], 0) + n
+        for f in set(frames):
+            total[f] = total.get(f, 0) + n
+    if not samples:
+        print("  no samples (is py-spy allowed to attach? it needs ptrace)")
+        return
+    print("| self % | total % | function |\n|---|---|---|")
+    for f, n in sorted(own.items(), key=lambda x: -x[1])[:top]:
+        print(f"| {100 * n / samples:.1f} | {100 * total[f] / samples:.1f} | `{f}` |")
 
 
 def _head_etag(url: str, key: TileKey) -> str:

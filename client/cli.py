@@ -28,10 +28,13 @@ from client.errors import ClientError
 from client.fleet import run_fleet
 from client.inference import load_frozen_model
 from client.replay import ReplayOptions, public_summary, replay_scene
+from client.uploader import FULL_TILES, UploadPolicy
 from contract.scene import SceneError, load_scene
 from contract.tokens import TokenFormatError, mint_token
 
 DEFAULT_STORE = Path(".nmp/store")
+# ``--uplink``: the upload policies a user picks from (client/uploader.py).
+UPLINKS = {"delta8": UploadPolicy(), "delta16": UploadPolicy(quantise=False), "full": FULL_TILES}
 
 
 TokenFor = Callable[[str], str] | None  # writer → its bearer token
@@ -80,7 +83,12 @@ def cmd_replay(args) -> int:
     async def go(url: str, token: str | None) -> dict:
         async with httpx.AsyncClient(base_url=url, timeout=60.0) as http:
             options = ReplayOptions(
-                out_dir=out, writer=args.writer, token=token, pictures=not args.no_pictures, cache_dir=cache_dir
+                out_dir=out,
+                writer=args.writer,
+                token=token,
+                pictures=not args.no_pictures,
+                cache_dir=cache_dir,
+                uploader={"policy": UPLINKS[args.uplink]},
             )
             return await replay_scene(loaded, model, http, options)
 
@@ -115,6 +123,7 @@ def cmd_fleet(args) -> int:
                 progress=True,
                 token_for=token_for,
                 cache_dir=args.cache_dir,
+                uploader_options={"policy": UPLINKS[args.uplink]},
             )
         )
     brief = {k: v for k, v in summary.items() if k != "per_vehicle"}
@@ -147,6 +156,13 @@ def build_parser() -> argparse.ArgumentParser:
             "--store", type=Path, default=DEFAULT_STORE, help="store of the embedded server (default: %(default)s)"
         )
         sp.add_argument("--out", type=Path, help="output folder (default: out/<scene id> or out/fleet)")
+        sp.add_argument(
+            "--uplink",
+            choices=sorted(UPLINKS),
+            default="delta8",
+            help="what uploads carry (docs/client.md 'Bandwidth'): 8-bit deltas (default), lossless float16 deltas,"
+            " or whole tiles every flush (the path before deltas)",
+        )
         sp.add_argument(
             "--checkpoint", type=Path, help="model checkpoint (default: the one shipped in model/checkpoints)"
         )

@@ -18,9 +18,10 @@ the fleet audit checks (``client/audit.py``).
 Bandwidth (:class:`UploadPolicy`).  By default a dirty tile is held until the car's footprint has
 left it, or until its oldest pending observation is ``max_staleness_s`` old (drive time), so each
 cell goes out about once per pass; it is sent as a *delta* — only the cells that differ from the
-version it is built on (float16 values, or 8 bits per channel with ``quantise``) — in a zstd-coded batch.  The server applies
-the delta to that version and commits the full tile; the uploader computes the same bytes with the
-same function (``contract.wire.apply_delta``), so its cached base is exactly the server's version.
+version it is built on (8 bits per channel by default, float16 without ``quantise``) — in a
+zstd-coded batch.  The server applies the delta to that version and commits the full tile; the
+uploader computes the same bytes with the same function (``contract.wire.apply_delta``), so its
+cached base is exactly the server's version.
 ``FULL_TILES`` is the path before issue 11: every dirty tile, whole, every ``flush_interval_s``.
 """
 

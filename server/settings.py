@@ -88,6 +88,9 @@ class ServerSettings(BaseSettings):
     history_versions: int = Field(
         8, ge=0, description="previous versions of each tile whose bytes are kept (what quarantine can restore)"
     )
+    decoded_cache_mb: int = Field(
+        128, ge=0, description="per worker process: decoded tiles kept in memory by ETag for identity GETs; 0: off"
+    )
 
     @property
     def batch_body_limit(self) -> int:

@@ -66,6 +66,30 @@ class TileRead:
     body: bytes = field(default=b"", repr=False)
 
 
+def read_from_metadata(
+    store: TileStore,
+    map_id: str,
+    key: TileKey,
+    *,
+    if_match: str | None,
+    if_none_match: str | None,
+    zstd: bool,
+) -> TileRead | None:
+    """The outcome of a read decided from the head row and what the store holds in memory; no disk read.
+
+    304 (or a raised 404/412) from the head's ETag alone, a 200 when the store keeps that version
+    decoded; None when the bytes must be read (:func:`read_tile`, in a worker thread).
+    """
+    conditions = Preconditions.parse(if_match, if_none_match)
+    coding = "zstd" if zstd else None
+    current = store.head(map_id, key)
+    if (early := _conditional_read(conditions, current, coding, map_id, key)) is not None:
+        return early
+    assert current is not None
+    cached = store.read_cached(map_id, key, current, zstd=zstd)
+    return None if cached is None else TileRead(200, coded_etag(cached.etag, coding), coding, cached.data)
+
+
 def read_tile(
     store: TileStore,
     map_id: str,

@@ -199,7 +199,7 @@ _TILE_READ = {"response_class": Response, "responses": _TILE_READ_RESPONSES, "de
 
 @router.get("/tiles/{tx}/{ty}", operation_id="get_tile", **_TILE_READ)
 @router.head("/tiles/{tx}/{ty}", operation_id="head_tile", **_TILE_READ)
-def get_tile(
+async def get_tile(
     map_id: MapId,
     _config: MapConfigDep,
     key: TileKeyDep,
@@ -211,9 +211,11 @@ def get_tile(
     accept_encoding: Annotated[str | None, Header()] = None,
 ) -> Response:
     """The tile's bytes and strong ETag; 404 if never written; conditional per RFC 9110."""
-    read = tile_service.read_tile(
-        store, map_id, key, if_match=if_match, if_none_match=if_none_match, zstd=accepts_zstd(accept_encoding)
-    )
+    conditions = {"if_match": if_match, "if_none_match": if_none_match, "zstd": accepts_zstd(accept_encoding)}
+    # On the event loop: a 304, or a tile kept in memory, costs one metadata lookup and no thread hop.
+    read = tile_service.read_from_metadata(store, map_id, key, **conditions)
+    if read is None:
+        read = await run_in_threadpool(partial(tile_service.read_tile, store, map_id, key, **conditions))
     headers = {"ETag": read.etag, **_CACHE_HEADERS}
     if read.status == 304:
         return Response(status_code=304, headers=headers)

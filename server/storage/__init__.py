@@ -33,4 +33,9 @@ def open_store(settings: ServerSettings, *, worker: bool = False) -> TileStore:
     """
     if settings.backend == "memory":
         return MemoryTileStore(history_versions=settings.history_versions)
-    return ZarrTileStore(settings.store, history_versions=settings.history_versions, worker=worker)
+    return ZarrTileStore(
+        settings.store,
+        history_versions=settings.history_versions,
+        worker=worker,
+        decoded_cache_bytes=settings.decoded_cache_mb << 20,
+    )

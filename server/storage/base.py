@@ -352,6 +352,13 @@ class TileStore(ABC):
             return current
         return TileVersion(compress(current.data), current.etag, current.sha256)
 
+    def read_cached(self, map_id: str, key: TileKey, etag: str, *, zstd: bool) -> TileVersion | None:
+        """Version ``etag`` of the tile as :meth:`read` would send it, if this process holds it in memory.
+
+        Never blocks on disk: the server calls it on the event loop.  None: ask :meth:`read`.
+        """
+        return None
+
     def put(
         self,
         map_id: str,

@@ -43,6 +43,7 @@ import shutil
 import sqlite3
 import threading
 import uuid
+from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
@@ -289,6 +290,39 @@ class _GroupCommit:
                     self._cv.notify_all()
 
 
+class _HeldTiles:
+    """Versions as sent (decoded, or the stored zstd chunk) by (map, tile, ETag, coding), least
+    recently used first out, within a byte budget.
+
+    An ETag names one version's bytes for good (version number + SHA-256), so an entry is never
+    stale: a GET looks its head row up first and serves the entry of that ETag, if any.  Per
+    process; GETs then skip the chunk read, and identity GETs the zstd decode (1.6 ms per MiB here).
+    """
+
+    def __init__(self, budget_bytes: int) -> None:
+        self.budget = budget_bytes
+        self._tiles: OrderedDict[tuple[str, int, int, str, bool], TileVersion] = OrderedDict()
+        self._bytes = 0
+        self._lock = threading.Lock()
+
+    def get(self, map_id: str, key: TileKey, etag: str, zstd: bool) -> TileVersion | None:
+        with self._lock:
+            version = self._tiles.get((map_id, key.tx, key.ty, etag, zstd))
+            if version is not None:
+                self._tiles.move_to_end((map_id, key.tx, key.ty, etag, zstd))
+            return version
+
+    def put(self, map_id: str, key: TileKey, version: TileVersion, zstd: bool) -> None:
+        if len(version.data) > self.budget:
+            return
+        with self._lock:
+            if self._tiles.setdefault((map_id, key.tx, key.ty, version.etag, zstd), version) is version:
+                self._bytes += len(version.data)
+            while self._bytes > self.budget:
+                _, dropped = self._tiles.popitem(last=False)
+                self._bytes -= len(dropped.data)
+
+
 class ZarrTileStore(TileStore):
     """Zarr v3 on local disk + SQLite metadata.  Opening it recovers from any crash.
 
@@ -299,9 +333,16 @@ class ZarrTileStore(TileStore):
     """
 
     def __init__(
-        self, root: str | Path, *, zstd_level: int = 3, history_versions: int = 8, worker: bool = False
+        self,
+        root: str | Path,
+        *,
+        zstd_level: int = 3,
+        history_versions: int = 8,
+        worker: bool = False,
+        decoded_cache_bytes: int = 128 << 20,
     ) -> None:
         super().__init__(history_versions=history_versions)
+        self._held = _HeldTiles(decoded_cache_bytes)
         self.root = Path(root).resolve()
         self.root.mkdir(parents=True, exist_ok=True)
         self._zstd_level = zstd_level
@@ -649,11 +690,23 @@ class ZarrTileStore(TileStore):
             self._settle(map_id, key)
         except NmpServerError:
             pass  # a write the store cannot finish yet (disk full): the head version is still served
+        head = self._head_now(map_id, key)
+        if head is None:
+            return None
+        if (held := self._held.get(map_id, key, head.etag, zstd)) is not None:
+            return held
         found = self._read_stored(map_id, key)
         if found is None:
             return None
         head, stored = found
-        return TileVersion(stored if zstd else self._decode(map_id, stored), head.etag, head.sha256)
+        version = TileVersion(stored if zstd else self._decode(map_id, stored), head.etag, head.sha256)
+        self._held.put(map_id, key, version, zstd)
+        return version
+
+    def read_cached(self, map_id: str, key: TileKey, etag: str, *, zstd: bool) -> TileVersion | None:
+        if (map_id, key) in self._unsettled:  # :meth:`read` settles a pending intent first
+            return None
+        return self._held.get(map_id, key, etag, zstd)
 
     def get(self, map_id: str, key: TileKey) -> TileVersion | None:
         return self.read(map_id, key, zstd=False)
@@ -824,7 +877,9 @@ class ZarrTileStore(TileStore):
                     f"tile {request.key} of map {request.map_id!r}: the write was recorded but not completed "
                     f"({cause}); retry with the same Idempotency-Key to learn the outcome"
                 ) from entry.published
-            return TileVersion(outcome.data, outcome.etag, outcome.sha256), outcome.base_etag is None
+            version = TileVersion(outcome.data, outcome.etag, outcome.sha256)
+            self._held.put(request.map_id, request.key, version, zstd=False)  # the next GET of it
+            return version, outcome.base_etag is None
         self._unstage(name)
         if isinstance(outcome, _FallBack):
             return self._write_with_intent(request)

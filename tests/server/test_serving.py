@@ -120,3 +120,23 @@ def test_two_store_instances_decide_writes_in_sqlite(store: ZarrTileStore) -> No
         log = store.commits(MAP, tile=KEY, limit=1000)
         assert len(log) == 4 * increments + 1
         assert all(later.base_etag == earlier.etag for earlier, later in zip(log, log[1:]))
+
+
+@pytest.mark.parametrize("zstd", [False, True], ids=["identity", "zstd"])
+def test_reads_come_from_memory_and_never_serve_an_old_version(
+    store: ZarrTileStore, monkeypatch: pytest.MonkeyPatch, zstd: bool
+) -> None:
+    """The tiles a process holds in memory are keyed by ETag: a write by another process is seen at once."""
+    v1, _ = store.put(MAP, KEY, tile_bytes(1), if_none_match=True)
+    with ZarrTileStore(store.root, worker=True) as other:
+        first = other.read(MAP, KEY, zstd=zstd)  # from the chunk, kept
+        with monkeypatch.context() as m:
+            m.setattr(other, "_read_stored", lambda *a: pytest.fail("a held read touched the chunk"))
+            assert other.read(MAP, KEY, zstd=zstd) == first
+        v2, _ = store.put(MAP, KEY, tile_bytes(2), if_match=v1.etag)  # another process's write
+        got = other.read(MAP, KEY, zstd=zstd)
+        assert got.etag == v2.etag
+        assert (other._decode(MAP, got.data) if zstd else got.data) == tile_bytes(2)
+    with ZarrTileStore(store.root, worker=True, decoded_cache_bytes=len(v1.data) - 1) as small:
+        assert small.get(MAP, KEY).data == tile_bytes(2)
+        assert small._held._bytes == 0  # a tile over the budget is not kept
