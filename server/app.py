@@ -48,7 +48,8 @@ def create_app(settings: ServerSettings | None = None, *, store: TileStore | Non
         app.state.store = await run_in_threadpool(open_store, settings) if owned else store
         opened = app.state.store
         recovery = getattr(opened, "recovery", None)
-        log.info("store open: %s at %s (%s)", opened.name, getattr(opened, "root", "memory"), recovery or "clean")
+        where = getattr(opened, "root", None) or getattr(opened, "bucket", "memory")
+        log.info("store open: %s at %s (%s)", opened.name, where, recovery or "clean")
         try:
             yield
         finally:

@@ -47,13 +47,22 @@ def build_parser() -> argparse.ArgumentParser:
         "to NMP_SERVER_* environment variables, then to the defaults.",
     )
     p.add_argument("--store", help="store directory (Zarr hierarchy + nmp-meta.sqlite3); default .nmp/store")
-    p.add_argument("--backend", choices=["zarr", "memory"], help="'memory' keeps nothing across restarts")
+    p.add_argument(
+        "--backend",
+        choices=["zarr", "memory", "s3"],
+        help="'memory' keeps nothing across restarts; 's3': chunks in an S3 bucket and metadata in PostgreSQL, "
+        "shared by any number of replicas (docs/storage.md)",
+    )
+    p.add_argument("--s3-url", help="backend s3: the S3 endpoint URL (keys: NMP_SERVER_S3_ACCESS_KEY or AWS_*)")
+    p.add_argument("--bucket", help="backend s3: the bucket holding the Zarr hierarchy")
+    p.add_argument("--database-url", help="backend s3: PostgreSQL URL for tile versions and the commit log")
     p.add_argument("--host", help="interface to bind; default 127.0.0.1")
     p.add_argument("--port", type=int, help="TCP port; 0 picks a free one (printed at startup); default 8000")
     p.add_argument(
         "--workers",
         type=int,
-        help="server processes sharing the socket and the store (zarr backend; writes decided in SQLite); default 1",
+        help="server processes sharing the socket and the store (zarr: writes decided in SQLite; s3: each is "
+        "a replica); default 1",
     )
     limits = p.add_argument_group("limits", "bounds on what one client can make the server hold (docs/api.md#limits)")
     for name, kind in _LIMIT_OPTIONS.items():
@@ -87,6 +96,9 @@ def main(argv: list[str] | None = None) -> int:
     given = {
         "store": args.store,
         "backend": args.backend,
+        "s3_url": args.s3_url,
+        "s3_bucket": args.bucket,
+        "database_url": args.database_url,
         "host": args.host,
         "port": args.port,
         "workers": args.workers,
@@ -96,6 +108,9 @@ def main(argv: list[str] | None = None) -> int:
         "access_log": args.access_log,
     }
     settings = ServerSettings(**{k: v for k, v in given.items() if v is not None})
+    if missing := settings.missing_for_backend():
+        print(f"nmp-server: backend {settings.backend} needs {', '.join(missing)}", file=sys.stderr)
+        return 2
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         sock = bind_socket(settings.host, settings.port)
@@ -110,7 +125,9 @@ def main(argv: list[str] | None = None) -> int:
         logging.getLogger("server").warning(
             "max_connections lowered from %d to %d by the open-file limit", settings.max_connections, max_connections
         )
-    store = "memory" if settings.backend == "memory" else settings.store.resolve()
+    store = {"memory": "memory", "s3": f"{settings.s3_url}/{settings.s3_bucket}"}.get(
+        settings.backend, settings.store.resolve()
+    )
     line = STARTUP_LINE.format(version=__version__, host=shown, port=port, backend=settings.backend, store=store)
     if settings.workers > 1:
         return _serve_workers(settings, sock, max_connections, line)
@@ -125,7 +142,9 @@ def _serve_workers(settings: ServerSettings, sock: socket.socket, max_connection
     """``--workers N``: this process holds the store (its lock, its recovery) and N children serve it.
 
     The children share the listening socket (the kernel hands each connection to one of them) and
-    the store; every write is decided inside a SQLite write transaction, which all of them see.
+    the store; every write is decided inside a SQLite write transaction, which all of them see.  With
+    the s3 backend there is no lock to hold: the parent sweeps the bucket once, and each child is
+    just another replica, deciding writes in PostgreSQL.
     """
     if settings.backend == "memory":
         print("nmp-server: --workers needs the zarr backend (each process would have its own memory)", file=sys.stderr)
@@ -136,7 +155,7 @@ def _serve_workers(settings: ServerSettings, sock: socket.socket, max_connection
         log.info(
             "store open: %s at %s (%s); starting %d workers",
             store.name,
-            settings.store,
+            getattr(store, "bucket", settings.store),
             store.recovery,
             settings.workers,
         )

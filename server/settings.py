@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from functools import lru_cache
 from pathlib import Path
 from typing import Literal
@@ -18,7 +19,26 @@ class ServerSettings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="NMP_SERVER_", extra="ignore")
 
     store: Path = Field(Path(".nmp/store"), description="store directory (the Zarr hierarchy and its metadata)")
-    backend: Literal["zarr", "memory"] = Field("zarr", description="'memory' keeps nothing across restarts")
+    backend: Literal["zarr", "memory", "s3"] = Field(
+        "zarr",
+        description="'memory' keeps nothing across restarts; 's3': chunks in an S3 bucket, metadata in PostgreSQL"
+        " (any number of replicas on one bucket and database)",
+    )
+    s3_url: str | None = Field(None, description="S3 endpoint URL (backend s3), e.g. http://127.0.0.1:8333")
+    s3_bucket: str | None = Field(None, description="bucket holding the Zarr hierarchy (backend s3)")
+    s3_region: str = Field("us-east-1", description="S3 region (backend s3)")
+    s3_access_key: str | None = Field(None, description="S3 access key (backend s3); unset: AWS_ACCESS_KEY_ID")
+    s3_secret_key: str | None = Field(
+        None, description="S3 secret key (backend s3); unset: AWS_SECRET_ACCESS_KEY", repr=False
+    )
+    database_url: str | None = Field(
+        None,
+        description="PostgreSQL URL for versions and the commit log (backend s3), e.g. postgresql://h/db",
+        repr=False,
+    )
+    storage_timeout_s: float = Field(
+        5.0, gt=0, le=60, description="backend s3: bound on each PostgreSQL statement and S3 request (then 503)"
+    )
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535, description="0 picks a free port")
     max_body_bytes: int = Field(64 * MiB, gt=0, description="largest single-tile PUT body, after zstd decoding")
@@ -51,7 +71,10 @@ class ServerSettings(BaseSettings):
         30.0, gt=0, description="a write not finished by then is answered 503 outcome_unknown (it may still commit)"
     )
     workers: int = Field(
-        1, ge=1, le=64, description="server processes on one store (zarr backend); each decides writes in SQLite"
+        1,
+        ge=1,
+        le=64,
+        description="server processes on one store (zarr: each decides writes in SQLite; s3: each is a replica)",
     )
     worker_threads: int = Field(
         64, ge=4, description="threads for blocking store calls; requests waiting on a busy tile's lock hold one each"
@@ -91,6 +114,22 @@ class ServerSettings(BaseSettings):
     decoded_cache_mb: int = Field(
         128, ge=0, description="per worker process: decoded tiles kept in memory by ETag for identity GETs; 0: off"
     )
+
+    def missing_for_backend(self) -> list[str]:
+        """The settings the chosen backend needs but lacks, as ``"s3_url (NMP_SERVER_S3_URL, --s3-url)"``."""
+        if self.backend != "s3":
+            return []
+        flags = {"s3_url": "s3-url", "s3_bucket": "bucket", "database_url": "database-url"}
+        return [
+            f"{name} (NMP_SERVER_{name.upper()}, --{flag})" for name, flag in flags.items() if not getattr(self, name)
+        ]
+
+    def s3_credentials(self) -> tuple[str | None, str | None]:
+        """The S3 key pair: the settings', else the standard AWS environment variables (None, None: anonymous)."""
+        return (
+            self.s3_access_key or os.environ.get("AWS_ACCESS_KEY_ID"),
+            self.s3_secret_key or os.environ.get("AWS_SECRET_ACCESS_KEY"),
+        )
 
     @property
     def batch_body_limit(self) -> int:

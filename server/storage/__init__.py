@@ -2,10 +2,13 @@
 
 * :class:`ZarrTileStore` (``zarr_store.py``) — the default: Zarr v3 on local disk + SQLite versions.
 * :class:`MemoryTileStore` (``memory.py``) — dicts; for tests.
+* :class:`~server.storage.s3_postgres.S3PostgresTileStore` (``s3_postgres.py``) — the scale-out
+  backend: chunks in an S3 bucket, metadata in PostgreSQL (the ``scaleout`` extra; imported on use).
 """
 
 from __future__ import annotations
 
+from server.errors import InvalidRequest
 from server.settings import ServerSettings
 from server.storage.base import TILE_COORD_LIMIT, TileHead, TileRange, TileStore, TileVersion
 from server.storage.memory import MemoryTileStore
@@ -29,13 +32,38 @@ def open_store(settings: ServerSettings, *, worker: bool = False) -> TileStore:
     """The backend the settings name, opened (the Zarr store recovers from any crash here).
 
     ``worker``: for a worker process of ``nmp-server --workers N``, whose parent holds the store's
-    lock and has recovered it.
+    lock and has recovered it (s3: whose parent swept the bucket).  A missing setting of the s3
+    backend is a :class:`~server.errors.InvalidRequest` naming it.
     """
     if settings.backend == "memory":
         return MemoryTileStore(history_versions=settings.history_versions)
+    if settings.backend == "s3":
+        return _open_s3_store(settings, worker=worker)
     return ZarrTileStore(
         settings.store,
         history_versions=settings.history_versions,
         worker=worker,
         decoded_cache_bytes=settings.decoded_cache_mb << 20,
+    )
+
+
+def _open_s3_store(settings: ServerSettings, *, worker: bool) -> TileStore:
+    if missing := settings.missing_for_backend():
+        raise InvalidRequest(f"backend s3 needs {', '.join(missing)}")
+    try:
+        from server.storage.s3_postgres import S3PostgresTileStore
+    except ImportError as exc:
+        raise InvalidRequest(f"backend s3 needs the scaleout extra (pip install '.[scaleout]'): {exc}") from exc
+    access_key, secret_key = settings.s3_credentials()
+    return S3PostgresTileStore(
+        s3_url=settings.s3_url,
+        bucket=settings.s3_bucket,
+        database_url=settings.database_url,
+        region=settings.s3_region,
+        access_key=access_key,
+        secret_key=secret_key,
+        history_versions=settings.history_versions,
+        worker=worker,
+        decoded_cache_bytes=settings.decoded_cache_mb << 20,
+        timeout_s=settings.storage_timeout_s,
     )

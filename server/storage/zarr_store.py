@@ -242,6 +242,41 @@ def _staged_tile(name: str) -> tuple[str, TileKey] | None:
         return None
 
 
+def create_map_nodes(root: zarr.Group, map_id: str, config: MapConfig, zstd_level: int) -> zarr.Array:
+    """The map's group and its layer array under ``root``, with the documented layout attributes.
+
+    Every backend that keeps chunks in Zarr (local disk, an S3 bucket) makes them here, so a map
+    reads the same with plain zarr-python wherever it lies.
+    """
+    t, c = config.tile_cells, config.channels
+    group = root.create_group(
+        map_id, overwrite=True, attributes={"nmp": {"map_id": map_id, "config": config.model_dump()}}
+    )
+    return group.create_array(
+        ARRAY_NAME,
+        shape=(c, _TILES_PER_SIDE * t, _TILES_PER_SIDE * t),
+        chunks=(c, t, t),
+        dtype="float16",
+        fill_value=0,
+        compressors=ZstdCodec(level=zstd_level),
+        dimension_names=("channel", "y", "x"),
+        attributes={
+            "nmp": {
+                "layout": LAYOUT,
+                "resolution_m": config.resolution_m,
+                "tile_cells": t,
+                "channels": c,
+                "tile_origin_offset": OFFSET,
+                "tile_to_chunk": "tile (tx, ty) is chunk (0, ty + tile_origin_offset, tx + tile_origin_offset)",
+                "cell_origin_offset": OFFSET * t,
+                "cell_to_index": "cell (i, j) is index [:, i + cell_origin_offset, j + cell_origin_offset]",
+                "axes": "y = cell row i (north), x = cell column j (east); metres = index × resolution_m",
+                "missing_chunk": "the empty prior (all zeros), never written",
+            }
+        },
+    )
+
+
 class _FallBack(Exception):
     """A staged write that the group commit could not make durable: it goes the intent way instead."""
 
@@ -570,37 +605,7 @@ class ZarrTileStore(TileStore):
         Nodes before the row: a crash in between leaves nodes without a row, which the next create
         overwrites (no row ⇒ no commits ⇒ nothing to lose).
         """
-        t, c = config.tile_cells, config.channels
-        group = self._root_group.create_group(
-            map_id,
-            overwrite=True,
-            attributes={
-                "nmp": {"map_id": map_id, "config": config.model_dump()},
-            },
-        )
-        group.create_array(
-            ARRAY_NAME,
-            shape=(c, _TILES_PER_SIDE * t, _TILES_PER_SIDE * t),
-            chunks=(c, t, t),
-            dtype="float16",
-            fill_value=0,
-            compressors=ZstdCodec(level=self._zstd_level),
-            dimension_names=("channel", "y", "x"),
-            attributes={
-                "nmp": {
-                    "layout": LAYOUT,
-                    "resolution_m": config.resolution_m,
-                    "tile_cells": t,
-                    "channels": c,
-                    "tile_origin_offset": OFFSET,
-                    "tile_to_chunk": "tile (tx, ty) is chunk (0, ty + tile_origin_offset, tx + tile_origin_offset)",
-                    "cell_origin_offset": OFFSET * t,
-                    "cell_to_index": "cell (i, j) is index [:, i + cell_origin_offset, j + cell_origin_offset]",
-                    "axes": "y = cell row i (north), x = cell column j (east); metres = index × resolution_m",
-                    "missing_chunk": "the empty prior (all zeros), never written",
-                }
-            },
-        )
+        create_map_nodes(self._root_group, map_id, config, self._zstd_level)
         map_dir = self.root / map_id
         _fsync_up(map_dir / ARRAY_NAME / "zarr.json", self.root)
         _fsync(map_dir / "zarr.json")

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from server.cli import bind_socket, build_parser
+from server.cli import bind_socket, build_parser, main
 from server.settings import ServerSettings, get_settings
 
 
@@ -30,7 +30,17 @@ def test_parser_leaves_unset_options_to_the_environment() -> None:
     args = build_parser().parse_args(["--store", "/data", "--port", "0"])
     assert (args.store, args.port, args.host, args.backend, args.access_log) == ("/data", 0, None, None, None)
     with pytest.raises(SystemExit):
-        build_parser().parse_args(["--backend", "s3"])
+        build_parser().parse_args(["--backend", "ftp"])
+
+
+def test_backend_s3_names_the_settings_it_lacks(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    for name in ("NMP_SERVER_S3_URL", "NMP_SERVER_S3_BUCKET", "NMP_SERVER_DATABASE_URL"):
+        monkeypatch.delenv(name, raising=False)
+    assert main(["--backend", "s3", "--s3-url", "http://127.0.0.1:1", "--port", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "s3_bucket (NMP_SERVER_S3_BUCKET, --bucket)" in err and "database_url" in err and "s3_url" not in err
 
 
 def test_port_zero_binds_a_free_port() -> None:
