@@ -19,7 +19,8 @@ Settings (``client.uploader.UploadPolicy``):
   delta16  held until the car leaves the tile (or 10 s of drive time), changed cells only, float16, zstd
   delta8   the same with 8-bit values per channel (scale/offset)
 
-Targets (second drive): up <= 8 MB/km, down <= 15 MB/km, mIoU within 0.5 of ``full``, staleness p95 <= 15 s.
+Targets (second drive): up <= 8 MB/km, down <= 15 MB/km, mIoU within 0.5 of ``full``, staleness p95 <= 15 s;
+the exit status is 1 when the default uplink (``delta8``) misses one.
 """
 
 from __future__ import annotations
@@ -53,6 +54,7 @@ SETTINGS = {
     "delta16": UploadPolicy(quantise=False),  # lossless deltas
     "delta8": UploadPolicy(),  # the default: 8-bit deltas
 }
+DEFAULT = "delta8"  # what `nmp-client` sends unless told otherwise (--uplink)
 TARGET_UP, TARGET_DOWN, TARGET_MIOU, TARGET_STALE = 8.0, 15.0, 0.5, 15.0
 MB = 1e6
 
@@ -255,7 +257,8 @@ def main() -> int:
                 "mIoU": abs(d_miou) <= TARGET_MIOU,
                 "staleness": r["stale95"] <= TARGET_STALE,
             }
-            ok &= all(checks.values())
+            if name == DEFAULT:  # the exit status is the default uplink's; the others are shown for comparison
+                ok &= all(checks.values())
             ratio = ref["up"] / r["up"] if ref else float("nan")
             verdict = ", ".join(f"{k} {'met' if v else 'MISSED'}" for k, v in checks.items())
             print(f"  {world:<11}{name:<8} up {ratio:.0f}x less than full, mIoU {d_miou:+.2f}: {verdict}")
