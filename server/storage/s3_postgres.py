@@ -807,6 +807,171 @@ class S3PostgresTileStore(TileStore):
         self._delete_object(f"{PENDING_DIR}/{name}")
         return True
 
+    # -- importing another store's maps as they are (server/migrate.py: nmp-server migrate) ---------
+    #
+    # Not writes: every head, ETag, version, commit (seq, time, writer …) lands exactly as the source
+    # has it, so the ETags clients hold stay valid and the chain of If-Match continues.  An import is
+    # claimed per map in ``nmp_imports`` (the migration's own table, created on first use), which lets
+    # an interrupted migration of the same source resume and refuses every other overlap.
+
+    def begin_import(
+        self, configs: dict[str, MapConfig], *, source: str, seq_range: tuple[int, int] | None, resume: bool
+    ) -> int:
+        """Claim ``configs``' maps for an import from ``source`` (nodes, ``maps`` and ``nmp_imports`` rows,
+        in one transaction: all claimed or none); the offset to add to the source's commit seqs.
+
+        Seqs are kept as they are (0) unless the target's log already uses some in ``seq_range``
+        (another store migrated in before): then they move past the target's log, in order.  The log
+        sequence moves past the imported seqs first, so a write meanwhile never takes one of them.
+        Raises :class:`~server.errors.MapConfigConflict` naming a map that exists in the target but
+        not as an import from ``source``, or as one when ``resume`` is False.
+        """
+        doing = f"claiming maps {', '.join(configs)} for the import failed"
+        with self._connection(doing) as conn, conn.transaction():
+            conn.execute("SELECT pg_advisory_xact_lock(hashtext('nmp-import'))")
+            conn.execute(
+                "CREATE TABLE IF NOT EXISTS nmp_imports (map_id text PRIMARY KEY, source text NOT NULL,"
+                " seq_offset bigint NOT NULL, started double precision NOT NULL, finished double precision)"
+            )
+            offsets, fresh = set(), []
+            for map_id, config in configs.items():
+                row = conn.execute("SELECT config FROM maps WHERE map_id = %s", (map_id,)).fetchone()
+                if row is None:
+                    fresh.append(map_id)
+                    continue
+                claim = conn.execute(
+                    "SELECT source, seq_offset, finished FROM nmp_imports WHERE map_id = %s", (map_id,)
+                ).fetchone()
+                if claim is None or claim[0] != source:
+                    raise MapConfigConflict(
+                        f"map {map_id!r} already exists in the target"
+                        + ("" if claim is None else f" (imported from {claim[0]})")
+                        + ": migrate into a target without it"
+                    )
+                if not resume:
+                    state = "finished" if claim[2] is not None else "unfinished"
+                    raise MapConfigConflict(
+                        f"map {map_id!r} holds an {state} import from this source: pass --resume to continue "
+                        "(and verify) it"
+                    )
+                if MapConfig.model_validate_json(row[0]) != config:
+                    raise MapConfigConflict(f"map {map_id!r} was imported with another config than the source's now")
+                offsets.add(claim[1])
+            if len(offsets) > 1:
+                raise StorageError(f"the maps of the import from {source} carry different seq offsets {offsets}")
+            (log_seq,) = conn.execute("SELECT seq FROM log_seq WHERE id = 1").fetchone()
+            offset = offsets.pop() if offsets else 0
+            if not configs.keys() - set(fresh) and seq_range is not None:  # nothing claimed yet: choose
+                taken = conn.execute("SELECT 1 FROM commits WHERE seq BETWEEN %s AND %s LIMIT 1", seq_range).fetchone()
+                offset = 0 if taken is None else log_seq + 1 - seq_range[0]
+            root = zarr.open_group(store=self._zstore, mode="r+")
+            for map_id in fresh:
+                try:
+                    create_map_nodes(root, map_id, configs[map_id], self._zstd_level)
+                except Exception as exc:
+                    raise _unavailable(exc, f"creating map {map_id!r} in bucket {self.bucket!r} failed") from exc
+                conn.execute(
+                    "INSERT INTO maps (map_id, config, created) VALUES (%s, %s, %s)",
+                    (map_id, configs[map_id].model_dump_json(), time.time()),
+                )
+                conn.execute(
+                    "INSERT INTO nmp_imports (map_id, source, seq_offset, started) VALUES (%s, %s, %s, %s)",
+                    (map_id, source, offset, time.time()),
+                )
+            if seq_range is not None:
+                conn.execute("UPDATE log_seq SET seq = greatest(seq, %s) WHERE id = 1", (seq_range[1] + offset,))
+        for map_id, config in configs.items():
+            self._load_map(map_id, config.model_dump_json())
+        return offset
+
+    def import_tile(
+        self,
+        map_id: str,
+        key: TileKey,
+        *,
+        head: HeadRecord,
+        nbytes: int,
+        chunk: bytes,
+        versions: list[tuple[int, TileVersion]],
+        commits: list[tuple[Commit, str | None]],
+        seq_offset: int,
+    ) -> bool:
+        """Make ``head`` the tile's current version as another store holds it: ``chunk`` (the stored zstd
+        bytes) at the chunk key, its kept ``versions`` and its ``commits`` (with their idempotency keys;
+        seqs + ``seq_offset``), all in one transaction after the chunk.
+
+        False if the tile holds this very head already (a resumed import); :class:`StorageError` if it
+        holds another (written in the target meanwhile).
+        """
+        doing = f"importing tile {key} of map {map_id!r} failed"
+        existing = self._head_now(map_id, key)
+        if existing is not None:
+            if existing.record == head:
+                return False
+            raise StorageError(
+                f"tile {key} of map {map_id!r} is at {existing.etag} in the target, not the source's {head.etag}"
+            )
+        # The chunk first: a head without source reads its chunk (checked by nmp-version).  A chunk
+        # whose row never lands is overwritten by the next import of the tile.
+        self._put_object(self._chunk_key(map_id, key), chunk, doing, version=head.version)
+        tile = (map_id, key.tx, key.ty)
+        committed = max((c.time.timestamp() for c, _ in commits), default=time.time())
+        with self._connection(doing) as conn, conn.transaction():
+            cur = conn.execute(
+                "INSERT INTO heads (map_id, tx, ty, version, etag, sha256, nbytes, source, committed)"
+                " VALUES (%s, %s, %s, %s, %s, %s, %s, NULL, %s) ON CONFLICT DO NOTHING",
+                (*tile, head.version, head.etag, head.sha256, nbytes, committed),
+            )
+            if cur.rowcount != 1:
+                raise StorageError(f"tile {key} of map {map_id!r} was written in the target while it was imported")
+            with conn.cursor() as c:
+                c.executemany(
+                    "INSERT INTO versions (map_id, tx, ty, version, etag, sha256, payload)"
+                    " VALUES (%s, %s, %s, %s, %s, %s, %s)",
+                    [(*tile, n, v.etag, v.sha256, v.data) for n, v in versions],
+                )
+                c.executemany(
+                    f"INSERT INTO commits ({_COMMIT_COLUMNS}, idempotency_key)"
+                    " VALUES (%s, %s, %s, %s, %s, %s, %s, %s, %s, %s, %s, %s)",
+                    [
+                        (
+                            commit.seq + seq_offset,
+                            *tile,
+                            commit.base_etag,
+                            commit.etag,
+                            commit.writer,
+                            commit.time.timestamp(),
+                            commit.sha256,
+                            commit.observations,
+                            commit.delta_bytes,
+                            idempotency_key,
+                        )
+                        for commit, idempotency_key in commits
+                    ],
+                )
+        return True
+
+    def finish_import(self, map_id: str) -> None:
+        """Record that the map's import is complete and verified (a later ``--resume`` only verifies it)."""
+        self._query(
+            "UPDATE nmp_imports SET finished = %s WHERE map_id = %s RETURNING map_id",
+            (time.time(), map_id),
+            doing=f"recording the import of map {map_id!r} as finished failed",
+        )
+
+    def commit_log(self, map_id: str) -> list[tuple[Commit, str | None]]:
+        """Every commit of the map, oldest first, with its idempotency key (what an import must carry over)."""
+        rows = self._query(
+            f"SELECT {_COMMIT_COLUMNS}, idempotency_key FROM commits WHERE map_id = %s ORDER BY seq", (map_id,)
+        )
+        return [(_commit_from_row(r[:-1]), r[-1]) for r in rows]
+
+    def kept_versions(self, map_id: str) -> list[tuple[int, int, int, str, str]]:
+        """``(tx, ty, version, etag, sha256)`` of every kept version of the map's tiles, in that order."""
+        return self._query(
+            "SELECT tx, ty, version, etag, sha256 FROM versions WHERE map_id = %s ORDER BY tx, ty, version", (map_id,)
+        )
+
 
 def read_tile_from_bucket(zarr_store: ObjectStore, map_id: str, key: TileKey) -> np.ndarray:
     """Read one tile with nothing but zarr-python over the bucket (a reader's view), as ``read_tile_with_zarr``."""
