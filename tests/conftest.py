@@ -9,6 +9,8 @@ import pytest
 
 from server.testing import LiveServer
 
+pytest_plugins = ["tests.scaleout_fixtures"]  # postgres_server, s3_server, database_url, bucket
+
 
 @pytest.fixture
 def live_server(tmp_path: Path) -> Iterator[LiveServer]:
