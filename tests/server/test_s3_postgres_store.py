@@ -13,7 +13,6 @@ import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
-from pathlib import Path
 from urllib.parse import urlsplit
 
 import numpy as np
@@ -37,8 +36,6 @@ from server.storage.s3_postgres import (
 from server.testing.store_suite import CONFIG, KEY, MAP, TileStoreSuite, tile_bytes
 
 pytestmark = pytest.mark.scaleout
-if not (Path(__file__).parents[1] / "scaleout_fixtures.py").is_file():  # the servers' fixtures land separately
-    pytest.skip("needs the postgres_server / s3_server fixtures of tests/scaleout_fixtures.py", allow_module_level=True)
 
 
 @pytest.fixture
