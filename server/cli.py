@@ -70,7 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
         shown = "" if field.default is None else f"; default {field.default}"
         limits.add_argument("--" + name.replace("_", "-"), type=kind, help=f"{field.description}{shown}")
     add_auth_arguments(p)
-    p.epilog = COMMANDS_EPILOG
+    p.epilog = COMMANDS_EPILOG + " | nmp-server migrate --from DIR --to s3://BUCKET (docs/storage.md)"
     p.add_argument("--log-level", choices=["critical", "error", "warning", "info", "debug"])
     p.add_argument("--access-log", action="store_true", default=None, help="log every request")
     p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
@@ -92,6 +92,10 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv and argv[0] in COMMANDS:  # keygen, token, quarantine; anything else serves
         return admin_cli.main(argv)
+    if argv and argv[0] == "migrate":  # a word, not an option: serving takes no positional arguments
+        from server import migrate
+
+        return migrate.main(argv[1:])
     args = build_parser().parse_args(argv)
     given = {
         "store": args.store,

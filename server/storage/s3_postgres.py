@@ -833,7 +833,7 @@ class S3PostgresTileStore(TileStore):
                 "CREATE TABLE IF NOT EXISTS nmp_imports (map_id text PRIMARY KEY, source text NOT NULL,"
                 " seq_offset bigint NOT NULL, started double precision NOT NULL, finished double precision)"
             )
-            offsets, fresh = set(), []
+            offsets, fresh, refused = set(), [], []
             for map_id, config in configs.items():
                 row = conn.execute("SELECT config FROM maps WHERE map_id = %s", (map_id,)).fetchone()
                 if row is None:
@@ -843,20 +843,17 @@ class S3PostgresTileStore(TileStore):
                     "SELECT source, seq_offset, finished FROM nmp_imports WHERE map_id = %s", (map_id,)
                 ).fetchone()
                 if claim is None or claim[0] != source:
-                    raise MapConfigConflict(
-                        f"map {map_id!r} already exists in the target"
-                        + ("" if claim is None else f" (imported from {claim[0]})")
-                        + ": migrate into a target without it"
-                    )
-                if not resume:
-                    state = "finished" if claim[2] is not None else "unfinished"
-                    raise MapConfigConflict(
-                        f"map {map_id!r} holds an {state} import from this source: pass --resume to continue "
-                        "(and verify) it"
-                    )
-                if MapConfig.model_validate_json(row[0]) != config:
-                    raise MapConfigConflict(f"map {map_id!r} was imported with another config than the source's now")
-                offsets.add(claim[1])
+                    origin = "" if claim is None else f" (imported from {claim[0]})"
+                    refused.append(f"map {map_id!r} already exists in the target{origin}")
+                elif not resume:
+                    state = "a finished" if claim[2] is not None else "an unfinished"
+                    refused.append(f"map {map_id!r} holds {state} import from this source (pass --resume)")
+                elif MapConfig.model_validate_json(row[0]) != config:
+                    refused.append(f"map {map_id!r} was imported with another config than the source's now")
+                else:
+                    offsets.add(claim[1])
+            if refused:
+                raise MapConfigConflict("; ".join(refused))
             if len(offsets) > 1:
                 raise StorageError(f"the maps of the import from {source} carry different seq offsets {offsets}")
             (log_seq,) = conn.execute("SELECT seq FROM log_seq WHERE id = 1").fetchone()
