@@ -42,7 +42,7 @@ import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
-from datetime import UTC, datetime, timedelta
+from datetime import timedelta
 
 import numcodecs.zstd
 import numpy as np
@@ -64,6 +64,7 @@ from server.errors import (
     StorageError,
     StorageUnavailable,
 )
+from server.storage import metadata
 from server.storage.base import (
     HeadRecord,
     PendingWrite,
@@ -121,7 +122,6 @@ CREATE TABLE IF NOT EXISTS versions (
 CREATE INDEX IF NOT EXISTS versions_by_etag ON versions (map_id, tx, ty, etag);
 """
 _DDL_LOCK = 0x6E6D7000  # pg_advisory_xact_lock key: one replica at a time creates or checks the schema
-_COMMIT_COLUMNS = "seq, map_id, tx, ty, base_etag, etag, writer, time, sha256, observations, delta_bytes"
 _HEAD_COLUMNS = "version, etag, sha256, source, committed"
 
 
@@ -160,23 +160,6 @@ def _unavailable(exc: BaseException, doing: str) -> StorageError:
     if isinstance(exc, psycopg.errors.DiskFull):
         return InsufficientStorage(f"{doing}: the metadata database is out of space ({exc}); nothing was stored")
     return StorageUnavailable(f"{doing}: {type(exc).__name__}: {str(exc).strip()}")
-
-
-def _commit_from_row(row: tuple) -> Commit:
-    seq, map_id, tx, ty, base_etag, etag, writer, when, sha256, observations, delta_bytes = row
-    return Commit(
-        seq=seq,
-        map_id=map_id,
-        tx=tx,
-        ty=ty,
-        base_etag=base_etag,
-        etag=etag,
-        writer=writer,
-        time=datetime.fromtimestamp(when, UTC),
-        sha256=sha256,
-        observations=observations,
-        delta_bytes=delta_bytes,
-    )
 
 
 def open_bucket(
@@ -572,13 +555,7 @@ class S3PostgresTileStore(TileStore):
 
     def list_tiles(self, map_id: str, bbox: TileRange | None = None) -> list[TileHead]:
         self.require_config(map_id)
-        sql = "SELECT tx, ty, etag, sha256, nbytes FROM heads WHERE map_id = %s"
-        args: tuple = (map_id,)
-        if bbox is not None:
-            sql += " AND ty BETWEEN %s AND %s AND tx BETWEEN %s AND %s"
-            args += (bbox.ty0, bbox.ty1, bbox.tx0, bbox.tx1)
-        rows = self._query(sql + " ORDER BY ty, tx", args)
-        return [TileHead(TileKey(tx, ty), etag, sha, n) for tx, ty, etag, sha, n in rows]
+        return metadata.tile_heads(self._query(*metadata.tiles_query(map_id, bbox, "%s")))
 
     def commits(
         self,
@@ -591,18 +568,8 @@ class S3PostgresTileStore(TileStore):
         limit: int = 100,
     ) -> list[Commit]:
         self.require_config(map_id)
-        sql = f"SELECT {_COMMIT_COLUMNS} FROM commits WHERE map_id = %s AND seq > %s"
-        args: tuple = (map_id, after)
-        if tile is not None:
-            sql += " AND tx = %s AND ty = %s"
-            args += (tile.tx, tile.ty)
-        if writer is not None:
-            sql += " AND writer = %s"
-            args += (writer,)
-        if run is not None:  # "<run>:" is a prefix of the canonical text; substr is exact
-            sql += " AND substr(observations, 1, %s) = %s"
-            args += (len(run) + 1, f"{run}:")
-        return [_commit_from_row(r) for r in self._query(sql + " ORDER BY seq LIMIT %s", (*args, limit))]
+        query = metadata.commits_query(map_id, tile=tile, writer=writer, run=run, after=after, limit=limit, p="%s")
+        return [metadata.commit_from_row(r) for r in self._query(*query)]
 
     # -- tiles: the write protocol ------------------------------------------------------------
 
@@ -612,10 +579,10 @@ class S3PostgresTileStore(TileStore):
 
     def _commit_by_idempotency_key(self, map_id: str, key: TileKey, idempotency_key: str) -> Commit | None:
         rows = self._query(
-            f"SELECT {_COMMIT_COLUMNS} FROM commits WHERE map_id = %s AND tx = %s AND ty = %s AND idempotency_key = %s",
+            metadata.commit_by_key_sql("%s"),
             (map_id, key.tx, key.ty, idempotency_key),
         )
-        return _commit_from_row(rows[0]) if rows else None
+        return metadata.commit_from_row(rows[0]) if rows else None
 
     def _apply(self, write: PendingWrite) -> None:
         """Not on this backend's path: :meth:`_write` decides and commits inside one PostgreSQL
@@ -696,11 +663,9 @@ class S3PostgresTileStore(TileStore):
                         done = None
                         if r.idempotency_key is not None:
                             found = conn.execute(
-                                f"SELECT {_COMMIT_COLUMNS} FROM commits"
-                                " WHERE map_id = %s AND tx = %s AND ty = %s AND idempotency_key = %s",
-                                (*tile, r.idempotency_key),
+                                metadata.commit_by_key_sql("%s"), (*tile, r.idempotency_key)
                             ).fetchone()
-                            done = None if found is None else _commit_from_row(found)
+                            done = None if found is None else metadata.commit_from_row(found)
                         decided = decide_write(r, done, None if head is None else head.record)
                         if not isinstance(decided, PendingWrite):
                             return decided
@@ -716,7 +681,7 @@ class S3PostgresTileStore(TileStore):
                     self._keep_version(conn, write)
                     (seq,) = conn.execute("UPDATE log_seq SET seq = seq + 1 WHERE id = 1 RETURNING seq").fetchone()
                     conn.execute(
-                        f"INSERT INTO commits ({_COMMIT_COLUMNS}, idempotency_key)"
+                        f"INSERT INTO commits ({metadata.COMMIT_COLUMNS}, idempotency_key)"
                         " VALUES (%s, %s, %s, %s, %s, %s, %s, %s, %s, %s, %s, %s)",
                         (
                             seq,
@@ -928,7 +893,7 @@ class S3PostgresTileStore(TileStore):
                     [(*tile, n, v.etag, v.sha256, v.data) for n, v in versions],
                 )
                 c.executemany(
-                    f"INSERT INTO commits ({_COMMIT_COLUMNS}, idempotency_key)"
+                    f"INSERT INTO commits ({metadata.COMMIT_COLUMNS}, idempotency_key)"
                     " VALUES (%s, %s, %s, %s, %s, %s, %s, %s, %s, %s, %s, %s)",
                     [
                         (
@@ -959,9 +924,9 @@ class S3PostgresTileStore(TileStore):
     def commit_log(self, map_id: str) -> list[tuple[Commit, str | None]]:
         """Every commit of the map, oldest first, with its idempotency key (what an import must carry over)."""
         rows = self._query(
-            f"SELECT {_COMMIT_COLUMNS}, idempotency_key FROM commits WHERE map_id = %s ORDER BY seq", (map_id,)
+            f"SELECT {metadata.COMMIT_COLUMNS}, idempotency_key FROM commits WHERE map_id = %s ORDER BY seq", (map_id,)
         )
-        return [(_commit_from_row(r[:-1]), r[-1]) for r in rows]
+        return [(metadata.commit_from_row(r[:-1]), r[-1]) for r in rows]
 
     def kept_versions(self, map_id: str) -> list[tuple[int, int, int, str, str]]:
         """``(tx, ty, version, etag, sha256)`` of every kept version of the map's tiles, in that order."""

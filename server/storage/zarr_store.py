@@ -71,6 +71,7 @@ from server.errors import (
     StorageError,
     StorageUnavailable,
 )
+from server.storage import metadata
 from server.storage.base import (
     TILE_COORD_LIMIT,
     HeadRecord,
@@ -143,7 +144,6 @@ _ADDED_COLUMNS = (
     ("commits", "delta_bytes", "INTEGER"),
     ("intents", "delta_bytes", "INTEGER"),
 )
-_COMMIT_COLUMNS = "seq, map_id, tx, ty, base_etag, etag, writer, time, sha256, observations, delta_bytes"
 
 
 @dataclass(frozen=True)
@@ -193,23 +193,6 @@ def _fsync_up(path: Path, top: Path) -> None:
         _fsync(parent)
         if parent == top:
             break
-
-
-def _commit_from_row(row: tuple) -> Commit:
-    seq, map_id, tx, ty, base_etag, etag, writer, time, sha256, observations, delta_bytes = row
-    return Commit(
-        seq=seq,
-        map_id=map_id,
-        tx=tx,
-        ty=ty,
-        base_etag=base_etag,
-        etag=etag,
-        writer=writer,
-        time=datetime.fromtimestamp(time, UTC),
-        sha256=sha256,
-        observations=observations,
-        delta_bytes=delta_bytes,
-    )
 
 
 @dataclass(frozen=True)
@@ -733,13 +716,7 @@ class ZarrTileStore(TileStore):
 
     def list_tiles(self, map_id: str, bbox: TileRange | None = None) -> list[TileHead]:
         self.require_config(map_id)
-        sql = "SELECT tx, ty, etag, sha256, nbytes FROM heads WHERE map_id = ?"
-        args: tuple = (map_id,)
-        if bbox is not None:
-            sql += " AND ty BETWEEN ? AND ? AND tx BETWEEN ? AND ?"
-            args += (bbox.ty0, bbox.ty1, bbox.tx0, bbox.tx1)
-        rows = self._read(sql + " ORDER BY ty, tx", args)
-        return [TileHead(TileKey(tx, ty), etag, sha, n) for tx, ty, etag, sha, n in rows]
+        return metadata.tile_heads(self._read(*metadata.tiles_query(map_id, bbox, "?")))
 
     def commits(
         self,
@@ -752,18 +729,8 @@ class ZarrTileStore(TileStore):
         limit: int = 100,
     ) -> list[Commit]:
         self.require_config(map_id)
-        sql = f"SELECT {_COMMIT_COLUMNS} FROM commits WHERE map_id = ? AND seq > ?"
-        args: tuple = (map_id, after)
-        if tile is not None:
-            sql += " AND tx = ? AND ty = ?"
-            args += (tile.tx, tile.ty)
-        if writer is not None:
-            sql += " AND writer = ?"
-            args += (writer,)
-        if run is not None:  # "<run>:" is a prefix of the canonical text; substr is exact (LIKE ignores case)
-            sql += " AND substr(observations, 1, ?) = ?"
-            args += (len(run) + 1, f"{run}:")
-        return [_commit_from_row(r) for r in self._read(sql + " ORDER BY seq LIMIT ?", (*args, limit))]
+        query = metadata.commits_query(map_id, tile=tile, writer=writer, run=run, after=after, limit=limit, p="?")
+        return [metadata.commit_from_row(r) for r in self._read(*query)]
 
     # -- tiles: the write protocol ------------------------------------------------------------
 
@@ -859,10 +826,10 @@ class ZarrTileStore(TileStore):
         done = None
         if request.idempotency_key is not None:
             rows = self._read(
-                f"SELECT {_COMMIT_COLUMNS} FROM commits WHERE map_id = ? AND tx = ? AND ty = ? AND idempotency_key = ?",
+                metadata.commit_by_key_sql("?"),
                 (request.map_id, request.key.tx, request.key.ty, request.idempotency_key),
             )
-            done = _commit_from_row(rows[0]) if rows else None
+            done = metadata.commit_from_row(rows[0]) if rows else None
         head = self._head_now(*tile)
         early = decide_write(request, done, None if head is None else head.record)
         if not isinstance(early, PendingWrite):
@@ -928,10 +895,10 @@ class ZarrTileStore(TileStore):
         done = None
         if r.idempotency_key is not None:
             row = db.execute(
-                f"SELECT {_COMMIT_COLUMNS} FROM commits WHERE map_id = ? AND tx = ? AND ty = ? AND idempotency_key = ?",
+                metadata.commit_by_key_sql("?"),
                 (r.map_id, r.key.tx, r.key.ty, r.idempotency_key),
             ).fetchone()
-            done = None if row is None else _commit_from_row(row)
+            done = None if row is None else metadata.commit_from_row(row)
         head = self._head_in(db, r.map_id, r.key)
         try:
             decided = decide_write(r, done, None if head is None else head.record)
@@ -969,10 +936,10 @@ class ZarrTileStore(TileStore):
     def _commit_by_idempotency_key(self, map_id: str, key: TileKey, idempotency_key: str) -> Commit | None:
         self._settle(map_id, key, idempotency_key=idempotency_key)
         rows = self._query(
-            f"SELECT {_COMMIT_COLUMNS} FROM commits WHERE map_id = ? AND tx = ? AND ty = ? AND idempotency_key = ?",
+            metadata.commit_by_key_sql("?"),
             (map_id, key.tx, key.ty, idempotency_key),
         )
-        return _commit_from_row(rows[0]) if rows else None
+        return metadata.commit_from_row(rows[0]) if rows else None
 
     def _apply(self, write: PendingWrite) -> None:
         # (2) the intent, durable before anything else.  If this fails (507, 503) nothing is stored.
