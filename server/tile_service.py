@@ -104,15 +104,14 @@ def read_tile(
     The bytes are the store's own representation (for zstd, the stored chunk as it is); if the tile
     moved between the check and the read, the conditions are decided again on what was read.
     """
-    conditions = Preconditions.parse(if_match, if_none_match)
+    conditions = {"if_match": if_match, "if_none_match": if_none_match, "zstd": zstd}
+    if (known := read_from_metadata(store, map_id, key, **conditions)) is not None:
+        return known
     coding = "zstd" if zstd else None
-    current = store.head(map_id, key)
-    if (early := _conditional_read(conditions, current, coding, map_id, key)) is not None:
-        return early
     version = store.read(map_id, key, zstd=zstd)
-    if version is None or version.etag != current:
-        if (late := _conditional_read(conditions, version and version.etag, coding, map_id, key)) is not None:
-            return late
+    again = Preconditions.parse(if_match, if_none_match)
+    if (late := _conditional_read(again, version and version.etag, coding, map_id, key)) is not None:
+        return late
     assert version is not None
     return TileRead(200, coded_etag(version.etag, coding), coding, version.data)
 
