@@ -175,12 +175,18 @@ def test_nginx_passes_requests_through_and_leaves_the_limits_to_the_replicas():
     assert _nginx_size(directives["proxy_read_timeout"].rstrip("s")) > 60  # upload wait + write timeout
 
 
+def _require_tool(path: str | None, package: str, why: str) -> str:
+    """The tool's path; without it, skip here and fail under CI=true (`make test` installs it as root)."""
+    if path is None:
+        if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
+            pytest.fail(f"{package} is not installed (apt-get install -y {package}); CI must {why}")
+        pytest.skip(f"{package} not installed")
+    return path
+
+
 def test_nginx_conf_syntax(tmp_path: Path):
     nginx = shutil.which("nginx") or next((p for p in ("/usr/sbin/nginx",) if os.access(p, os.X_OK)), None)
-    if nginx is None:
-        if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
-            pytest.fail("nginx is not installed (apt-get install -y nginx); CI must check deploy/nginx.conf")
-        pytest.skip("nginx not installed")
+    nginx = _require_tool(nginx, "nginx", "check deploy/nginx.conf")
     # The replicas' names resolve only inside compose's network; the pid file goes where we may write.
     conf = re.sub(r"(\bserver\s+)[\w.-]+:(\d+)", r"\g<1>127.0.0.1:\2", NGINX_CONF.read_text())
     conf = re.sub(r"^pid\s+\S+;", f"pid {tmp_path}/nginx.pid;", conf, flags=re.M)
@@ -194,10 +200,10 @@ def test_nginx_conf_syntax(tmp_path: Path):
     assert proc.returncode == 0, proc.stderr
 
 
-@pytest.mark.skipif(shutil.which("docker-compose") is None, reason="docker-compose (Debian package) not installed")
 def test_compose_file_validates():
+    compose = _require_tool(shutil.which("docker-compose"), "docker-compose", "validate docker-compose.yml")
     for args in (["config", "-q"], ["--profile", "scaleout", "--profile", "scaleout-fleet", "config", "-q"]):
-        proc = subprocess.run(["docker-compose", *args], cwd=ROOT, capture_output=True, text=True)
+        proc = subprocess.run([compose, *args], cwd=ROOT, capture_output=True, text=True)
         assert proc.returncode == 0, proc.stderr
 
 
