@@ -26,7 +26,6 @@ import sys
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -40,6 +39,7 @@ from contract.api import Commit, MapConfig
 from contract.geometry import TileKey
 from server.errors import MapConfigConflict, NmpServerError, StorageUnavailable
 from server.settings import ServerSettings
+from server.storage import metadata
 from server.storage.base import HeadRecord, TileVersion
 from server.storage.zarr_store import _SCHEMA_VERSION, ARRAY_NAME, META_FILENAME, OFFSET, PENDING_DIR
 
@@ -145,31 +145,14 @@ class LocalSource:
 
     def commit_log(self, map_id: str) -> list[tuple[Commit, str | None]]:
         """Every commit of the map, oldest first, with its idempotency key."""
+        # The columns of metadata.COMMIT_COLUMNS (those an old store lacks read as NULL), then the key.
         rows = self._query(
-            "SELECT seq, tx, ty, base_etag, etag, writer, time, sha256, idempotency_key,"
-            f" {self._column('commits', 'observations')}, {self._column('commits', 'delta_bytes')}"
+            "SELECT seq, map_id, tx, ty, base_etag, etag, writer, time, sha256,"
+            f" {self._column('commits', 'observations')}, {self._column('commits', 'delta_bytes')}, idempotency_key"
             " FROM commits WHERE map_id = ? ORDER BY seq",
             (map_id,),
         )
-        return [
-            (
-                Commit(
-                    seq=seq,
-                    map_id=map_id,
-                    tx=tx,
-                    ty=ty,
-                    base_etag=base,
-                    etag=etag,
-                    writer=writer,
-                    time=datetime.fromtimestamp(when, UTC),
-                    sha256=sha,
-                    observations=observations,
-                    delta_bytes=delta_bytes,
-                ),
-                idem,
-            )
-            for seq, tx, ty, base, etag, writer, when, sha, idem, observations, delta_bytes in rows
-        ]
+        return [(metadata.commit_from_row(row[:-1]), row[-1]) for row in rows]
 
     def versions(self, map_id: str, key: TileKey) -> list[tuple[int, TileVersion]]:
         if "versions" not in {r[0] for r in self._query("SELECT name FROM sqlite_master WHERE type = 'table'")}:

@@ -36,6 +36,7 @@ import socket
 import stat
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any, Self
@@ -523,7 +524,7 @@ class SeaweedS3(_ServerProcess):
         # Each gRPC port also gets /tmp/seaweedfs-<component>-grpc-<port>.sock (no flag moves it), and some
         # outlive a graceful stop: remove ours, so a long test session leaves nothing in /tmp.
         for port in self.internal_ports.values():
-            for sock in Path("/tmp").glob(f"seaweedfs-*-{port}.sock"):
+            for sock in Path(tempfile.gettempdir()).glob(f"seaweedfs-*-{port}.sock"):
                 sock.unlink(missing_ok=True)
 
     def _ready(self) -> bool:
