@@ -20,6 +20,7 @@ import numpy as np
 from contract.geometry import Pose
 from contract.scene import WEATHERS
 from sim.localization import PoseError, perturb_poses
+from sim.polyline import arc_lengths, cut, offset, resample
 from sim.render import Vehicle
 from sim.world import World
 
@@ -79,31 +80,6 @@ class RoutePath:
         return np.stack([x, y], axis=-1), np.interp(s, self.arc, heading)
 
 
-def _arc(points: np.ndarray) -> np.ndarray:
-    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
-
-
-def _offset_right(points: np.ndarray, d: float) -> np.ndarray:
-    """Shift a polyline ``d`` metres to its right (per-vertex mean normal)."""
-    if d == 0 or len(points) < 2:
-        return points.copy()
-    seg = np.diff(points, axis=0)
-    seg /= np.maximum(np.linalg.norm(seg, axis=1, keepdims=True), 1e-9)
-    tang = np.vstack([seg[:1], seg[:-1] + seg[1:], seg[-1:]])
-    tang /= np.maximum(np.linalg.norm(tang, axis=1, keepdims=True), 1e-9)
-    right = np.stack([tang[:, 1], -tang[:, 0]], axis=-1)
-    return points + d * right
-
-
-def _resample(points: np.ndarray, values: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
-    arc = _arc(points)
-    keep = np.concatenate([[True], np.diff(arc) > 1e-6])
-    points, values, arc = points[keep], values[keep], arc[keep]
-    s = np.linspace(0.0, arc[-1], max(2, int(math.ceil(arc[-1] / step)) + 1))
-    pts = np.stack([np.interp(s, arc, points[:, 0]), np.interp(s, arc, points[:, 1])], axis=-1)
-    return pts, np.interp(s, arc, values)
-
-
 def _adjacency(world: World) -> dict[str, list[int]]:
     out: dict[str, list[int]] = {}
     for k, e in enumerate(world.edges):
@@ -139,14 +115,6 @@ def random_route(
     return route
 
 
-def _cut(points: np.ndarray, s0: float, s1: float) -> np.ndarray:
-    """The piece of a polyline between arc lengths ``s0`` and ``s1``."""
-    arc = _arc(points)
-    inner = (arc > s0) & (arc < s1)
-    s = np.concatenate([[s0], arc[inner], [s1]])
-    return np.stack([np.interp(s, arc, points[:, 0]), np.interp(s, arc, points[:, 1])], axis=-1)
-
-
 def _bend(a: np.ndarray, ta: np.ndarray, b: np.ndarray, tb: np.ndarray, step: float = 0.2) -> np.ndarray:
     """A quadratic Bézier from ``a`` (leaving along ``ta``) to ``b`` (arriving along ``tb``), end points excluded."""
     m = np.array([ta, tb]).T  # a + u0·ta = b − u1·tb: the corner where the two tangents meet
@@ -179,16 +147,14 @@ def route_path(
     for k in edges:
         e = world.edges[k]
         ln = min(max(lane, 0), e.lanes - 1)
-        lines.append(
-            (_offset_right(e.centerline, (ln + 0.5 - e.lanes / 2) * lane_width_m + extra_right_m), e.speed_mps)
-        )
+        lines.append((offset(e.centerline, -((ln + 0.5 - e.lanes / 2) * lane_width_m + extra_right_m)), e.speed_mps))
     pts: list[np.ndarray] = []
     lim: list[np.ndarray] = []
     for i, (p, speed) in enumerate(lines):
-        length = _arc(p)[-1]
+        length = arc_lengths(p)[-1]
         c0 = min(junction_m, 0.4 * length) if i > 0 else 0.0
         c1 = min(junction_m, 0.4 * length) if i < len(lines) - 1 else 0.0
-        piece = _cut(p, c0, length - c1)
+        piece = cut(p, c0, length - c1)
         if pts:
             a, b = pts[-1][-1], piece[0]
             ta = pts[-1][-1] - pts[-1][-2]
@@ -198,8 +164,8 @@ def route_path(
             lim.append(np.full(len(bend), min(speed, lines[i - 1][1])))
         pts.append(piece)
         lim.append(np.full(len(piece), speed))
-    points, limit = _resample(np.concatenate(pts), np.concatenate(lim), STEP_M)
-    return RoutePath(points, _arc(points), limit, tuple(edges))
+    points, limit = resample(np.concatenate(pts), np.concatenate(lim), STEP_M)
+    return RoutePath(points, arc_lengths(points), limit, tuple(edges))
 
 
 def speed_profile(path: RoutePath, factor: float = 0.9, v_start: float | None = None) -> np.ndarray:

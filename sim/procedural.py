@@ -26,6 +26,7 @@ from typing import Literal
 import numpy as np
 from shapely.geometry import MultiPoint, Polygon
 
+from sim.polyline import arc_lengths, cut, offset, point_at
 from sim.surface import buffer_polyline, surface_to_world_parts
 from sim.world import Line, RoadEdge, World
 
@@ -59,43 +60,7 @@ class _Street:
         return self.lanes * self.lane_width_m
 
 
-# ----------------------------------------------------------------------------- polyline helpers
-
-
-def _arc(points: np.ndarray) -> np.ndarray:
-    """Cumulative length at each vertex, ``(N,)``."""
-    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
-
-
-def _at(points: np.ndarray, s: float) -> tuple[np.ndarray, np.ndarray]:
-    """Point and unit tangent at arc length ``s`` (clamped to the polyline)."""
-    arc = _arc(points)
-    s = min(max(s, 0.0), arc[-1])
-    k = int(np.clip(np.searchsorted(arc, s, side="right") - 1, 0, len(points) - 2))
-    seg = points[k + 1] - points[k]
-    seg_len = float(np.linalg.norm(seg))
-    t = seg / seg_len
-    return points[k] + t * (s - arc[k]), t
-
-
-def _cut(points: np.ndarray, s0: float, s1: float) -> np.ndarray:
-    """The part of a polyline between arc lengths ``s0 < s1``."""
-    arc = _arc(points)
-    inner = points[(arc > s0) & (arc < s1)]
-    return np.vstack([_at(points, s0)[0], inner, _at(points, s1)[0]])
-
-
-def _offset(points: np.ndarray, d: float) -> np.ndarray:
-    """Shift a smooth polyline sideways by ``d`` metres (positive = left of its direction)."""
-    seg = np.diff(points, axis=0)
-    seg /= np.linalg.norm(seg, axis=1, keepdims=True)
-    tangents = np.vstack([seg[:1], seg[:-1] + seg[1:], seg[-1:]])
-    tangents /= np.linalg.norm(tangents, axis=1, keepdims=True)
-    # Keep the offset line parallel at a bend: scale by 1/cos of half the turn (a mitre).
-    cos_half = np.ones(len(points))
-    cos_half[1:-1] = np.clip(np.einsum("ij,ij->i", tangents[1:-1], seg[1:]), 0.5, 1.0)
-    normals = np.stack([-tangents[:, 1], tangents[:, 0]], axis=1)
-    return points + normals * (d / cos_half)[:, None]
+# ----------------------------------------------------------------------------- curves
 
 
 def _quad_bezier(p0: np.ndarray, p1: np.ndarray, bend_m: float, step_m: float = 2.0) -> np.ndarray:
@@ -243,7 +208,7 @@ def generate_city(
         pieces.extend(_junction_area(node_arms, radius[node]))
 
     for st in streets:
-        length = float(_arc(st.centre)[-1])
+        length = float(arc_lengths(st.centre)[-1])
         r_a, r_b = radius[st.a], radius[st.b]
         zebra_a = crossing_depth + CROSSING_GAP_M if has_crossings[st.a] else 0.0
         zebra_b = crossing_depth + CROSSING_GAP_M if has_crossings[st.b] else 0.0
@@ -253,23 +218,25 @@ def generate_city(
                 f"block_size_m={block_size_m} is too small for streets of {st.lanes} lanes per direction: "
                 f"street {_node_id(st.a)}-{_node_id(st.b)} keeps {s1 - s0:.1f} m of lane paint"
             )
-        strip = buffer_polyline(_cut(st.centre, r_a, length - r_b), st.half_width_m)
+        strip = buffer_polyline(cut(st.centre, r_a, length - r_b), st.half_width_m)
         if strip is not None:
             pieces.append(strip)
-        paint = _cut(st.centre, s0, s1)
+        paint = cut(st.centre, s0, s1)
         dividers.append(Line(paint, dashed=False))
         for k in range(1, st.lanes):
             for side in (1.0, -1.0):
-                dividers.append(Line(_offset(paint, side * k * st.lane_width_m), dashed=True))
+                dividers.append(Line(offset(paint, side * k * st.lane_width_m, mitre=True), dashed=True))
         # A zebra on each end at a real junction, just outside the junction area (s_edge, toward the street).
         for node, s_edge, inward in ((st.a, r_a, 1.0), (st.b, length - r_b, -1.0)):
             if has_crossings[node]:
-                c, t = _at(st.centre, s_edge + inward * (CROSSING_GAP_M + crossing_depth / 2))
+                c, t = point_at(st.centre, s_edge + inward * (CROSSING_GAP_M + crossing_depth / 2))
                 crossings.append(_rect(c, t, crossing_depth, st.half_width_m))
         speed = SPEED_BY_LANES_MPS.get(st.lanes, FAST_SPEED_MPS)
         half = st.half_width_m / 2  # middle of one direction's lanes
-        graph.append(RoadEdge(_node_id(st.a), _node_id(st.b), _offset(st.centre, -half), st.lanes, speed))
-        graph.append(RoadEdge(_node_id(st.b), _node_id(st.a), _offset(st.centre, half)[::-1].copy(), st.lanes, speed))
+        graph.append(RoadEdge(_node_id(st.a), _node_id(st.b), offset(st.centre, -half, mitre=True), st.lanes, speed))
+        graph.append(
+            RoadEdge(_node_id(st.b), _node_id(st.a), offset(st.centre, half, mitre=True)[::-1].copy(), st.lanes, speed)
+        )
 
     _, road_surface, boundaries = surface_to_world_parts(pieces, close_m=0.05)
     return World(
@@ -292,7 +259,7 @@ def _sorted_arms(node_arms: list[tuple[_Street, bool]]) -> list[tuple[float, _St
     """Arms with their heading (radians), counter-clockwise."""
     out = []
     for st, from_start in node_arms:
-        t = _at(_arm_points(st, from_start), 0.0)[1]
+        t = point_at(_arm_points(st, from_start), 0.0)[1]
         out.append((math.atan2(t[1], t[0]), st, from_start))
     return sorted(out, key=lambda a: a[0])
 
@@ -329,7 +296,7 @@ def _junction_area(node_arms: list[tuple[_Street, bool]], radius: float) -> list
     arms = _sorted_arms(node_arms)
     right, left, heads = [], [], []
     for _, st, from_start in arms:
-        c, t = _at(_arm_points(st, from_start), radius)
+        c, t = point_at(_arm_points(st, from_start), radius)
         n = np.array([-t[1], t[0]]) * st.half_width_m
         right.append(c - n)
         left.append(c + n)

@@ -15,6 +15,7 @@ import numpy as np
 from PIL import ImageDraw
 
 from contract.geometry import BevSpec, Pose
+from sim.polyline import arc_lengths, cut
 
 __all__ = ["Affine2", "SpatialIndex", "dash_segments", "draw_polygons", "draw_polylines"]
 
@@ -110,16 +111,12 @@ def draw_polygons(draw: ImageDraw.ImageDraw, polygons: Iterable[np.ndarray], to_
 
 def dash_segments(points: np.ndarray, dash_m: float, gap_m: float, phase_m: float = 0.0) -> list[np.ndarray]:
     """Cut a polyline into its painted dashes: pieces ``dash_m`` long every ``dash_m + gap_m`` of arc length."""
-    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    arc = np.concatenate([[0.0], np.cumsum(seg)])
-    period = dash_m + gap_m
+    length = float(arc_lengths(points)[-1])
     out = []
     start = -phase_m
-    while start < arc[-1]:
-        a, b = max(start, 0.0), min(start + dash_m, arc[-1])
+    while start < length:
+        a, b = max(start, 0.0), min(start + dash_m, length)
         if b > a:
-            inner = (arc > a) & (arc < b)
-            s = np.concatenate([[a], arc[inner], [b]])
-            out.append(np.stack([np.interp(s, arc, points[:, 0]), np.interp(s, arc, points[:, 1])], axis=-1))
-        start += period
+            out.append(cut(points, a, b))
+        start += dash_m + gap_m
     return out

@@ -28,6 +28,7 @@ from PIL import Image, ImageFilter
 from contract.geometry import Pose
 from contract.scene import WEATHERS, Camera
 from sim.cameras import camera_rays, project
+from sim.polyline import arc_lengths, points_at
 from sim.raster import SpatialIndex
 from sim.texture import WorldTexture, value_noise
 from sim.world import World
@@ -185,10 +186,8 @@ def _lamp_posts(world: World) -> np.ndarray:
     """Street lamp positions ``(M, 2)``: every ``_LAMP_SPACING_M`` along every road boundary."""
     out = []
     for ln in world.boundaries:
-        seg = np.linalg.norm(np.diff(ln.points, axis=0), axis=1)
-        arc = np.concatenate([[0.0], np.cumsum(seg)])
-        s = np.arange(_LAMP_SPACING_M / 2, arc[-1], _LAMP_SPACING_M)
-        out.append(np.stack([np.interp(s, arc, ln.points[:, 0]), np.interp(s, arc, ln.points[:, 1])], axis=-1))
+        arc = arc_lengths(ln.points)
+        out.append(points_at(ln.points, np.arange(_LAMP_SPACING_M / 2, arc[-1], _LAMP_SPACING_M), arc))
     return np.concatenate(out) if out else np.zeros((0, 2))
 
 
