@@ -17,7 +17,9 @@ from client.embedded import EmbeddedServer
 from client.fleet import run_fleet
 from client.inference import FrozenModel
 from client.replay import ReplayOptions, replay_scene
+from client.uploader import UploadPolicy
 from contract import api
+from contract.geometry import BevSpec
 from contract.scene import load_scene
 from model import NMPConfig, NMPModel, default_model
 
@@ -28,12 +30,20 @@ EXAMPLE = Path(__file__).parents[2] / "examples" / "straight-road" / "scene.json
 
 @pytest.fixture(scope="module")
 def small_model() -> FrozenModel:
-    """The default 60 × 30 m BEV with narrow layers, so that a fleet replays in seconds on a CPU."""
+    """The shipped model's grid and fusion shape (60 × 30 m at 0.6 m, 5-cell C2P windows) with narrow layers.
+
+    Its prior fusion is what a rebase re-runs per pending observation, so it sets the fleet test's time.
+    """
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(0)
         config = NMPConfig(
             channels=16,
-            c2p_dim=32,
+            bev=BevSpec(resolution_m=0.6),
+            gt_scale=4,
+            c2p_dim=16,
+            c2p_heads=1,
+            c2p_window=5,
+            gru_separable=True,
             decoder_channels=8,
             encoder_kwargs={"image_channels": 16, "backbone_widths": [8, 16, 16]},
         )
@@ -77,12 +87,21 @@ async def test_replay_survives_a_server_outage_and_flushes_on_return(tmp_path, s
                 server.stop()
             elif k == 7:
                 server.start()
-            await asyncio.sleep(
-                0.2
-            )  # with ~0.3 s of inference, about real time (2 Hz): the uploader meets the outage too
+            await asyncio.sleep(0.2)  # time for the uploader's flush to meet the outage
 
         async with httpx.AsyncClient(base_url=server.url, timeout=10.0, headers=server.auth_headers()) as http:
-            options = ReplayOptions(out_dir=tmp_path / "out", pictures=False, progress=False, on_frame=outage)
+            # Stale after half a second of drive time: each frame's tiles go out at the next frame, so the
+            # uploader meets the outage rather than holding its tiles through it.
+            uploader = {"policy": UploadPolicy(max_staleness_s=0.5)}
+            # 38.4 m tiles: the car reaches tiles during the outage that it has not fetched yet.
+            options = ReplayOptions(
+                out_dir=tmp_path / "out",
+                pictures=False,
+                progress=False,
+                on_frame=outage,
+                uploader=uploader,
+                tile_cells=64,
+            )
             summary = await replay_scene(loaded, small_model, http, options)
             log = (await http.get(f"/v1/maps/{loaded.scene.map_id}/commits")).json()["commits"]
     finally:
