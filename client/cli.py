@@ -89,6 +89,7 @@ def cmd_replay(args) -> int:
                 pictures=not args.no_pictures,
                 cache_dir=cache_dir,
                 uploader={"policy": UPLINKS[args.uplink]},
+                vectors=args.vectors,
             )
             return await replay_scene(loaded, model, http, options)
 
@@ -186,6 +187,12 @@ def build_parser() -> argparse.ArgumentParser:
         " commit log records (default: %(default)s)",
     )
     r.add_argument("--no-pictures", action="store_true", help="skip the per-frame PNGs")
+    r.add_argument(
+        "--vectors",
+        action="store_true",
+        help="also write each frame's local map as vectors: polylines (dividers, boundaries) and polygons"
+        " (crossings) in the map frame, <out>/vectors/NNNNNN.geojson (docs/vectors.md)",
+    )
     cache = r.add_mutually_exclusive_group()
     cache.add_argument(
         "--cache-dir",

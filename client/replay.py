@@ -17,10 +17,14 @@ from client.inference import CameraBatch, FrozenModel
 from client.tiles import TileClient
 from client.vehicle import Vehicle
 from client.visualize import frame_picture
-from contract.scene import LoadedScene, load_gt, save_gt
+from contract.scene import CLASSES, LoadedScene, load_gt, save_gt
 from evaluation import IoUAccumulator
+from evaluation.vectors import to_geojson, vectorize
 
 FrameHook = Callable[[int], Awaitable[None] | None]
+
+#: A cell is predicted on where its probability exceeds this (the PNGs, the IoU and the vectors).
+ON_THRESHOLD = 0.5
 
 
 @dataclass
@@ -35,6 +39,7 @@ class ReplayOptions:
     on_frame: FrameHook | None = None  # called after each frame (tests use it to stop the server)
     uploader: dict[str, Any] | None = None  # Uploader options, e.g. flush_interval_s (tests shorten it)
     cache_dir: Path | None = None  # keep the tile cache here between drives (None: start empty, keep nothing)
+    vectors: bool = False  # also write each frame's local map as GeoJSON (map frame) to out_dir/vectors/
 
 
 def percentiles_ms(values: list[float]) -> dict[str, float]:
@@ -82,9 +87,12 @@ async def replay_scene(
         model, client, compute_lock=compute_lock, uploader_options=options.uploader, cache_dir=options.cache_dir
     )
     out = options.out_dir
+    write_vectors = out is not None and options.vectors
     if out is not None:
-        for sub in ("predictions", "frames"):
+        for sub in ("predictions", "frames", *(("vectors",) if write_vectors else ())):
             (out / sub).mkdir(parents=True, exist_ok=True)
+    pred_bev = model.net.config.gt_bev  # the decoder's grid, which the probabilities are on
+    vector_counts = dict.fromkeys(CLASSES, 0)
     await vehicle.start()
     ious = IoUAccumulator()
     touched: set = set()
@@ -98,13 +106,26 @@ async def replay_scene(
         touched.update(result.tiles)
         coverage.append(result.prior_coverage)
         frames_with_prior += result.prior_coverage > 0
-        pred = result.probabilities > 0.5
+        pred = result.probabilities > ON_THRESHOLD
         gt_path = loaded.gt_path(frame)
         gt = load_gt(gt_path) if gt_path is not None else None
         if gt is not None:
             ious.add(pred, gt)
         if out is not None:
             save_gt(out / "predictions" / f"{k:06d}.png", pred)
+            if write_vectors:
+                elements = vectorize(result.probabilities, pred_bev, threshold=ON_THRESHOLD)
+                for el in elements:
+                    vector_counts[el.label] += 1
+                doc = to_geojson(
+                    elements,
+                    frame.pose(),
+                    scene_id=scene.scene_id,
+                    map_id=scene.map_id,
+                    frame=k,
+                    timestamp=frame.timestamp,
+                )
+                (out / "vectors" / f"{k:06d}.geojson").write_text(json.dumps(doc))
             if options.pictures:
                 title = f"{scene.scene_id} frame {k} t={frame.timestamp:.1f}s {frame.weather}{title_tag}"
                 frame_picture(cams.raw, result.probabilities, result.prior, gt, title=title).save(
@@ -174,6 +195,8 @@ async def replay_scene(
     }
     if ious.frames:
         summary["metrics"] = ious.summary()
+    if write_vectors:
+        summary["vectors"] = {"files": len(scene.frames), "elements": vector_counts}
     if out is not None:
         (out / "summary.json").write_text(json.dumps(public_summary(summary), indent=2))
     return summary

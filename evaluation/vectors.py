@@ -10,7 +10,8 @@ a crossing has no holes).  :func:`vectorize` reads masks on a :class:`contract.g
   which splits at junctions), spurs shorter than ``spur_m`` that the thinning leaves at a line's
   side are dropped, and each path is simplified (Douglas–Peucker, one cell by default);
 * crossings — each 8-connected component is traced along its pixel edges (marching squares at 0.5)
-  into a polygon, then simplified.
+  into a polygon, then simplified by at most 0.4 cell: marching squares cuts each pixel corner by
+  half a cell, and a coarser tolerance would let a whole straight edge move inwards by that half.
 
 Scores: with probabilities, the mean probability over the skeleton pixels of a line or the pixels
 of a crossing; with boolean masks every element scores 1.
@@ -188,7 +189,7 @@ def _polygons(
         poly = max(parts, key=lambda g: g.area)
         if poly.area < min_area_m2:
             continue
-        poly = poly.simplify(simplify_m, preserve_topology=True)
+        poly = poly.simplify(min(simplify_m, 0.4 * bev.resolution_m), preserve_topology=True)
         out.append(MapElement(label_, Polygon(poly.exterior), float(prob[inside].mean())))
     return out
 
@@ -208,7 +209,7 @@ def vectorize(
     Args:
         masks: boolean masks, or probabilities in [0, 1] (a cell is on where ``p > threshold``).
         bev: the raster's grid; ``(H, W)`` must be ``bev.shape``.
-        simplify_m: Douglas–Peucker tolerance (default: one cell).
+        simplify_m: Douglas–Peucker tolerance of the lines (default: one cell); crossings use at most 0.4 cell.
         spur_m: side branches of a skeleton shorter than this are thinning artefacts and dropped.
         min_length_m, min_area_m2: smaller lines and crossings are dropped as noise.
     """

@@ -70,7 +70,8 @@ def test_a_filled_crossing_becomes_its_polygon() -> None:
     assert el.geometry.bounds == pytest.approx((1.0, -2.0, 5.0, 3.0), abs=1e-6)  # along the cells' edges
     truth = Polygon([(1, -2), (5, -2), (5, 3), (1, 3)])
     assert el.geometry.hausdorff_distance(truth) <= BEV.resolution_m  # the simplification's tolerance
-    assert el.geometry.intersection(truth).area / el.geometry.union(truth).area > 0.97
+    # Marching squares cuts each corner by half a cell (4 × 0.00125 m²); the simplification must not move edges.
+    assert el.geometry.area == pytest.approx(4.0 * 5.0 - 4 * 0.5 * 0.05**2, abs=1e-6)
 
 
 def test_probabilities_give_the_mask_by_threshold_and_the_score_by_their_mean() -> None:
