@@ -61,6 +61,11 @@ class Frame(BaseModel):
     weather: Literal["clear", "rain", "night", "night-rain"] = "clear"
     images: dict[str, str] = Field(description="camera name → image path")
     gt: str | None = Field(None, description="GT raster PNG path (optional)")
+    changed: str | None = Field(
+        None,
+        description="PNG of the GT cells a change of the world altered, per class as in gt (simulated scenes "
+        "of a changing world, sim/changes.py; optional)",
+    )
 
     def pose(self) -> Pose:
         return Pose.from_matrix(self.ego2global)
@@ -105,6 +110,9 @@ class LoadedScene(BaseModel):
     def gt_path(self, frame: Frame) -> Path | None:
         return None if frame.gt is None else self.root / frame.gt
 
+    def changed_path(self, frame: Frame) -> Path | None:
+        return None if frame.changed is None else self.root / frame.changed
+
 
 def _loc(loc: tuple) -> str:
     out = ""
@@ -134,8 +142,10 @@ def load_scene(path: str | Path, *, check_files: bool = True) -> LoadedScene:
                     raise SceneError(
                         f"{path}: field frames[{k}].images.{cam}: image file not found: {loaded.root / rel}"
                     )
-            if frame.gt is not None and not (loaded.root / frame.gt).is_file():
-                raise SceneError(f"{path}: field frames[{k}].gt: GT file not found: {loaded.root / frame.gt}")
+            for name in ("gt", "changed"):
+                rel = getattr(frame, name)
+                if rel is not None and not (loaded.root / rel).is_file():
+                    raise SceneError(f"{path}: field frames[{k}].{name}: file not found: {loaded.root / rel}")
     return loaded
 
 

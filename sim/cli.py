@@ -25,6 +25,7 @@ from pathlib import Path
 from PIL import Image
 
 from contract.scene import WEATHERS, LoadedScene, SceneError, load_gt, load_image, load_scene
+from sim.changes import CHANGE_KINDS
 from sim.world import World
 
 __all__ = ["load_world", "main"]
@@ -90,6 +91,7 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
             jitter_deg=args.pose_noise_deg,
         ),
         **({"weather_mix": mix} if mix else {}),
+        changes=[{"kind": k, "traversal": args.change_traversal, "areas": args.change_areas} for k in args.change],
     )
     start = time.perf_counter()
     manifest = write_dataset(world, args.out, config, progress=not args.quiet, workers=args.workers)
@@ -105,7 +107,9 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
 def _cmd_example(args: argparse.Namespace) -> int:
     from sim.example import main as example_main
 
-    return example_main(["--out", str(args.out), "--weather", args.weather])
+    return example_main(
+        ["--out", str(args.out), "--weather", args.weather] + (["--change", args.change] if args.change else [])
+    )
 
 
 def _cmd_draw_map(args: argparse.Namespace) -> int:
@@ -189,6 +193,20 @@ def _parser() -> argparse.ArgumentParser:
     pe.add_argument("--pose-drift-deg", type=float, default=0.0, help="random-walk σ in yaw after 1 s (°/√s)")
     pe.add_argument("--pose-noise-m", type=float, default=0.0, help="σ of independent per-frame x/y jitter (m)")
     pe.add_argument("--pose-noise-deg", type=float, default=0.0, help="σ of independent per-frame yaw jitter (°)")
+    ch = d.add_argument_group("a changing world (sim.changes; default none)")
+    ch.add_argument(
+        "--change",
+        action="append",
+        default=[],
+        choices=CHANGE_KINDS,
+        help="change the road of each chosen area between traversals (repeat for several kinds: areas take them "
+        "in turn); the dataset marks the GT cells that changed (scenes/*/changed/*.png) and lists the changes "
+        "in manifest.json",
+    )
+    ch.add_argument(
+        "--change-traversal", type=int, default=2, help="the areas' traversals from this index on see the change"
+    )
+    ch.add_argument("--change-areas", choices=("test", "all"), default="test", help="which areas get a change")
     d.add_argument(
         "--weather-mix",
         type=float,
@@ -209,6 +227,12 @@ def _parser() -> argparse.ArgumentParser:
     e = sub.add_parser("example", help="write the small straight-road example scene")
     e.add_argument("--out", type=Path, default=Path("examples/straight-road"))
     e.add_argument("--weather", choices=WEATHERS, default="clear")
+    e.add_argument(
+        "--change",
+        choices=CHANGE_KINDS,
+        help="write OUT/before and OUT/after instead: the drive on the road before and after this change "
+        "(crossing-removed or road-works fit the example road)",
+    )
     e.set_defaults(run=_cmd_example)
 
     m = sub.add_parser("draw-map", help="picture of a whole world")

@@ -29,7 +29,7 @@ import queue
 from collections import Counter, defaultdict
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -41,6 +41,7 @@ from tqdm import tqdm
 from contract.geometry import Pose
 from contract.scene import WEATHERS, Frame, Scene, save_gt
 from sim.cameras import nuscenes_rig
+from sim.changes import ChangeSpec, WorldChange, place_change
 from sim.drive import (
     DEFAULT_WEATHER_MIX,
     RoutePath,
@@ -54,6 +55,7 @@ from sim.drive import (
 )
 from sim.gt import GT_BEV, GtRasterizer
 from sim.localization import PoseError
+from sim.polyline import cut
 from sim.render import Renderer, Vehicle
 from sim.texture import WorldTexture
 from sim.world import World
@@ -94,12 +96,20 @@ class DatasetConfig(BaseModel):
     weather_mix: dict[str, float] = Field(
         default_factory=lambda: dict(DEFAULT_WEATHER_MIX), description="weather → relative frequency"
     )
+    changes: tuple[ChangeSpec, ...] = Field(
+        (), description="changes of the world between traversals (sim.changes): one per chosen area, kinds in turn"
+    )
     seed: int = 0
 
     @model_validator(mode="after")
     def _keyframes(self) -> DatasetConfig:
         if self.scene_seconds * self.hz < 1:
             raise ValueError("scene_seconds × hz must give at least one keyframe")
+        late = [c.traversal for c in self.changes if c.traversal >= self.traversals]
+        if late:
+            raise ValueError(
+                f"a change at traversal {late[0]} never shows: the areas have traversals 0..{self.traversals - 1}"
+            )
         return self
 
 
@@ -241,12 +251,14 @@ def write_scene(
     jpeg_quality: int = 90,
     renderer: Renderer | None = None,
     gt: GtRasterizer | None = None,
+    other_gt: GtRasterizer | None = None,
 ) -> Scene:
     """Render ``poses`` (the truth) into a scene folder ``out``: ``images/``, ``gt/``, ``scene.json``.
 
     ``times`` are seconds from the drive start (default ``k / hz``), stamped as ``t0 + time``;
     ``recorded`` poses go into ``scene.json`` (default: the true ones); ``traffic(time)`` places
-    the other vehicles.  Returns the validated scene.
+    the other vehicles; ``other_gt`` rasterises the world before or after a change, and each frame's
+    ``changed/*.png`` marks the GT cells where the two differ.  Returns the validated scene.
     """
     if weather not in WEATHERS:
         raise ValueError(f"weather must be one of {WEATHERS}, got {weather!r}")
@@ -257,6 +269,8 @@ def write_scene(
     recorded = poses if recorded is None else recorded
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "gt").mkdir(exist_ok=True)
+    if other_gt is not None:
+        (out / "changed").mkdir(exist_ok=True)
     frames = []
     for k, (pose, time_s) in enumerate(zip(poses, times, strict=True)):
         vehicles = traffic(time_s) if traffic is not None else []
@@ -267,7 +281,12 @@ def write_scene(
             _save_jpeg(out / rel, img, jpeg_quality)
             paths[name] = rel
         gt_rel = f"gt/{k:04d}.png"
-        save_gt(out / gt_rel, gt(pose, GT_BEV))
+        truth = gt(pose, GT_BEV)
+        save_gt(out / gt_rel, truth)
+        changed_rel = None
+        if other_gt is not None:
+            changed_rel = f"changed/{k:04d}.png"
+            save_gt(out / changed_rel, truth ^ other_gt(pose, GT_BEV))
         frames.append(
             Frame(
                 timestamp=round(t0 + time_s, 6),
@@ -275,6 +294,7 @@ def write_scene(
                 weather=weather,
                 images=paths,
                 gt=gt_rel,
+                changed=changed_rel,
             )
         )
     scene = Scene(
@@ -329,6 +349,7 @@ def write_dataset(
         max_lanes=max(e.lanes for e in world.edges),
     )
     world.save(out / "world.json")
+    changes = place_changes(world, areas, config)
     # Render area by area (the texture cache then stays warm); the schedule only sets the timestamps.
     tasks = [
         (area, sorted((tr for tr in schedule if tr.area == area.area_id), key=lambda tr: tr.start_time))
@@ -340,13 +361,18 @@ def write_dataset(
     try:
         if workers == 1:
             worker = _AreaWorker(world, out, config, on_scene=bar.update)
-            per_area = [worker.render_area(area, trs) for area, trs in tasks]
+            per_area = [worker.render_area(area, trs, changes.get(area.area_id)) for area, trs in tasks]
         else:
-            per_area = _render_in_pool(world, out, config, tasks, workers, bar)
+            per_area = _render_in_pool(world, out, config, tasks, changes, workers, bar)
     finally:
         bar.close()
     records = [r for area_records in per_area for r in area_records]
     manifest = _manifest(world, config, areas, split, records)
+    if config.changes:
+        manifest["changes"] = [changes[a.area_id].describe() for a in areas if a.area_id in changes]
+        manifest["changes_not_placed"] = [
+            a.area_id for a in areas if _wants_change(a, config) and a.area_id not in changes
+        ]
     _write_splits(out, areas, split, records)
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
     return manifest
@@ -366,10 +392,28 @@ class _AreaWorker:
         self.renderer = Renderer(world, cameras, supersample=config.supersample, seed=config.seed, texture=texture)
         self.gt = GtRasterizer(world)
 
-    def render_area(self, area: Area, traversals: Sequence[Traversal]) -> list[dict]:
+    def render_area(self, area: Area, traversals: Sequence[Traversal], change: WorldChange | None = None) -> list[dict]:
+        """Every traversal of ``area``; with a ``change``, those from ``change.traversal`` on see the changed world."""
+        before = (self.world, self.renderer, self.gt)
+        after = before
+        if change is not None:
+            world = change.apply(self.world)
+            texture = WorldTexture(world, seed=self.config.seed, cache_tiles=64)
+            cameras = self.renderer.cameras
+            renderer = Renderer(
+                world, cameras, supersample=self.config.supersample, seed=self.config.seed, texture=texture
+            )
+            after = (world, renderer, GtRasterizer(world))
         records = []
         for tr in traversals:
-            records.append(_write_traversal(self.out, self.world, area, tr, self.config, self.renderer, self.gt))
+            changed = change is not None and tr.index >= change.traversal
+            world, renderer, gt = after if changed else before
+            other = None if change is None else (before if changed else after)[2]
+            if changed and change.max_lane is not None:
+                tr = replace(tr, lane=min(tr.lane, change.max_lane))
+            records.append(_write_traversal(self.out, world, area, tr, self.config, renderer, gt, other))
+            if change is not None:
+                records[-1]["world"] = "changed" if changed else "before"
             if self.on_scene is not None:
                 self.on_scene(records[-1]["frames"])
         return records
@@ -384,9 +428,9 @@ def _init_worker(world: World, out: Path, config: DatasetConfig, done: Queue[int
     _WORKER = _AreaWorker(world, out, config, on_scene=done.put)
 
 
-def _render_area_in_worker(area: Area, traversals: list[Traversal]) -> list[dict]:
+def _render_area_in_worker(area: Area, traversals: list[Traversal], change: WorldChange | None) -> list[dict]:
     assert _WORKER is not None, "_init_worker did not run"
-    return _WORKER.render_area(area, traversals)
+    return _WORKER.render_area(area, traversals, change)
 
 
 def _render_in_pool(
@@ -394,6 +438,7 @@ def _render_in_pool(
     out: Path,
     config: DatasetConfig,
     tasks: list[tuple[Area, list[Traversal]]],
+    changes: dict[str, WorldChange],
     workers: int,
     bar: tqdm,
 ) -> list[list[dict]]:
@@ -411,7 +456,7 @@ def _render_in_pool(
     with ProcessPoolExecutor(
         workers, mp_context=ctx, initializer=_init_worker, initargs=(world, out, config, done)
     ) as pool:
-        futures = [pool.submit(_render_area_in_worker, area, trs) for area, trs in tasks]
+        futures = [pool.submit(_render_area_in_worker, area, trs, changes.get(area.area_id)) for area, trs in tasks]
         try:
             pending = set(futures)
             while pending:
@@ -434,6 +479,7 @@ def _write_traversal(
     config: DatasetConfig,
     renderer: Renderer,
     gt: GtRasterizer,
+    other_gt: GtRasterizer | None = None,
 ) -> dict:
     rng = np.random.default_rng(tr.seed)
     path: RoutePath = route_path(world, area.edges, tr.lane)
@@ -463,6 +509,7 @@ def _write_traversal(
         jpeg_quality=config.jpeg_quality,
         renderer=renderer,
         gt=gt,
+        other_gt=other_gt,
     )
     return {
         "scene": f"scenes/{scene_id}/scene.json",
@@ -475,6 +522,31 @@ def _write_traversal(
         "frames": len(log.poses),
         "distance_m": round(log.distance_m, 2),
     }
+
+
+def _wants_change(area: Area, config: DatasetConfig) -> bool:
+    return any(spec.areas == "all" or area.split == "test" for spec in config.changes)
+
+
+def place_changes(world: World, areas: list[Area], config: DatasetConfig) -> dict[str, WorldChange]:
+    """One change per area that wants one (``config.changes``, kinds in turn), where it fits; area id → change."""
+    driven = {}
+    for a in areas:
+        path = route_path(world, a.edges, 0)
+        end = _driven_end(path, a.start_s + 1.5, config.scene_seconds) or path.length_m
+        driven[a.area_id] = (path, cut(path.points, max(a.start_s - 5.0, 0.0), end))
+    out: dict[str, WorldChange] = {}
+    wanting = [a for a in areas if _wants_change(a, config)]
+    for i, a in enumerate(wanting):
+        specs = [s for s in config.changes if s.areas == "all" or a.split == "test"]
+        others = [piece for b, (_, piece) in driven.items() if b != a.area_id]
+        for j in range(len(specs)):
+            spec = specs[(i + j) % len(specs)]
+            change = place_change(world, spec, a.area_id, driven[a.area_id][0], a.start_s, others)
+            if change is not None:
+                out[a.area_id] = change
+                break
+    return out
 
 
 def _write_splits(out: Path, areas: list[Area], split: SplitLine, records: list[dict]) -> None:

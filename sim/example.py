@@ -17,11 +17,22 @@ import numpy as np
 
 from contract.geometry import Pose
 from contract.scene import WEATHERS
+from sim.changes import CHANGE_KINDS, ChangeSpec, WorldChange, place_change
 from sim.dataset import write_scene
+from sim.drive import route_path
+from sim.gt import GtRasterizer
 from sim.render import Vehicle
 from sim.world import Line, RoadEdge, World
 
-__all__ = ["EXAMPLE_MAP_ID", "LANE_WIDTH_M", "example_drive", "example_traffic", "straight_road"]
+__all__ = [
+    "EXAMPLE_MAP_ID",
+    "LANE_WIDTH_M",
+    "example_change",
+    "example_drive",
+    "example_traffic",
+    "straight_road",
+    "write_change_pair",
+]
 
 EXAMPLE_MAP_ID = "example-straight"
 LANE_WIDTH_M = 3.5
@@ -90,13 +101,57 @@ def example_traffic(time_s: float) -> list[Vehicle]:
     ]
 
 
+def example_change(kind: str, world: World | None = None) -> WorldChange:
+    """A change of ``kind`` on the example road, ahead of the example drive (eastbound, inner lane)."""
+    world = world or straight_road()
+    path = route_path(world, [0], 0)
+    start_s = HALF_LENGTH_M + example_drive(1)[0].x / math.cos(ROAD_YAW)  # the drive's start along the path
+    change = place_change(world, ChangeSpec(kind=kind, traversal=1), "example", path, start_s, [])
+    if change is None:
+        raise ValueError(f"no {kind} change fits on the example road")
+    return change
+
+
+def write_change_pair(out: Path, kind: str, *, frames: int = 12, weather: str = "clear", seed: int = 0) -> None:
+    """``out/before`` and ``out/after``: the example drive on the road before and after a change of ``kind``.
+
+    Both scenes mark, per frame, the GT cells where the two roads differ (``changed/*.png``).  Only the
+    oncoming car of :func:`example_traffic` drives: the other one's lane may be closed.
+    """
+    before = straight_road()
+    after = example_change(kind, before).apply(before)
+    for name, world, other in (("before", before, after), ("after", after, before)):
+        folder = out / name
+        folder.mkdir(parents=True, exist_ok=True)
+        world.save(folder / "world.json")
+        write_scene(
+            folder,
+            world,
+            example_drive(frames),
+            scene_id=f"straight-road-{kind}-{name}",
+            weather=weather,
+            traffic=lambda t: example_traffic(t)[1:],
+            seed=seed,
+            other_gt=GtRasterizer(other),
+        )
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m sim.example", description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("examples/straight-road"), help="scene folder to write")
     ap.add_argument("--frames", type=int, default=12, help="keyframes at 2 Hz")
     ap.add_argument("--weather", choices=WEATHERS, default="clear")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--change",
+        choices=CHANGE_KINDS,
+        help="write a pair of scenes instead, OUT/before and OUT/after: the road before and after this change",
+    )
     args = ap.parse_args(argv)
+    if args.change is not None:
+        write_change_pair(args.out, args.change, frames=args.frames, weather=args.weather, seed=args.seed)
+        print(f"wrote {args.out / 'before'} and {args.out / 'after'}")
+        return 0
     world = straight_road()
     args.out.mkdir(parents=True, exist_ok=True)
     world.save(args.out / "world.json")

@@ -9,7 +9,8 @@ ego x ascending) at the GT resolution, 0.15 m by default:
   as 5 px lines; we fill instead, because the area is what a crossing is (a planner asks "am I on
   a crossing?") and the rendered zebra paint covers it, so a filled mask is what the cameras can
   actually supervise.  ``crossing_style="outline"`` gives the HDMapNet variant for comparisons;
-* boundary — road boundaries (curbs), lines ``line_px`` thick.
+* boundary — road boundaries (curbs, and the cone lines of road works: the road ends there for now),
+  lines ``line_px`` thick.
 
 PIL snaps coordinates to whole pixels, so each mask is drawn ``subpixel`` (4) times finer and a
 cell is on when at least half of it is covered: strokes stay centred on the true line to a
@@ -58,7 +59,7 @@ class GtRasterizer:
         self.subpixel = subpixel
         self._dividers = SpatialIndex([ln.points for ln in world.dividers])
         self._crossings = SpatialIndex(world.crossings)
-        self._boundaries = SpatialIndex([ln.points for ln in world.boundaries])
+        self._boundaries = SpatialIndex([ln.points for ln in world.boundaries + world.works])
 
     def __call__(self, pose: Pose, bev: BevSpec = GT_BEV) -> np.ndarray:
         """``3 × H × W`` bool masks (divider, crossing, boundary) of the world seen from ``pose``."""

@@ -182,6 +182,24 @@ def _lamp_post(xy: np.ndarray) -> list[_Box]:
     return [mast, head]
 
 
+_CONE_SPACING_M, _CONE_HALF = 2.5, np.array([0.17, 0.17, 0.36])
+_CONE_ORANGE = np.array([0.95, 0.38, 0.05], dtype=np.float32)
+
+
+def _cone(xy: np.ndarray) -> _Box:
+    """A traffic cone of road works: an orange post with a white reflective band."""
+    return _Box(np.array([xy[0], xy[1], _CONE_HALF[2]]), _CONE_HALF, 0.0, _CONE_ORANGE, "cone")
+
+
+def _cones(world: World) -> np.ndarray:
+    """Cone positions ``(M, 2)``: every ``_CONE_SPACING_M`` along every road-works line, both ends included."""
+    out = []
+    for ln in world.works:
+        arc = arc_lengths(ln.points)
+        out.append(points_at(ln.points, np.linspace(0.0, arc[-1], max(2, round(arc[-1] / _CONE_SPACING_M) + 1)), arc))
+    return np.concatenate(out) if out else np.zeros((0, 2))
+
+
 def _lamp_posts(world: World) -> np.ndarray:
     """Street lamp positions ``(M, 2)``: every ``_LAMP_SPACING_M`` along every road boundary."""
     out = []
@@ -225,6 +243,7 @@ class Renderer:
         ]
         lamps = _lamp_posts(world)
         self._lamps = SpatialIndex(list(lamps.reshape(-1, 1, 2)))
+        self._cones = SpatialIndex(list(_cones(world).reshape(-1, 1, 2)))
         self._skyline_seed = seed + 17
 
     # ------------------------------------------------------------------ public
@@ -247,6 +266,8 @@ class Renderer:
         # Lamps farther than this light only the last few rows above the horizon: leave them out.
         posts = posts[np.hypot(posts[:, 0] - pose.x, posts[:, 1] - pose.y) < _LAMP_REACH_M]
         boxes = [b for v in near for b in _boxes(v)] + [b for xy in posts for b in _lamp_post(xy)]
+        cones = np.array(self._cones.query(pose.x - r, pose.y - r, pose.x + r, pose.y + r)).reshape(-1, 2)
+        boxes += [_cone(xy) for xy in cones]
         lamps = posts if light.lights else np.zeros((0, 2))
         out = {}
         for k, cam in enumerate(self.cameras):
@@ -467,6 +488,8 @@ class Renderer:
                     emissive[sel] = _LAMP_COLOR * 3.0
                 else:
                     alb[:] = (0.75, 0.75, 0.72)
+            elif b.part == "cone":
+                alb[np.abs(zq - hz * 0.2) < hz * 0.18] = (0.9, 0.9, 0.88)
             elif b.part == "body":
                 low = zq < -hz * 0.45  # bumper / wheels band
                 alb[low] = 0.07
@@ -490,7 +513,7 @@ class Renderer:
                 illum = illum + light.sun * 0.62 * np.clip(n_map @ _SUN, 0, 1)[:, None]
             if light.lights:
                 # A mast stands under its own lamp, which does not shine on it: lamps light it only a little.
-                gain = 0.6 if b.part in ("body", "cabin") else 0.12
+                gain = 0.6 if b.part in ("body", "cabin", "cone") else 0.12
                 illum = illum + gain * self._artificial_light(p[sel], pose, lamps)[0]
             color[sel] = alb * illum
         return color + emissive

@@ -46,6 +46,9 @@ class World:
     road_surface: list[np.ndarray] = field(default_factory=list)  # polygons (N, 2), exterior rings
     edges: list[RoadEdge] = field(default_factory=list)
     attribution: str = ""
+    # Road works (sim.changes): lines of traffic cones.  GT boundaries (the road ends there for now); the
+    # cameras see the cones, not paint or a curb.
+    works: list[Line] = field(default_factory=list)
 
     def bounds(self) -> tuple[float, float, float, float]:
         """``(x0, y0, x1, y1)`` of everything in the map."""
@@ -68,6 +71,7 @@ class World:
             "boundaries": [line(ln) for ln in self.boundaries],
             "crossings": [p.round(3).tolist() for p in self.crossings],
             "road_surface": [p.round(3).tolist() for p in self.road_surface],
+            "works": [line(ln) for ln in self.works],
             "edges": [
                 {
                     "start": e.start,
@@ -95,6 +99,7 @@ class World:
             boundaries=[line(d) for d in doc["boundaries"]],
             crossings=[np.asarray(p, dtype=np.float64) for p in doc["crossings"]],
             road_surface=[np.asarray(p, dtype=np.float64) for p in doc["road_surface"]],
+            works=[line(d) for d in doc.get("works", [])],
             edges=[
                 RoadEdge(
                     e["start"], e["end"], np.asarray(e["centerline"], dtype=np.float64), e["lanes"], e["speed_mps"]
