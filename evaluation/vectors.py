@@ -24,10 +24,12 @@ file as a planar layer.
 
 from __future__ import annotations
 
+import json
 import math
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -44,6 +46,7 @@ __all__ = [
     "MapElement",
     "VectorFormatError",
     "from_geojson",
+    "read_geojson",
     "to_geojson",
     "vectorize",
 ]
@@ -76,6 +79,12 @@ class MapElement:
             raise ValueError(f"a {self.label} is a {want.__name__}, got {self.geometry.geom_type}")
         if not math.isfinite(self.score):
             raise ValueError(f"score must be a finite number, got {self.score}")
+
+    @property
+    def points(self) -> np.ndarray:
+        """Its vertices ``(N, 2)``: the line's, or the crossing's outline closed (first point repeated)."""
+        ring = self.geometry.exterior if isinstance(self.geometry, Polygon) else self.geometry
+        return np.asarray(ring.coords, dtype=np.float64)
 
     def transformed(self, fn) -> MapElement:
         """The same element with ``fn`` (``(N, 2)`` → ``(N, 2)`` points) applied to its coordinates."""
@@ -288,3 +297,17 @@ def from_geojson(doc: Mapping[str, Any], pose: Pose | None = None) -> list[MapEl
             raise VectorFormatError(f"{where}: {exc}") from None
         out.append(el if pose is None else el.transformed(pose.global_to_ego))
     return out
+
+
+def read_geojson(path: Path, pose: Pose | None = None) -> list[MapElement]:
+    """:func:`from_geojson` of a file; every problem is a :class:`VectorFormatError` naming the file."""
+    try:
+        doc = json.loads(Path(path).read_text())
+    except OSError as exc:
+        raise VectorFormatError(f"{path}: cannot read: {exc.strerror}") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise VectorFormatError(f"{path}: not JSON ({exc})") from None
+    try:
+        return from_geojson(doc, pose)
+    except VectorFormatError as exc:
+        raise VectorFormatError(f"{path}: {exc}") from None

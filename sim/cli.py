@@ -5,7 +5,7 @@ Subcommands::
     nmp-sim dataset --world procedural[:SEED] | sumo:NET.xml | berlin | WORLD.json --out DIR [--workers N] ...
     nmp-sim example --out examples/straight-road
     nmp-sim draw-map WORLD.json out.png
-    nmp-sim draw-frame SCENE.json --frame K out.png        (the six cameras as one grid)
+    nmp-sim draw-frame SCENE.json out.png --frame K [--vectors FILE.geojson]   (the six cameras as one grid)
     nmp-sim draw-gt SCENE.json --frame K out.png [--world WORLD.json --range 100x100]
 
 Parsing only: the work is in :mod:`sim.dataset`, :mod:`sim.example`, :mod:`sim.draw`, :mod:`sim.viz`.
@@ -122,11 +122,20 @@ def _cmd_draw_map(args: argparse.Namespace) -> int:
 
 
 def _cmd_draw_frame(args: argparse.Namespace) -> int:
-    from sim.viz import camera_grid
+    from sim.viz import camera_grid, draw_on_cameras
 
     loaded = load_scene(args.scene)
     frame = _frame(loaded, args.frame, args.scene)
     images = {name: load_image(loaded.image_path(frame, name)) for name in frame.images}
+    if args.vectors is not None:
+        from evaluation.vectors import VectorFormatError, read_geojson
+
+        try:
+            elements = read_geojson(args.vectors)
+        except VectorFormatError as exc:
+            raise CliError(str(exc)) from None
+        lines = [(el.label, el.points) for el in elements]
+        images = draw_on_cameras(images, loaded.scene.cameras, frame.pose(), lines)
     Image.fromarray(camera_grid(images)).save(args.out)
     print(f"wrote {args.out}")
     return 0
@@ -245,6 +254,12 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("scene", type=Path)
     f.add_argument("out", type=Path)
     f.add_argument("--frame", type=int, default=0)
+    f.add_argument(
+        "--vectors",
+        type=Path,
+        metavar="FILE.geojson",
+        help="draw these map elements (map frame, e.g. nmp-client replay --vectors output) into the cameras",
+    )
     f.set_defaults(run=_cmd_draw_frame)
 
     g = sub.add_parser("draw-gt", help="the GT raster of one frame (car drives up the page)")

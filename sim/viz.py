@@ -1,4 +1,4 @@
-"""Pictures for people: a frame's six cameras as one grid, a GT raster in colour, a world map."""
+"""Pictures for people: a frame's six cameras as one grid, map elements drawn into them, a GT raster in colour."""
 
 from __future__ import annotations
 
@@ -7,9 +7,12 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 from PIL import Image, ImageDraw
 
-from sim.cameras import CAMERA_NAMES
+from contract.geometry import Pose
+from contract.scene import CLASSES, Camera
+from sim.cameras import CAMERA_NAMES, project
+from sim.polyline import arc_lengths, points_at
 
-__all__ = ["GRID_LAYOUT", "camera_grid", "gt_image"]
+__all__ = ["GRID_LAYOUT", "camera_grid", "draw_on_cameras", "gt_image"]
 
 #: nuScenes-style layout: front row left-to-right, back row as seen from behind (mirrored).
 GRID_LAYOUT = (("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"), ("CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT"))
@@ -34,6 +37,55 @@ def camera_grid(
                 draw.text((j * w + 3, i * h + 2), name.removeprefix("CAM_"), fill=(255, 255, 0))
         grid = np.asarray(im)
     return grid
+
+
+def draw_on_cameras(
+    images: Mapping[str, np.ndarray],
+    cameras: Sequence[Camera],
+    pose: Pose,
+    polylines: Sequence[tuple[str, np.ndarray]],
+    *,
+    step_m: float = 0.25,
+    near_m: float = 0.5,
+    width_px: int = 2,
+) -> dict[str, np.ndarray]:
+    """Draw map-frame polylines on the ground (z = 0) into each camera image seen from ``pose``.
+
+    Args:
+        images: camera name → ``H × W × 3`` uint8 (any size; pixels scale from the calibration's).
+        polylines: ``(class, (N, 2) map-frame points)``; close a crossing's ring by repeating its first point.
+        step_m: the lines are sampled this finely before projection, so they bend with the lens'
+            perspective and are cut where they pass behind the camera.
+        near_m: points closer than this in front of a camera are not drawn (their projection explodes).
+    Returns:
+        camera name → a new image with the lines drawn in the class colours of :func:`gt_image`.
+    """
+    ego = []
+    for name, pts in polylines:
+        pts = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
+        if name not in CLASSES or len(pts) < 2:
+            continue
+        arc = arc_lengths(pts)
+        dense = points_at(pts, np.append(np.arange(0.0, arc[-1], step_m), arc[-1]), arc)
+        xy = pose.global_to_ego(dense)
+        ego.append((CLASSES.index(name), np.column_stack([xy, np.zeros(len(xy))])))
+    out = {}
+    for cam in cameras:
+        if cam.name not in images:
+            continue
+        im = Image.fromarray(np.ascontiguousarray(images[cam.name]))
+        sx, sy = im.width / cam.width, im.height / cam.height
+        draw = ImageDraw.Draw(im)
+        for c, pts in ego:
+            uv, depth = project(cam, pts)
+            # Far off-image points are dropped too: PIL draws them, slowly, and nothing of them shows.
+            seen = (depth > near_m) & (np.abs(uv[:, 0]) < 50 * cam.width) & (np.abs(uv[:, 1]) < 50 * cam.height)
+            colour = tuple(int(v) for v in _CLASS_COLOURS[c])
+            for run in np.split(np.arange(len(pts)), np.flatnonzero(np.diff(seen.astype(np.int8)) != 0) + 1):
+                if seen[run[0]] and len(run) > 1:
+                    draw.line([(float(u * sx), float(v * sy)) for u, v in uv[run]], fill=colour, width=width_px)
+        out[cam.name] = np.asarray(im)
+    return out
 
 
 def gt_image(gt: np.ndarray, *, ego_up: bool = True) -> np.ndarray:
