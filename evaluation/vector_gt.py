@@ -40,7 +40,7 @@ class VectorGt:
             "divider": SpatialIndex([ln.points for ln in world.dividers]),
             "crossing": SpatialIndex(world.crossings),
             # Road-works cone lines are boundaries in the raster GT (sim.gt), so they are here too.
-            "boundary": SpatialIndex([ln.points for ln in world.boundaries + getattr(world, "works", [])]),
+            "boundary": SpatialIndex([ln.points for ln in world.boundaries + world.works]),
         }
 
     def __call__(self, pose: Pose, bev: BevSpec = GT_BEV) -> list[MapElement]:

@@ -13,7 +13,7 @@ from contract.scene import load_scene
 from evaluation.vector_ap import VectorAPAccumulator
 from evaluation.vector_gt import VectorGt, vector_gt
 from evaluation.vectors import MapElement, VectorFormatError, from_geojson, to_geojson, vectorize
-from sim.gt import GT_BEV, GtRasterizer
+from sim.gt import GT_BEV, GtRasterizer, rasterize_gt
 from sim.world import Line, World
 
 EXAMPLE = Path(__file__).parents[2] / "examples" / "straight-road"
@@ -188,6 +188,14 @@ def test_vector_gt_clips_to_the_footprint_in_the_ego_frame() -> None:
     assert np.allclose(by["divider"].geometry.coords, [(-10 - margin, 2.0), (10 + margin, 2.0)])
     assert np.allclose(by["boundary"].geometry.coords, [(-5.0, -5 - margin), (-5.0, 5 + margin)])
     assert by["crossing"].geometry.bounds == pytest.approx((7.0, -3.0, 10.0, 3.0))  # cut at the exact edge
+
+
+def test_road_works_are_boundaries_as_in_the_raster_gt() -> None:
+    cones = Line(np.array([[-5.0, -1.0], [5.0, -1.0]]))
+    world = World("w", works=[cones])
+    (el,) = vector_gt(world, Pose(0.0, 0.0, 0.0), BEV)
+    assert el.label == "boundary" and el.geometry.length == pytest.approx(10.0)
+    assert rasterize_gt(world, Pose(0.0, 0.0, 0.0), BEV)[2].any()  # the raster GT agrees
 
 
 def test_vector_gt_gives_one_instance_per_piece_inside() -> None:
