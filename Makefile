@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed-stamp
 # The official nuScenes devkit in its own venv (it pins numpy<2): the round-trip tests load exports with it.
 NUSCENES_STAMP := .venv-nuscenes/.stamp
 
-.PHONY: demo test fleet lint clean paper paper-table1 paper-table4 paper-table6 reproduce reproduce-tiny test-packages
+.PHONY: demo demo-change test fleet lint clean paper paper-table1 paper-table4 paper-table6 paper-change reproduce reproduce-tiny test-packages
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -20,6 +20,14 @@ demo: $(STAMP)
 	$(BIN)/nmp-client replay examples/straight-road/scene.json --out out/demo/run-1
 	$(BIN)/nmp-client replay examples/straight-road/scene.json --out out/demo/run-2
 	$(BIN)/python -c "import json; [print(r, json.load(open(f'out/demo/{r}/summary.json'))['prior']) for r in ('run-1', 'run-2')]"
+
+# A road that changes (docs/changing-world.md): one drive before road works close a lane, then three after, through
+# one embedded store; each summary's metrics_changed_cells scores the cells that changed.
+demo-change: $(STAMP)
+	rm -rf out/demo-change
+	$(BIN)/nmp-client replay examples/road-works/before/scene.json --store out/demo-change/store --out out/demo-change/before
+	for k in 1 2 3; do $(BIN)/nmp-client replay examples/road-works/after/scene.json --store out/demo-change/store --out out/demo-change/after-$$k || exit 1; done
+	$(BIN)/python -c "import json; [print(r, {k: round(v, 2) for k, v in json.load(open(f'out/demo-change/{r}/summary.json'))['metrics_changed_cells'].items()}) for r in ('before', 'after-1', 'after-2', 'after-3')]"
 
 $(NUSCENES_STAMP): interop/nuscenes/devkit-requirements.txt $(STAMP)
 	$(BIN)/python -m interop.nuscenes.devkit .venv-nuscenes
@@ -53,6 +61,9 @@ paper: $(STAMP)
 
 paper-table1 paper-table4 paper-table6: paper-table%: $(STAMP)
 	$(BIN)/nmp-train paper --config configs/paper.toml --table table$* --readme README.md
+
+paper-change: $(STAMP)
+	$(BIN)/nmp-train paper --config configs/paper.toml --table change --readme README.md
 
 reproduce: paper
 

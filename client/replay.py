@@ -18,7 +18,7 @@ from client.tiles import TileClient
 from client.vehicle import Vehicle
 from client.visualize import frame_picture
 from contract.scene import CLASSES, LoadedScene, load_gt, save_gt
-from evaluation import IoUAccumulator
+from evaluation import ChangedCellsAccumulator, IoUAccumulator
 from evaluation.vectors import to_geojson, vectorize
 
 FrameHook = Callable[[int], Awaitable[None] | None]
@@ -95,6 +95,7 @@ async def replay_scene(
     vector_counts = dict.fromkeys(CLASSES, 0)
     await vehicle.start()
     ious = IoUAccumulator()
+    changed_cells = ChangedCellsAccumulator()  # a scene of a changing world marks the cells that changed
     touched: set = set()
     frames_with_prior = 0
     coverage: list[float] = []
@@ -111,6 +112,9 @@ async def replay_scene(
         gt = load_gt(gt_path) if gt_path is not None else None
         if gt is not None:
             ious.add(pred, gt)
+            changed_path = loaded.changed_path(frame)
+            if changed_path is not None:
+                changed_cells.add(pred, gt, load_gt(changed_path))
         if out is not None:
             save_gt(out / "predictions" / f"{k:06d}.png", pred)
             if write_vectors:
@@ -195,6 +199,8 @@ async def replay_scene(
     }
     if ious.frames:
         summary["metrics"] = ious.summary()
+    if changed_cells.cells:
+        summary["metrics_changed_cells"] = changed_cells.summary()
     if write_vectors:
         summary["vectors"] = {"files": len(scene.frames), "elements": vector_counts}
     if out is not None:

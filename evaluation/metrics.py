@@ -1,4 +1,7 @@
-"""HDMapNet-style IoU: intersection and union summed over every evaluated frame, per class."""
+"""HDMapNet-style IoU: intersection and union summed over every evaluated frame, per class.
+
+:class:`ChangedCellsAccumulator` scores only the cells a change of the world altered (sim/changes.py).
+"""
 
 from __future__ import annotations
 
@@ -36,3 +39,31 @@ class IoUAccumulator:
 
     def summary(self) -> dict[str, float | int]:
         return {**{f"iou_{k}": v for k, v in self.iou().items()}, "miou": self.miou(), "frames": self.frames}
+
+
+@dataclass
+class ChangedCellsAccumulator:
+    """Scores on the GT cells a change of the world altered (``3 × H × W`` masks; issue 13).
+
+    IoU counted inside the changed cells only, and ``agreement``: the share of changed cells (every class)
+    predicted as the new road — 0 % sees the old road everywhere it changed, 100 % the new one.
+    """
+
+    inside: IoUAccumulator = field(default_factory=IoUAccumulator)
+    agreeing: int = 0
+    cells: int = 0
+
+    def add(self, pred: np.ndarray, gt: np.ndarray, changed: np.ndarray) -> bool:
+        """Score one frame; False (nothing counted) when none of its cells changed."""
+        changed = changed.astype(bool)
+        if not changed.any():
+            return False
+        pred, gt = pred.astype(bool), gt.astype(bool)
+        self.inside.add(pred & changed, gt & changed)
+        self.agreeing += int((pred == gt)[changed].sum())
+        self.cells += int(changed.sum())
+        return True
+
+    def summary(self) -> dict[str, float | int]:
+        agreement = 100.0 * self.agreeing / self.cells if self.cells else float("nan")
+        return {**self.inside.summary(), "agreement": round(agreement, 3), "cells": self.cells}

@@ -154,7 +154,7 @@ def _near_crossing(world: World, p: np.ndarray, radius_m: float) -> list[int]:
 def _crossing_added(world: World, path: RoutePath, s: float) -> dict | None:
     curbs = _uniform_road(world, path, s)
     p, t = point_at(path.points, s)
-    if curbs is None or _near_crossing(world, p, 2 * _STRETCH_M):
+    if curbs is None or _near_crossing(world, p, _STRETCH_M):  # mid-block, clear of the junction's crossings
         return None
     left, right = curbs
     n = np.array([-t[1], t[0]])

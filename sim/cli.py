@@ -161,6 +161,16 @@ def _cmd_draw_gt(args: argparse.Namespace) -> int:
     return 0
 
 
+_NUSCENES = ("import-nuscenes", "export-nuscenes")
+
+
+def _nuscenes(argv: list[str]) -> int:
+    """``nmp-sim import-nuscenes …`` is ``nmp-nuscenes import …`` (the format lives in interop/, docs/datasets.md)."""
+    from interop.nuscenes.cli import main as nuscenes_main
+
+    return nuscenes_main([argv[0].removesuffix("-nuscenes"), *argv[1:]])
+
+
 def _parser() -> argparse.ArgumentParser:
     from sim.dataset import DatasetConfig
 
@@ -262,6 +272,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     f.set_defaults(run=_cmd_draw_frame)
 
+    for name, what in (
+        ("import", "a nuScenes dataroot → dataset folders"),
+        ("export", "a dataset → a nuScenes dataroot"),
+    ):
+        sub.add_parser(f"{name}-nuscenes", help=f"{what} (= nmp-nuscenes {name}; see its --help)")  # for the list
+
     g = sub.add_parser("draw-gt", help="the GT raster of one frame (car drives up the page)")
     g.add_argument("scene", type=Path)
     g.add_argument("out", type=Path)
@@ -278,6 +294,9 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in _NUSCENES:
+        return _nuscenes(argv)
     args = _parser().parse_args(argv)
     from sim.errors import WorldError
 

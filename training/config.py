@@ -173,6 +173,10 @@ class Stage2Spec(_Strict):
 class EvalSpec(_Strict):
     threshold: float = Field(0.5, gt=0, lt=1, description="probability above which a GT cell counts as predicted")
     heldout: list[DataSpec] = Field(default_factory=list, description="more datasets (e.g. held-out cities)")
+    changing: list[DataSpec] = Field(
+        default_factory=list,
+        description="datasets of a changing world (generate.changes, sim.changes): the 'change' table",
+    )
     far_m: float = Field(15.0, ge=0, description="cells with |x| beyond this count as far range")
     empty_prior_control: bool = Field(True, description="also score the NMP model with the prior always empty")
     controlled_traversals: bool = Field(

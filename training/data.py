@@ -120,6 +120,17 @@ class SimDataset:
             raise ValueError(f"{loaded.root / 'scene.json'}: frames[{ref.index}] has no GT; training needs it")
         return load_gt(path)
 
+    @property
+    def changes(self) -> dict[str, dict]:
+        """Area → the change of its road (sim.changes; manifest ``changes``): kind, from which traversal, where."""
+        return {c["area"]: c for c in self.manifest.get("changes", [])}
+
+    def changed(self, ref: FrameRef) -> np.ndarray | None:
+        """``3×2H×2W`` bool: the GT cells a change of the world altered in this frame (None: no change recorded)."""
+        loaded = self.scene(ref.scene)
+        path = loaded.changed_path(loaded.scene.frames[ref.index])
+        return None if path is None else load_gt(path)
+
     @cached_property
     def image_hw(self) -> tuple[int, int]:
         cam = self.scene(self.scenes("chronological")[0]).scene.cameras[0]

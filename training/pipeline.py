@@ -9,6 +9,8 @@
            dataset and localisation error level; mean ± std over the stage-2 seeds (paper Table 1)
 ``table4`` intra-trip (prior reset every traversal) vs inter-trip (accumulated), same runs (Table 4)
 ``table6`` the fusion ablation on one base, seed 0, same budget each (Table 6)
+``change`` a world that changes: matched baseline, +NMP with the stale prior and with a fresh one, on the
+           changed cells by traversals since the change (beyond the paper; training/evaluate_change.py)
 =========  ===============================================================================================
 
 Every step skips finished work: a complete dataset, a finished run (``training.state.Run``), an
@@ -38,6 +40,7 @@ from sim.localization import PoseError
 from training.config import BaseModelSpec, DataSpec, ExperimentConfig
 from training.data import SimDataset
 from training.evaluate import ModelSet, evaluate_models
+from training.evaluate_change import evaluate_change
 from training.features import FeatureCache
 from training.report import paper_summary, write_model_card, write_table
 from training.stage1 import stage1_settings, train_stage1
@@ -46,7 +49,7 @@ from training.state import run_logger
 
 __all__ = ["TABLES", "code_digest", "config_digest", "ensure_data", "run_tables", "table_digest", "write_summary"]
 
-TABLES = ("table1", "table4", "table6")
+TABLES = ("table1", "table4", "table6", "change")
 
 # The sources a table's numbers depend on: these packages, less reporting, the CLIs and this orchestration (what
 # it passes to the steps — seeds, levels, settings — is in every step's key), plus the modules of the shared
@@ -135,6 +138,10 @@ def ensure_data(data: DataSpec, *, log=None) -> Path:
     return data.path
 
 
+def _digest(key: dict[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
 def _file_digest(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
 
@@ -194,8 +201,67 @@ class Pipeline:
         numbers depend on (the runs' settings, the data, the levels, the code), not by checkpoint files, so a
         committed step is reused on a fresh machine without training its models again.
         """
-        cfg = self.config
         key = {
+            **self._step_key(base, preset, seed, data),
+            "levels": [e.model_dump() for e in levels],
+            "controlled": controlled,
+        }
+        cached = self.config.results_dir / "steps" / f"{base.name}-{preset}-s{seed}-{data.name}.json"
+        found = self._cached(cached, key)
+        if found is not None or self.partial:
+            return found
+        models, dataset, refs, cache, scored = self._load_for_eval(base, preset, seed, data)
+        result = self.timed(
+            f"evaluate {base.name} {data.name}",
+            evaluate_models,
+            models,
+            dataset,
+            cache,
+            refs,
+            scored,
+            pose_errors=levels,
+            seed=seed,
+            threshold=self.config.eval.threshold,
+            far_m=self.config.eval.far_m,
+            controlled=controlled,
+            progress=self.progress,
+            desc=f"{base.name} {preset} s{seed} eval {data.name}",
+        )
+        for r in result.values():
+            r.update(dataset=str(data.path), areas=data.areas, map_id=dataset.map_id)
+        self._store(cached, key, result)
+        self.log.info("evaluated %s %s s%d on %s", base.name, preset, seed, data.name)
+        return result
+
+    def evaluate_change(self, base: BaseModelSpec, preset: str, seed: int, data: DataSpec) -> dict[str, Any] | None:
+        """The changing-world step, ``steps/change-<base>-<preset>-s<seed>-<data>.json``, cached like the others."""
+        key = {**self._step_key(base, preset, seed, data), "table": "change"}
+        cached = self.config.results_dir / "steps" / f"change-{base.name}-{preset}-s{seed}-{data.name}.json"
+        found = self._cached(cached, key)
+        if found is not None or self.partial:
+            return found
+        models, dataset, refs, cache, _ = self._load_for_eval(base, preset, seed, data)
+        result = self.timed(
+            f"evaluate change {base.name} {data.name}",
+            evaluate_change,
+            models,
+            dataset,
+            cache,
+            refs,
+            threshold=self.config.eval.threshold,
+            progress=self.progress,
+            desc=f"{base.name} {preset} s{seed} change {data.name}",
+        )
+        self._store(cached, key, result)
+        self.log.info("evaluated the change %s %s s%d on %s", base.name, preset, seed, data.name)
+        return result
+
+    # ---- steps: keys, the cache, what an evaluation loads --------------------------------------------------
+
+    def _step_key(self, base: BaseModelSpec, preset: str, seed: int, data: DataSpec) -> dict[str, Any]:
+        """What an evaluation's numbers depend on: the runs' settings, the data, the seed, the code."""
+        cfg = self.config
+        return {
             "runs": [
                 stage1_settings(cfg, base),
                 stage2_settings(cfg, base, "baseline", seed),
@@ -208,21 +274,28 @@ class Pipeline:
                 "generate": data.generate.model_dump(mode="json", exclude={"workers"}) if data.generate else None,
                 "manifest": None if data.generate else _file_digest(data.path / "manifest.json"),
             },
-            "levels": [e.model_dump() for e in levels],
-            "controlled": controlled,
             "seed": seed,
-            "eval": cfg.eval.model_dump(mode="json", exclude={"heldout"}),
+            "eval": cfg.eval.model_dump(mode="json", exclude={"heldout", "changing"}),
             "code": self.code,
         }
-        digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
-        cached = cfg.results_dir / "steps" / f"{base.name}-{preset}-s{seed}-{data.name}.json"
-        if cached.is_file():
-            old = json.loads(cached.read_text())
-            if old.get("digest") == digest:
+
+    def _cached(self, path: Path, key: dict[str, Any]) -> Any:
+        """The step's stored result if its key is unchanged; else None (and, when partial, the step is missing)."""
+        if path.is_file():
+            old = json.loads(path.read_text())
+            if old.get("digest") == _digest(key):
                 return old["levels"]
         if self.partial:
-            self.missing.append(cached.stem)
-            return None
+            self.missing.append(path.stem)
+        return None
+
+    def _store(self, path: Path, key: dict[str, Any], result: Any) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        step = {"digest": _digest(key), "commit": git_commit(), "key": key, "levels": result}
+        path.write_text(json.dumps(step, indent=1, default=str, allow_nan=True))
+
+    def _load_for_eval(self, base: BaseModelSpec, preset: str, seed: int, data: DataSpec):
+        """Train what is missing; the model set, the dataset, its replayed frames, their features, the scored scenes."""
         self.data(data)
         self.train_stage1(base)
         paths = (
@@ -244,29 +317,7 @@ class Pipeline:
             progress=self.progress,
             desc=f"{base.name} encoding {data.name} frames",
         )
-        result = self.timed(
-            f"evaluate {base.name} {data.name}",
-            evaluate_models,
-            models,
-            dataset,
-            cache,
-            refs,
-            scored,
-            pose_errors=levels,
-            seed=seed,
-            threshold=self.config.eval.threshold,
-            far_m=self.config.eval.far_m,
-            controlled=controlled,
-            progress=self.progress,
-            desc=f"{base.name} {preset} s{seed} eval {data.name}",
-        )
-        for r in result.values():
-            r.update(dataset=str(data.path), areas=data.areas, map_id=dataset.map_id)
-        cached.parent.mkdir(parents=True, exist_ok=True)
-        step = {"digest": digest, "commit": git_commit(), "key": key, "levels": result}
-        cached.write_text(json.dumps(step, indent=1, default=str, allow_nan=True))
-        self.log.info("evaluated %s %s s%d on %s", base.name, preset, seed, data.name)
-        return result
+        return models, dataset, refs, cache, scored
 
     # ---- tables -------------------------------------------------------------------------------------------
 
@@ -309,6 +360,18 @@ class Pipeline:
                     res = self.evaluate(base, preset, seed, data, [PoseError()], False)
                 if res is not None:
                     out.setdefault(data.name, {})[preset] = res["exact"]
+        return out
+
+    def change(self) -> dict[str, Any]:
+        """``{dataset: {base: results}}``: each base's +NMP and matched baseline of the first seed."""
+        cfg = self.config
+        seed = cfg.paper.seeds[0]
+        out: dict[str, Any] = {}
+        for data in cfg.eval.changing:
+            for base in cfg.bases:
+                res = self.evaluate_change(base, cfg.model.nmp_preset, seed, data)
+                if res is not None:
+                    out.setdefault(data.name, {})[base.name] = res
         return out
 
     def ship(self) -> dict[str, str]:

@@ -330,7 +330,87 @@ def _plot_table6(record: dict[str, Any], folder: Path) -> list[Path]:
     return [_save(fig, folder / "table6.png")]
 
 
-_TABLES = {"table1": (_table1, _plot_table1), "table4": (_table4, _plot_table4), "table6": (_table6, _plot_table6)}
+# ---- a changing world ------------------------------------------------------------------------------------
+
+STALE_MARGIN = 2.0  # issue 13: +NMP on the changed cells never more than 2 mIoU below the matched baseline
+RECOVERY_MARGIN, RECOVERY_TRAVERSALS = 1.0, 3  # ... and within 1 mIoU of the fresh prior within 3 traversals
+_CHANGE_LABEL = {"baseline": "matched baseline", "nmp": "+NMP, stale prior", "nmp_fresh": "+NMP, fresh prior"}
+
+
+def _change(record: dict[str, Any]) -> tuple[str, list[str]]:
+    lines = _header(record, "Table C — a world that changes (beyond the paper)")
+    lines += [
+        "Each area's road changes from one traversal on (a crossing painted or removed, lanes re-painted, road "
+        "works; `sim/changes.py`). Scored on the changed GT cells only, by traversals since the change "
+        "(0 = the first drive on the new road); seed "
+        f"{record['seeds'][0]}, exact poses. *Stale*: the prior kept every earlier drive; *fresh*: the drives "
+        "before the change never reached it. Agreement: % of changed cells predicted as the new road.",
+        "",
+    ]
+    targets: list[str] = []
+    for data, per_base in record["results"].items():
+        for base, res in per_base.items():
+            kinds = ", ".join(sorted({c["kind"] for c in res["changes"]}))
+            lines += [f"## {data}, {base} ({len(res['changes'])} changed areas: {kinds})", ""]
+            lines += ["| since change | " + " | ".join(f"{_CHANGE_LABEL[m]} mIoU / agreement" for m in _CHANGE_LABEL)]
+            lines[-1] += " |"
+            lines += ["|---" * (1 + len(_CHANGE_LABEL)) + "|"]
+            rows = res["by_kind"].get("all", {})
+            for j, row in rows.items():
+                cells = [
+                    f"{_fmt(row[m]['miou'])} / {row[m]['agreement']:.1f}" if m in row else "–" for m in _CHANGE_LABEL
+                ]
+                lines += [f"| {j} | " + " | ".join(cells) + " |"]
+            lines += [""]
+            targets += _change_targets(data, base, rows)
+    lines += ["## Targets (issue 13)", "", *targets, "", _timings(record)]
+    return "\n".join(lines), targets
+
+
+def _change_targets(data: str, base: str, rows: dict[str, Any]) -> list[str]:
+    if not rows:
+        return [f"- {data}, {base}: no frame saw a changed cell: **not measured**."]
+    worst = min(rows[j]["nmp"]["miou"] - rows[j]["baseline"]["miou"] for j in rows)
+    met = "**met**" if worst >= -STALE_MARGIN else "**missed**"
+    out = [
+        f"- {data}, {base}: stale +NMP vs matched baseline, worst {worst:+.2f} mIoU "
+        f"(target ≥ −{STALE_MARGIN:g}): {met}."
+    ]
+    close = [int(j) for j in rows if rows[j]["nmp"]["miou"] >= rows[j]["nmp_fresh"]["miou"] - RECOVERY_MARGIN]
+    first = min(close) if close else None
+    met = "**met**" if first is not None and first <= RECOVERY_TRAVERSALS else "**missed**"
+    seen = f"at traversal {first} after the change" if first is not None else f"not within the {len(rows)} measured"
+    out.append(
+        f"- {data}, {base}: stale within {RECOVERY_MARGIN:g} mIoU of the fresh prior {seen} "
+        f"(target ≤ {RECOVERY_TRAVERSALS}): {met}."
+    )
+    return out
+
+
+def _plot_change(record: dict[str, Any], folder: Path) -> list[Path]:
+    panels = [(d, b, r) for d, per_base in record["results"].items() for b, r in per_base.items()]
+    fig, axes = plt.subplots(1, max(1, len(panels)), figsize=(4.2 * max(1, len(panels)), 3.6), squeeze=False)
+    for ax, (data, base, res) in zip(axes[0], panels):
+        rows = res["by_kind"].get("all", {})
+        js = [int(j) for j in rows]
+        for m, label in _CHANGE_LABEL.items():
+            ax.plot(js, [rows[str(j)][m]["miou"] for j in js], marker="o", label=label)
+        ax.set_xlabel("traversals since the change")
+        ax.set_ylabel("mIoU on the changed cells")
+        ax.set_title(f"{data}, {base}", fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle("A world that changes", fontsize=10)
+    fig.tight_layout()
+    return [_save(fig, folder / "change.png")]
+
+
+_TABLES = {
+    "table1": (_table1, _plot_table1),
+    "table4": (_table4, _plot_table4),
+    "table6": (_table6, _plot_table6),
+    "change": (_change, _plot_change),
+}
 
 
 def _save(fig: plt.Figure, path: Path) -> Path:

@@ -7,6 +7,7 @@ The service is the server's own app over its in-memory store behind ``httpx.ASGI
 from __future__ import annotations
 
 import httpx
+import numpy as np
 import pytest
 import torch
 
@@ -94,3 +95,41 @@ def tile_client(http: httpx.AsyncClient, writer: str, map_id: str = "test-map") 
     from server.testing.auth import token
 
     return TileClient(http, map_id, TINY_GRID, writer=writer, token=token(writer, "write"))
+
+
+# What the fixed decoder "sees" in every frame, in the ego frame (metres).
+DIVIDER_Y, BOUNDARY_Y = 2.0, -6.0
+CROSSING = (5.0, -2.0, 9.0, 2.0)  # x0, y0, x1, y1
+
+
+class FixedMap(FrozenModel):
+    """A small real model whose decoder always outputs the same ego-frame map: where each element must land is known."""
+
+    def decode(self, features: np.ndarray) -> np.ndarray:
+        bev = self.net.config.gt_bev
+        centres = bev.cell_centres()  # (H, W, 2) ego x, y
+        x, y = centres[..., 0], centres[..., 1]
+        probs = np.zeros((3, *bev.shape), dtype=np.float32)
+        probs[0][(np.abs(y - DIVIDER_Y) < 0.35) & (np.abs(x) < 20)] = 0.9
+        x0, y0, x1, y1 = CROSSING
+        probs[1][(x > x0) & (x < x1) & (y > y0) & (y < y1)] = 0.8
+        probs[2][np.abs(y - BOUNDARY_Y) < 0.35] = 0.7
+        return probs
+
+
+@pytest.fixture(scope="module")
+def fixed_map_model() -> FixedMap:
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        config = NMPConfig(
+            channels=8,
+            bev=BevSpec(resolution_m=0.6),
+            gt_scale=4,  # 0.15 m output, as the shipped model
+            c2p_dim=8,
+            c2p_heads=1,
+            c2p_window=5,
+            gru_separable=True,
+            decoder_channels=8,
+            encoder_kwargs={"image_channels": 8, "backbone_widths": [8, 8, 8]},
+        )
+        return FixedMap(NMPModel(config), trained=False, description="test: fixed decoder output")

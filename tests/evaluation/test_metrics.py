@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from evaluation import IoUAccumulator
+from evaluation import ChangedCellsAccumulator, IoUAccumulator
 
 
 def _masks(divider, crossing, boundary) -> np.ndarray:
@@ -48,3 +48,18 @@ def test_a_class_absent_from_gt() -> None:
 def test_shape_mismatch_is_refused() -> None:
     with pytest.raises(ValueError, match="differ in shape"):
         IoUAccumulator().add(np.zeros((3, 2, 2), bool), np.zeros((3, 2, 3), bool))
+
+
+def test_changed_cells_count_only_inside_the_mask():
+    gt = np.zeros((3, 4, 4), dtype=bool)
+    gt[2, 0, :] = True  # the new boundary: row 0
+    changed = np.zeros_like(gt)
+    changed[2, 0, :] = True
+    pred = np.zeros_like(gt)
+    pred[2, 0, :2] = True  # half the new boundary seen
+    pred[0] = True  # dividers everywhere: outside the changed cells, so they do not count
+    acc = ChangedCellsAccumulator()
+    assert acc.add(pred, gt, changed) and not acc.add(pred, gt, np.zeros_like(gt))
+    s = acc.summary()
+    assert s["iou_boundary"] == 50.0 and np.isnan(s["iou_divider"]) and s["miou"] == 50.0
+    assert s["agreement"] == 50.0 and s["cells"] == 4 and s["frames"] == 1

@@ -34,6 +34,7 @@ def tiny(tmp_path_factory) -> tuple[Path, Path]:
     text = (REPO / "configs" / "tiny.toml").read_text()
     text = text.replace('out_dir = "out/train-tiny"', f'out_dir = "{out}"\nship_dir = "{out / "ship"}"')
     text = text.replace('path = "out/train-tiny/data"', f'path = "{out / "data"}"')
+    text = text.replace('path = "out/train-tiny/changing"', f'path = "{out / "changing"}"')
     text = text.replace('"examples/straight-road/world.json"', f'"{REPO / "examples/straight-road/world.json"}"')
     text = re.sub(
         r'(\[\[bases\]\]\nname = "geometric")',
@@ -189,3 +190,23 @@ def test_a_partial_table_is_marked_trains_nothing_and_is_not_current(tiny, tmp_p
     assert set(record["results"]["straight"]["lss"]["exact"]) == {"0"}
     assert "Partial table" in (fresh / "results" / "table1" / "results.md").read_text()
     assert not (fresh / "runs").exists() and not (fresh / "ship").exists()
+
+
+def test_the_change_table_scores_stale_and_fresh_priors_on_the_changed_cells(tiny) -> None:
+    _, out = tiny
+    record = json.loads((out / "results" / "change" / "results.json").read_text())
+    per_base = record["results"]["changing"]
+    assert set(per_base) == {"geometric", "lss"}
+    for res in per_base.values():
+        assert res["changes"] and all(c["kind"] == "road-works" for c in res["changes"])
+        rows = res["by_kind"]["all"]
+        assert set(rows) == {"0", "1"}  # traversals 1 and 2 of 0..2 drive the changed road
+        for row in rows.values():
+            assert set(row) == {"baseline", "nmp", "nmp_fresh"}
+            assert all(r["cells"] > 0 and 0 <= r["agreement"] <= 100 and r["frames"] > 0 for r in row.values())
+        # On the first drive after the change the stale prior holds the drive before it, the fresh one does not.
+        first = rows["0"]
+        assert first["nmp"]["prior_coverage"] > first["nmp_fresh"]["prior_coverage"]
+        assert "prior_coverage" not in first["baseline"]
+        assert res["by_kind"]["road-works"] == rows  # one kind: the pooled rows are its rows
+    assert any("stale" in t for t in record["targets"])
