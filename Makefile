@@ -21,12 +21,12 @@ demo: $(STAMP)
 	$(BIN)/nmp-client replay examples/straight-road/scene.json --out out/demo/run-2
 	$(BIN)/python -c "import json; [print(r, json.load(open(f'out/demo/{r}/summary.json'))['prior']) for r in ('run-1', 'run-2')]"
 
-# A road that changes (docs/changing-world.md): one drive before road works close a lane, then three after, through
-# one embedded store; each summary's metrics_changed_cells scores the cells that changed.
+# A road that changes (docs/changing-world.md): one drive before a crossing is removed, then three after, through
+# one embedded store; each summary's metrics_changed_cells scores the cells that changed (agreement: % seen as new).
 demo-change: $(STAMP)
 	rm -rf out/demo-change
-	$(BIN)/nmp-client replay examples/road-works/before/scene.json --store out/demo-change/store --out out/demo-change/before
-	for k in 1 2 3; do $(BIN)/nmp-client replay examples/road-works/after/scene.json --store out/demo-change/store --out out/demo-change/after-$$k || exit 1; done
+	$(BIN)/nmp-client replay examples/crossing-removed/before/scene.json --store out/demo-change/store --out out/demo-change/before
+	for k in 1 2 3; do $(BIN)/nmp-client replay examples/crossing-removed/after/scene.json --store out/demo-change/store --out out/demo-change/after-$$k || exit 1; done
 	$(BIN)/python -c "import json; [print(r, {k: round(v, 2) for k, v in json.load(open(f'out/demo-change/{r}/summary.json'))['metrics_changed_cells'].items()}) for r in ('before', 'after-1', 'after-2', 'after-3')]"
 
 $(NUSCENES_STAMP): interop/nuscenes/devkit-requirements.txt $(STAMP)
