@@ -117,19 +117,25 @@ class FixedMap(FrozenModel):
         return probs
 
 
-@pytest.fixture(scope="module")
-def fixed_map_model() -> FixedMap:
+def shipped_shape(channels: int, backbone_widths: list[int]) -> NMPModel:
+    """An untrained model with the shipped model's grid and fusion shape (60 × 30 m at 0.6 m decoded to 0.15 m,
+    5-cell C2P windows, separable GRU), ``channels`` wide: what a rebase re-runs costs what it costs in a car."""
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(0)
         config = NMPConfig(
-            channels=8,
+            channels=channels,
             bev=BevSpec(resolution_m=0.6),
-            gt_scale=4,  # 0.15 m output, as the shipped model
-            c2p_dim=8,
+            gt_scale=4,
+            c2p_dim=channels,
             c2p_heads=1,
             c2p_window=5,
             gru_separable=True,
             decoder_channels=8,
-            encoder_kwargs={"image_channels": 8, "backbone_widths": [8, 8, 8]},
+            encoder_kwargs={"image_channels": channels, "backbone_widths": backbone_widths},
         )
-        return FixedMap(NMPModel(config), trained=False, description="test: fixed decoder output")
+        return NMPModel(config)
+
+
+@pytest.fixture(scope="module")
+def fixed_map_model() -> FixedMap:
+    return FixedMap(shipped_shape(8, [8, 8, 8]), trained=False, description="test: fixed decoder output")

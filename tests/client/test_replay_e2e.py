@@ -11,7 +11,6 @@ from pathlib import Path
 
 import httpx
 import pytest
-import torch
 
 from client.embedded import EmbeddedServer
 from client.fleet import run_fleet
@@ -19,9 +18,9 @@ from client.inference import FrozenModel
 from client.replay import ReplayOptions, replay_scene
 from client.uploader import UploadPolicy
 from contract import api
-from contract.geometry import BevSpec
 from contract.scene import load_scene
-from model import NMPConfig, NMPModel, default_model
+from model import default_model
+from tests.client.conftest import shipped_shape
 
 pytestmark = pytest.mark.e2e
 
@@ -30,24 +29,9 @@ EXAMPLE = Path(__file__).parents[2] / "examples" / "straight-road" / "scene.json
 
 @pytest.fixture(scope="module")
 def small_model() -> FrozenModel:
-    """The shipped model's grid and fusion shape (60 × 30 m at 0.6 m, 5-cell C2P windows) with narrow layers.
-
-    Its prior fusion is what a rebase re-runs per pending observation, so it sets the fleet test's time.
-    """
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(0)
-        config = NMPConfig(
-            channels=16,
-            bev=BevSpec(resolution_m=0.6),
-            gt_scale=4,
-            c2p_dim=16,
-            c2p_heads=1,
-            c2p_window=5,
-            gru_separable=True,
-            decoder_channels=8,
-            encoder_kwargs={"image_channels": 16, "backbone_widths": [8, 16, 16]},
-        )
-        return FrozenModel(NMPModel(config), trained=False, description="test: untrained small model")
+    """Narrow layers on the shipped model's shape: its prior fusion is what a rebase re-runs per pending
+    observation, so it sets the fleet test's time."""
+    return FrozenModel(shipped_shape(16, [8, 16, 16]), trained=False, description="test: untrained small model")
 
 
 def test_cli_replay_twice_reads_the_prior_the_first_run_wrote(tmp_path):
