@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import time
 from collections import defaultdict
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -51,7 +51,10 @@ __all__ = [
     "ModelSet",
     "OutOfOrderError",
     "check_time_order",
+    "decode_without_prior",
     "evaluate_models",
+    "new_prior",
+    "prior_step",
     "replay",
 ]
 
@@ -113,6 +116,34 @@ def replay(
     prior.reset()
 
 
+def new_prior(model: NMPModel) -> GlobalPrior:
+    """An empty global prior on ``model``'s grid (the tiles stage 2 trains on)."""
+    cfg = model.config
+    return GlobalPrior(GridSpec(cfg.bev.resolution_m, TILE_CELLS, cfg.channels), cfg.bev)
+
+
+def prior_step(
+    model: NMPModel, cache: FeatureCache, prior: GlobalPrior, map_id: str, poses: Mapping[FrameRef, Pose] | None = None
+) -> Step:
+    """One frame with the prior: read it at the pose the car believes (``poses``; default the true pose), fuse,
+    write ``p_t`` back; ``(p_{t-1}, logits)``."""
+
+    def step(ref: FrameRef) -> tuple[np.ndarray, torch.Tensor]:
+        current = torch.from_numpy(cache.features(ref).astype(np.float32))[None]
+        pose = cache.pose(ref) if poses is None else poses[ref]
+        before = prior.read(map_id, pose)
+        fused = model.fuse(current, torch.from_numpy(before)[None])
+        prior.write(map_id, pose, fused.prior_next[0].numpy())
+        return before, model.decode(fused.prior_next)[0]
+
+    return step
+
+
+def decode_without_prior(model: NMPModel, current: torch.Tensor) -> torch.Tensor:
+    """Logits of a batch of encoded frames with an empty prior (a model without fusion ignores it)."""
+    return model.decode(model.fuse(current, torch.zeros_like(current)).prior_next)
+
+
 def _far_columns(model: NMPModel, far_m: float) -> np.ndarray:
     gt_bev = model.config.gt_bev
     xs = gt_bev.x_range[0] + (np.arange(gt_bev.width) + 0.5) * gt_bev.resolution_m
@@ -159,8 +190,7 @@ def evaluate_models(
     and the controlled curve only at exact poses.
     """
     check_time_order(dataset, refs)
-    cfg = models.nmp.config
-    prior = GlobalPrior(GridSpec(cfg.bev.resolution_m, TILE_CELLS, cfg.channels), cfg.bev)
+    prior = new_prior(models.nmp)
     far = _far_columns(models.nmp, far_m)
     last_traversal: dict[str, int] = {}
     for ref in refs:
@@ -185,17 +215,6 @@ def evaluate_models(
             acc[(method, "range:near")].add(pred[..., ~far], gt[..., ~far])
             acc[(method, "range:far")].add(pred[..., far], gt[..., far])
 
-    def make_step(poses: dict[FrameRef, Pose]) -> Step:
-        def step(ref: FrameRef) -> tuple[np.ndarray, torch.Tensor]:
-            """Read the prior at the believed pose, fuse, write ``p_t`` back: ``(p_{t-1}, logits)``."""
-            current = torch.from_numpy(cache.features(ref).astype(np.float32))[None]
-            before = prior.read(dataset.map_id, poses[ref])
-            fused = models.nmp.fuse(current, torch.from_numpy(before)[None])
-            prior.write(dataset.map_id, poses[ref], fused.prior_next[0].numpy())
-            return before, models.nmp.decode(fused.prior_next)[0]
-
-        return step
-
     out: dict[str, dict[str, Any]] = {}
     passes = 3 + 2 + (len(pose_errors) - 1)
     t0 = time.perf_counter()
@@ -205,8 +224,8 @@ def evaluate_models(
             current = torch.from_numpy(np.stack([cache.features(r) for r in chunk]).astype(np.float32))
             logits = {
                 "base": models.base.decode(current),
-                "baseline": models.baseline.decode(models.baseline.fuse(current, torch.zeros_like(current)).prior_next),
-                "nmp_no_prior": models.nmp.decode(models.nmp.fuse(current, torch.zeros_like(current)).prior_next),
+                "baseline": decode_without_prior(models.baseline, current),
+                "nmp_no_prior": decode_without_prior(models.nmp, current),
             }
             for method, rows in logits.items():
                 for ref, row in zip(chunk, rows):
@@ -216,7 +235,7 @@ def evaluate_models(
         for error in pose_errors:
             acc = defaultdict(IoUAccumulator, {k: v for k, v in shared.items()})
             coverage = defaultdict(list)
-            step = make_step(believed_poses(cache.pose, refs, error, seed))
+            step = prior_step(models.nmp, cache, prior, dataset.map_id, believed_poses(cache.pose, refs, error, seed))
             for ref, before, logits in replay(refs, step, prior):
                 coverage[ref.traversal].append(float((np.abs(before).sum(axis=0) > 0).mean()))
                 score("nmp", None, ref, logits)

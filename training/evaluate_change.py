@@ -27,14 +27,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from contract.geometry import GridSpec, Pose
 from evaluation import ChangedCellsAccumulator
 from training.data import FrameRef, SimDataset, batches
-from training.evaluate import ModelSet, check_time_order, replay
+from training.evaluate import ModelSet, check_time_order, decode_without_prior, new_prior, prior_step, replay
 from training.features import FeatureCache
-from training.prior import GlobalPrior
 from training.progress import bar
-from training.stage2 import TILE_CELLS
 
 __all__ = ["CHANGE_METHODS", "evaluate_change"]
 
@@ -77,22 +74,14 @@ def evaluate_change(
         for kind in ("all", changes[ref.area]["kind"]):
             acc[(method, kind, j)].add(pred, gt, mask)
 
-    cfg = models.nmp.config
-    prior = GlobalPrior(GridSpec(cfg.bev.resolution_m, TILE_CELLS, cfg.channels), cfg.bev)
-
-    def step(ref: FrameRef) -> tuple[np.ndarray, torch.Tensor]:
-        current = torch.from_numpy(cache.features(ref).astype(np.float32))[None]
-        pose: Pose = cache.pose(ref)  # exact poses: the change, not localisation, is what is measured
-        before = prior.read(dataset.map_id, pose)
-        fused = models.nmp.fuse(current, torch.from_numpy(before)[None])
-        prior.write(dataset.map_id, pose, fused.prior_next[0].numpy())
-        return before, models.nmp.decode(fused.prior_next)[0]
+    prior = new_prior(models.nmp)
+    step = prior_step(models.nmp, cache, prior, dataset.map_id)  # exact poses: the change is what is measured
 
     fresh = [r for r in refs if since.get(r, 0) >= 0]  # without the changed areas' drives before the change
     with torch.inference_mode(), bar(total=len(refs) * 2 + len(fresh), desc=desc, enabled=progress) as pb:
         for chunk in batches(refs, 8):
             current = torch.from_numpy(np.stack([cache.features(r) for r in chunk]).astype(np.float32))
-            rows = models.baseline.decode(models.baseline.fuse(current, torch.zeros_like(current)).prior_next)
+            rows = decode_without_prior(models.baseline, current)
             for ref, row in zip(chunk, rows):
                 score("baseline", ref, row)
             pb.update(len(chunk))

@@ -31,18 +31,15 @@ from typing import Any
 import numpy as np
 import torch
 
-from contract.geometry import GridSpec
 from contract.scene import CLASSES
 from evaluation.vector_ap import VectorAPAccumulator
 from evaluation.vector_gt import VectorGt
 from evaluation.vectors import MapElement, vectorize
 from sim.world import World
 from training.data import FrameRef, SimDataset, batches
-from training.evaluate import ModelSet, check_time_order, replay
+from training.evaluate import ModelSet, check_time_order, decode_without_prior, new_prior, prior_step, replay
 from training.features import FeatureCache
-from training.prior import GlobalPrior
 from training.progress import bar
-from training.stage2 import TILE_CELLS
 
 __all__ = ["VECTOR_METHODS", "evaluate_vectors"]
 
@@ -93,17 +90,8 @@ def evaluate_vectors(
         probabilities = torch.sigmoid(logits.float()).numpy()
         acc[method].add(vectorize(probabilities, gt_bev, threshold=threshold), gt[ref])
 
-    cfg = models.nmp.config
-    prior = GlobalPrior(GridSpec(cfg.bev.resolution_m, TILE_CELLS, cfg.channels), cfg.bev)
-
-    def step(ref: FrameRef) -> tuple[np.ndarray, torch.Tensor]:
-        """Read the prior at the true pose, fuse, write ``p_t`` back: ``(p_{t-1}, logits)``."""
-        current = torch.from_numpy(cache.features(ref).astype(np.float32))[None]
-        pose = cache.pose(ref)
-        before = prior.read(dataset.map_id, pose)
-        fused = models.nmp.fuse(current, torch.from_numpy(before)[None])
-        prior.write(dataset.map_id, pose, fused.prior_next[0].numpy())
-        return before, models.nmp.decode(fused.prior_next)[0]
+    prior = new_prior(models.nmp)
+    step = prior_step(models.nmp, cache, prior, dataset.map_id)  # the true pose: vectors, not localisation
 
     without_prior = [m for m in ("base", "baseline") if m in methods]
     total = len(targets) * len(without_prior) + (len(refs) if "nmp" in methods else 0)
@@ -116,9 +104,7 @@ def evaluate_vectors(
             if "base" in methods:
                 logits["base"] = models.base.decode(current)
             if "baseline" in methods:
-                logits["baseline"] = models.baseline.decode(
-                    models.baseline.fuse(current, torch.zeros_like(current)).prior_next
-                )
+                logits["baseline"] = decode_without_prior(models.baseline, current)
             for method, rows in logits.items():
                 for ref, row in zip(chunk, rows):
                     score(method, ref, row)
