@@ -7,6 +7,8 @@
 =========  ===============================================================================================
 ``table1`` stage-1 base, matched baseline and +NMP (+NMP without a prior as its own row) per base model,
            dataset and localisation error level; mean ± std over the stage-2 seeds (paper Table 1)
+``table2`` vector output: Chamfer-distance AP at 0.5 / 1.0 / 1.5 m per class, matched baseline and +NMP, the
+           first seed (the paper's Table 2 on our data; training/evaluate_vectors.py)
 ``table4`` intra-trip (prior reset every traversal) vs inter-trip (accumulated), same runs (Table 4)
 ``table6`` the fusion ablation on one base, seed 0, same budget each (Table 6)
 ``change`` a world that changes: matched baseline, +NMP with the stale prior and with a fresh one, on the
@@ -41,6 +43,7 @@ from training.config import BaseModelSpec, DataSpec, ExperimentConfig
 from training.data import SimDataset
 from training.evaluate import ModelSet, evaluate_models
 from training.evaluate_change import evaluate_change
+from training.evaluate_vectors import evaluate_vectors
 from training.features import FeatureCache
 from training.report import paper_summary, write_model_card, write_table
 from training.stage1 import stage1_settings, train_stage1
@@ -49,7 +52,7 @@ from training.state import run_logger
 
 __all__ = ["TABLES", "code_digest", "config_digest", "ensure_data", "run_tables", "table_digest", "write_summary"]
 
-TABLES = ("table1", "table4", "table6", "change")
+TABLES = ("table1", "table2", "table4", "table6", "change")
 
 # The sources a table's numbers depend on: these packages, less reporting, the CLIs and this orchestration (what
 # it passes to the steps — seeds, levels, settings — is in every step's key), plus the modules of the shared
@@ -233,27 +236,38 @@ class Pipeline:
         self.log.info("evaluated %s %s s%d on %s", base.name, preset, seed, data.name)
         return result
 
-    def evaluate_change(self, base: BaseModelSpec, preset: str, seed: int, data: DataSpec) -> dict[str, Any] | None:
-        """The changing-world step, ``steps/change-<base>-<preset>-s<seed>-<data>.json``, cached like the others."""
-        key = {**self._step_key(base, preset, seed, data), "table": "change"}
-        cached = self.config.results_dir / "steps" / f"change-{base.name}-{preset}-s{seed}-{data.name}.json"
+    def evaluate_more(self, table: str, base: BaseModelSpec, preset: str, seed: int, data: DataSpec) -> Any:
+        """A table's own evaluation of :meth:`evaluate`'s runs, ``steps/<table>-<base>-<preset>-s<seed>-<data>.json``.
+
+        ``table2``: vector AP (training/evaluate_vectors.py); ``change``: the changing world (evaluate_change.py).
+        Cached like :meth:`evaluate`, by what the numbers depend on.
+        """
+        key = {**self._step_key(base, preset, seed, data), "table": table}
+        cached = self.config.results_dir / "steps" / f"{table}-{base.name}-{preset}-s{seed}-{data.name}.json"
         found = self._cached(cached, key)
         if found is not None or self.partial:
             return found
-        models, dataset, refs, cache, _ = self._load_for_eval(base, preset, seed, data)
-        result = self.timed(
-            f"evaluate change {base.name} {data.name}",
-            evaluate_change,
-            models,
-            dataset,
-            cache,
-            refs,
-            threshold=self.config.eval.threshold,
-            progress=self.progress,
-            desc=f"{base.name} {preset} s{seed} change {data.name}",
-        )
+        models, dataset, refs, cache, scored = self._load_for_eval(base, preset, seed, data)
+        common = {"threshold": self.config.eval.threshold, "progress": self.progress}
+        desc = f"{base.name} {preset} s{seed} {table} {data.name}"
+        if table == "table2":
+            result = self.timed(
+                f"{table} {base.name} {data.name}",
+                evaluate_vectors,
+                models,
+                dataset,
+                cache,
+                refs,
+                scored,
+                **common,
+                desc=desc,
+            )
+        else:
+            result = self.timed(
+                f"{table} {base.name} {data.name}", evaluate_change, models, dataset, cache, refs, **common, desc=desc
+            )
         self._store(cached, key, result)
-        self.log.info("evaluated the change %s %s s%d on %s", base.name, preset, seed, data.name)
+        self.log.info("%s: evaluated %s %s s%d on %s", table, base.name, preset, seed, data.name)
         return result
 
     # ---- steps: keys, the cache, what an evaluation loads --------------------------------------------------
@@ -362,6 +376,18 @@ class Pipeline:
                     out.setdefault(data.name, {})[preset] = res["exact"]
         return out
 
+    def table2(self) -> dict[str, Any]:
+        """``{dataset: {base: results}}``: Chamfer-distance AP of the matched baseline and +NMP, first seed."""
+        cfg = self.config
+        seed = cfg.paper.seeds[0]
+        out: dict[str, Any] = {}
+        for data in self.datasets:
+            for base in cfg.bases:
+                res = self.evaluate_more("table2", base, cfg.model.nmp_preset, seed, data)
+                if res is not None:
+                    out.setdefault(data.name, {})[base.name] = res
+        return out
+
     def change(self) -> dict[str, Any]:
         """``{dataset: {base: results}}``: each base's +NMP and matched baseline of the first seed."""
         cfg = self.config
@@ -369,7 +395,7 @@ class Pipeline:
         out: dict[str, Any] = {}
         for data in cfg.eval.changing:
             for base in cfg.bases:
-                res = self.evaluate_change(base, cfg.model.nmp_preset, seed, data)
+                res = self.evaluate_more("change", base, cfg.model.nmp_preset, seed, data)
                 if res is not None:
                     out.setdefault(data.name, {})[base.name] = res
         return out

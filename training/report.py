@@ -330,6 +330,56 @@ def _plot_table6(record: dict[str, Any], folder: Path) -> list[Path]:
     return [_save(fig, folder / "table6.png")]
 
 
+# ---- Table 2: vector output ------------------------------------------------------------------------------
+
+_AP_CLASSES = ("divider", "crossing", "boundary", "mAP")
+
+
+def _table2(record: dict[str, Any]) -> tuple[str, list[str]]:
+    lines = _header(record, "Table 2 — vector output: Chamfer-distance AP")
+    lines += [
+        "The thresholded local map vectorised (`evaluation/vectors.py`: skeletons → polylines for dividers and "
+        "boundaries, polygons for crossings) and matched to the world's own vectors by Chamfer distance, "
+        f"AP at 0.5 / 1.0 / 1.5 m (HDMapNet / VectorMapNet protocol, `evaluation/vector_ap.py`); seed "
+        f"{record['seeds'][0]}, exact poses, the scored frames of Table 1. AP in %.",
+        "",
+    ]
+    findings: list[str] = []
+    for data, per_base in record["results"].items():
+        for base, res in per_base.items():
+            lines += [f"## {data}, {base} ({res['frames']} frames)", ""]
+            lines += ["| method | " + " | ".join(f"{c} @0.5 / 1.0 / 1.5" for c in _AP_CLASSES) + " |"]
+            lines += ["|---" * (1 + len(_AP_CLASSES)) + "|"]
+            for method, ap in res["ap"].items():
+                cells = [" / ".join(_fmt(ap[c][t]) for t in ("0.5", "1.0", "1.5")) for c in _AP_CLASSES]
+                lines += [f"| {LABEL.get(method, method)} | " + " | ".join(cells) + " |"]
+            lines += [""]
+            gain = (res.get("gain") or {}).get("map")
+            findings.append(f"- {data}, {base}: +NMP over the matched baseline {_fmt(gain)} mAP (no target set).")
+    lines += ["## Findings", "", *findings, "", _timings(record)]
+    return "\n".join(lines), findings
+
+
+def _plot_table2(record: dict[str, Any], folder: Path) -> list[Path]:
+    labels, base_map, nmp_map = [], [], []
+    for data, per_base in record["results"].items():
+        for base, res in per_base.items():
+            labels.append(f"{data}\n{base}")
+            base_map.append(res["ap"].get("baseline", {}).get("mAP", {}).get("mean", float("nan")))
+            nmp_map.append(res["ap"].get("nmp", {}).get("mAP", {}).get("mean", float("nan")))
+    fig, ax = plt.subplots(figsize=(max(4.0, 1.6 * len(labels)), 3.6))
+    x = np.arange(len(labels))
+    ax.bar(x - 0.2, base_map, 0.4, label=LABEL["baseline"])
+    ax.bar(x + 0.2, nmp_map, 0.4, label=LABEL["nmp"])
+    ax.set_xticks(x, labels, fontsize=7)
+    ax.set_ylabel("mAP (%), mean of 0.5 / 1.0 / 1.5 m")
+    ax.set_title("Table 2: vector output")
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return [_save(fig, folder / "table2.png")]
+
+
 # ---- a changing world ------------------------------------------------------------------------------------
 
 STALE_MARGIN = 2.0  # issue 13: +NMP on the changed cells never more than 2 mIoU below the matched baseline
@@ -407,6 +457,7 @@ def _plot_change(record: dict[str, Any], folder: Path) -> list[Path]:
 
 _TABLES = {
     "table1": (_table1, _plot_table1),
+    "table2": (_table2, _plot_table2),
     "table4": (_table4, _plot_table4),
     "table6": (_table6, _plot_table6),
     "change": (_change, _plot_change),

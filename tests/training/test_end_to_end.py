@@ -210,3 +210,15 @@ def test_the_change_table_scores_stale_and_fresh_priors_on_the_changed_cells(tin
         assert "prior_coverage" not in first["baseline"]
         assert res["by_kind"]["road-works"] == rows  # one kind: the pooled rows are its rows
     assert any("stale" in t for t in record["targets"])
+
+
+def test_table2_scores_vector_ap_of_the_baseline_and_nmp(tiny) -> None:
+    _, out = tiny
+    record = json.loads((out / "results" / "table2" / "results.json").read_text())
+    for base, res in record["results"]["straight"].items():
+        assert set(res["ap"]) == {"baseline", "nmp"}, base
+        for rows in res["ap"].values():
+            assert set(rows) == {"divider", "crossing", "boundary", "mAP"}
+            assert all(set(r) == {"0.5", "1.0", "1.5", "mean"} for r in rows.values())
+        assert res["frames"] > 0 and res["gain"] is not None
+    assert "Table 2" in (out / "results" / "table2" / "results.md").read_text()
