@@ -79,7 +79,7 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
     world = load_world(args.world)
     mix = dict(zip(WEATHERS, args.weather_mix, strict=True)) if args.weather_mix else None
     fields = ("areas", "traversals", "scene_seconds", "days", "test_fraction", "split_margin_m")
-    fields += ("moving_vehicles", "parked_vehicles", "height", "width", "supersample", "seed")
+    fields += ("moving_vehicles", "parked_vehicles", "height", "width", "supersample", "seed", "gt_range", "split")
     config = DatasetConfig(
         **{name: getattr(args, name) for name in fields},
         pose_error=PoseError(
@@ -173,6 +173,7 @@ def _nuscenes(argv: list[str]) -> int:
 
 def _parser() -> argparse.ArgumentParser:
     from sim.dataset import DatasetConfig
+    from sim.gt import GT_RANGES
 
     ap = argparse.ArgumentParser(prog="nmp-sim", description="Simulated driving data for the neural map prior.")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -201,6 +202,7 @@ def _parser() -> argparse.ArgumentParser:
         ("--height", "height"),
         ("--width", "width"),
         ("--supersample", "supersample"),
+        ("--gt-range", "gt_range"),
     ):
         f = DatasetConfig.model_fields[name]  # one definition of each parameter: sim.dataset.DatasetConfig
         d.add_argument(flag, dest=name, type=f.annotation, default=f.default, help=f.description)
@@ -212,6 +214,12 @@ def _parser() -> argparse.ArgumentParser:
     pe.add_argument("--pose-drift-deg", type=float, default=0.0, help="random-walk σ in yaw after 1 s (°/√s)")
     pe.add_argument("--pose-noise-m", type=float, default=0.0, help="σ of independent per-frame x/y jitter (m)")
     pe.add_argument("--pose-noise-deg", type=float, default=0.0, help="σ of independent per-frame yaw jitter (°)")
+    d.add_argument(
+        "--split",
+        choices=("geography", "naive"),
+        default="geography",
+        help=DatasetConfig.model_fields["split"].description,
+    )
     ch = d.add_argument_group("a changing world (sim.changes; default none)")
     ch.add_argument(
         "--change",
@@ -286,7 +294,7 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument(
         "--range",
         default="60x30",
-        choices=("60x30", "100x100", "160x100"),
+        choices=tuple(GT_RANGES),
         help="BEV range when rasterising from --world",
     )
     g.set_defaults(run=_cmd_draw_gt)

@@ -14,6 +14,8 @@ line, and each test area's on the other (the 35 m default exceeds the BEV half-d
 GT cell is shared).  **By time** — every list is
 in chronological order, and ``test`` holds only traversals of a test area that has an earlier
 traversal (``test_prior`` lists those first traversals: replay them first to build the prior).
+``split="naive"`` renders the same scenes but trains on the test areas' odd traversals too and scores
+only their even ones: train and test share roads, as in nuScenes' original split (Table 8).
 
 Poses: images and GT come from the true pose; ``scene.json`` records the (optionally noisy)
 localised pose, as a real drive would.
@@ -31,14 +33,14 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from PIL import Image
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from tqdm import tqdm
 
-from contract.geometry import Pose
+from contract.geometry import BevSpec, Pose
 from contract.scene import WEATHERS, Frame, Scene, save_gt
 from sim.cameras import nuscenes_rig
 from sim.changes import ChangeSpec, WorldChange, place_change
@@ -53,7 +55,7 @@ from sim.drive import (
     speed_profile,
     traversal_schedule,
 )
-from sim.gt import GT_BEV, GtRasterizer
+from sim.gt import GT_BEV, GT_RANGES, GtRasterizer
 from sim.localization import PoseError
 from sim.polyline import cut
 from sim.render import Renderer, Vehicle
@@ -96,15 +98,37 @@ class DatasetConfig(BaseModel):
     weather_mix: dict[str, float] = Field(
         default_factory=lambda: dict(DEFAULT_WEATHER_MIX), description="weather → relative frequency"
     )
+    gt_range: str = Field(
+        "60x30",
+        description=f"BEV range of the GT rasters (metres ahead-behind x left-right; one of {', '.join(GT_RANGES)}); "
+        "the cameras render at least as far",
+    )
+    split: Literal["geography", "naive"] = Field(
+        "geography",
+        description="geography: train and test areas on either side of a line; naive: the same scenes, but the odd "
+        "traversals of the test areas train too (train and test share roads, as nuScenes' original split)",
+    )
     changes: tuple[ChangeSpec, ...] = Field(
         (), description="changes of the world between traversals (sim.changes): one per chosen area, kinds in turn"
     )
     seed: int = 0
 
+    @property
+    def gt_bev(self) -> BevSpec:
+        return GT_RANGES[self.gt_range]
+
+    @property
+    def render_range_m(self) -> float:
+        """How far the cameras draw the ground in detail: 60 m, or the GT range's half-diagonal if farther."""
+        bev = self.gt_bev
+        return max(60.0, math.ceil(math.hypot(bev.x_range[1] - bev.x_range[0], bev.y_range[1] - bev.y_range[0]) / 2))
+
     @model_validator(mode="after")
     def _keyframes(self) -> DatasetConfig:
         if self.scene_seconds * self.hz < 1:
             raise ValueError("scene_seconds × hz must give at least one keyframe")
+        if self.gt_range not in GT_RANGES:
+            raise ValueError(f"gt_range {self.gt_range!r}: use one of {', '.join(GT_RANGES)}")
         late = [c.traversal for c in self.changes if c.traversal >= self.traversals]
         if late:
             raise ValueError(
@@ -252,6 +276,7 @@ def write_scene(
     renderer: Renderer | None = None,
     gt: GtRasterizer | None = None,
     other_gt: GtRasterizer | None = None,
+    gt_bev: BevSpec = GT_BEV,
 ) -> Scene:
     """Render ``poses`` (the truth) into a scene folder ``out``: ``images/``, ``gt/``, ``scene.json``.
 
@@ -281,12 +306,12 @@ def write_scene(
             _save_jpeg(out / rel, img, jpeg_quality)
             paths[name] = rel
         gt_rel = f"gt/{k:04d}.png"
-        truth = gt(pose, GT_BEV)
+        truth = gt(pose, gt_bev)
         save_gt(out / gt_rel, truth)
         changed_rel = None
         if other_gt is not None:
             changed_rel = f"changed/{k:04d}.png"
-            save_gt(out / changed_rel, truth ^ other_gt(pose, GT_BEV))
+            save_gt(out / changed_rel, truth ^ other_gt(pose, gt_bev))
         frames.append(
             Frame(
                 timestamp=round(t0 + time_s, 6),
@@ -302,9 +327,9 @@ def write_scene(
         map_id=world.map_id,
         cameras=cameras,
         frames=frames,
-        gt_resolution_m=GT_BEV.resolution_m,
-        bev_x_range=GT_BEV.x_range,
-        bev_y_range=GT_BEV.y_range,
+        gt_resolution_m=gt_bev.resolution_m,
+        bev_x_range=gt_bev.x_range,
+        bev_y_range=gt_bev.y_range,
         synthetic=True,
     )
     (out / "scene.json").write_text(scene.model_dump_json(indent=1))
@@ -373,7 +398,7 @@ def write_dataset(
         manifest["changes_not_placed"] = [
             a.area_id for a in areas if _wants_change(a, config) and a.area_id not in changes
         ]
-    _write_splits(out, areas, split, records)
+    _write_splits(out, areas, split, records, naive=config.split == "naive")
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
     return manifest
 
@@ -389,7 +414,14 @@ class _AreaWorker:
         # An area's drives sweep ~60 tiles of 32 m; keep a few areas' worth so a traversal never
         # evicts the tiles the next one starts on (LRU over a sequential sweep would).
         texture = WorldTexture(world, seed=config.seed, cache_tiles=192)
-        self.renderer = Renderer(world, cameras, supersample=config.supersample, seed=config.seed, texture=texture)
+        self.renderer = Renderer(
+            world,
+            cameras,
+            supersample=config.supersample,
+            seed=config.seed,
+            texture=texture,
+            range_m=config.render_range_m,
+        )
         self.gt = GtRasterizer(world)
 
     def render_area(self, area: Area, traversals: Sequence[Traversal], change: WorldChange | None = None) -> list[dict]:
@@ -401,7 +433,12 @@ class _AreaWorker:
             texture = WorldTexture(world, seed=self.config.seed, cache_tiles=64)
             cameras = self.renderer.cameras
             renderer = Renderer(
-                world, cameras, supersample=self.config.supersample, seed=self.config.seed, texture=texture
+                world,
+                cameras,
+                supersample=self.config.supersample,
+                seed=self.config.seed,
+                texture=texture,
+                range_m=self.config.render_range_m,
             )
             after = (world, renderer, GtRasterizer(world))
         records = []
@@ -510,6 +547,7 @@ def _write_traversal(
         renderer=renderer,
         gt=gt,
         other_gt=other_gt,
+        gt_bev=config.gt_bev,
     )
     return {
         "scene": f"scenes/{scene_id}/scene.json",
@@ -549,17 +587,23 @@ def place_changes(world: World, areas: list[Area], config: DatasetConfig) -> dic
     return out
 
 
-def _write_splits(out: Path, areas: list[Area], split: SplitLine, records: list[dict]) -> None:
+def _write_splits(out: Path, areas: list[Area], split: SplitLine, records: list[dict], *, naive: bool = False) -> None:
+    """``splits.json``; ``naive``: a test area's odd traversals train too, and only its even ones are scored."""
     chrono = sorted(records, key=lambda r: r["start_time"])
+
+    def trains(r: dict) -> bool:
+        return r["split"] == "train" or (naive and r["traversal"] % 2 == 1)
+
     splits = {
+        "kind": "naive" if naive else "geography",
         "geography": {
             "split_line": split.describe(),
             "train_areas": [a.area_id for a in areas if a.split == "train"],
             "test_areas": [a.area_id for a in areas if a.split == "test"],
         },
-        "train": [r["scene"] for r in chrono if r["split"] == "train"],
+        "train": [r["scene"] for r in chrono if trains(r)],
         "test_prior": [r["scene"] for r in chrono if r["split"] == "test" and r["traversal"] == 0],
-        "test": [r["scene"] for r in chrono if r["split"] == "test" and r["traversal"] > 0],
+        "test": [r["scene"] for r in chrono if r["split"] == "test" and r["traversal"] > 0 and not trains(r)],
         "chronological": [r["scene"] for r in chrono],
     }
     (out / "splits.json").write_text(json.dumps(splits, indent=1))

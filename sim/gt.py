@@ -36,6 +36,9 @@ GT_BEV = BevSpec().scaled(2)
 #: The HDMapNet ranges at the GT resolution: name → BEV spec.
 GT_RANGES: dict[str, BevSpec] = {
     "60x30": GT_BEV,
+    # Table 3's ranges: 100 × 50 and 160 × 100 m rounded up to whole 0.6 m prior cells (and 3 m C2P windows)
+    "102x51": BevSpec((-51.0, 51.0), (-25.5, 25.5), 0.15),
+    "162x102": BevSpec((-81.0, 81.0), (-51.0, 51.0), 0.15),
     "100x100": BevSpec((-50.0, 50.0), (-50.0, 50.0), 0.15),
     "160x100": BevSpec((-80.0, 80.0), (-50.0, 50.0), 0.15),
 }
