@@ -94,6 +94,15 @@ class ModelSpec(_Strict):
     nmp_preset: str = Field("nmp", description="fusion ablation of the stage-2 model (model.PRESETS)")
     empty_state: bool = Field(False, description="a learned 'no prior' vector for empty prior cells (NMPConfig)")
 
+    @model_validator(mode="after")
+    def _whole_cells(self) -> ModelSpec:
+        # A BEV that is not a whole number of cells would decode a GT raster one pixel off its data's.
+        for name, (lo, hi) in (("bev_x_range", self.bev_x_range), ("bev_y_range", self.bev_y_range)):
+            cells = (hi - lo) / self.resolution_m
+            if abs(cells - round(cells)) > 1e-6:
+                raise ValueError(f"{name} {hi - lo:g} m is not a whole number of {self.resolution_m:g} m cells")
+        return self
+
     def nmp_config(self, base: BaseModelSpec, preset: str) -> NMPConfig:
         from contract.geometry import BevSpec
 
@@ -178,10 +187,30 @@ class EvalSpec(_Strict):
         description="datasets of a changing world (generate.changes, sim.changes): the 'change' table",
     )
     far_m: float = Field(15.0, ge=0, description="cells with |x| beyond this count as far range")
+    bands_m: list[float] = Field(
+        default_factory=list,
+        description="upper edges of distance bands ahead/behind (|x|), e.g. [30, 50, 80]: mIoU per band (Table 3)",
+    )
     empty_prior_control: bool = Field(True, description="also score the NMP model with the prior always empty")
     controlled_traversals: bool = Field(
         True, description="mIoU of each area's last traversal with priors from 0…K earlier ones (main dataset)"
     )
+
+
+class VariantSpec(_Strict):
+    """One more experiment of a paper table: the main config with some model or data fields replaced.
+
+    It trains and evaluates in its own folders (``<out_dir>/variants/<name>``, ``<results_dir>/variants/<name>``),
+    on the main dataset unless ``data`` changes how it is generated (then on its own copy).
+    """
+
+    name: str = Field(pattern=r"^[a-z0-9][a-z0-9._-]*$")
+    table: Literal["table3", "table7", "table8"] = Field(
+        description="its table: table3 (BEV range), table7 (prior resolution), table8 (split)"
+    )
+    model: dict[str, Any] = Field(default_factory=dict, description="ModelSpec fields to replace")
+    data: dict[str, Any] = Field(default_factory=dict, description="fields of the main [data.generate] to replace")
+    bases: list[str] | None = Field(None, description="base models to run (default: paper.ablation_base)")
 
 
 class PaperSpec(_Strict):
@@ -196,6 +225,9 @@ class PaperSpec(_Strict):
     ablation_base: str = Field("geometric", description="base model of the fusion ablation (Table 6)")
     ablation_presets: list[str] = Field(
         ["moving_average", "c2p", "c2p_pe", "gru", "c2p_gru", "nmp"], description="model.PRESETS, in table order"
+    )
+    variants: list[VariantSpec] = Field(
+        default_factory=list, description="the other configurations of tables 3, 7 and 8"
     )
 
 
@@ -236,6 +268,8 @@ class ExperimentConfig(_Strict):
             raise ValueError(f"paper.ablation_base {self.paper.ablation_base!r} is not one of the bases {names}")
         if len(self.loss.pos_weight) != len(CLASSES):
             raise ValueError("loss.pos_weight needs one value per class")
+        for v in self.paper.variants:  # a variant that cannot be built fails now too
+            self.variant(v)
         return self
 
     def base(self, name: str) -> BaseModelSpec:
@@ -246,6 +280,30 @@ class ExperimentConfig(_Strict):
 
     def run_dir(self, base: str, stage: str) -> Path:
         return self.out_dir / "runs" / f"{base}-{stage}"
+
+    def variant(self, v: VariantSpec) -> ExperimentConfig:
+        """The experiment of variant ``v``: this one with ``v``'s fields replaced, first seed, no held-out data."""
+        raw = self.model_dump()
+        raw.update(
+            name=f"{self.name}-{v.name}",
+            out_dir=self.out_dir / "variants" / v.name,
+            results_dir=self.results_dir / "variants" / v.name,
+            ship_dir=None,
+            model={**raw["model"], **v.model},
+            bases=[b for b in raw["bases"] if b["name"] in (v.bases or [self.paper.ablation_base])],
+            eval={**raw["eval"], "heldout": [], "changing": []},
+            paper={**raw["paper"], "seeds": self.paper.seeds[:1], "variants": []},
+        )
+        if v.data:
+            if self.data.generate is None:
+                raise ConfigError(f"variant {v.name!r} changes how the data is made, but [data] has no [generate]")
+            path = self.data.path.with_name(f"{self.data.path.name}-{v.name}")
+            raw["data"] = {**raw["data"], "name": f"{self.data.name}-{v.name}", "path": path}
+            raw["data"]["generate"] = {**raw["data"]["generate"], **v.data}
+        try:
+            return ExperimentConfig.model_validate(raw)
+        except ValidationError as exc:
+            raise ConfigError(f"variant {v.name!r}: {exc.errors()[0]['msg']}") from None
 
 
 def load_config(path: str | Path, **overrides: Any) -> ExperimentConfig:

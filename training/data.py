@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from PIL import Image
 
-from contract.geometry import Pose
+from contract.geometry import BevSpec, Pose
 from contract.scene import LoadedScene, load_gt, load_scene
 from sim.localization import PoseError, perturb_poses, traversal_rng
 
@@ -119,6 +119,18 @@ class SimDataset:
         if path is None:
             raise ValueError(f"{loaded.root / 'scene.json'}: frames[{ref.index}] has no GT; training needs it")
         return load_gt(path)
+
+    def check_gt_grid(self, bev: BevSpec) -> None:
+        """Refuse a model whose decoder grid is not this dataset's GT raster (another range or resolution)."""
+        scene = self.scene(self.scenes("chronological")[0]).scene
+        have = (*scene.bev_x_range, *scene.bev_y_range, scene.gt_resolution_m)
+        want = (*bev.x_range, *bev.y_range, bev.resolution_m)
+        if not np.allclose(have, want):
+            raise ValueError(
+                f"{self.root}: its GT covers x {have[0]:g}..{have[1]:g} m, y {have[2]:g}..{have[3]:g} m at "
+                f"{have[4]:g} m; the model decodes x {want[0]:g}..{want[1]:g}, y {want[2]:g}..{want[3]:g} at "
+                f"{want[4]:g} m: render the data at the model's range (gt_range) or change the model's BEV"
+            )
 
     @property
     def changes(self) -> dict[str, dict]:

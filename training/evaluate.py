@@ -144,6 +144,20 @@ def decode_without_prior(model: NMPModel, current: torch.Tensor) -> torch.Tensor
     return model.decode(model.fuse(current, torch.zeros_like(current)).prior_next)
 
 
+PRIOR_TRAVERSALS = 5  # Table 3: a distance band "with ≥ 5 earlier traversals in the prior"
+
+
+def _bands(model: NMPModel, edges_m: Sequence[float]) -> dict[str, np.ndarray]:
+    """GT columns per distance band ahead or behind (``|x|``): ``{"0-30": mask, "30-50": …}``; empty bands left out."""
+    if not edges_m:
+        return {}
+    gt_bev = model.config.gt_bev
+    x = np.abs(gt_bev.x_range[0] + (np.arange(gt_bev.width) + 0.5) * gt_bev.resolution_m)
+    lows = [0.0, *edges_m[:-1]]
+    out = {f"{lo:g}-{hi:g}": (x >= lo) & (x < hi) for lo, hi in zip(lows, edges_m, strict=True)}
+    return {k: cols for k, cols in out.items() if cols.any()}
+
+
 def _far_columns(model: NMPModel, far_m: float) -> np.ndarray:
     gt_bev = model.config.gt_bev
     xs = gt_bev.x_range[0] + (np.arange(gt_bev.width) + 0.5) * gt_bev.resolution_m
@@ -180,6 +194,7 @@ def evaluate_models(
     seed: int = 0,
     threshold: float = 0.5,
     far_m: float = 15.0,
+    bands_m: Sequence[float] = (),
     controlled: bool = False,
     progress: bool = True,
     desc: str = "eval",
@@ -192,6 +207,7 @@ def evaluate_models(
     check_time_order(dataset, refs)
     prior = new_prior(models.nmp)
     far = _far_columns(models.nmp, far_m)
+    bands = _bands(models.nmp, bands_m)
     last_traversal: dict[str, int] = {}
     for ref in refs:
         last_traversal[ref.area] = max(last_traversal.get(ref.area, 0), ref.traversal)
@@ -214,6 +230,10 @@ def evaluate_models(
             acc[(method, f"weather:{ref.weather}")].add(pred, gt)
             acc[(method, "range:near")].add(pred[..., ~far], gt[..., ~far])
             acc[(method, "range:far")].add(pred[..., far], gt[..., far])
+            for name, cols in bands.items():
+                acc[(method, f"band:{name}")].add(pred[..., cols], gt[..., cols])
+                if ref.traversal >= PRIOR_TRAVERSALS:  # the prior holds this many earlier drives (Table 3)
+                    acc[(method, f"band_prior:{name}")].add(pred[..., cols], gt[..., cols])
 
     out: dict[str, dict[str, Any]] = {}
     passes = 3 + 2 + (len(pose_errors) - 1)
@@ -287,6 +307,8 @@ def _summarise(
         "by_traversals": by_traversal,
         "by_weather": by.get("weather", {}),
         "by_range": by.get("range", {}),
+        "by_band": by.get("band", {}),
+        "by_band_prior": by.get("band_prior", {}),
         "by_prior_traversals": curve,
     }
 

@@ -90,6 +90,7 @@ class FeatureCache:
             meta = json.loads(index.read_text())
             if meta.get("digest") == digest and meta.get("frames") == frames:
                 return cls(folder)
+        dataset.check_gt_grid(model.config.gt_bev)
         folder.mkdir(parents=True, exist_ok=True)
         index.unlink(missing_ok=True)  # written last: a half-built cache is never mistaken for a whole one
         shape = model.prior_shape

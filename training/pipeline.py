@@ -9,8 +9,14 @@
            dataset and localisation error level; mean ± std over the stage-2 seeds (paper Table 1)
 ``table2`` vector output: Chamfer-distance AP at 0.5 / 1.0 / 1.5 m per class, matched baseline and +NMP, the
            first seed (the paper's Table 2 on our data; training/evaluate_vectors.py)
+``table3`` BEV range: the main range against its ``table3`` variants (their own data and runs), mIoU per
+           distance band ahead/behind, and with ≥ 5 earlier traversals in the prior (Table 3)
 ``table4`` intra-trip (prior reset every traversal) vs inter-trip (accumulated), same runs (Table 4)
 ``table6`` the fusion ablation on one base, seed 0, same budget each (Table 6)
+``table7`` prior resolution: mIoU, stored MB per km² of mapped road and uplink MB per km, the main
+           config against its ``[[paper.variants]]`` (its own runs each; training/evaluate_storage.py)
+``table8`` the split: the ablation base trained on the geography split (Table 1's runs) and on a naive one
+           whose train and test traversals share roads, scored on the same frames (Table 8)
 ``change`` a world that changes: matched baseline, +NMP with the stale prior and with a fresh one, on the
            changed cells by traversals since the change (beyond the paper; training/evaluate_change.py)
 =========  ===============================================================================================
@@ -43,6 +49,7 @@ from training.config import BaseModelSpec, DataSpec, ExperimentConfig
 from training.data import SimDataset
 from training.evaluate import ModelSet, evaluate_models
 from training.evaluate_change import evaluate_change
+from training.evaluate_storage import measure_storage
 from training.evaluate_vectors import evaluate_vectors
 from training.features import FeatureCache
 from training.report import paper_summary, write_model_card, write_table
@@ -52,12 +59,12 @@ from training.state import run_logger
 
 __all__ = ["TABLES", "code_digest", "config_digest", "ensure_data", "run_tables", "table_digest", "write_summary"]
 
-TABLES = ("table1", "table2", "table4", "table6", "change")
+TABLES = ("table1", "table2", "table3", "table4", "table6", "table7", "table8", "change")
 
 # The sources a table's numbers depend on: these packages, less reporting, the CLIs and this orchestration (what
 # it passes to the steps — seeds, levels, settings — is in every step's key), plus the modules of the shared
-# contract that they import. The contract's REST and wire modules are left out so that service work does not
-# invalidate the committed results.
+# contract that they import: geometry, the scene format, and the wire format (Table 7 measures the bytes of tiles and
+# deltas). The REST module is not imported, so service work does not invalidate the committed results.
 _CODE = ("model", "sim", "evaluation", "training")
 _NOT_CODE = {"training/report.py", "training/cli.py", "training/eval_cli.py", "training/pipeline.py"}
 ROOT = Path(__file__).resolve().parent.parent
@@ -226,6 +233,7 @@ class Pipeline:
             seed=seed,
             threshold=self.config.eval.threshold,
             far_m=self.config.eval.far_m,
+            bands_m=self.config.eval.bands_m,
             controlled=controlled,
             progress=self.progress,
             desc=f"{base.name} {preset} s{seed} eval {data.name}",
@@ -250,22 +258,13 @@ class Pipeline:
         models, dataset, refs, cache, scored = self._load_for_eval(base, preset, seed, data)
         common = {"threshold": self.config.eval.threshold, "progress": self.progress}
         desc = f"{base.name} {preset} s{seed} {table} {data.name}"
+        step = f"{table} {base.name} {data.name}"
         if table == "table2":
-            result = self.timed(
-                f"{table} {base.name} {data.name}",
-                evaluate_vectors,
-                models,
-                dataset,
-                cache,
-                refs,
-                scored,
-                **common,
-                desc=desc,
-            )
+            result = self.timed(step, evaluate_vectors, models, dataset, cache, refs, scored, **common, desc=desc)
+        elif table == "table7":
+            result = self.timed(step, measure_storage, models, dataset, cache, refs, progress=self.progress, desc=desc)
         else:
-            result = self.timed(
-                f"{table} {base.name} {data.name}", evaluate_change, models, dataset, cache, refs, **common, desc=desc
-            )
+            result = self.timed(step, evaluate_change, models, dataset, cache, refs, **common, desc=desc)
         self._store(cached, key, result)
         self.log.info("%s: evaluated %s %s s%d on %s", table, base.name, preset, seed, data.name)
         return result
@@ -387,6 +386,82 @@ class Pipeline:
                 if res is not None:
                     out.setdefault(data.name, {})[base.name] = res
         return out
+
+    def table3(self) -> dict[str, Any]:
+        """``{configuration: {"range", "exact"}}``: the main BEV range and its ``table3`` variants, ablation base.
+
+        Each variant renders its own data with the GT at its range and trains its own stage 1 and stage 2.
+        """
+        cfg = self.config
+        seed = cfg.paper.seeds[0]
+        out: dict[str, Any] = {}
+        for name, pipe in [("main", self), *((p.config.name, p) for p in self._variants("table3"))]:
+            vc = pipe.config
+            base = vc.base(cfg.paper.ablation_base)
+            if pipe is self:  # Table 1's own step
+                res = self.evaluate(
+                    base, vc.model.nmp_preset, seed, vc.data, self.levels, self.controlled(vc.data, seed)
+                )
+            else:
+                res = pipe.evaluate(base, vc.model.nmp_preset, seed, vc.data, [PoseError()], False)
+                self._absorb(pipe)
+            if res is not None:
+                x, y = vc.model.bev_x_range, vc.model.bev_y_range
+                out[name] = {"range_m": [x[1] - x[0], y[1] - y[0]], "exact": res["exact"]}
+        return out
+
+    def table7(self) -> dict[str, Any]:
+        """``{configuration: {"resolution_m", "exact": Table 1-style results, "storage"}}`` on the ablation base."""
+        cfg = self.config
+        seed = cfg.paper.seeds[0]
+        out: dict[str, Any] = {}
+        for name, pipe in [("main", self), *((p.config.name, p) for p in self._variants("table7"))]:
+            vc = pipe.config
+            base = vc.base(cfg.paper.ablation_base)
+            if pipe is self:  # Table 1's own step
+                res = self.evaluate(
+                    base, vc.model.nmp_preset, seed, vc.data, self.levels, self.controlled(vc.data, seed)
+                )
+            else:
+                res = pipe.evaluate(base, vc.model.nmp_preset, seed, vc.data, [PoseError()], False)
+            storage = pipe.evaluate_more("table7", base, vc.model.nmp_preset, seed, vc.data)
+            if pipe is not self:
+                self._absorb(pipe)
+            if res is not None and storage is not None:
+                out[name] = {"resolution_m": vc.model.resolution_m, "exact": res["exact"], "storage": storage}
+        return out
+
+    def table8(self) -> dict[str, Any]:
+        """``{data: {"geography"|"naive": exact-pose results}}``: models trained on each split, on the same frames.
+
+        The frames are the naive split's test scenes (the test areas' even traversals), which both can score:
+        the geography-trained runs are Table 1's; the naive-trained ones the ``table8`` variant's own.
+        """
+        cfg = self.config
+        seed = cfg.paper.seeds[0]
+        out: dict[str, Any] = {}
+        for pipe in self._variants("table8"):
+            vc = pipe.config
+            base = vc.base(cfg.paper.ablation_base)
+            geo = self.evaluate(base, cfg.model.nmp_preset, seed, vc.data, [PoseError()], False)
+            naive = pipe.evaluate(base, vc.model.nmp_preset, seed, vc.data, [PoseError()], False)
+            self._absorb(pipe)
+            if geo is not None and naive is not None:
+                out[vc.data.name] = {"geography": geo["exact"], "naive": naive["exact"]}
+        return out
+
+    def _variants(self, table: str) -> list[Pipeline]:
+        cfg = self.config
+        return [
+            Pipeline(cfg.variant(v), progress=self.progress, partial=self.partial)
+            for v in cfg.paper.variants
+            if v.table == table
+        ]
+
+    def _absorb(self, pipe: Pipeline) -> None:
+        """A variant's missing steps and timings are the table's."""
+        self.missing += pipe.missing
+        self.timings.update({f"{pipe.config.name}: {k}": v for k, v in pipe.timings.items()})
 
     def change(self) -> dict[str, Any]:
         """``{dataset: {base: results}}``: each base's +NMP and matched baseline of the first seed."""

@@ -43,6 +43,10 @@ class GlobalPrior:
         for key, tile in write_prior(features, pose, self.bev, self.grid, self._view(map_id, keys), keys).items():
             self._tiles[(map_id, key)] = tile
 
+    def tiles(self, map_id: str) -> dict[TileKey, np.ndarray]:
+        """The tiles written so far on ``map_id`` (the arrays themselves: copy before changing the prior)."""
+        return {k: t for (m, k), t in self._tiles.items() if m == map_id}
+
     @property
     def nbytes(self) -> int:
         return sum(t.nbytes for t in self._tiles.values())

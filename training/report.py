@@ -380,6 +380,181 @@ def _plot_table2(record: dict[str, Any], folder: Path) -> list[Path]:
     return [_save(fig, folder / "table2.png")]
 
 
+# ---- Table 3: BEV range -----------------------------------------------------------------------------------
+
+
+def _table3(record: dict[str, Any]) -> tuple[str, list[str]]:
+    lines = _header(record, "Table 3 — BEV range: does the prior let the car see farther?")
+    rows = sorted(record["results"].items(), key=lambda kv: kv[1]["range_m"][0] * kv[1]["range_m"][1])
+    bands = list(dict.fromkeys(b for _, r in rows for b in r["exact"].get("by_band", {})))
+    lines += [
+        "Each range its own data (GT rasterised at that range) and its own stage 1 and stage 2 of the ablation "
+        f"base; seed {record['seeds'][0]}, exact poses. Bands: |x| ahead or behind, metres; *prior ≥ 5*: only "
+        "frames with at least 5 earlier traversals in the prior.",
+        "",
+        "| range (m) | matched baseline | +NMP | gain | " + " | ".join(f"{b} m base / +NMP" for b in bands) + " |",
+        "|---" * (4 + len(bands)) + "|",
+    ]
+    for _, r in rows:
+        m, by = r["exact"]["methods"], r["exact"].get("by_band", {})
+        cells = [f"{_fmt(by[b]['baseline']['miou'])} / {_fmt(by[b]['nmp']['miou'])}" if b in by else "–" for b in bands]
+        gain = (r["exact"].get("gain") or {}).get("miou")
+        lines += [
+            f"| {r['range_m'][0]:g} × {r['range_m'][1]:g} | {_fmt(m['baseline']['miou'])} | {_fmt(m['nmp']['miou'])} "
+            f"| {_fmt(gain)} | " + " | ".join(cells) + " |"
+        ]
+    targets = []
+    gains = [(r["exact"].get("gain") or {}).get("miou") for _, r in rows]
+    if len(gains) > 1 and None not in gains:
+        grows = all(b > a for a, b in zip(gains, gains[1:]))
+        seq = " → ".join(f"{g:+.2f}" for g in gains)
+        targets.append(f"- the gain grows with the range: {seq} mIoU: **{'met' if grows else 'missed'}**.")
+    far_name, far = rows[-1]
+    far_bands = far["exact"].get("by_band_prior", {})
+    near = far["exact"].get("by_band", {})
+    if far_bands and near:
+        last, first = list(far_bands)[-1], list(near)[0]
+        got, want = far_bands[last]["nmp"]["miou"], near[first]["baseline"]["miou"]
+        met = "met" if got >= want else "missed"
+        targets.append(
+            f"- {far_name}: +NMP in the {last} m band with ≥ 5 earlier traversals {got:.2f} against the matched "
+            f"baseline's {first} m band {want:.2f} (target ≥): **{met}**."
+        )
+    lines += ["", "## Targets (issue 13)", "", *(targets or ["- one range only: nothing to compare."]), ""]
+    lines += [_timings(record)]
+    return "\n".join(lines), targets or ["one range only"]
+
+
+def _plot_table3(record: dict[str, Any], folder: Path) -> list[Path]:
+    rows = sorted(record["results"].values(), key=lambda r: r["range_m"][0] * r["range_m"][1])
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    for r in rows:
+        by = r["exact"].get("by_band", {})
+        names = list(by)
+        label = f"{r['range_m'][0]:g}×{r['range_m'][1]:g}"
+        ax.plot(names, [by[b]["baseline"]["miou"] for b in names], "--", marker="o", label=f"{label} baseline")
+        ax.plot(names, [by[b]["nmp"]["miou"] for b in names], "-", marker="o", label=f"{label} +NMP")
+    ax.set_xlabel("distance band ahead / behind (m)")
+    ax.set_ylabel("mIoU")
+    ax.set_title("Table 3: BEV range")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=6)
+    fig.tight_layout()
+    return [_save(fig, folder / "table3.png")]
+
+
+# ---- Table 7: prior resolution -------------------------------------------------------------------------
+
+
+def _table7(record: dict[str, Any]) -> tuple[str, list[str]]:
+    lines = _header(record, "Table 7 — prior resolution: accuracy against storage and uplink")
+    lines += [
+        "Each row its own stage 1 and stage 2 on the same data (the main config's and its `[[paper.variants]]`), "
+        "the ablation base, seed "
+        f"{record['seeds'][0]}, exact poses, Table 1's scored frames. Stored: every prior tile as the store keeps it "
+        "(float16, zstd) over the mapped area; uplink: per traversal the changed cells of each tile as one 8-bit "
+        "delta, zstd (the client's default), over the km driven (`training/evaluate_storage.py`).",
+        "",
+        "| configuration | prior cell (m) | matched baseline | +NMP | gain | stored MB / km² | uplink MB / km |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    rows = sorted(record["results"].items(), key=lambda kv: kv[1]["resolution_m"])
+    for name, r in rows:
+        m = r["exact"]["methods"]
+        gain = (r["exact"].get("gain") or {}).get("miou")
+        st = r["storage"]
+        lines += [
+            f"| {name} | {r['resolution_m']:g} | {_fmt(m['baseline']['miou'])} | {_fmt(m['nmp']['miou'])} | "
+            f"{_fmt(gain)} | {_fmt(st['stored_mb_per_km2'])} | {_fmt(st['uplink_mb_per_km'])} |"
+        ]
+    findings = []
+    if "main" in record["results"] and len(rows) > 1:
+        main = record["results"]["main"]
+        for name, r in rows:
+            if name == "main":
+                continue
+            d_gain = r["exact"]["gain"]["miou"] - main["exact"]["gain"]["miou"]
+            ratio = r["storage"]["stored_mb_per_km2"] / main["storage"]["stored_mb_per_km2"]
+            findings.append(
+                f"- {name} ({r['resolution_m']:g} m) against the default ({main['resolution_m']:g} m): gain "
+                f"{d_gain:+.2f} mIoU for {ratio:.2f}× the storage."
+            )
+    lines += ["", "## Findings", "", *(findings or ["- one configuration only: nothing to compare."]), ""]
+    lines += [_timings(record)]
+    return "\n".join(lines), findings or ["one configuration only"]
+
+
+def _plot_table7(record: dict[str, Any], folder: Path) -> list[Path]:
+    rows = sorted(record["results"].values(), key=lambda r: r["resolution_m"])
+    res = [r["resolution_m"] for r in rows]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(8.0, 3.4))
+    for method in ("baseline", "nmp"):
+        a.plot(res, [r["exact"]["methods"][method]["miou"] for r in rows], marker="o", label=LABEL[method])
+    a.set_xlabel("prior cell (m)")
+    a.set_ylabel("mIoU")
+    a.legend(fontsize=7)
+    a.grid(alpha=0.3)
+    b.plot(res, [r["storage"]["stored_mb_per_km2"] for r in rows], marker="o", label="stored MB / km²")
+    b.plot(res, [r["storage"]["uplink_mb_per_km"] for r in rows], marker="s", label="uplink MB / km")
+    b.set_xlabel("prior cell (m)")
+    b.set_yscale("log")
+    b.legend(fontsize=7)
+    b.grid(alpha=0.3)
+    fig.suptitle("Table 7: prior resolution", fontsize=10)
+    fig.tight_layout()
+    return [_save(fig, folder / "table7.png")]
+
+
+# ---- Table 8: the split ----------------------------------------------------------------------------------
+
+
+def _table8(record: dict[str, Any]) -> tuple[str, list[str]]:
+    lines = _header(record, "Table 8 — the split: geography-disjoint against naive")
+    lines += [
+        "The ablation base trained twice: on the geography split (train and test areas on either side of a line; "
+        "Table 1's runs) and on a naive split of the same scenes whose training also drives the test areas' odd "
+        "traversals (train and test share roads, as nuScenes' original split). Both scored on the same frames: the "
+        f"test areas' even traversals; seed {record['seeds'][0]}, exact poses.",
+        "",
+        "| data | trained on | matched baseline | +NMP | gain |",
+        "|---|---|---|---|---|",
+    ]
+    findings = []
+    for data, per_split in record["results"].items():
+        for split in ("geography", "naive"):
+            m = per_split[split]["methods"]
+            gain = (per_split[split].get("gain") or {}).get("miou")
+            lines += [f"| {data} | {split} | {_fmt(m['baseline']['miou'])} | {_fmt(m['nmp']['miou'])} | {_fmt(gain)} |"]
+        geo, naive = per_split["geography"]["methods"], per_split["naive"]["methods"]
+        findings.append(
+            f"- {data}: training on the test roads lifts the matched baseline by "
+            f"{naive['baseline']['miou'] - geo['baseline']['miou']:+.2f} and +NMP by "
+            f"{naive['nmp']['miou'] - geo['nmp']['miou']:+.2f} mIoU: what a split that shares roads would add to every "
+            "number of the other tables."
+        )
+    lines += ["", "## Findings", "", *(findings or ["- no table8 variant in the config."]), "", _timings(record)]
+    return "\n".join(lines), findings or ["no table8 variant"]
+
+
+def _plot_table8(record: dict[str, Any], folder: Path) -> list[Path]:
+    fig, ax = plt.subplots(figsize=(5.0, 3.4))
+    labels, x = [], 0
+    for data, per_split in record["results"].items():
+        for split in ("geography", "naive"):
+            m = per_split[split]["methods"]
+            ax.bar(x - 0.2, m["baseline"]["miou"], 0.4, color="C0", label=LABEL["baseline"] if x == 0 else None)
+            ax.bar(x + 0.2, m["nmp"]["miou"], 0.4, color="C1", label=LABEL["nmp"] if x == 0 else None)
+            labels.append(f"{data}\n{split}")
+            x += 1
+    ax.set_xticks(range(len(labels)), labels, fontsize=7)
+    ax.set_ylabel("mIoU, same frames")
+    ax.set_title("Table 8: the split")
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return [_save(fig, folder / "table8.png")]
+
+
 # ---- a changing world ------------------------------------------------------------------------------------
 
 STALE_MARGIN = 2.0  # issue 13: +NMP on the changed cells never more than 2 mIoU below the matched baseline
@@ -458,8 +633,11 @@ def _plot_change(record: dict[str, Any], folder: Path) -> list[Path]:
 _TABLES = {
     "table1": (_table1, _plot_table1),
     "table2": (_table2, _plot_table2),
+    "table3": (_table3, _plot_table3),
     "table4": (_table4, _plot_table4),
     "table6": (_table6, _plot_table6),
+    "table7": (_table7, _plot_table7),
+    "table8": (_table8, _plot_table8),
     "change": (_change, _plot_change),
 }
 

@@ -68,6 +68,7 @@ def train_stage1(config: ExperimentConfig, base: BaseModelSpec, *, progress: boo
         return run.model_path
     seed_everything(config.seed)
     dataset = SimDataset(config.data.path)
+    dataset.check_gt_grid(config.model.nmp_config(base, "baseline").gt_bev)
     refs = dataset.frames(dataset.scenes("train"))
     per_epoch = min(len(refs), spec.frames_per_epoch or len(refs))
     weights = class_weights(dataset, refs, config.loss)

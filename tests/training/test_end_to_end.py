@@ -222,3 +222,55 @@ def test_table2_scores_vector_ap_of_the_baseline_and_nmp(tiny) -> None:
             assert all(set(r) == {"0.5", "1.0", "1.5", "mean"} for r in rows.values())
         assert res["frames"] > 0 and res["gain"] is not None
     assert "Table 2" in (out / "results" / "table2" / "results.md").read_text()
+
+
+def test_table7_sets_resolutions_against_storage_and_uplink(tiny) -> None:
+    _, out = tiny
+    rows = json.loads((out / "results" / "table7" / "results.json").read_text())["results"]
+    assert set(rows) == {"main", "tiny-res-1.2"}
+    main, coarse = rows["main"], rows["tiny-res-1.2"]
+    assert (main["resolution_m"], coarse["resolution_m"]) == (0.6, 1.2)
+    for r in rows.values():
+        assert {"baseline", "nmp"} <= set(r["exact"]["methods"])
+        st = r["storage"]
+        assert st["tiles"] > 0 and st["mapped_km2"] > 0 and st["km_driven"] > 0 and st["uplink_mb"] > 0
+    # The same road mapped with cells 4× larger: about a quarter of the bytes per km² (float16 + zstd).
+    assert coarse["storage"]["stored_mb_per_km2"] < 0.5 * main["storage"]["stored_mb_per_km2"]
+    assert (out / "variants" / "res-1.2" / "runs").is_dir()  # its own stage 1 and stage 2
+
+
+def test_table8_scores_both_splits_on_the_same_frames(tiny) -> None:
+    _, out = tiny
+    naive = json.loads((out / "data-naive" / "splits.json").read_text())
+    geo = json.loads((out / "data" / "splits.json").read_text())
+    assert naive["kind"] == "naive" and geo["kind"] == "geography"
+    shared = set(naive["train"]) & (set(geo["test"]) | set(geo["test_prior"]))
+    assert shared and all("-t01" in s for s in shared)  # a test area's odd traversal trains in the naive split
+    assert set(naive["test"]) == {s for s in geo["test"] if "-t02" in s}
+    rows = json.loads((out / "results" / "table8" / "results.json").read_text())["results"]["straight-naive"]
+    for split in ("geography", "naive"):
+        assert {"baseline", "nmp"} <= set(rows[split]["methods"])
+    assert rows["geography"]["scored_frames"] == rows["naive"]["scored_frames"] > 0
+
+
+def test_table3_compares_ranges_by_distance_band(tiny) -> None:
+    _, out = tiny
+    rows = json.loads((out / "results" / "table3" / "results.json").read_text())["results"]
+    assert set(rows) == {"main", "tiny-range-102x51"}
+    assert rows["main"]["range_m"] == [60.0, 30.0] and rows["tiny-range-102x51"]["range_m"] == [102.0, 51.0]
+    assert set(rows["main"]["exact"]["by_band"]) == {"0-30"}  # |x| ≤ 30 m: the first band only
+    far = rows["tiny-range-102x51"]["exact"]
+    assert set(far["by_band"]) == {"0-30", "30-50"} and {"baseline", "nmp"} <= set(far["by_band"]["30-50"])
+    assert far["by_band_prior"] == {}  # 3 traversals: none has 5 earlier ones
+    scene = json.loads(next((out / "data-range-102x51" / "scenes").glob("*/scene.json")).read_text())
+    assert scene["bev_x_range"] == [-51.0, 51.0]  # the variant's own data, GT at its range
+
+
+def test_a_model_on_data_of_another_range_is_refused(tiny) -> None:
+    from contract.geometry import BevSpec
+    from training.data import SimDataset
+
+    _, out = tiny
+    with pytest.raises(ValueError, match="render the data at the model's range"):
+        SimDataset(out / "data").check_gt_grid(BevSpec((-51.0, 51.0), (-25.5, 25.5), 0.15))
+    SimDataset(out / "data").check_gt_grid(BevSpec().scaled(2))  # its own grid passes

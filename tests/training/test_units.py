@@ -102,7 +102,8 @@ def test_the_repository_digest_covers_geometry_but_not_the_rest_contract() -> No
 
     listed = {p.relative_to(REPO).as_posix() for p in digested_sources(REPO)}
     assert {"contract/geometry.py", "contract/scene.py", "model/nmp.py", "training/evaluate.py"} <= listed
-    assert not listed & {"contract/api.py", "contract/wire.py", "training/pipeline.py"}
+    assert "contract/wire.py" in listed  # Table 7 measures the bytes of its tiles and deltas
+    assert not listed & {"contract/api.py", "training/pipeline.py"}
 
 
 def test_readme_carries_the_summary_of_the_committed_tables(tmp_path: Path) -> None:
