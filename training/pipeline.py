@@ -38,7 +38,7 @@ import shutil
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -388,48 +388,46 @@ class Pipeline:
         return out
 
     def table3(self) -> dict[str, Any]:
-        """``{configuration: {"range", "exact"}}``: the main BEV range and its ``table3`` variants, ablation base.
+        """``{configuration: {"range_m", "exact"}}``: the main BEV range and its ``table3`` variants, ablation base.
 
         Each variant renders its own data with the GT at its range and trains its own stage 1 and stage 2.
         """
-        cfg = self.config
-        seed = cfg.paper.seeds[0]
         out: dict[str, Any] = {}
-        for name, pipe in [("main", self), *((p.config.name, p) for p in self._variants("table3"))]:
-            vc = pipe.config
-            base = vc.base(cfg.paper.ablation_base)
-            if pipe is self:  # Table 1's own step
-                res = self.evaluate(
-                    base, vc.model.nmp_preset, seed, vc.data, self.levels, self.controlled(vc.data, seed)
-                )
-            else:
-                res = pipe.evaluate(base, vc.model.nmp_preset, seed, vc.data, [PoseError()], False)
-                self._absorb(pipe)
+        for name, pipe, _, res in self._configurations("table3"):
             if res is not None:
-                x, y = vc.model.bev_x_range, vc.model.bev_y_range
+                x, y = pipe.config.model.bev_x_range, pipe.config.model.bev_y_range
                 out[name] = {"range_m": [x[1] - x[0], y[1] - y[0]], "exact": res["exact"]}
         return out
 
     def table7(self) -> dict[str, Any]:
-        """``{configuration: {"resolution_m", "exact": Table 1-style results, "storage"}}`` on the ablation base."""
+        """``{configuration: {"resolution_m", "exact", "storage"}}``: the main prior resolution and its variants."""
+        out: dict[str, Any] = {}
+        for name, pipe, base, res in self._configurations("table7"):
+            vc = pipe.config
+            storage = pipe.evaluate_more("table7", base, vc.model.nmp_preset, self.config.paper.seeds[0], vc.data)
+            if res is not None and storage is not None:
+                out[name] = {"resolution_m": vc.model.resolution_m, "exact": res["exact"], "storage": storage}
+        return out
+
+    def _configurations(self, table: str) -> Iterator[tuple[str, Pipeline, BaseModelSpec, dict[str, Any] | None]]:
+        """The main config, then each variant of ``table``: ``(name, pipeline, base, results or None)``, seed 0.
+
+        The main row is Table 1's own step; a variant's is scored at exact poses on its own data.
+        """
         cfg = self.config
         seed = cfg.paper.seeds[0]
-        out: dict[str, Any] = {}
-        for name, pipe in [("main", self), *((p.config.name, p) for p in self._variants("table7"))]:
+        for name, pipe in [("main", self), *((p.config.name, p) for p in self._variants(table))]:
             vc = pipe.config
             base = vc.base(cfg.paper.ablation_base)
-            if pipe is self:  # Table 1's own step
+            if pipe is self:
                 res = self.evaluate(
                     base, vc.model.nmp_preset, seed, vc.data, self.levels, self.controlled(vc.data, seed)
                 )
             else:
                 res = pipe.evaluate(base, vc.model.nmp_preset, seed, vc.data, [PoseError()], False)
-            storage = pipe.evaluate_more("table7", base, vc.model.nmp_preset, seed, vc.data)
+            yield name, pipe, base, res
             if pipe is not self:
                 self._absorb(pipe)
-            if res is not None and storage is not None:
-                out[name] = {"resolution_m": vc.model.resolution_m, "exact": res["exact"], "storage": storage}
-        return out
 
     def table8(self) -> dict[str, Any]:
         """``{data: {"geography"|"naive": exact-pose results}}``: models trained on each split, on the same frames.
