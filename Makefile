@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed-stamp
 # The official nuScenes devkit in its own venv (it pins numpy<2): the round-trip tests load exports with it.
 NUSCENES_STAMP := .venv-nuscenes/.stamp
 
-.PHONY: demo demo-change test fleet lint clean paper paper-table1 paper-table4 paper-table6 paper-change reproduce reproduce-tiny test-packages
+.PHONY: demo demo-change test fleet lint clean paper paper-table1 paper-table2 paper-table3 paper-table4 paper-table6 paper-table7 paper-table8 paper-change reproduce reproduce-tiny test-packages
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -59,7 +59,7 @@ fleet: $(STAMP)
 paper: $(STAMP)
 	$(BIN)/nmp-train paper --config configs/paper.toml --readme README.md
 
-paper-table1 paper-table4 paper-table6: paper-table%: $(STAMP)
+paper-table1 paper-table2 paper-table3 paper-table4 paper-table6 paper-table7 paper-table8: paper-table%: $(STAMP)
 	$(BIN)/nmp-train paper --config configs/paper.toml --table table$* --readme README.md
 
 paper-change: $(STAMP)

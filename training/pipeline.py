@@ -59,7 +59,9 @@ from training.state import run_logger
 
 __all__ = ["TABLES", "code_digest", "config_digest", "ensure_data", "run_tables", "table_digest", "write_summary"]
 
-TABLES = ("table1", "table2", "table3", "table4", "table6", "table7", "table8", "change")
+# In the order `make paper` makes them: what the runs of Table 1 already give first, the variants' own training last
+# (Table 3's 162 × 102 m BEV the longest), so that an interrupted run has the cheap tables committed.
+TABLES = ("table1", "table4", "table6", "table2", "change", "table8", "table7", "table3")
 
 # The sources a table's numbers depend on: these packages, less reporting, the CLIs and this orchestration (what
 # it passes to the steps — seeds, levels, settings — is in every step's key), plus the modules of the shared
