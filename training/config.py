@@ -210,6 +210,8 @@ class VariantSpec(_Strict):
     )
     model: dict[str, Any] = Field(default_factory=dict, description="ModelSpec fields to replace")
     data: dict[str, Any] = Field(default_factory=dict, description="fields of the main [data.generate] to replace")
+    stage1: dict[str, Any] = Field(default_factory=dict, description="Stage1Spec fields to replace (e.g. a budget)")
+    stage2: dict[str, Any] = Field(default_factory=dict, description="Stage2Spec fields to replace")
     bases: list[str] | None = Field(None, description="base models to run (default: paper.ablation_base)")
 
 
@@ -290,6 +292,8 @@ class ExperimentConfig(_Strict):
             results_dir=self.results_dir / "variants" / v.name,
             ship_dir=None,
             model={**raw["model"], **v.model},
+            stage1={**raw["stage1"], **v.stage1},
+            stage2={**raw["stage2"], **v.stage2},
             bases=[b for b in raw["bases"] if b["name"] in (v.bases or [self.paper.ablation_base])],
             eval={**raw["eval"], "heldout": [], "changing": []},
             paper={**raw["paper"], "seeds": self.paper.seeds[:1], "variants": []},

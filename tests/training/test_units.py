@@ -125,3 +125,25 @@ def test_readme_carries_the_summary_of_the_committed_tables(tmp_path: Path) -> N
     with pytest.raises(ValueError):
         splice_summary("no markers here", summary)
     assert SUMMARY_END in readme
+
+
+def test_a_variant_is_the_main_config_with_its_fields_replaced_in_its_own_folders() -> None:
+    from training.config import ConfigError, VariantSpec, load_config
+
+    config = load_config(REPO / "configs" / "paper.toml")
+    model = {"channels": 16, "bev_x_range": (-51.0, 51.0)}
+    v = VariantSpec(name="wide", table="table3", model=model, stage1={"epochs": 1}, data={"gt_range": "102x51"})
+    wide = config.variant(v)
+    assert wide.model.channels == 16 and wide.stage1.epochs == 1 and wide.stage2 == config.stage2
+    assert wide.model.c2p_heads == config.model.c2p_heads  # the rest is the main config's
+    assert wide.out_dir == config.out_dir / "variants" / "wide" and wide.ship_dir is None
+    assert wide.results_dir == config.results_dir / "variants" / "wide"
+    assert [b.name for b in wide.bases] == [config.paper.ablation_base] and wide.paper.seeds == config.paper.seeds[:1]
+    assert wide.data.path.name == f"{config.data.path.name}-wide" and wide.data.generate.gt_range == "102x51"
+    assert wide.eval.heldout == [] and wide.eval.changing == [] and wide.paper.variants == []
+    same_data = config.variant(VariantSpec(name="res", table="table7", model={"resolution_m": 1.2, "gt_scale": 8}))
+    assert same_data.data == config.data  # no data fields: the main dataset
+    with pytest.raises(ConfigError, match="variant 'bad'"):
+        config.variant(VariantSpec(name="bad", table="table7", model={"no_such_field": 1}))
+    with pytest.raises(ConfigError, match="whole number"):
+        config.variant(VariantSpec(name="bad", table="table3", model={"bev_x_range": (-50.0, 50.0)}))
