@@ -487,7 +487,7 @@ class SeaweedS3(_ServerProcess):
         p = self.internal_ports
         cmd = [
             str(self.weed),
-            "-logtostderr=true",  # into weed.log; by default glog writes files into /tmp
+            "-logtostderr=true",  # into weed.log; by default glog writes files into the temp folder
             f"-config_dir={self.root}",  # master.toml
             "mini",
             f"-dir={self.data_dir}",
@@ -513,7 +513,7 @@ class SeaweedS3(_ServerProcess):
             f"-master.volumeSizeLimitMB={self.volume_size_limit_mb}",
             "-volume.preStopSeconds=0",
         ]
-        # Its unix sockets default to /tmp/seaweedfs-*-<port>.sock; keep them with the data where they fit.
+        # Its unix sockets default to seaweedfs-*-<port>.sock in the temp folder; keep them with the data.
         for component in ("s3", "filer"):
             sock = self.root / f"{component}.sock"
             if len(str(sock)) < _MAX_SOCKET_PATH:
@@ -521,8 +521,8 @@ class SeaweedS3(_ServerProcess):
         return cmd
 
     def _exited(self) -> None:
-        # Each gRPC port also gets /tmp/seaweedfs-<component>-grpc-<port>.sock (no flag moves it), and some
-        # outlive a graceful stop: remove ours, so a long test session leaves nothing in /tmp.
+        # Each gRPC port also gets seaweedfs-<component>-grpc-<port>.sock in the temp folder (no flag moves it), and
+        # some outlive a graceful stop: remove ours, so a long test session leaves nothing there.
         for port in self.internal_ports.values():
             for sock in Path(tempfile.gettempdir()).glob(f"seaweedfs-*-{port}.sock"):
                 sock.unlink(missing_ok=True)
