@@ -147,3 +147,17 @@ def test_a_variant_is_the_main_config_with_its_fields_replaced_in_its_own_folder
         config.variant(VariantSpec(name="bad", table="table7", model={"no_such_field": 1}))
     with pytest.raises(ConfigError, match="whole number"):
         config.variant(VariantSpec(name="bad", table="table3", model={"bev_x_range": (-50.0, 50.0)}))
+
+
+def test_distance_bands_take_columns_ahead_and_behind() -> None:
+    from types import SimpleNamespace
+
+    from contract.geometry import BevSpec
+    from training.evaluate import _bands
+
+    model = SimpleNamespace(config=SimpleNamespace(gt_bev=BevSpec((-51.0, 51.0), (-25.5, 25.5), 0.15)))
+    bands = _bands(model, [30.0, 50.0, 80.0])
+    assert set(bands) == {"0-30", "30-50", "50-80"}
+    assert [int(bands[b].sum()) for b in ("0-30", "30-50", "50-80")] == [400, 266, 14]  # both sides of the car
+    assert bands["0-30"][:340].sum() == bands["0-30"][340:].sum()  # as many behind as ahead
+    assert _bands(model, []) == {}
