@@ -174,6 +174,13 @@ class Stage2Spec(_Strict):
         description="fraction of traversals driven blind each epoch: the prior reads empty and nothing is written "
         "(a car on an unmapped road, or during a tile-service outage), so the model learns to do without a map",
     )
+    stale_prior: float = Field(
+        0.0,
+        ge=0,
+        lt=1,
+        description="fraction of BEV blocks, where the cameras see, whose prior is another stream's (another road): "
+        "the map disagrees with the road, as after a change, so the fusion learns when not to trust it",
+    )
     pose_error: PoseError = Field(
         default_factory=PoseError, description="localisation error of the poses that read and write the prior"
     )
@@ -205,8 +212,8 @@ class VariantSpec(_Strict):
     """
 
     name: str = Field(pattern=r"^[a-z0-9][a-z0-9._-]*$")
-    table: Literal["table3", "table7", "table8"] = Field(
-        description="its table: table3 (BEV range), table7 (prior resolution), table8 (split)"
+    table: Literal["table3", "table7", "table8", "change"] = Field(
+        description="its table: table3 (BEV range), table7 (prior resolution), table8 (split), change (changing world)"
     )
     model: dict[str, Any] = Field(default_factory=dict, description="ModelSpec fields to replace")
     data: dict[str, Any] = Field(default_factory=dict, description="fields of the main [data.generate] to replace")

@@ -34,6 +34,7 @@ from __future__ import annotations
 import ast
 import hashlib
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -150,6 +151,15 @@ def ensure_data(data: DataSpec, *, log=None) -> Path:
     return data.path
 
 
+def _share(link: Path, target: Path) -> None:
+    """``link`` → ``target`` (relative, so the out folder can move), unless ``link`` exists already."""
+    if link.exists() or link.is_symlink():
+        return
+    link.parent.mkdir(parents=True, exist_ok=True)
+    target.mkdir(parents=True, exist_ok=True)
+    link.symlink_to(os.path.relpath(target, link.parent), target_is_directory=True)
+
+
 def _digest(key: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
@@ -161,8 +171,11 @@ def _file_digest(path: Path) -> str:
 class Pipeline:
     """One experiment's runs and evaluations, each computed once and cached on disk."""
 
-    def __init__(self, config: ExperimentConfig, *, progress: bool = True, partial: bool = False) -> None:
+    def __init__(
+        self, config: ExperimentConfig, *, progress: bool = True, partial: bool = False, main: Pipeline | None = None
+    ) -> None:
         self.config = config
+        self.main = main  # a variant's main experiment: the stage 1 they have in common is trained once
         self.progress = progress
         self.partial = partial  # assemble from the steps there are: train and evaluate nothing
         self.missing: list[str] = []
@@ -187,6 +200,13 @@ class Pipeline:
         return self.timed(f"data {data.name}", ensure_data, data, log=self.log)
 
     def train_stage1(self, base: BaseModelSpec) -> Path:
+        main = self.main
+        if main is not None and stage1_settings(self.config, base) == stage1_settings(main.config, base):
+            # the same stage 1 (a variant of stage 2 only): link its run and the frozen encoder's feature caches
+            main.train_stage1(base)
+            _share(self.config.run_dir(base.name, "stage1"), main.config.run_dir(base.name, "stage1"))
+            _share(self.config.out_dir / "features" / base.name, main.config.out_dir / "features" / base.name)
+            return self.run_path(base, "stage1")
         self.data(self.config.data)
         return self.timed(f"stage 1 {base.name}", train_stage1, self.config, base, progress=self.progress)
 
@@ -453,7 +473,7 @@ class Pipeline:
     def _variants(self, table: str) -> list[Pipeline]:
         cfg = self.config
         return [
-            Pipeline(cfg.variant(v), progress=self.progress, partial=self.partial)
+            Pipeline(cfg.variant(v), progress=self.progress, partial=self.partial, main=self)
             for v in cfg.paper.variants
             if v.table == table
         ]
@@ -464,15 +484,31 @@ class Pipeline:
         self.timings.update({f"{pipe.config.name}: {k}": v for k, v in pipe.timings.items()})
 
     def change(self) -> dict[str, Any]:
-        """``{dataset: {base: results}}``: each base's +NMP and matched baseline of the first seed."""
+        """``{dataset: {configuration: results}}``: each base's +NMP and matched baseline of the first seed.
+
+        The ablation base comes first, then its ``change`` variants (``"<base> (<variant>)"``: the same
+        changing data, other training), then the other bases.
+        """
         cfg = self.config
         seed = cfg.paper.seeds[0]
         out: dict[str, Any] = {}
+        bases = sorted(cfg.bases, key=lambda b: b.name != cfg.paper.ablation_base)
         for data in cfg.eval.changing:
-            for base in cfg.bases:
-                res = self.evaluate_more("change", base, cfg.model.nmp_preset, seed, data)
-                if res is not None:
-                    out.setdefault(data.name, {})[base.name] = res
+            for base in bases:
+                runs = [(base.name, self)]
+                if base.name == cfg.paper.ablation_base:
+                    runs += [
+                        (f"{base.name} ({p.config.name.removeprefix(cfg.name + '-')})", p)
+                        for p in self._variants("change")
+                    ]
+                for label, pipe in runs:
+                    res = pipe.evaluate_more(
+                        "change", pipe.config.base(base.name), pipe.config.model.nmp_preset, seed, data
+                    )
+                    if pipe is not self:
+                        self._absorb(pipe)
+                    if res is not None:
+                        out.setdefault(data.name, {})[label] = res
         return out
 
     def ship(self) -> dict[str, str]:

@@ -35,6 +35,7 @@ __all__ = [
     "block_dropout",
     "lockstep",
     "nmp_from_base",
+    "stale_prior",
     "stage2_name",
     "stage2_settings",
     "train_stage2",
@@ -74,6 +75,25 @@ def block_dropout(current: torch.Tensor, fraction: float, block: int, generator:
     keep = (torch.rand(b, 1, gh, gw, generator=generator) >= fraction).to(current.dtype)
     keep = keep.repeat_interleave(block, dim=2).repeat_interleave(block, dim=3)[..., :h, :w]
     return current * keep
+
+
+def stale_prior(
+    prior: torch.Tensor, current: torch.Tensor, fraction: float, block: int, generator: torch.Generator
+) -> torch.Tensor:
+    """Give a random ``fraction`` of ``block × block`` blocks of each frame's prior another frame's prior there.
+
+    The streams of a batch drive different areas, so the other prior holds another road: in those blocks the
+    map disagrees with what the cameras see, as it does after the road changed. Only blocks the cameras see
+    (``current`` not all zero) turn stale: where nothing is observed, nothing could tell the map is wrong.
+    """
+    b, _, h, w = prior.shape
+    if fraction <= 0 or b < 2:
+        return prior
+    gh, gw = -(-h // block), -(-w // block)
+    stale = (torch.rand(b, 1, gh, gw, generator=generator) < fraction).to(prior.dtype)
+    stale = stale.repeat_interleave(block, dim=2).repeat_interleave(block, dim=3)[..., :h, :w]
+    stale = stale * (current.abs().sum(dim=1, keepdim=True) > 0).to(prior.dtype)
+    return prior * (1 - stale) + prior.roll(1, dims=0) * stale
 
 
 def nmp_from_base(
@@ -193,6 +213,10 @@ def train_stage2(
                 before = torch.from_numpy(
                     np.stack([empty if r.scene in blind else prior.read(map_id, p) for r, p in zip(refs, poses)])
                 )
+                if spec.stale_prior > 0 and cfg.uses_prior:  # a blind drive keeps its empty prior
+                    mapped = torch.tensor([r.scene not in blind for r in refs]).view(-1, 1, 1, 1)
+                    stale = stale_prior(before, current, spec.stale_prior, spec.dropout_block_cells, gen)
+                    before = torch.where(mapped, stale, before)
                 gt = torch.from_numpy(np.stack([cache.gt(r) for r in refs]))
                 fused = model.fuse(current, before)
                 logits = model.decode(fused.prior_next)

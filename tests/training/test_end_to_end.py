@@ -106,6 +106,15 @@ def test_stage2_runs_share_stage1_and_ship(tiny) -> None:
     assert "| straight | geometric | +NMP |" in card and "commit" in card
 
 
+def test_a_stage2_variant_shares_the_main_stage1(tiny) -> None:
+    _, out = tiny
+    shared = out / "variants" / "stale-prior"
+    for name in ("runs/geometric-stage1", "features/geometric"):
+        assert (shared / name).is_symlink() and (shared / name).resolve() == (out / name).resolve()
+    assert (shared / "runs" / "geometric-stage2" / "model.pt").is_file()  # its own stage 2
+    assert not (out / "variants" / "res-1.2" / "runs" / "geometric-stage1").is_symlink()  # another model: its own
+
+
 def test_rerun_skips_current_tables_and_finished_runs(tiny) -> None:
     config_path, out = tiny
     before = {p: p.stat().st_mtime_ns for p in (*out.glob("runs/*/model.pt"), *out.glob("results/*/results.json"))}
@@ -196,7 +205,7 @@ def test_the_change_table_scores_stale_and_fresh_priors_on_the_changed_cells(tin
     _, out = tiny
     record = json.loads((out / "results" / "change" / "results.json").read_text())
     per_base = record["results"]["changing"]
-    assert set(per_base) == {"geometric", "lss"}
+    assert list(per_base) == ["geometric", "geometric (stale-prior)", "lss"]  # the variant beside its base
     for res in per_base.values():
         assert res["changes"] and all(c["kind"] == "road-works" for c in res["changes"])
         rows = res["by_kind"]["all"]

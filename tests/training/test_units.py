@@ -10,7 +10,7 @@ from contract.geometry import BevSpec, GridSpec, Pose, read_prior
 from training.config import ConfigError, load_config
 from training.data import FrameRef
 from training.prior import GlobalPrior
-from training.stage2 import block_dropout, lockstep
+from training.stage2 import block_dropout, lockstep, stale_prior
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -35,6 +35,22 @@ def test_block_dropout_zeroes_whole_blocks() -> None:
     assert set(blocks.mean(dim=-1).unique().tolist()) <= {0.0, 1.0}  # each block all kept or all zero
     assert 0 < out.mean() < 1
     assert torch.equal(block_dropout(x, 0.0, 10, torch.Generator()), x)
+
+
+def test_stale_prior_gives_seen_blocks_another_streams_prior() -> None:
+    prior = torch.arange(3, dtype=torch.float32).view(3, 1, 1, 1).expand(3, 2, 20, 30).clone() + 1  # frame i: i + 1
+    current = torch.ones(3, 4, 20, 30)
+    current[:, :, :, 20:] = 0  # the cameras see nothing in the last 10 columns
+    out = stale_prior(prior, current, 0.5, 10, torch.Generator().manual_seed(0))
+    stale = out != prior
+    assert torch.equal(out[stale], prior.roll(1, dims=0)[stale])  # replaced by the other stream's prior
+    blocks = stale[:, 0].view(3, 2, 10, 3, 10).any(dim=(2, 4))  # whole 10 x 10 blocks, all channels alike
+    assert torch.equal(stale[:, 0].view(3, 2, 10, 3, 10).all(dim=(2, 4)), blocks) and torch.equal(
+        stale[:, 0], stale[:, 1]
+    )
+    assert blocks[:, :, :2].any() and not blocks[:, :, 2].any()  # never where the cameras see nothing
+    assert torch.equal(stale_prior(prior, current, 0.0, 10, torch.Generator()), prior)
+    assert torch.equal(stale_prior(prior[:1], current[:1], 0.5, 10, torch.Generator()), prior[:1])  # no other stream
 
 
 def test_global_prior_round_trip_and_reset() -> None:
