@@ -487,7 +487,8 @@ class Pipeline:
         """``{dataset: {configuration: results}}``: each base's +NMP and matched baseline of the first seed.
 
         The ablation base comes first, then its ``change`` variants (``"<base> (<variant>)"``: the same
-        changing data, other training), then the other bases.
+        changing data, other training), then the other bases. Each also has ``static``: its exact-pose mIoU
+        on the main test areas, where no road changed (what teaching a model to doubt its map costs there).
         """
         cfg = self.config
         seed = cfg.paper.seeds[0]
@@ -502,13 +503,22 @@ class Pipeline:
                         for p in self._variants("change")
                     ]
                 for label, pipe in runs:
-                    res = pipe.evaluate_more(
-                        "change", pipe.config.base(base.name), pipe.config.model.nmp_preset, seed, data
+                    vc = pipe.config
+                    res = pipe.evaluate_more("change", vc.base(base.name), vc.model.nmp_preset, seed, data)
+                    # the price on roads that did not change: the main test areas (Table 1's step for the main runs)
+                    main = pipe is self
+                    static = pipe.evaluate(
+                        vc.base(base.name),
+                        vc.model.nmp_preset,
+                        seed,
+                        cfg.data,  # the main data, for a variant trained on other data too
+                        self.levels if main else [PoseError()],
+                        self.controlled(cfg.data, seed) if main else False,
                     )
-                    if pipe is not self:
+                    if not main:
                         self._absorb(pipe)
-                    if res is not None:
-                        out.setdefault(data.name, {})[label] = res
+                    if res is not None and static is not None:
+                        out.setdefault(data.name, {})[label] = {**res, "static": _static(static["exact"], cfg.data)}
         return out
 
     def ship(self) -> dict[str, str]:
@@ -532,6 +542,11 @@ class Pipeline:
                     shutil.copyfile(cfg.run_dir(base.name, stage) / "model.pt", cfg.ship_dir / name)
                     shipped[name] = f"{what} (seed {seed})"
         return shipped
+
+
+def _static(exact: dict[str, Any], data: DataSpec) -> dict[str, Any]:
+    """An exact-pose evaluation in brief: the data and each method's mIoU."""
+    return {"data": data.name, "areas": data.areas, **{m: r["miou"] for m, r in exact["methods"].items()}}
 
 
 def _table_done(path: Path, digest: str) -> bool:

@@ -588,8 +588,57 @@ def _change(record: dict[str, Any]) -> tuple[str, list[str]]:
                 lines += [f"| {j} | " + " | ".join(cells) + " |"]
             lines += [""]
             targets += _change_targets(data, base, rows)
+    lines += _change_by_kind(record)
+    lines += _change_static(record)
     lines += ["## Targets (issue 13)", "", *targets, "", _timings(record)]
     return "\n".join(lines), targets
+
+
+def _change_by_kind(record: dict[str, Any], since: str = "0") -> list[str]:
+    """The first drive on the changed road, per kind of change: where a stale prior shows the old road."""
+    lines = [
+        "## By kind, first drive after the change",
+        "",
+        "| data | configuration | kind | areas | "
+        + " | ".join(f"{_CHANGE_LABEL[m]} mIoU / agreement" for m in _CHANGE_LABEL)
+        + " |",
+        "|---" * (4 + len(_CHANGE_LABEL)) + "|",
+    ]
+    for data, per_base in record["results"].items():
+        for base, res in per_base.items():
+            for kind, rows in sorted(res["by_kind"].items()):
+                if kind == "all" or since not in rows:
+                    continue
+                row = rows[since]
+                areas = sum(c["kind"] == kind for c in res["changes"])
+                cells = [
+                    f"{_fmt(row[m]['miou'])} / {row[m]['agreement']:.1f}" if m in row else "–" for m in _CHANGE_LABEL
+                ]
+                lines += [f"| {data} | {base} | {kind} | {areas} | " + " | ".join(cells) + " |"]
+    return [*lines, ""]
+
+
+def _change_static(record: dict[str, Any]) -> list[str]:
+    """Each configuration on roads that did not change (the main test areas, exact poses)."""
+    lines = [
+        "## On roads that did not change (main test areas, exact poses)",
+        "",
+        "| configuration | data | matched baseline | +NMP | gain | +NMP, no prior |",
+        "|---|---|---|---|---|---|",
+    ]
+    seen: set[str] = set()
+    for per_base in record["results"].values():
+        for base, res in per_base.items():
+            st = res.get("static")
+            if st is None or base in seen:
+                continue
+            seen.add(base)
+            gain = st["nmp"] - st["baseline"]
+            lines += [
+                f"| {base} | {st['data']} ({st['areas']}) | {_fmt(st['baseline'])} | {_fmt(st['nmp'])} | "
+                f"{gain:+.2f} | {_fmt(st.get('nmp_no_prior'))} |"
+            ]
+    return [*lines, ""]
 
 
 def _change_targets(data: str, base: str, rows: dict[str, Any]) -> list[str]:

@@ -218,6 +218,12 @@ def test_the_change_table_scores_stale_and_fresh_priors_on_the_changed_cells(tin
         assert first["nmp"]["prior_coverage"] > first["nmp_fresh"]["prior_coverage"]
         assert "prior_coverage" not in first["baseline"]
         assert res["by_kind"]["road-works"] == rows  # one kind: the pooled rows are its rows
+        assert {"baseline", "nmp", "nmp_no_prior"} <= set(res["static"]) and res["static"]["data"] == "straight"
+    table1 = json.loads((out / "results" / "table1" / "results.json").read_text())
+    exact = table1["results"]["straight"]["geometric"]["exact"]["0"]["methods"]  # seed 0
+    assert per_base["geometric"]["static"]["nmp"] == exact["nmp"]["miou"]  # the main runs: Table 1's own step
+    text = (out / "results" / "change" / "results.md").read_text()
+    assert "By kind, first drive after the change" in text and "geometric (stale-prior)" in text
     assert any("stale" in t for t in record["targets"])
 
 
