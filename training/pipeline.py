@@ -480,7 +480,7 @@ class Pipeline:
 
     def _absorb(self, pipe: Pipeline) -> None:
         """A variant's missing steps and timings are the table's."""
-        self.missing += pipe.missing
+        self.missing += [f"{pipe.config.name}: {m}" for m in pipe.missing]
         self.timings.update({f"{pipe.config.name}: {k}": v for k, v in pipe.timings.items()})
 
     def change(self) -> dict[str, Any]:

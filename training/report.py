@@ -663,15 +663,19 @@ def _change_targets(data: str, base: str, rows: dict[str, Any]) -> list[str]:
 
 def _plot_change(record: dict[str, Any], folder: Path) -> list[Path]:
     panels = [(d, b, r) for d, per_base in record["results"].items() for b, r in per_base.items()]
-    fig, axes = plt.subplots(1, max(1, len(panels)), figsize=(4.2 * max(1, len(panels)), 3.6), squeeze=False)
+    n = max(1, len(panels))
+    fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 3.8), squeeze=False, sharey=True)  # one scale to compare
     for ax, (data, base, res) in zip(axes[0], panels):
         rows = res["by_kind"].get("all", {})
         js = [int(j) for j in rows]
         for m, label in _CHANGE_LABEL.items():
             ax.plot(js, [rows[str(j)][m]["miou"] for j in js], marker="o", label=label)
+        ax.set_xticks(js)
         ax.set_xlabel("traversals since the change")
         ax.set_ylabel("mIoU on the changed cells")
-        ax.set_title(f"{data}, {base}", fontsize=9)
+        st = res.get("static")
+        static = f"\nunchanged roads: +NMP {st['nmp'] - st['baseline']:+.1f} over baseline" if st else ""
+        ax.set_title(f"{data}, {base}{static}", fontsize=9)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     fig.suptitle("A world that changes", fontsize=10)
