@@ -474,10 +474,11 @@ def _table7(record: dict[str, Any]) -> tuple[str, list[str]]:
             if name == "main":
                 continue
             d_gain = r["exact"]["gain"]["miou"] - main["exact"]["gain"]["miou"]
-            ratio = r["storage"]["stored_mb_per_km2"] / main["storage"]["stored_mb_per_km2"]
+            stored = r["storage"]["stored_mb_per_km2"] / main["storage"]["stored_mb_per_km2"]
+            uplink = r["storage"]["uplink_mb_per_km"] / main["storage"]["uplink_mb_per_km"]
             findings.append(
                 f"- {name} ({r['resolution_m']:g} m) against the default ({main['resolution_m']:g} m): gain "
-                f"{d_gain:+.2f} mIoU for {ratio:.2f}× the storage."
+                f"{d_gain:+.2f} mIoU for {stored:.2f}× the storage and {uplink:.2f}× the uplink."
             )
     lines += ["", "## Findings", "", *(findings or ["- one configuration only: nothing to compare."]), ""]
     lines += [_timings(record)]
