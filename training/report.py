@@ -528,10 +528,10 @@ def _table8(record: dict[str, Any]) -> tuple[str, list[str]]:
             lines += [f"| {data} | {split} | {_fmt(m['baseline']['miou'])} | {_fmt(m['nmp']['miou'])} | {_fmt(gain)} |"]
         geo, naive = per_split["geography"]["methods"], per_split["naive"]["methods"]
         findings.append(
-            f"- {data}: training on the test roads lifts the matched baseline by "
+            f"- {data}: training on the test roads changes the matched baseline by "
             f"{naive['baseline']['miou'] - geo['baseline']['miou']:+.2f} and +NMP by "
-            f"{naive['nmp']['miou'] - geo['nmp']['miou']:+.2f} mIoU: what a split that shares roads would add to every "
-            "number of the other tables."
+            f"{naive['nmp']['miou'] - geo['nmp']['miou']:+.2f} mIoU (one seed each): what a split that shares roads "
+            "would add to every number of the other tables."
         )
     lines += ["", "## Findings", "", *(findings or ["- no table8 variant in the config."]), "", _timings(record)]
     return "\n".join(lines), findings or ["no table8 variant"]
@@ -551,7 +551,8 @@ def _plot_table8(record: dict[str, Any], folder: Path) -> list[Path]:
     ax.set_ylabel("mIoU, same frames")
     ax.set_title("Table 8: the split")
     ax.grid(axis="y", alpha=0.3)
-    ax.legend(fontsize=7)
+    ax.set_ylim(0, 100)  # room for the legend above the bars
+    ax.legend(fontsize=7, loc="upper center", ncols=2)
     fig.tight_layout()
     return [_save(fig, folder / "table8.png")]
 
