@@ -220,6 +220,9 @@ class VariantSpec(_Strict):
     stage1: dict[str, Any] = Field(default_factory=dict, description="Stage1Spec fields to replace (e.g. a budget)")
     stage2: dict[str, Any] = Field(default_factory=dict, description="Stage2Spec fields to replace")
     bases: list[str] | None = Field(None, description="base models to run (default: paper.ablation_base)")
+    encoder_kwargs: dict[str, Any] = Field(
+        default_factory=dict, description="encoder_kwargs of those bases to replace (e.g. a cheaper lift)"
+    )
 
 
 class PaperSpec(_Strict):
@@ -301,7 +304,11 @@ class ExperimentConfig(_Strict):
             model={**raw["model"], **v.model},
             stage1={**raw["stage1"], **v.stage1},
             stage2={**raw["stage2"], **v.stage2},
-            bases=[b for b in raw["bases"] if b["name"] in (v.bases or [self.paper.ablation_base])],
+            bases=[
+                {**b, "encoder_kwargs": {**b["encoder_kwargs"], **v.encoder_kwargs}}
+                for b in raw["bases"]
+                if b["name"] in (v.bases or [self.paper.ablation_base])
+            ],
             eval={**raw["eval"], "heldout": [], "changing": []},
             paper={**raw["paper"], "seeds": self.paper.seeds[:1], "variants": []},
         )

@@ -201,9 +201,10 @@ class Pipeline:
 
     def train_stage1(self, base: BaseModelSpec) -> Path:
         main = self.main
-        if main is not None and stage1_settings(self.config, base) == stage1_settings(main.config, base):
+        main_base = main.config.base(base.name) if main is not None else None
+        if main_base is not None and stage1_settings(self.config, base) == stage1_settings(main.config, main_base):
             # the same stage 1 (a variant of stage 2 only): link its run and the frozen encoder's feature caches
-            main.train_stage1(base)
+            main.train_stage1(main_base)
             _share(self.config.run_dir(base.name, "stage1"), main.config.run_dir(base.name, "stage1"))
             _share(self.config.out_dir / "features" / base.name, main.config.out_dir / "features" / base.name)
             return self.run_path(base, "stage1")
@@ -415,10 +416,15 @@ class Pipeline:
         Each variant renders its own data with the GT at its range and trains its own stage 1 and stage 2.
         """
         out: dict[str, Any] = {}
-        for name, pipe, _, res in self._configurations("table3"):
+        for name, pipe, base, res in self._configurations("table3"):
             if res is not None:
-                x, y = pipe.config.model.bev_x_range, pipe.config.model.bev_y_range
-                out[name] = {"range_m": [x[1] - x[0], y[1] - y[0]], "exact": res["exact"]}
+                m = pipe.config.model
+                x, y = m.bev_x_range, m.bev_y_range
+                network = {
+                    "lift_scale": base.encoder_kwargs.get("lift_scale", 1),
+                    "decoder_channels": m.decoder_channels,
+                }
+                out[name] = {"range_m": [x[1] - x[0], y[1] - y[0]], "network": network, "exact": res["exact"]}
         return out
 
     def table7(self) -> dict[str, Any]:

@@ -383,6 +383,11 @@ def _plot_table2(record: dict[str, Any], folder: Path) -> list[Path]:
 # ---- Table 3: BEV range -----------------------------------------------------------------------------------
 
 
+def _network(r: dict[str, Any]) -> str:
+    n = r.get("network") or {}
+    return f"lift ×{n['lift_scale']}, decoder {n['decoder_channels']}" if n else "–"
+
+
 def _table3(record: dict[str, Any]) -> tuple[str, list[str]]:
     lines = _header(record, "Table 3 — BEV range: does the prior let the car see farther?")
     rows = sorted(record["results"].items(), key=lambda kv: kv[1]["range_m"][0] * kv[1]["range_m"][1])
@@ -390,19 +395,28 @@ def _table3(record: dict[str, Any]) -> tuple[str, list[str]]:
     lines += [
         "Each range its own data (GT rasterised at that range) and its own stage 1 and stage 2 of the ablation "
         f"base; seed {record['seeds'][0]}, exact poses. Bands: |x| ahead or behind, metres; *prior ≥ 5*: only "
-        "frames with at least 5 earlier traversals in the prior.",
+        "frames with at least 5 earlier traversals in the prior. *Network*: the geometric encoder's lift grid "
+        "(× finer than the BEV) and the decoder's channels; the targets compare the rows of one network.",
         "",
-        "| range (m) | matched baseline | +NMP | gain | " + " | ".join(f"{b} m base / +NMP" for b in bands) + " |",
-        "|---" * (4 + len(bands)) + "|",
+        "| configuration | range (m) | network | matched baseline | +NMP | gain | "
+        + " | ".join(f"{b} m base / +NMP" for b in bands)
+        + " |",
+        "|---" * (6 + len(bands)) + "|",
     ]
-    for _, r in rows:
+    for name, r in rows:
         m, by = r["exact"]["methods"], r["exact"].get("by_band", {})
         cells = [f"{_fmt(by[b]['baseline']['miou'])} / {_fmt(by[b]['nmp']['miou'])}" if b in by else "–" for b in bands]
         gain = (r["exact"].get("gain") or {}).get("miou")
         lines += [
-            f"| {r['range_m'][0]:g} × {r['range_m'][1]:g} | {_fmt(m['baseline']['miou'])} | {_fmt(m['nmp']['miou'])} "
-            f"| {_fmt(gain)} | " + " | ".join(cells) + " |"
+            f"| {name} | {r['range_m'][0]:g} × {r['range_m'][1]:g} | {_network(r)} | {_fmt(m['baseline']['miou'])} "
+            f"| {_fmt(m['nmp']['miou'])} | {_fmt(gain)} | " + " | ".join(cells) + " |"
         ]
+    # The main row is a reference when the variants train a cheaper network at its range too: what the shrink cost.
+    main = record["results"].get("main")
+    if main is not None and any(
+        n != "main" and r["range_m"] == main["range_m"] and r.get("network") != main.get("network") for n, r in rows
+    ):
+        rows = [(n, r) for n, r in rows if n != "main"]
     targets = []
     gains = [(r["exact"].get("gain") or {}).get("miou") for _, r in rows]
     if len(gains) > 1 and None not in gains:
@@ -431,7 +445,7 @@ def _plot_table3(record: dict[str, Any], folder: Path) -> list[Path]:
     for r in rows:
         by = r["exact"].get("by_band", {})
         names = list(by)
-        label = f"{r['range_m'][0]:g}×{r['range_m'][1]:g}"
+        label = f"{r['range_m'][0]:g}×{r['range_m'][1]:g} ({_network(r)})"
         ax.plot(names, [by[b]["baseline"]["miou"] for b in names], "--", marker="o", label=f"{label} baseline")
         ax.plot(names, [by[b]["nmp"]["miou"] for b in names], "-", marker="o", label=f"{label} +NMP")
     ax.set_xlabel("distance band ahead / behind (m)")

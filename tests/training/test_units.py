@@ -159,6 +159,10 @@ def test_a_variant_is_the_main_config_with_its_fields_replaced_in_its_own_folder
     assert wide.eval.heldout == [] and wide.eval.changing == [] and wide.paper.variants == []
     same_data = config.variant(VariantSpec(name="res", table="table7", model={"resolution_m": 1.2, "gt_scale": 8}))
     assert same_data.data == config.data  # no data fields: the main dataset
+    main_base = config.base(config.paper.ablation_base)
+    cheap = config.variant(VariantSpec(name="cheap", table="table3", encoder_kwargs={"lift_scale": 1}))
+    assert cheap.base(main_base.name).encoder_kwargs == {**main_base.encoder_kwargs, "lift_scale": 1}
+    assert config.base(main_base.name).encoder_kwargs == main_base.encoder_kwargs  # the main config untouched
     with pytest.raises(ConfigError, match="variant 'bad'"):
         config.variant(VariantSpec(name="bad", table="table7", model={"no_such_field": 1}))
     with pytest.raises(ConfigError, match="whole number"):
@@ -177,3 +181,64 @@ def test_distance_bands_take_columns_ahead_and_behind() -> None:
     assert [int(bands[b].sum()) for b in ("0-30", "30-50", "50-80")] == [400, 266, 14]  # both sides of the car
     assert bands["0-30"][:340].sum() == bands["0-30"][340:].sum()  # as many behind as ahead
     assert _bands(model, []) == {}
+
+
+def test_a_variant_shares_the_main_stage1_only_when_its_base_is_the_same(tmp_path, monkeypatch) -> None:
+    from training import pipeline as pl
+    from training.config import VariantSpec, load_config
+
+    config = load_config(REPO / "configs" / "paper.toml", out_dir=str(tmp_path / "out"))
+    main = pl.Pipeline(config, progress=False)
+    trained: list[str] = []
+    monkeypatch.setattr(main, "train_stage1", lambda base: trained.append(f"main {base.encoder_kwargs}"))
+    monkeypatch.setattr(pl, "train_stage1", lambda cfg, base, progress: trained.append(f"own {base.encoder_kwargs}"))
+    monkeypatch.setattr(pl, "ensure_data", lambda data, log=None: data.path)
+    base = config.paper.ablation_base
+    for v in (
+        VariantSpec(name="same", table="change", stage2={"stale_prior": 0.1}),
+        VariantSpec(name="cheap", table="table3", encoder_kwargs={"lift_scale": 1}),
+    ):
+        variant = pl.Pipeline(config.variant(v), progress=False, main=main)
+        variant.train_stage1(variant.config.base(base))
+    kwargs = config.base(base).encoder_kwargs
+    assert trained == [f"main {kwargs}", f"own { ({**kwargs, 'lift_scale': 1}) }"]
+    assert (tmp_path / "out" / "variants" / "same" / "runs" / f"{base}-stage1").is_symlink()
+    assert not (tmp_path / "out" / "variants" / "cheap" / "runs" / f"{base}-stage1").exists()
+
+
+def test_table3_targets_compare_the_rows_of_one_network() -> None:
+    from training.report import _table3
+
+    def row(range_m, lift, decoder, gain, near=40.0, far_prior=None):
+        exact = {
+            "methods": {"baseline": {"miou": 40.0}, "nmp": {"miou": 40.0 + gain}},
+            "gain": {"miou": gain},
+            "by_band": {"0-30": {"baseline": {"miou": near}, "nmp": {"miou": near + gain}}},
+            "by_band_prior": {} if far_prior is None else {"50-80": {"nmp": {"miou": far_prior}}},
+        }
+        return {"range_m": range_m, "network": {"lift_scale": lift, "decoder_channels": decoder}, "exact": exact}
+
+    record = {
+        "command": "nmp-train paper",
+        "commit": "c",
+        "config": "paper",
+        "config_digest": "d",
+        "code_digest": "e",
+        "digest": "f",
+        "threads": 2,
+        "seconds": 60.0,
+        "seeds": [0],
+        "timings": {},
+        "results": {
+            "main": row([60.0, 30.0], 2, 16, 20.0),  # the full network: a reference, not in the targets
+            "range-60x30": row([60.0, 30.0], 1, 8, 15.0),
+            "range-102x51": row([102.0, 51.0], 1, 8, 17.0),
+            "range-162x102": row([162.0, 102.0], 1, 8, 19.0, near=41.0, far_prior=42.0),
+        },
+    }
+    markdown, targets = _table3(record)
+    assert "| main | 60 × 30 | lift ×2, decoder 16 |" in markdown
+    assert targets[0] == "- the gain grows with the range: +15.00 → +17.00 → +19.00 mIoU: **met**."
+    assert "range-162x102" in targets[1] and "42.00" in targets[1] and "41.00" in targets[1] and "**met**" in targets[1]
+    record["results"]["range-60x30"]["exact"]["gain"]["miou"] = 18.0
+    assert "**missed**" in _table3(record)[1][0]
