@@ -201,7 +201,8 @@ def test_a_variant_shares_the_main_stage1_only_when_its_base_is_the_same(tmp_pat
         variant = pl.Pipeline(config.variant(v), progress=False, main=main)
         variant.train_stage1(variant.config.base(base))
     kwargs = config.base(base).encoder_kwargs
-    assert trained == [f"main {kwargs}", f"own { ({**kwargs, 'lift_scale': 1}) }"]
+    cheap = {**kwargs, "lift_scale": 1}
+    assert trained == [f"main {kwargs}", f"own {cheap}"]
     assert (tmp_path / "out" / "variants" / "same" / "runs" / f"{base}-stage1").is_symlink()
     assert not (tmp_path / "out" / "variants" / "cheap" / "runs" / f"{base}-stage1").exists()
 
