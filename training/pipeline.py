@@ -21,7 +21,8 @@
            changed cells by traversals since the change (beyond the paper; training/evaluate_change.py)
 =========  ===============================================================================================
 
-Every step skips finished work: a complete dataset, a finished run (``training.state.Run``), an
+Every step skips finished work: a complete dataset rendered by the current renderer, a finished run
+trained by the current training code (``training.state.Run``, ``training/sources.py``), an
 evaluation step whose inputs are unchanged (``results/paper/steps/*.json``, keyed by the runs'
 settings, the data spec, the levels and the code digest), and a table whose ``results.json``
 records the digest of the current config and code.  Steps and tables are small files meant to be
@@ -31,7 +32,6 @@ covers, so an interrupted run continues where it stopped.
 
 from __future__ import annotations
 
-import ast
 import hashlib
 import json
 import os
@@ -54,6 +54,7 @@ from training.evaluate_storage import measure_storage
 from training.evaluate_vectors import evaluate_vectors
 from training.features import FeatureCache
 from training.report import paper_summary, write_model_card, write_table
+from training.sources import CODE, ROOT, code_digest, dataset_digest
 from training.stage1 import stage1_settings, train_stage1
 from training.stage2 import feature_folder, stage2_name, stage2_settings, train_stage2
 from training.state import run_logger
@@ -63,53 +64,6 @@ __all__ = ["TABLES", "code_digest", "config_digest", "ensure_data", "run_tables"
 # In the order `make paper` makes them: what the runs of Table 1 already give first, the variants' own training last
 # (Table 3's 162 × 102 m BEV the longest), so that an interrupted run has the cheap tables committed.
 TABLES = ("table1", "table4", "table6", "table2", "change", "table8", "table7", "table3")
-
-# The sources a table's numbers depend on: these packages, less reporting, the CLIs and this orchestration (what
-# it passes to the steps — seeds, levels, settings — is in every step's key), plus the modules of the shared
-# contract that they import: geometry, the scene format, and the wire format (Table 7 measures the bytes of tiles and
-# deltas). The REST module is not imported, so service work does not invalidate the committed results.
-_CODE = ("model", "sim", "evaluation", "training")
-_NOT_CODE = {"training/report.py", "training/cli.py", "training/eval_cli.py", "training/pipeline.py"}
-ROOT = Path(__file__).resolve().parent.parent
-
-
-def _imported_contract(paths: list[Path], root: Path) -> set[Path]:
-    """The ``contract`` modules that ``paths`` import (directly; the contract's own imports are followed too)."""
-    found: set[Path] = set()
-    todo = list(paths)
-    while todo:
-        tree = ast.parse(todo.pop().read_text())
-        for node in ast.walk(tree):
-            names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
-            if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-                names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]  # a name may be a module
-            for name in names:
-                if name == "contract" or name.startswith("contract."):
-                    module = root / (name.replace(".", "/") + ".py")
-                    module = module if module.exists() else root / name.replace(".", "/") / "__init__.py"
-                    if module.exists() and module not in found:
-                        found.add(module)
-                        todo.append(module)
-    return found | {root / "contract" / "__init__.py"}
-
-
-def digested_sources(root: Path = ROOT) -> list[Path]:
-    """The Python files whose contents :func:`code_digest` covers, sorted."""
-    paths = [
-        path
-        for pkg in _CODE
-        for path in (root / pkg).rglob("*.py")
-        if path.relative_to(root).as_posix() not in _NOT_CODE
-    ]
-    return sorted(set(paths) | _imported_contract(paths, root))
-
-
-def code_digest(root: Path = ROOT) -> str:
-    """SHA-256 over the Python sources that produce the numbers (paths and contents, sorted)."""
-    h = hashlib.sha256()
-    for path in digested_sources(root):
-        h.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
-    return h.hexdigest()[:16]
 
 
 def config_digest(config: ExperimentConfig) -> str:
@@ -125,7 +79,7 @@ def git_commit() -> str:
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True)
         dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--", *_CODE], cwd=ROOT, capture_output=True, text=True, check=True
+            ["git", "status", "--porcelain", "--", *CODE], cwd=ROOT, capture_output=True, text=True, check=True
         )
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
@@ -133,9 +87,19 @@ def git_commit() -> str:
 
 
 def ensure_data(data: DataSpec, *, log=None) -> Path:
-    """The dataset folder, rendered with ``nmp-sim dataset`` first if it is missing or incomplete."""
+    """The dataset folder, rendered with ``nmp-sim dataset`` first if it is missing or incomplete.
+
+    A generated dataset is stamped with its spec and the renderer's code (``made_by.json``); when either
+    differs it is rendered again, so no run trains on what older code drew.
+    """
+    stamp = data.path / "made_by.json"
     if (data.path / "manifest.json").is_file():
-        return data.path
+        if data.generate is None:
+            return data.path
+        if stamp.is_file() and json.loads(stamp.read_text()) == _made_by(data):
+            return data.path
+        if log is not None:
+            log.info("dataset %s was rendered by another spec or renderer: rendering it again", data.path)
     if data.generate is None:
         raise FileNotFoundError(f"dataset {data.path} is missing and the config has no [generate] section for it")
     from sim.cli import load_world
@@ -144,11 +108,17 @@ def ensure_data(data: DataSpec, *, log=None) -> Path:
     if log is not None:
         log.info("generating dataset %s: world %s, %s", data.path, data.generate.world, data.generate.dataset)
     if data.path.exists():
-        shutil.rmtree(data.path)  # an interrupted render: start it again
+        shutil.rmtree(data.path)  # an interrupted or stale render: start it again
     write_dataset(
         load_world(data.generate.world), data.path, data.generate.dataset, progress=False, workers=data.generate.workers
     )
+    stamp.write_text(json.dumps(_made_by(data), indent=1, sort_keys=True))
     return data.path
+
+
+def _made_by(data: DataSpec) -> dict[str, Any]:
+    assert data.generate is not None
+    return {"generate": data.generate.model_dump(mode="json", exclude={"workers"}), "code": dataset_digest()}
 
 
 def _share(link: Path, target: Path) -> None:

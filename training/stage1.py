@@ -14,6 +14,7 @@ from model import CheckpointMeta, MapLoss, NMPModel, load_checkpoint, save_check
 from training.config import BaseModelSpec, ExperimentConfig, LossSpec
 from training.data import FrameRef, SimDataset, batches, collate, load_frame
 from training.progress import bar
+from training.sources import dataset_digest, training_digest
 from training.state import Run, epoch_rng, seed_everything, warmup_cosine
 
 __all__ = ["FUSION_FIELDS", "class_weights", "make_loss", "train_stage1"]
@@ -49,6 +50,10 @@ def stage1_settings(config: ExperimentConfig, base: BaseModelSpec) -> dict:
     return {
         "seed": config.seed,
         "data": str(config.data.path),
+        # The code: a model or training change retrains (``Run`` sets the old weights aside), and a renderer change
+        # renders a generated dataset again, so a run trained on the old one is stale too.
+        "code": training_digest(),
+        "data_code": dataset_digest() if config.data.generate is not None else None,
         # The base model alone: fusion fields and new fields at their defaults do not make a stage-1 run stale,
         # so every fusion ablation and stage-2 seed shares one stage 1.
         "model": config.model.nmp_config(base, "baseline").model_dump(

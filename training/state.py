@@ -13,6 +13,7 @@ import logging
 import math
 import os
 import random
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -84,6 +85,10 @@ def run_logger(name: str, log_file: Path) -> logging.Logger:
     return logger
 
 
+# Settings that say which code trained a run (training/stage1.py `stage1_settings`): a change retrains.
+CODE_KEYS = {"code", "data_code"}
+
+
 class StaleRunError(RuntimeError):
     """A run folder holds a run of different settings than the config asks for."""
 
@@ -105,17 +110,32 @@ class Run:
             self._check_settings(settings)
 
     def _check_settings(self, settings: dict[str, Any]) -> None:
-        """Refuse to resume (or reuse) a run made with other settings: that would mix two experiments."""
+        """Refuse to resume (or reuse) a run made with other settings: that would mix two experiments.
+
+        A run whose settings differ only in the code digests (:data:`CODE_KEYS`) was trained by older code: its
+        weights move to ``superseded/`` (the previous ones there are replaced) and the run starts again.
+        """
         path = self.folder / "settings.json"
         text = json.dumps(settings, indent=1, sort_keys=True, default=str)
         if path.is_file() and path.read_text() != text:
             old = json.loads(path.read_text())
             changed = sorted(k for k in set(old) | set(settings) if old.get(k) != json.loads(text).get(k))
-            raise StaleRunError(
-                f"{self.folder} was made with other settings (changed: {', '.join(changed)}); "
-                "delete that folder or choose another out_dir"
-            )
+            if not set(changed) <= CODE_KEYS:
+                raise StaleRunError(
+                    f"{self.folder} was made with other settings (changed: {', '.join(changed)}); "
+                    "delete that folder or choose another out_dir"
+                )
+            self._supersede(changed)
         path.write_text(text)
+
+    def _supersede(self, changed: list[str]) -> None:
+        aside = self.folder / "superseded"
+        shutil.rmtree(aside, ignore_errors=True)
+        aside.mkdir()
+        for name in ("state.pt", "model.pt", "settings.json"):  # the log goes on: it tells the story
+            if (self.folder / name).exists():
+                os.replace(self.folder / name, aside / name)
+        self.log.warning("the code changed (%s): retraining; the old run is in %s", ", ".join(changed), aside)
 
     @property
     def done(self) -> bool:

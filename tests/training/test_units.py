@@ -92,7 +92,7 @@ def test_config_errors_name_the_key(tmp_path: Path) -> None:
 
 
 def test_code_digest_follows_the_contract_modules_the_numbers_import(tmp_path: Path) -> None:
-    from training.pipeline import code_digest, digested_sources
+    from training.sources import code_digest, digested_sources
 
     def write(rel: str, text: str) -> None:
         (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
@@ -114,7 +114,7 @@ def test_code_digest_follows_the_contract_modules_the_numbers_import(tmp_path: P
 
 
 def test_the_repository_digest_covers_geometry_but_not_the_rest_contract() -> None:
-    from training.pipeline import digested_sources
+    from training.sources import digested_sources
 
     listed = {p.relative_to(REPO).as_posix() for p in digested_sources(REPO)}
     assert {"contract/geometry.py", "contract/scene.py", "model/nmp.py", "training/evaluate.py"} <= listed

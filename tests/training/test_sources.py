@@ -1,0 +1,97 @@
+"""Which sources stamp a run and a dataset: a model change retrains, an evaluation change does not."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from training import pipeline as pl
+from training.config import DataSpec, GenerateSpec
+from training.sources import dataset_digest, imported_sources, training_digest, training_sources
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _write(root: Path, rel: str, text: str) -> None:
+    (root / rel).parent.mkdir(parents=True, exist_ok=True)
+    (root / rel).write_text(text)
+
+
+@pytest.fixture()
+def tree(tmp_path: Path) -> Path:
+    _write(tmp_path, "contract/__init__.py", "")
+    _write(tmp_path, "contract/geometry.py", "X = 1\n")
+    _write(tmp_path, "model/__init__.py", "from model.nmp import Net\n")
+    _write(tmp_path, "model/nmp.py", "import model.layers\nfrom contract.geometry import X\nclass Net: ...\n")
+    _write(tmp_path, "model/layers.py", "K = 3\n")
+    _write(tmp_path, "training/__init__.py", "")
+    _write(tmp_path, "training/config.py", "EPOCHS = 1\n")
+    _write(tmp_path, "training/stage1.py", "from model import Net\nfrom training.config import EPOCHS\nimport numpy\n")
+    _write(tmp_path, "training/stage2.py", "from training.stage1 import Net\n")
+    _write(tmp_path, "training/evaluate.py", "from model import Net\n")
+    return tmp_path
+
+
+def test_imports_are_followed_through_packages_and_submodules(tree: Path) -> None:
+    found = {p.relative_to(tree).as_posix() for p in imported_sources([tree / "training/stage2.py"], tree)}
+    assert found == {
+        "training/stage2.py",
+        "training/stage1.py",
+        "training/__init__.py",
+        "training/config.py",
+        "model/__init__.py",
+        "model/nmp.py",
+        "model/layers.py",  # `import model.layers` inside model/nmp.py
+        "contract/__init__.py",
+        "contract/geometry.py",
+    }
+
+
+def test_training_digest_follows_the_model_but_not_evaluation_or_config(tree: Path) -> None:
+    listed = {p.relative_to(tree).as_posix() for p in training_sources(tree)}
+    assert "model/layers.py" in listed and "training/config.py" not in listed and "training/evaluate.py" not in listed
+    before = training_digest.__wrapped__(tree)
+    _write(tree, "training/evaluate.py", "from model import Net\nMETRIC = 'iou'\n")
+    _write(tree, "training/config.py", "EPOCHS = 1\nNEW_FIELD = None\n")  # its values are in the settings
+    assert training_digest.__wrapped__(tree) == before
+    _write(tree, "model/layers.py", "K = 5\n")
+    assert training_digest.__wrapped__(tree) != before
+
+
+def test_the_repository_training_digest_covers_the_model_and_the_renderer() -> None:
+    listed = {p.relative_to(REPO).as_posix() for p in training_sources(REPO)}
+    assert {"model/nmp.py", "model/fusion/convgru.py", "training/stage2.py", "training/data.py"} <= listed
+    assert not listed & {"training/evaluate.py", "training/report.py", "training/pipeline.py", "evaluation/metrics.py"}
+
+
+def test_a_dataset_is_rendered_again_when_its_spec_or_renderer_changes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import sim.cli
+    import sim.dataset
+
+    renders: list[Path] = []
+
+    def fake_render(world, out: Path, config, **kwargs) -> None:
+        out.mkdir(parents=True)
+        (out / "manifest.json").write_text("{}")
+        renders.append(out)
+
+    monkeypatch.setattr(sim.cli, "load_world", lambda name: name)
+    monkeypatch.setattr(sim.dataset, "write_dataset", fake_render)
+    data = DataSpec(path=tmp_path / "city", generate=GenerateSpec(world="procedural:0"))
+    pl.ensure_data(data)
+    pl.ensure_data(data)
+    assert len(renders) == 1  # current: kept
+    pl.ensure_data(data.model_copy(update={"generate": GenerateSpec(world="procedural:0", workers=1)}))
+    assert len(renders) == 1  # how many processes render it does not change what is drawn
+    pl.ensure_data(data.model_copy(update={"generate": GenerateSpec(world="procedural:1")}))
+    assert len(renders) == 2
+    monkeypatch.setattr(pl, "dataset_digest", lambda: "other renderer")
+    pl.ensure_data(data.model_copy(update={"generate": GenerateSpec(world="procedural:1")}))
+    assert len(renders) == 3
+    (tmp_path / "given").mkdir()
+    (tmp_path / "given" / "manifest.json").write_text("{}")
+    assert pl.ensure_data(DataSpec(path=tmp_path / "given")) == tmp_path / "given"  # not ours to render: kept
+    assert len(renders) == 3 and dataset_digest() == dataset_digest()

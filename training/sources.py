@@ -1,0 +1,117 @@
+"""Which sources made a number, a trained run or a dataset: digests that say when to redo it.
+
+Three digests, each over the Python files that can change what it stamps (paths and contents, sorted):
+
+* :func:`code_digest` — every evaluation step and table: the packages that produce the numbers, less reporting,
+  the CLIs and the orchestration, plus the ``contract`` modules they import.
+* :func:`training_digest` — a trained run: what ``training.stage1`` and ``training.stage2`` import, followed
+  through the project's packages.  An evaluation or report change leaves the runs current; a model change does not.
+* :func:`dataset_digest` — a rendered dataset: what ``sim.dataset`` and the world loaders import.
+"""
+
+from __future__ import annotations
+
+import ast
+import hashlib
+from collections.abc import Iterable
+from functools import lru_cache
+from pathlib import Path
+
+__all__ = ["ROOT", "code_digest", "dataset_digest", "digested_sources", "imported_sources", "training_digest"]
+
+ROOT = Path(__file__).resolve().parent.parent
+PACKAGES = ("contract", "model", "sim", "evaluation", "training")
+
+# The sources a table's numbers depend on: these packages, less reporting, the CLIs and this orchestration (what
+# it passes to the steps — seeds, levels, settings — is in every step's key), plus the modules of the shared
+# contract that they import: geometry, the scene format, and the wire format (Table 7 measures the bytes of tiles and
+# deltas). The REST module is not imported, so service work does not invalidate the committed results.
+CODE = ("model", "sim", "evaluation", "training")
+_NOT_CODE = {
+    "training/report.py",
+    "training/cli.py",
+    "training/eval_cli.py",
+    "training/pipeline.py",
+    "training/sources.py",
+}
+
+# What a run is trained by.  The config module's values are in each run's settings themselves, so a new field with a
+# default does not retrain anything.
+_TRAINING = ("training/stage1.py", "training/stage2.py")
+_NOT_TRAINING = {"training/config.py"}
+_DATASET = ("sim/dataset.py", "sim/cli.py")
+
+
+def _module(name: str, root: Path) -> Path | None:
+    path = root / (name.replace(".", "/") + ".py")
+    if path.is_file():
+        return path
+    package = root / name.replace(".", "/") / "__init__.py"
+    return package if package.is_file() else None
+
+
+def imported_sources(start: Iterable[Path], root: Path = ROOT, packages: Iterable[str] = PACKAGES) -> set[Path]:
+    """``start`` and the modules of ``packages`` they import, followed transitively (absolute imports only)."""
+    packages = tuple(packages)
+    found = set(start)
+    todo = list(found)
+    while todo:
+        tree = ast.parse(todo.pop().read_text())
+        for node in ast.walk(tree):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]  # a name may be a module
+            for name in names:
+                if name.split(".")[0] not in packages:
+                    continue
+                parts = name.split(".")
+                # `import a.b.c` runs a/__init__.py and a/b/__init__.py too
+                for depth in range(1, len(parts) + 1):
+                    module = _module(".".join(parts[:depth]), root)
+                    if module is not None and module not in found:
+                        found.add(module)
+                        todo.append(module)
+    return found
+
+
+def _digest(paths: Iterable[Path], root: Path) -> str:
+    h = hashlib.sha256()
+    for path in sorted(set(paths)):
+        h.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
+    return h.hexdigest()[:16]
+
+
+def digested_sources(root: Path = ROOT) -> list[Path]:
+    """The Python files whose contents :func:`code_digest` covers, sorted."""
+    paths = [
+        path
+        for pkg in CODE
+        for path in (root / pkg).rglob("*.py")
+        if path.relative_to(root).as_posix() not in _NOT_CODE
+    ]
+    contract = imported_sources(paths, root, packages=("contract",)) - set(paths)
+    return sorted(set(paths) | contract | {root / "contract" / "__init__.py"})
+
+
+def code_digest(root: Path = ROOT) -> str:
+    """SHA-256 over the Python sources that produce the numbers (paths and contents, sorted)."""
+    return _digest(digested_sources(root), root)
+
+
+def training_sources(root: Path = ROOT) -> list[Path]:
+    """The Python files a trained run depends on, sorted (see :func:`training_digest`)."""
+    start = [root / p for p in _TRAINING if (root / p).is_file()]
+    return sorted(p for p in imported_sources(start, root) if p.relative_to(root).as_posix() not in _NOT_TRAINING)
+
+
+@lru_cache  # the sources do not change under a running process; every settings dict asks
+def training_digest(root: Path = ROOT) -> str:
+    """A digest of the code that trains: part of every run's settings, so a model change retrains."""
+    return _digest(training_sources(root), root)
+
+
+@lru_cache
+def dataset_digest(root: Path = ROOT) -> str:
+    """A digest of the code that renders a dataset: stamped beside it, so a renderer change renders it again."""
+    start = [root / p for p in _DATASET if (root / p).is_file()]
+    return _digest(imported_sources(start, root), root)
