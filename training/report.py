@@ -405,7 +405,10 @@ def _table3(record: dict[str, Any]) -> tuple[str, list[str]]:
     ]
     for name, r in rows:
         m, by = r["exact"]["methods"], r["exact"].get("by_band", {})
-        cells = [f"{_fmt(by[b]['baseline']['miou'])} / {_fmt(by[b]['nmp']['miou'])}" if b in by else "–" for b in bands]
+        cells = [
+            f"{_fmt(by[b]['baseline']['miou'])} / {_fmt(by[b]['nmp']['miou'])}{_band_short(b, r)}" if b in by else "–"
+            for b in bands
+        ]
         gain = (r["exact"].get("gain") or {}).get("miou")
         lines += [
             f"| {name} | {r['range_m'][0]:g} × {r['range_m'][1]:g} | {_network(r)} | {_fmt(m['baseline']['miou'])} "
@@ -418,25 +421,46 @@ def _table3(record: dict[str, Any]) -> tuple[str, list[str]]:
     ):
         rows = [(n, r) for n, r in rows if n != "main"]
     targets = []
+    so_far = "" if record.get("complete", True) else " so far (a partial table: the rows still to run are above)"
     gains = [(r["exact"].get("gain") or {}).get("miou") for _, r in rows]
     if len(gains) > 1 and None not in gains:
         grows = all(b > a for a, b in zip(gains, gains[1:]))
-        seq = " → ".join(f"{g:+.2f}" for g in gains)
-        targets.append(f"- the gain grows with the range: {seq} mIoU: **{'met' if grows else 'missed'}**.")
-    far_name, far = rows[-1]
-    far_bands = far["exact"].get("by_band_prior", {})
-    near = far["exact"].get("by_band", {})
-    if far_bands and near:
-        last, first = list(far_bands)[-1], list(near)[0]
-        got, want = far_bands[last]["nmp"]["miou"], near[first]["baseline"]["miou"]
+        seq = " → ".join(f"{g:+.2f} ({_range(r)})" for g, (_, r) in zip(gains, rows))
+        targets.append(f"- the gain grows with the range: {seq} mIoU: **{'met' if grows else 'missed'}**{so_far}.")
+    # The far-band target needs a row that reaches all of its farthest band: a 102 m BEV ends 1 m into 50-80 m.
+    last = bands[-1] if len(bands) > 1 else None
+    whole = [
+        (n, r) for n, r in rows if last and not _band_short(last, r) and last in r["exact"].get("by_band_prior", {})
+    ]
+    if whole:
+        far_name, far = whole[-1]
+        near = far["exact"].get("by_band", {})
+        first = list(near)[0]
+        got, want = far["exact"]["by_band_prior"][last]["nmp"]["miou"], near[first]["baseline"]["miou"]
         met = "met" if got >= want else "missed"
         targets.append(
             f"- {far_name}: +NMP in the {last} m band with ≥ 5 earlier traversals {got:.2f} against the matched "
             f"baseline's {first} m band {want:.2f} (target ≥): **{met}**."
         )
+    elif last:
+        reach = rows[-1][1]["range_m"][0] / 2
+        targets.append(
+            f"- +NMP in the {last} m band against the matched baseline's nearest band: **not measured** — no row "
+            f"reaches the whole band (the farthest, {_range(rows[-1][1])}, ends {reach:g} m out)."
+        )
     lines += ["", "## Targets (issue 13)", "", *(targets or ["- one range only: nothing to compare."]), ""]
     lines += [_timings(record)]
     return "\n".join(lines), targets or ["one range only"]
+
+
+def _range(r: dict[str, Any]) -> str:
+    return f"{r['range_m'][0]:g} × {r['range_m'][1]:g} m"
+
+
+def _band_short(band: str, r: dict[str, Any]) -> str:
+    """``" (to 51 m)"`` when the row's BEV ends inside ``band`` ("50-80"), else ``""``."""
+    reach = r["range_m"][0] / 2
+    return f" (to {reach:g} m)" if reach < float(band.split("-")[1]) else ""
 
 
 def _plot_table3(record: dict[str, Any], folder: Path) -> list[Path]:
@@ -448,6 +472,15 @@ def _plot_table3(record: dict[str, Any], folder: Path) -> list[Path]:
         label = f"{r['range_m'][0]:g}×{r['range_m'][1]:g} ({_network(r)})"
         ax.plot(names, [by[b]["baseline"]["miou"] for b in names], "--", marker="o", label=f"{label} baseline")
         ax.plot(names, [by[b]["nmp"]["miou"] for b in names], "-", marker="o", label=f"{label} +NMP")
+        for b in names:
+            if _band_short(b, r):  # a band the BEV only reaches into
+                ax.annotate(
+                    _band_short(b, r).strip(" ()"),
+                    (b, by[b]["nmp"]["miou"]),
+                    fontsize=6,
+                    xytext=(4, 4),
+                    textcoords="offset points",
+                )
     ax.set_xlabel("distance band ahead / behind (m)")
     ax.set_ylabel("mIoU")
     ax.set_title("Table 3: BEV range")

@@ -211,11 +211,14 @@ def test_table3_targets_compare_the_rows_of_one_network() -> None:
     from training.report import _table3
 
     def row(range_m, lift, decoder, gain, near=40.0, far_prior=None):
+        reach = [b for b, start in (("0-30", 0), ("30-50", 30), ("50-80", 50)) if range_m[0] / 2 > start]
+        band = {"baseline": {"miou": 10.0}, "nmp": {"miou": 30.0}}
         exact = {
             "methods": {"baseline": {"miou": 40.0}, "nmp": {"miou": 40.0 + gain}},
             "gain": {"miou": gain},
-            "by_band": {"0-30": {"baseline": {"miou": near}, "nmp": {"miou": near + gain}}},
-            "by_band_prior": {} if far_prior is None else {"50-80": {"nmp": {"miou": far_prior}}},
+            "by_band": {"0-30": {"baseline": {"miou": near}, "nmp": {"miou": near + gain}}}
+            | {b: band for b in reach[1:]},
+            "by_band_prior": {b: {"nmp": {"miou": far_prior or 45.0}} for b in reach},
         }
         return {"range_m": range_m, "network": {"lift_scale": lift, "decoder_channels": decoder}, "exact": exact}
 
@@ -239,7 +242,17 @@ def test_table3_targets_compare_the_rows_of_one_network() -> None:
     }
     markdown, targets = _table3(record)
     assert "| main | 60 × 30 | lift ×2, decoder 16 |" in markdown
-    assert targets[0] == "- the gain grows with the range: +15.00 → +17.00 → +19.00 mIoU: **met**."
+    assert targets[0] == (
+        "- the gain grows with the range: +15.00 (60 × 30 m) → +17.00 (102 × 51 m) → +19.00 (162 × 102 m) "
+        "mIoU: **met**."
+    )
     assert "range-162x102" in targets[1] and "42.00" in targets[1] and "41.00" in targets[1] and "**met**" in targets[1]
+    assert "| 10.00 / 30.00 (to 51 m) |" in markdown  # a 102 m BEV reaches 1 m into the 50-80 m band
     record["results"]["range-60x30"]["exact"]["gain"]["miou"] = 18.0
     assert "**missed**" in _table3(record)[1][0]
+    # Without the 162 x 102 m row no row reaches the whole far band: the target is not measured (102 m: 45 > 41)
+    del record["results"]["range-162x102"]
+    record.update(complete=False, missing_steps=["paper-range-162x102: geometric-nmp-s0-city0-range-162x102"])
+    targets = _table3(record)[1]
+    assert "**not measured**" in targets[1] and "ends 51 m out" in targets[1]
+    assert targets[0].endswith("so far (a partial table: the rows still to run are above).")
