@@ -70,6 +70,11 @@ class NMPConfig(BaseModel):
         description="replace empty prior cells (all channels 0: never mapped, or no map) by a learned 'no prior' "
         "vector before the fusion, so a car without a map is in distribution (default off: older checkpoints)",
     )
+    prior_gate: bool = Field(
+        False,
+        description="a learned per-cell trust in the prior from the disagreement of camera and map, so a road "
+        "change can set the old map aside (beyond the paper; model.fusion.prior_gate)",
+    )
     decoder_channels: int = Field(16, ge=1, description="decoder width at the GT resolution")
     gt_scale: int = Field(2, ge=1, description="GT cells per BEV cell along each axis (decoder upsampling)")
 
@@ -157,6 +162,7 @@ class NMPModel(nn.Module):
             c2p_window=cfg.c2p_window,
             gru_separable=cfg.gru_separable,
             empty_state=cfg.empty_state,
+            prior_gate=cfg.prior_gate,
         )
         self.decoder = MapDecoder(
             in_channels=cfg.channels,

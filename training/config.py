@@ -93,6 +93,7 @@ class ModelSpec(_Strict):
     gt_scale: int = Field(2, ge=1, description="GT cells per BEV cell along each axis (the GT raster is 0.15 m)")
     nmp_preset: str = Field("nmp", description="fusion ablation of the stage-2 model (model.PRESETS)")
     empty_state: bool = Field(False, description="a learned 'no prior' vector for empty prior cells (NMPConfig)")
+    prior_gate: bool = Field(False, description="a learned per-cell trust in the prior (NMPConfig, the change table)")
 
     @model_validator(mode="after")
     def _whole_cells(self) -> ModelSpec:
@@ -119,6 +120,7 @@ class ModelSpec(_Strict):
             bev=BevSpec(self.bev_x_range, self.bev_y_range, self.resolution_m),
             gt_scale=self.gt_scale,
             empty_state=self.empty_state,
+            prior_gate=self.prior_gate,
         )
 
 

@@ -20,7 +20,18 @@ from training.state import Run, epoch_rng, seed_everything, warmup_cosine
 __all__ = ["FUSION_FIELDS", "class_weights", "make_loss", "train_stage1"]
 
 FUSION_FIELDS = frozenset(
-    {"use_pe", "use_c2p", "fusion", "ma_alpha", "c2p_dim", "c2p_heads", "c2p_window", "gru_separable", "empty_state"}
+    {
+        "use_pe",
+        "use_c2p",
+        "fusion",
+        "ma_alpha",
+        "c2p_dim",
+        "c2p_heads",
+        "c2p_window",
+        "gru_separable",
+        "empty_state",
+        "prior_gate",
+    }
 )
 """Fields of :class:`model.NMPConfig` that only the fusion (stage 2) reads."""
 

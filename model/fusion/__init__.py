@@ -5,6 +5,7 @@ from model.fusion.convgru import ConvGRU, ConvGRUOutput
 from model.fusion.moving_average import MovingAverageFusion
 from model.fusion.positional import PositionalEmbedding
 from model.fusion.prior_fusion import PRIOR_LIMIT, FusionMode, FusionOutput, PriorFusion
+from model.fusion.prior_gate import PriorGate
 
 __all__ = [
     "PRIOR_LIMIT",
@@ -16,4 +17,5 @@ __all__ = [
     "MovingAverageFusion",
     "PositionalEmbedding",
     "PriorFusion",
+    "PriorGate",
 ]

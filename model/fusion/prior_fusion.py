@@ -9,6 +9,10 @@
              "moving_average"  p_t = α·o' + (1 − α)·p_{t-1}
              "none"            p_t = o'                     (replace, as the tile write-back does)
 
+``prior_gate``: a learned per-cell trust ``t`` in ``p_{t-1}`` from ``o``, ``p_{t-1}`` and their
+disagreement (:class:`PriorGate`): ``p_{t-1} ← t·p_{t-1} + (1 − t)·e``, before C2P and the update.
+So a cell the road contradicts can be set aside, as after a road change (beyond the paper).
+
 ``empty_state``: cells of ``p_{t-1}`` that hold nothing (all ``C`` channels exactly 0: never mapped,
 or no map at all during an outage) are replaced by one learned vector ``e`` before C2P and the
 update.  A zero prior is otherwise ambiguous (a GRU state of 0 is also "features near 0") and, after
@@ -31,6 +35,7 @@ from model.fusion.c2p import C2PAttention
 from model.fusion.convgru import ConvGRU
 from model.fusion.moving_average import MovingAverageFusion
 from model.fusion.positional import PositionalEmbedding
+from model.fusion.prior_gate import PriorGate
 
 __all__ = ["PRIOR_LIMIT", "FusionMode", "FusionOutput", "PriorFusion"]
 
@@ -47,6 +52,8 @@ class FusionOutput(NamedTuple):
     """``B×C×H×W`` refined current features ``o'`` (``= o`` without C2P)."""
     update_gate: Tensor | None
     """``B×C×H×W`` GRU update gate ``z_t`` (``None`` unless the update is ``"gru"``)."""
+    trust: Tensor | None = None
+    """``B×1×H×W`` the prior gate's trust ``t`` in each prior cell (``None`` without ``prior_gate``)."""
 
 
 class PriorFusion(nn.Module):
@@ -61,6 +68,7 @@ class PriorFusion(nn.Module):
         c2p_dim, c2p_heads, c2p_window: see :class:`C2PAttention`.
         gru_separable: depthwise-separable ConvGRU convolutions (see :class:`ConvGRU`).
         empty_state: a learned vector for empty prior cells (see module docstring).
+        prior_gate: a learned per-cell trust in the prior (see module docstring).
     """
 
     def __init__(
@@ -78,6 +86,7 @@ class PriorFusion(nn.Module):
         c2p_window: int = 10,
         gru_separable: bool = False,
         empty_state: bool = False,
+        prior_gate: bool = False,
     ) -> None:
         super().__init__()
         if update not in ("gru", "moving_average", "none"):
@@ -96,6 +105,9 @@ class PriorFusion(nn.Module):
         uses_prior = use_c2p or update != "none"
         # Small: the GRU keeps p in [-1, 1], and e should start near "nothing" and move only as it learns to.
         self.empty = nn.Parameter(torch.zeros(1, channels, 1, 1)) if empty_state and uses_prior else None
+        if prior_gate and not uses_prior:
+            raise ValueError("prior_gate needs use_c2p or an update that reads the prior")
+        self.gate = PriorGate(channels=channels) if prior_gate else None
 
     def forward(self, current: Tensor, prior: Tensor) -> FusionOutput:
         """``B×C×H×W`` current ``o`` and local prior ``p_{t-1}`` (zeros = empty) → :class:`FusionOutput`."""
@@ -106,6 +118,11 @@ class PriorFusion(nn.Module):
         if self.empty is not None:
             empty = (prior == 0).all(dim=1, keepdim=True)
             prior = torch.where(empty, self.empty.to(prior.dtype), prior)
+        trust = None
+        if self.gate is not None:
+            trust = self.gate(current, prior)
+            unmapped = torch.zeros_like(prior) if self.empty is None else self.empty.to(prior.dtype).expand_as(prior)
+            prior = trust * prior + (1 - trust) * unmapped
         # One layout for every part (channels-last: the convolutions' fast one, and a free B×H×W×C view for C2P).
         current, prior = (x.contiguous(memory_format=torch.channels_last) for x in (current, prior))
         pos_c = None if self.pe_current is None else self.pe_current()
@@ -120,4 +137,4 @@ class PriorFusion(nn.Module):
             prior_next = refined
         # Contiguous NCHW out, whatever layout the parts computed in: callers hand p_t to numpy and the tiles.
         prior_next = prior_next.clamp(-PRIOR_LIMIT, PRIOR_LIMIT).contiguous()
-        return FusionOutput(prior_next, refined, gate)
+        return FusionOutput(prior_next, refined, gate, trust)

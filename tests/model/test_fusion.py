@@ -3,7 +3,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from model.fusion import C2PAttention, ConvGRU, MovingAverageFusion, PositionalEmbedding, PriorFusion
+from model.fusion import C2PAttention, ConvGRU, MovingAverageFusion, PositionalEmbedding, PriorFusion, PriorGate
 
 
 def _assert_all_parameters_have_gradients(module: torch.nn.Module) -> None:
@@ -120,3 +120,43 @@ def test_separable_convgru_is_bounded_cheaper_and_trains() -> None:
     assert out.hidden.shape == h.shape and out.hidden.abs().max() <= 1.0
     (out.hidden.sum() + out.update_gate.sum()).backward()
     _assert_all_parameters_have_gradients(separable)
+
+
+def test_prior_gate_starts_trusting_and_sets_distrusted_cells_to_the_no_prior_state() -> None:
+    kwargs = {"channels": 4, "height": 10, "width": 10, "use_pe": False, "use_c2p": False, "update": "gru"}
+    gated = PriorFusion(**kwargs, empty_state=True, prior_gate=True)
+    plain = PriorFusion(**kwargs, empty_state=True)
+    with torch.no_grad():
+        gated.empty.normal_()  # a learned "no prior" state, shared by both
+    plain.load_state_dict({k: v for k, v in gated.state_dict().items() if not k.startswith("gate.")}, strict=True)
+    current, prior = torch.randn(2, 4, 10, 10), torch.randn(2, 4, 10, 10)
+    out = gated(current, prior)
+    assert out.trust.shape == (2, 1, 10, 10)
+    torch.testing.assert_close(out.trust, torch.full_like(out.trust, torch.sigmoid(torch.tensor(3.0)).item()))
+    assert plain(current, prior).trust is None
+    with torch.no_grad():
+        gated.gate.trust.bias.fill_(-1e4)  # trust nothing: every cell reads as "no prior here"
+        out = gated(current, prior)
+        torch.testing.assert_close(out.prior_next, plain(current, torch.zeros_like(prior)).prior_next)
+        gated.gate.trust.bias.fill_(1e4)  # trust everything: the paper's fusion
+        torch.testing.assert_close(gated(current, prior).prior_next, plain(current, prior).prior_next)
+
+
+def test_prior_gate_learns_to_distrust_a_prior_that_disagrees() -> None:
+    """Trained where the map disagrees with the road, the gate's trust falls there and stays where they agree."""
+    torch.manual_seed(0)
+    gate = PriorGate(channels=4)
+    optimiser = torch.optim.Adam(gate.parameters(), lr=1e-2)
+    for _ in range(200):
+        current = torch.randn(8, 4, 6, 6)
+        stale = torch.rand(8, 1, 6, 6) < 0.5
+        prior = torch.where(stale, torch.randn(8, 4, 6, 6), current)
+        loss = torch.nn.functional.binary_cross_entropy(gate(current, prior), (~stale).float())
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    current = torch.randn(1, 4, 6, 6)
+    assert gate(current, current).mean() > 0.8
+    assert gate(current, torch.randn(1, 4, 6, 6)).mean() < 0.4
+    with pytest.raises(ValueError, match="prior_gate"):
+        PriorFusion(channels=4, height=10, width=10, use_pe=False, use_c2p=False, update="none", prior_gate=True)

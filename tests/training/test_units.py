@@ -196,14 +196,16 @@ def test_a_variant_shares_the_main_stage1_only_when_its_base_is_the_same(tmp_pat
     base = config.paper.ablation_base
     for v in (
         VariantSpec(name="same", table="change", stage2={"stale_prior": 0.1}),
+        VariantSpec(name="gated", table="change", model={"prior_gate": True}),  # a fusion field: stage 2 only
         VariantSpec(name="cheap", table="table3", encoder_kwargs={"lift_scale": 1}),
     ):
         variant = pl.Pipeline(config.variant(v), progress=False, main=main)
         variant.train_stage1(variant.config.base(base))
     kwargs = config.base(base).encoder_kwargs
     cheap = {**kwargs, "lift_scale": 1}
-    assert trained == [f"main {kwargs}", f"own {cheap}"]
+    assert trained == [f"main {kwargs}", f"main {kwargs}", f"own {cheap}"]
     assert (tmp_path / "out" / "variants" / "same" / "runs" / f"{base}-stage1").is_symlink()
+    assert (tmp_path / "out" / "variants" / "gated" / "runs" / f"{base}-stage1").is_symlink()
     assert not (tmp_path / "out" / "variants" / "cheap" / "runs" / f"{base}-stage1").exists()
 
 
