@@ -105,9 +105,8 @@ class PriorFusion(nn.Module):
         uses_prior = use_c2p or update != "none"
         # Small: the GRU keeps p in [-1, 1], and e should start near "nothing" and move only as it learns to.
         self.empty = nn.Parameter(torch.zeros(1, channels, 1, 1)) if empty_state and uses_prior else None
-        if prior_gate and not uses_prior:
-            raise ValueError("prior_gate needs use_c2p or an update that reads the prior")
-        self.gate = PriorGate(channels=channels) if prior_gate else None
+        # Like e, the gate is off where nothing reads the prior (the matched baseline of a gated model).
+        self.gate = PriorGate(channels=channels) if prior_gate and uses_prior else None
 
     def forward(self, current: Tensor, prior: Tensor) -> FusionOutput:
         """``B×C×H×W`` current ``o`` and local prior ``p_{t-1}`` (zeros = empty) → :class:`FusionOutput`."""

@@ -158,5 +158,5 @@ def test_prior_gate_learns_to_distrust_a_prior_that_disagrees() -> None:
     current = torch.randn(1, 4, 6, 6)
     assert gate(current, current).mean() > 0.8
     assert gate(current, torch.randn(1, 4, 6, 6)).mean() < 0.4
-    with pytest.raises(ValueError, match="prior_gate"):
-        PriorFusion(channels=4, height=10, width=10, use_pe=False, use_c2p=False, update="none", prior_gate=True)
+    baseline = PriorFusion(channels=4, height=10, width=10, use_pe=False, use_c2p=False, update="none", prior_gate=True)
+    assert baseline.gate is None and not list(baseline.parameters())  # nothing reads the prior: no gate

@@ -258,3 +258,17 @@ def test_table3_targets_compare_the_rows_of_one_network() -> None:
     targets = _table3(record)[1]
     assert "**not measured**" in targets[1] and "ends 51 m out" in targets[1]
     assert targets[0].endswith("so far (a partial table: the rows still to run are above).")
+
+
+@pytest.mark.parametrize("name", ["paper.toml", "tiny.toml"])
+def test_every_configured_model_builds(name: str) -> None:
+    """Each variant's stage-2 models (matched baseline and +NMP) can be built: a bad combination fails here, not
+    an hour into `make paper` (a gated fusion's baseline once did)."""
+    from model import NMPModel
+    from training.config import load_config
+
+    config = load_config(REPO / "configs" / name)
+    for cfg in [config, *(config.variant(v) for v in config.paper.variants)]:
+        for base in cfg.bases:
+            for preset in ("baseline", cfg.model.nmp_preset):
+                NMPModel(cfg.model.nmp_config(base, preset))
