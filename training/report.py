@@ -443,7 +443,7 @@ def _table3(record: dict[str, Any]) -> tuple[str, list[str]]:
             f"baseline's {first} m band {want:.2f} (target ≥): **{met}**."
         )
     elif last:
-        reach = rows[-1][1]["range_m"][0] / 2
+        reach = _reach(rows[-1][1])
         targets.append(
             f"- +NMP in the {last} m band against the matched baseline's nearest band: **not measured** — no row "
             f"reaches the whole band (the farthest, {_range(rows[-1][1])}, ends {reach:g} m out)."
@@ -457,10 +457,14 @@ def _range(r: dict[str, Any]) -> str:
     return f"{r['range_m'][0]:g} × {r['range_m'][1]:g} m"
 
 
+def _reach(r: dict[str, Any]) -> float:
+    """How far ahead (and behind) the row's BEV reaches, metres."""
+    return r["range_m"][0] / 2
+
+
 def _band_short(band: str, r: dict[str, Any]) -> str:
     """``" (to 51 m)"`` when the row's BEV ends inside ``band`` ("50-80"), else ``""``."""
-    reach = r["range_m"][0] / 2
-    return f" (to {reach:g} m)" if reach < float(band.split("-")[1]) else ""
+    return f" (to {_reach(r):g} m)" if _reach(r) < float(band.split("-")[1]) else ""
 
 
 def _plot_table3(record: dict[str, Any], folder: Path) -> list[Path]:
@@ -473,9 +477,9 @@ def _plot_table3(record: dict[str, Any], folder: Path) -> list[Path]:
         ax.plot(names, [by[b]["baseline"]["miou"] for b in names], "--", marker="o", label=f"{label} baseline")
         ax.plot(names, [by[b]["nmp"]["miou"] for b in names], "-", marker="o", label=f"{label} +NMP")
         for b in names:
-            if _band_short(b, r):  # a band the BEV only reaches into
+            if short := _band_short(b, r):  # a band the BEV only reaches into
                 ax.annotate(
-                    _band_short(b, r).strip(" ()"),
+                    short.strip(" ()"),
                     (b, by[b]["nmp"]["miou"]),
                     fontsize=6,
                     xytext=(4, 4),
