@@ -38,7 +38,7 @@ _NOT_CODE = {
 # What a run is trained by.  The config module's values are in each run's settings themselves, so a new field with a
 # default does not retrain anything.
 _TRAINING = ("training/stage1.py", "training/stage2.py")
-_NOT_TRAINING = {"training/config.py"}
+_NOT_TRAINING = {"training/config.py", "training/sources.py"}  # this module names the sources; it trains nothing
 _DATASET = ("sim/dataset.py", "sim/cli.py")
 
 
@@ -89,8 +89,7 @@ def digested_sources(root: Path = ROOT) -> list[Path]:
         for path in (root / pkg).rglob("*.py")
         if path.relative_to(root).as_posix() not in _NOT_CODE
     ]
-    contract = imported_sources(paths, root, packages=("contract",)) - set(paths)
-    return sorted(set(paths) | contract | {root / "contract" / "__init__.py"})
+    return sorted(imported_sources(paths, root, packages=("contract",)) | {root / "contract" / "__init__.py"})
 
 
 def code_digest(root: Path = ROOT) -> str:

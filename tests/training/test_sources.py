@@ -63,6 +63,7 @@ def test_the_repository_training_digest_covers_the_model_and_the_renderer() -> N
     listed = {p.relative_to(REPO).as_posix() for p in training_sources(REPO)}
     assert {"model/nmp.py", "model/fusion/convgru.py", "training/stage2.py", "training/data.py"} <= listed
     assert not listed & {"training/evaluate.py", "training/report.py", "training/pipeline.py", "evaluation/metrics.py"}
+    assert "training/sources.py" not in listed  # it names the sources; a change to it retrains nothing
 
 
 def test_a_dataset_is_rendered_again_when_its_spec_or_renderer_changes(
