@@ -107,8 +107,7 @@ class ModelSpec(_Strict):
     def nmp_config(self, base: BaseModelSpec, preset: str) -> NMPConfig:
         from contract.geometry import BevSpec
 
-        return NMPConfig.preset(
-            preset,
+        model = dict(
             encoder=base.encoder,
             encoder_kwargs=base.encoder_kwargs,
             channels=self.channels,
@@ -119,9 +118,13 @@ class ModelSpec(_Strict):
             gru_separable=self.gru_separable,
             bev=BevSpec(self.bev_x_range, self.bev_y_range, self.resolution_m),
             gt_scale=self.gt_scale,
-            empty_state=self.empty_state,
-            prior_gate=self.prior_gate,
         )
+        config = NMPConfig.preset(preset, **model)
+        if not config.uses_prior:
+            # a model that reads no prior (a matched baseline) builds neither: off, so a variant that differs in
+            # them only has the main one's baseline settings, and shares its run (training.pipeline)
+            return config
+        return NMPConfig.preset(preset, **model, empty_state=self.empty_state, prior_gate=self.prior_gate)
 
 
 class LossSpec(_Strict):

@@ -65,6 +65,11 @@ __all__ = ["TABLES", "code_digest", "config_digest", "ensure_data", "run_tables"
 # (Table 3's 162 × 102 m BEV the longest), so that an interrupted run has the cheap tables committed.
 TABLES = ("table1", "table4", "table6", "table2", "change", "table8", "table7", "table3")
 
+# Stage-2 settings that a model reading no prior (a matched baseline) trains the same without: train_stage2 uses them
+# only to read and write the prior, and its random draws do not depend on them (blind_scenes draws once per traversal
+# whatever the fraction; stale blocks are drawn only for a model that reads the prior).
+PRIOR_ONLY = frozenset({"prior_dropout", "stale_prior", "pose_error"})
+
 
 def config_digest(config: ExperimentConfig) -> str:
     return hashlib.sha256(config.model_dump_json().encode()).hexdigest()[:16]
@@ -182,6 +187,17 @@ class Pipeline:
         return self.timed(f"stage 1 {base.name}", train_stage1, self.config, base, progress=self.progress)
 
     def stage2(self, base: BaseModelSpec, preset: str, seed: int) -> Path:
+        main = self.main
+        main_base = main.config.base(base.name) if main is not None else None
+        if preset == "baseline" and main_base is not None and self._same_baseline(base, main, main_base, seed):
+            # the prior-only settings differ at most: the main baseline is this one, trained once
+            main.stage2(main_base, preset, seed)
+            name = stage2_name(self.config, preset, seed)
+            _share(
+                self.config.run_dir(base.name, name),
+                main.config.run_dir(base.name, stage2_name(main.config, preset, seed)),
+            )
+            return self.run_path(base, name)
         return self.timed(
             f"stage 2 {base.name} {preset} s{seed}",
             train_stage2,
@@ -191,6 +207,19 @@ class Pipeline:
             seed=seed,
             progress=self.progress,
         )
+
+    def _same_baseline(self, base: BaseModelSpec, main: Pipeline, main_base: BaseModelSpec, seed: int) -> bool:
+        """Whether this matched baseline is the main one: the same settings but the prior-only ones, and not yet
+        trained apart (a run folder of its own, from before baselines were shared, is kept)."""
+        link = self.config.run_dir(base.name, stage2_name(self.config, "baseline", seed))
+        if link.exists() and not link.is_symlink():
+            return False
+
+        def settings(cfg: ExperimentConfig, b: BaseModelSpec) -> dict[str, Any]:
+            s = stage2_settings(cfg, b, "baseline", seed)
+            return {**s, "stage2": {k: v for k, v in s["stage2"].items() if k not in PRIOR_ONLY}}
+
+        return settings(self.config, base) == settings(main.config, main_base)
 
     def run_path(self, base: BaseModelSpec, stage: str) -> Path:
         return self.config.run_dir(base.name, stage) / "model.pt"

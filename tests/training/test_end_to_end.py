@@ -106,12 +106,14 @@ def test_stage2_runs_share_stage1_and_ship(tiny) -> None:
     assert "| straight | geometric | +NMP |" in card and "commit" in card
 
 
-def test_a_stage2_variant_shares_the_main_stage1(tiny) -> None:
+def test_a_stage2_variant_shares_the_main_stage1_and_baseline(tiny) -> None:
     _, out = tiny
     shared = out / "variants" / "stale-prior"
     for name in ("runs/geometric-stage1", "features/geometric"):
         assert (shared / name).is_symlink() and (shared / name).resolve() == (out / name).resolve()
     assert (shared / "runs" / "geometric-stage2" / "model.pt").is_file()  # its own stage 2
+    baseline = "runs/geometric-stage2-baseline-s0"  # and the main one's matched baseline
+    assert (shared / baseline).is_symlink() and (shared / baseline).resolve() == (out / baseline).resolve()
     assert not (out / "variants" / "res-1.2" / "runs" / "geometric-stage1").is_symlink()  # another model: its own
 
 

@@ -209,6 +209,41 @@ def test_a_variant_shares_the_main_stage1_only_when_its_base_is_the_same(tmp_pat
     assert not (tmp_path / "out" / "variants" / "cheap" / "runs" / f"{base}-stage1").exists()
 
 
+def test_a_variant_shares_the_main_baseline_when_only_prior_settings_differ(tmp_path, monkeypatch) -> None:
+    from training import pipeline as pl
+    from training.config import VariantSpec, load_config
+
+    config = load_config(REPO / "configs" / "paper.toml", out_dir=str(tmp_path / "out"))
+    main = pl.Pipeline(config, progress=False)
+    trained: list[str] = []
+    monkeypatch.setattr(main, "stage2", lambda base, preset, seed: trained.append(f"main {preset}"))
+    monkeypatch.setattr(
+        pl, "train_stage2", lambda cfg, base, preset, seed, progress: trained.append(f"{cfg.name} {preset}")
+    )
+    base = config.paper.ablation_base
+    variants = (
+        VariantSpec(name="stale", table="change", stage2={"stale_prior": 0.25}),
+        VariantSpec(name="gated", table="change", model={"prior_gate": True}, stage2={"prior_dropout": 0.2}),
+        VariantSpec(name="slower", table="change", stage2={"lr": 1e-4}),  # trains the baseline differently
+    )
+    for v in variants:
+        variant = pl.Pipeline(config.variant(v), progress=False, main=main)
+        for preset in ("baseline", variant.config.model.nmp_preset):
+            variant.stage2(variant.config.base(base), preset, 0)
+    nmp = config.model.nmp_preset
+    assert trained == [
+        "main baseline",
+        f"paper-stale {nmp}",
+        "main baseline",
+        f"paper-gated {nmp}",
+        "paper-slower baseline",
+        f"paper-slower {nmp}",
+    ]
+    runs = tmp_path / "out" / "variants"
+    assert (runs / "stale" / "runs" / f"{base}-stage2-baseline-s0").is_symlink()
+    assert not (runs / "slower" / "runs" / f"{base}-stage2-baseline-s0").exists()
+
+
 def test_table3_targets_compare_the_rows_of_one_network() -> None:
     from training.report import _table3
 
