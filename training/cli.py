@@ -3,6 +3,8 @@
 Subcommands::
 
     nmp-train paper  --config configs/paper.toml [--table table1 ...]   make results/paper/<table>/ (resumable)
+    nmp-train paper  --config configs/paper.toml --table change --variant stale-prior-gate --base geometric
+                     only the main rows and that variant of one base train; the rest from their steps (partial)
     nmp-train all    --config configs/paper.toml                        every table (= make paper)
     nmp-train data   --config configs/paper.toml                        render the datasets the config names
     nmp-train stage1 --config configs/paper.toml [--base geometric]
@@ -60,6 +62,8 @@ def _cmd_tables(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         command=" ".join(["nmp-train", *args.argv]),
         partial=getattr(args, "partial", False),
+        variants=getattr(args, "variant", None),
+        bases=getattr(args, "base", None),
     )
     for table, record in made.items():
         print(f"{table}: {config.results_dir / table / 'results.md'}")
@@ -113,6 +117,15 @@ def _parser() -> argparse.ArgumentParser:
         help="write the tables from the evaluation steps already made (train and evaluate nothing; ship nothing)",
     )
     p.add_argument(
+        "--variant",
+        action="append",
+        help="train and evaluate only this [[paper.variants]] name besides the main config (repeatable); "
+        "the other variants' rows come from their steps, as with --partial",
+    )
+    p.add_argument(
+        "--base", action="append", help="train and evaluate only this base model (repeatable); the rest as --variant"
+    )
+    p.add_argument(
         "--readme",
         type=Path,
         help="rewrite the summary block of this file (README.md) from results_dir/summary.md afterwards",
@@ -145,7 +158,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return args.run(args)
     except (ConfigError, FileNotFoundError, KeyError, StaleRunError) as exc:
-        print(f"nmp-train {args.command}: {exc}", file=sys.stderr)
+        message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc  # str(KeyError) adds quotes
+        print(f"nmp-train {args.command}: {message}", file=sys.stderr)
         return 2
 
 

@@ -147,12 +147,22 @@ class Pipeline:
     """One experiment's runs and evaluations, each computed once and cached on disk."""
 
     def __init__(
-        self, config: ExperimentConfig, *, progress: bool = True, partial: bool = False, main: Pipeline | None = None
+        self,
+        config: ExperimentConfig,
+        *,
+        progress: bool = True,
+        partial: bool = False,
+        main: Pipeline | None = None,
+        variants: frozenset[str] | None = None,
+        bases: frozenset[str] | None = None,
     ) -> None:
         self.config = config
         self.main = main  # a variant's main experiment: the stage 1 they have in common is trained once
         self.progress = progress
         self.partial = partial  # assemble from the steps there are: train and evaluate nothing
+        # only these variants and base models train and evaluate (None: all); the others' rows come from their steps
+        self.run_variants = variants
+        self.run_bases = bases
         self.missing: list[str] = []
         self.log = run_logger(f"{config.name}-pipeline", config.out_dir / "pipeline.log")
         self.timings: dict[str, float] = {}
@@ -239,8 +249,8 @@ class Pipeline:
             "controlled": controlled,
         }
         cached = self.config.results_dir / "steps" / f"{base.name}-{preset}-s{seed}-{data.name}.json"
-        found = self._cached(cached, key)
-        if found is not None or self.partial:
+        found = self._cached(cached, key, self._runs(base))
+        if found is not None or not self._runs(base):
             return found
         models, dataset, refs, cache, scored = self._load_for_eval(base, preset, seed, data)
         result = self.timed(
@@ -274,8 +284,8 @@ class Pipeline:
         """
         key = {**self._step_key(base, preset, seed, data), "table": table}
         cached = self.config.results_dir / "steps" / f"{table}-{base.name}-{preset}-s{seed}-{data.name}.json"
-        found = self._cached(cached, key)
-        if found is not None or self.partial:
+        found = self._cached(cached, key, self._runs(base))
+        if found is not None or not self._runs(base):
             return found
         models, dataset, refs, cache, scored = self._load_for_eval(base, preset, seed, data)
         common = {"threshold": self.config.eval.threshold, "progress": self.progress}
@@ -314,13 +324,17 @@ class Pipeline:
             "code": self.code,
         }
 
-    def _cached(self, path: Path, key: dict[str, Any]) -> Any:
-        """The step's stored result if its key is unchanged; else None (and, when partial, the step is missing)."""
+    def _runs(self, base: BaseModelSpec) -> bool:
+        """Whether this pipeline trains and evaluates what ``base`` is missing (else the step stays missing)."""
+        return not self.partial and (self.run_bases is None or base.name in self.run_bases)
+
+    def _cached(self, path: Path, key: dict[str, Any], runs: bool) -> Any:
+        """The step's stored result if its key is unchanged; else None (and, if it will not run, it is missing)."""
         if path.is_file():
             old = json.loads(path.read_text())
             if old.get("digest") == _digest(key):
                 return old["levels"]
-        if self.partial:
+        if not runs:
             self.missing.append(path.stem)
         return None
 
@@ -478,7 +492,13 @@ class Pipeline:
     def _variants(self, table: str) -> list[Pipeline]:
         cfg = self.config
         return [
-            Pipeline(cfg.variant(v), progress=self.progress, partial=self.partial, main=self)
+            Pipeline(
+                cfg.variant(v),
+                progress=self.progress,
+                partial=self.partial or (self.run_variants is not None and v.name not in self.run_variants),
+                main=self,
+                bases=self.run_bases,
+            )
             for v in cfg.paper.variants
             if v.table == table
         ]
@@ -569,12 +589,15 @@ def run_tables(
     progress: bool = True,
     command: str = "",
     partial: bool = False,
+    variants: list[str] | None = None,
+    bases: list[str] | None = None,
 ) -> dict[str, Any]:
     """Make each table (default: all) unless ``results_dir/<table>/results.json`` is current; returns them.
 
     ``partial``: write each table from the evaluation steps that exist (marked ``complete: false``, with
     the missing steps named), training and evaluating nothing and shipping nothing; a partial table is
-    never taken as current.
+    never taken as current. ``variants`` / ``bases``: train and evaluate only these ``[[paper.variants]]``
+    (the main config's rows still run) and base models; the rest is as with ``partial``.
     """
     if config.threads:
         torch.set_num_threads(config.threads)
@@ -582,8 +605,20 @@ def run_tables(
     unknown = sorted(set(tables) - set(TABLES))
     if unknown:
         raise KeyError(f"unknown tables {unknown}; have {list(TABLES)}")
+    for kind, asked, known in (
+        ("variants", variants, [v.name for v in config.paper.variants]),
+        ("bases", bases, [b.name for b in config.bases]),
+    ):
+        if asked is not None and set(asked) - set(known):
+            raise KeyError(f"unknown {kind} {sorted(set(asked) - set(known))}; the config has {known}")
     command = command or " ".join(["nmp-train", *sys.argv[1:]])
-    pipe = Pipeline(config, progress=progress, partial=partial)
+    pipe = Pipeline(
+        config,
+        progress=progress,
+        partial=partial,
+        variants=None if variants is None else frozenset(variants),
+        bases=None if bases is None else frozenset(bases),
+    )
     pipe.log.info("experiment %s: %s (tables %s)", config.name, command, tables)
     made: dict[str, Any] = {}
     for table in tables:

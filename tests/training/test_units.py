@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -242,6 +243,39 @@ def test_a_variant_shares_the_main_baseline_when_only_prior_settings_differ(tmp_
     runs = tmp_path / "out" / "variants"
     assert (runs / "stale" / "runs" / f"{base}-stage2-baseline-s0").is_symlink()
     assert not (runs / "slower" / "runs" / f"{base}-stage2-baseline-s0").exists()
+
+
+def test_only_the_variants_and_bases_asked_for_train_the_rest_is_missing(tmp_path, monkeypatch) -> None:
+    from training import pipeline as pl
+    from training.config import load_config
+
+    out = tmp_path / "out"  # and no committed steps
+    config = load_config(REPO / "configs" / "paper.toml", out_dir=str(out), results_dir=str(out / "results"))
+    loaded: list[str] = []
+
+    def load(self, base, preset, seed, data):  # what would train and evaluate
+        loaded.append(f"{self.config.name} {base.name} {data.name}")
+        return None, SimpleNamespace(map_id="m"), None, None, None
+
+    exact = {"methods": {"baseline": {"miou": 1.0}, "nmp": {"miou": 2.0}}}
+    monkeypatch.setattr(pl.Pipeline, "_load_for_eval", load)
+    monkeypatch.setattr(pl, "evaluate_change", lambda *a, **k: {"by_kind": {}})
+    monkeypatch.setattr(pl, "evaluate_models", lambda *a, **k: {"exact": exact})
+    pipe = pl.Pipeline(config, progress=False, variants=frozenset({"stale-prior-gate"}), bases=frozenset({"geometric"}))
+    rows = pipe.change()
+    changing, main = config.eval.changing[0].name, config.data.name
+    assert loaded == [
+        f"paper geometric {changing}",
+        f"paper geometric {main}",
+        f"paper-stale-prior-gate geometric {changing}",
+        f"paper-stale-prior-gate geometric {main}",
+    ]
+    assert sorted(rows[changing]) == ["geometric", "geometric (stale-prior-gate)"]
+    others = {v.name for v in config.paper.variants if v.table == "change"} - {"stale-prior-gate"}
+    assert {m.split(":")[0] for m in pipe.missing if ":" in m} == {f"paper-{v}" for v in others}
+    assert f"change-lss-nmp-s0-{changing}" in pipe.missing
+    with pytest.raises(KeyError, match="unknown variants"):
+        pl.run_tables(config, ["change"], progress=False, variants=["no-such-variant"])
 
 
 def test_table3_targets_compare_the_rows_of_one_network() -> None:
