@@ -631,7 +631,7 @@ def run_tables(
         t0 = time.perf_counter()
         pipe.timings, pipe.missing = {}, []
         data = getattr(pipe, table)()
-        if partial and not data:
+        if not data and (partial or pipe.missing):  # nothing yet: partial, or only other variants or bases ran
             pipe.log.info("%s: no evaluation step yet; nothing written", table)
             continue
         record = {
