@@ -26,8 +26,9 @@ trained by the current training code (``training.state.Run``, ``training/sources
 evaluation step whose inputs are unchanged (``results/paper/steps/*.json``, keyed by the runs'
 settings, the data spec, the levels and the code digest), and a table whose ``results.json``
 records the digest of the current config and code.  Steps and tables are small files meant to be
-committed as they land: on a fresh machine ``make paper`` then trains only what no committed step
-covers, so an interrupted run continues where it stopped.
+committed as they land, and so is each finished stage 1 (``results/paper/runs/``, about 1 MB): on a
+fresh machine ``make paper`` then trains only what no committed step covers, from the committed
+stage 1 where its settings and training code are current, so an interrupted run continues where it stopped.
 """
 
 from __future__ import annotations
@@ -135,6 +136,34 @@ def _share(link: Path, target: Path) -> None:
     link.symlink_to(os.path.relpath(target, link.parent), target_is_directory=True)
 
 
+# What a finished run is (training.state.Run): its weights and the settings, training code included, that made them.
+_RUN_FILES = ("settings.json", "model.pt")
+
+
+def _carry(source: Path, target: Path, settings: dict[str, Any]) -> bool:
+    """Copy the finished run in ``source`` to ``target`` when it was made with ``settings`` and ``target`` lacks it.
+
+    A stage 1 is carried into ``results_dir/runs/`` as it finishes, to be committed beside the steps (about 1 MB): on
+    a fresh machine it is carried back instead of trained again — the longest run (Table 3's widest range) takes
+    longer than a session — and the stage-2 runs it feeds resume from it.  The settings file must match the
+    one :class:`training.state.Run` writes, so a run of other settings or older training code is never taken.
+    """
+    text = json.dumps(settings, indent=1, sort_keys=True, default=str)
+    made_with = source / "settings.json"
+    if not (source / "model.pt").is_file() or not made_with.is_file() or made_with.read_text() != text:
+        return False
+    if (target / "model.pt").is_file() and (target / "settings.json").is_file():
+        if (target / "settings.json").read_text() == text:
+            return False  # already there
+    target.mkdir(parents=True, exist_ok=True)
+    (target / "model.pt").unlink(missing_ok=True)
+    for name in _RUN_FILES:  # the weights last: a copy cut short leaves no finished run
+        tmp = target / f".{name}.tmp"
+        shutil.copyfile(source / name, tmp)
+        os.replace(tmp, target / name)
+    return True
+
+
 def _digest(key: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
@@ -194,7 +223,14 @@ class Pipeline:
             _share(self.config.out_dir / "features" / base.name, main.config.out_dir / "features" / base.name)
             return self.run_path(base, "stage1")
         self.data(self.config.data)
-        return self.timed(f"stage 1 {base.name}", train_stage1, self.config, base, progress=self.progress)
+        carried = self.config.results_dir / "runs" / f"{base.name}-stage1"
+        run = self.config.run_dir(base.name, "stage1")
+        settings = stage1_settings(self.config, base)
+        if _carry(carried, run, settings):
+            self.log.info("stage 1 of %s: the committed run %s (same settings and training code)", base.name, carried)
+        path = self.timed(f"stage 1 {base.name}", train_stage1, self.config, base, progress=self.progress)
+        _carry(run, carried, settings)
+        return path
 
     def stage2(self, base: BaseModelSpec, preset: str, seed: int) -> Path:
         main = self.main

@@ -291,3 +291,32 @@ def test_a_model_on_data_of_another_range_is_refused(tiny) -> None:
     with pytest.raises(ValueError, match="render the data at the model's range"):
         SimDataset(out / "data").check_gt_grid(BevSpec((-51.0, 51.0), (-25.5, 25.5), 0.15))
     SimDataset(out / "data").check_gt_grid(BevSpec().scaled(2))  # its own grid passes
+
+
+def test_a_committed_stage1_is_carried_to_a_fresh_machine_not_trained_again(tiny, tmp_path, monkeypatch) -> None:
+    """Each finished stage 1 lands in results/runs/ (committed); a fresh clone with steps still to run trains
+    only their stage 2, from it."""
+    config_path, out = tiny
+    for base in ("geometric", "lss"):
+        carried = out / "results" / "runs" / f"{base}-stage1"
+        assert (carried / "model.pt").read_bytes() == (out / "runs" / f"{base}-stage1" / "model.pt").read_bytes()
+    fresh = tmp_path / "fresh"
+    shutil.copytree(out / "results", fresh / "results")
+    for step in (fresh / "results" / "steps").glob("geometric-nmp-s1-*.json"):
+        step.unlink()  # the second seed is still to run
+    config = fresh / "tiny.toml"
+    text = config_path.read_text().replace(f'out_dir = "{out}"', f'out_dir = "{fresh}"')
+    config.write_text(text.replace(f'ship_dir = "{out / "ship"}"', ""))  # shipping would train seed 0 again
+    trained: set[str] = set()
+    end_epoch = Run.end_epoch
+
+    def recorded(self, *args, **kwargs):
+        trained.add(self.folder.name)
+        end_epoch(self, *args, **kwargs)
+
+    monkeypatch.setattr(Run, "end_epoch", recorded)
+    argv = ["paper", "--config", str(config), "--table", "table1", "--base", "geometric", "--no-progress"]
+    assert nmp_train(argv) == 0
+    assert trained == {"geometric-stage2-baseline-s1", "geometric-stage2-nmp-s1"}
+    restored = fresh / "runs" / "geometric-stage1" / "model.pt"
+    assert restored.read_bytes() == (out / "runs" / "geometric-stage1" / "model.pt").read_bytes()
