@@ -5,6 +5,7 @@ Subcommands::
     nmp-train paper  --config configs/paper.toml [--table table1 ...]   make results/paper/<table>/ (resumable)
     nmp-train paper  --config configs/paper.toml --table change --variant stale-prior-gate --base geometric
                      only the main rows and that variant of one base train; the rest from their steps (partial)
+    nmp-train status --config configs/paper.toml [--table table3]       per table: current? the steps still to run
     nmp-train all    --config configs/paper.toml                        every table (= make paper)
     nmp-train data   --config configs/paper.toml                        render the datasets the config names
     nmp-train stage1 --config configs/paper.toml [--base geometric]
@@ -78,6 +79,18 @@ def _cmd_tables(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_status(args: argparse.Namespace) -> int:
+    from training.pipeline import code_digest, table_status
+
+    config = config_from_args(args)
+    print(f"experiment {config.name}, code digest {code_digest()}: what `make paper` would still make")
+    for table, status in table_status(config, args.table).items():
+        missing = status["missing_steps"]
+        todo = f"steps to run ({len(missing)}): {', '.join(missing)}" if missing else "every step made: to write"
+        print(f"{table:8} {'current' if status['current'] else todo}")
+    return 0
+
+
 def _cmd_data(args: argparse.Namespace) -> int:
     from training.pipeline import ensure_data
 
@@ -131,6 +144,10 @@ def _parser() -> argparse.ArgumentParser:
         help="rewrite the summary block of this file (README.md) from results_dir/summary.md afterwards",
     )
     p.set_defaults(run=_cmd_tables)
+    st = sub.add_parser("status", help="per table: current or not, and the steps still to run; trains nothing")
+    add_common_arguments(st)
+    st.add_argument("--table", action="append", choices=TABLES, help="only this table (repeatable; default: all)")
+    st.set_defaults(run=_cmd_status)
     a = sub.add_parser("all", help="every table of the config: data, both stages, evaluations, checkpoints")
     add_common_arguments(a)
     a.set_defaults(run=_cmd_tables)

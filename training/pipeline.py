@@ -60,7 +60,16 @@ from training.stage1 import stage1_settings, train_stage1
 from training.stage2 import feature_folder, stage2_name, stage2_settings, train_stage2
 from training.state import run_logger
 
-__all__ = ["TABLES", "code_digest", "config_digest", "ensure_data", "run_tables", "table_digest", "write_summary"]
+__all__ = [
+    "TABLES",
+    "code_digest",
+    "config_digest",
+    "ensure_data",
+    "run_tables",
+    "table_digest",
+    "table_status",
+    "write_summary",
+]
 
 # In the order `make paper` makes them: what the runs of Table 1 already give first, the variants' own training last
 # (Table 3's 162 × 102 m BEV the longest), so that an interrupted run has the cheap tables committed.
@@ -616,6 +625,20 @@ def _table_done(path: Path, digest: str) -> bool:
         return record.get("digest") == digest and record.get("complete", True)
     except (OSError, ValueError):
         return False
+
+
+def table_status(config: ExperimentConfig, tables: list[str] | None = None) -> dict[str, dict[str, Any]]:
+    """Per table: whether its ``results.json`` is current (``make paper`` skips it) and, if not, the evaluation
+    steps the current code has not made yet (what it would train and evaluate).  Reads; trains and writes nothing."""
+    pipe = Pipeline(config, progress=False, partial=True)
+    status: dict[str, dict[str, Any]] = {}
+    for table in tables or TABLES:
+        pipe.missing = []
+        current = _table_done(config.results_dir / table, table_digest(config, table))
+        if not current:
+            getattr(pipe, table)()
+        status[table] = {"current": current, "missing_steps": list(dict.fromkeys(pipe.missing))}
+    return status
 
 
 def run_tables(

@@ -20,7 +20,7 @@ from training.cli import main as nmp_train
 from training.config import load_config
 from training.eval_cli import main as nmp_eval
 from training.features import encoder_digest
-from training.pipeline import TABLES, table_digest
+from training.pipeline import TABLES, table_digest, table_status
 from training.stage1 import train_stage1
 from training.state import Run
 
@@ -201,6 +201,26 @@ def test_a_partial_table_is_marked_trains_nothing_and_is_not_current(tiny, tmp_p
     assert set(record["results"]["straight"]["lss"]["exact"]) == {"0"}
     assert "Partial table" in (fresh / "results" / "table1" / "results.md").read_text()
     assert not (fresh / "runs").exists() and not (fresh / "ship").exists()
+
+
+def test_status_names_the_steps_still_to_run_and_writes_nothing(tiny, tmp_path, capsys) -> None:
+    config_path, out = tiny
+    assert all(s["current"] and not s["missing_steps"] for s in table_status(load_config(config_path)).values())
+    fresh = tmp_path / "status"
+    shutil.copytree(out / "results", fresh / "results")
+    (fresh / "results" / "steps" / "lss-nmp-s1-straight.json").unlink()
+    config = fresh / "tiny.toml"
+    config.write_text(config_path.read_text().replace(f'out_dir = "{out}"', f'out_dir = "{fresh}"'))
+    before = {p: p.read_bytes() for p in (fresh / "results").rglob("*") if p.is_file()}
+    assert nmp_train(["status", "--config", str(config)]) == 0
+    lines = {line.split()[0]: line.split(maxsplit=1)[1] for line in capsys.readouterr().out.splitlines()[1:]}
+    assert set(lines) == set(TABLES)
+    # no table is current (another out_dir is another config); those made of that step name it
+    for table in ("table1", "table4"):
+        assert lines[table] == "steps to run (1): lss-nmp-s1-straight"
+    assert lines["table6"] == "every step made: to write"  # its steps are seed 0's
+    assert {p: p.read_bytes() for p in (fresh / "results").rglob("*") if p.is_file()} == before
+    assert not (fresh / "runs").exists()  # only the pipelines' logs are written, beside the runs
 
 
 def test_the_change_table_scores_stale_and_fresh_priors_on_the_changed_cells(tiny) -> None:
