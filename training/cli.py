@@ -6,6 +6,7 @@ Subcommands::
     nmp-train paper  --config configs/paper.toml --table change --variant stale-prior-gate --base geometric
                      only the main rows and that variant of one base train; the rest from their steps (partial)
     nmp-train status --config configs/paper.toml [--table table3]       per table: current? the steps still to run
+    nmp-train carry  --config configs/paper.toml [--variant NAME]       this machine's runs into results/ (to commit)
     nmp-train all    --config configs/paper.toml                        every table (= make paper)
     nmp-train data   --config configs/paper.toml                        render the datasets the config names
     nmp-train stage1 --config configs/paper.toml [--base geometric]
@@ -91,6 +92,21 @@ def _cmd_status(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_carry(args: argparse.Namespace) -> int:
+    from training.pipeline import carry_runs
+
+    config = config_from_args(args)
+    known = [v.name for v in config.paper.variants]
+    if args.variant is not None and set(args.variant) - set(known):
+        raise KeyError(f"unknown variants {sorted(set(args.variant) - set(known))}; the config has {known}")
+    carried = carry_runs(config, args.variant)
+    for run in carried:
+        finished = (run / "model.pt").is_file()
+        print(f"{run}: {'finished' if finished else 'unfinished (its last epoch)'}")
+    print(f"{len(carried)} runs carried; commit them with the steps (git add {config.results_dir})")
+    return 0
+
+
 def _cmd_data(args: argparse.Namespace) -> int:
     from training.pipeline import ensure_data
 
@@ -148,6 +164,12 @@ def _parser() -> argparse.ArgumentParser:
     add_common_arguments(st)
     st.add_argument("--table", action="append", choices=TABLES, help="only this table (repeatable; default: all)")
     st.set_defaults(run=_cmd_status)
+    c = sub.add_parser(
+        "carry", help="copy this machine's runs, finished or not, to results_dir/runs/ to commit before it goes away"
+    )
+    add_common_arguments(c)
+    c.add_argument("--variant", action="append", help="only the main config's runs and this variant's (repeatable)")
+    c.set_defaults(run=_cmd_carry)
     a = sub.add_parser("all", help="every table of the config: data, both stages, evaluations, checkpoints")
     add_common_arguments(a)
     a.set_defaults(run=_cmd_tables)

@@ -26,15 +26,17 @@ trained by the current training code (``training.state.Run``, ``training/sources
 evaluation step whose inputs are unchanged (``results/paper/steps/*.json``, keyed by the runs'
 settings, the data spec, the levels and the code digest), and a table whose ``results.json``
 records the digest of the current config and code.  Steps and tables are small files meant to be
-committed as they land, and so is each finished stage 1 (``results/paper/runs/``, about 1 MB): on a
-fresh machine ``make paper`` then trains only what no committed step covers, from the committed
-stage 1 where its settings and training code are current, so an interrupted run continues where it stopped.
+committed as they land, and so is each finished stage 1 (``results/paper/runs/``, about 1 MB) and
+whatever ``nmp-train carry`` copies there before a machine goes away (:func:`carry_runs`): on a fresh
+machine ``make paper`` then trains only what no committed step covers, resuming from a committed run
+where its settings and training code are current, so an interrupted run continues where it stopped.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -55,13 +57,14 @@ from training.evaluate_storage import measure_storage
 from training.evaluate_vectors import evaluate_vectors
 from training.features import FeatureCache
 from training.report import paper_summary, write_model_card, write_table
-from training.sources import CODE, ROOT, code_digest, dataset_digest
+from training.sources import CODE, ROOT, code_digest, dataset_digest, training_digest
 from training.stage1 import stage1_settings, train_stage1
 from training.stage2 import feature_folder, stage2_name, stage2_settings, train_stage2
-from training.state import run_logger
+from training.state import load_state, run_logger
 
 __all__ = [
     "TABLES",
+    "carry_runs",
     "code_digest",
     "config_digest",
     "ensure_data",
@@ -145,32 +148,66 @@ def _share(link: Path, target: Path) -> None:
     link.symlink_to(os.path.relpath(target, link.parent), target_is_directory=True)
 
 
-# What a finished run is (training.state.Run): its weights and the settings, training code included, that made them.
-_RUN_FILES = ("settings.json", "model.pt")
+def _settings_text(settings: dict[str, Any]) -> str:
+    """A run's ``settings.json`` as :class:`training.state.Run` writes it."""
+    return json.dumps(settings, indent=1, sort_keys=True, default=str)
 
 
-def _carry(source: Path, target: Path, settings: dict[str, Any]) -> bool:
-    """Copy the finished run in ``source`` to ``target`` when it was made with ``settings`` and ``target`` lacks it.
+def _progress(run: Path, settings: str) -> float:
+    """How far the run in ``run`` is, if ``settings`` made it: ``inf`` finished, ``k`` after k epochs, else −1."""
+    try:
+        if (run / "settings.json").read_text() != settings:
+            return -1
+    except OSError:
+        return -1
+    if (run / "model.pt").is_file():
+        return math.inf
+    state = load_state(run / "state.pt")
+    return -1 if state is None else int(state["epoch"])
 
-    A stage 1 is carried into ``results_dir/runs/`` as it finishes, to be committed beside the steps (about 1 MB): on
-    a fresh machine it is carried back instead of trained again — the longest run (Table 3's widest range) takes
-    longer than a session — and the stage-2 runs it feeds resume from it.  The settings file must match the
-    one :class:`training.state.Run` writes, so a run of other settings or older training code is never taken.
+
+def _carry(source: Path, target: Path, settings: str | None = None) -> bool:
+    """Copy the run in ``source`` to ``target`` if ``settings`` made it (default: its own) and it is further on.
+
+    Runs travel between a machine's ``out_dir/runs/`` and the committed ``results_dir/runs/``: a finished stage 1
+    as it finishes (about 1 MB), anything else with ``nmp-train carry`` before a machine goes away (an unfinished
+    run as its last epoch's ``state.pt``).  On a fresh machine a run is carried back before it would train, so it
+    resumes instead of starting again — the longest (Table 3's widest range) take longer than a session.  The
+    settings must be the ones asked for now, training digest included, so a run of older code is never taken.
     """
-    text = json.dumps(settings, indent=1, sort_keys=True, default=str)
-    made_with = source / "settings.json"
-    if not (source / "model.pt").is_file() or not made_with.is_file() or made_with.read_text() != text:
+    if settings is None:
+        try:
+            settings = (source / "settings.json").read_text()
+        except OSError:
+            return False
+    ahead = _progress(source, settings)
+    if ahead < 0 or ahead <= _progress(target, settings):
         return False
-    if (target / "model.pt").is_file() and (target / "settings.json").is_file():
-        if (target / "settings.json").read_text() == text:
-            return False  # already there
     target.mkdir(parents=True, exist_ok=True)
-    (target / "model.pt").unlink(missing_ok=True)
-    for name in _RUN_FILES:  # the weights last: a copy cut short leaves no finished run
+    for name in ("model.pt", "state.pt"):
+        (target / name).unlink(missing_ok=True)
+    for name in ("settings.json", "model.pt" if ahead == math.inf else "state.pt"):  # the weights last
         tmp = target / f".{name}.tmp"
         shutil.copyfile(source / name, tmp)
         os.replace(tmp, target / name)
     return True
+
+
+def carry_runs(config: ExperimentConfig, variants: list[str] | None = None) -> list[Path]:
+    """Copy every run in ``out_dir/runs/`` that the current training code made, finished or not, to
+    ``results_dir/runs/`` (the main config's and the named variants', default all) to be committed; returns them."""
+    carried = []
+    chosen = [v for v in config.paper.variants if variants is None or v.name in variants]
+    for cfg in [config, *(config.variant(v) for v in chosen)]:
+        for run in sorted((cfg.out_dir / "runs").glob("*")):
+            made_by = run / "settings.json"
+            if run.is_symlink() or not made_by.is_file():
+                continue  # a run shared with the main config is carried there
+            if json.loads(made_by.read_text()).get("code") != training_digest():
+                continue
+            if _carry(run, cfg.results_dir / "runs" / run.name):
+                carried.append(cfg.results_dir / "runs" / run.name)
+    return carried
 
 
 def _digest(key: dict[str, Any]) -> str:
@@ -232,14 +269,26 @@ class Pipeline:
             _share(self.config.out_dir / "features" / base.name, main.config.out_dir / "features" / base.name)
             return self.run_path(base, "stage1")
         self.data(self.config.data)
-        carried = self.config.results_dir / "runs" / f"{base.name}-stage1"
-        run = self.config.run_dir(base.name, "stage1")
-        settings = stage1_settings(self.config, base)
-        if _carry(carried, run, settings):
-            self.log.info("stage 1 of %s: the committed run %s (same settings and training code)", base.name, carried)
+        settings = self._restore(base, "stage1", stage1_settings(self.config, base))
         path = self.timed(f"stage 1 {base.name}", train_stage1, self.config, base, progress=self.progress)
-        _carry(run, carried, settings)
+        _carry(self.config.run_dir(base.name, "stage1"), self.carried(base, "stage1"), settings)  # to be committed
         return path
+
+    def carried(self, base: BaseModelSpec, stage: str) -> Path:
+        """Where a run travels with the results (:func:`_carry`)."""
+        return self.config.results_dir / "runs" / f"{base.name}-{stage}"
+
+    def _restore(self, base: BaseModelSpec, stage: str, settings: dict[str, Any]) -> str:
+        """Carry the committed run of ``stage`` back if it is further on than this machine's; its settings text."""
+        text = _settings_text(settings)
+        if _carry(self.carried(base, stage), self.config.run_dir(base.name, stage), text):
+            self.log.info(
+                "%s %s: carried back from %s (same settings and training code)",
+                base.name,
+                stage,
+                self.carried(base, stage),
+            )
+        return text
 
     def stage2(self, base: BaseModelSpec, preset: str, seed: int) -> Path:
         main = self.main
@@ -253,6 +302,7 @@ class Pipeline:
                 main.config.run_dir(base.name, stage2_name(main.config, preset, seed)),
             )
             return self.run_path(base, name)
+        self._restore(base, stage2_name(self.config, preset, seed), stage2_settings(self.config, base, preset, seed))
         return self.timed(
             f"stage 2 {base.name} {preset} s{seed}",
             train_stage2,

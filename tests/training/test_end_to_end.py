@@ -340,3 +340,39 @@ def test_a_committed_stage1_is_carried_to_a_fresh_machine_not_trained_again(tiny
     assert trained == {"geometric-stage2-baseline-s1", "geometric-stage2-nmp-s1"}
     restored = fresh / "runs" / "geometric-stage1" / "model.pt"
     assert restored.read_bytes() == (out / "runs" / "geometric-stage1" / "model.pt").read_bytes()
+
+
+def test_nmp_train_carry_commits_every_run_and_a_fresh_machine_trains_none_again(tiny, tmp_path, monkeypatch) -> None:
+    config_path, out = tiny
+    machine, fresh = tmp_path / "machine", tmp_path / "fresh"
+    for part in ("runs", "variants", "results"):  # a copy of the machine that trained, to carry from
+        shutil.copytree(out / part, machine / part, symlinks=True)
+    config = machine / "tiny.toml"
+    config.write_text(config_path.read_text().replace(f'out_dir = "{out}"', f'out_dir = "{machine}"'))
+    assert nmp_train(["carry", "--config", str(config), "--variant", "nope"]) == 2
+    assert nmp_train(["carry", "--config", str(config), "--variant", "range-102x51"]) == 0
+    carried = {p.name for p in (machine / "results" / "runs").iterdir()}
+    assert {"geometric-stage2-nmp-s1", "lss-stage2-baseline-s1", "geometric-stage1"} <= carried
+    assert (machine / "results" / "variants" / "range-102x51" / "runs" / "geometric-stage2").is_dir()
+    shutil.copytree(machine / "results", fresh / "results")
+    for step in (fresh / "results" / "steps").glob("geometric-nmp-s1-*.json"):
+        step.unlink()
+    text = config.read_text().replace(f'out_dir = "{machine}"', f'out_dir = "{fresh}"')
+    (fresh / "tiny.toml").write_text(text.replace(f'ship_dir = "{out / "ship"}"', ""))
+    trained: set[str] = set()
+    end_epoch = Run.end_epoch
+
+    def recorded(self, *args, **kwargs):
+        trained.add(self.folder.name)
+        end_epoch(self, *args, **kwargs)
+
+    monkeypatch.setattr(Run, "end_epoch", recorded)
+    argv = ["paper", "--config", str(fresh / "tiny.toml"), "--table", "table1", "--no-progress"]
+    assert nmp_train(argv) == 0
+    assert trained == set()  # evaluated again from the carried runs, trained none
+
+    def numbers(results: Path) -> str:  # the step's metrics (NaN where a class is absent), less its wall time
+        levels = json.loads((results / "steps" / "geometric-nmp-s1-straight.json").read_text())["levels"]
+        return json.dumps({lv: {k: v for k, v in r.items() if k != "seconds"} for lv, r in levels.items()})
+
+    assert numbers(fresh / "results") == numbers(machine / "results")

@@ -341,3 +341,32 @@ def test_every_configured_model_builds(name: str) -> None:
         for base in cfg.bases:
             for preset in ("baseline", cfg.model.nmp_preset):
                 NMPModel(cfg.model.nmp_config(base, preset))
+
+
+def test_a_run_is_carried_only_when_the_same_settings_made_it_and_it_is_further_on(tmp_path) -> None:
+    from training.pipeline import _carry
+
+    def run(name: str, settings: str, *, epoch: int | None = None, weights: bytes | None = None) -> Path:
+        folder = tmp_path / name
+        folder.mkdir()
+        (folder / "settings.json").write_text(settings)
+        if epoch is not None:
+            torch.save({"epoch": epoch}, folder / "state.pt")
+        if weights is not None:
+            (folder / "model.pt").write_bytes(weights)
+        return folder
+
+    committed = tmp_path / "committed"
+    after_two = run("after-two", "now", epoch=2)
+    assert _carry(after_two, committed)  # an unfinished run travels as its last epoch's state
+    assert torch.load(committed / "state.pt")["epoch"] == 2 and not (committed / "model.pt").exists()
+    assert not _carry(after_two, committed)  # not further on
+    assert not _carry(run("after-one", "now", epoch=1), committed)
+    assert not _carry(run("older-code", "then", weights=b"old"), committed, "now")  # not what is asked for now
+    assert _carry(run("finished", "now", epoch=4, weights=b"done"), committed, "now")
+    assert (committed / "model.pt").read_bytes() == b"done" and not (committed / "state.pt").exists()
+    assert not _carry(run("after-three", "now", epoch=3), committed)  # a finished run is never set back
+    local = run("local", "then", weights=b"old")  # this machine's run of older code: replaced by the committed one
+    assert _carry(committed, local, "now")
+    assert (local / "model.pt").read_bytes() == b"done" and (local / "settings.json").read_text() == "now"
+    assert not _carry(tmp_path / "absent", committed)
