@@ -320,25 +320,12 @@ def test_a_committed_stage1_is_carried_to_a_fresh_machine_not_trained_again(tiny
     for base in ("geometric", "lss"):
         carried = out / "results" / "runs" / f"{base}-stage1"
         assert (carried / "model.pt").read_bytes() == (out / "runs" / f"{base}-stage1" / "model.pt").read_bytes()
-    fresh = tmp_path / "fresh"
-    shutil.copytree(out / "results", fresh / "results")
-    for step in (fresh / "results" / "steps").glob("geometric-nmp-s1-*.json"):
-        step.unlink()  # the second seed is still to run
-    config = fresh / "tiny.toml"
-    text = config_path.read_text().replace(f'out_dir = "{out}"', f'out_dir = "{fresh}"')
-    config.write_text(text.replace(f'ship_dir = "{out / "ship"}"', ""))  # shipping would train seed 0 again
-    trained: set[str] = set()
-    end_epoch = Run.end_epoch
-
-    def recorded(self, *args, **kwargs):
-        trained.add(self.folder.name)
-        end_epoch(self, *args, **kwargs)
-
-    monkeypatch.setattr(Run, "end_epoch", recorded)
+    config = _clone_with_seed1_to_run(config_path, out, out, tmp_path / "fresh")
+    trained = _trained(monkeypatch)
     argv = ["paper", "--config", str(config), "--table", "table1", "--base", "geometric", "--no-progress"]
     assert nmp_train(argv) == 0
     assert trained == {"geometric-stage2-baseline-s1", "geometric-stage2-nmp-s1"}
-    restored = fresh / "runs" / "geometric-stage1" / "model.pt"
+    restored = config.parent / "runs" / "geometric-stage1" / "model.pt"
     assert restored.read_bytes() == (out / "runs" / "geometric-stage1" / "model.pt").read_bytes()
 
 
@@ -354,20 +341,9 @@ def test_nmp_train_carry_commits_every_run_and_a_fresh_machine_trains_none_again
     carried = {p.name for p in (machine / "results" / "runs").iterdir()}
     assert {"geometric-stage2-nmp-s1", "lss-stage2-baseline-s1", "geometric-stage1"} <= carried
     assert (machine / "results" / "variants" / "range-102x51" / "runs" / "geometric-stage2").is_dir()
-    shutil.copytree(machine / "results", fresh / "results")
-    for step in (fresh / "results" / "steps").glob("geometric-nmp-s1-*.json"):
-        step.unlink()
-    text = config.read_text().replace(f'out_dir = "{machine}"', f'out_dir = "{fresh}"')
-    (fresh / "tiny.toml").write_text(text.replace(f'ship_dir = "{out / "ship"}"', ""))
-    trained: set[str] = set()
-    end_epoch = Run.end_epoch
-
-    def recorded(self, *args, **kwargs):
-        trained.add(self.folder.name)
-        end_epoch(self, *args, **kwargs)
-
-    monkeypatch.setattr(Run, "end_epoch", recorded)
-    argv = ["paper", "--config", str(fresh / "tiny.toml"), "--table", "table1", "--no-progress"]
+    trained = _trained(monkeypatch)
+    argv = ["paper", "--config", str(_clone_with_seed1_to_run(config, machine, out, fresh)), "--table", "table1"]
+    argv.append("--no-progress")
     assert nmp_train(argv) == 0
     assert trained == set()  # evaluated again from the carried runs, trained none
 
@@ -376,3 +352,27 @@ def test_nmp_train_carry_commits_every_run_and_a_fresh_machine_trains_none_again
         return json.dumps({lv: {k: v for k, v in r.items() if k != "seconds"} for lv, r in levels.items()})
 
     assert numbers(fresh / "results") == numbers(machine / "results")
+
+
+def _clone_with_seed1_to_run(config: Path, machine: Path, out: Path, fresh: Path) -> Path:
+    """A fresh clone of ``machine``'s committed results in ``fresh``, with the geometric seed-1 steps still to run
+    and no shipping (it would train seed 0 again); its config."""
+    shutil.copytree(machine / "results", fresh / "results")
+    for step in (fresh / "results" / "steps").glob("geometric-nmp-s1-*.json"):
+        step.unlink()
+    text = config.read_text().replace(f'out_dir = "{machine}"', f'out_dir = "{fresh}"')
+    (fresh / "tiny.toml").write_text(text.replace(f'ship_dir = "{out / "ship"}"', ""))
+    return fresh / "tiny.toml"
+
+
+def _trained(monkeypatch) -> set[str]:
+    """The run folders that train an epoch from now on."""
+    trained: set[str] = set()
+    end_epoch = Run.end_epoch
+
+    def recorded(self, *args, **kwargs):
+        trained.add(self.folder.name)
+        end_epoch(self, *args, **kwargs)
+
+    monkeypatch.setattr(Run, "end_epoch", recorded)
+    return trained
