@@ -96,9 +96,6 @@ def _cmd_carry(args: argparse.Namespace) -> int:
     from training.pipeline import carry_runs
 
     config = config_from_args(args)
-    known = [v.name for v in config.paper.variants]
-    if args.variant is not None and set(args.variant) - set(known):
-        raise KeyError(f"unknown variants {sorted(set(args.variant) - set(known))}; the config has {known}")
     carried = carry_runs(config, args.variant)
     for run in carried:
         finished = (run / "model.pt").is_file()

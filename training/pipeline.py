@@ -193,9 +193,20 @@ def _carry(source: Path, target: Path, settings: str | None = None) -> bool:
     return True
 
 
+def _carried(config: ExperimentConfig, run: Path) -> Path:
+    """Where the run folder ``run`` travels with the results (:func:`_carry`)."""
+    return config.results_dir / "runs" / run.name
+
+
+def _check_names(kind: str, asked: list[str] | None, known: list[str]) -> None:
+    if asked is not None and set(asked) - set(known):
+        raise KeyError(f"unknown {kind} {sorted(set(asked) - set(known))}; the config has {known}")
+
+
 def carry_runs(config: ExperimentConfig, variants: list[str] | None = None) -> list[Path]:
     """Copy every run in ``out_dir/runs/`` that the current training code made, finished or not, to
     ``results_dir/runs/`` (the main config's and the named variants', default all) to be committed; returns them."""
+    _check_names("variants", variants, [v.name for v in config.paper.variants])
     carried = []
     chosen = [v for v in config.paper.variants if variants is None or v.name in variants]
     for cfg in [config, *(config.variant(v) for v in chosen)]:
@@ -205,8 +216,8 @@ def carry_runs(config: ExperimentConfig, variants: list[str] | None = None) -> l
                 continue  # a run shared with the main config is carried there
             if json.loads(made_by.read_text()).get("code") != training_digest():
                 continue
-            if _carry(run, cfg.results_dir / "runs" / run.name):
-                carried.append(cfg.results_dir / "runs" / run.name)
+            if _carry(run, _carried(cfg, run)):
+                carried.append(_carried(cfg, run))
     return carried
 
 
@@ -271,23 +282,16 @@ class Pipeline:
         self.data(self.config.data)
         settings = self._restore(base, "stage1", stage1_settings(self.config, base))
         path = self.timed(f"stage 1 {base.name}", train_stage1, self.config, base, progress=self.progress)
-        _carry(self.config.run_dir(base.name, "stage1"), self.carried(base, "stage1"), settings)  # to be committed
+        run = self.config.run_dir(base.name, "stage1")
+        _carry(run, _carried(self.config, run), settings)  # to be committed
         return path
-
-    def carried(self, base: BaseModelSpec, stage: str) -> Path:
-        """Where a run travels with the results (:func:`_carry`)."""
-        return self.config.results_dir / "runs" / f"{base.name}-{stage}"
 
     def _restore(self, base: BaseModelSpec, stage: str, settings: dict[str, Any]) -> str:
         """Carry the committed run of ``stage`` back if it is further on than this machine's; its settings text."""
         text = _settings_text(settings)
-        if _carry(self.carried(base, stage), self.config.run_dir(base.name, stage), text):
-            self.log.info(
-                "%s %s: carried back from %s (same settings and training code)",
-                base.name,
-                stage,
-                self.carried(base, stage),
-            )
+        run = self.config.run_dir(base.name, stage)
+        if _carry(_carried(self.config, run), run, text):
+            self.log.info("%s: carried back from %s (same settings and training code)", run, _carried(self.config, run))
         return text
 
     def stage2(self, base: BaseModelSpec, preset: str, seed: int) -> Path:
@@ -714,12 +718,8 @@ def run_tables(
     unknown = sorted(set(tables) - set(TABLES))
     if unknown:
         raise KeyError(f"unknown tables {unknown}; have {list(TABLES)}")
-    for kind, asked, known in (
-        ("variants", variants, [v.name for v in config.paper.variants]),
-        ("bases", bases, [b.name for b in config.bases]),
-    ):
-        if asked is not None and set(asked) - set(known):
-            raise KeyError(f"unknown {kind} {sorted(set(asked) - set(known))}; the config has {known}")
+    _check_names("variants", variants, [v.name for v in config.paper.variants])
+    _check_names("bases", bases, [b.name for b in config.bases])
     command = command or " ".join(["nmp-train", *sys.argv[1:]])
     pipe = Pipeline(
         config,
