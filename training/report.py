@@ -414,11 +414,10 @@ def _table3(record: dict[str, Any]) -> tuple[str, list[str]]:
             f"| {name} | {r['range_m'][0]:g} × {r['range_m'][1]:g} | {_network(r)} | {_fmt(m['baseline']['miou'])} "
             f"| {_fmt(m['nmp']['miou'])} | {_fmt(gain)} | " + " | ".join(cells) + " |"
         ]
-    # The main row is a reference when the variants train a cheaper network at its range too: what the shrink cost.
+    # The main row is a reference when the variants train a cheaper network (at its range: what the shrink cost);
+    # it stays out of the targets even before the cheaper 60 x 30 m row is made, so they compare one network.
     main = record["results"].get("main")
-    if main is not None and any(
-        n != "main" and r["range_m"] == main["range_m"] and r.get("network") != main.get("network") for n, r in rows
-    ):
+    if main is not None and any(n != "main" and r.get("network") != main.get("network") for n, r in rows):
         rows = [(n, r) for n, r in rows if n != "main"]
     targets = []
     so_far = "" if record.get("complete", True) else " so far (a partial table: the rows still to run are above)"

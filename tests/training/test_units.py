@@ -327,6 +327,10 @@ def test_table3_targets_compare_the_rows_of_one_network() -> None:
     targets = _table3(record)[1]
     assert "**not measured**" in targets[1] and "ends 51 m out" in targets[1]
     assert targets[0].endswith("so far (a partial table: the rows still to run are above).")
+    # Before the cheaper 60 x 30 m row is made, the full network's main row still stays out of the targets
+    del record["results"]["range-60x30"]
+    targets = _table3(record)[1]
+    assert not any("the gain grows" in t for t in targets)  # one row of the cheaper network: nothing to compare
 
 
 @pytest.mark.parametrize("name", ["paper.toml", "tiny.toml"])
