@@ -469,12 +469,13 @@ def _band_short(band: str, r: dict[str, Any]) -> str:
 def _plot_table3(record: dict[str, Any], folder: Path) -> list[Path]:
     rows = sorted(record["results"].values(), key=lambda r: r["range_m"][0] * r["range_m"][1])
     fig, ax = plt.subplots(figsize=(5.5, 3.6))
-    for r in rows:
+    for i, r in enumerate(rows):  # one colour per row: dashed, open markers for its matched baseline
         by = r["exact"].get("by_band", {})
         names = list(by)
-        label = f"{r['range_m'][0]:g}×{r['range_m'][1]:g} ({_network(r)})"
-        ax.plot(names, [by[b]["baseline"]["miou"] for b in names], "--", marker="o", label=f"{label} baseline")
-        ax.plot(names, [by[b]["nmp"]["miou"] for b in names], "-", marker="o", label=f"{label} +NMP")
+        label, colour = f"{r['range_m'][0]:g}×{r['range_m'][1]:g} ({_network(r)})", f"C{i}"
+        base = [by[b]["baseline"]["miou"] for b in names]
+        ax.plot(names, base, "--", marker="o", mfc="none", color=colour, label=f"{label} baseline")
+        ax.plot(names, [by[b]["nmp"]["miou"] for b in names], "-", marker="o", color=colour, label=f"{label} +NMP")
         for b in names:
             if short := _band_short(b, r):  # a band the BEV only reaches into
                 ax.annotate(
