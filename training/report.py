@@ -437,9 +437,12 @@ def _table3(record: dict[str, Any]) -> tuple[str, list[str]]:
         first = list(near)[0]
         got, want = far["exact"]["by_band_prior"][last]["nmp"]["miou"], near[first]["baseline"]["miou"]
         met = "met" if got >= want else "missed"
+        # The same frames' baseline near band too: frames with >= 5 earlier traversals differ from all frames
+        same = far["exact"]["by_band_prior"].get(first, {}).get("baseline", {}).get("miou")
+        on_same = f"; on those same frames its {first} m band is {same:.2f}" if same is not None else ""
         targets.append(
             f"- {far_name}: +NMP in the {last} m band with ≥ 5 earlier traversals {got:.2f} against the matched "
-            f"baseline's {first} m band {want:.2f} (target ≥): **{met}**."
+            f"baseline's {first} m band {want:.2f} (target ≥): **{met}**{on_same}."
         )
     elif last:
         reach = _reach(rows[-1][1])

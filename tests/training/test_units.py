@@ -289,7 +289,7 @@ def test_table3_targets_compare_the_rows_of_one_network() -> None:
             "gain": {"miou": gain},
             "by_band": {"0-30": {"baseline": {"miou": near}, "nmp": {"miou": near + gain}}}
             | {b: band for b in reach[1:]},
-            "by_band_prior": {b: {"nmp": {"miou": far_prior or 45.0}} for b in reach},
+            "by_band_prior": {b: {"nmp": {"miou": far_prior or 45.0}, "baseline": {"miou": near + 1.5}} for b in reach},
         }
         return {"range_m": range_m, "network": {"lift_scale": lift, "decoder_channels": decoder}, "exact": exact}
 
@@ -318,6 +318,7 @@ def test_table3_targets_compare_the_rows_of_one_network() -> None:
         "mIoU: **met**."
     )
     assert "range-162x102" in targets[1] and "42.00" in targets[1] and "41.00" in targets[1] and "**met**" in targets[1]
+    assert targets[1].endswith("on those same frames its 0-30 m band is 42.50.")
     assert "| 10.00 / 30.00 (to 51 m) |" in markdown  # a 102 m BEV reaches 1 m into the 50-80 m band
     record["results"]["range-60x30"]["exact"]["gain"]["miou"] = 18.0
     assert "**missed**" in _table3(record)[1][0]
