@@ -736,6 +736,7 @@ def run_tables(
         if _table_done(folder, digest):
             pipe.log.info("%s is current (digest %s): skipped", table, digest)
             made[table] = json.loads((folder / "results.json").read_text())
+            write_table(table, made[table], folder, config)  # its numbers as they are, told by today's report
             continue
         t0 = time.perf_counter()
         pipe.timings, pipe.missing = {}, []

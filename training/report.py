@@ -772,12 +772,17 @@ def _timings(record: dict[str, Any]) -> str:
 
 
 def write_table(table: str, record: dict[str, Any], folder: Path, config: Any) -> list[Path]:
-    """``results.json`` (the record), ``results.md`` and the plots of one table."""
+    """``results.json`` (the record), ``results.md`` and the plots of one table.
+
+    Also how a current table follows newer report code: a file is written only when its text changed.
+    """
     folder.mkdir(parents=True, exist_ok=True)
     markdown, targets = _TABLES[table][0](record)
     record["targets"] = targets
-    (folder / "results.json").write_text(json.dumps(record, indent=1, allow_nan=True))
-    (folder / "results.md").write_text(markdown)
+    for name, text in (("results.json", json.dumps(record, indent=1, allow_nan=True)), ("results.md", markdown)):
+        path = folder / name
+        if not path.is_file() or path.read_text() != text:
+            path.write_text(text)
     return [folder / "results.json", folder / "results.md", *_TABLES[table][1](record, folder)]
 
 

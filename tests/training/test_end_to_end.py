@@ -120,10 +120,15 @@ def test_a_stage2_variant_shares_the_main_stage1_and_baseline(tiny) -> None:
 def test_rerun_skips_current_tables_and_finished_runs(tiny) -> None:
     config_path, out = tiny
     before = {p: p.stat().st_mtime_ns for p in (*out.glob("runs/*/model.pt"), *out.glob("results/*/results.json"))}
+    # a current table's page written by older report code is told again from its record, which stays as it is
+    page = out / "results" / "table1" / "results.md"
+    told = page.read_text()
+    page.write_text("written by an older report\n")
     assert nmp_train(["paper", "--config", str(config_path), "--no-progress"]) == 0
     assert nmp_train(["stage2", "--config", str(config_path), "--no-progress", "--base", "lss", "--seed", "1"]) == 0
     after = {p: p.stat().st_mtime_ns for p in (*out.glob("runs/*/model.pt"), *out.glob("results/*/results.json"))}
     assert after == before
+    assert page.read_text() == told
 
 
 def test_nmp_eval_by_path_reproduces_table1(tiny, tmp_path) -> None:
