@@ -216,8 +216,8 @@ def carry_runs(config: ExperimentConfig, variants: list[str] | None = None) -> l
                 continue  # a run shared with the main config is carried there
             if json.loads(made_by.read_text()).get("code") != training_digest():
                 continue
-            if _carry(run, _carried(cfg, run)):
-                carried.append(_carried(cfg, run))
+            if _carry(run, target := _carried(cfg, run)):
+                carried.append(target)
     return carried
 
 
