@@ -44,7 +44,7 @@ from client.fleet import run_fleet  # noqa: E402
 from client.inference import FrozenModel, load_frozen_model  # noqa: E402
 from client.replay import ReplayOptions, distance_km, replay_scene  # noqa: E402
 from client.tiles import TileClient  # noqa: E402
-from client.uploader import FULL_TILES, UploadPolicy  # noqa: E402
+from client.uploader import FULL_TILES, UPLINK_BUDGET_MB_PER_KM, UploadPolicy  # noqa: E402
 from contract import wire  # noqa: E402
 from contract.geometry import TileKey  # noqa: E402
 from contract.scene import LoadedScene, load_scene  # noqa: E402
@@ -55,7 +55,7 @@ SETTINGS = {
     "delta8": UploadPolicy(),  # the default: 8-bit deltas
 }
 DEFAULT = "delta8"  # what `nmp-client` sends unless told otherwise (--uplink)
-TARGET_UP, TARGET_DOWN, TARGET_MIOU, TARGET_STALE = 8.0, 15.0, 0.5, 15.0
+TARGET_UP, TARGET_DOWN, TARGET_MIOU, TARGET_STALE = UPLINK_BUDGET_MB_PER_KM, 15.0, 0.5, 15.0
 MB = 1e6
 
 

@@ -78,6 +78,10 @@ class UploadPolicy:
     compress: bool = True  # zstd on the batch body
 
 
+# What a fleet can afford to send per km driven (issue 11): the bandwidth benchmark holds the
+# client's default to it, and Table 7 marks the prior resolutions that fit it.
+UPLINK_BUDGET_MB_PER_KM = 8.0
+
 # The path before issue 11: every dirty tile, whole and uncompressed, every flush interval.
 FULL_TILES = UploadPolicy(hold=False, delta=False, quantise=False, compress=False)
 

@@ -18,6 +18,7 @@ matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
+from client.uploader import UPLINK_BUDGET_MB_PER_KM  # noqa: E402
 from contract.scene import CLASSES  # noqa: E402
 
 __all__ = [
@@ -527,13 +528,26 @@ def _table7(record: dict[str, Any]) -> tuple[str, list[str]]:
         for name, r in rows:
             if name == "main":
                 continue
+            d_nmp = r["exact"]["methods"]["nmp"]["miou"] - main["exact"]["methods"]["nmp"]["miou"]
             d_gain = r["exact"]["gain"]["miou"] - main["exact"]["gain"]["miou"]
             stored = r["storage"]["stored_mb_per_km2"] / main["storage"]["stored_mb_per_km2"]
             uplink = r["storage"]["uplink_mb_per_km"] / main["storage"]["uplink_mb_per_km"]
             findings.append(
-                f"- {name} ({r['resolution_m']:g} m) against the default ({main['resolution_m']:g} m): gain "
-                f"{d_gain:+.2f} mIoU for {stored:.2f}× the storage and {uplink:.2f}× the uplink."
+                f"- {name} ({r['resolution_m']:g} m) against the default ({main['resolution_m']:g} m): +NMP "
+                f"{d_nmp:+.2f} mIoU (gain {d_gain:+.2f}) for {stored:.2f}× the storage and {uplink:.2f}× the uplink."
             )
+        # The budget decides which resolutions a fleet can run at all; accuracy then picks among those.
+        fits = [(n, r) for n, r in rows if r["storage"]["uplink_mb_per_km"] <= UPLINK_BUDGET_MB_PER_KM]
+        over = [f"{r['resolution_m']:g} m" for n, r in rows if (n, r) not in fits]
+        verdict = f"- within the uplink budget ({UPLINK_BUDGET_MB_PER_KM:g} MB/km, issue 11): "
+        verdict += ", ".join(f"{r['resolution_m']:g} m" for _, r in fits) or "none"
+        verdict += f" (over it: {', '.join(over)})" if over else ""
+        if fits:
+            name, r = max(fits, key=lambda nr: nr[1]["exact"]["methods"]["nmp"]["miou"])
+            nmp = r["exact"]["methods"]["nmp"]["miou"]
+            verdict += f"; of those the best +NMP is {r['resolution_m']:g} m ({_fmt(nmp)})"
+            verdict += ", the default." if name == "main" else ", not the default."
+        findings.append(verdict)
     lines += ["", "## Findings", "", *(findings or ["- one configuration only: nothing to compare."]), ""]
     lines += [_timings(record)]
     return "\n".join(lines), findings or ["one configuration only"]
@@ -551,6 +565,7 @@ def _plot_table7(record: dict[str, Any], folder: Path) -> list[Path]:
     a.grid(alpha=0.3)
     b.plot(res, [r["storage"]["stored_mb_per_km2"] for r in rows], marker="o", label="stored MB / km²")
     b.plot(res, [r["storage"]["uplink_mb_per_km"] for r in rows], marker="s", label="uplink MB / km")
+    b.axhline(UPLINK_BUDGET_MB_PER_KM, ls="--", lw=0.8, color="grey", label="uplink budget")
     b.set_xlabel("prior cell (m)")
     b.set_yscale("log")
     b.legend(fontsize=7)

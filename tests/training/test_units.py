@@ -348,6 +348,43 @@ def test_every_configured_model_builds(name: str) -> None:
                 NMPModel(cfg.model.nmp_config(base, preset))
 
 
+def test_table7_picks_the_best_resolution_within_the_uplink_budget() -> None:
+    from client.uploader import UPLINK_BUDGET_MB_PER_KM
+    from training.report import _table7
+
+    def row(resolution_m, nmp, uplink):
+        exact = {"methods": {"baseline": {"miou": 40.0}, "nmp": {"miou": nmp}}, "gain": {"miou": nmp - 40.0}}
+        storage = {"stored_mb_per_km2": 100.0 / resolution_m**2, "uplink_mb_per_km": uplink}
+        return {"resolution_m": resolution_m, "exact": exact, "storage": storage}
+
+    record = {
+        "command": "nmp-train paper",
+        "commit": "c",
+        "config": "paper",
+        "config_digest": "d",
+        "code_digest": "e",
+        "digest": "f",
+        "threads": 2,
+        "seconds": 60.0,
+        "seeds": [0],
+        "timings": {},
+        "results": {
+            "res-0.3": row(0.3, 70.0, 2 * UPLINK_BUDGET_MB_PER_KM),  # the most accurate, but over the budget
+            "main": row(0.6, 66.0, UPLINK_BUDGET_MB_PER_KM),  # on the budget fits it
+            "res-1.2": row(1.2, 64.0, 1.0),
+        },
+    }
+    targets = _table7(record)[1]
+    assert targets[0].startswith("- res-0.3 (0.3 m) against the default (0.6 m): +NMP +4.00 mIoU (gain +4.00)")
+    assert "4.00× the storage and 2.00× the uplink" in targets[0]
+    assert targets[-1] == (
+        "- within the uplink budget (8 MB/km, issue 11): 0.6 m, 1.2 m (over it: 0.3 m); "
+        "of those the best +NMP is 0.6 m (66.00), the default."
+    )
+    record["results"]["res-1.2"]["exact"]["methods"]["nmp"]["miou"] = 67.0
+    assert _table7(record)[1][-1].endswith("the best +NMP is 1.2 m (67.00), not the default.")
+
+
 def test_a_run_is_carried_only_when_the_same_settings_made_it_and_it_is_further_on(tmp_path) -> None:
     from training.pipeline import _carry
 
