@@ -57,7 +57,7 @@ from training.evaluate_storage import measure_storage
 from training.evaluate_vectors import evaluate_vectors
 from training.features import FeatureCache
 from training.report import paper_summary, write_model_card, write_table
-from training.sources import CODE, ROOT, code_digest, dataset_digest, training_digest
+from training.sources import CODE, ROOT, code_digest, dataset_digest, recipe_digest, training_digest
 from training.stage1 import stage1_settings, train_stage1
 from training.stage2 import feature_folder, stage2_name, stage2_settings, train_stage2
 from training.state import load_state, run_logger
@@ -89,7 +89,9 @@ def config_digest(config: ExperimentConfig) -> str:
 
 
 def table_digest(config: ExperimentConfig, table: str) -> str:
-    return hashlib.sha256(f"{table}:{config_digest(config)}:{code_digest()}".encode()).hexdigest()[:16]
+    """What a table's numbers depend on: the config, the code that makes them, and which steps it is made of."""
+    key = f"{table}:{config_digest(config)}:{code_digest()}:{recipe_digest()}"
+    return hashlib.sha256(key.encode()).hexdigest()[:16]
 
 
 def git_commit() -> str:
@@ -540,34 +542,48 @@ class Pipeline:
         return out
 
     def table7(self) -> dict[str, Any]:
-        """``{configuration: {"resolution_m", "exact", "storage"}}``: the main prior resolution and its variants."""
+        """``{configuration: {"resolution_m", "exact", "by_seed", "storage"}}``: the main resolution and its variants.
+
+        ``exact`` and ``storage`` are the first seed's; ``by_seed`` is the mIoU of every seed, because the rows
+        differ by less than one seed's spread and the default is chosen on those differences.
+        """
         out: dict[str, Any] = {}
+        seeds = self.config.paper.seeds
         for name, pipe, base, res in self._configurations("table7"):
             vc = pipe.config
-            storage = pipe.evaluate_more("table7", base, vc.model.nmp_preset, self.config.paper.seeds[0], vc.data)
-            if res is not None and storage is not None:
-                out[name] = {"resolution_m": vc.model.resolution_m, "exact": res["exact"], "storage": storage}
+            storage = pipe.evaluate_more("table7", base, vc.model.nmp_preset, seeds[0], vc.data)
+            if res is None or storage is None:
+                continue
+            by_seed = {str(seeds[0]): res}
+            for seed in seeds[1:]:
+                if (more := self._configuration_step(pipe, base, seed)) is not None:
+                    by_seed[str(seed)] = more
+            out[name] = {
+                "resolution_m": vc.model.resolution_m,
+                "exact": res["exact"],
+                "by_seed": {
+                    s: {m: r["exact"]["methods"][m]["miou"] for m in ("baseline", "nmp")} for s, r in by_seed.items()
+                },
+                "storage": storage,
+            }
         return out
 
     def _configurations(self, table: str) -> Iterator[tuple[str, Pipeline, BaseModelSpec, dict[str, Any] | None]]:
-        """The main config, then each variant of ``table``: ``(name, pipeline, base, results or None)``, seed 0.
-
-        The main row is Table 1's own step; a variant's is scored at exact poses on its own data.
-        """
+        """The main config, then each variant of ``table``: ``(name, pipeline, base, results or None)``, first seed."""
         cfg = self.config
-        seed = cfg.paper.seeds[0]
         for name, pipe in [("main", self), *((p.config.name, p) for p in self._variants(table))]:
-            vc = pipe.config
-            base = vc.base(cfg.paper.ablation_base)
-            if pipe is self:
-                res = self.evaluate(
-                    base, vc.model.nmp_preset, seed, vc.data, self.levels, self.controlled(vc.data, seed)
-                )
-            else:
-                res = pipe.evaluate(base, vc.model.nmp_preset, seed, vc.data, [PoseError()], False)
-            yield name, pipe, base, res
+            base = pipe.config.base(cfg.paper.ablation_base)
+            yield name, pipe, base, self._configuration_step(pipe, base, cfg.paper.seeds[0])
             if pipe is not self:
                 self._absorb(pipe)
+
+    def _configuration_step(self, pipe: Pipeline, base: BaseModelSpec, seed: int) -> dict[str, Any] | None:
+        """A configuration's evaluation at ``seed``: the main row is Table 1's own step; a variant's is scored at exact
+        poses on its own data."""
+        vc = pipe.config
+        if pipe is self:
+            return self.evaluate(base, vc.model.nmp_preset, seed, vc.data, self.levels, self.controlled(vc.data, seed))
+        return pipe.evaluate(base, vc.model.nmp_preset, seed, vc.data, [PoseError()], False)
 
     def table8(self) -> dict[str, Any]:
         """``{data: {"geography"|"naive": exact-pose results}}``: models trained on each split, on the same frames.

@@ -501,35 +501,43 @@ def _plot_table3(record: dict[str, Any], folder: Path) -> list[Path]:
 # ---- Table 7: prior resolution -------------------------------------------------------------------------
 
 
+def _table7_seeds(row: dict[str, Any], method: str) -> list[float]:
+    """A row's mIoU of ``method`` per stage-2 seed (records before ``by_seed`` have the first seed's only)."""
+    by_seed = row.get("by_seed") or {"0": {m: v["miou"] for m, v in row["exact"]["methods"].items()}}
+    return [v[method] for v in by_seed.values()]
+
+
 def _table7(record: dict[str, Any]) -> tuple[str, list[str]]:
     lines = _header(record, "Table 7 — prior resolution: accuracy against storage and uplink")
     lines += [
         "Each row its own stage 1 and stage 2 on the same data (the main config's and its `[[paper.variants]]`), "
-        "the ablation base, seed "
-        f"{record['seeds'][0]}, exact poses, Table 1's scored frames. Stored: every prior tile as the store keeps it "
+        "the ablation base, exact poses, Table 1's scored frames; mIoU over the stage-2 seeds made, the bytes of seed "
+        f"{record['seeds'][0]}. Stored: every prior tile as the store keeps it "
         "(float16, zstd) over the mapped area; uplink: per traversal the changed cells of each tile as one 8-bit "
         "delta, zstd (the client's default), over the km driven (`training/evaluate_storage.py`).",
         "",
-        "| configuration | prior cell (m) | matched baseline | +NMP | gain | stored MB / km² | uplink MB / km |",
-        "|---|---|---|---|---|---|---|",
+        "| configuration | prior cell (m) | seeds | matched baseline | +NMP | gain | stored MB / km² "
+        "| uplink MB / km |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     rows = sorted(record["results"].items(), key=lambda kv: kv[1]["resolution_m"])
+    nmp = {name: _table7_seeds(r, "nmp") for name, r in rows}
+    gain = {name: [n - b for n, b in zip(nmp[name], _table7_seeds(r, "baseline"))] for name, r in rows}
     for name, r in rows:
-        m = r["exact"]["methods"]
-        gain = (r["exact"].get("gain") or {}).get("miou")
         st = r["storage"]
         lines += [
-            f"| {name} | {r['resolution_m']:g} | {_fmt(m['baseline']['miou'])} | {_fmt(m['nmp']['miou'])} | "
-            f"{_fmt(gain)} | {_fmt(st['stored_mb_per_km2'])} | {_fmt(st['uplink_mb_per_km'])} |"
+            f"| {name} | {r['resolution_m']:g} | {len(nmp[name])} | {_ms(_table7_seeds(r, 'baseline'))} | "
+            f"{_ms(nmp[name])} | {_ms(gain[name])} | {_fmt(st['stored_mb_per_km2'])} | {_fmt(st['uplink_mb_per_km'])} |"
         ]
     findings = []
     if "main" in record["results"] and len(rows) > 1:
         main = record["results"]["main"]
+        mean = {name: mean_std(v)[0] for name, v in nmp.items()}
         for name, r in rows:
             if name == "main":
                 continue
-            d_nmp = r["exact"]["methods"]["nmp"]["miou"] - main["exact"]["methods"]["nmp"]["miou"]
-            d_gain = r["exact"]["gain"]["miou"] - main["exact"]["gain"]["miou"]
+            d_nmp = mean[name] - mean["main"]
+            d_gain = mean_std(gain[name])[0] - mean_std(gain["main"])[0]
             stored = r["storage"]["stored_mb_per_km2"] / main["storage"]["stored_mb_per_km2"]
             uplink = r["storage"]["uplink_mb_per_km"] / main["storage"]["uplink_mb_per_km"]
             findings.append(
@@ -543,10 +551,10 @@ def _table7(record: dict[str, Any]) -> tuple[str, list[str]]:
         verdict += ", ".join(f"{r['resolution_m']:g} m" for _, r in fits) or "none"
         verdict += f" (over it: {', '.join(over)})" if over else ""
         if fits:
-            name, r = max(fits, key=lambda nr: nr[1]["exact"]["methods"]["nmp"]["miou"])
-            nmp = r["exact"]["methods"]["nmp"]["miou"]
-            verdict += f"; of those the best +NMP is {r['resolution_m']:g} m ({_fmt(nmp)})"
-            verdict += ", the default." if name == "main" else ", not the default."
+            name, r = max(fits, key=lambda nr: mean[nr[0]])
+            seeds = f"{len(nmp[name])} seed" + ("s" if len(nmp[name]) > 1 else "")
+            verdict += f"; of those the best +NMP is {r['resolution_m']:g} m ({_ms(nmp[name])}, {seeds})"
+            verdict += ", the default." if name == "main" else f", not the default ({_ms(nmp['main'])})."
         findings.append(verdict)
     lines += ["", "## Findings", "", *(findings or ["- one configuration only: nothing to compare."]), ""]
     lines += [_timings(record)]
@@ -558,7 +566,8 @@ def _plot_table7(record: dict[str, Any], folder: Path) -> list[Path]:
     res = [r["resolution_m"] for r in rows]
     fig, (a, b) = plt.subplots(1, 2, figsize=(8.0, 3.4))
     for method in ("baseline", "nmp"):
-        a.plot(res, [r["exact"]["methods"][method]["miou"] for r in rows], marker="o", label=LABEL[method])
+        m, sd = zip(*(mean_std(_table7_seeds(r, method)) for r in rows))
+        a.errorbar(res, m, yerr=sd, marker="o", capsize=3, label=LABEL[method])
     a.set_xlabel("prior cell (m)")
     a.set_ylabel("mIoU")
     a.legend(fontsize=7)

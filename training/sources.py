@@ -1,12 +1,14 @@
 """Which sources made a number, a trained run or a dataset: digests that say when to redo it.
 
-Three digests, each over the Python files that can change what it stamps (paths and contents, sorted):
+Four digests, each over the Python files that can change what it stamps (paths and contents, sorted):
 
 * :func:`code_digest` — every evaluation step and table: the packages that produce the numbers, less reporting,
   the CLIs and the orchestration, plus the ``contract`` modules they import.
 * :func:`training_digest` — a trained run: what ``training.stage1`` and ``training.stage2`` import, followed
   through the project's packages.  An evaluation or report change leaves the runs current; a model change does not.
 * :func:`dataset_digest` — a rendered dataset: what ``sim.dataset`` and the world loaders import.
+* :func:`recipe_digest` — with :func:`code_digest`, every table: the orchestration that names a table's steps
+  (which seeds, variants, datasets), so a table that gains a step is made again; its finished steps are reused.
 """
 
 from __future__ import annotations
@@ -17,7 +19,15 @@ from collections.abc import Iterable
 from functools import lru_cache
 from pathlib import Path
 
-__all__ = ["ROOT", "code_digest", "dataset_digest", "digested_sources", "imported_sources", "training_digest"]
+__all__ = [
+    "ROOT",
+    "code_digest",
+    "dataset_digest",
+    "digested_sources",
+    "imported_sources",
+    "recipe_digest",
+    "training_digest",
+]
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("contract", "model", "sim", "evaluation", "training")
@@ -40,6 +50,7 @@ _NOT_CODE = {
 _TRAINING = ("training/stage1.py", "training/stage2.py")
 _NOT_TRAINING = {"training/config.py", "training/sources.py"}  # this module names the sources; it trains nothing
 _DATASET = ("sim/dataset.py", "sim/cli.py")
+_RECIPE = ("training/pipeline.py",)
 
 
 def _module(name: str, root: Path) -> Path | None:
@@ -114,3 +125,9 @@ def dataset_digest(root: Path = ROOT) -> str:
     """A digest of the code that renders a dataset: stamped beside it, so a renderer change renders it again."""
     start = [root / p for p in _DATASET if (root / p).is_file()]
     return _digest(imported_sources(start, root), root)
+
+
+@lru_cache
+def recipe_digest(root: Path = ROOT) -> str:
+    """A digest of the orchestration that decides which evaluation steps make up each table."""
+    return _digest([root / p for p in _RECIPE], root)

@@ -16,6 +16,7 @@ import pytest
 import torch
 
 from model import load_checkpoint
+from training import pipeline
 from training.cli import main as nmp_train
 from training.config import load_config
 from training.eval_cli import main as nmp_eval
@@ -129,6 +130,22 @@ def test_rerun_skips_current_tables_and_finished_runs(tiny) -> None:
     after = {p: p.stat().st_mtime_ns for p in (*out.glob("runs/*/model.pt"), *out.glob("results/*/results.json"))}
     assert after == before
     assert page.read_text() == told
+
+
+def test_a_table_that_gains_a_step_is_made_again_from_its_finished_steps(tiny, monkeypatch) -> None:
+    config_path, out = tiny
+    runs = {p: p.stat().st_mtime_ns for p in out.glob("**/runs/*/model.pt")}
+    record = out / "results" / "table7" / "results.json"
+    made = json.loads(record.read_text())
+    argv = ["paper", "--config", str(config_path), "--no-progress", "--table", "table7"]
+    monkeypatch.setattr(pipeline, "recipe_digest", lambda: "another recipe")  # as if training/pipeline.py changed
+    assert nmp_train(argv) == 0
+    again = json.loads(record.read_text())
+    assert again["digest"] != made["digest"] and again["results"] == made["results"]
+    assert {p: p.stat().st_mtime_ns for p in out.glob("**/runs/*/model.pt")} == runs  # nothing trained again
+    monkeypatch.undo()
+    assert nmp_train(argv) == 0
+    assert json.loads(record.read_text())["digest"] == made["digest"]
 
 
 def test_nmp_eval_by_path_reproduces_table1(tiny, tmp_path) -> None:
@@ -279,6 +296,8 @@ def test_table7_sets_resolutions_against_storage_and_uplink(tiny) -> None:
     # The same road mapped with cells 4× larger: about a quarter of the bytes per km² (float16 + zstd).
     assert coarse["storage"]["stored_mb_per_km2"] < 0.5 * main["storage"]["stored_mb_per_km2"]
     assert (out / "variants" / "res-1.2" / "runs").is_dir()  # its own stage 1 and stage 2
+    for r in rows.values():  # mIoU of every stage-2 seed: the rows differ by about one seed's spread
+        assert set(r["by_seed"]) == {"0", "1"} and r["by_seed"]["0"]["nmp"] == r["exact"]["methods"]["nmp"]["miou"]
 
 
 def test_table8_scores_both_splits_on_the_same_frames(tiny) -> None:

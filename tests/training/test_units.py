@@ -352,10 +352,11 @@ def test_table7_picks_the_best_resolution_within_the_uplink_budget() -> None:
     from client.uploader import UPLINK_BUDGET_MB_PER_KM
     from training.report import _table7
 
-    def row(resolution_m, nmp, uplink):
-        exact = {"methods": {"baseline": {"miou": 40.0}, "nmp": {"miou": nmp}}, "gain": {"miou": nmp - 40.0}}
+    def row(resolution_m, nmp, uplink):  # nmp: the +NMP mIoU of each seed, the baseline 40 in all
+        exact = {"methods": {"baseline": {"miou": 40.0}, "nmp": {"miou": nmp[0]}}, "gain": {"miou": nmp[0] - 40.0}}
+        by_seed = {str(i): {"baseline": 40.0, "nmp": v} for i, v in enumerate(nmp)}
         storage = {"stored_mb_per_km2": 100.0 / resolution_m**2, "uplink_mb_per_km": uplink}
-        return {"resolution_m": resolution_m, "exact": exact, "storage": storage}
+        return {"resolution_m": resolution_m, "exact": exact, "by_seed": by_seed, "storage": storage}
 
     record = {
         "command": "nmp-train paper",
@@ -366,23 +367,30 @@ def test_table7_picks_the_best_resolution_within_the_uplink_budget() -> None:
         "digest": "f",
         "threads": 2,
         "seconds": 60.0,
-        "seeds": [0],
+        "seeds": [0, 1],
         "timings": {},
         "results": {
-            "res-0.3": row(0.3, 70.0, 2 * UPLINK_BUDGET_MB_PER_KM),  # the most accurate, but over the budget
-            "main": row(0.6, 66.0, UPLINK_BUDGET_MB_PER_KM),  # on the budget fits it
-            "res-1.2": row(1.2, 64.0, 1.0),
+            "res-0.3": row(0.3, [70.0, 72.0], 2 * UPLINK_BUDGET_MB_PER_KM),  # the most accurate, but over the budget
+            "main": row(0.6, [66.0, 68.0], UPLINK_BUDGET_MB_PER_KM),  # on the budget fits it
+            "res-1.2": row(1.2, [69.0, 63.0], 1.0),  # its first seed beats the default, its mean does not
         },
     }
-    targets = _table7(record)[1]
+    markdown, targets = _table7(record)
+    assert "| main | 0.6 | 2 | 40.00 ± 0.00 | 67.00 ± 1.41 | 27.00 ± 1.41 | 277.78 | 8.00 |" in markdown
     assert targets[0].startswith("- res-0.3 (0.3 m) against the default (0.6 m): +NMP +4.00 mIoU (gain +4.00)")
     assert "4.00× the storage and 2.00× the uplink" in targets[0]
     assert targets[-1] == (
         "- within the uplink budget (8 MB/km, issue 11): 0.6 m, 1.2 m (over it: 0.3 m); "
-        "of those the best +NMP is 0.6 m (66.00), the default."
+        "of those the best +NMP is 0.6 m (67.00 ± 1.41, 2 seeds), the default."
     )
-    record["results"]["res-1.2"]["exact"]["methods"]["nmp"]["miou"] = 67.0
-    assert _table7(record)[1][-1].endswith("the best +NMP is 1.2 m (67.00), not the default.")
+    record["results"]["res-1.2"]["by_seed"]["1"]["nmp"] = 67.0
+    assert _table7(record)[1][-1].endswith(
+        "the best +NMP is 1.2 m (68.00 ± 1.41, 2 seeds), not the default (67.00 ± 1.41)."
+    )
+    # A record made before by_seed: the first seed's mIoU, one seed per row
+    for r in record["results"].values():
+        del r["by_seed"]
+    assert _table7(record)[1][-1].endswith("the best +NMP is 1.2 m (69.00, 1 seed), not the default (66.00).")
 
 
 def test_a_run_is_carried_only_when_the_same_settings_made_it_and_it_is_further_on(tmp_path) -> None:
