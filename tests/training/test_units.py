@@ -278,6 +278,23 @@ def test_only_the_variants_and_bases_asked_for_train_the_rest_is_missing(tmp_pat
         pl.run_tables(config, ["change"], progress=False, variants=["no-such-variant"])
 
 
+def _table_record(results: dict, seeds: tuple[int, ...] = (0,)) -> dict:
+    """A table's record as ``run_tables`` writes it, around ``results``: what the report renders."""
+    return {
+        "command": "nmp-train paper",
+        "commit": "c",
+        "config": "paper",
+        "config_digest": "d",
+        "code_digest": "e",
+        "digest": "f",
+        "threads": 2,
+        "seconds": 60.0,
+        "seeds": list(seeds),
+        "timings": {},
+        "results": results,
+    }
+
+
 def test_table3_targets_compare_the_rows_of_one_network() -> None:
     from training.report import _table3
 
@@ -293,24 +310,14 @@ def test_table3_targets_compare_the_rows_of_one_network() -> None:
         }
         return {"range_m": range_m, "network": {"lift_scale": lift, "decoder_channels": decoder}, "exact": exact}
 
-    record = {
-        "command": "nmp-train paper",
-        "commit": "c",
-        "config": "paper",
-        "config_digest": "d",
-        "code_digest": "e",
-        "digest": "f",
-        "threads": 2,
-        "seconds": 60.0,
-        "seeds": [0],
-        "timings": {},
-        "results": {
+    record = _table_record(
+        {
             "main": row([60.0, 30.0], 2, 16, 20.0),  # the full network: a reference, not in the targets
             "range-60x30": row([60.0, 30.0], 1, 8, 15.0),
             "range-102x51": row([102.0, 51.0], 1, 8, 17.0),
             "range-162x102": row([162.0, 102.0], 1, 8, 19.0, near=41.0, far_prior=42.0),
-        },
-    }
+        }
+    )
     markdown, targets = _table3(record)
     assert "| main | 60 × 30 | lift ×2, decoder 16 |" in markdown
     assert targets[0] == (
@@ -358,23 +365,14 @@ def test_table7_picks_the_best_resolution_within_the_uplink_budget() -> None:
         storage = {"stored_mb_per_km2": 100.0 / resolution_m**2, "uplink_mb_per_km": uplink}
         return {"resolution_m": resolution_m, "exact": exact, "by_seed": by_seed, "storage": storage}
 
-    record = {
-        "command": "nmp-train paper",
-        "commit": "c",
-        "config": "paper",
-        "config_digest": "d",
-        "code_digest": "e",
-        "digest": "f",
-        "threads": 2,
-        "seconds": 60.0,
-        "seeds": [0, 1],
-        "timings": {},
-        "results": {
+    record = _table_record(
+        {
             "res-0.3": row(0.3, [70.0, 72.0], 2 * UPLINK_BUDGET_MB_PER_KM),  # the most accurate, but over the budget
             "main": row(0.6, [66.0, 68.0], UPLINK_BUDGET_MB_PER_KM),  # on the budget fits it
             "res-1.2": row(1.2, [69.0, 63.0], 1.0),  # its first seed beats the default, its mean does not
         },
-    }
+        seeds=(0, 1),
+    )
     markdown, targets = _table7(record)
     assert "| main | 0.6 | 2 | 40.00 ± 0.00 | 67.00 ± 1.41 | 27.00 ± 1.41 | 277.78 | 8.00 |" in markdown
     assert targets[0].startswith("- res-0.3 (0.3 m) against the default (0.6 m): +NMP +4.00 mIoU (gain +4.00)")
