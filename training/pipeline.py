@@ -545,7 +545,7 @@ class Pipeline:
         """``{configuration: {"resolution_m", "exact", "by_seed", "storage"}}``: the main resolution and its variants.
 
         ``exact`` and ``storage`` are the first seed's; ``by_seed`` is the mIoU of every seed, because the rows
-        differ by less than one seed's spread and the default is chosen on those differences.
+        can differ by less than one seed's spread and the default is chosen on those differences.
         """
         out: dict[str, Any] = {}
         seeds = self.config.paper.seeds

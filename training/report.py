@@ -522,11 +522,12 @@ def _table7(record: dict[str, Any]) -> tuple[str, list[str]]:
     ]
     rows = sorted(record["results"].items(), key=lambda kv: kv[1]["resolution_m"])
     nmp = {name: _table7_seeds(r, "nmp") for name, r in rows}
-    gain = {name: [n - b for n, b in zip(nmp[name], _table7_seeds(r, "baseline"))] for name, r in rows}
+    baseline = {name: _table7_seeds(r, "baseline") for name, r in rows}
+    gain = {name: [n - b for n, b in zip(nmp[name], baseline[name])] for name in nmp}
     for name, r in rows:
         st = r["storage"]
         lines += [
-            f"| {name} | {r['resolution_m']:g} | {len(nmp[name])} | {_ms(_table7_seeds(r, 'baseline'))} | "
+            f"| {name} | {r['resolution_m']:g} | {len(nmp[name])} | {_ms(baseline[name])} | "
             f"{_ms(nmp[name])} | {_ms(gain[name])} | {_fmt(st['stored_mb_per_km2'])} | {_fmt(st['uplink_mb_per_km'])} |"
         ]
     findings = []

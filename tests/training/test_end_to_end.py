@@ -296,7 +296,7 @@ def test_table7_sets_resolutions_against_storage_and_uplink(tiny) -> None:
     # The same road mapped with cells 4× larger: about a quarter of the bytes per km² (float16 + zstd).
     assert coarse["storage"]["stored_mb_per_km2"] < 0.5 * main["storage"]["stored_mb_per_km2"]
     assert (out / "variants" / "res-1.2" / "runs").is_dir()  # its own stage 1 and stage 2
-    for r in rows.values():  # mIoU of every stage-2 seed: the rows differ by about one seed's spread
+    for r in rows.values():  # mIoU of every stage-2 seed, not only the first
         assert set(r["by_seed"]) == {"0", "1"} and r["by_seed"]["0"]["nmp"] == r["exact"]["methods"]["nmp"]["miou"]
 
 
