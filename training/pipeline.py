@@ -535,6 +535,7 @@ class Pipeline:
                 m = pipe.config.model
                 x, y = m.bev_x_range, m.bev_y_range
                 network = {
+                    "cell_m": m.resolution_m,
                     "lift_scale": base.encoder_kwargs.get("lift_scale", 1),
                     "decoder_channels": m.decoder_channels,
                 }

@@ -27,6 +27,7 @@ __all__ = [
     "mean_std",
     "paper_summary",
     "splice_summary",
+    "table7_choice",
     "write_model_card",
     "write_table",
 ]
@@ -386,7 +387,8 @@ def _plot_table2(record: dict[str, Any], folder: Path) -> list[Path]:
 
 def _network(r: dict[str, Any]) -> str:
     n = r.get("network") or {}
-    return f"lift ×{n['lift_scale']}, decoder {n['decoder_channels']}" if n else "–"
+    cell = f"{n['cell_m']:g} m cells, " if "cell_m" in n else ""
+    return f"{cell}lift ×{n['lift_scale']}, decoder {n['decoder_channels']}" if n else "–"
 
 
 def _table3(record: dict[str, Any]) -> tuple[str, list[str]]:
@@ -396,8 +398,9 @@ def _table3(record: dict[str, Any]) -> tuple[str, list[str]]:
     lines += [
         "Each range its own data (GT rasterised at that range) and its own stage 1 and stage 2 of the ablation "
         f"base; seed {record['seeds'][0]}, exact poses. Bands: |x| ahead or behind, metres; *prior ≥ 5*: only "
-        "frames with at least 5 earlier traversals in the prior. *Network*: the geometric encoder's lift grid "
-        "(× finer than the BEV) and the decoder's channels; the targets compare the rows of one network.",
+        "frames with at least 5 earlier traversals in the prior. *Network*: the prior's cells, the geometric "
+        "encoder's lift grid (× finer than the BEV) and the decoder's channels; the targets compare the rows of "
+        "one network.",
         "",
         "| configuration | range (m) | network | matched baseline | +NMP | gain | "
         + " | ".join(f"{b} m base / +NMP" for b in bands)
@@ -507,6 +510,15 @@ def _table7_seeds(row: dict[str, Any], method: str) -> list[float]:
     return [v[method] for v in by_seed.values()]
 
 
+def table7_choice(record: dict[str, Any]) -> str | None:
+    """The configuration Table 7 picks: the best mean +NMP within the uplink budget (None: none fits).
+
+    The budget decides which resolutions a fleet can run at all; accuracy then picks among those.
+    """
+    fits = {n: r for n, r in record["results"].items() if r["storage"]["uplink_mb_per_km"] <= UPLINK_BUDGET_MB_PER_KM}
+    return max(fits, key=lambda n: mean_std(_table7_seeds(fits[n], "nmp"))[0], default=None)
+
+
 def _table7(record: dict[str, Any]) -> tuple[str, list[str]]:
     lines = _header(record, "Table 7 — prior resolution: accuracy against storage and uplink")
     lines += [
@@ -545,14 +557,13 @@ def _table7(record: dict[str, Any]) -> tuple[str, list[str]]:
                 f"- {name} ({r['resolution_m']:g} m) against the default ({main['resolution_m']:g} m): +NMP "
                 f"{d_nmp:+.2f} mIoU (gain {d_gain:+.2f}) for {stored:.2f}× the storage and {uplink:.2f}× the uplink."
             )
-        # The budget decides which resolutions a fleet can run at all; accuracy then picks among those.
         fits = [(n, r) for n, r in rows if r["storage"]["uplink_mb_per_km"] <= UPLINK_BUDGET_MB_PER_KM]
         over = [f"{r['resolution_m']:g} m" for n, r in rows if (n, r) not in fits]
         verdict = f"- within the uplink budget ({UPLINK_BUDGET_MB_PER_KM:g} MB/km, issue 11): "
         verdict += ", ".join(f"{r['resolution_m']:g} m" for _, r in fits) or "none"
         verdict += f" (over it: {', '.join(over)})" if over else ""
-        if fits:
-            name, r = max(fits, key=lambda nr: mean[nr[0]])
+        if (name := table7_choice(record)) is not None:
+            r = record["results"][name]
             seeds = f"{len(nmp[name])} seed" + ("s" if len(nmp[name]) > 1 else "")
             verdict += f"; of those the best +NMP is {r['resolution_m']:g} m ({_ms(nmp[name])}, {seeds})"
             verdict += ", the default." if name == "main" else f", not the default ({_ms(nmp['main'])})."

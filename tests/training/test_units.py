@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -308,7 +309,8 @@ def test_table3_targets_compare_the_rows_of_one_network() -> None:
             | {b: band for b in reach[1:]},
             "by_band_prior": {b: {"nmp": {"miou": far_prior or 45.0}, "baseline": {"miou": near + 1.5}} for b in reach},
         }
-        return {"range_m": range_m, "network": {"lift_scale": lift, "decoder_channels": decoder}, "exact": exact}
+        network = {"cell_m": 0.6, "lift_scale": lift, "decoder_channels": decoder}
+        return {"range_m": range_m, "network": network, "exact": exact}
 
     record = _table_record(
         {
@@ -319,7 +321,7 @@ def test_table3_targets_compare_the_rows_of_one_network() -> None:
         }
     )
     markdown, targets = _table3(record)
-    assert "| main | 60 × 30 | lift ×2, decoder 16 |" in markdown
+    assert "| main | 60 × 30 | 0.6 m cells, lift ×2, decoder 16 |" in markdown
     assert targets[0] == (
         "- the gain grows with the range: +15.00 (60 × 30 m) → +17.00 (102 × 51 m) → +19.00 (162 × 102 m) "
         "mIoU: **met**."
@@ -353,6 +355,19 @@ def test_every_configured_model_builds(name: str) -> None:
         for base in cfg.bases:
             for preset in ("baseline", cfg.model.nmp_preset):
                 NMPModel(cfg.model.nmp_config(base, preset))
+
+
+def test_the_paper_config_uses_the_prior_resolution_its_table7_picks() -> None:
+    """The committed Table 7 justifies the default (issue 13): a rerun that picks another cell size fails here
+    until the config moves (which retrains every table)."""
+    from training.config import load_config
+    from training.report import table7_choice
+
+    config = load_config(REPO / "configs" / "paper.toml")
+    record = json.loads((REPO / config.results_dir / "table7" / "results.json").read_text())
+    choice = table7_choice(record)
+    assert choice is not None
+    assert record["results"][choice]["resolution_m"] == config.model.resolution_m
 
 
 def test_table7_picks_the_best_resolution_within_the_uplink_budget() -> None:
