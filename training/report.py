@@ -510,12 +510,16 @@ def _table7_seeds(row: dict[str, Any], method: str) -> list[float]:
     return [v[method] for v in by_seed.values()]
 
 
+def _fits_budget(row: dict[str, Any]) -> bool:
+    return row["storage"]["uplink_mb_per_km"] <= UPLINK_BUDGET_MB_PER_KM
+
+
 def table7_choice(record: dict[str, Any]) -> str | None:
     """The configuration Table 7 picks: the best mean +NMP within the uplink budget (None: none fits).
 
     The budget decides which resolutions a fleet can run at all; accuracy then picks among those.
     """
-    fits = {n: r for n, r in record["results"].items() if r["storage"]["uplink_mb_per_km"] <= UPLINK_BUDGET_MB_PER_KM}
+    fits = {n: r for n, r in record["results"].items() if _fits_budget(r)}
     return max(fits, key=lambda n: mean_std(_table7_seeds(fits[n], "nmp"))[0], default=None)
 
 
@@ -557,8 +561,8 @@ def _table7(record: dict[str, Any]) -> tuple[str, list[str]]:
                 f"- {name} ({r['resolution_m']:g} m) against the default ({main['resolution_m']:g} m): +NMP "
                 f"{d_nmp:+.2f} mIoU (gain {d_gain:+.2f}) for {stored:.2f}× the storage and {uplink:.2f}× the uplink."
             )
-        fits = [(n, r) for n, r in rows if r["storage"]["uplink_mb_per_km"] <= UPLINK_BUDGET_MB_PER_KM]
-        over = [f"{r['resolution_m']:g} m" for n, r in rows if (n, r) not in fits]
+        fits = [(n, r) for n, r in rows if _fits_budget(r)]
+        over = [f"{r['resolution_m']:g} m" for n, r in rows if not _fits_budget(r)]
         verdict = f"- within the uplink budget ({UPLINK_BUDGET_MB_PER_KM:g} MB/km, issue 11): "
         verdict += ", ".join(f"{r['resolution_m']:g} m" for _, r in fits) or "none"
         verdict += f" (over it: {', '.join(over)})" if over else ""
