@@ -545,8 +545,9 @@ class Pipeline:
     def table7(self) -> dict[str, Any]:
         """``{configuration: {"resolution_m", "exact", "by_seed", "storage"}}``: the main resolution and its variants.
 
-        ``exact`` and ``storage`` are the first seed's; ``by_seed`` is the mIoU of every seed, because the rows
-        can differ by less than one seed's spread and the default is chosen on those differences.
+        ``exact`` and ``storage`` are the first seed's; ``by_seed`` is the mIoU of every seed (matched baseline,
+        +NMP, +NMP without a prior), because the rows can differ by less than one seed's spread and the default
+        is chosen on those differences.
         """
         out: dict[str, Any] = {}
         seeds = self.config.paper.seeds
@@ -563,7 +564,8 @@ class Pipeline:
                 "resolution_m": vc.model.resolution_m,
                 "exact": res["exact"],
                 "by_seed": {
-                    s: {m: r["exact"]["methods"][m]["miou"] for m in ("baseline", "nmp")} for s, r in by_seed.items()
+                    s: {m: r["exact"]["methods"][m]["miou"] for m in ("baseline", "nmp", "nmp_no_prior")}
+                    for s, r in by_seed.items()
                 },
                 "storage": storage,
             }

@@ -505,9 +505,19 @@ def _plot_table3(record: dict[str, Any], folder: Path) -> list[Path]:
 
 
 def _table7_seeds(row: dict[str, Any], method: str) -> list[float]:
-    """A row's mIoU of ``method`` per stage-2 seed (records before ``by_seed`` have the first seed's only)."""
+    """A row's mIoU of ``method`` per stage-2 seed (records before ``by_seed`` have the first seed's only;
+    records from before it kept +NMP without a prior, the first seed's only too)."""
     by_seed = row.get("by_seed") or {"0": {m: v["miou"] for m, v in row["exact"]["methods"].items()}}
+    if any(method not in v for v in by_seed.values()):
+        first = row["exact"]["methods"].get(method)
+        return [] if first is None else [first["miou"]]
     return [v[method] for v in by_seed.values()]
+
+
+def _table7_no_prior(row: dict[str, Any]) -> list[float]:
+    """+NMP without a prior minus the matched baseline, per seed: issue 8's control, at this resolution."""
+    no_prior, baseline = _table7_seeds(row, "nmp_no_prior"), _table7_seeds(row, "baseline")
+    return [n - b for n, b in zip(no_prior, baseline)]  # a record with the first seed's only: that seed's
 
 
 def _fits_budget(row: dict[str, Any]) -> bool:
@@ -532,9 +542,9 @@ def _table7(record: dict[str, Any]) -> tuple[str, list[str]]:
         "(float16, zstd) over the mapped area; uplink: per traversal the changed cells of each tile as one 8-bit "
         "delta, zstd (the client's default), over the km driven (`training/evaluate_storage.py`).",
         "",
-        "| configuration | prior cell (m) | seeds | matched baseline | +NMP | gain | stored MB / km² "
-        "| uplink MB / km |",
-        "|---|---|---|---|---|---|---|---|",
+        "| configuration | prior cell (m) | seeds | matched baseline | +NMP | gain | +NMP, no prior "
+        "| no prior − baseline | stored MB / km² | uplink MB / km |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     rows = sorted(record["results"].items(), key=lambda kv: kv[1]["resolution_m"])
     nmp = {name: _table7_seeds(r, "nmp") for name, r in rows}
@@ -544,7 +554,8 @@ def _table7(record: dict[str, Any]) -> tuple[str, list[str]]:
         st = r["storage"]
         lines += [
             f"| {name} | {r['resolution_m']:g} | {len(nmp[name])} | {_ms(baseline[name])} | "
-            f"{_ms(nmp[name])} | {_ms(gain[name])} | {_fmt(st['stored_mb_per_km2'])} | {_fmt(st['uplink_mb_per_km'])} |"
+            f"{_ms(nmp[name])} | {_ms(gain[name])} | {_ms(_table7_seeds(r, 'nmp_no_prior'))} | "
+            f"{_ms(_table7_no_prior(r))} | {_fmt(st['stored_mb_per_km2'])} | {_fmt(st['uplink_mb_per_km'])} |"
         ]
     findings = []
     if "main" in record["results"] and len(rows) > 1:
@@ -572,6 +583,21 @@ def _table7(record: dict[str, Any]) -> tuple[str, list[str]]:
             verdict += f"; of those the best +NMP is {r['resolution_m']:g} m ({_ms(nmp[name])}, {seeds})"
             verdict += ", the default." if name == "main" else f", not the default ({_ms(nmp['main'])})."
         findings.append(verdict)
+        if (name := table7_choice(record)) is not None and _table7_no_prior(record["results"][name]):
+            # The choice is on +NMP; issue 8's control is stated beside it, not folded into it.
+            r = record["results"][name]
+            gap = mean_std(_table7_no_prior(r))[0]
+            met = "met" if gap >= -NO_PRIOR_MARGIN else "**missed**"
+            others = ", ".join(
+                f"{o['resolution_m']:g} m {mean_std(_table7_seeds(o, 'nmp_no_prior'))[0]:.2f}"
+                for n, o in rows
+                if n != name
+            )
+            findings.append(
+                f"- where there is no prior yet, {r['resolution_m']:g} m's +NMP is {gap:+.2f} mIoU against its own "
+                f"matched baseline (issue 8's target ≥ −{NO_PRIOR_MARGIN:g}: {met}); in absolute terms its +NMP "
+                f"without a prior is {mean_std(_table7_seeds(r, 'nmp_no_prior'))[0]:.2f} ({others} at the others)."
+            )
     lines += ["", "## Findings", "", *(findings or ["- one configuration only: nothing to compare."]), ""]
     lines += [_timings(record)]
     return "\n".join(lines), findings or ["one configuration only"]

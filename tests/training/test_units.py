@@ -374,9 +374,10 @@ def test_table7_picks_the_best_resolution_within_the_uplink_budget() -> None:
     from client.uploader import UPLINK_BUDGET_MB_PER_KM
     from training.report import _table7
 
-    def row(resolution_m, nmp, uplink):  # nmp: the +NMP mIoU of each seed, the baseline 40 in all
-        exact = {"methods": {"baseline": {"miou": 40.0}, "nmp": {"miou": nmp[0]}}, "gain": {"miou": nmp[0] - 40.0}}
-        by_seed = {str(i): {"baseline": 40.0, "nmp": v} for i, v in enumerate(nmp)}
+    def row(resolution_m, nmp, uplink, no_prior=(39.0, 39.8)):  # mIoU of each seed, the baseline 40 in all
+        methods = {"baseline": {"miou": 40.0}, "nmp": {"miou": nmp[0]}, "nmp_no_prior": {"miou": no_prior[0]}}
+        exact = {"methods": methods, "gain": {"miou": nmp[0] - 40.0}}
+        by_seed = {str(i): {"baseline": 40.0, "nmp": v, "nmp_no_prior": n} for i, (v, n) in enumerate(zip(nmp, no_prior))}
         storage = {"stored_mb_per_km2": 100.0 / resolution_m**2, "uplink_mb_per_km": uplink}
         return {"resolution_m": resolution_m, "exact": exact, "by_seed": by_seed, "storage": storage}
 
@@ -389,21 +390,32 @@ def test_table7_picks_the_best_resolution_within_the_uplink_budget() -> None:
         seeds=(0, 1),
     )
     markdown, targets = _table7(record)
-    assert "| main | 0.6 | 2 | 40.00 ± 0.00 | 67.00 ± 1.41 | 27.00 ± 1.41 | 277.78 | 8.00 |" in markdown
+    row_main = "| main | 0.6 | 2 | 40.00 ± 0.00 | 67.00 ± 1.41 | 27.00 ± 1.41 | 39.40 ± 0.57 | -0.60 ± 0.57 | 277.78 | 8.00 |"
+    assert row_main in markdown
     assert targets[0].startswith("- res-0.3 (0.3 m) against the default (0.6 m): +NMP +4.00 mIoU (gain +4.00)")
     assert "4.00× the storage and 2.00× the uplink" in targets[0]
-    assert targets[-1] == (
+    assert targets[-2] == (
         "- within the uplink budget (8 MB/km, issue 11): 0.6 m, 1.2 m (over it: 0.3 m); "
         "of those the best +NMP is 0.6 m (67.00 ± 1.41, 2 seeds), the default."
     )
+    # Issue 8's control for the choice, stated beside it: missed by 0.1 here, met when the gap closes
+    assert targets[-1].startswith("- where there is no prior yet, 0.6 m's +NMP is -0.60 mIoU against its own")
+    assert "(issue 8's target ≥ −0.5: **missed**)" in targets[-1] and "0.3 m 39.40, 1.2 m 39.40" in targets[-1]
+    record["results"]["main"]["by_seed"]["1"]["nmp_no_prior"] = 40.0
+    assert "-0.50 mIoU" in _table7(record)[1][-1] and ": met)" in _table7(record)[1][-1]
     record["results"]["res-1.2"]["by_seed"]["1"]["nmp"] = 67.0
-    assert _table7(record)[1][-1].endswith(
+    assert _table7(record)[1][-2].endswith(
         "the best +NMP is 1.2 m (68.00 ± 1.41, 2 seeds), not the default (67.00 ± 1.41)."
     )
     # A record made before by_seed: the first seed's mIoU, one seed per row
     for r in record["results"].values():
         del r["by_seed"]
-    assert _table7(record)[1][-1].endswith("the best +NMP is 1.2 m (69.00, 1 seed), not the default (66.00).")
+    assert _table7(record)[1][-2].endswith("the best +NMP is 1.2 m (69.00, 1 seed), not the default (66.00).")
+    assert "1.2 m's +NMP is -1.00 mIoU" in _table7(record)[1][-1]
+    # ... and one from before +NMP without a prior was kept: no column to fill, no control to state
+    for r in record["results"].values():
+        del r["exact"]["methods"]["nmp_no_prior"]
+    assert _table7(record)[1][-1].endswith("not the default (66.00).")
 
 
 def test_a_run_is_carried_only_when_the_same_settings_made_it_and_it_is_further_on(tmp_path) -> None:
