@@ -917,6 +917,26 @@ def evaluation_markdown(results: dict[str, dict[str, Any]], title: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _no_prior_limitation(table1: dict[str, Any]) -> list[str]:
+    """Where no prior exists yet: +NMP against its matched baseline over Table 1's rows (issue 8's control)."""
+    gaps = {
+        f"{data} {base}": mean_std([r["no_prior_vs_baseline"]["miou"] for r in levels["exact"].values()])[0]
+        for data, per_base in table1["results"].items()
+        for base, levels in per_base.items()
+    }
+    if not gaps:
+        return []
+    lo, hi = min(gaps.values()), max(gaps.values())
+    where = "On a road with no prior yet (unmapped, or while the tile service is out),"
+    if lo >= -NO_PRIOR_MARGIN:
+        return [f"- {where} +NMP is within {NO_PRIOR_MARGIN:g} mIoU of its matched baseline ({lo:+.2f} to {hi:+.2f})."]
+    worst = min(gaps, key=gaps.get)
+    return [
+        f"- {where} +NMP is {lo:+.2f} to {hi:+.2f} mIoU against its matched baseline (mean over the seeds, Table 1; "
+        f"worst: {worst}): there the `*-baseline.pt` of the same base sees slightly better."
+    ]
+
+
 def write_model_card(path: Path, *, config: Any, table1: dict[str, Any], shipped: dict[str, str]) -> None:
     """``MODEL_CARD.md`` next to the shipped checkpoints: what they are, how made, how good, where not to trust."""
     gen = config.data.generate
@@ -979,6 +999,7 @@ def write_model_card(path: Path, *, config: Any, table1: dict[str, Any], shipped
         "",
         "## Limitations",
         "",
+        *_no_prior_limitation(table1),
         "- Trained and tested on simulated cameras only (procedural and SUMO/OSM road geometry, a ray-cast "
         "renderer). Real images look different; expect a large domain gap.",
         "- Small CPU-sized networks; absolute IoU is not comparable with published nuScenes numbers.",

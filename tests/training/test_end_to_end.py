@@ -105,6 +105,7 @@ def test_stage2_runs_share_stage1_and_ship(tiny) -> None:
     assert load_checkpoint(ship / "nmp.pt").meta.trained
     card = (ship / "MODEL_CARD.md").read_text()
     assert "| straight | geometric | +NMP |" in card and "commit" in card
+    assert "On a road with no prior yet" in card  # issue 8's control, stated whichever way it came out
 
 
 def test_a_stage2_variant_shares_the_main_stage1_and_baseline(tiny) -> None:
