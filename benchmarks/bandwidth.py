@@ -250,18 +250,20 @@ def main() -> int:
             r = results.get((world, f"{name} drive 2"))
             if r is None or name == "full":
                 continue
-            d_miou = r["miou"] - ref["miou"] if ref else float("nan")
-            checks = {
+            checks: dict[str, bool | None] = {
                 "up": r["up"] <= TARGET_UP,
                 "down": r["down"] <= TARGET_DOWN,
-                "mIoU": abs(d_miou) <= TARGET_MIOU,
+                # against full tiles on the same drive; without a full run there is nothing to hold it to
+                "mIoU": abs(r["miou"] - ref["miou"]) <= TARGET_MIOU if ref else None,
                 "staleness": r["stale95"] <= TARGET_STALE,
             }
             if name == DEFAULT:  # the exit status is the default uplink's; the others are shown for comparison
-                ok &= all(checks.values())
-            ratio = ref["up"] / r["up"] if ref else float("nan")
-            verdict = ", ".join(f"{k} {'met' if v else 'MISSED'}" for k, v in checks.items())
-            print(f"  {world:<11}{name:<8} up {ratio:.0f}x less than full, mIoU {d_miou:+.2f}: {verdict}")
+                ok &= all(v is not False for v in checks.values())
+            verdict = ", ".join(
+                f"{k} {'not measured (no full run)' if v is None else 'met' if v else 'MISSED'}" for k, v in checks.items()
+            )
+            against = f"up {ref['up'] / r['up']:.0f}x less than full, mIoU {r['miou'] - ref['miou']:+.2f}" if ref else ""
+            print(f"  {world:<11}{name:<8} {against or 'up ' + format(r['up'], '.2f') + ' MB/km'}: {verdict}")
     print(f"\ntotal {time.perf_counter() - started:.0f} s")
     return 0 if ok else 1
 
