@@ -260,9 +260,12 @@ def main() -> int:
             if name == DEFAULT:  # the exit status is the default uplink's; the others are shown for comparison
                 ok &= all(v is not False for v in checks.values())
             verdict = ", ".join(
-                f"{k} {'not measured (no full run)' if v is None else 'met' if v else 'MISSED'}" for k, v in checks.items()
+                f"{k} {'not measured (no full run)' if v is None else 'met' if v else 'MISSED'}"
+                for k, v in checks.items()
             )
-            against = f"up {ref['up'] / r['up']:.0f}x less than full, mIoU {r['miou'] - ref['miou']:+.2f}" if ref else ""
+            against = (
+                f"up {ref['up'] / r['up']:.0f}x less than full, mIoU {r['miou'] - ref['miou']:+.2f}" if ref else ""
+            )
             print(f"  {world:<11}{name:<8} {against or 'up ' + format(r['up'], '.2f') + ' MB/km'}: {verdict}")
     print(f"\ntotal {time.perf_counter() - started:.0f} s")
     return 0 if ok else 1

@@ -377,7 +377,9 @@ def test_table7_picks_the_best_resolution_within_the_uplink_budget() -> None:
     def row(resolution_m, nmp, uplink, no_prior=(39.0, 39.8)):  # mIoU of each seed, the baseline 40 in all
         methods = {"baseline": {"miou": 40.0}, "nmp": {"miou": nmp[0]}, "nmp_no_prior": {"miou": no_prior[0]}}
         exact = {"methods": methods, "gain": {"miou": nmp[0] - 40.0}}
-        by_seed = {str(i): {"baseline": 40.0, "nmp": v, "nmp_no_prior": n} for i, (v, n) in enumerate(zip(nmp, no_prior))}
+        by_seed = {
+            str(i): {"baseline": 40.0, "nmp": v, "nmp_no_prior": n} for i, (v, n) in enumerate(zip(nmp, no_prior))
+        }
         storage = {"stored_mb_per_km2": 100.0 / resolution_m**2, "uplink_mb_per_km": uplink}
         return {"resolution_m": resolution_m, "exact": exact, "by_seed": by_seed, "storage": storage}
 
@@ -390,7 +392,9 @@ def test_table7_picks_the_best_resolution_within_the_uplink_budget() -> None:
         seeds=(0, 1),
     )
     markdown, targets = _table7(record)
-    row_main = "| main | 0.6 | 2 | 40.00 ± 0.00 | 67.00 ± 1.41 | 27.00 ± 1.41 | 39.40 ± 0.57 | -0.60 ± 0.57 | 277.78 | 8.00 |"
+    row_main = (
+        "| main | 0.6 | 2 | 40.00 ± 0.00 | 67.00 ± 1.41 | 27.00 ± 1.41 | 39.40 ± 0.57 | -0.60 ± 0.57 | 277.78 | 8.00 |"
+    )
     assert row_main in markdown
     assert targets[0].startswith("- res-0.3 (0.3 m) against the default (0.6 m): +NMP +4.00 mIoU (gain +4.00)")
     assert "4.00× the storage and 2.00× the uplink" in targets[0]
