@@ -263,10 +263,12 @@ def main() -> int:
                 f"{k} {'not measured (no full run)' if v is None else 'met' if v else 'MISSED'}"
                 for k, v in checks.items()
             )
-            against = (
-                f"up {ref['up'] / r['up']:.0f}x less than full, mIoU {r['miou'] - ref['miou']:+.2f}" if ref else ""
+            head = (
+                f"up {ref['up'] / r['up']:.0f}x less than full, mIoU {r['miou'] - ref['miou']:+.2f}"
+                if ref
+                else f"up {r['up']:.2f} MB/km"
             )
-            print(f"  {world:<11}{name:<8} {against or 'up ' + format(r['up'], '.2f') + ' MB/km'}: {verdict}")
+            print(f"  {world:<11}{name:<8} {head}: {verdict}")
     print(f"\ntotal {time.perf_counter() - started:.0f} s")
     return 0 if ok else 1
 

@@ -68,6 +68,11 @@ def _seeds(per_seed: dict[str, Any], method: str, metric: str = "miou", group: s
     return [r[group].get(method, {}).get(metric) for r in per_seed.values()]
 
 
+def _no_prior_gap(per_seed: dict[str, Any]) -> float:
+    """Issue 8's control: +NMP without a prior minus the matched baseline (mIoU), mean over the seeds."""
+    return mean_std([r["no_prior_vs_baseline"]["miou"] for r in per_seed.values()])[0]
+
+
 def _header(record: dict[str, Any], title: str) -> list[str]:
     lines = [
         f"# {title}",
@@ -117,7 +122,7 @@ def _table1(record: dict[str, Any]) -> tuple[str, list[str]]:
                 lines.append(f"| {base} | {LABEL[method]} | " + " | ".join(cells) + " |")
             gains = [_ms([r["gain"][m] for r in per_seed.values()]) for m in METRICS]
             lines.append(f"| {base} | **gain over matched baseline** | " + " | ".join(gains) + " |")
-            no_prior, _ = mean_std([r["no_prior_vs_baseline"]["miou"] for r in per_seed.values()])
+            no_prior = _no_prior_gap(per_seed)
             first, _ = mean_std([(r["first_drive_vs_baseline"] or {}).get("miou") for r in per_seed.values()])
             ok = no_prior >= -NO_PRIOR_MARGIN
             targets.append(
@@ -505,8 +510,8 @@ def _plot_table3(record: dict[str, Any], folder: Path) -> list[Path]:
 
 
 def _table7_seeds(row: dict[str, Any], method: str) -> list[float]:
-    """A row's mIoU of ``method`` per stage-2 seed (records before ``by_seed`` have the first seed's only;
-    records from before it kept +NMP without a prior, the first seed's only too)."""
+    """A row's mIoU of ``method`` per stage-2 seed; the first seed's only where ``by_seed`` lacks it (older
+    records), none where the record has no such method at all."""
     by_seed = row.get("by_seed") or {"0": {m: v["miou"] for m, v in row["exact"]["methods"].items()}}
     if any(method not in v for v in by_seed.values()):
         first = row["exact"]["methods"].get(method)
@@ -550,12 +555,14 @@ def _table7(record: dict[str, Any]) -> tuple[str, list[str]]:
     nmp = {name: _table7_seeds(r, "nmp") for name, r in rows}
     baseline = {name: _table7_seeds(r, "baseline") for name, r in rows}
     gain = {name: [n - b for n, b in zip(nmp[name], baseline[name])] for name in nmp}
+    no_prior = {name: _table7_seeds(r, "nmp_no_prior") for name, r in rows}
+    no_prior_gap = {name: _table7_no_prior(r) for name, r in rows}
     for name, r in rows:
         st = r["storage"]
         lines += [
             f"| {name} | {r['resolution_m']:g} | {len(nmp[name])} | {_ms(baseline[name])} | "
-            f"{_ms(nmp[name])} | {_ms(gain[name])} | {_ms(_table7_seeds(r, 'nmp_no_prior'))} | "
-            f"{_ms(_table7_no_prior(r))} | {_fmt(st['stored_mb_per_km2'])} | {_fmt(st['uplink_mb_per_km'])} |"
+            f"{_ms(nmp[name])} | {_ms(gain[name])} | {_ms(no_prior[name])} | "
+            f"{_ms(no_prior_gap[name])} | {_fmt(st['stored_mb_per_km2'])} | {_fmt(st['uplink_mb_per_km'])} |"
         ]
     findings = []
     if "main" in record["results"] and len(rows) > 1:
@@ -577,27 +584,24 @@ def _table7(record: dict[str, Any]) -> tuple[str, list[str]]:
         verdict = f"- within the uplink budget ({UPLINK_BUDGET_MB_PER_KM:g} MB/km, issue 11): "
         verdict += ", ".join(f"{r['resolution_m']:g} m" for _, r in fits) or "none"
         verdict += f" (over it: {', '.join(over)})" if over else ""
+        control = None
         if (name := table7_choice(record)) is not None:
             r = record["results"][name]
             seeds = f"{len(nmp[name])} seed" + ("s" if len(nmp[name]) > 1 else "")
             verdict += f"; of those the best +NMP is {r['resolution_m']:g} m ({_ms(nmp[name])}, {seeds})"
             verdict += ", the default." if name == "main" else f", not the default ({_ms(nmp['main'])})."
-        findings.append(verdict)
-        if (name := table7_choice(record)) is not None and _table7_no_prior(record["results"][name]):
-            # The choice is on +NMP; issue 8's control is stated beside it, not folded into it.
-            r = record["results"][name]
-            gap = mean_std(_table7_no_prior(r))[0]
-            met = "met" if gap >= -NO_PRIOR_MARGIN else "**missed**"
-            others = ", ".join(
-                f"{o['resolution_m']:g} m {mean_std(_table7_seeds(o, 'nmp_no_prior'))[0]:.2f}"
-                for n, o in rows
-                if n != name
-            )
-            findings.append(
-                f"- where there is no prior yet, {r['resolution_m']:g} m's +NMP is {gap:+.2f} mIoU against its own "
-                f"matched baseline (issue 8's target ≥ −{NO_PRIOR_MARGIN:g}: {met}); in absolute terms its +NMP "
-                f"without a prior is {mean_std(_table7_seeds(r, 'nmp_no_prior'))[0]:.2f} ({others} at the others)."
-            )
+            if no_prior_gap[name]:  # the choice is on +NMP; issue 8's control is stated beside it, not folded in
+                gap = mean_std(no_prior_gap[name])[0]
+                met = "met" if gap >= -NO_PRIOR_MARGIN else "**missed**"
+                others = ", ".join(
+                    f"{o['resolution_m']:g} m {mean_std(no_prior[n])[0]:.2f}" for n, o in rows if n != name
+                )
+                control = (
+                    f"- where there is no prior yet, {r['resolution_m']:g} m's +NMP is {gap:+.2f} mIoU against its "
+                    f"own matched baseline (issue 8's target ≥ −{NO_PRIOR_MARGIN:g}: {met}); in absolute terms its "
+                    f"+NMP without a prior is {mean_std(no_prior[name])[0]:.2f} ({others} at the others)."
+                )
+        findings += [verdict, *([control] if control else [])]
     lines += ["", "## Findings", "", *(findings or ["- one configuration only: nothing to compare."]), ""]
     lines += [_timings(record)]
     return "\n".join(lines), findings or ["one configuration only"]
@@ -920,7 +924,7 @@ def evaluation_markdown(results: dict[str, dict[str, Any]], title: str) -> str:
 def _no_prior_limitation(table1: dict[str, Any]) -> list[str]:
     """Where no prior exists yet: +NMP against its matched baseline over Table 1's rows (issue 8's control)."""
     gaps = {
-        f"{data} {base}": mean_std([r["no_prior_vs_baseline"]["miou"] for r in levels["exact"].values()])[0]
+        f"{data} {base}": _no_prior_gap(levels["exact"])
         for data, per_base in table1["results"].items()
         for base, levels in per_base.items()
     }
