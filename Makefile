@@ -30,7 +30,7 @@ demo-change: $(STAMP)
 	$(BIN)/python -c "import json; [print(r, {k: round(v, 2) for k, v in json.load(open(f'out/demo-change/{r}/summary.json'))['metrics_changed_cells'].items()}) for r in ('before', 'after-1', 'after-2', 'after-3')]"
 
 $(NUSCENES_STAMP): interop/nuscenes/devkit-requirements.txt $(STAMP)
-	$(BIN)/python -m interop.nuscenes.devkit .venv-nuscenes
+	$(BIN)/python -m nmp.interop.nuscenes.devkit .venv-nuscenes
 
 # Debian packages some tests need: PostgreSQL (the scale-out tests start their own on 127.0.0.1,
 # tests/scaleout_fixtures.py), nginx (`nginx -t` of deploy/nginx.conf) and docker-compose (`config` of
@@ -38,7 +38,7 @@ $(NUSCENES_STAMP): interop/nuscenes/devkit-requirements.txt $(STAMP)
 # hint, and those tests skip (under CI=true they fail). The S3 server, SeaweedFS, comes with the dev extra.
 test-packages: $(STAMP)
 	@missing=""; \
-	$(BIN)/python -c 'from server.testing.services import postgres_bindir; postgres_bindir()' 2>/dev/null || missing="$$missing postgresql"; \
+	$(BIN)/python -c 'from tests.support.services import postgres_bindir; postgres_bindir()' 2>/dev/null || missing="$$missing postgresql"; \
 	command -v nginx >/dev/null || [ -x /usr/sbin/nginx ] || missing="$$missing nginx"; \
 	command -v docker-compose >/dev/null || missing="$$missing docker-compose"; \
 	if [ -z "$$missing" ]; then :; \
@@ -47,7 +47,7 @@ test-packages: $(STAMP)
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing >/dev/null; \
 	else echo "some tests need:$$missing (sudo apt-get install -y$$missing)"; fi
 
-test: $(STAMP) $(NUSCENES_STAMP) test-packages
+test: $(STAMP) $(NUSCENES_STAMP) test-packages lint
 	$(BIN)/python -m pytest
 
 fleet: $(STAMP)
@@ -71,8 +71,15 @@ reproduce: paper
 reproduce-tiny: $(STAMP)
 	$(BIN)/nmp-train all --config configs/tiny.toml
 
+# import-linter scans real folders, so nmp/ is laid out as links to the folders pyproject.toml maps into it.
+LINT_TREE := $(VENV)/lint-tree
 lint: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	rm -rf $(LINT_TREE) && mkdir -p $(LINT_TREE)/nmp
+	for d in $$($(BIN)/python -c "import tomllib; print(*tomllib.load(open('pyproject.toml', 'rb'))['tool']['setuptools']['package-dir'].values())"); do \
+	  ln -s $(CURDIR)/$$d $(LINT_TREE)/nmp/$$d; done
+	cd $(LINT_TREE) && PYTHONPATH=$(CURDIR)/$(LINT_TREE) $(CURDIR)/$(BIN)/lint-imports --config $(CURDIR)/pyproject.toml
 
 clean:
 	rm -rf out .nmp

@@ -23,7 +23,7 @@ x-scaleout-storage: &scaleout-storage
   NMP_SERVER_DATABASE_URL: postgresql://nmp:${NMP_POSTGRES_PASSWORD:-nmp-password-dev-only}@postgres:5432/nmp
 
 x-replica: &replica
-  image: neural-map-prior:latest
+  image: neural-map-prior-server:latest
   command: ["nmp-server", "--backend", "s3", "--host", "0.0.0.0", "--port", "8080"]
   environment:
     <<: *scaleout-storage
@@ -52,8 +52,8 @@ x-replica: &replica
 
 services:
   server:
-    build: .
-    image: neural-map-prior:latest
+    build: { context: ., target: server }
+    image: neural-map-prior-server:latest
     command: ["nmp-server", "--store", "/data/store", "--host", "0.0.0.0", "--port", "8080"]
     environment:
       NMP_SERVER_MAX_BODY_BYTES: ${NMP_SERVER_MAX_BODY_BYTES:-67108864}
@@ -70,7 +70,8 @@ services:
     restart: unless-stopped
 
   fleet:
-    image: neural-map-prior:latest
+    build: { context: ., target: vehicle }
+    image: neural-map-prior-vehicle:latest
     depends_on:
       server:
         condition: service_healthy
@@ -98,8 +99,8 @@ services:
   # The token key pair, made once: the private key into nmp-signing (operator and simulated fleet
   # only), the public key into nmp-auth (every replica). Later runs find it and change nothing.
   auth-init:
-    build: .
-    image: neural-map-prior:latest
+    build: { context: ., target: server }
+    image: neural-map-prior-server:latest
     command: ["sh", "/deploy/auth-init.sh"]
     environment:
       NMP_SERVER_AUTH_DIR: /auth  # where `run --rm auth-init nmp-server token revoke …` writes revoked.json
@@ -174,7 +175,7 @@ services:
 
   # The simulated fleet of `fleet`, through the load balancer: its vehicles' writes land on both replicas.
   fleet-scaleout:
-    image: neural-map-prior:latest
+    image: neural-map-prior-vehicle:latest
     depends_on:
       lb:
         condition: service_healthy

@@ -39,15 +39,16 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bandwidth_scenes import DEFAULT_CACHE, WORLDS, ensure_scene  # noqa: E402
 
-from client.embedded import EmbeddedServer  # noqa: E402
-from client.fleet import run_fleet  # noqa: E402
-from client.inference import FrozenModel, load_frozen_model  # noqa: E402
-from client.replay import ReplayOptions, distance_km, replay_scene  # noqa: E402
-from client.tiles import TileClient  # noqa: E402
-from client.uploader import FULL_TILES, UPLINK_BUDGET_MB_PER_KM, UploadPolicy  # noqa: E402
-from contract import wire  # noqa: E402
-from contract.geometry import TileKey  # noqa: E402
-from contract.scene import LoadedScene, load_scene  # noqa: E402
+from nmp.client.embedded import EmbeddedServer  # noqa: E402
+from nmp.client.fleet import run_fleet  # noqa: E402
+from nmp.client.inference import FrozenModel, load_frozen_model  # noqa: E402
+from nmp.client.replay import ReplayOptions, distance_km, replay_scene  # noqa: E402
+from nmp.client.tiles import TileClient  # noqa: E402
+from nmp.client.uploader import FULL_TILES, UploadPolicy  # noqa: E402
+from nmp.contract import wire  # noqa: E402
+from nmp.contract.geometry import TileKey  # noqa: E402
+from nmp.contract.scene import LoadedScene, load_scene  # noqa: E402
+from nmp.contract.wire import UPLINK_BUDGET_MB_PER_KM  # noqa: E402
 
 SETTINGS = {
     "full": FULL_TILES,

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.dataset import write_scene
-from sim.drive import drive, random_route, route_path
-from sim.world import World
+from nmp.maps.world import World
+from nmp.sim.dataset import write_scene
+from nmp.sim.drive import drive, random_route, route_path
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_CACHE = REPO / ".nmp" / "bench" / "bandwidth"
@@ -26,10 +26,10 @@ WORLDS = ("procedural", "berlin")
 
 def load_world(name: str) -> World:
     if name == "procedural":
-        from sim.procedural import generate_city
+        from nmp.sim.procedural import generate_city
 
         return generate_city(0, layout="grid", blocks=(5, 5))
-    from sim.sumo import load_berlin
+    from nmp.sim.sumo import load_berlin
 
     return load_berlin()
 

@@ -23,7 +23,8 @@ from pathlib import Path
 import numpy as np
 import shapely
 
-from sim.sumo import (
+from nmp.maps.world import Line, RoadEdge, World
+from nmp.sim.sumo import (
     BERLIN_ATTRIBUTION,
     BERLIN_MAP_ID,
     NODE_IN,
@@ -35,7 +36,6 @@ from sim.sumo import (
     parse_sumo_net,
     street_length_m,
 )
-from sim.world import Line, RoadEdge, World
 
 
 def _km(lines: list[Line]) -> float:
@@ -141,7 +141,7 @@ class OnRoad:
 
 def _drives(world: World, on_road: OnRoad, n: int, seed: int = 0) -> tuple[float, float, float]:
     """Over ``n`` random 300 m drives: path points on road, share of drives > 1 m off road, farthest off (m)."""
-    from sim.drive import random_route, route_path
+    from nmp.sim.drive import random_route, route_path
 
     rng = np.random.default_rng(seed)
     pts = [route_path(world, random_route(world, rng, 300.0), 0).points for _ in range(n)]
@@ -259,7 +259,7 @@ def main() -> int:
             )
         print(f"             ({time.perf_counter() - t4:.1f} s)")
     if args.png:
-        from sim.draw import draw_world
+        from nmp.sim.draw import draw_world
 
         t4 = time.perf_counter()
         out = draw_world(world, args.png)

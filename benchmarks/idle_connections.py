@@ -25,7 +25,8 @@ from pathlib import Path
 
 import httpx
 
-from server.testing import LiveServer
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests.support: the servers the tests use too
+from tests.support import LiveServer  # noqa: E402
 
 HALF_HEAD = b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Slow: "
 

@@ -22,9 +22,9 @@ from pathlib import Path
 
 import torch
 
-from model import NMPModel, load_checkpoint
-from model.testing import random_frame
-from training.config import BaseModelSpec, ExperimentConfig, load_config
+from nmp.model import NMPModel, load_checkpoint
+from nmp.model.testing import random_frame
+from nmp.training.config import BaseModelSpec, ExperimentConfig, load_config
 
 REPO = Path(__file__).resolve().parents[1]
 

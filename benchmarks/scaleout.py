@@ -3,11 +3,11 @@
     python benchmarks/scaleout.py [--seconds 3] [--writers 4]
 
 Starts everything itself on loopback, in a temporary folder: PostgreSQL and SeaweedFS
-(server.testing.services), then, one after the other,
+(tests.support.services), then, one after the other,
 
 * ``zarr``: one ``nmp-server`` process on the local Zarr backend;
 * ``s3 ×1``: one ``nmp-server --backend s3`` replica;
-* ``s3 ×2``: two replicas on one bucket and database, behind ``server.testing.balancer.Balancer``
+* ``s3 ×2``: two replicas on one bucket and database, behind ``tests.support.balancer.Balancer``
   (round robin over connections; the writers and wrk hold several connections, so both serve).
 
 Each gets benchmarks/serving.py's 64 tiles of 32 × 128 × 128 float16 (1 MiB) and its loads:
@@ -40,14 +40,15 @@ import numpy as np
 import psycopg
 
 sys.path.insert(0, str(Path(__file__).parent))  # serving.py, run as a script from anywhere
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests.support: the servers the tests use too
 
 import serving  # noqa: E402  (the loads: put_load, wrk, seed, get_scripts)
 
-from contract.api import tile_path  # noqa: E402
-from contract.wire import encode_tile  # noqa: E402
-from server.testing import LiveServer  # noqa: E402
-from server.testing.balancer import Balancer  # noqa: E402
-from server.testing.services import PostgresServer, SeaweedS3  # noqa: E402
+from nmp.contract.api import tile_path  # noqa: E402
+from nmp.contract.wire import encode_tile  # noqa: E402
+from tests.support import LiveServer  # noqa: E402
+from tests.support.balancer import Balancer  # noqa: E402
+from tests.support.services import PostgresServer, SeaweedS3  # noqa: E402
 
 NO_AUTH = {"NMP_SERVER_AUTH": "false"}
 

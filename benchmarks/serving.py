@@ -43,10 +43,12 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from contract.api import map_path, tile_path
-from contract.geometry import TileKey
-from contract.wire import encode_tile
-from server.testing import LiveServer
+from nmp.contract.api import map_path, tile_path
+from nmp.contract.geometry import TileKey
+from nmp.contract.wire import encode_tile
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests.support: the servers the tests use too
+from tests.support import LiveServer  # noqa: E402
 
 MAP = "bench"
 CONFIG = {"resolution_m": 0.3, "tile_cells": 128, "channels": 32}

@@ -20,13 +20,13 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.cameras import nuscenes_rig
-from sim.dataset import DatasetConfig, default_workers, write_dataset
-from sim.drive import drive, make_traffic, random_route, route_path
-from sim.example import example_drive, example_traffic, straight_road
-from sim.gt import GtRasterizer
-from sim.procedural import generate_city
-from sim.render import Renderer
+from nmp.maps.gt import GtRasterizer
+from nmp.sim.cameras import nuscenes_rig
+from nmp.sim.dataset import DatasetConfig, default_workers, write_dataset
+from nmp.sim.drive import drive, make_traffic, random_route, route_path
+from nmp.sim.example import example_drive, example_traffic, straight_road
+from nmp.sim.procedural import generate_city
+from nmp.sim.render import Renderer
 
 
 def _rate(renderer: Renderer, gt: GtRasterizer, poses, traffic, weather: str) -> float:

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import collections
+import sys
 import tempfile
 import threading
 import time
@@ -23,10 +24,12 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from contract.api import TILE_MEDIA_TYPE, map_path, tile_path
-from contract.geometry import TileKey
-from contract.wire import encode_tile
-from server.testing import LiveServer
+from nmp.contract.api import TILE_MEDIA_TYPE, map_path, tile_path
+from nmp.contract.geometry import TileKey
+from nmp.contract.wire import encode_tile
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests.support: the servers the tests use too
+from tests.support import LiveServer  # noqa: E402
 
 CHUNK = 1 << 20
 

@@ -18,9 +18,9 @@ from pathlib import Path
 
 import torch
 
-from model import NMPModel
-from model.testing import random_frame
-from training.config import ExperimentConfig, load_config
+from nmp.model import NMPModel
+from nmp.model.testing import random_frame
+from nmp.training.config import ExperimentConfig, load_config
 
 REPO = Path(__file__).resolve().parents[1]
 

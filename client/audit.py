@@ -20,10 +20,10 @@ from collections.abc import Iterable, Mapping
 
 from pydantic import BaseModel
 
-from client.tiles import TileClient
-from contract import api
-from contract.geometry import TileKey
-from contract.observations import ObservationIds, overlap_counts
+from nmp.client.tiles import TileClient
+from nmp.contract import api
+from nmp.contract.geometry import TileKey
+from nmp.contract.observations import ObservationIds, overlap_counts
 
 # Per vehicle run: tile → the run's observations it saw committed there (Uploader.acknowledged_ids()).
 AckedObservations = Mapping[TileKey, ObservationIds]

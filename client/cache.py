@@ -34,10 +34,10 @@ from pathlib import Path
 
 import numpy as np
 
-from client.errors import RequestRejected, ServerUnavailable
-from client.tiles import FetchedTile, TileClient
-from contract import api, wire
-from contract.geometry import GridSpec, TileKey
+from nmp.client.errors import RequestRejected, ServerUnavailable
+from nmp.client.tiles import FetchedTile, TileClient
+from nmp.contract import api, wire
+from nmp.contract.geometry import GridSpec, TileKey
 
 log = logging.getLogger(__name__)
 

@@ -23,14 +23,14 @@ from pathlib import Path
 
 import httpx
 
-from client.embedded import EmbeddedServer
-from client.errors import ClientError
-from client.fleet import run_fleet
-from client.inference import load_frozen_model
-from client.replay import ReplayOptions, public_summary, replay_scene
-from client.uploader import FULL_TILES, UploadPolicy
-from contract.scene import SceneError, load_scene
-from contract.tokens import TokenFormatError, mint_token
+from nmp.client.embedded import EmbeddedServer
+from nmp.client.errors import ClientError
+from nmp.client.fleet import run_fleet
+from nmp.client.inference import load_frozen_model
+from nmp.client.replay import ReplayOptions, public_summary, replay_scene
+from nmp.client.uploader import FULL_TILES, UploadPolicy
+from nmp.contract.scene import SceneError, load_scene
+from nmp.contract.tokens import TokenFormatError, mint_token
 
 DEFAULT_STORE = Path(".nmp/store")
 # ``--uplink``: the upload policies a user picks from (client/uploader.py).

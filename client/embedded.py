@@ -1,6 +1,6 @@
 """The embedded default: a real tile server on loopback over a persistent local Zarr store.
 
-It is a separate process (``python -m server``), so the client still talks to it over HTTP
+It is a separate process (``python -m nmp.server``), so the client still talks to it over HTTP
 exactly as it would to the cloud service, and never imports the server.  It needs no set-up:
 each :class:`EmbeddedServer` makes its own Ed25519 key pair (in memory; the server gets only
 the public key) and mints the tokens its vehicles use (:meth:`EmbeddedServer.token`), so the
@@ -18,8 +18,8 @@ from pathlib import Path
 
 import httpx
 
-from client.errors import ServerUnavailable
-from contract.tokens import DEFAULT_AUDIENCE, generate_key_pair, mint_token
+from nmp.client.errors import ServerUnavailable
+from nmp.contract.tokens import DEFAULT_AUDIENCE, generate_key_pair, mint_token
 
 
 def free_port() -> int:
@@ -53,7 +53,7 @@ class EmbeddedServer:
         cmd = [
             sys.executable,
             "-m",
-            "server",
+            "nmp.server",
             "--store",
             str(self.store),
             "--host",

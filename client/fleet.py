@@ -10,11 +10,11 @@ from typing import Any
 
 import httpx
 
-from client.audit import audit_log
-from client.inference import FrozenModel
-from client.replay import FrameHook, ReplayOptions, public_summary, replay_scene
-from client.tiles import TileClient
-from contract.scene import LoadedScene
+from nmp.client.audit import audit_log
+from nmp.client.inference import FrozenModel
+from nmp.client.replay import FrameHook, ReplayOptions, public_summary, replay_scene
+from nmp.client.tiles import TileClient
+from nmp.contract.scene import LoadedScene
 
 
 async def run_fleet(

@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from client.errors import ReplayError
-from contract.geometry import BevSpec, GridSpec
-from contract.scene import Frame, LoadedScene, load_image
-from model import NMPModel
-from model.checkpoints import default_model, model_digest
+from nmp.client.errors import ReplayError
+from nmp.contract.geometry import BevSpec, GridSpec
+from nmp.contract.scene import Frame, LoadedScene, load_image
+from nmp.model import NMPModel
+from nmp.model.checkpoints import default_model, model_digest
 
 
 @dataclass(frozen=True)

@@ -13,13 +13,14 @@ import httpx
 import numpy as np
 from tqdm import tqdm
 
-from client.inference import CameraBatch, FrozenModel
-from client.tiles import TileClient
-from client.vehicle import Vehicle
-from client.visualize import frame_picture
-from contract.scene import CLASSES, LoadedScene, load_gt, save_gt
-from evaluation import ChangedCellsAccumulator, IoUAccumulator
-from evaluation.vectors import to_geojson, vectorize
+from nmp.client.inference import CameraBatch, FrozenModel
+from nmp.client.tiles import TileClient
+from nmp.client.vehicle import Vehicle
+from nmp.client.visualize import frame_picture
+from nmp.contract.scene import CLASSES, LoadedScene, load_gt, save_gt
+from nmp.evaluation import ChangedCellsAccumulator, IoUAccumulator
+from nmp.evaluation.vectors import vectorize
+from nmp.maps.vectors import to_geojson
 
 FrameHook = Callable[[int], Awaitable[None] | None]
 

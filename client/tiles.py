@@ -13,9 +13,9 @@ from dataclasses import dataclass, field
 import httpx
 import numpy as np
 
-from client.errors import MapConfigMismatch, RequestRejected, ServerUnavailable
-from contract import api, wire
-from contract.geometry import GridSpec, TileKey
+from nmp.client.errors import MapConfigMismatch, RequestRejected, ServerUnavailable
+from nmp.contract import api, wire
+from nmp.contract.geometry import GridSpec, TileKey
 
 
 @dataclass(frozen=True)

@@ -38,12 +38,12 @@ from dataclasses import dataclass, field, replace
 import httpx
 import numpy as np
 
-from client.cache import TileCache, TileUpload
-from client.errors import RequestRejected, ServerUnavailable
-from client.tiles import TileClient, TileWrite
-from contract import wire
-from contract.geometry import Pose, TileKey
-from contract.observations import ObservationIds
+from nmp.client.cache import TileCache, TileUpload
+from nmp.client.errors import RequestRejected, ServerUnavailable
+from nmp.client.tiles import TileClient, TileWrite
+from nmp.contract import wire
+from nmp.contract.geometry import Pose, TileKey
+from nmp.contract.observations import ObservationIds
 
 log = logging.getLogger(__name__)
 
@@ -77,10 +77,6 @@ class UploadPolicy:
     quantise: bool = True  # the delta's values in 8 bits per channel (lossy: within scale/2; else float16)
     compress: bool = True  # zstd on the batch body
 
-
-# What a fleet can afford to send per km driven (issue 11): the bandwidth benchmark holds the
-# client's default to it, and Table 7 marks the prior resolutions that fit it.
-UPLINK_BUDGET_MB_PER_KM = 8.0
 
 # The path before issue 11: every dirty tile, whole and uncompressed, every flush interval.
 FULL_TILES = UploadPolicy(hold=False, delta=False, quantise=False, compress=False)

@@ -19,12 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
-from client.cache import TileCache
-from client.errors import ServerUnavailable
-from client.inference import CameraBatch, FrozenModel
-from client.tiles import TileClient
-from client.uploader import Observation, Uploader
-from contract.geometry import BevSpec, GridSpec, Pose, TileKey, footprint_tiles, read_prior, write_prior
+from nmp.client.cache import TileCache
+from nmp.client.errors import ServerUnavailable
+from nmp.client.inference import CameraBatch, FrozenModel
+from nmp.client.tiles import TileClient
+from nmp.client.uploader import Observation, Uploader
+from nmp.contract.geometry import BevSpec, GridSpec, Pose, TileKey, footprint_tiles, read_prior, write_prior
 
 log = logging.getLogger(__name__)
 

@@ -4,6 +4,6 @@ Data flows one way: contract ← model ← client → (HTTP) → server → stor
 imports none of them.
 """
 
-from contract.geometry import BevSpec, GridSpec, Pose, TileKey, footprint_tiles, read_prior, write_prior
+from nmp.contract.geometry import BevSpec, GridSpec, Pose, TileKey, footprint_tiles, read_prior, write_prior
 
 __all__ = ["BevSpec", "GridSpec", "Pose", "TileKey", "footprint_tiles", "read_prior", "write_prior"]

@@ -14,8 +14,8 @@ from typing import Annotated, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
-from contract.geometry import GridSpec, TileKey
-from contract.observations import MAX_OBSERVATIONS_TEXT, RUN_PATTERN, canonical_observations
+from nmp.contract.geometry import GridSpec, TileKey
+from nmp.contract.observations import MAX_OBSERVATIONS_TEXT, RUN_PATTERN, canonical_observations
 
 API_PREFIX = "/v1"
 MAP_ID_PATTERN = r"^[a-z0-9][a-z0-9._-]{0,63}$"

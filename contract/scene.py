@@ -16,7 +16,7 @@ import numpy as np
 from PIL import Image
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from contract.geometry import BevSpec, Pose
+from nmp.contract.geometry import BevSpec, Pose
 
 CLASSES = ("divider", "crossing", "boundary")
 WEATHERS = ("clear", "rain", "night", "night-rain")

@@ -35,9 +35,10 @@ from typing import Any
 import numpy as np
 import zstandard
 
-from contract.geometry import GridSpec
+from nmp.contract.geometry import GridSpec
 
 __all__ = [
+    "UPLINK_BUDGET_MB_PER_KM",
     "BATCH_MAGIC",
     "DELTA_F16",
     "DELTA_MAGIC",
@@ -56,6 +57,10 @@ __all__ = [
     "encode_batch",
     "encode_tile",
 ]
+
+# What a fleet can afford to send per km driven: the bandwidth benchmark holds the client's default upload
+# policy to it, and the resolution table marks the prior resolutions that fit it.
+UPLINK_BUDGET_MB_PER_KM = 8.0
 
 BATCH_MAGIC = b"NMPB"
 DELTA_MAGIC = b"NMPD"

@@ -6,6 +6,6 @@ polygons, GeoJSON), :mod:`evaluation.vector_gt` (the world's vectors at a pose) 
 :mod:`evaluation.vector_ap` (Chamfer-distance AP).
 """
 
-from evaluation.metrics import ChangedCellsAccumulator, IoUAccumulator
+from nmp.evaluation.metrics import ChangedCellsAccumulator, IoUAccumulator
 
 __all__ = ["ChangedCellsAccumulator", "IoUAccumulator"]

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from contract.scene import CLASSES
+from nmp.contract.scene import CLASSES
 
 
 @dataclass

@@ -28,8 +28,8 @@ import shapely
 from scipy.spatial.distance import cdist
 from shapely.geometry import LineString, Polygon
 
-from contract.scene import CLASSES
-from evaluation.vectors import MapElement
+from nmp.contract.scene import CLASSES
+from nmp.maps.vectors import MapElement
 
 __all__ = ["THRESHOLDS_M", "VectorAPAccumulator", "average_precision", "chamfer_distance", "sample_points"]
 

@@ -3,7 +3,7 @@
 Data flows ``contract ← model ← client``: this package imports only the contract and torch.
 """
 
-from model.checkpoints import (
+from nmp.model.checkpoints import (
     CheckpointError,
     CheckpointMeta,
     LoadedModel,
@@ -12,8 +12,8 @@ from model.checkpoints import (
     model_digest,
     save_checkpoint,
 )
-from model.decoder import MapDecoder
-from model.encoders import (
+from nmp.model.decoder import MapDecoder
+from nmp.model.encoders import (
     BevEncoder,
     GeometricEncoder,
     LSSEncoder,
@@ -21,7 +21,7 @@ from model.encoders import (
     build_encoder,
     register_encoder,
 )
-from model.fusion import (
+from nmp.model.fusion import (
     PRIOR_LIMIT,
     C2PAttention,
     ConvGRU,
@@ -30,8 +30,8 @@ from model.fusion import (
     PositionalEmbedding,
     PriorFusion,
 )
-from model.losses import MapLoss
-from model.nmp import PRESETS, NMPConfig, NMPModel, NMPOutput
+from nmp.model.losses import MapLoss
+from nmp.model.nmp import PRESETS, NMPConfig, NMPModel, NMPOutput
 
 __all__ = [
     "PRESETS",

@@ -20,7 +20,7 @@ from typing import Any, NamedTuple
 import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from model.nmp import NMPConfig, NMPModel
+from nmp.model.nmp import NMPConfig, NMPModel
 
 __all__ = [
     "CHECKPOINT_DIR",

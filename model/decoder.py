@@ -6,8 +6,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from contract.scene import CLASSES
-from model.layers import BasicBlock, ConvNormAct, LayerType, init_weights, prior_probability_bias
+from nmp.contract.scene import CLASSES
+from nmp.model.layers import BasicBlock, ConvNormAct, LayerType, init_weights, prior_probability_bias
 
 __all__ = ["MapDecoder"]
 

@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from contract.scene import CLASSES
+from nmp.contract.scene import CLASSES
 
 __all__ = ["MapLoss"]
 

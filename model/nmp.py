@@ -24,12 +24,12 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from torch import Tensor, nn
 
-from contract.geometry import BevSpec
-from contract.scene import CLASSES
-from model.decoder import MapDecoder
-from model.encoders import BevEncoder, available_encoders, build_encoder, check_camera_inputs
-from model.encoders.camera import ImageSize
-from model.fusion import FusionMode, FusionOutput, PriorFusion
+from nmp.contract.geometry import BevSpec
+from nmp.contract.scene import CLASSES
+from nmp.model.decoder import MapDecoder
+from nmp.model.encoders import BevEncoder, available_encoders, build_encoder, check_camera_inputs
+from nmp.model.encoders.camera import ImageSize
+from nmp.model.fusion import FusionMode, FusionOutput, PriorFusion
 
 __all__ = ["PRESETS", "NMPConfig", "NMPModel", "NMPOutput"]
 

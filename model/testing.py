@@ -12,8 +12,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from contract.geometry import BevSpec
-from model.nmp import NMPConfig
+from nmp.contract.geometry import BevSpec
+from nmp.model.nmp import NMPConfig
 
 __all__ = [
     "TINY_BEV",

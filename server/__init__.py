@@ -1,6 +1,6 @@
 """The NMP tile server: versioned tiles of the global neural map prior over HTTP (DESIGN §3, §4).
 
-``create_app`` builds the FastAPI app; ``nmp-server`` / ``python -m server`` runs it under uvicorn.
+``create_app`` builds the FastAPI app; ``nmp-server`` / ``python -m nmp.server`` runs it under uvicorn.
 """
 
 from importlib.metadata import PackageNotFoundError, version

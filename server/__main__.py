@@ -1,5 +1,5 @@
-"""``python -m server --store DIR --host H --port P``: same as ``nmp-server``."""
+"""``python -m nmp.server --store DIR --host H --port P``: same as ``nmp-server``."""
 
-from server.cli import main
+from nmp.server.cli import main
 
 raise SystemExit(main())

@@ -17,8 +17,8 @@ from pathlib import Path
 import httpx
 import jwt
 
-from contract.api import QUARANTINE_PATH, QuarantineReport, QuarantineRequest
-from contract.tokens import (
+from nmp.contract.api import QUARANTINE_PATH, QuarantineReport, QuarantineRequest
+from nmp.contract.tokens import (
     SCOPES,
     TokenFormatError,
     check_subject,
@@ -28,7 +28,7 @@ from contract.tokens import (
     mint_token,
     parse_duration,
 )
-from server.auth import (
+from nmp.server.auth import (
     PUBLIC_KEY_FILENAME,
     SIGNING_KEY_FILENAME,
     RevocationList,
@@ -39,8 +39,8 @@ from server.auth import (
     write_private_key,
     write_public_key,
 )
-from server.errors import NmpServerError
-from server.settings import ServerSettings
+from nmp.server.errors import NmpServerError
+from nmp.server.settings import ServerSettings
 
 COMMANDS = ("keygen", "token", "quarantine")
 _JTI = re.compile(r"^[0-9a-f]{32}$")
@@ -254,8 +254,8 @@ def _quarantine_remote(
 
 
 def _quarantine_local(settings: ServerSettings, operator: str, request: QuarantineRequest) -> QuarantineReport:
-    from server import quarantine
-    from server.storage import open_store
+    from nmp.server import quarantine
+    from nmp.server.storage import open_store
 
     if settings.backend == "memory":
         raise _Failed("a memory store lives inside its server: pass --server URL")

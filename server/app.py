@@ -14,17 +14,17 @@ from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from contract.api import IDEMPOTENCY_HEADER, WRITER_HEADER, ErrorBody
-from server import __version__
-from server.auth import load_authenticator
-from server.errors import NmpServerError
-from server.guard import RequestGuard, error_response
-from server.metrics import Metrics, MetricsMiddleware
-from server.routes import admin, maps, ops, tiles
-from server.settings import ServerSettings, get_settings
-from server.storage import TileStore, open_store
+from nmp.contract.api import IDEMPOTENCY_HEADER, WRITER_HEADER, ErrorBody
+from nmp.server import __version__
+from nmp.server.auth import load_authenticator
+from nmp.server.errors import NmpServerError
+from nmp.server.guard import RequestGuard, error_response
+from nmp.server.metrics import Metrics, MetricsMiddleware
+from nmp.server.routes import admin, maps, ops, tiles
+from nmp.server.settings import ServerSettings, get_settings
+from nmp.server.storage import TileStore, open_store
 
-log = logging.getLogger("server")
+log = logging.getLogger("nmp.server")
 
 _HTTP_CODES = {404: "not_found", 405: "method_not_allowed", 413: "payload_too_large", 415: "unsupported_media_type"}
 

@@ -39,8 +39,8 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 from fastapi import Depends, Request, Security
 from fastapi.security import HTTPBearer
 
-from contract.api import ErrorBody, Revocations, RevokedSubject, RevokedToken
-from contract.tokens import (
+from nmp.contract.api import ErrorBody, Revocations, RevokedSubject, RevokedToken
+from nmp.contract.tokens import (
     ALGORITHM,
     ISSUER,
     RESERVED_SUBJECT_PREFIX,
@@ -53,8 +53,8 @@ from contract.tokens import (
     parse_scopes,
     public_pem,
 )
-from server.errors import Forbidden, RateLimited, Unauthorized, UnsupportedMediaType
-from server.settings import ServerSettings
+from nmp.server.errors import Forbidden, RateLimited, Unauthorized, UnsupportedMediaType
+from nmp.server.settings import ServerSettings
 
 log = logging.getLogger(__name__)
 

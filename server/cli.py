@@ -1,4 +1,4 @@
-"""``nmp-server`` (also ``python -m server``): parse arguments, bind the socket, run uvicorn."""
+"""``nmp-server`` (also ``python -m nmp.server``): parse arguments, bind the socket, run uvicorn."""
 
 from __future__ import annotations
 
@@ -13,13 +13,13 @@ import sys
 
 import uvicorn
 
-from server import __version__, admin_cli
-from server.admin_cli import COMMANDS, COMMANDS_EPILOG, add_auth_arguments, auth_arguments
-from server.app import create_app
-from server.auth import load_authenticator
-from server.protocol import connection_budget, install_repeat_filter, raise_open_file_limit, uvicorn_config
-from server.settings import ServerSettings
-from server.storage import open_store
+from nmp.server import __version__, admin_cli
+from nmp.server.admin_cli import COMMANDS, COMMANDS_EPILOG, add_auth_arguments, auth_arguments
+from nmp.server.app import create_app
+from nmp.server.auth import load_authenticator
+from nmp.server.protocol import connection_budget, install_repeat_filter, raise_open_file_limit, uvicorn_config
+from nmp.server.settings import ServerSettings
+from nmp.server.storage import open_store
 
 STARTUP_LINE = "nmp-server {version}: listening on http://{host}:{port} (backend={backend}, store={store})"
 
@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     if argv and argv[0] in COMMANDS:  # keygen, token, quarantine; anything else serves
         return admin_cli.main(argv)
     if argv and argv[0] == "migrate":  # a word, not an option: serving takes no positional arguments
-        from server import migrate
+        from nmp.server import migrate
 
         return migrate.main(argv[1:])
     args = build_parser().parse_args(argv)
@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     # Connections past the open-file limit would make every accept fail (and log a traceback).
     max_connections = connection_budget(settings.max_connections, raise_open_file_limit(), settings.worker_threads)
     if max_connections < settings.max_connections:
-        logging.getLogger("server").warning(
+        logging.getLogger("nmp.server").warning(
             "max_connections lowered from %d to %d by the open-file limit", settings.max_connections, max_connections
         )
     store = {"memory": "memory", "s3": f"{settings.s3_url}/{settings.s3_bucket}"}.get(
@@ -153,7 +153,7 @@ def _serve_workers(settings: ServerSettings, sock: socket.socket, max_connection
     if settings.backend == "memory":
         print("nmp-server: --workers needs the zarr backend (each process would have its own memory)", file=sys.stderr)
         return 2
-    log = logging.getLogger("server")
+    log = logging.getLogger("nmp.server")
     with open_store(settings) as store:  # the lock is held, and the store recovered, before any worker starts
         load_authenticator(settings)  # a key pair is generated once, here, not raced by the workers
         log.info(

@@ -16,7 +16,7 @@ import re
 from dataclasses import dataclass
 from typing import Literal
 
-from server.errors import InvalidPrecondition, PreconditionFailed, PreconditionRequired
+from nmp.server.errors import InvalidPrecondition, PreconditionFailed, PreconditionRequired
 
 ZSTD_SUFFIX = "-zstd"
 _ENTITY_TAG = re.compile(r'\s*(W/)?"([\x21\x23-\x7e\x80-\xff]*)"\s*(?:,|$)')

@@ -13,12 +13,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from contract.geometry import TileKey
-from contract.wire import WireError, apply_delta, decode_delta, encode_tile
-from server.conditional import Preconditions
-from server.errors import InvalidPrecondition, InvalidTile, PreconditionFailed, PreconditionRequired
-from server.storage import TileStore
-from server.storage.base import check_tile_key
+from nmp.contract.geometry import TileKey
+from nmp.contract.wire import WireError, apply_delta, decode_delta, encode_tile
+from nmp.server.conditional import Preconditions
+from nmp.server.errors import InvalidPrecondition, InvalidTile, PreconditionFailed, PreconditionRequired
+from nmp.server.storage import TileStore
+from nmp.server.storage.base import check_tile_key
 
 
 def base_etag(if_match: str | None, if_none_match: str | None) -> str | None:

@@ -10,16 +10,16 @@ from typing import Annotated
 
 from fastapi import Depends, Header, Path, Request
 
-from contract.api import IDEMPOTENCY_HEADER, MAP_ID_PATTERN, OBSERVATIONS_HEADER, WRITER_HEADER, MapConfig
-from contract.geometry import TileKey
-from contract.observations import canonical_observations
-from server.auth import WritePrincipalDep
-from server.errors import InvalidRequest
-from server.httpio import header_id
-from server.metrics import Metrics
-from server.settings import ServerSettings
-from server.storage import TileStore
-from server.storage.base import check_tile_key
+from nmp.contract.api import IDEMPOTENCY_HEADER, MAP_ID_PATTERN, OBSERVATIONS_HEADER, WRITER_HEADER, MapConfig
+from nmp.contract.geometry import TileKey
+from nmp.contract.observations import canonical_observations
+from nmp.server.auth import WritePrincipalDep
+from nmp.server.errors import InvalidRequest
+from nmp.server.httpio import header_id
+from nmp.server.metrics import Metrics
+from nmp.server.settings import ServerSettings
+from nmp.server.storage import TileStore
+from nmp.server.storage.base import check_tile_key
 
 
 async def get_store(request: Request) -> TileStore:

@@ -42,7 +42,7 @@ from __future__ import annotations
 
 import math
 
-from contract.api import ErrorBody
+from nmp.contract.api import ErrorBody
 
 
 class NmpServerError(Exception):

@@ -34,10 +34,10 @@ from starlette.requests import ClientDisconnect
 from starlette.responses import JSONResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from contract.api import API_PREFIX
-from server.errors import NmpServerError, OutcomeUnknown, PayloadTooLarge, RequestTimeout, ServerBusy
-from server.metrics import CLIENT_GONE
-from server.settings import ServerSettings
+from nmp.contract.api import API_PREFIX
+from nmp.server.errors import NmpServerError, OutcomeUnknown, PayloadTooLarge, RequestTimeout, ServerBusy
+from nmp.server.metrics import CLIENT_GONE
+from nmp.server.settings import ServerSettings
 
 log = logging.getLogger(__name__)
 

@@ -8,8 +8,8 @@ from fastapi.exceptions import RequestValidationError
 from pydantic import BaseModel, ValidationError
 from starlette.requests import Request
 
-from contract.wire import WireError, WireTooLarge, decompress
-from server.errors import InvalidRequest, PayloadTooLarge, UnsupportedMediaType
+from nmp.contract.wire import WireError, WireTooLarge, decompress
+from nmp.server.errors import InvalidRequest, PayloadTooLarge, UnsupportedMediaType
 
 M = TypeVar("M", bound=BaseModel)
 

@@ -35,16 +35,16 @@ import zstandard
 from tqdm import tqdm
 from zarr.storage import LocalStore, ObjectStore
 
-from contract.api import Commit, MapConfig
-from contract.geometry import TileKey
-from server.errors import MapConfigConflict, NmpServerError, StorageUnavailable
-from server.settings import ServerSettings
-from server.storage import metadata
-from server.storage.base import HeadRecord, TileVersion
-from server.storage.zarr_store import _SCHEMA_VERSION, ARRAY_NAME, META_FILENAME, OFFSET, PENDING_DIR
+from nmp.contract.api import Commit, MapConfig
+from nmp.contract.geometry import TileKey
+from nmp.server.errors import MapConfigConflict, NmpServerError, StorageUnavailable
+from nmp.server.settings import ServerSettings
+from nmp.server.storage import metadata
+from nmp.server.storage.base import HeadRecord, TileVersion
+from nmp.server.storage.zarr_store import _SCHEMA_VERSION, ARRAY_NAME, META_FILENAME, OFFSET, PENDING_DIR
 
 if TYPE_CHECKING:  # the scaleout extra: imported by open_store when the target opens
-    from server.storage.s3_postgres import S3PostgresTileStore
+    from nmp.server.storage.s3_postgres import S3PostgresTileStore
 
 
 class NotAStore(Exception):
@@ -427,14 +427,14 @@ def main(argv: list[str]) -> int:
     except NotAStore as exc:
         print(f"nmp-server migrate: {exc}", file=sys.stderr)
         return 2
-    from server.storage import open_store
+    from nmp.server.storage import open_store
 
     started = time.monotonic()
     summary = Summary()
     with source:
         try:
             with open_store(settings) as target:
-                from server.storage.s3_postgres import open_bucket
+                from nmp.server.storage.s3_postgres import open_bucket
 
                 access_key, secret_key = settings.s3_credentials()
                 s3 = open_bucket(

@@ -35,7 +35,7 @@ import h11
 import uvicorn
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
-from server.settings import ServerSettings
+from nmp.server.settings import ServerSettings
 
 log = logging.getLogger(__name__)
 

@@ -21,12 +21,12 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 
-from contract.api import Commit, QuarantinedTile, QuarantineMapReport, QuarantineReport, RevokedSubject
-from contract.geometry import TileKey
-from contract.tokens import RESERVED_SUBJECT_PREFIX
-from contract.wire import encode_tile
-from server.errors import PreconditionFailed
-from server.storage import TileStore
+from nmp.contract.api import Commit, QuarantinedTile, QuarantineMapReport, QuarantineReport, RevokedSubject
+from nmp.contract.geometry import TileKey
+from nmp.contract.tokens import RESERVED_SUBJECT_PREFIX
+from nmp.contract.wire import encode_tile
+from nmp.server.errors import PreconditionFailed
+from nmp.server.storage import TileStore
 
 log = logging.getLogger(__name__)
 

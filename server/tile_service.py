@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 from pydantic import ValidationError
 
-from contract.api import (
+from nmp.contract.api import (
     BatchReadItem,
     BatchReadRequest,
     BatchWriteItem,
@@ -18,11 +18,11 @@ from contract.api import (
     BatchWriteResult,
     MapConfig,
 )
-from contract.geometry import TileKey
-from contract.wire import WireError, decode_batch
-from server.conditional import Preconditions, coded_etag
-from server.delta import materialise
-from server.errors import (
+from nmp.contract.geometry import TileKey
+from nmp.contract.wire import WireError, decode_batch
+from nmp.server.conditional import Preconditions, coded_etag
+from nmp.server.delta import materialise
+from nmp.server.errors import (
     InsufficientStorage,
     InvalidBatch,
     InvalidRequest,
@@ -34,11 +34,11 @@ from server.errors import (
     TileOutOfRange,
     UnprocessableRequest,
 )
-from server.httpio import check_identifier
-from server.metrics import Metrics
-from server.settings import ServerSettings
-from server.storage import TileStore, TileVersion
-from server.storage.base import check_tile_key
+from nmp.server.httpio import check_identifier
+from nmp.server.metrics import Metrics
+from nmp.server.settings import ServerSettings
+from nmp.server.storage import TileStore, TileVersion
+from nmp.server.storage.base import check_tile_key
 
 # Room for a one-tile batch header (item JSON, magic, length) beside the payload.
 _BATCH_HEADER_ROOM = 4096

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from contract.scene import Camera
+from nmp.contract.scene import Camera
 
 __all__ = ["CAMERA_NAMES", "Mount", "NUSCENES_MOUNTS", "camera_rays", "make_camera", "nuscenes_rig", "project"]
 

@@ -30,9 +30,9 @@ from pydantic import BaseModel, ConfigDict, Field
 from shapely.geometry import LineString, Point, Polygon
 from shapely.ops import unary_union
 
-from sim.drive import LANE_WIDTH_M, RoutePath
-from sim.polyline import cut, offset, point_at
-from sim.world import Line, World
+from nmp.maps.polyline import cut, offset, point_at
+from nmp.maps.world import Line, World
+from nmp.sim.drive import LANE_WIDTH_M, RoutePath
 
 __all__ = ["CHANGE_KINDS", "CLEAR_M", "ChangeSpec", "WorldChange", "place_change"]
 

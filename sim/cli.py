@@ -24,9 +24,9 @@ from pathlib import Path
 
 from PIL import Image
 
-from contract.scene import WEATHERS, LoadedScene, SceneError, load_gt, load_image, load_scene
-from sim.changes import CHANGE_KINDS
-from sim.world import World
+from nmp.contract.scene import WEATHERS, LoadedScene, SceneError, load_gt, load_image, load_scene
+from nmp.maps.world import World
+from nmp.sim.changes import CHANGE_KINDS
 
 __all__ = ["load_world", "main"]
 
@@ -39,7 +39,7 @@ def load_world(spec: str) -> World:
     """``procedural[:SEED]``, ``procedural-irregular[:SEED]``, ``sumo:PATH``, ``berlin`` or a ``world.json`` path."""
     kind, _, arg = spec.partition(":")
     if kind in ("procedural", "procedural-irregular"):
-        from sim.procedural import generate_city
+        from nmp.sim.procedural import generate_city
 
         try:
             seed = int(arg) if arg else 0
@@ -47,11 +47,11 @@ def load_world(spec: str) -> World:
             raise CliError(f"--world {spec}: the seed after 'procedural:' must be an integer") from None
         return generate_city(seed, layout="irregular" if kind.endswith("irregular") else "grid", blocks=(5, 5))
     if kind == "sumo":
-        from sim.sumo import load_sumo_net
+        from nmp.sim.sumo import load_sumo_net
 
         return load_sumo_net(arg)
     if spec == "berlin":
-        from sim.sumo import load_berlin
+        from nmp.sim.sumo import load_berlin
 
         return load_berlin()
     path = Path(spec)
@@ -71,8 +71,8 @@ def _frame(loaded: LoadedScene, k: int, path: Path):
 
 
 def _cmd_dataset(args: argparse.Namespace) -> int:
-    from sim.dataset import DatasetConfig, write_dataset
-    from sim.localization import PoseError
+    from nmp.sim.dataset import DatasetConfig, write_dataset
+    from nmp.sim.localization import PoseError
 
     if args.workers is not None and args.workers < 1:
         raise CliError(f"--workers {args.workers}: need at least 1")
@@ -105,7 +105,7 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
 
 
 def _cmd_example(args: argparse.Namespace) -> int:
-    from sim.example import main as example_main
+    from nmp.sim.example import main as example_main
 
     return example_main(
         ["--out", str(args.out), "--weather", args.weather] + (["--change", args.change] if args.change else [])
@@ -113,7 +113,7 @@ def _cmd_example(args: argparse.Namespace) -> int:
 
 
 def _cmd_draw_map(args: argparse.Namespace) -> int:
-    from sim.draw import draw_world
+    from nmp.sim.draw import draw_world
 
     world = load_world(str(args.world))
     draw_world(world, args.out, size_px=args.size)
@@ -122,13 +122,13 @@ def _cmd_draw_map(args: argparse.Namespace) -> int:
 
 
 def _cmd_draw_frame(args: argparse.Namespace) -> int:
-    from sim.viz import camera_grid, draw_on_cameras
+    from nmp.sim.viz import camera_grid, draw_on_cameras
 
     loaded = load_scene(args.scene)
     frame = _frame(loaded, args.frame, args.scene)
     images = {name: load_image(loaded.image_path(frame, name)) for name in frame.images}
     if args.vectors is not None:
-        from evaluation.vectors import VectorFormatError, read_geojson
+        from nmp.maps.vectors import VectorFormatError, read_geojson
 
         try:
             elements = read_geojson(args.vectors)
@@ -142,8 +142,8 @@ def _cmd_draw_frame(args: argparse.Namespace) -> int:
 
 
 def _cmd_draw_gt(args: argparse.Namespace) -> int:
-    from sim.gt import GT_RANGES, GtRasterizer
-    from sim.viz import gt_image
+    from nmp.maps.gt import GT_RANGES, GtRasterizer
+    from nmp.sim.viz import gt_image
 
     loaded = load_scene(args.scene, check_files=False)
     frame = _frame(loaded, args.frame, args.scene)
@@ -161,19 +161,9 @@ def _cmd_draw_gt(args: argparse.Namespace) -> int:
     return 0
 
 
-_NUSCENES = ("import-nuscenes", "export-nuscenes")
-
-
-def _nuscenes(argv: list[str]) -> int:
-    """``nmp-sim import-nuscenes …`` is ``nmp-nuscenes import …`` (the format lives in interop/, docs/datasets.md)."""
-    from interop.nuscenes.cli import main as nuscenes_main
-
-    return nuscenes_main([argv[0].removesuffix("-nuscenes"), *argv[1:]])
-
-
 def _parser() -> argparse.ArgumentParser:
-    from sim.dataset import DatasetConfig
-    from sim.gt import GT_RANGES
+    from nmp.maps.gt import GT_RANGES
+    from nmp.sim.dataset import DatasetConfig
 
     ap = argparse.ArgumentParser(prog="nmp-sim", description="Simulated driving data for the neural map prior.")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -280,12 +270,6 @@ def _parser() -> argparse.ArgumentParser:
     )
     f.set_defaults(run=_cmd_draw_frame)
 
-    for name, what in (
-        ("import", "a nuScenes dataroot → dataset folders"),
-        ("export", "a dataset → a nuScenes dataroot"),
-    ):
-        sub.add_parser(f"{name}-nuscenes", help=f"{what} (= nmp-nuscenes {name}; see its --help)")  # for the list
-
     g = sub.add_parser("draw-gt", help="the GT raster of one frame (car drives up the page)")
     g.add_argument("scene", type=Path)
     g.add_argument("out", type=Path)
@@ -303,10 +287,8 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] in _NUSCENES:
-        return _nuscenes(argv)
     args = _parser().parse_args(argv)
-    from sim.errors import WorldError
+    from nmp.sim.errors import WorldError
 
     try:
         return args.run(args)

@@ -40,11 +40,14 @@ from PIL import Image
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from tqdm import tqdm
 
-from contract.geometry import BevSpec, Pose
-from contract.scene import WEATHERS, Frame, Scene, save_gt
-from sim.cameras import nuscenes_rig
-from sim.changes import ChangeSpec, WorldChange, place_change
-from sim.drive import (
+from nmp.contract.geometry import BevSpec, Pose
+from nmp.contract.scene import WEATHERS, Frame, Scene, save_gt
+from nmp.maps.gt import GT_BEV, GT_RANGES, GtRasterizer
+from nmp.maps.polyline import cut
+from nmp.maps.world import World
+from nmp.sim.cameras import nuscenes_rig
+from nmp.sim.changes import ChangeSpec, WorldChange, place_change
+from nmp.sim.drive import (
     DEFAULT_WEATHER_MIX,
     RoutePath,
     Traversal,
@@ -55,12 +58,9 @@ from sim.drive import (
     speed_profile,
     traversal_schedule,
 )
-from sim.gt import GT_BEV, GT_RANGES, GtRasterizer
-from sim.localization import PoseError
-from sim.polyline import cut
-from sim.render import Renderer, Vehicle
-from sim.texture import WorldTexture
-from sim.world import World
+from nmp.sim.localization import PoseError
+from nmp.sim.render import Renderer, Vehicle
+from nmp.sim.texture import WorldTexture
 
 __all__ = ["Area", "DatasetConfig", "SplitLine", "default_workers", "plan_areas", "write_dataset", "write_scene"]
 

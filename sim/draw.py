@@ -16,7 +16,7 @@ from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 from PIL import Image  # noqa: E402
 
-from sim.world import World  # noqa: E402
+from nmp.maps.world import World  # noqa: E402
 
 __all__ = ["draw_world"]
 
@@ -163,10 +163,10 @@ def draw_world(
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``python -m sim.draw {berlin,procedural,sumo} OUT.png``: draw a world to a PNG."""
+    """``python -m nmp.sim.draw {berlin,procedural,sumo} OUT.png``: draw a world to a PNG."""
     import argparse
 
-    parser = argparse.ArgumentParser(prog="python -m sim.draw", description=main.__doc__)
+    parser = argparse.ArgumentParser(prog="python -m nmp.sim.draw", description=main.__doc__)
     parser.add_argument(
         "source",
         choices=["berlin", "procedural", "sumo"],
@@ -181,17 +181,17 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--size-px", type=int, default=2000, help="longer side of the image")
     args = parser.parse_args(argv)
     if args.source == "berlin":
-        from sim.sumo import load_berlin
+        from nmp.sim.sumo import load_berlin
 
         world = load_berlin()
     elif args.source == "sumo":
-        from sim.sumo import load_sumo_net
+        from nmp.sim.sumo import load_sumo_net
 
         if args.net is None:
             parser.error("source=sumo needs --net FILE")
         world = load_sumo_net(args.net)
     else:
-        from sim.procedural import generate_city
+        from nmp.sim.procedural import generate_city
 
         world = generate_city(args.seed, layout=args.layout, blocks=tuple(args.blocks))
     print(draw_world(world, args.out, size_px=args.size_px))

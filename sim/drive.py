@@ -17,12 +17,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from contract.geometry import Pose
-from contract.scene import WEATHERS
-from sim.localization import PoseError, perturb_poses
-from sim.polyline import arc_lengths, cut, offset, resample
-from sim.render import Vehicle
-from sim.world import World
+from nmp.contract.geometry import Pose
+from nmp.contract.scene import WEATHERS
+from nmp.maps.polyline import arc_lengths, cut, offset, resample
+from nmp.maps.world import World
+from nmp.sim.localization import PoseError, perturb_poses
+from nmp.sim.render import Vehicle
 
 __all__ = [
     "DriveLog",

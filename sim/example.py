@@ -1,6 +1,6 @@
 """A small self-contained example: a straight two-by-two-lane road with one zebra crossing, 12 keyframes at 2 Hz.
 
-``python -m sim.example --out examples/straight-road`` writes a complete scene folder: six camera
+``python -m nmp.sim.example --out examples/straight-road`` writes a complete scene folder: six camera
 images per keyframe, the BEV ground truth, ``scene.json`` and the world map (``world.json``).
 The road runs from −60 m to +60 m rotated 10° from the map's x axis, so the drive crosses tile
 borders and negative coordinates and its BEV footprint is rotated against the prior grid.
@@ -15,14 +15,14 @@ from pathlib import Path
 
 import numpy as np
 
-from contract.geometry import Pose
-from contract.scene import WEATHERS
-from sim.changes import CHANGE_KINDS, ChangeSpec, WorldChange, place_change
-from sim.dataset import write_scene
-from sim.drive import route_path
-from sim.gt import GtRasterizer
-from sim.render import Vehicle
-from sim.world import Line, RoadEdge, World
+from nmp.contract.geometry import Pose
+from nmp.contract.scene import WEATHERS
+from nmp.maps.gt import GtRasterizer
+from nmp.maps.world import Line, RoadEdge, World
+from nmp.sim.changes import CHANGE_KINDS, ChangeSpec, WorldChange, place_change
+from nmp.sim.dataset import write_scene
+from nmp.sim.drive import route_path
+from nmp.sim.render import Vehicle
 
 __all__ = [
     "EXAMPLE_MAP_ID",
@@ -137,7 +137,7 @@ def write_change_pair(out: Path, kind: str, *, frames: int = 12, weather: str = 
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m sim.example", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m nmp.sim.example", description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("examples/straight-road"), help="scene folder to write")
     ap.add_argument("--frames", type=int, default=12, help="keyframes at 2 Hz")
     ap.add_argument("--weather", choices=WEATHERS, default="clear")

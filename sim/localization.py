@@ -24,7 +24,7 @@ from collections.abc import Sequence
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from contract.geometry import Pose
+from nmp.contract.geometry import Pose
 
 __all__ = ["PoseError", "perturb_poses", "traversal_rng"]
 

@@ -26,9 +26,9 @@ from typing import Literal
 import numpy as np
 from shapely.geometry import MultiPoint, Polygon
 
-from sim.polyline import arc_lengths, cut, offset, point_at
-from sim.surface import buffer_polyline, surface_to_world_parts
-from sim.world import Line, RoadEdge, World
+from nmp.maps.polyline import arc_lengths, cut, offset, point_at
+from nmp.maps.surface import buffer_polyline, surface_to_world_parts
+from nmp.maps.world import Line, RoadEdge, World
 
 __all__ = ["Layout", "generate_city"]
 

@@ -25,13 +25,13 @@ from dataclasses import dataclass
 import numpy as np
 from PIL import Image, ImageFilter
 
-from contract.geometry import Pose
-from contract.scene import WEATHERS, Camera
-from sim.cameras import camera_rays, project
-from sim.polyline import arc_lengths, points_at
-from sim.raster import SpatialIndex
-from sim.texture import WorldTexture, value_noise
-from sim.world import World
+from nmp.contract.geometry import Pose
+from nmp.contract.scene import WEATHERS, Camera
+from nmp.maps.polyline import arc_lengths, points_at
+from nmp.maps.raster import SpatialIndex
+from nmp.maps.world import World
+from nmp.sim.cameras import camera_rays, project
+from nmp.sim.texture import WorldTexture, value_noise
 
 __all__ = ["LIGHTING", "Lighting", "Renderer", "Vehicle"]
 

@@ -54,9 +54,9 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, MultiLineString, Polygon
 
-from sim.errors import FetchError, NetFormatError, WorldNotFoundError
-from sim.surface import buffer_polyline, polygons_of, surface_to_world_parts
-from sim.world import Line, RoadEdge, World
+from nmp.maps.surface import buffer_polyline, polygons_of, surface_to_world_parts
+from nmp.maps.world import Line, RoadEdge, World
+from nmp.sim.errors import FetchError, NetFormatError, WorldNotFoundError
 
 __all__ = [
     "BERLIN_ATTRIBUTION",

@@ -21,8 +21,8 @@ import numpy as np
 from PIL import Image, ImageDraw
 from shapely.geometry import Polygon
 
-from sim.raster import Affine2, SpatialIndex, dash_segments, draw_polygons, draw_polylines
-from sim.world import World
+from nmp.maps.raster import Affine2, SpatialIndex, dash_segments, draw_polygons, draw_polylines
+from nmp.maps.world import World
 
 __all__ = ["Mosaic", "WorldTexture", "value_noise", "zebra_stripes"]
 

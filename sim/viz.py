@@ -7,10 +7,10 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 from PIL import Image, ImageDraw
 
-from contract.geometry import Pose
-from contract.scene import CLASSES, Camera
-from sim.cameras import CAMERA_NAMES, project
-from sim.polyline import arc_lengths, points_at
+from nmp.contract.geometry import Pose
+from nmp.contract.scene import CLASSES, Camera
+from nmp.maps.polyline import arc_lengths, points_at
+from nmp.sim.cameras import CAMERA_NAMES, project
 
 __all__ = ["GRID_LAYOUT", "camera_grid", "draw_on_cameras", "gt_image"]
 

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from server.testing.services import PostgresServer, SeaweedS3, ServiceNotInstalled
+from tests.support.services import PostgresServer, SeaweedS3, ServiceNotInstalled
 
 _serial = itertools.count()
 

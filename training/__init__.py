@@ -9,6 +9,6 @@ Data flows one way: this package reads datasets and uses ``model`` and ``contrac
 in ``model``, ``client`` or ``server`` imports it.
 """
 
-from training.config import ConfigError, ExperimentConfig, load_config
+from nmp.training.config import ConfigError, ExperimentConfig, load_config
 
 __all__ = ["ConfigError", "ExperimentConfig", "load_config"]

@@ -26,8 +26,8 @@ from pathlib import Path
 
 import torch
 
-from training.config import ConfigError, ExperimentConfig, load_config
-from training.state import StaleRunError
+from nmp.training.config import ConfigError, ExperimentConfig, load_config
+from nmp.training.state import StaleRunError
 
 __all__ = ["add_common_arguments", "config_from_args", "main"]
 
@@ -54,7 +54,7 @@ def _bases(config: ExperimentConfig, name: str | None):
 
 
 def _cmd_tables(args: argparse.Namespace) -> int:
-    from training.pipeline import run_tables
+    from nmp.training.pipeline import run_tables
 
     config = config_from_args(args)
     tables = getattr(args, "table", None)
@@ -73,7 +73,7 @@ def _cmd_tables(args: argparse.Namespace) -> int:
     readme = getattr(args, "readme", None)
     summary = config.results_dir / "summary.md"
     if readme is not None and summary.exists():
-        from training.report import splice_summary
+        from nmp.training.report import splice_summary
 
         readme.write_text(splice_summary(readme.read_text(), summary.read_text()))
         print(f"{readme}: summary block rewritten from {summary}")
@@ -81,7 +81,7 @@ def _cmd_tables(args: argparse.Namespace) -> int:
 
 
 def _cmd_status(args: argparse.Namespace) -> int:
-    from training.pipeline import code_digest, table_status
+    from nmp.training.pipeline import code_digest, table_status
 
     config = config_from_args(args)
     print(f"experiment {config.name}, code digest {code_digest()}: what `make paper` would still make")
@@ -93,7 +93,7 @@ def _cmd_status(args: argparse.Namespace) -> int:
 
 
 def _cmd_carry(args: argparse.Namespace) -> int:
-    from training.pipeline import carry_runs
+    from nmp.training.pipeline import carry_runs
 
     config = config_from_args(args)
     carried = carry_runs(config, args.variant)
@@ -105,7 +105,7 @@ def _cmd_carry(args: argparse.Namespace) -> int:
 
 
 def _cmd_data(args: argparse.Namespace) -> int:
-    from training.pipeline import ensure_data
+    from nmp.training.pipeline import ensure_data
 
     config = config_from_args(args)
     for data in [config.data, *config.eval.heldout]:
@@ -114,8 +114,8 @@ def _cmd_data(args: argparse.Namespace) -> int:
 
 
 def _cmd_stage(args: argparse.Namespace) -> int:
-    from training.stage1 import train_stage1
-    from training.stage2 import train_stage2
+    from nmp.training.stage1 import train_stage1
+    from nmp.training.stage2 import train_stage2
 
     config = config_from_args(args)
     for base in _bases(config, args.base):
@@ -132,7 +132,7 @@ def _parser() -> argparse.ArgumentParser:
         description="Train NMP base models (stage 1) and their prior fusion (stage 2) from a TOML experiment file.",
     )
     sub = ap.add_subparsers(dest="command", required=True)
-    from training.pipeline import TABLES
+    from nmp.training.pipeline import TABLES
 
     p = sub.add_parser("paper", help="make the paper's tables (results/paper/<table>/), skipping current ones")
     add_common_arguments(p)

@@ -15,10 +15,10 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from contract.scene import CLASSES
-from model import NMPConfig
-from sim.dataset import DatasetConfig
-from sim.localization import PoseError
+from nmp.contract.scene import CLASSES
+from nmp.model import NMPConfig
+from nmp.sim.dataset import DatasetConfig
+from nmp.sim.localization import PoseError
 
 __all__ = [
     "BaseModelSpec",
@@ -105,7 +105,7 @@ class ModelSpec(_Strict):
         return self
 
     def nmp_config(self, base: BaseModelSpec, preset: str) -> NMPConfig:
-        from contract.geometry import BevSpec
+        from nmp.contract.geometry import BevSpec
 
         model = dict(
             encoder=base.encoder,

@@ -19,9 +19,9 @@ import numpy as np
 import torch
 from PIL import Image
 
-from contract.geometry import BevSpec, Pose
-from contract.scene import LoadedScene, load_gt, load_scene
-from sim.localization import PoseError, perturb_poses, traversal_rng
+from nmp.contract.geometry import BevSpec, Pose
+from nmp.contract.scene import LoadedScene, load_gt, load_scene
+from nmp.sim.localization import PoseError, perturb_poses, traversal_rng
 
 __all__ = ["FrameInputs", "FrameRef", "SimDataset", "believed_poses", "collate", "load_frame"]
 

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import torch
 
-from model.checkpoints import CHECKPOINT_DIR
+from nmp.model.checkpoints import CHECKPOINT_DIR
 
 __all__ = ["SHIPPED", "main"]
 
@@ -64,11 +64,11 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s", stream=sys.stderr)
-    from sim.localization import PoseError
-    from training.data import SimDataset
-    from training.evaluate import ModelSet, OutOfOrderError, evaluate_models
-    from training.features import FeatureCache, encoder_digest
-    from training.report import evaluation_markdown
+    from nmp.sim.localization import PoseError
+    from nmp.training.data import SimDataset
+    from nmp.training.evaluate import ModelSet, OutOfOrderError, evaluate_models
+    from nmp.training.features import FeatureCache, encoder_digest
+    from nmp.training.report import evaluation_markdown
 
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -36,15 +36,15 @@ from typing import Any
 import numpy as np
 import torch
 
-from contract.geometry import GridSpec, Pose
-from evaluation import IoUAccumulator
-from model import NMPModel, load_checkpoint
-from sim.localization import PoseError
-from training.data import FrameRef, SimDataset, batches, believed_poses
-from training.features import FeatureCache, encoder_digest
-from training.prior import GlobalPrior
-from training.progress import bar
-from training.stage2 import TILE_CELLS
+from nmp.contract.geometry import GridSpec, Pose
+from nmp.evaluation import IoUAccumulator
+from nmp.model import NMPModel, load_checkpoint
+from nmp.sim.localization import PoseError
+from nmp.training.data import FrameRef, SimDataset, batches, believed_poses
+from nmp.training.features import FeatureCache, encoder_digest
+from nmp.training.prior import GlobalPrior
+from nmp.training.progress import bar
+from nmp.training.stage2 import TILE_CELLS
 
 __all__ = [
     "METHODS",

@@ -27,11 +27,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from evaluation import ChangedCellsAccumulator
-from training.data import FrameRef, SimDataset, batches
-from training.evaluate import ModelSet, check_time_order, decode_without_prior, new_prior, prior_step, replay
-from training.features import FeatureCache
-from training.progress import bar
+from nmp.evaluation import ChangedCellsAccumulator
+from nmp.training.data import FrameRef, SimDataset, batches
+from nmp.training.evaluate import ModelSet, check_time_order, decode_without_prior, new_prior, prior_step, replay
+from nmp.training.features import FeatureCache
+from nmp.training.progress import bar
 
 __all__ = ["CHANGE_METHODS", "evaluate_change"]
 

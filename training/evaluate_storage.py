@@ -18,11 +18,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from contract import wire
-from training.data import FrameRef, SimDataset
-from training.evaluate import ModelSet, check_time_order, new_prior, prior_step
-from training.features import FeatureCache
-from training.progress import bar
+from nmp.contract import wire
+from nmp.training.data import FrameRef, SimDataset
+from nmp.training.evaluate import ModelSet, check_time_order, new_prior, prior_step
+from nmp.training.features import FeatureCache
+from nmp.training.progress import bar
 
 __all__ = ["measure_storage"]
 

@@ -31,15 +31,16 @@ from typing import Any
 import numpy as np
 import torch
 
-from contract.scene import CLASSES
-from evaluation.vector_ap import VectorAPAccumulator
-from evaluation.vector_gt import VectorGt
-from evaluation.vectors import MapElement, vectorize
-from sim.world import World
-from training.data import FrameRef, SimDataset, batches
-from training.evaluate import ModelSet, check_time_order, decode_without_prior, new_prior, prior_step, replay
-from training.features import FeatureCache
-from training.progress import bar
+from nmp.contract.scene import CLASSES
+from nmp.evaluation.vector_ap import VectorAPAccumulator
+from nmp.evaluation.vectors import vectorize
+from nmp.maps.vector_gt import VectorGt
+from nmp.maps.vectors import MapElement
+from nmp.maps.world import World
+from nmp.training.data import FrameRef, SimDataset, batches
+from nmp.training.evaluate import ModelSet, check_time_order, decode_without_prior, new_prior, prior_step, replay
+from nmp.training.features import FeatureCache
+from nmp.training.progress import bar
 
 __all__ = ["VECTOR_METHODS", "evaluate_vectors"]
 

@@ -19,11 +19,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from contract.geometry import Pose
-from model import NMPModel
-from model.checkpoints import state_digest
-from training.data import FrameRef, SimDataset, batches, collate, load_frame
-from training.progress import bar
+from nmp.contract.geometry import Pose
+from nmp.model import NMPModel
+from nmp.model.checkpoints import state_digest
+from nmp.training.data import FrameRef, SimDataset, batches, collate, load_frame
+from nmp.training.progress import bar
 
 __all__ = ["FeatureCache", "encoder_digest"]
 

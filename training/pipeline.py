@@ -48,19 +48,19 @@ from typing import Any
 
 import torch
 
-from sim.localization import PoseError
-from training.config import BaseModelSpec, DataSpec, ExperimentConfig
-from training.data import SimDataset
-from training.evaluate import ModelSet, evaluate_models
-from training.evaluate_change import evaluate_change
-from training.evaluate_storage import measure_storage
-from training.evaluate_vectors import evaluate_vectors
-from training.features import FeatureCache
-from training.report import paper_summary, write_model_card, write_table
-from training.sources import CODE, ROOT, code_digest, dataset_digest, recipe_digest, training_digest
-from training.stage1 import stage1_settings, train_stage1
-from training.stage2 import feature_folder, stage2_name, stage2_settings, train_stage2
-from training.state import load_state, run_logger
+from nmp.sim.localization import PoseError
+from nmp.training.config import BaseModelSpec, DataSpec, ExperimentConfig
+from nmp.training.data import SimDataset
+from nmp.training.evaluate import ModelSet, evaluate_models
+from nmp.training.evaluate_change import evaluate_change
+from nmp.training.evaluate_storage import measure_storage
+from nmp.training.evaluate_vectors import evaluate_vectors
+from nmp.training.features import FeatureCache
+from nmp.training.report import paper_summary, write_model_card, write_table
+from nmp.training.sources import CODE, ROOT, code_digest, dataset_digest, recipe_digest, training_digest
+from nmp.training.stage1 import stage1_settings, train_stage1
+from nmp.training.stage2 import feature_folder, stage2_name, stage2_settings, train_stage2
+from nmp.training.state import load_state, run_logger
 
 __all__ = [
     "TABLES",
@@ -122,8 +122,8 @@ def ensure_data(data: DataSpec, *, log=None) -> Path:
             log.info("dataset %s was rendered by another spec or renderer: rendering it again", data.path)
     if data.generate is None:
         raise FileNotFoundError(f"dataset {data.path} is missing and the config has no [generate] section for it")
-    from sim.cli import load_world
-    from sim.dataset import write_dataset
+    from nmp.sim.cli import load_world
+    from nmp.sim.dataset import write_dataset
 
     if log is not None:
         log.info("generating dataset %s: world %s, %s", data.path, data.generate.world, data.generate.dataset)

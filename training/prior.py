@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from contract.geometry import BevSpec, GridSpec, Pose, TileKey, footprint_tiles, read_prior, write_prior
+from nmp.contract.geometry import BevSpec, GridSpec, Pose, TileKey, footprint_tiles, read_prior, write_prior
 
 __all__ = ["GlobalPrior"]
 

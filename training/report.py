@@ -18,8 +18,8 @@ matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
-from client.uploader import UPLINK_BUDGET_MB_PER_KM  # noqa: E402
-from contract.scene import CLASSES  # noqa: E402
+from nmp.contract.scene import CLASSES  # noqa: E402
+from nmp.contract.wire import UPLINK_BUDGET_MB_PER_KM  # noqa: E402
 
 __all__ = [
     "LABEL",

@@ -30,13 +30,13 @@ __all__ = [
 ]
 
 ROOT = Path(__file__).resolve().parent.parent
-PACKAGES = ("contract", "model", "sim", "evaluation", "training")
+PACKAGES = ("contract", "maps", "model", "sim", "evaluation", "training")
 
 # The sources a table's numbers depend on: these packages, less reporting, the CLIs and this orchestration (what
 # it passes to the steps — seeds, levels, settings — is in every step's key), plus the modules of the shared
 # contract that they import: geometry, the scene format, and the wire format (Table 7 measures the bytes of tiles and
 # deltas). The REST module is not imported, so service work does not invalidate the committed results.
-CODE = ("model", "sim", "evaluation", "training")
+CODE = ("maps", "model", "sim", "evaluation", "training")
 _NOT_CODE = {
     "training/report.py",
     "training/cli.py",
@@ -73,9 +73,11 @@ def imported_sources(start: Iterable[Path], root: Path = ROOT, packages: Iterabl
             if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
                 names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]  # a name may be a module
             for name in names:
-                if name.split(".")[0] not in packages:
+                if not name.startswith("nmp."):
                     continue
-                parts = name.split(".")
+                parts = name.split(".")[1:]  # nmp.<folder>.<module>: the folder at the top of the repository
+                if parts[0] not in packages:
+                    continue
                 # `import a.b.c` runs a/__init__.py and a/b/__init__.py too
                 for depth in range(1, len(parts) + 1):
                     module = _module(".".join(parts[:depth]), root)

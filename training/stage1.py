@@ -9,13 +9,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from contract.scene import CLASSES
-from model import CheckpointMeta, MapLoss, NMPModel, load_checkpoint, save_checkpoint
-from training.config import BaseModelSpec, ExperimentConfig, LossSpec
-from training.data import FrameRef, SimDataset, batches, collate, load_frame
-from training.progress import bar
-from training.sources import dataset_digest, training_digest
-from training.state import Run, epoch_rng, seed_everything, warmup_cosine
+from nmp.contract.scene import CLASSES
+from nmp.model import CheckpointMeta, MapLoss, NMPModel, load_checkpoint, save_checkpoint
+from nmp.training.config import BaseModelSpec, ExperimentConfig, LossSpec
+from nmp.training.data import FrameRef, SimDataset, batches, collate, load_frame
+from nmp.training.progress import bar
+from nmp.training.sources import dataset_digest, training_digest
+from nmp.training.state import Run, epoch_rng, seed_everything, warmup_cosine
 
 __all__ = ["FUSION_FIELDS", "class_weights", "make_loss", "train_stage1"]
 

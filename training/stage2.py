@@ -19,15 +19,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from contract.geometry import GridSpec
-from model import CheckpointMeta, NMPModel, load_checkpoint, save_checkpoint
-from training.config import BaseModelSpec, ExperimentConfig
-from training.data import FrameRef, SimDataset, believed_poses
-from training.features import FeatureCache
-from training.prior import GlobalPrior
-from training.progress import bar
-from training.stage1 import make_loss, stage1_settings
-from training.state import Run, epoch_rng, seed_everything, warmup_cosine
+from nmp.contract.geometry import GridSpec
+from nmp.model import CheckpointMeta, NMPModel, load_checkpoint, save_checkpoint
+from nmp.training.config import BaseModelSpec, ExperimentConfig
+from nmp.training.data import FrameRef, SimDataset, believed_poses
+from nmp.training.features import FeatureCache
+from nmp.training.prior import GlobalPrior
+from nmp.training.progress import bar
+from nmp.training.stage1 import make_loss, stage1_settings
+from nmp.training.state import Run, epoch_rng, seed_everything, warmup_cosine
 
 __all__ = [
     "TILE_CELLS",

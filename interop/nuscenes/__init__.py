@@ -5,8 +5,8 @@ Modules: ``tables`` (the v1.0 tables, validated), ``mapexp`` (map expansion ↔ 
 official devkit in its own venv), ``devkit_check`` (runs inside it), ``cli`` (``nmp-nuscenes``).
 """
 
-from interop.nuscenes.exporter import export_nuscenes
-from interop.nuscenes.importer import import_nuscenes
-from interop.nuscenes.tables import NuScenesFormatError
+from nmp.interop.nuscenes.exporter import export_nuscenes
+from nmp.interop.nuscenes.importer import import_nuscenes
+from nmp.interop.nuscenes.tables import NuScenesFormatError
 
 __all__ = ["NuScenesFormatError", "export_nuscenes", "import_nuscenes"]

@@ -3,8 +3,7 @@
     nmp-nuscenes import DATAROOT OUT [--version v1.0-mini] [--split nuscenes|geo|NAME]... [--copy-images]
     nmp-nuscenes export DATASET OUT [--version v1.0-trainval] [--location boston-seaport]
 
-``nmp-sim import-nuscenes`` / ``export-nuscenes`` will forward here once ``sim/`` is next open for
-edits (its sources are part of the training results' code digest).  Parsing only: the work is in
+Parsing only: the work is in
 :mod:`interop.nuscenes.importer` and :mod:`interop.nuscenes.exporter`.  A malformed dataroot ends
 with one line naming the file, the record and the field, and exit status 2.
 """
@@ -17,11 +16,11 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from contract.scene import SceneError
-from interop.nuscenes.devkit import DevkitUnavailable
-from interop.nuscenes.exporter import LOCATIONS, export_nuscenes
-from interop.nuscenes.importer import import_nuscenes
-from interop.nuscenes.tables import NuScenesFormatError
+from nmp.contract.scene import SceneError
+from nmp.interop.nuscenes.devkit import DevkitUnavailable
+from nmp.interop.nuscenes.exporter import LOCATIONS, export_nuscenes
+from nmp.interop.nuscenes.importer import import_nuscenes
+from nmp.interop.nuscenes.tables import NuScenesFormatError
 
 __all__ = ["main"]
 

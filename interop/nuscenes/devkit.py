@@ -2,7 +2,7 @@
 
 ``nuscenes-devkit`` pins ``numpy<2`` and ``Shapely~=2.0.3``, which the project's environment does not
 satisfy, so it lives in a venv of its own (``.venv-nuscenes`` at the repository root; ``make test``
-makes it with ``python -m interop.nuscenes.devkit .venv-nuscenes``).  The project talks to it only
+makes it with ``python -m nmp.interop.nuscenes.devkit .venv-nuscenes``).  The project talks to it only
 through subprocesses that print JSON: the official scene lists (:func:`official_splits`) and the
 round-trip checker (``devkit_check.py``).
 """
@@ -106,7 +106,7 @@ def official_splits(python: Path) -> dict[str, list[str]]:
     return run_json(python, ["-c", code], timeout=120)  # type: ignore[return-value]
 
 
-if __name__ == "__main__":  # python -m interop.nuscenes.devkit VENV  (the Makefile's rule)
+if __name__ == "__main__":  # python -m nmp.interop.nuscenes.devkit VENV  (the Makefile's rule)
     try:
         print(ensure_venv(Path(sys.argv[1]) if len(sys.argv) > 1 else REPO_VENV))
     except DevkitUnavailable as exc:

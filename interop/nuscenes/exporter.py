@@ -31,11 +31,11 @@ import numpy as np
 from PIL import Image, ImageDraw
 from tqdm import tqdm
 
-from contract.scene import load_scene
-from interop.nuscenes.importer import SYNTHETIC_VEHICLE
-from interop.nuscenes.mapexp import expansion_from_world
-from interop.nuscenes.tables import matrix_quaternion
-from sim.world import World
+from nmp.contract.scene import load_scene
+from nmp.interop.nuscenes.importer import SYNTHETIC_VEHICLE
+from nmp.interop.nuscenes.mapexp import expansion_from_world
+from nmp.interop.nuscenes.tables import matrix_quaternion
+from nmp.maps.world import World
 
 __all__ = ["LOCATIONS", "MASK_RESOLUTION_M", "export_nuscenes", "weather_description"]
 

@@ -34,12 +34,12 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
-from contract.geometry import Pose
-from contract.scene import Camera, Frame, Scene, save_gt
-from interop.nuscenes import devkit
-from interop.nuscenes.mapexp import world_from_expansion
-from interop.nuscenes.splits import SceneSplit, SceneTrack, custom_splits, geography_split, official_split
-from interop.nuscenes.tables import (
+from nmp.contract.geometry import Pose
+from nmp.contract.scene import Camera, Frame, Scene, save_gt
+from nmp.interop.nuscenes import devkit
+from nmp.interop.nuscenes.mapexp import world_from_expansion
+from nmp.interop.nuscenes.splits import SceneSplit, SceneTrack, custom_splits, geography_split, official_split
+from nmp.interop.nuscenes.tables import (
     CalibratedSensorRecord,
     NuScenesFormatError,
     SampleDataRecord,
@@ -48,8 +48,8 @@ from interop.nuscenes.tables import (
     Tables,
     transform,
 )
-from sim.cameras import CAMERA_NAMES
-from sim.gt import GT_BEV, GtRasterizer
+from nmp.maps.gt import GT_BEV, GtRasterizer
+from nmp.sim.cameras import CAMERA_NAMES
 
 __all__ = ["INDEX_VERSION", "NUSCENES_ATTRIBUTION", "SYNTHETIC_VEHICLE", "import_nuscenes", "weather_of"]
 

@@ -32,9 +32,9 @@ from pydantic import BaseModel, ConfigDict, Field
 from shapely.geometry import LinearRing, Polygon
 from shapely.strtree import STRtree
 
-from interop.nuscenes.tables import NuScenesFormatError, validate_records
-from sim.surface import hole_free_parts, polygons_of
-from sim.world import Line, World
+from nmp.interop.nuscenes.tables import NuScenesFormatError, validate_records
+from nmp.maps.surface import hole_free_parts, polygons_of
+from nmp.maps.world import Line, World
 
 __all__ = ["MAP_VERSION", "expansion_from_world", "load_expansion", "world_from_expansion"]
 

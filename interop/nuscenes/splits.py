@@ -36,9 +36,9 @@ import shapely
 from shapely.geometry import Polygon
 from shapely.strtree import STRtree
 
-from contract.geometry import BevSpec, Pose
-from interop.nuscenes.tables import NuScenesFormatError
-from sim.dataset import SplitLine
+from nmp.contract.geometry import BevSpec, Pose
+from nmp.interop.nuscenes.tables import NuScenesFormatError
+from nmp.sim.dataset import SplitLine
 
 __all__ = ["AREA_OVERLAP", "SceneSplit", "SceneTrack", "areas_of", "custom_splits", "geography_split", "official_split"]
 

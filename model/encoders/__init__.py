@@ -1,8 +1,8 @@
 """Pluggable BEV encoders ``F_enc``; importing this package registers the built-in ones."""
 
-from model.encoders.base import BevEncoder, available_encoders, build_encoder, check_camera_inputs, register_encoder
-from model.encoders.geometric import GeometricEncoder
-from model.encoders.lss import LSSEncoder
+from nmp.model.encoders.base import BevEncoder, available_encoders, build_encoder, check_camera_inputs, register_encoder
+from nmp.model.encoders.geometric import GeometricEncoder
+from nmp.model.encoders.lss import LSSEncoder
 
 __all__ = [
     "BevEncoder",

@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from model.layers import BasicBlock, ConvNormAct, LayerType, init_weights
+from nmp.model.layers import BasicBlock, ConvNormAct, LayerType, init_weights
 
 __all__ = ["ImageBackbone"]
 

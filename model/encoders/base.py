@@ -20,9 +20,9 @@ from typing import Any, TypeVar
 
 from torch import Tensor, nn
 
-from contract.geometry import BevSpec
-from model.encoders.camera import ImageSize
-from model.layers import ConvNormAct, LayerType, init_weights
+from nmp.contract.geometry import BevSpec
+from nmp.model.encoders.camera import ImageSize
+from nmp.model.layers import ConvNormAct, LayerType, init_weights
 
 __all__ = [
     "BevEncoder",

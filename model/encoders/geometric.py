@@ -19,11 +19,11 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import Tensor, nn
 
-from contract.geometry import BevSpec
-from model.encoders.backbone import ImageBackbone
-from model.encoders.base import BevEncoder, bev_head, lift_grid, register_encoder
-from model.encoders.camera import ImageSize, image_size_tensor, per_camera, project_to_image
-from model.layers import LayerType
+from nmp.contract.geometry import BevSpec
+from nmp.model.encoders.backbone import ImageBackbone
+from nmp.model.encoders.base import BevEncoder, bev_head, lift_grid, register_encoder
+from nmp.model.encoders.camera import ImageSize, image_size_tensor, per_camera, project_to_image
+from nmp.model.layers import LayerType
 
 __all__ = ["GeometricEncoder", "bev_points"]
 

@@ -22,11 +22,11 @@ import torch
 from einops import rearrange
 from torch import Tensor, nn
 
-from contract.geometry import BevSpec
-from model.encoders.backbone import ImageBackbone
-from model.encoders.base import BevEncoder, bev_head, lift_grid, register_encoder
-from model.encoders.camera import ImageSize, image_size_tensor, per_camera
-from model.layers import LayerType, init_weights
+from nmp.contract.geometry import BevSpec
+from nmp.model.encoders.backbone import ImageBackbone
+from nmp.model.encoders.base import BevEncoder, bev_head, lift_grid, register_encoder
+from nmp.model.encoders.camera import ImageSize, image_size_tensor, per_camera
+from nmp.model.layers import LayerType, init_weights
 
 __all__ = ["LSSEncoder", "depth_bin_centres", "frustum_points"]
 

@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from einops import rearrange, repeat
 from torch import Tensor, nn
 
-from model.layers import LayerType, init_weights
+from nmp.model.layers import LayerType, init_weights
 
 __all__ = ["C2PAttention"]
 

@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from model.layers import init_weights
+from nmp.model.layers import init_weights
 
 __all__ = ["ConvGRU", "ConvGRUOutput"]
 

@@ -31,11 +31,11 @@ from typing import Literal, NamedTuple
 import torch
 from torch import Tensor, nn
 
-from model.fusion.c2p import C2PAttention
-from model.fusion.convgru import ConvGRU
-from model.fusion.moving_average import MovingAverageFusion
-from model.fusion.positional import PositionalEmbedding
-from model.fusion.prior_gate import PriorGate
+from nmp.model.fusion.c2p import C2PAttention
+from nmp.model.fusion.convgru import ConvGRU
+from nmp.model.fusion.moving_average import MovingAverageFusion
+from nmp.model.fusion.positional import PositionalEmbedding
+from nmp.model.fusion.prior_gate import PriorGate
 
 __all__ = ["PRIOR_LIMIT", "FusionMode", "FusionOutput", "PriorFusion"]
 

@@ -5,11 +5,11 @@ from __future__ import annotations
 from fastapi import APIRouter
 from starlette.concurrency import run_in_threadpool
 
-from contract.api import ADMIN_PREFIX, ErrorBody, QuarantineReport, QuarantineRequest, Revocations, RevokeRequest
-from server import quarantine
-from server.auth import AdminAccess, Authenticator, AuthenticatorDep, operator_name
-from server.deps import StoreDep, WriterDep
-from server.errors import InvalidRequest
+from nmp.contract.api import ADMIN_PREFIX, ErrorBody, QuarantineReport, QuarantineRequest, Revocations, RevokeRequest
+from nmp.server import quarantine
+from nmp.server.auth import AdminAccess, Authenticator, AuthenticatorDep, operator_name
+from nmp.server.deps import StoreDep, WriterDep
+from nmp.server.errors import InvalidRequest
 
 router = APIRouter(
     prefix=ADMIN_PREFIX,

@@ -7,7 +7,7 @@ from typing import Annotated
 from fastapi import APIRouter, Query, Response
 from starlette.concurrency import run_in_threadpool
 
-from contract.api import (
+from nmp.contract.api import (
     API_PREFIX,
     OBSERVATION_RUN_PATTERN,
     CommitLog,
@@ -17,12 +17,12 @@ from contract.api import (
     MapList,
     map_path,
 )
-from contract.geometry import TileKey
-from server import tile_service
-from server.auth import AUTH_ERRORS, ReadAccess, WriteAccess
-from server.deps import MapConfigDep, MapId, SettingsDep, StoreDep
-from server.errors import InvalidRequest, MapNotFound
-from server.storage.base import check_tile_key
+from nmp.contract.geometry import TileKey
+from nmp.server import tile_service
+from nmp.server.auth import AUTH_ERRORS, ReadAccess, WriteAccess
+from nmp.server.deps import MapConfigDep, MapId, SettingsDep, StoreDep
+from nmp.server.errors import InvalidRequest, MapNotFound
+from nmp.server.storage.base import check_tile_key
 
 router = APIRouter(prefix=f"{API_PREFIX}/maps", tags=["maps"], responses=AUTH_ERRORS)
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 from fastapi import APIRouter, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
-from contract.api import HEALTH_PATH, METRICS_PATH, Health
-from server import __version__
-from server.deps import MetricsDep, StoreDep
+from nmp.contract.api import HEALTH_PATH, METRICS_PATH, Health
+from nmp.server import __version__
+from nmp.server.deps import MetricsDep, StoreDep
 
 router = APIRouter(tags=["ops"])
 

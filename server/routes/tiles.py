@@ -15,7 +15,7 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 from starlette.concurrency import run_in_threadpool
 
-from contract.api import (
+from nmp.contract.api import (
     API_PREFIX,
     BATCH_MEDIA_TYPE,
     TILE_MEDIA_TYPE,
@@ -27,10 +27,10 @@ from contract.api import (
     TileListing,
     tile_path,
 )
-from contract.wire import compress, encode_batch
-from server import tile_service
-from server.auth import AUTH_ERRORS, ReadAccess, WriteAccess
-from server.deps import (
+from nmp.contract.wire import compress, encode_batch
+from nmp.server import tile_service
+from nmp.server.auth import AUTH_ERRORS, ReadAccess, WriteAccess
+from nmp.server.deps import (
     IdempotencyKeyDep,
     MapConfigDep,
     MapId,
@@ -41,12 +41,12 @@ from server.deps import (
     TileKeyDep,
     WriterDep,
 )
-from server.errors import InvalidRequest
-from server.guard import run_write
-from server.httpio import accepts_zstd, check_media_type, decode_content, parse_json_body, read_body
-from server.metrics import Metrics
-from server.settings import ServerSettings
-from server.storage import TileRange, TileStore
+from nmp.server.errors import InvalidRequest
+from nmp.server.guard import run_write
+from nmp.server.httpio import accepts_zstd, check_media_type, decode_content, parse_json_body, read_body
+from nmp.server.metrics import Metrics
+from nmp.server.settings import ServerSettings
+from nmp.server.storage import TileRange, TileStore
 
 router = APIRouter(prefix=f"{API_PREFIX}/maps/{{map_id}}", tags=["tiles"], responses=AUTH_ERRORS)
 

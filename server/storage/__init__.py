@@ -8,11 +8,11 @@
 
 from __future__ import annotations
 
-from server.errors import InvalidRequest
-from server.settings import ServerSettings
-from server.storage.base import TILE_COORD_LIMIT, TileHead, TileRange, TileStore, TileVersion
-from server.storage.memory import MemoryTileStore
-from server.storage.zarr_store import RecoveryReport, ZarrTileStore, read_tile_with_zarr
+from nmp.server.errors import InvalidRequest
+from nmp.server.settings import ServerSettings
+from nmp.server.storage.base import TILE_COORD_LIMIT, TileHead, TileRange, TileStore, TileVersion
+from nmp.server.storage.memory import MemoryTileStore
+from nmp.server.storage.zarr_store import RecoveryReport, ZarrTileStore, read_tile_with_zarr
 
 __all__ = [
     "TILE_COORD_LIMIT",
@@ -51,7 +51,7 @@ def _open_s3_store(settings: ServerSettings, *, worker: bool) -> TileStore:
     if missing := settings.missing_for_backend():
         raise InvalidRequest(f"backend s3 needs {', '.join(missing)}")
     try:
-        from server.storage.s3_postgres import S3PostgresTileStore
+        from nmp.server.storage.s3_postgres import S3PostgresTileStore
     except ImportError as exc:
         raise InvalidRequest(f"backend s3 needs the scaleout extra (pip install '.[scaleout]'): {exc}") from exc
     access_key, secret_key = settings.s3_credentials()

@@ -28,12 +28,12 @@ from datetime import UTC, datetime
 
 import numpy as np
 
-from contract.api import MAP_ID_PATTERN, Commit, MapConfig, MapInfo
-from contract.geometry import GridSpec, TileKey
-from contract.observations import canonical_observations
-from contract.wire import WireError, compress, decode_tile
-from server.conditional import Preconditions, make_etag
-from server.errors import (
+from nmp.contract.api import MAP_ID_PATTERN, Commit, MapConfig, MapInfo
+from nmp.contract.geometry import GridSpec, TileKey
+from nmp.contract.observations import canonical_observations
+from nmp.contract.wire import WireError, compress, decode_tile
+from nmp.server.conditional import Preconditions, make_etag
+from nmp.server.errors import (
     IdempotencyKeyReused,
     InvalidMapId,
     InvalidRequest,

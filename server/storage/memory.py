@@ -5,10 +5,10 @@ from __future__ import annotations
 import threading
 from collections import deque
 
-from contract.api import Commit, MapConfig, MapInfo
-from contract.geometry import TileKey
-from server.errors import MapConfigConflict
-from server.storage.base import (
+from nmp.contract.api import Commit, MapConfig, MapInfo
+from nmp.contract.geometry import TileKey
+from nmp.server.errors import MapConfigConflict
+from nmp.server.storage.base import (
     HeadRecord,
     PendingWrite,
     TileHead,

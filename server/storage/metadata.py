@@ -7,9 +7,9 @@ from __future__ import annotations
 
 from datetime import UTC, datetime
 
-from contract.api import Commit
-from contract.geometry import TileKey
-from server.storage.base import TileHead, TileRange
+from nmp.contract.api import Commit
+from nmp.contract.geometry import TileKey
+from nmp.server.storage.base import TileHead, TileRange
 
 COMMIT_COLUMNS = "seq, map_id, tx, ty, base_etag, etag, writer, time, sha256, observations, delta_bytes"
 

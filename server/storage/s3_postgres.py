@@ -54,9 +54,9 @@ import zstandard
 from obstore.store import S3Store
 from zarr.storage import ObjectStore
 
-from contract.api import Commit, MapConfig, MapInfo
-from contract.geometry import TileKey
-from server.errors import (
+from nmp.contract.api import Commit, MapConfig, MapInfo
+from nmp.contract.geometry import TileKey
+from nmp.server.errors import (
     InsufficientStorage,
     MapConfigConflict,
     NmpServerError,
@@ -64,8 +64,8 @@ from server.errors import (
     StorageError,
     StorageUnavailable,
 )
-from server.storage import metadata
-from server.storage.base import (
+from nmp.server.storage import metadata
+from nmp.server.storage.base import (
     HeadRecord,
     PendingWrite,
     TileHead,
@@ -76,7 +76,7 @@ from server.storage.base import (
     check_map_id,
     decide_write,
 )
-from server.storage.zarr_store import (
+from nmp.server.storage.zarr_store import (
     ARRAY_NAME,
     LAYOUT,
     OFFSET,

@@ -60,9 +60,9 @@ from zarr.codecs import ZstdCodec
 from zarr.core.buffer import default_buffer_prototype
 from zarr.storage import LocalStore
 
-from contract.api import Commit, MapConfig, MapInfo
-from contract.geometry import TileKey
-from server.errors import (
+from nmp.contract.api import Commit, MapConfig, MapInfo
+from nmp.contract.geometry import TileKey
+from nmp.server.errors import (
     InsufficientStorage,
     MapConfigConflict,
     NmpServerError,
@@ -71,8 +71,8 @@ from server.errors import (
     StorageError,
     StorageUnavailable,
 )
-from server.storage import metadata
-from server.storage.base import (
+from nmp.server.storage import metadata
+from nmp.server.storage.base import (
     TILE_COORD_LIMIT,
     HeadRecord,
     PendingWrite,

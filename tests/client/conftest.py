@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 import torch
 
-from client.inference import CameraBatch, FrozenModel
-from client.tiles import TileClient
-from contract.geometry import BevSpec, GridSpec
-from model import NMPConfig, NMPModel
-from model.testing import random_frame
+from nmp.client.inference import CameraBatch, FrozenModel
+from nmp.client.tiles import TileClient
+from nmp.contract.geometry import BevSpec, GridSpec
+from nmp.model import NMPConfig, NMPModel
+from nmp.model.testing import random_frame
 
 TINY_BEV = BevSpec((6.0, 9.0), (-1.5, 1.5), 0.3)  # 10 × 10 cells ahead of the car (in view): one C2P window
 TINY_GRID = GridSpec(0.3, 64, 8)  # 19.2 m tiles
@@ -73,10 +73,10 @@ async def service(tmp_path):
     """
     from contextlib import AsyncExitStack
 
-    from server.app import create_app
-    from server.settings import ServerSettings
-    from server.storage import MemoryTileStore
-    from server.testing.auth import auth_settings
+    from nmp.server.app import create_app
+    from nmp.server.settings import ServerSettings
+    from nmp.server.storage import MemoryTileStore
+    from tests.support.auth import auth_settings
 
     async with AsyncExitStack() as stack:
 
@@ -92,7 +92,7 @@ async def service(tmp_path):
 
 
 def tile_client(http: httpx.AsyncClient, writer: str, map_id: str = "test-map") -> TileClient:
-    from server.testing.auth import token
+    from tests.support.auth import token
 
     return TileClient(http, map_id, TINY_GRID, writer=writer, token=token(writer, "write"))
 

@@ -1,7 +1,7 @@
 from datetime import UTC, datetime
 
-from client.audit import chain_faults
-from contract.api import Commit
+from nmp.client.audit import chain_faults
+from nmp.contract.api import Commit
 
 
 def commit(seq: int, base: str | None, etag: str) -> Commit:

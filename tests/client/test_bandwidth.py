@@ -10,9 +10,9 @@ import asyncio
 import httpx
 import numpy as np
 
-from client.uploader import FULL_TILES, UploadPolicy
-from contract import wire
-from contract.geometry import Pose, TileKey
+from nmp.client.uploader import FULL_TILES, UploadPolicy
+from nmp.contract import wire
+from nmp.contract.geometry import Pose, TileKey
 
 from .conftest import TINY_GRID
 from .test_vehicle import drain, make_vehicle, stored

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from client.cache import PendingObservation, TileCache
-from contract.geometry import TileKey
+from nmp.client.cache import PendingObservation, TileCache
+from nmp.contract.geometry import TileKey
 
 from .conftest import TINY_GRID
 
@@ -77,7 +77,7 @@ class _Revalidating:
         self.reads: list[dict] = []
 
     async def read(self, keys, known=None):
-        from client.tiles import FetchedTile
+        from nmp.client.tiles import FetchedTile
 
         self.reads.append(dict(known or {}))
         return {

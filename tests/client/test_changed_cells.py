@@ -6,11 +6,11 @@ from pathlib import Path
 
 import numpy as np
 
-from client.replay import ReplayOptions, replay_scene
-from contract.scene import load_gt, load_scene
-from evaluation import ChangedCellsAccumulator
-from server.testing.auth import token
+from nmp.client.replay import ReplayOptions, replay_scene
+from nmp.contract.scene import load_gt, load_scene
+from nmp.evaluation import ChangedCellsAccumulator
 from tests.client.conftest import FixedMap
+from tests.support.auth import token
 
 EXAMPLES = Path(__file__).parents[2] / "examples"
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from client.cli import build_parser
+from nmp.client.cli import build_parser
 
 
 @pytest.mark.parametrize("command", ["replay", "fleet"])

@@ -7,8 +7,8 @@ from pathlib import Path
 import jwt
 import pytest
 
-from client.cli import _external_tokens, build_parser
-from contract.tokens import generate_key_pair
+from nmp.client.cli import _external_tokens, build_parser
+from nmp.contract.tokens import generate_key_pair
 
 
 def parse(*argv: str):

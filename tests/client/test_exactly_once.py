@@ -15,12 +15,12 @@ import httpx
 import numpy as np
 import pytest
 
-from client.audit import audit_log
-from client.uploader import UploadPolicy
-from client.vehicle import Vehicle
-from contract.api import BatchWriteResponse
-from contract.geometry import Pose, TileKey
-from contract.observations import ObservationIds
+from nmp.client.audit import audit_log
+from nmp.client.uploader import UploadPolicy
+from nmp.client.vehicle import Vehicle
+from nmp.contract.api import BatchWriteResponse
+from nmp.contract.geometry import Pose, TileKey
+from nmp.contract.observations import ObservationIds
 
 from .conftest import tile_client
 from .test_vehicle import drain, make_vehicle, stored

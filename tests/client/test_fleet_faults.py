@@ -1,6 +1,6 @@
 """A fleet against a server that is SIGKILLed again and again: nothing lost, nothing applied twice.
 
-Eight vehicles replay a small scene at once against a real ``python -m server`` process (tokens
+Eight vehicles replay a small scene at once against a real ``python -m nmp.server`` process (tokens
 on, one per vehicle); a thread SIGKILLs it at random moments and restarts it on the same store.
 Each kill comes after a random uptime, at the next moment a batch write is in flight plus a
 random 0–80 ms (so that kills meet writes, some after their commit and before their answer: the
@@ -29,15 +29,15 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from client.fleet import run_fleet
-from client.inference import FrozenModel
-from contract.api import CommitLog, commits_path
-from contract.geometry import TileKey
-from contract.scene import Frame, LoadedScene, Scene, load_scene
-from contract.wire import encode_tile
-from server.storage import read_tile_with_zarr
-from server.testing import LiveServer
-from server.testing.auth import TEST_PUBLIC_KEY, bearer, token
+from nmp.client.fleet import run_fleet
+from nmp.client.inference import FrozenModel
+from nmp.contract.api import CommitLog, commits_path
+from nmp.contract.geometry import TileKey
+from nmp.contract.scene import Frame, LoadedScene, Scene, load_scene
+from nmp.contract.wire import encode_tile
+from nmp.server.storage import read_tile_with_zarr
+from tests.support import LiveServer
+from tests.support.auth import TEST_PUBLIC_KEY, bearer, token
 
 pytestmark = pytest.mark.e2e
 

@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from client.cache import CachedTile, TileCache, encode_tile_file, tile_file_name
-from client.tiles import TileClient, TileWrite
-from client.vehicle import Vehicle
-from contract.geometry import GridSpec, Pose, TileKey, read_prior
+from nmp.client.cache import CachedTile, TileCache, encode_tile_file, tile_file_name
+from nmp.client.tiles import TileClient, TileWrite
+from nmp.client.vehicle import Vehicle
+from nmp.contract.geometry import GridSpec, Pose, TileKey, read_prior
 
 from .conftest import TINY_GRID, tile_client
 from .test_vehicle import stored
@@ -133,7 +133,7 @@ def test_corrupt_truncated_and_wrong_shape_files_are_skipped_and_removed(tmp_pat
         tile_file_name(keys[7]): b"NMPC" + struct.pack("<I", 2**31) + b"{}",  # a header longer than the file
     }
     write_files(folder, {tile_file_name(A): good, **hostile, f".{tile_file_name(B)}.123.tmp": good[:50]})
-    with caplog.at_level(logging.WARNING, logger="client.cache"):
+    with caplog.at_level(logging.WARNING, logger="nmp.client.cache"):
         assert cache.load(tmp_path) == 1
     assert list(cache.tiles) == [A] and not cache.get(A).confirmed and (cache.get(A).view == 1).all()
     assert cache.disk_rejected == len(hostile)

@@ -12,14 +12,14 @@ from pathlib import Path
 import httpx
 import pytest
 
-from client.embedded import EmbeddedServer
-from client.fleet import run_fleet
-from client.inference import FrozenModel
-from client.replay import ReplayOptions, replay_scene
-from client.uploader import UploadPolicy
-from contract import api
-from contract.scene import load_scene
-from model import default_model
+from nmp.client.embedded import EmbeddedServer
+from nmp.client.fleet import run_fleet
+from nmp.client.inference import FrozenModel
+from nmp.client.replay import ReplayOptions, replay_scene
+from nmp.client.uploader import UploadPolicy
+from nmp.contract import api
+from nmp.contract.scene import load_scene
+from nmp.model import default_model
 from tests.client.conftest import shipped_shape
 
 pytestmark = pytest.mark.e2e
@@ -41,7 +41,7 @@ def test_cli_replay_twice_reads_the_prior_the_first_run_wrote(tmp_path):
     summaries = []
     for run in ("run-1", "run-2"):
         out = tmp_path / run
-        cmd = [sys.executable, "-m", "client.cli", "replay", str(EXAMPLE), "--store", str(store), "--out", str(out)]
+        cmd = [sys.executable, "-m", "nmp.client.cli", "replay", str(EXAMPLE), "--store", str(store), "--out", str(out)]
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
         assert proc.returncode == 0, proc.stderr[-3000:]
         assert ("UNTRAINED" in proc.stderr) == (not trained)  # the CLI warns exactly when the weights are fresh
@@ -139,7 +139,7 @@ def _broken_scene(tmp_path: Path, edit) -> Path:
 def test_cli_names_the_file_and_field_of_a_bad_scene(tmp_path, edit, field):
     path = _broken_scene(tmp_path, edit)
     proc = subprocess.run(
-        [sys.executable, "-m", "client.cli", "replay", str(path), "--out", str(tmp_path / "out")],
+        [sys.executable, "-m", "nmp.client.cli", "replay", str(path), "--out", str(tmp_path / "out")],
         capture_output=True,
         text=True,
         timeout=120,
@@ -165,7 +165,7 @@ def test_cli_refuses_a_map_layer_written_by_another_model(tmp_path):
         cmd = [
             sys.executable,
             "-m",
-            "client.cli",
+            "nmp.client.cli",
             "replay",
             str(EXAMPLE),
             "--server",

@@ -1,7 +1,7 @@
 """A fleet over two s3-backend replicas behind a load balancer, through a 10 s outage of S3 or of PostgreSQL.
 
 Eight vehicles (the tiny untrained model of ``conftest.py``, the small scene of test_fleet_faults.py)
-drive against ``Balancer`` (server/testing/balancer.py), which spreads their connections over two
+drive against ``Balancer`` (tests/support/balancer.py), which spreads their connections over two
 ``nmp-server --backend s3`` replicas on one bucket and database.  Mid-fleet the session's object
 store (first test) or PostgreSQL (second test) is stopped for 10 s and started again.  What the
 clients saw is counted at their transport: during the outage the replicas answer 503 with
@@ -25,16 +25,16 @@ import httpx
 import numpy as np
 import pytest
 
-from client.fleet import run_fleet
-from client.inference import FrozenModel
-from contract.api import map_path, tile_path
-from contract.geometry import TileKey
-from contract.wire import encode_tile
-from server.testing import LiveServer
-from server.testing.auth import bearer, token
-from server.testing.balancer import Balancer
+from nmp.client.fleet import run_fleet
+from nmp.client.inference import FrozenModel
+from nmp.contract.api import map_path, tile_path
+from nmp.contract.geometry import TileKey
+from nmp.contract.wire import encode_tile
 from tests.client.test_fleet_faults import all_commits, small_scene
 from tests.server.test_scaleout_replicas import replica_env
+from tests.support import LiveServer
+from tests.support.auth import bearer, token
+from tests.support.balancer import Balancer
 
 pytestmark = [pytest.mark.scaleout, pytest.mark.e2e]
 

@@ -6,10 +6,10 @@ import httpx
 import numpy as np
 import pytest
 
-from client.errors import MapConfigMismatch, RequestRejected, ServerUnavailable
-from client.tiles import TileClient, TileWrite
-from contract import api, wire
-from contract.geometry import GridSpec, TileKey
+from nmp.client.errors import MapConfigMismatch, RequestRejected, ServerUnavailable
+from nmp.client.tiles import TileClient, TileWrite
+from nmp.contract import api, wire
+from nmp.contract.geometry import GridSpec, TileKey
 
 GRID = GridSpec(0.3, 8, 2)
 

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from shapely.geometry import LineString, Point, Polygon, shape
 
-from client import cli
-from client.replay import ReplayOptions, replay_scene
-from contract.scene import CLASSES, load_scene
-from server.testing.auth import token
+from nmp.client import cli
+from nmp.client.replay import ReplayOptions, replay_scene
+from nmp.contract.scene import CLASSES, load_scene
 from tests.client.conftest import BOUNDARY_Y, CROSSING, DIVIDER_Y
+from tests.support.auth import token
 
 EXAMPLE = Path(__file__).parents[2] / "examples" / "straight-road" / "scene.json"
 

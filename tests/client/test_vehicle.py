@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from client.tiles import TileClient
-from client.vehicle import Vehicle
-from contract import wire
-from contract.geometry import Pose, TileKey, footprint_tiles
+from nmp.client.tiles import TileClient
+from nmp.client.vehicle import Vehicle
+from nmp.contract import wire
+from nmp.contract.geometry import Pose, TileKey, footprint_tiles
 
 from .conftest import TINY_GRID, tile_client
 

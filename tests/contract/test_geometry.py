@@ -5,7 +5,16 @@ import math
 import numpy as np
 import pytest
 
-from contract.geometry import BevSpec, GridSpec, Pose, TileKey, footprint_tiles, read_prior, tiles_in_bbox, write_prior
+from nmp.contract.geometry import (
+    BevSpec,
+    GridSpec,
+    Pose,
+    TileKey,
+    footprint_tiles,
+    read_prior,
+    tiles_in_bbox,
+    write_prior,
+)
 
 GRID = GridSpec(resolution_m=0.3, tile_cells=32, channels=4)  # 9.6 m tiles: a 60 × 30 m footprint spans many
 BEV = BevSpec()

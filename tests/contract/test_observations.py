@@ -1,6 +1,6 @@
 import pytest
 
-from contract.observations import ObservationIds, canonical_observations, overlap_counts
+from nmp.contract.observations import ObservationIds, canonical_observations, overlap_counts
 
 
 def test_parse_and_print_are_canonical():

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from contract.geometry import GridSpec
-from contract.wire import (
+from nmp.contract.geometry import GridSpec
+from nmp.contract.wire import (
     WireError,
     apply_delta,
     changed_cells,

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from evaluation import ChangedCellsAccumulator, IoUAccumulator
+from nmp.evaluation import ChangedCellsAccumulator, IoUAccumulator
 
 
 def _masks(divider, crossing, boundary) -> np.ndarray:

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from shapely.geometry import LineString, Polygon
 
-from evaluation.vector_ap import VectorAPAccumulator, average_precision, chamfer_distance, sample_points
-from evaluation.vectors import MapElement
+from nmp.evaluation.vector_ap import VectorAPAccumulator, average_precision, chamfer_distance, sample_points
+from nmp.maps.vectors import MapElement
 
 
 def _line(y: float, score: float = 1.0, label: str = "divider", x0: float = -10.0, x1: float = 10.0) -> MapElement:

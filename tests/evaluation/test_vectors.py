@@ -8,13 +8,14 @@ import numpy as np
 import pytest
 from shapely.geometry import LineString, Polygon
 
-from contract.geometry import BevSpec, Pose
-from contract.scene import load_scene
-from evaluation.vector_ap import VectorAPAccumulator
-from evaluation.vector_gt import VectorGt, vector_gt
-from evaluation.vectors import MapElement, VectorFormatError, from_geojson, to_geojson, vectorize
-from sim.gt import GT_BEV, GtRasterizer, rasterize_gt
-from sim.world import Line, World
+from nmp.contract.geometry import BevSpec, Pose
+from nmp.contract.scene import load_scene
+from nmp.evaluation.vector_ap import VectorAPAccumulator
+from nmp.evaluation.vectors import vectorize
+from nmp.maps.gt import GT_BEV, GtRasterizer, rasterize_gt
+from nmp.maps.vector_gt import VectorGt, vector_gt
+from nmp.maps.vectors import MapElement, VectorFormatError, from_geojson, to_geojson
+from nmp.maps.world import Line, World
 
 EXAMPLE = Path(__file__).parents[2] / "examples" / "straight-road"
 BEV = BevSpec((-10.0, 10.0), (-5.0, 5.0), 0.1)  # 100 rows (ego y) × 200 columns (ego x)
@@ -232,7 +233,7 @@ def test_the_round_trip_through_a_city_with_junctions() -> None:
     footprint's edge whose raster skeleton is under the 1 m noise filter.  Without the spur pruning
     or either diagonal rule of the skeleton graph, boundary AP drops to 93–94.
     """
-    from sim.procedural import generate_city
+    from nmp.sim.procedural import generate_city
 
     world = generate_city(1, layout="irregular", blocks=(3, 3))
     poses = []

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from interop.nuscenes import devkit, export_nuscenes
-from sim.dataset import DatasetConfig, write_dataset
-from sim.procedural import generate_city
+from nmp.interop.nuscenes import devkit, export_nuscenes
+from nmp.sim.dataset import DatasetConfig, write_dataset
+from nmp.sim.procedural import generate_city
 
 VERSION = "v1.0-mini"
 

@@ -10,11 +10,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from contract.geometry import BevSpec
-from interop.nuscenes import import_nuscenes
-from model import NMPModel
-from model.checkpoints import save_checkpoint
-from model.testing import tiny_config
+from nmp.contract.geometry import BevSpec
+from nmp.interop.nuscenes import import_nuscenes
+from nmp.model import NMPModel
+from nmp.model.checkpoints import save_checkpoint
+from nmp.model.testing import tiny_config
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +42,7 @@ def imported(exported: Path, version: str, tmp_path_factory) -> Path:
 
 
 def _eval(data: Path, checkpoints: dict[str, Path], out: Path) -> dict:
-    from training.eval_cli import main
+    from nmp.training.eval_cli import main
 
     args = ["--data", str(data), "--out", str(out), "--cache", str(out / "cache"), "--no-progress", "--threads", "1"]
     for name, path in checkpoints.items():
@@ -66,7 +66,7 @@ def _replay(scene: Path, checkpoint: Path, out: Path) -> dict:
     cmd = [
         sys.executable,
         "-m",
-        "client.cli",
+        "nmp.client.cli",
         "replay",
         str(scene),
         "--out",

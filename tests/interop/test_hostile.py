@@ -87,7 +87,7 @@ def test_malformed_dataroot_is_one_clear_line(case: str, exported: Path, tmp_pat
         [
             sys.executable,
             "-m",
-            "interop.nuscenes.cli",
+            "nmp.interop.nuscenes.cli",
             "import",
             str(root),
             str(out),
@@ -108,7 +108,7 @@ def test_malformed_dataroot_is_one_clear_line(case: str, exported: Path, tmp_pat
 
 
 def test_bad_options_are_clear(exported: Path, tmp_path: Path, capsys):
-    from interop.nuscenes.cli import main
+    from nmp.interop.nuscenes.cli import main
 
     assert main(["import", str(exported), str(tmp_path / "o"), "--split", "boston", "--no-progress"]) == 2
     assert "unknown split 'boston'" in capsys.readouterr().err

@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 from shapely.geometry import LineString, Polygon
 
-from contract.scene import load_gt, load_scene
-from interop.nuscenes import devkit, import_nuscenes
-from interop.nuscenes.mapexp import _surface_polygons
-from interop.nuscenes.tables import transform
-from sim.world import World
+from nmp.contract.scene import load_gt, load_scene
+from nmp.interop.nuscenes import devkit, import_nuscenes
+from nmp.interop.nuscenes.mapexp import _surface_polygons
+from nmp.interop.nuscenes.tables import transform
+from nmp.maps.world import World
 
 
 def _scenes(dataset: Path) -> dict[str, Path]:

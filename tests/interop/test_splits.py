@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from contract.geometry import Pose
-from interop.nuscenes.importer import weather_of
-from interop.nuscenes.splits import SceneTrack, areas_of, geography_split, official_split
-from sim.gt import GT_BEV
+from nmp.contract.geometry import Pose
+from nmp.interop.nuscenes.importer import weather_of
+from nmp.interop.nuscenes.splits import SceneTrack, areas_of, geography_split, official_split
+from nmp.maps.gt import GT_BEV
 
 
 def _track(name: str, x: float, t: float, location: str = "boston-seaport") -> SceneTrack:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from model.testing import TINY_IMAGE_HW, TINY_ORIGINAL_SIZE, random_frame
+from nmp.model.testing import TINY_IMAGE_HW, TINY_ORIGINAL_SIZE, random_frame
 
 
 @pytest.fixture(autouse=True)

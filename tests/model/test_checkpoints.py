@@ -5,7 +5,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from model import (
+from nmp.model import (
     CheckpointError,
     CheckpointMeta,
     NMPModel,
@@ -14,8 +14,8 @@ from model import (
     model_digest,
     save_checkpoint,
 )
-from model.checkpoints import DEFAULT_CHECKPOINT
-from model.testing import TINY_ORIGINAL_SIZE, tiny_config
+from nmp.model.checkpoints import DEFAULT_CHECKPOINT
+from nmp.model.testing import TINY_ORIGINAL_SIZE, tiny_config
 
 
 def test_round_trip_gives_identical_outputs(tmp_path: Path, frame) -> None:

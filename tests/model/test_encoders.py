@@ -3,10 +3,10 @@ from __future__ import annotations
 import pytest
 import torch
 
-from contract.geometry import BevSpec
-from model.encoders import BevEncoder, GeometricEncoder, available_encoders, build_encoder
-from model.encoders.camera import image_size_tensor, project_to_image
-from model.testing import TINY_BEV, TINY_IMAGE_HW, TINY_ORIGINAL_SIZE, camera_to_ego, surround_rig
+from nmp.contract.geometry import BevSpec
+from nmp.model.encoders import BevEncoder, GeometricEncoder, available_encoders, build_encoder
+from nmp.model.encoders.camera import image_size_tensor, project_to_image
+from nmp.model.testing import TINY_BEV, TINY_IMAGE_HW, TINY_ORIGINAL_SIZE, camera_to_ego, surround_rig
 
 
 def _front_camera(image_size: tuple[int, int] = TINY_ORIGINAL_SIZE) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -3,7 +3,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from model.fusion import C2PAttention, ConvGRU, MovingAverageFusion, PositionalEmbedding, PriorFusion, PriorGate
+from nmp.model.fusion import C2PAttention, ConvGRU, MovingAverageFusion, PositionalEmbedding, PriorFusion, PriorGate
 
 
 def _assert_all_parameters_have_gradients(module: torch.nn.Module) -> None:

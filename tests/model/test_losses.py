@@ -3,7 +3,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from model import MapLoss
+from nmp.model import MapLoss
 
 
 def _target() -> torch.Tensor:

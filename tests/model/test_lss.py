@@ -3,11 +3,11 @@ from __future__ import annotations
 import pytest
 import torch
 
-from contract.geometry import BevSpec
-from model import NMPModel
-from model.encoders import LSSEncoder, available_encoders, build_encoder
-from model.encoders.lss import depth_bin_centres, frustum_points
-from model.testing import TINY_BEV, TINY_ORIGINAL_SIZE, surround_rig, tiny_config
+from nmp.contract.geometry import BevSpec
+from nmp.model import NMPModel
+from nmp.model.encoders import LSSEncoder, available_encoders, build_encoder
+from nmp.model.encoders.lss import depth_bin_centres, frustum_points
+from nmp.model.testing import TINY_BEV, TINY_ORIGINAL_SIZE, surround_rig, tiny_config
 
 LSS_KWARGS = {"image_channels": 8, "backbone_widths": (8, 8, 16), "context_channels": 6, "depth_bins": 12}
 

@@ -3,9 +3,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from contract.geometry import BevSpec
-from model import PRESETS, NMPConfig, NMPModel
-from model.testing import TINY_BEV, TINY_ORIGINAL_SIZE, tiny_config
+from nmp.contract.geometry import BevSpec
+from nmp.model import PRESETS, NMPConfig, NMPModel
+from nmp.model.testing import TINY_BEV, TINY_ORIGINAL_SIZE, tiny_config
 
 ABLATIONS = ["baseline", "moving_average", "c2p", "c2p_pe", "gru", "c2p_gru", "nmp"]
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from model import default_model, load_checkpoint
-from model.checkpoints import CHECKPOINT_DIR, DEFAULT_CHECKPOINT
-from model.testing import random_frame
+from nmp.model import default_model, load_checkpoint
+from nmp.model.checkpoints import CHECKPOINT_DIR, DEFAULT_CHECKPOINT
+from nmp.model.testing import random_frame
 
 SHIPPED = sorted(CHECKPOINT_DIR.glob("*.pt"))
 MAX_BYTES = 20 * 2**20  # issue 4: at most 20 MB each

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import zstandard
 
-from contract.api import (
+from nmp.contract.api import (
     BATCH_MEDIA_TYPE,
     IDEMPOTENCY_HEADER,
     TILE_MEDIA_TYPE,
@@ -29,13 +29,13 @@ from contract.api import (
     tile_path,
     tiles_path,
 )
-from contract.geometry import TileKey
-from contract.wire import compress, decode_batch, encode_batch
-from server.app import create_app
-from server.settings import ServerSettings
-from server.storage import MemoryTileStore
-from server.testing.auth import auth_settings, bearer
-from server.testing.store_suite import CONFIG, MAP, tile_bytes
+from nmp.contract.geometry import TileKey
+from nmp.contract.wire import compress, decode_batch, encode_batch
+from nmp.server.app import create_app
+from nmp.server.settings import ServerSettings
+from nmp.server.storage import MemoryTileStore
+from tests.support.auth import auth_settings, bearer
+from tests.support.store_suite import CONFIG, MAP, tile_bytes
 
 KEY = TileKey(-2, 3)
 URL = tile_path(MAP, KEY)

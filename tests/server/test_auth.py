@@ -23,7 +23,7 @@ import jwt
 import numpy as np
 import pytest
 
-from contract.api import (
+from nmp.contract.api import (
     BATCH_MEDIA_TYPE,
     QUARANTINE_PATH,
     REVOCATIONS_PATH,
@@ -38,17 +38,17 @@ from contract.api import (
     tile_path,
     tiles_path,
 )
-from contract.geometry import TileKey
-from contract.tokens import generate_key_pair, mint_token
-from contract.wire import encode_batch, encode_tile
-from server.app import create_app
-from server.auth import admin_access, read_access, write_access
-from server.routes import admin, maps, tiles
-from server.settings import ServerSettings
-from server.storage import MemoryTileStore, TileStore, ZarrTileStore
-from server.testing import LiveServer
-from server.testing.auth import TEST_PUBLIC_KEY, TEST_SIGNING_KEY, auth_settings, bearer, token
-from server.testing.store_suite import CONFIG, MAP, tile_bytes
+from nmp.contract.geometry import TileKey
+from nmp.contract.tokens import generate_key_pair, mint_token
+from nmp.contract.wire import encode_batch, encode_tile
+from nmp.server.app import create_app
+from nmp.server.auth import admin_access, read_access, write_access
+from nmp.server.routes import admin, maps, tiles
+from nmp.server.settings import ServerSettings
+from nmp.server.storage import MemoryTileStore, TileStore, ZarrTileStore
+from tests.support import LiveServer
+from tests.support.auth import TEST_PUBLIC_KEY, TEST_SIGNING_KEY, auth_settings, bearer, token
+from tests.support.store_suite import CONFIG, MAP, tile_bytes
 
 KEY = TileKey(1, 2)
 URL = tile_path(MAP, KEY)
@@ -539,7 +539,7 @@ async def test_quarantine_of_an_unknown_map_is_404_and_revokes_nothing(client: h
 
 def nmp_server(*args: str, env: dict[str, str] | None = None, check: bool = True) -> subprocess.CompletedProcess:
     proc = subprocess.run(
-        [sys.executable, "-m", "server", *args],
+        [sys.executable, "-m", "nmp.server", *args],
         capture_output=True,
         text=True,
         timeout=120,

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from server.cli import bind_socket, build_parser, main
-from server.settings import ServerSettings, get_settings
+from nmp.server.cli import bind_socket, build_parser, main
+from nmp.server.settings import ServerSettings, get_settings
 
 
 def test_settings_from_environment(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:

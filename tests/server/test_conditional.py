@@ -4,8 +4,16 @@ from __future__ import annotations
 
 import pytest
 
-from server.conditional import EntityTag, Preconditions, coded_etag, make_etag, parse_etags, strong_match, weak_match
-from server.errors import InvalidPrecondition, PreconditionFailed, PreconditionRequired
+from nmp.server.conditional import (
+    EntityTag,
+    Preconditions,
+    coded_etag,
+    make_etag,
+    parse_etags,
+    strong_match,
+    weak_match,
+)
+from nmp.server.errors import InvalidPrecondition, PreconditionFailed, PreconditionRequired
 
 CURRENT = make_etag(3, "ab" * 32)
 

@@ -14,16 +14,16 @@ import numpy as np
 import pytest
 import zarr
 
-from contract.api import (
+from nmp.contract.api import (
     BatchWriteResponse,
     BatchWriteResult,
     batch_write_path,
     commits_path,
     tile_path,
 )
-from contract.wire import DELTA_U8, apply_delta, decode_delta, decode_tile, encode_batch, encode_delta, encode_tile
-from server.storage import ZarrTileStore
-from server.testing.store_suite import CONFIG, MAP
+from nmp.contract.wire import DELTA_U8, apply_delta, decode_delta, decode_tile, encode_batch, encode_delta, encode_tile
+from nmp.server.storage import ZarrTileStore
+from tests.support.store_suite import CONFIG, MAP
 
 from . import test_hostile as hostile
 from .test_hostile import BATCH, KEY, OCTETS, created_tile, refused, snapshot

@@ -1,4 +1,4 @@
-"""End to end through a real uvicorn on 127.0.0.1 (``python -m server`` subprocesses).
+"""End to end through a real uvicorn on 127.0.0.1 (``python -m nmp.server`` subprocesses).
 
 A2 conditional semantics, A3 concurrent read-modify-write without lost updates, A5 SIGKILL during
 writes, A8 the store read back by plain zarr.
@@ -19,11 +19,11 @@ import numpy as np
 import pytest
 import zarr
 
-from contract.api import Commit, CommitLog, ErrorBody, commits_path, map_path, tile_path
-from contract.geometry import TileKey
-from contract.wire import decode_tile, encode_tile
-from server.storage import read_tile_with_zarr
-from server.testing import LiveServer
+from nmp.contract.api import Commit, CommitLog, ErrorBody, commits_path, map_path, tile_path
+from nmp.contract.geometry import TileKey
+from nmp.contract.wire import decode_tile, encode_tile
+from nmp.server.storage import read_tile_with_zarr
+from tests.support import LiveServer
 
 pytestmark = pytest.mark.e2e
 
@@ -302,7 +302,7 @@ def test_plain_zarr_open_reads_what_get_returns(http: httpx.Client, server: Live
 
 
 def _grid():
-    from contract.api import MapConfig
+    from nmp.contract.api import MapConfig
 
     return MapConfig(**CONFIG).grid()
 

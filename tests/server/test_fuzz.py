@@ -22,13 +22,13 @@ import numpy as np
 import pytest
 import schemathesis
 
-from contract.api import BATCH_MEDIA_TYPE, BatchWriteItem
-from contract.geometry import TileKey
-from contract.wire import BATCH_MAGIC, encode_batch, encode_tile
-from server.app import create_app
-from server.settings import ServerSettings
-from server.storage import MemoryTileStore
-from server.testing.store_suite import CONFIG, MAP, tile_bytes
+from nmp.contract.api import BATCH_MEDIA_TYPE, BatchWriteItem
+from nmp.contract.geometry import TileKey
+from nmp.contract.wire import BATCH_MAGIC, encode_batch, encode_tile
+from nmp.server.app import create_app
+from nmp.server.settings import ServerSettings
+from nmp.server.storage import MemoryTileStore
+from tests.support.store_suite import CONFIG, MAP, tile_bytes
 
 MAX_EXAMPLES = 25  # per operation: ~15 operations, a few seconds in all on 2 cores
 

@@ -3,7 +3,7 @@
 Most tests go through the ASGI app (no sockets) over a real Zarr store, so "unchanged" can be
 checked on disk and in SQLite.  Attacks on the connection itself (slowloris, a body shorter than
 its Content-Length, connection floods, keep-alive after errors) use the app under the production
-uvicorn configuration in a thread (``server.testing.inprocess``), on 127.0.0.1.
+uvicorn configuration in a thread (``tests.support.inprocess``), on 127.0.0.1.
 """
 
 from __future__ import annotations
@@ -24,8 +24,8 @@ from typing import Any
 import httpx
 import pytest
 
-import server.guard
-from contract.api import (
+import nmp.server.guard
+from nmp.contract.api import (
     BATCH_MEDIA_TYPE,
     IDEMPOTENCY_HEADER,
     TILE_MEDIA_TYPE,
@@ -36,16 +36,16 @@ from contract.api import (
     tile_path,
     tiles_path,
 )
-from contract.geometry import TileKey
-from contract.wire import BATCH_MAGIC, encode_batch
-from server import tile_service
-from server.app import create_app
-from server.errors import InvalidBatch
-from server.protocol import RepeatFilter, connection_budget, raise_open_file_limit
-from server.settings import ServerSettings
-from server.storage import MemoryTileStore, ZarrTileStore
-from server.testing.inprocess import ThreadedServer
-from server.testing.store_suite import CONFIG, MAP, tile_bytes
+from nmp.contract.geometry import TileKey
+from nmp.contract.wire import BATCH_MAGIC, encode_batch
+from nmp.server import tile_service
+from nmp.server.app import create_app
+from nmp.server.errors import InvalidBatch
+from nmp.server.protocol import RepeatFilter, connection_budget, raise_open_file_limit
+from nmp.server.settings import ServerSettings
+from nmp.server.storage import MemoryTileStore, ZarrTileStore
+from tests.support.inprocess import ThreadedServer
+from tests.support.store_suite import CONFIG, MAP, tile_bytes
 
 KEY = TileKey(1, -1)
 LIMIT = 64 * 1024  # body limit of these tests; a CONFIG tile is 2 KiB
@@ -68,7 +68,7 @@ def hostile_settings(**overrides: Any) -> ServerSettings:
 @pytest.fixture(autouse=True)
 def short_drain(monkeypatch: pytest.MonkeyPatch) -> None:
     """Refused bodies are dropped for 1 s before the answer; 0.2 s keeps these tests quick."""
-    monkeypatch.setattr(server.guard, "DRAIN_S", 0.2)
+    monkeypatch.setattr(nmp.server.guard, "DRAIN_S", 0.2)
 
 
 @pytest.fixture
@@ -423,7 +423,7 @@ async def test_a_streamed_oversize_body_is_cut_at_the_limit(app: Any, zarr_store
 async def test_batch_read_json_is_parsed_off_the_event_loop(
     client: httpx.AsyncClient, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import server.routes.tiles as routes
+    import nmp.server.routes.tiles as routes
 
     threads: list[str] = []
     parse = routes.parse_json_body
@@ -681,7 +681,7 @@ def test_a_deeply_nested_batch_header_is_invalid_not_a_recursion_error() -> None
 
 
 def test_nmp_server_help_shows_the_limits(capsys: pytest.CaptureFixture[str]) -> None:
-    from server.cli import build_parser
+    from nmp.server.cli import build_parser
 
     with pytest.raises(SystemExit):
         build_parser().parse_args(["--help"])

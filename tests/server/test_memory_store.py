@@ -4,8 +4,8 @@ from collections.abc import Iterator
 
 import pytest
 
-from server.storage import MemoryTileStore
-from server.testing.store_suite import TileStoreSuite
+from nmp.server.storage import MemoryTileStore
+from tests.support.store_suite import TileStoreSuite
 
 
 class TestMemoryTileStore(TileStoreSuite):

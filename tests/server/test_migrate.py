@@ -18,14 +18,14 @@ import numpy as np
 import pytest
 import zstandard
 
-from contract.api import MapConfig
-from contract.geometry import TileKey
-from contract.wire import encode_tile
-from server import cli
-from server.storage import ZarrTileStore
-from server.storage.s3_postgres import S3PostgresTileStore, open_bucket, read_tile_from_bucket
-from server.storage.zarr_store import META_FILENAME
-from server.testing.store_suite import tile_bytes
+from nmp.contract.api import MapConfig
+from nmp.contract.geometry import TileKey
+from nmp.contract.wire import encode_tile
+from nmp.server import cli
+from nmp.server.storage import ZarrTileStore
+from nmp.server.storage.s3_postgres import S3PostgresTileStore, open_bucket, read_tile_from_bucket
+from nmp.server.storage.zarr_store import META_FILENAME
+from tests.support.store_suite import tile_bytes
 
 pytestmark = pytest.mark.scaleout
 if not (Path(__file__).parents[1] / "scaleout_fixtures.py").is_file():  # the servers' fixtures land separately
@@ -219,7 +219,7 @@ def test_an_interrupted_migration_resumes(source: Path, run, target, monkeypatch
     def failing(self, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003
         calls["n"] += 1
         if calls["n"] == 3:
-            from server.errors import StorageUnavailable
+            from nmp.server.errors import StorageUnavailable
 
             raise StorageUnavailable("connection refused (injected)")
         return real(self, *args, **kwargs)

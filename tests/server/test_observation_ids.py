@@ -10,7 +10,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from contract.api import (
+from nmp.contract.api import (
     BATCH_MEDIA_TYPE,
     OBSERVATIONS_HEADER,
     TILE_MEDIA_TYPE,
@@ -21,14 +21,14 @@ from contract.api import (
     commits_path,
     tile_path,
 )
-from contract.geometry import TileKey
-from contract.wire import encode_batch
-from server.app import create_app
-from server.errors import StorageError
-from server.settings import ServerSettings
-from server.storage import MemoryTileStore, ZarrTileStore
-from server.storage.zarr_store import META_FILENAME
-from server.testing.store_suite import CONFIG, KEY, MAP, tile_bytes
+from nmp.contract.geometry import TileKey
+from nmp.contract.wire import encode_batch
+from nmp.server.app import create_app
+from nmp.server.errors import StorageError
+from nmp.server.settings import ServerSettings
+from nmp.server.storage import MemoryTileStore, ZarrTileStore
+from nmp.server.storage.zarr_store import META_FILENAME
+from tests.support.store_suite import CONFIG, KEY, MAP, tile_bytes
 
 PUT_HEADERS = {"Content-Type": TILE_MEDIA_TYPE, "If-None-Match": "*"}
 

@@ -21,19 +21,19 @@ import pytest
 import zarr
 from zarr.storage import ObjectStore
 
-from contract.geometry import TileKey
-from contract.wire import decode_tile, encode_tile
-from server.conditional import Preconditions
-from server.errors import PreconditionFailed, StorageUnavailable
-from server.storage.base import WriteRequest
-from server.storage.s3_postgres import (
+from nmp.contract.geometry import TileKey
+from nmp.contract.wire import decode_tile, encode_tile
+from nmp.server.conditional import Preconditions
+from nmp.server.errors import PreconditionFailed, StorageUnavailable
+from nmp.server.storage.base import WriteRequest
+from nmp.server.storage.s3_postgres import (
     PENDING_DIR,
     S3PostgresTileStore,
     SweepReport,
     open_bucket,
     read_tile_from_bucket,
 )
-from server.testing.store_suite import CONFIG, KEY, MAP, TileStoreSuite, tile_bytes
+from tests.support.store_suite import CONFIG, KEY, MAP, TileStoreSuite, tile_bytes
 
 pytestmark = pytest.mark.scaleout
 

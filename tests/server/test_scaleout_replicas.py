@@ -29,13 +29,13 @@ import psycopg
 import pytest
 from zarr.storage import ObjectStore
 
-from contract.api import IDEMPOTENCY_HEADER, Commit, map_path, tile_path
-from contract.geometry import TileKey
-from contract.wire import encode_tile
-from server.storage.s3_postgres import open_bucket, read_tile_from_bucket
-from server.testing import LiveServer
-from server.testing.auth import TEST_PUBLIC_KEY, bearer
+from nmp.contract.api import IDEMPOTENCY_HEADER, Commit, map_path, tile_path
+from nmp.contract.geometry import TileKey
+from nmp.contract.wire import encode_tile
+from nmp.server.storage.s3_postgres import open_bucket, read_tile_from_bucket
 from tests.server.test_e2e import CONFIG, IDENTITY, SHAPE, all_commits, assert_chain, payload
+from tests.support import LiveServer
+from tests.support.auth import TEST_PUBLIC_KEY, bearer
 
 pytestmark = [pytest.mark.scaleout, pytest.mark.e2e]
 

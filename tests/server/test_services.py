@@ -1,4 +1,4 @@
-"""The scale-out tests' real servers (server/testing/services.py, tests/scaleout_fixtures.py): PostgreSQL and
+"""The scale-out tests' real servers (tests/support/services.py, tests/scaleout_fixtures.py): PostgreSQL and
 SeaweedFS S3 on 127.0.0.1 do what the backend relies on — durable commits across stop, crash and restart,
 signed requests only, conditional PUTs — and zarr-python can keep an array in the bucket."""
 
@@ -17,8 +17,8 @@ import zarr
 from obstore.exceptions import AlreadyExistsError, PreconditionError
 from zarr.storage import ObjectStore
 
-from server.testing import services
-from server.testing.services import PostgresServer, SeaweedS3, ServiceNotInstalled
+from tests.support import services
+from tests.support.services import PostgresServer, SeaweedS3, ServiceNotInstalled
 
 pytestmark = pytest.mark.scaleout
 

@@ -10,14 +10,14 @@ import httpx
 import numpy as np
 import pytest
 
-from contract.api import tile_path
-from contract.geometry import TileKey
-from contract.wire import decode_tile, encode_tile
-from server.app import create_app
-from server.errors import PreconditionFailed
-from server.settings import ServerSettings
-from server.storage import ZarrTileStore
-from server.testing.store_suite import CONFIG, KEY, MAP, tile_bytes
+from nmp.contract.api import tile_path
+from nmp.contract.geometry import TileKey
+from nmp.contract.wire import decode_tile, encode_tile
+from nmp.server.app import create_app
+from nmp.server.errors import PreconditionFailed
+from nmp.server.settings import ServerSettings
+from nmp.server.storage import ZarrTileStore
+from tests.support.store_suite import CONFIG, KEY, MAP, tile_bytes
 
 
 @pytest.fixture

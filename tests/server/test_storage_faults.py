@@ -25,7 +25,7 @@ import httpx
 import pytest
 import zarr.storage._local as zarr_local
 
-from contract.api import (
+from nmp.contract.api import (
     BATCH_MEDIA_TYPE,
     IDEMPOTENCY_HEADER,
     TILE_MEDIA_TYPE,
@@ -34,15 +34,15 @@ from contract.api import (
     map_path,
     tile_path,
 )
-from contract.geometry import TileKey
-from contract.wire import encode_batch
-from server.app import create_app
-from server.errors import InsufficientStorage, OutcomeUnknown
-from server.settings import ServerSettings
-from server.storage import ZarrTileStore, read_tile_with_zarr
-from server.storage import zarr_store as zarr_backend
-from server.testing import LiveServer
-from server.testing.store_suite import CONFIG, MAP, tile_bytes
+from nmp.contract.geometry import TileKey
+from nmp.contract.wire import encode_batch
+from nmp.server.app import create_app
+from nmp.server.errors import InsufficientStorage, OutcomeUnknown
+from nmp.server.settings import ServerSettings
+from nmp.server.storage import ZarrTileStore, read_tile_with_zarr
+from nmp.server.storage import zarr_store as zarr_backend
+from tests.support import LiveServer
+from tests.support.store_suite import CONFIG, MAP, tile_bytes
 
 KEY = TileKey(2, -3)
 OCTETS = {"Content-Type": TILE_MEDIA_TYPE}

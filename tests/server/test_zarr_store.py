@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 import zarr
 
-from contract.geometry import TileKey
-from contract.wire import encode_tile
-from server.errors import StorageError
-from server.storage import ZarrTileStore, read_tile_with_zarr
-from server.storage.base import validate_payload
-from server.storage.zarr_store import META_FILENAME
-from server.testing.store_suite import CONFIG, KEY, MAP, TileStoreSuite, tile_bytes
+from nmp.contract.geometry import TileKey
+from nmp.contract.wire import encode_tile
+from nmp.server.errors import StorageError
+from nmp.server.storage import ZarrTileStore, read_tile_with_zarr
+from nmp.server.storage.base import validate_payload
+from nmp.server.storage.zarr_store import META_FILENAME
+from tests.support.store_suite import CONFIG, KEY, MAP, TileStoreSuite, tile_bytes
 
 
 class TestZarrTileStore(TileStoreSuite):

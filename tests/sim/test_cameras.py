@@ -1,6 +1,6 @@
 import numpy as np
 
-from sim.cameras import CAMERA_NAMES, camera_rays, nuscenes_rig, project
+from nmp.sim.cameras import CAMERA_NAMES, camera_rays, nuscenes_rig, project
 
 
 def test_rig_is_nuscenes_like():

@@ -8,14 +8,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from contract.scene import load_gt, load_scene
-from sim.changes import CLEAR_M, ChangeSpec, place_change
-from sim.dataset import DatasetConfig, write_dataset
-from sim.drive import route_path
-from sim.example import LANE_WIDTH_M, straight_road, write_change_pair
-from sim.gt import rasterize_gt
-from sim.procedural import generate_city
-from sim.world import World
+from nmp.contract.scene import load_gt, load_scene
+from nmp.maps.gt import rasterize_gt
+from nmp.maps.world import World
+from nmp.sim.changes import CLEAR_M, ChangeSpec, place_change
+from nmp.sim.dataset import DatasetConfig, write_dataset
+from nmp.sim.drive import route_path
+from nmp.sim.example import LANE_WIDTH_M, straight_road, write_change_pair
+from nmp.sim.procedural import generate_city
 
 START_S = 10.0  # where the drives start on the eastbound lane-0 path (120 m long)
 
@@ -117,8 +117,8 @@ def test_dataset_records_the_change_and_the_changed_cells(changing: Path):
 
 
 def _pose_at(xy):
-    from contract.geometry import Pose
-    from sim.example import ROAD_YAW
+    from nmp.contract.geometry import Pose
+    from nmp.sim.example import ROAD_YAW
 
     return Pose(float(xy[0]), float(xy[1]), ROAD_YAW)
 
@@ -136,7 +136,7 @@ def test_example_pair_shows_the_road_works_only_after(tmp_path: Path):
 
 
 def test_cli_refuses_a_change_that_never_shows(tmp_path: Path, capsys):
-    from sim.cli import main
+    from nmp.sim.cli import main
 
     argv = ["dataset", "--out", str(tmp_path / "ds"), "--traversals", "3", "--change", "relane"]
     assert main([*argv, "--change-traversal", "3"]) == 2

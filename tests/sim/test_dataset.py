@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from contract.scene import load_scene
-from sim.cli import main
-from sim.dataset import DatasetConfig, plan_areas, write_dataset
-from sim.example import straight_road
-from sim.world import World
+from nmp.contract.scene import load_scene
+from nmp.maps.world import World
+from nmp.sim.cli import main
+from nmp.sim.dataset import DatasetConfig, plan_areas, write_dataset
+from nmp.sim.example import straight_road
 
 # The example road is 120 m long: short scenes and a small split margin make it big enough.
 SMALL = DatasetConfig(
@@ -60,7 +60,7 @@ def test_layout_manifest_and_splits(dataset: Path):
 def test_geography_split_is_disjoint():
     world = straight_road()
     areas, line = plan_areas(world, SMALL, np.random.default_rng(0))
-    from sim.drive import route_path
+    from nmp.sim.drive import route_path
 
     assert {a.split for a in areas} == {"train", "test"}
     for a in areas:
@@ -98,7 +98,7 @@ def test_cli_bad_scene_exits_2_with_message(tmp_path, capsys, dataset: Path):
 
 
 def test_cli_bad_inputs_in_a_real_process(tmp_path, dataset: Path):
-    """B5 through ``python -m sim.cli``: a corrupt net.xml, a missing image, a NaN pose: one line, exit 2."""
+    """B5 through ``python -m nmp.sim.cli``: a corrupt net.xml, a missing image, a NaN pose: one line, exit 2."""
     net = tmp_path / "cut.net.xml"
     net.write_text('<net version="1.20">\n  <edge id="e1" from="A" to="B">\n    <lane id="e1_0" index="0" ')
     scene = _scene_copy(dataset, tmp_path)
@@ -114,7 +114,7 @@ def test_cli_bad_inputs_in_a_real_process(tmp_path, dataset: Path):
         (["draw-gt", str(nan_pose), str(tmp_path / "g.png")], [str(nan_pose), "frames[0].ego2global"]),
     ]
     for args, expected in cases:
-        proc = subprocess.run([sys.executable, "-m", "sim.cli", *args], capture_output=True, text=True, timeout=60)
+        proc = subprocess.run([sys.executable, "-m", "nmp.sim.cli", *args], capture_output=True, text=True, timeout=60)
         assert proc.returncode == 2, (args, proc.stderr)
         assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
         assert all(e in proc.stderr for e in expected), (expected, proc.stderr)
@@ -145,7 +145,7 @@ def test_generated_scene_replays_with_nmp_client(tmp_path, dataset: Path):
     cmd = [
         sys.executable,
         "-m",
-        "client.cli",
+        "nmp.client.cli",
         "replay",
         str(scene),
         "--out",

@@ -6,14 +6,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from contract.geometry import Pose
-from contract.scene import load_image, load_scene
-from evaluation.vector_gt import VectorGt
-from evaluation.vectors import to_geojson
-from sim.cameras import nuscenes_rig, project
-from sim.cli import main
-from sim.viz import _CLASS_COLOURS, draw_on_cameras
-from sim.world import World
+from nmp.contract.geometry import Pose
+from nmp.contract.scene import load_image, load_scene
+from nmp.maps.vector_gt import VectorGt
+from nmp.maps.vectors import to_geojson
+from nmp.maps.world import World
+from nmp.sim.cameras import nuscenes_rig, project
+from nmp.sim.cli import main
+from nmp.sim.viz import _CLASS_COLOURS, draw_on_cameras
 
 EXAMPLE = Path(__file__).parents[2] / "examples" / "straight-road"
 RIG = {cam.name: cam for cam in nuscenes_rig()}

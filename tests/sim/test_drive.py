@@ -3,7 +3,8 @@ import math
 import numpy as np
 import pytest
 
-from sim.drive import (
+from nmp.maps.world import RoadEdge, World
+from nmp.sim.drive import (
     drive,
     make_traffic,
     random_route,
@@ -11,9 +12,8 @@ from sim.drive import (
     successors,
     traversal_schedule,
 )
-from sim.example import LANE_WIDTH_M, straight_road
-from sim.localization import PoseError
-from sim.world import RoadEdge, World
+from nmp.sim.example import LANE_WIDTH_M, straight_road
+from nmp.sim.localization import PoseError
 
 
 def _corner_world() -> World:

@@ -1,10 +1,10 @@
 from pathlib import Path
 
-from contract.scene import load_gt, load_scene
-from sim.dataset import write_scene
-from sim.example import example_drive, straight_road
-from sim.gt import GtRasterizer
-from sim.world import World
+from nmp.contract.scene import load_gt, load_scene
+from nmp.maps.gt import GtRasterizer
+from nmp.maps.world import World
+from nmp.sim.dataset import write_scene
+from nmp.sim.example import example_drive, straight_road
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "straight-road"
 

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from contract.geometry import Pose
-from sim.localization import PoseError, perturb_poses, traversal_rng
+from nmp.contract.geometry import Pose
+from nmp.sim.localization import PoseError, perturb_poses, traversal_rng
 
 
 def _straight(n: int = 200, hz: float = 2.0) -> tuple[list[Pose], np.ndarray]:

@@ -11,8 +11,8 @@ import shapely
 from shapely.geometry import LineString, Point, Polygon
 from shapely.ops import unary_union
 
-from sim.procedural import generate_city
-from sim.world import World
+from nmp.maps.world import World
+from nmp.sim.procedural import generate_city
 
 LAYOUTS = ["grid", "irregular"]
 

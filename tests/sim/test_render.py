@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 from PIL import Image, ImageDraw
 
-from contract.geometry import Pose
-from sim.cameras import nuscenes_rig, project
-from sim.render import Renderer, Vehicle
-from sim.world import Line, RoadEdge, World
+from nmp.contract.geometry import Pose
+from nmp.maps.world import Line, RoadEdge, World
+from nmp.sim.cameras import nuscenes_rig, project
+from nmp.sim.render import Renderer, Vehicle
 
 
 @pytest.fixture(scope="module")

@@ -15,10 +15,10 @@ import pytest
 from shapely.geometry import LineString, Point, Polygon
 from shapely.ops import unary_union
 
-from sim import sumo
-from sim.errors import FetchError, NetFormatError, WorldError, WorldNotFoundError
-from sim.sumo import ImportStats, load_sumo_net, parse_sumo_net
-from sim.world import RoadEdge, World
+from nmp.maps.world import RoadEdge, World
+from nmp.sim import sumo
+from nmp.sim.errors import FetchError, NetFormatError, WorldError, WorldNotFoundError
+from nmp.sim.sumo import ImportStats, load_sumo_net, parse_sumo_net
 
 # A two-way street A -> B (x 0..90) with two car lanes each way and a sidewalk each side, a
 # junction B (x 90..110, its shape also covering the sidewalks), a crossing over the street at
@@ -282,7 +282,7 @@ def test_connectors_follow_sumo_connections(tmp_path: Path) -> None:
     assert world.road_length_m() == pytest.approx(6 * 90.0 + sum(e.length_m for e in turns.values()))
 
     # Routing over the graph takes only SUMO's turns: from w, a car goes on to e or -s.
-    from sim.drive import successors
+    from nmp.sim.drive import successors
 
     index = {(e.start, e.end): k for k, e in enumerate(world.edges)}
     after_w = successors(world, index[("w#in", "w#out")])

@@ -15,15 +15,15 @@ from pathlib import Path
 import pytest
 import torch
 
-from model import load_checkpoint
-from training import pipeline
-from training.cli import main as nmp_train
-from training.config import load_config
-from training.eval_cli import main as nmp_eval
-from training.features import encoder_digest
-from training.pipeline import TABLES, table_digest, table_status
-from training.stage1 import train_stage1
-from training.state import Run
+from nmp.model import load_checkpoint
+from nmp.training import pipeline
+from nmp.training.cli import main as nmp_train
+from nmp.training.config import load_config
+from nmp.training.eval_cli import main as nmp_eval
+from nmp.training.features import encoder_digest
+from nmp.training.pipeline import TABLES, table_digest, table_status
+from nmp.training.stage1 import train_stage1
+from nmp.training.state import Run
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -329,8 +329,8 @@ def test_table3_compares_ranges_by_distance_band(tiny) -> None:
 
 
 def test_a_model_on_data_of_another_range_is_refused(tiny) -> None:
-    from contract.geometry import BevSpec
-    from training.data import SimDataset
+    from nmp.contract.geometry import BevSpec
+    from nmp.training.data import SimDataset
 
     _, out = tiny
     with pytest.raises(ValueError, match="render the data at the model's range"):

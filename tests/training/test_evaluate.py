@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from contract.geometry import Pose
-from model.testing import tiny_config
-from training.data import FrameRef
-from training.evaluate import OutOfOrderError, check_time_order, evaluate_models
+from nmp.contract.geometry import Pose
+from nmp.model.testing import tiny_config
+from nmp.training.data import FrameRef
+from nmp.training.evaluate import OutOfOrderError, check_time_order, evaluate_models
 
 CONFIG = tiny_config("nmp")
 AREAS, TRAVERSALS, FRAMES = 2, 3, 4

@@ -11,14 +11,14 @@ import numpy as np
 import pytest
 import torch
 
-from contract.geometry import Pose
-from model import NMPModel
-from model.testing import tiny_config
-from sim.gt import GtRasterizer
-from sim.world import Line, World
-from training.data import FrameRef
-from training.evaluate import ModelSet, OutOfOrderError
-from training.evaluate_vectors import evaluate_vectors
+from nmp.contract.geometry import Pose
+from nmp.maps.gt import GtRasterizer
+from nmp.maps.world import Line, World
+from nmp.model import NMPModel
+from nmp.model.testing import tiny_config
+from nmp.training.data import FrameRef
+from nmp.training.evaluate import ModelSet, OutOfOrderError
+from nmp.training.evaluate_vectors import evaluate_vectors
 
 CONFIG = tiny_config("nmp")  # BEV 12 m × 6 m; decoder grid 0.15 m (40 × 80 cells)
 AREAS, TRAVERSALS, FRAMES = 2, 2, 3

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import pytest
 
-from training import pipeline as pl
-from training.config import DataSpec, GenerateSpec
-from training.sources import dataset_digest, imported_sources, training_digest, training_sources
+from nmp.training import pipeline as pl
+from nmp.training.config import DataSpec, GenerateSpec
+from nmp.training.sources import dataset_digest, imported_sources, training_digest, training_sources
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -22,14 +22,14 @@ def _write(root: Path, rel: str, text: str) -> None:
 def tree(tmp_path: Path) -> Path:
     _write(tmp_path, "contract/__init__.py", "")
     _write(tmp_path, "contract/geometry.py", "X = 1\n")
-    _write(tmp_path, "model/__init__.py", "from model.nmp import Net\n")
-    _write(tmp_path, "model/nmp.py", "import model.layers\nfrom contract.geometry import X\nclass Net: ...\n")
+    _write(tmp_path, "model/__init__.py", "from nmp.model.nmp import Net\n")
+    _write(tmp_path, "model/nmp.py", "import nmp.model.layers\nfrom nmp.contract.geometry import X\nclass Net: ...\n")
     _write(tmp_path, "model/layers.py", "K = 3\n")
     _write(tmp_path, "training/__init__.py", "")
     _write(tmp_path, "training/config.py", "EPOCHS = 1\n")
-    _write(tmp_path, "training/stage1.py", "from model import Net\nfrom training.config import EPOCHS\nimport numpy\n")
-    _write(tmp_path, "training/stage2.py", "from training.stage1 import Net\n")
-    _write(tmp_path, "training/evaluate.py", "from model import Net\n")
+    _write(tmp_path, "training/stage1.py", "from nmp.model import Net\nfrom nmp.training.config import EPOCHS\nimport numpy\n")
+    _write(tmp_path, "training/stage2.py", "from nmp.training.stage1 import Net\n")
+    _write(tmp_path, "training/evaluate.py", "from nmp.model import Net\n")
     return tmp_path
 
 
@@ -52,7 +52,7 @@ def test_training_digest_follows_the_model_but_not_evaluation_or_config(tree: Pa
     listed = {p.relative_to(tree).as_posix() for p in training_sources(tree)}
     assert "model/layers.py" in listed and "training/config.py" not in listed and "training/evaluate.py" not in listed
     before = training_digest.__wrapped__(tree)
-    _write(tree, "training/evaluate.py", "from model import Net\nMETRIC = 'iou'\n")
+    _write(tree, "training/evaluate.py", "from nmp.model import Net\nMETRIC = 'iou'\n")
     _write(tree, "training/config.py", "EPOCHS = 1\nNEW_FIELD = None\n")  # its values are in the settings
     assert training_digest.__wrapped__(tree) == before
     _write(tree, "model/layers.py", "K = 5\n")
@@ -69,8 +69,9 @@ def test_the_repository_training_digest_covers_the_model_and_the_renderer() -> N
 def test_a_dataset_is_rendered_again_when_its_spec_or_renderer_changes(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import sim.cli
-    import sim.dataset
+
+    import nmp.sim.cli
+    import nmp.sim.dataset
 
     renders: list[Path] = []
 
@@ -79,8 +80,8 @@ def test_a_dataset_is_rendered_again_when_its_spec_or_renderer_changes(
         (out / "manifest.json").write_text("{}")
         renders.append(out)
 
-    monkeypatch.setattr(sim.cli, "load_world", lambda name: name)
-    monkeypatch.setattr(sim.dataset, "write_dataset", fake_render)
+    monkeypatch.setattr(nmp.sim.cli, "load_world", lambda name: name)
+    monkeypatch.setattr(nmp.sim.dataset, "write_dataset", fake_render)
     data = DataSpec(path=tmp_path / "city", generate=GenerateSpec(world="procedural:0"))
     pl.ensure_data(data)
     pl.ensure_data(data)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from training.state import Run, StaleRunError
+from nmp.training.state import Run, StaleRunError
 
 
 def _finish(run: Run, weights: bytes) -> None:

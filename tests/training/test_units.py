@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from contract.geometry import BevSpec, GridSpec, Pose, read_prior
-from training.config import ConfigError, load_config
-from training.data import FrameRef
-from training.prior import GlobalPrior
-from training.stage2 import block_dropout, lockstep, stale_prior
+from nmp.contract.geometry import BevSpec, GridSpec, Pose, read_prior
+from nmp.training.config import ConfigError, load_config
+from nmp.training.data import FrameRef
+from nmp.training.prior import GlobalPrior
+from nmp.training.stage2 import block_dropout, lockstep, stale_prior
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -94,18 +94,18 @@ def test_config_errors_name_the_key(tmp_path: Path) -> None:
 
 
 def test_code_digest_follows_the_contract_modules_the_numbers_import(tmp_path: Path) -> None:
-    from training.sources import code_digest, digested_sources
+    from nmp.training.sources import code_digest, digested_sources
 
     def write(rel: str, text: str) -> None:
         (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / rel).write_text(text)
 
     write("contract/__init__.py", "")
-    write("contract/geometry.py", "from contract import units\nX = 1\n")
+    write("contract/geometry.py", "from nmp.contract import units\nX = 1\n")
     write("contract/units.py", "M = 1\n")
     write("contract/api.py", "ROUTE = '/v1'\n")
-    write("model/net.py", "from contract.geometry import X\n")
-    write("training/cli.py", "import contract.api\n")  # a CLI: not a source of the numbers
+    write("model/net.py", "from nmp.contract.geometry import X\n")
+    write("training/cli.py", "import nmp.contract.api\n")  # a CLI: not a source of the numbers
     listed = {p.relative_to(tmp_path).as_posix() for p in digested_sources(tmp_path)}
     assert listed == {"contract/__init__.py", "contract/geometry.py", "contract/units.py", "model/net.py"}
     before = code_digest(tmp_path)
@@ -116,7 +116,7 @@ def test_code_digest_follows_the_contract_modules_the_numbers_import(tmp_path: P
 
 
 def test_the_repository_digest_covers_geometry_but_not_the_rest_contract() -> None:
-    from training.sources import digested_sources
+    from nmp.training.sources import digested_sources
 
     listed = {p.relative_to(REPO).as_posix() for p in digested_sources(REPO)}
     assert {"contract/geometry.py", "contract/scene.py", "model/nmp.py", "training/evaluate.py"} <= listed
@@ -128,8 +128,8 @@ def test_readme_carries_the_summary_of_the_committed_tables(tmp_path: Path) -> N
     """README's results block is results/paper/summary.md, which is regenerated from the tables' records."""
     import shutil
 
-    from training.pipeline import write_summary
-    from training.report import SUMMARY_BEGIN, SUMMARY_END, splice_summary
+    from nmp.training.pipeline import write_summary
+    from nmp.training.report import SUMMARY_BEGIN, SUMMARY_END, splice_summary
 
     results = REPO / "results" / "paper"
     for table in ("table1", "table4", "table6"):
@@ -146,7 +146,7 @@ def test_readme_carries_the_summary_of_the_committed_tables(tmp_path: Path) -> N
 
 
 def test_a_variant_is_the_main_config_with_its_fields_replaced_in_its_own_folders() -> None:
-    from training.config import ConfigError, VariantSpec, load_config
+    from nmp.training.config import ConfigError, VariantSpec, load_config
 
     config = load_config(REPO / "configs" / "paper.toml")
     model = {"channels": 16, "bev_x_range": (-51.0, 51.0)}
@@ -174,8 +174,8 @@ def test_a_variant_is_the_main_config_with_its_fields_replaced_in_its_own_folder
 def test_distance_bands_take_columns_ahead_and_behind() -> None:
     from types import SimpleNamespace
 
-    from contract.geometry import BevSpec
-    from training.evaluate import _bands
+    from nmp.contract.geometry import BevSpec
+    from nmp.training.evaluate import _bands
 
     model = SimpleNamespace(config=SimpleNamespace(gt_bev=BevSpec((-51.0, 51.0), (-25.5, 25.5), 0.15)))
     bands = _bands(model, [30.0, 50.0, 80.0])
@@ -186,8 +186,8 @@ def test_distance_bands_take_columns_ahead_and_behind() -> None:
 
 
 def test_a_variant_shares_the_main_stage1_only_when_its_base_is_the_same(tmp_path, monkeypatch) -> None:
-    from training import pipeline as pl
-    from training.config import VariantSpec, load_config
+    from nmp.training import pipeline as pl
+    from nmp.training.config import VariantSpec, load_config
 
     config = load_config(REPO / "configs" / "paper.toml", out_dir=str(tmp_path / "out"))
     main = pl.Pipeline(config, progress=False)
@@ -212,8 +212,8 @@ def test_a_variant_shares_the_main_stage1_only_when_its_base_is_the_same(tmp_pat
 
 
 def test_a_variant_shares_the_main_baseline_when_only_prior_settings_differ(tmp_path, monkeypatch) -> None:
-    from training import pipeline as pl
-    from training.config import VariantSpec, load_config
+    from nmp.training import pipeline as pl
+    from nmp.training.config import VariantSpec, load_config
 
     config = load_config(REPO / "configs" / "paper.toml", out_dir=str(tmp_path / "out"))
     main = pl.Pipeline(config, progress=False)
@@ -247,8 +247,8 @@ def test_a_variant_shares_the_main_baseline_when_only_prior_settings_differ(tmp_
 
 
 def test_only_the_variants_and_bases_asked_for_train_the_rest_is_missing(tmp_path, monkeypatch) -> None:
-    from training import pipeline as pl
-    from training.config import load_config
+    from nmp.training import pipeline as pl
+    from nmp.training.config import load_config
 
     out = tmp_path / "out"  # and no committed steps
     config = load_config(REPO / "configs" / "paper.toml", out_dir=str(out), results_dir=str(out / "results"))
@@ -297,7 +297,7 @@ def _table_record(results: dict, seeds: tuple[int, ...] = (0,)) -> dict:
 
 
 def test_table3_targets_compare_the_rows_of_one_network() -> None:
-    from training.report import _table3
+    from nmp.training.report import _table3
 
     def row(range_m, lift, decoder, gain, near=40.0, far_prior=None):
         reach = [b for b, start in (("0-30", 0), ("30-50", 30), ("50-80", 50)) if range_m[0] / 2 > start]
@@ -347,8 +347,8 @@ def test_table3_targets_compare_the_rows_of_one_network() -> None:
 def test_every_configured_model_builds(name: str) -> None:
     """Each variant's stage-2 models (matched baseline and +NMP) can be built: a bad combination fails here, not
     an hour into `make paper` (a gated fusion's baseline once did)."""
-    from model import NMPModel
-    from training.config import load_config
+    from nmp.model import NMPModel
+    from nmp.training.config import load_config
 
     config = load_config(REPO / "configs" / name)
     for cfg in [config, *(config.variant(v) for v in config.paper.variants)]:
@@ -360,8 +360,8 @@ def test_every_configured_model_builds(name: str) -> None:
 def test_the_paper_config_uses_the_prior_resolution_its_table7_picks() -> None:
     """The committed Table 7 justifies the default (issue 13): a rerun that picks another cell size fails here
     until the config moves (which retrains every table)."""
-    from training.config import load_config
-    from training.report import table7_choice
+    from nmp.training.config import load_config
+    from nmp.training.report import table7_choice
 
     config = load_config(REPO / "configs" / "paper.toml")
     record = json.loads((REPO / config.results_dir / "table7" / "results.json").read_text())
@@ -371,8 +371,8 @@ def test_the_paper_config_uses_the_prior_resolution_its_table7_picks() -> None:
 
 
 def test_table7_picks_the_best_resolution_within_the_uplink_budget() -> None:
-    from client.uploader import UPLINK_BUDGET_MB_PER_KM
-    from training.report import _table7
+    from nmp.contract.wire import UPLINK_BUDGET_MB_PER_KM
+    from nmp.training.report import _table7
 
     def row(resolution_m, nmp, uplink, no_prior=(39.0, 39.8)):  # mIoU of each seed, the baseline 40 in all
         methods = {"baseline": {"miou": 40.0}, "nmp": {"miou": nmp[0]}, "nmp_no_prior": {"miou": no_prior[0]}}
@@ -423,7 +423,7 @@ def test_table7_picks_the_best_resolution_within_the_uplink_budget() -> None:
 
 
 def test_a_run_is_carried_only_when_the_same_settings_made_it_and_it_is_further_on(tmp_path) -> None:
-    from training.pipeline import _carry
+    from nmp.training.pipeline import _carry
 
     def run(name: str, settings: str, *, epoch: int | None = None, weights: bytes | None = None) -> Path:
         folder = tmp_path / name

@@ -12,11 +12,11 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, Polygon, box
 
-from contract.geometry import BevSpec, Pose
-from evaluation.vectors import MapElement
-from sim.gt import GT_BEV
-from sim.raster import SpatialIndex
-from sim.world import World
+from nmp.contract.geometry import BevSpec, Pose
+from nmp.maps.gt import GT_BEV
+from nmp.maps.raster import SpatialIndex
+from nmp.maps.vectors import MapElement
+from nmp.maps.world import World
 
 __all__ = ["VectorGt", "vector_gt"]
 

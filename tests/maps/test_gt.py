@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from contract.geometry import Pose
-from sim.gt import GT_BEV, GT_RANGES, GtRasterizer, rasterize_gt
-from sim.world import Line, World
+from nmp.contract.geometry import Pose
+from nmp.maps.gt import GT_BEV, GT_RANGES, GtRasterizer, rasterize_gt
+from nmp.maps.world import Line, World
 
 R = 0.15  # GT resolution; row u centre is at ego y = -15 + (u + 0.5)·R, column v at ego x = -30 + (v + 0.5)·R
 

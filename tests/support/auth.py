@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from contract.tokens import generate_key_pair, mint_token
+from nmp.contract.tokens import generate_key_pair, mint_token
 
 TEST_SIGNING_KEY, TEST_PUBLIC_KEY = generate_key_pair()
 

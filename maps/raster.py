@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 from PIL import ImageDraw
 
-from contract.geometry import BevSpec, Pose
-from sim.polyline import arc_lengths, cut
+from nmp.contract.geometry import BevSpec, Pose
+from nmp.maps.polyline import arc_lengths, cut
 
 __all__ = ["Affine2", "SpatialIndex", "dash_segments", "draw_polygons", "draw_polylines"]
 

@@ -17,10 +17,10 @@ import threading
 import numpy as np
 import pytest
 
-from contract.api import MapConfig
-from contract.geometry import TileKey
-from contract.wire import decode_tile, encode_tile
-from server.errors import (
+from nmp.contract.api import MapConfig
+from nmp.contract.geometry import TileKey
+from nmp.contract.wire import decode_tile, encode_tile
+from nmp.server.errors import (
     IdempotencyKeyReused,
     InvalidPrecondition,
     InvalidRequest,
@@ -31,7 +31,7 @@ from server.errors import (
     PreconditionRequired,
     TileOutOfRange,
 )
-from server.storage import TILE_COORD_LIMIT, TileRange, TileStore
+from nmp.server.storage import TILE_COORD_LIMIT, TileRange, TileStore
 
 CONFIG = MapConfig(resolution_m=0.5, tile_cells=16, channels=4)
 MAP = "test-map"

@@ -15,9 +15,9 @@ from typing import Any
 
 import uvicorn
 
-from server.cli import bind_socket
-from server.protocol import uvicorn_config
-from server.settings import ServerSettings
+from nmp.server.cli import bind_socket
+from nmp.server.protocol import uvicorn_config
+from nmp.server.settings import ServerSettings
 
 
 class ThreadedServer:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sim.polyline import arc_lengths, cut, offset, point_at, points_at, resample
+from nmp.maps.polyline import arc_lengths, cut, offset, point_at, points_at, resample
 
 L_BEND = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]])  # east, then a left turn to the north
 

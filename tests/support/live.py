@@ -1,4 +1,4 @@
-"""A real ``python -m server`` subprocess on loopback, for end-to-end tests (and the client's).
+"""A real ``python -m nmp.server`` subprocess on loopback, for end-to-end tests (and the client's).
 
     server = LiveServer(tmp_path / "store").start()   # picks a free port, waits for /healthz
     httpx.get(server.url + "/healthz")
@@ -25,8 +25,8 @@ from pathlib import Path
 
 import httpx
 
-from contract.api import HEALTH_PATH, TILE_MEDIA_TYPE
-from contract.tokens import mint_token
+from nmp.contract.api import HEALTH_PATH, TILE_MEDIA_TYPE
+from nmp.contract.tokens import mint_token
 
 _LISTENING = re.compile(r"listening on http://(\S+):(\d+) ")
 
@@ -78,7 +78,7 @@ class LiveServer:
         return [
             sys.executable,
             "-m",
-            "server",
+            "nmp.server",
             "--store",
             str(self.store),
             "--backend",

@@ -462,7 +462,7 @@ class SeaweedS3(_ServerProcess):
 
     @property
     def url(self) -> str:
-        """The same as :attr:`endpoint_url` (the name :class:`~server.testing.LiveServer` uses)."""
+        """The same as :attr:`endpoint_url` (the name :class:`~tests.support.LiveServer` uses)."""
         return self.endpoint_url
 
     def _prepare(self) -> None:

@@ -16,7 +16,7 @@ import shapely
 from shapely.geometry import LineString, MultiPolygon, Polygon, box
 from shapely.geometry.base import BaseGeometry
 
-from sim.world import Line
+from nmp.maps.world import Line
 
 __all__ = ["buffer_polyline", "polygons_of", "hole_free_parts", "surface_to_world_parts"]
 

@@ -3,6 +3,6 @@
 ``LiveServer`` needs nothing but the standard library and httpx; ``store_suite`` imports pytest.
 """
 
-from server.testing.live import LiveServer
+from tests.support.live import LiveServer
 
 __all__ = ["LiveServer"]

@@ -24,9 +24,9 @@ from typing import Literal
 import numpy as np
 from PIL import Image, ImageDraw
 
-from contract.geometry import BevSpec, Pose
-from sim.raster import Affine2, SpatialIndex, draw_polygons, draw_polylines
-from sim.world import World
+from nmp.contract.geometry import BevSpec, Pose
+from nmp.maps.raster import Affine2, SpatialIndex, draw_polygons, draw_polylines
+from nmp.maps.world import World
 
 __all__ = ["GT_BEV", "GT_RANGES", "GtRasterizer", "rasterize_gt"]
 
