@@ -27,7 +27,8 @@ def tree(tmp_path: Path) -> Path:
     _write(tmp_path, "model/layers.py", "K = 3\n")
     _write(tmp_path, "training/__init__.py", "")
     _write(tmp_path, "training/config.py", "EPOCHS = 1\n")
-    _write(tmp_path, "training/stage1.py", "from nmp.model import Net\nfrom nmp.training.config import EPOCHS\nimport numpy\n")
+    stage1 = "from nmp.model import Net\nfrom nmp.training.config import EPOCHS\nimport numpy\n"
+    _write(tmp_path, "training/stage1.py", stage1)
     _write(tmp_path, "training/stage2.py", "from nmp.training.stage1 import Net\n")
     _write(tmp_path, "training/evaluate.py", "from nmp.model import Net\n")
     return tmp_path
