@@ -1,4 +1,4 @@
-"""Bytes per km a car sends and receives, today's full-tile path against the delta path (issue 11).
+"""Bytes per km a car sends and receives, the full-tile path against the delta path.
 
     python benchmarks/bandwidth.py [--worlds procedural berlin] [--km 2.0] [--settings full delta8]
                                    [--fleet 4] [--fleet-km 0.6] [--cache .nmp/bench/bandwidth]

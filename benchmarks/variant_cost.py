@@ -6,7 +6,7 @@ A step is what stage 1 does per frame (encode 6 cameras at 128 × 352, fuse with
 backward, SGD update) on fresh weights of each configuration's shapes; the median of ``--iters`` steps
 after one warm-up, and the ratio to the main config measured in the same run.  Stage 2 trains on cached
 features, so its ratio is smaller than stage 1's; both grow with the number of BEV cells.  Use it to size a
-variant before ``make paper`` trains it (issue 13: shrink the network, not the range, if it is too slow).
+variant before ``make paper`` trains it (if it is too slow, shrink the network, not the range).
 """
 
 from __future__ import annotations

@@ -22,7 +22,7 @@ version it is built on (8 bits per channel by default, float16 without ``quantis
 zstd-coded batch.  The server applies the delta to that version and commits the full tile; the
 uploader computes the same bytes with the same function (``contract.wire.apply_delta``), so its
 cached base is exactly the server's version.
-``FULL_TILES`` is the path before issue 11: every dirty tile, whole, every ``flush_interval_s``.
+``FULL_TILES`` is the path before deltas: every dirty tile, whole, every ``flush_interval_s``.
 """
 
 from __future__ import annotations
@@ -78,7 +78,7 @@ class UploadPolicy:
     compress: bool = True  # zstd on the batch body
 
 
-# The path before issue 11: every dirty tile, whole and uncompressed, every flush interval.
+# The path before deltas: every dirty tile, whole and uncompressed, every flush interval.
 FULL_TILES = UploadPolicy(hold=False, delta=False, quantise=False, compress=False)
 
 

@@ -1,4 +1,4 @@
-"""The REST contract v1 (DESIGN §3): paths, headers, and the JSON bodies, shared by server and client.
+"""The REST contract v1 (docs/api.md): paths, headers, and the JSON bodies, shared by server and client.
 
 Single tile: ``GET|HEAD|PUT /v1/maps/{map_id}/tiles/{tx}/{ty}`` with raw payload bytes.
 Batch: ``POST /v1/maps/{map_id}/tiles:read`` (JSON :class:`BatchReadRequest` → batch body of

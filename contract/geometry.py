@@ -1,6 +1,6 @@
 """The one geometry module: global prior grid, tiles, ego poses, BEV grid, and the warps between them.
 
-Conventions (DESIGN §2):
+Conventions (every part of the project uses these):
 
 * Map frame: x east, y north, metres.  Global cell ``(i, j)`` covers
   ``y ∈ [i·r, (i+1)·r)`` and ``x ∈ [j·r, (j+1)·r)``; its centre is ``((j+½)·r, (i+½)·r)``.

@@ -1,4 +1,4 @@
-"""Evaluation protocol (DESIGN §8): IoU per class summed over the whole set, mIoU the mean of the three.
+"""Evaluation protocol (HDMapNet's): IoU per class summed over the whole set, mIoU the mean of the three.
 
 Vector output and its instance metric live in their own modules (they import scikit-image and
 scipy, which the raster IoU does not need): :mod:`evaluation.vectors` (raster → polylines and

@@ -43,7 +43,7 @@ class IoUAccumulator:
 
 @dataclass
 class ChangedCellsAccumulator:
-    """Scores on the GT cells a change of the world altered (``3 × H × W`` masks; issue 13).
+    """Scores on the GT cells a change of the world altered (``3 × H × W`` masks; docs/changing-world.md).
 
     IoU counted inside the changed cells only, and ``agreement``: the share of changed cells (every class)
     predicted as the new road — 0 % sees the old road everywhere it changed, 100 % the new one.

@@ -1,4 +1,4 @@
-"""Ground truth: the vector map rasterised in the ego frame (HDMapNet protocol, DESIGN §8).
+"""Ground truth: the vector map rasterised in the ego frame (HDMapNet protocol).
 
 Each class is drawn into its own mask on the contract's BEV grid (rows = ego y ascending, columns =
 ego x ascending) at the GT resolution, 0.15 m by default:

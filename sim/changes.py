@@ -1,7 +1,7 @@
 """A world that changes between traversals: crossings painted or removed, lanes re-painted, road works.
 
 A map prior is only worth having if it never makes the car see the old road.  These changes let the
-datasets measure that (issue 13): :func:`place_changes` puts one change on the stretch of road an area
+datasets measure that (docs/changing-world.md): :func:`place_changes` puts one change on the stretch of road an area
 drives, a short way ahead of where its drives start, and the area's traversals from ``traversal`` on
 are rendered — cameras and GT — from the changed world (:meth:`WorldChange.apply`).  The dataset writes,
 for every frame of a changed area, which GT cells differ between the two worlds (``changed/*.png``).

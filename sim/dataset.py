@@ -7,7 +7,7 @@ Layout of a dataset folder::
     splits.json                geography split and chronological scene lists
     manifest.json              what is in it: frames, traversals per area, weather mix, km driven
 
-Splits (DESIGN §8): **by geography**, Boston-style — a straight line cuts the map (``x = at`` with
+Splits: **by geography**, Boston-style — a straight line cuts the map (``x = at`` with
 the test part east of it by default; west, north or south when the east has no room): the
 stretch of road each train area drives lies wholly on one side, more than ``margin`` from the
 line, and each test area's on the other (the 35 m default exceeds the BEV half-diagonal, so no

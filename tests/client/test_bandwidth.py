@@ -1,4 +1,4 @@
-"""The upload policy of issue 11: hold a tile until the car leaves it (or it goes stale), send deltas.
+"""The upload policy: hold a tile until the car leaves it (or it goes stale), send deltas.
 
 Against the real tile service in-process (``conftest.service``); the background loop runs for real.
 """

@@ -35,7 +35,7 @@ def test_tile_of_point_and_negative_coordinates():
     assert tiles_in_bbox(GRID, -1, -1, 1, 1) == [TileKey(-1, -1), TileKey(0, -1), TileKey(-1, 0), TileKey(0, 0)]
 
 
-def test_bev_shape_matches_design():
+def test_bev_shape_is_the_default_60_by_30_m():
     assert BEV.shape == (100, 200)  # 30 m along y × 60 m along x at 0.3 m
     assert BEV.scaled(2).shape == (200, 400)  # the 0.15 m GT raster
     centres = BEV.cell_centres()

@@ -10,7 +10,7 @@ from nmp.model.checkpoints import CHECKPOINT_DIR, DEFAULT_CHECKPOINT
 from nmp.model.testing import random_frame
 
 SHIPPED = sorted(CHECKPOINT_DIR.glob("*.pt"))
-MAX_BYTES = 20 * 2**20  # issue 4: at most 20 MB each
+MAX_BYTES = 20 * 2**20  # the size budget: at most 20 MB each
 
 
 def test_the_default_checkpoint_ships_and_is_what_default_model_loads() -> None:
