@@ -10,6 +10,7 @@ from __future__ import annotations
 import ast
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tomllib
@@ -65,9 +66,20 @@ def _pip(*args: str, cwd: Path = REPO) -> subprocess.CompletedProcess[str]:
 
 
 @pytest.fixture(scope="module")
-def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def source(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """What an sdist holds, copied: setuptools builds in the source folder (build/, *.egg-info), not in the checkout."""
+    out = tmp_path_factory.mktemp("source")
+    for name in ("pyproject.toml", "README.md", "LICENSE"):
+        shutil.copy(REPO / name, out / name)
+    for folder in FOLDERS.values():
+        shutil.copytree(REPO / folder, out / folder, ignore=shutil.ignore_patterns("__pycache__"))
+    return out
+
+
+@pytest.fixture(scope="module")
+def wheel(source: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("wheel")
-    _pip("wheel", "--no-deps", "--quiet", "--wheel-dir", str(out), str(REPO))
+    _pip("wheel", "--no-deps", "--quiet", "--wheel-dir", str(out), str(source))
     (found,) = out.glob("neural_map_prior-*.whl")
     return found
 
@@ -112,15 +124,15 @@ def test_installed_outside_the_repository_only_nmp_imports(wheel: Path, tmp_path
     assert Path(seen["file"]).is_relative_to(site)  # the installed copy, not the checkout
 
 
-def _resolved(extra: str, tmp_path: Path) -> set[str]:
+def _resolved(extra: str, source: Path, tmp_path: Path) -> set[str]:
     """The distributions ``pip install '.[extra]'`` into an empty venv would install (resolved, not installed)."""
     report = tmp_path / f"{extra}.json"
-    _pip("install", "--dry-run", "--ignore-installed", "--quiet", "--report", str(report), f".[{extra}]")
+    _pip("install", "--dry-run", "--ignore-installed", "--quiet", "--report", str(report), f".[{extra}]", cwd=source)
     return {item["metadata"]["name"].lower() for item in json.loads(report.read_text())["install"]}
 
 
-def test_the_server_extra_pulls_no_torch_and_the_client_extra_does(tmp_path: Path) -> None:
-    server = _resolved("server", tmp_path)
+def test_the_server_extra_pulls_no_torch_and_the_client_extra_does(source: Path, tmp_path: Path) -> None:
+    server = _resolved("server", source, tmp_path)
     assert {"fastapi", "zarr", "uvicorn"} <= server
     assert server.isdisjoint({"torch", "matplotlib", "scipy", "scikit-image", "shapely"})
-    assert "torch" in _resolved("client", tmp_path)  # the check sees torch where an extra asks for it
+    assert "torch" in _resolved("client", source, tmp_path)  # the check sees torch where an extra asks for it
