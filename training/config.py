@@ -10,13 +10,15 @@ not a silently ignored default.
 from __future__ import annotations
 
 import tomllib
+from copy import copy
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model, model_validator
 
+from nmp.contract.geometry import BevSpec
 from nmp.contract.scene import CLASSES
-from nmp.model import NMPConfig
+from nmp.model import PRESETS, NMPConfig
 from nmp.sim.dataset import DatasetConfig
 from nmp.sim.localization import PoseError
 
@@ -28,6 +30,7 @@ __all__ = [
     "ExperimentConfig",
     "GenerateSpec",
     "LossSpec",
+    "ModelSpec",
     "PaperSpec",
     "Stage1Spec",
     "Stage2Spec",
@@ -78,22 +81,34 @@ class BaseModelSpec(_Strict):
     ship_nmp_as: str | None = Field(None, description="file name in ship_dir for the stage-2 (+NMP) model")
 
 
-class ModelSpec(_Strict):
-    """Sizes shared by every base model (fields of :class:`model.NMPConfig`)."""
+# NMPConfig fields that [model] does not set: each of [[bases]] names its encoder, each preset (model.PRESETS) its
+# fusion switches, and the BEV is spelt as its three parts (bev_x_range, bev_y_range, resolution_m).
+_SET_ELSEWHERE = frozenset({"encoder", "encoder_kwargs", "bev", *(k for s in PRESETS.values() for k in s)})
+# Fields only a model that reads the prior builds with: a matched baseline keeps their defaults, so variants that differ
+# in them only share its run (training.pipeline).
+_PRIOR_ONLY = frozenset({"empty_state", "prior_gate", "ma_alpha"})
+_SHARED = tuple(name for name in NMPConfig.model_fields if name not in _SET_ELSEWHERE)
 
-    channels: int = 64
-    decoder_channels: int = 16
-    c2p_dim: int = 64
-    c2p_heads: int = 8
-    c2p_window: int = 10
-    gru_separable: bool = False
-    bev_x_range: tuple[float, float] = (-30.0, 30.0)
-    bev_y_range: tuple[float, float] = (-15.0, 15.0)
-    resolution_m: float = Field(0.3, gt=0, description="BEV cell = prior map cell (metres)")
-    gt_scale: int = Field(2, ge=1, description="GT cells per BEV cell along each axis (the GT raster is 0.15 m)")
+# The [model] keys are NMPConfig's own fields (their types, bounds and defaults), so a new model field can be set from
+# TOML without being declared twice.
+_SharedModel = create_model(
+    "_SharedModel",
+    __base__=_Strict,
+    **{name: (NMPConfig.model_fields[name].annotation, copy(NMPConfig.model_fields[name])) for name in _SHARED},
+)
+
+
+class ModelSpec(_SharedModel):
+    """The ``[model]`` section: the :class:`model.NMPConfig` fields every base model shares, and the stage-2 preset.
+
+    Every NMPConfig field but those set elsewhere (the encoder in ``[[bases]]``, the fusion switches by the preset)
+    is a key here, with NMPConfig's default; the BEV grid is spelt as its ranges and cell size.
+    """
+
+    bev_x_range: tuple[float, float] = BevSpec().x_range
+    bev_y_range: tuple[float, float] = BevSpec().y_range
+    resolution_m: float = Field(BevSpec().resolution_m, gt=0, description="BEV cell = prior map cell (metres)")
     nmp_preset: str = Field("nmp", description="fusion ablation of the stage-2 model (model.PRESETS)")
-    empty_state: bool = Field(False, description="a learned 'no prior' vector for empty prior cells (NMPConfig)")
-    prior_gate: bool = Field(False, description="a learned per-cell trust in the prior (NMPConfig, the change table)")
 
     @model_validator(mode="after")
     def _whole_cells(self) -> ModelSpec:
@@ -104,27 +119,19 @@ class ModelSpec(_Strict):
                 raise ValueError(f"{name} {hi - lo:g} m is not a whole number of {self.resolution_m:g} m cells")
         return self
 
-    def nmp_config(self, base: BaseModelSpec, preset: str) -> NMPConfig:
-        from nmp.contract.geometry import BevSpec
+    @property
+    def bev(self) -> BevSpec:
+        return BevSpec(self.bev_x_range, self.bev_y_range, self.resolution_m)
 
-        model = dict(
-            encoder=base.encoder,
-            encoder_kwargs=base.encoder_kwargs,
-            channels=self.channels,
-            decoder_channels=self.decoder_channels,
-            c2p_dim=self.c2p_dim,
-            c2p_heads=self.c2p_heads,
-            c2p_window=self.c2p_window,
-            gru_separable=self.gru_separable,
-            bev=BevSpec(self.bev_x_range, self.bev_y_range, self.resolution_m),
-            gt_scale=self.gt_scale,
-        )
-        config = NMPConfig.preset(preset, **model)
-        if not config.uses_prior:
-            # a model that reads no prior (a matched baseline) builds neither: off, so a variant that differs in
-            # them only has the main one's baseline settings, and shares its run (training.pipeline)
+    def nmp_config(self, base: BaseModelSpec, preset: str) -> NMPConfig:
+        shared = {name: getattr(self, name) for name in _SHARED}
+        model = dict(encoder=base.encoder, encoder_kwargs=base.encoder_kwargs, bev=self.bev)
+        config = NMPConfig.preset(preset, **model, **shared)
+        if config.uses_prior:
             return config
-        return NMPConfig.preset(preset, **model, empty_state=self.empty_state, prior_gate=self.prior_gate)
+        # a model that reads no prior (a matched baseline) builds none of the prior-only parts: at their defaults, so
+        # a variant that differs in them only has the main one's baseline settings, and shares its run
+        return NMPConfig.preset(preset, **model, **{k: v for k, v in shared.items() if k not in _PRIOR_ONLY})
 
 
 class LossSpec(_Strict):

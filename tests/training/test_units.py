@@ -145,6 +145,24 @@ def test_readme_carries_the_summary_of_the_committed_tables(tmp_path: Path) -> N
     assert SUMMARY_END in readme
 
 
+def test_the_model_section_sets_nmp_config_fields_directly(tmp_path: Path) -> None:
+    """[model] keys are NMPConfig's fields: one the section never named before (ma_alpha) reaches every model that
+    reads the prior; a matched baseline keeps the default, and the switches a preset owns are refused."""
+    from nmp.model import NMPConfig
+
+    text = (REPO / "configs" / "tiny.toml").read_text()
+    path = tmp_path / "alpha.toml"
+    path.write_text(text.replace("[model]", "[model]\nma_alpha = 0.25", 1))
+    config = load_config(path)
+    base = config.base("geometric")
+    assert config.model.nmp_config(base, "moving_average").ma_alpha == 0.25
+    assert config.model.nmp_config(base, config.model.nmp_preset).ma_alpha == 0.25
+    assert config.model.nmp_config(base, "baseline").ma_alpha == NMPConfig().ma_alpha
+    path.write_text(text.replace("[model]", '[model]\nfusion = "none"', 1))
+    with pytest.raises(ConfigError, match="model.fusion"):
+        load_config(path)
+
+
 def test_a_variant_is_the_main_config_with_its_fields_replaced_in_its_own_folders() -> None:
     from nmp.training.config import ConfigError, VariantSpec, load_config
 
