@@ -54,7 +54,7 @@ import zstandard
 from obstore.store import S3Store
 from zarr.storage import ObjectStore
 
-from nmp.contract.api import Commit, MapConfig, MapInfo
+from nmp.contract.api import Commit, MapConfig
 from nmp.contract.geometry import TileKey
 from nmp.server.errors import (
     InsufficientStorage,
@@ -68,9 +68,6 @@ from nmp.server.storage import metadata
 from nmp.server.storage.base import (
     HeadRecord,
     PendingWrite,
-    TileHead,
-    TileRange,
-    TileStore,
     TileVersion,
     WriteRequest,
     check_map_id,
@@ -187,12 +184,14 @@ def open_bucket(
     )
 
 
-class S3PostgresTileStore(TileStore):
+class S3PostgresTileStore(metadata.SqlTileStore):
     """Zarr v3 chunks in S3 + PostgreSQL metadata; any number of replicas on one bucket and database.
 
     ``worker=True`` skips the sweep at open (a parent process of ``--workers`` did it).  The timeouts
     bound every PostgreSQL statement (and lock wait) and every S3 request, retries included.
     """
+
+    PARAM = "%s"  # psycopg's format paramstyle
 
     def __init__(
         self,
@@ -274,6 +273,9 @@ class S3PostgresTileStore(TileStore):
     def _query(self, sql: str, args: tuple = (), doing: str = "metadata query failed") -> list[tuple]:
         with self._connection(doing) as conn:
             return conn.execute(sql, args).fetchall()
+
+    def _read(self, sql: str, args: tuple = ()) -> list[tuple]:
+        return self._query(sql, args)  # any pooled connection: autocommit, so it sees the last COMMIT
 
     def _get_object(self, key: str, doing: str) -> _Object | None:
         try:
@@ -421,17 +423,6 @@ class S3PostgresTileStore(TileStore):
                 config = self._load_map(map_id, rows[0][0])
         return config
 
-    def get_map(self, map_id: str) -> MapInfo | None:
-        config = self.map_config(map_id)
-        if config is None:
-            return None
-        ((tiles, nbytes, commits),) = self._query(
-            "SELECT (SELECT count(*) FROM heads WHERE map_id = %s), (SELECT coalesce(sum(nbytes), 0) FROM heads"
-            " WHERE map_id = %s), (SELECT count(*) FROM commits WHERE map_id = %s)",
-            (map_id, map_id, map_id),
-        )
-        return MapInfo(map_id=map_id, config=config, tiles=tiles, bytes=int(nbytes), commits=commits)
-
     def map_ids(self) -> list[str]:
         ids = [m for (m,) in self._query("SELECT map_id FROM maps ORDER BY map_id")]
         return [m for m in ids if self.map_config(m) is not None]
@@ -543,34 +534,6 @@ class S3PostgresTileStore(TileStore):
         head = self._head_now(map_id, key)
         return None if head is None else head.etag
 
-    def version(self, map_id: str, key: TileKey, etag: str) -> TileVersion | None:
-        self.require_config(map_id)
-        rows = self._query(
-            "SELECT payload, sha256 FROM versions WHERE map_id = %s AND tx = %s AND ty = %s AND etag = %s",
-            (map_id, key.tx, key.ty, etag),
-        )
-        if rows:
-            return TileVersion(bytes(rows[0][0]), etag, rows[0][1])
-        return super().version(map_id, key, etag)  # history_versions = 0 keeps only the current one
-
-    def list_tiles(self, map_id: str, bbox: TileRange | None = None) -> list[TileHead]:
-        self.require_config(map_id)
-        return metadata.tile_heads(self._query(*metadata.tiles_query(map_id, bbox, "%s")))
-
-    def commits(
-        self,
-        map_id: str,
-        *,
-        tile: TileKey | None = None,
-        writer: str | None = None,
-        run: str | None = None,
-        after: int = 0,
-        limit: int = 100,
-    ) -> list[Commit]:
-        self.require_config(map_id)
-        query = metadata.commits_query(map_id, tile=tile, writer=writer, run=run, after=after, limit=limit, p="%s")
-        return [metadata.commit_from_row(r) for r in self._query(*query)]
-
     # -- tiles: the write protocol ------------------------------------------------------------
 
     def _head_record(self, map_id: str, key: TileKey) -> HeadRecord | None:
@@ -579,7 +542,7 @@ class S3PostgresTileStore(TileStore):
 
     def _commit_by_idempotency_key(self, map_id: str, key: TileKey, idempotency_key: str) -> Commit | None:
         rows = self._query(
-            metadata.commit_by_key_sql("%s"),
+            metadata.commit_by_key_sql(self.PARAM),
             (map_id, key.tx, key.ty, idempotency_key),
         )
         return metadata.commit_from_row(rows[0]) if rows else None
@@ -663,7 +626,7 @@ class S3PostgresTileStore(TileStore):
                         done = None
                         if r.idempotency_key is not None:
                             found = conn.execute(
-                                metadata.commit_by_key_sql("%s"), (*tile, r.idempotency_key)
+                                metadata.commit_by_key_sql(self.PARAM), (*tile, r.idempotency_key)
                             ).fetchone()
                             done = None if found is None else metadata.commit_from_row(found)
                         decided = decide_write(r, done, None if head is None else head.record)

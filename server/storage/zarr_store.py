@@ -60,7 +60,7 @@ from zarr.codecs import ZstdCodec
 from zarr.core.buffer import default_buffer_prototype
 from zarr.storage import LocalStore
 
-from nmp.contract.api import Commit, MapConfig, MapInfo
+from nmp.contract.api import Commit, MapConfig
 from nmp.contract.geometry import TileKey
 from nmp.server.errors import (
     InsufficientStorage,
@@ -76,9 +76,6 @@ from nmp.server.storage.base import (
     TILE_COORD_LIMIT,
     HeadRecord,
     PendingWrite,
-    TileHead,
-    TileRange,
-    TileStore,
     TileVersion,
     WriteRequest,
     check_map_id,
@@ -341,7 +338,7 @@ class _HeldTiles:
                 self._bytes -= len(dropped.data)
 
 
-class ZarrTileStore(TileStore):
+class ZarrTileStore(metadata.SqlTileStore):
     """Zarr v3 on local disk + SQLite metadata.  Opening it recovers from any crash.
 
     One server per store: opening takes an exclusive ``flock`` on the store folder.  The worker
@@ -349,6 +346,8 @@ class ZarrTileStore(TileStore):
     holds the lock and has recovered the store; the workers decide every write in SQLite, where
     they all see it.
     """
+
+    PARAM = "?"  # sqlite3's qmark paramstyle
 
     def __init__(
         self,
@@ -605,14 +604,6 @@ class ZarrTileStore(TileStore):
                 config = self._configs[map_id]
         return config
 
-    def get_map(self, map_id: str) -> MapInfo | None:
-        config = self.map_config(map_id)
-        if config is None:
-            return None
-        ((tiles, nbytes),) = self._read("SELECT count(*), total(nbytes) FROM heads WHERE map_id = ?", (map_id,))
-        ((commits,),) = self._read("SELECT count(*) FROM commits WHERE map_id = ?", (map_id,))
-        return MapInfo(map_id=map_id, config=config, tiles=tiles, bytes=int(nbytes), commits=commits)
-
     def map_ids(self) -> list[str]:
         if self._worker:
             for (map_id,) in self._read("SELECT map_id FROM maps"):
@@ -703,34 +694,6 @@ class ZarrTileStore(TileStore):
         self.require_config(map_id)
         head = self._head_now(map_id, key)
         return None if head is None else head.etag
-
-    def version(self, map_id: str, key: TileKey, etag: str) -> TileVersion | None:
-        self.require_config(map_id)
-        rows = self._read(
-            "SELECT payload, sha256 FROM versions WHERE map_id = ? AND tx = ? AND ty = ? AND etag = ?",
-            (map_id, key.tx, key.ty, etag),
-        )
-        if rows:
-            return TileVersion(bytes(rows[0][0]), etag, rows[0][1])
-        return super().version(map_id, key, etag)  # the current version of a store written before history
-
-    def list_tiles(self, map_id: str, bbox: TileRange | None = None) -> list[TileHead]:
-        self.require_config(map_id)
-        return metadata.tile_heads(self._read(*metadata.tiles_query(map_id, bbox, "?")))
-
-    def commits(
-        self,
-        map_id: str,
-        *,
-        tile: TileKey | None = None,
-        writer: str | None = None,
-        run: str | None = None,
-        after: int = 0,
-        limit: int = 100,
-    ) -> list[Commit]:
-        self.require_config(map_id)
-        query = metadata.commits_query(map_id, tile=tile, writer=writer, run=run, after=after, limit=limit, p="?")
-        return [metadata.commit_from_row(r) for r in self._read(*query)]
 
     # -- tiles: the write protocol ------------------------------------------------------------
 
@@ -826,7 +789,7 @@ class ZarrTileStore(TileStore):
         done = None
         if request.idempotency_key is not None:
             rows = self._read(
-                metadata.commit_by_key_sql("?"),
+                metadata.commit_by_key_sql(self.PARAM),
                 (request.map_id, request.key.tx, request.key.ty, request.idempotency_key),
             )
             done = metadata.commit_from_row(rows[0]) if rows else None
@@ -895,7 +858,7 @@ class ZarrTileStore(TileStore):
         done = None
         if r.idempotency_key is not None:
             row = db.execute(
-                metadata.commit_by_key_sql("?"),
+                metadata.commit_by_key_sql(self.PARAM),
                 (r.map_id, r.key.tx, r.key.ty, r.idempotency_key),
             ).fetchone()
             done = None if row is None else metadata.commit_from_row(row)
@@ -936,7 +899,7 @@ class ZarrTileStore(TileStore):
     def _commit_by_idempotency_key(self, map_id: str, key: TileKey, idempotency_key: str) -> Commit | None:
         self._settle(map_id, key, idempotency_key=idempotency_key)
         rows = self._query(
-            metadata.commit_by_key_sql("?"),
+            metadata.commit_by_key_sql(self.PARAM),
             (map_id, key.tx, key.ty, idempotency_key),
         )
         return metadata.commit_from_row(rows[0]) if rows else None
