@@ -112,6 +112,11 @@ class SqlTileStore(TileStore):
         # Not kept (history_versions = 0, or written before the store kept history): only the current one.
         return super().version(map_id, key, etag)
 
+    def _commit_with_key(self, map_id: str, key: TileKey, idempotency_key: str) -> Commit | None:
+        """The tile's commit that carried ``idempotency_key``, as a read (no lock, nothing settled first)."""
+        rows = self._read(commit_by_key_sql(self.PARAM), (map_id, key.tx, key.ty, idempotency_key))
+        return commit_from_row(rows[0]) if rows else None
+
     def list_tiles(self, map_id: str, bbox: TileRange | None = None) -> list[TileHead]:
         self.require_config(map_id)
         return tile_heads(self._read(*tiles_query(map_id, bbox, self.PARAM)))

@@ -541,11 +541,7 @@ class S3PostgresTileStore(metadata.SqlTileStore):
         return None if head is None else head.record
 
     def _commit_by_idempotency_key(self, map_id: str, key: TileKey, idempotency_key: str) -> Commit | None:
-        rows = self._query(
-            metadata.commit_by_key_sql(self.PARAM),
-            (map_id, key.tx, key.ty, idempotency_key),
-        )
-        return metadata.commit_from_row(rows[0]) if rows else None
+        return self._commit_with_key(map_id, key, idempotency_key)
 
     def _apply(self, write: PendingWrite) -> None:
         """Not on this backend's path: :meth:`_write` decides and commits inside one PostgreSQL

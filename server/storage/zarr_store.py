@@ -788,11 +788,7 @@ class ZarrTileStore(metadata.SqlTileStore):
         # Refuse a stale write before staging a megabyte (decided again, for real, in the group commit).
         done = None
         if request.idempotency_key is not None:
-            rows = self._read(
-                metadata.commit_by_key_sql(self.PARAM),
-                (request.map_id, request.key.tx, request.key.ty, request.idempotency_key),
-            )
-            done = metadata.commit_from_row(rows[0]) if rows else None
+            done = self._commit_with_key(request.map_id, request.key, request.idempotency_key)
         head = self._head_now(*tile)
         early = decide_write(request, done, None if head is None else head.record)
         if not isinstance(early, PendingWrite):
