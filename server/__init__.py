@@ -1,4 +1,4 @@
-"""The NMP tile server: versioned tiles of the global neural map prior over HTTP (DESIGN §3, §4).
+"""The NMP tile server: versioned tiles of the global neural map prior over HTTP (docs/api.md).
 
 ``create_app`` builds the FastAPI app; ``nmp-server`` / ``python -m nmp.server`` runs it under uvicorn.
 """

@@ -1,4 +1,4 @@
-"""Who may read and write (issue 9, defect 9): tokens, scopes, revocation, browser writes, quarantine.
+"""Who may read and write: tokens, scopes, revocation, browser writes, quarantine.
 
 In-process through httpx's ASGI transport; a few tests run a real server and the ``nmp-server``
 commands (``test_cli_*``).

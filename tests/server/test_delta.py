@@ -1,4 +1,4 @@
-"""Tile deltas (issue 11): conditional writes of only the changed cells, committed as full versions.
+"""Tile deltas: conditional writes of only the changed cells, committed as full versions.
 
 Through the ASGI app over a real Zarr store (fixtures of ``test_hostile``): batch-write items with
 ``"payload": "delta"``.  Semantics are the single-tile PUT's: 412 on a stale base, 428 without a

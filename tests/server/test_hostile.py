@@ -1,4 +1,4 @@
-"""Hostile input, one regression test per attack of issue 9: never a 5xx, the store unchanged.
+"""Hostile input, one regression test per attack: never a 5xx, the store unchanged.
 
 Most tests go through the ASGI app (no sockets) over a real Zarr store, so "unchanged" can be
 checked on disk and in SQLite.  Attacks on the connection itself (slowloris, a body shorter than
@@ -146,7 +146,7 @@ async def test_a_map_id_cannot_name_a_store_file(
 
 
 def test_the_store_reopens_after_every_reserved_id(tmp_path: Path) -> None:
-    """The attack of issue 9 bricked the store at the next start: it must open, with only real maps."""
+    """A map named like one of the store's own files once bricked it at the next start: now it opens, real maps only."""
     root = tmp_path / "store"
     with ZarrTileStore(root) as store:
         store.create_map(MAP, CONFIG)
@@ -210,7 +210,7 @@ async def test_tile_coordinates_past_int64_are_refused(client: httpx.AsyncClient
     "header",
     [
         b'{"tiles": [{"tx": 0, "ty": 0, "if_none_match": "*", "length": 1e400}]}',
-        b"[" * 50_000,  # a RecursionError in json.loads (issue 9 sent 100 000; this fits the body limit)
+        b"[" * 50_000,  # a RecursionError in json.loads (the attack sent 100 000; this fits the body limit)
         b'{"tiles": [{"tx": 0, "ty": 0, "if_none_match": "*", "length": 2048.0}]}',
         b'{"tiles": [{"tx": 0, "ty": 0, "if_none_match": "*", "length": "2048"}]}',
         b'{"tiles": [{"tx": 0, "ty": 0, "if_none_match": "*", "length": true}]}',
@@ -389,7 +389,7 @@ def app(zarr_store: ZarrTileStore) -> Any:
     ],
 )
 async def test_a_declared_oversize_body_is_refused_unread(app: Any, method: str, path: str, limit: int) -> None:
-    """The 100 MB tiles:read of issue 9 took 12.9 s and 1.6 GB: now it is refused on its Content-Length.
+    """A 100 MB tiles:read once took 12.9 s and 1.6 GB: now it is refused on its Content-Length.
 
     The body is never buffered: what arrives within the drain time is dropped (so that the client,
     which sends before it reads, sees the 413); one that keeps coming gets ``Connection: close``.

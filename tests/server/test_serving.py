@@ -1,4 +1,4 @@
-"""Serving from stored bytes, 304s from metadata, group commit, and writers in two store instances (issue 10)."""
+"""Serving from stored bytes, 304s from metadata, group commit, and writers in two store instances."""
 
 from __future__ import annotations
 
