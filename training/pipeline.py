@@ -2,24 +2,12 @@
 
 ::
 
-    data ─► stage 1 per base (shared) ─► stage 2 runs ─► evaluations (cached) ─► tables ─► shipped checkpoints
+    data ─► stage 1 per base (shared) ─► stage 2 runs ─► evaluations (cached) ─► tables
 
-=========  ===============================================================================================
-``table1`` stage-1 base, matched baseline and +NMP (+NMP without a prior as its own row) per base model,
-           dataset and localisation error level; mean ± std over the stage-2 seeds (paper Table 1)
-``table2`` vector output: Chamfer-distance AP at 0.5 / 1.0 / 1.5 m per class, matched baseline and +NMP, the
-           first seed (the paper's Table 2 on our data; training/evaluate_vectors.py)
-``table3`` BEV range: the main range against its ``table3`` variants (their own data and runs), mIoU per
-           distance band ahead/behind, and with ≥ 5 earlier traversals in the prior (Table 3)
-``table4`` intra-trip (prior reset every traversal) vs inter-trip (accumulated), same runs (Table 4)
-``table6`` the fusion ablation on one base, seed 0, same budget each (Table 6)
-``table7`` prior resolution: mIoU, stored MB per km² of mapped road and uplink MB per km, the main
-           config against its ``[[paper.variants]]`` (its own runs each; training/evaluate_storage.py)
-``table8`` the split: the ablation base trained on the geography split (Table 1's runs) and on a naive one
-           whose train and test traversals share roads, scored on the same frames (Table 8)
-``change`` a world that changes: matched baseline, +NMP with the stale prior and with a fresh one, on the
-           changed cells by traversals since the change (beyond the paper; training/evaluate_change.py)
-=========  ===============================================================================================
+The tables are the registry's (:mod:`training.tables`, one module each: its steps, rows, page and plots); this
+module trains, evaluates and caches the steps they ask for, and writes each table under the config's
+``results_dir``.  Nothing here writes into the product: ``nmp-train release`` (:mod:`training.release`) copies the
+chosen checkpoints into ``model/checkpoints/`` and writes their model card.
 
 Every step skips finished work: a complete dataset rendered by the current renderer, a finished run
 trained by the current training code (``training.state.Run``, ``training/sources.py``), an
@@ -49,14 +37,12 @@ from typing import Any
 import torch
 
 from nmp.sim.localization import PoseError
+from nmp.training import tables
 from nmp.training.config import BaseModelSpec, DataSpec, ExperimentConfig
 from nmp.training.data import SimDataset
 from nmp.training.evaluate import ModelSet, evaluate_models
-from nmp.training.evaluate_change import evaluate_change
-from nmp.training.evaluate_storage import measure_storage
-from nmp.training.evaluate_vectors import evaluate_vectors
 from nmp.training.features import FeatureCache
-from nmp.training.report import paper_summary, write_model_card, write_table
+from nmp.training.report import paper_summary, write_table
 from nmp.training.sources import CODE, ROOT, code_digest, dataset_digest, recipe_digest, training_digest
 from nmp.training.stage1 import stage1_settings, train_stage1
 from nmp.training.stage2 import feature_folder, stage2_name, stage2_settings, train_stage2
@@ -74,9 +60,8 @@ __all__ = [
     "write_summary",
 ]
 
-# In the order `make paper` makes them: what the runs of Table 1 already give first, the variants' own training last
-# (Table 3's 162 × 102 m BEV the longest), so that an interrupted run has the cheap tables committed.
-TABLES = ("table1", "table4", "table6", "table2", "change", "table8", "table7", "table3")
+# Every registered table, in the order `make paper` makes them (training.tables.Table.order).
+TABLES = tables.names()
 
 # Stage-2 settings that a model reading no prior (a matched baseline) trains the same without: train_stage2 uses them
 # only to read and write the prior, and its random draws do not depend on them (blind_scenes draws once per traversal
@@ -84,8 +69,12 @@ TABLES = ("table1", "table4", "table6", "table2", "change", "table8", "table7", 
 PRIOR_ONLY = frozenset({"prior_dropout", "stale_prior", "pose_error"})
 
 
+# Where `nmp-train release` copies the checkpoints to: no number depends on it.
+_RELEASE_FIELDS = {"ship_dir": True, "bases": {"__all__": {"ship_base_as", "ship_baseline_as", "ship_nmp_as"}}}
+
+
 def config_digest(config: ExperimentConfig) -> str:
-    return hashlib.sha256(config.model_dump_json().encode()).hexdigest()[:16]
+    return hashlib.sha256(config.model_dump_json(exclude=_RELEASE_FIELDS).encode()).hexdigest()[:16]
 
 
 def table_digest(config: ExperimentConfig, table: str) -> str:
@@ -255,6 +244,8 @@ class Pipeline:
         self.log = run_logger(f"{config.name}-pipeline", config.out_dir / "pipeline.log")
         self.timings: dict[str, float] = {}
         self.code = code_digest()
+        if main is None:
+            tables.check_variants(config)  # a variant of a table that takes none fails now, not after training
 
     def timed(self, step: str, fn: Callable, *args, **kwargs):
         t0 = time.perf_counter()
@@ -380,7 +371,7 @@ class Pipeline:
     def evaluate_more(self, table: str, base: BaseModelSpec, preset: str, seed: int, data: DataSpec) -> Any:
         """A table's own evaluation of :meth:`evaluate`'s runs, ``steps/<table>-<base>-<preset>-s<seed>-<data>.json``.
 
-        ``table2``: vector AP (training/evaluate_vectors.py); ``change``: the changing world (evaluate_change.py).
+        The table's :meth:`training.tables.Table.evaluate` scores them (vector AP, storage, the changing world).
         Cached like :meth:`evaluate`, by what the numbers depend on.
         """
         key = {**self._step_key(base, preset, seed, data), "table": table}
@@ -389,15 +380,18 @@ class Pipeline:
         if found is not None or not self._runs(base):
             return found
         models, dataset, refs, cache, scored = self._load_for_eval(base, preset, seed, data)
-        common = {"threshold": self.config.eval.threshold, "progress": self.progress}
-        desc = f"{base.name} {preset} s{seed} {table} {data.name}"
-        step = f"{table} {base.name} {data.name}"
-        if table == "table2":
-            result = self.timed(step, evaluate_vectors, models, dataset, cache, refs, scored, **common, desc=desc)
-        elif table == "table7":
-            result = self.timed(step, measure_storage, models, dataset, cache, refs, progress=self.progress, desc=desc)
-        else:
-            result = self.timed(step, evaluate_change, models, dataset, cache, refs, **common, desc=desc)
+        result = self.timed(
+            f"{table} {base.name} {data.name}",
+            tables.get(table).evaluate,
+            models,
+            dataset,
+            cache,
+            refs,
+            scored,
+            threshold=self.config.eval.threshold,
+            progress=self.progress,
+            desc=f"{base.name} {preset} s{seed} {table} {data.name}",
+        )
         self._store(cached, key, result)
         self.log.info("%s: evaluated %s %s s%d on %s", table, base.name, preset, seed, data.name)
         return result
@@ -480,107 +474,16 @@ class Pipeline:
         cfg = self.config
         return cfg.eval.controlled_traversals and data is cfg.data and seed == cfg.paper.seeds[0]
 
-    def table1(self) -> dict[str, Any]:
-        """``{dataset: {base: {level: {seed: results}}}}`` for the config's NMP preset."""
-        cfg = self.config
-        out: dict[str, Any] = {}
-        for seed in cfg.paper.seeds:
-            for base in cfg.bases:
-                for data in self.datasets:
-                    res = self.evaluate(
-                        base, cfg.model.nmp_preset, seed, data, self.levels, self.controlled(data, seed)
-                    )
-                    for label, r in (res or {}).items():
-                        out.setdefault(data.name, {}).setdefault(base.name, {}).setdefault(label, {})[str(seed)] = r
-        return out
-
-    def table4(self) -> dict[str, Any]:
-        return self.table1()  # the same evaluations: intra-trip is scored at exact poses beside inter-trip
-
-    def table6(self) -> dict[str, Any]:
-        cfg = self.config
-        base = cfg.base(cfg.paper.ablation_base)
-        seed = cfg.paper.seeds[0]
-        out: dict[str, Any] = {}
-        for preset in cfg.paper.ablation_presets:
-            for data in self.datasets:
-                if preset == cfg.model.nmp_preset:  # Table 1's own step (one file per base, preset, seed, data)
-                    res = self.evaluate(base, preset, seed, data, self.levels, self.controlled(data, seed))
-                else:
-                    res = self.evaluate(base, preset, seed, data, [PoseError()], False)
-                if res is not None:
-                    out.setdefault(data.name, {})[preset] = res["exact"]
-        return out
-
-    def table2(self) -> dict[str, Any]:
-        """``{dataset: {base: results}}``: Chamfer-distance AP of the matched baseline and +NMP, first seed."""
-        cfg = self.config
-        seed = cfg.paper.seeds[0]
-        out: dict[str, Any] = {}
-        for data in self.datasets:
-            for base in cfg.bases:
-                res = self.evaluate_more("table2", base, cfg.model.nmp_preset, seed, data)
-                if res is not None:
-                    out.setdefault(data.name, {})[base.name] = res
-        return out
-
-    def table3(self) -> dict[str, Any]:
-        """``{configuration: {"range_m", "exact"}}``: the main BEV range and its ``table3`` variants, ablation base.
-
-        Each variant renders its own data with the GT at its range and trains its own stage 1 and stage 2.
-        """
-        out: dict[str, Any] = {}
-        for name, pipe, base, res in self._configurations("table3"):
-            if res is not None:
-                m = pipe.config.model
-                x, y = m.bev_x_range, m.bev_y_range
-                network = {
-                    "cell_m": m.resolution_m,
-                    "lift_scale": base.encoder_kwargs.get("lift_scale", 1),
-                    "decoder_channels": m.decoder_channels,
-                }
-                out[name] = {"range_m": [x[1] - x[0], y[1] - y[0]], "network": network, "exact": res["exact"]}
-        return out
-
-    def table7(self) -> dict[str, Any]:
-        """``{configuration: {"resolution_m", "exact", "by_seed", "storage"}}``: the main resolution and its variants.
-
-        ``exact`` and ``storage`` are the first seed's; ``by_seed`` is the mIoU of every seed (matched baseline,
-        +NMP, +NMP without a prior), because the rows can differ by less than one seed's spread and the default
-        is chosen on those differences.
-        """
-        out: dict[str, Any] = {}
-        seeds = self.config.paper.seeds
-        for name, pipe, base, res in self._configurations("table7"):
-            vc = pipe.config
-            storage = pipe.evaluate_more("table7", base, vc.model.nmp_preset, seeds[0], vc.data)
-            if res is None or storage is None:
-                continue
-            by_seed = {str(seeds[0]): res}
-            for seed in seeds[1:]:
-                if (more := self._configuration_step(pipe, base, seed)) is not None:
-                    by_seed[str(seed)] = more
-            out[name] = {
-                "resolution_m": vc.model.resolution_m,
-                "exact": res["exact"],
-                "by_seed": {
-                    s: {m: r["exact"]["methods"][m]["miou"] for m in ("baseline", "nmp", "nmp_no_prior")}
-                    for s, r in by_seed.items()
-                },
-                "storage": storage,
-            }
-        return out
-
-    def _configurations(self, table: str) -> Iterator[tuple[str, Pipeline, BaseModelSpec, dict[str, Any] | None]]:
+    def configurations(self, table: str) -> Iterator[tuple[str, Pipeline, BaseModelSpec, dict[str, Any] | None]]:
         """The main config, then each variant of ``table``: ``(name, pipeline, base, results or None)``, first seed."""
         cfg = self.config
-        for name, pipe in [("main", self), *((p.config.name, p) for p in self._variants(table))]:
+        for name, pipe in [("main", self), *((p.config.name, p) for p in self.variant_pipelines(table))]:
             base = pipe.config.base(cfg.paper.ablation_base)
-            yield name, pipe, base, self._configuration_step(pipe, base, cfg.paper.seeds[0])
+            yield name, pipe, base, self.configuration_step(pipe, base, cfg.paper.seeds[0])
             if pipe is not self:
-                self._absorb(pipe)
+                self.absorb(pipe)
 
-    def _configuration_step(self, pipe: Pipeline, base: BaseModelSpec, seed: int) -> dict[str, Any] | None:
+    def configuration_step(self, pipe: Pipeline, base: BaseModelSpec, seed: int) -> dict[str, Any] | None:
         """A configuration's evaluation at ``seed``: the main row is Table 1's own step; a variant's is scored at exact
         poses on its own data."""
         vc = pipe.config
@@ -588,26 +491,8 @@ class Pipeline:
             return self.evaluate(base, vc.model.nmp_preset, seed, vc.data, self.levels, self.controlled(vc.data, seed))
         return pipe.evaluate(base, vc.model.nmp_preset, seed, vc.data, [PoseError()], False)
 
-    def table8(self) -> dict[str, Any]:
-        """``{data: {"geography"|"naive": exact-pose results}}``: models trained on each split, on the same frames.
-
-        The frames are the naive split's test scenes (the test areas' even traversals), which both can score:
-        the geography-trained runs are Table 1's; the naive-trained ones the ``table8`` variant's own.
-        """
-        cfg = self.config
-        seed = cfg.paper.seeds[0]
-        out: dict[str, Any] = {}
-        for pipe in self._variants("table8"):
-            vc = pipe.config
-            base = vc.base(cfg.paper.ablation_base)
-            geo = self.evaluate(base, cfg.model.nmp_preset, seed, vc.data, [PoseError()], False)
-            naive = pipe.evaluate(base, vc.model.nmp_preset, seed, vc.data, [PoseError()], False)
-            self._absorb(pipe)
-            if geo is not None and naive is not None:
-                out[vc.data.name] = {"geography": geo["exact"], "naive": naive["exact"]}
-        return out
-
-    def _variants(self, table: str) -> list[Pipeline]:
+    def variant_pipelines(self, table: str) -> list[Pipeline]:
+        """A pipeline for each ``[[paper.variants]]`` of ``table``, sharing this one's stage 1 where it is the same."""
         cfg = self.config
         return [
             Pipeline(
@@ -621,75 +506,10 @@ class Pipeline:
             if v.table == table
         ]
 
-    def _absorb(self, pipe: Pipeline) -> None:
+    def absorb(self, pipe: Pipeline) -> None:
         """A variant's missing steps and timings are the table's."""
         self.missing += [f"{pipe.config.name}: {m}" for m in pipe.missing]
         self.timings.update({f"{pipe.config.name}: {k}": v for k, v in pipe.timings.items()})
-
-    def change(self) -> dict[str, Any]:
-        """``{dataset: {configuration: results}}``: each base's +NMP and matched baseline of the first seed.
-
-        The ablation base comes first, then its ``change`` variants (``"<base> (<variant>)"``: the same
-        changing data, other training), then the other bases. Each also has ``static``: its exact-pose mIoU
-        on the main test areas, where no road changed (what teaching a model to doubt its map costs there).
-        """
-        cfg = self.config
-        seed = cfg.paper.seeds[0]
-        out: dict[str, Any] = {}
-        bases = sorted(cfg.bases, key=lambda b: b.name != cfg.paper.ablation_base)
-        for data in cfg.eval.changing:
-            for base in bases:
-                runs = [(base.name, self)]
-                if base.name == cfg.paper.ablation_base:
-                    runs += [
-                        (f"{base.name} ({p.config.name.removeprefix(cfg.name + '-')})", p)
-                        for p in self._variants("change")
-                    ]
-                for label, pipe in runs:
-                    vc = pipe.config
-                    res = pipe.evaluate_more("change", vc.base(base.name), vc.model.nmp_preset, seed, data)
-                    # the price on roads that did not change: the main test areas (Table 1's step for the main runs)
-                    main = pipe is self
-                    static = pipe.evaluate(
-                        vc.base(base.name),
-                        vc.model.nmp_preset,
-                        seed,
-                        cfg.data,  # the main data, for a variant trained on other data too
-                        self.levels if main else [PoseError()],
-                        self.controlled(cfg.data, seed) if main else False,
-                    )
-                    if not main:
-                        self._absorb(pipe)
-                    if res is not None and static is not None:
-                        out.setdefault(data.name, {})[label] = {**res, "static": _static(static["exact"], cfg.data)}
-        return out
-
-    def ship(self) -> dict[str, str]:
-        """Copy the seed-0 models named in the config into ``ship_dir``; returns ``{file: what}``."""
-        cfg = self.config
-        if cfg.ship_dir is None:
-            return {}
-        cfg.ship_dir.mkdir(parents=True, exist_ok=True)
-        seed = cfg.paper.seeds[0]
-        shipped: dict[str, str] = {}
-        for base in cfg.bases:
-            for stage, name, what in (
-                ("stage1", base.ship_base_as, f"{base.name} base model (stage 1), no prior"),
-                (stage2_name(cfg, "baseline", seed), base.ship_baseline_as, f"{base.name} matched baseline"),
-                (stage2_name(cfg, cfg.model.nmp_preset, seed), base.ship_nmp_as, f"{base.name} + NMP"),
-            ):
-                if name:
-                    self.train_stage1(base)
-                    for preset in ("baseline", cfg.model.nmp_preset):
-                        self.stage2(base, preset, seed)  # present already unless the steps came from a commit
-                    shutil.copyfile(cfg.run_dir(base.name, stage) / "model.pt", cfg.ship_dir / name)
-                    shipped[name] = f"{what} (seed {seed})"
-        return shipped
-
-
-def _static(exact: dict[str, Any], data: DataSpec) -> dict[str, Any]:
-    """An exact-pose evaluation in brief: the data and each method's mIoU."""
-    return {"data": data.name, "areas": data.areas, **{m: r["miou"] for m, r in exact["methods"].items()}}
 
 
 def _table_done(path: Path, digest: str) -> bool:
@@ -700,23 +520,23 @@ def _table_done(path: Path, digest: str) -> bool:
         return False
 
 
-def table_status(config: ExperimentConfig, tables: list[str] | None = None) -> dict[str, dict[str, Any]]:
+def table_status(config: ExperimentConfig, names: list[str] | None = None) -> dict[str, dict[str, Any]]:
     """Per table: whether its ``results.json`` is current (``make paper`` skips it) and, if not, the evaluation
     steps the current code has not made yet (what it would train and evaluate).  Reads; trains and writes nothing."""
     pipe = Pipeline(config, progress=False, partial=True)
     status: dict[str, dict[str, Any]] = {}
-    for table in tables or TABLES:
+    for table in names or TABLES:
         pipe.missing = []
         current = _table_done(config.results_dir / table, table_digest(config, table))
         if not current:
-            getattr(pipe, table)()
+            tables.get(table).rows(pipe)
         status[table] = {"current": current, "missing_steps": list(dict.fromkeys(pipe.missing))}
     return status
 
 
 def run_tables(
     config: ExperimentConfig,
-    tables: list[str] | None = None,
+    names: list[str] | None = None,
     *,
     progress: bool = True,
     command: str = "",
@@ -726,15 +546,16 @@ def run_tables(
 ) -> dict[str, Any]:
     """Make each table (default: all) unless ``results_dir/<table>/results.json`` is current; returns them.
 
+    Writes under ``results_dir`` (and the runs, features and logs under ``out_dir``), nowhere else.
     ``partial``: write each table from the evaluation steps that exist (marked ``complete: false``, with
-    the missing steps named), training and evaluating nothing and shipping nothing; a partial table is
-    never taken as current. ``variants`` / ``bases``: train and evaluate only these ``[[paper.variants]]``
-    (the main config's rows still run) and base models; the rest is as with ``partial``.
+    the missing steps named), training and evaluating nothing; a partial table is never taken as current.
+    ``variants`` / ``bases``: train and evaluate only these ``[[paper.variants]]`` (the main config's rows
+    still run) and base models; the rest is as with ``partial``.
     """
     if config.threads:
         torch.set_num_threads(config.threads)
-    tables = list(TABLES) if tables is None else tables
-    unknown = sorted(set(tables) - set(TABLES))
+    names = list(TABLES) if names is None else names
+    unknown = sorted(set(names) - set(TABLES))
     if unknown:
         raise KeyError(f"unknown tables {unknown}; have {list(TABLES)}")
     _check_names("variants", variants, [v.name for v in config.paper.variants])
@@ -747,19 +568,19 @@ def run_tables(
         variants=None if variants is None else frozenset(variants),
         bases=None if bases is None else frozenset(bases),
     )
-    pipe.log.info("experiment %s: %s (tables %s)", config.name, command, tables)
+    pipe.log.info("experiment %s: %s (tables %s)", config.name, command, names)
     made: dict[str, Any] = {}
-    for table in tables:
+    for table in names:
         folder = config.results_dir / table
         digest = table_digest(config, table)
         if _table_done(folder, digest):
             pipe.log.info("%s is current (digest %s): skipped", table, digest)
             made[table] = json.loads((folder / "results.json").read_text())
-            write_table(table, made[table], folder, config)  # its numbers as they are, told by today's report
+            write_table(tables.get(table), made[table], folder)  # its numbers as they are, told by today's report
             continue
         t0 = time.perf_counter()
         pipe.timings, pipe.missing = {}, []
-        data = getattr(pipe, table)()
+        data = tables.get(table).rows(pipe)
         if not data and (partial or pipe.missing):  # nothing yet: partial, or only other variants or bases ran
             pipe.log.info("%s: no evaluation step yet; nothing written", table)
             continue
@@ -779,20 +600,15 @@ def run_tables(
             "missing_steps": pipe.missing,
             "results": data,
         }
-        write_table(table, record, folder, config)
+        write_table(tables.get(table), record, folder)
         made[table] = record
         pipe.log.info("%s written to %s in %.0f s", table, folder, record["seconds"])
-        if table == "table1" and record["complete"]:
-            shipped = pipe.ship()
-            if shipped:
-                write_model_card(config.ship_dir / "MODEL_CARD.md", config=config, table1=record, shipped=shipped)
-                pipe.log.info("shipped %s", sorted(shipped))
     write_summary(config.results_dir)
     return made
 
 
 def write_summary(results_dir: Path) -> Path | None:
-    """``results_dir/summary.md`` from the tables there (what the README carries); None before Table 1."""
+    """``results_dir/summary.md``, the headline tables, from the tables there; None before Table 1."""
     records = {}
     for table in TABLES:
         try:

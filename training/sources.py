@@ -9,6 +9,16 @@ Four digests, each over the Python files that can change what it stamps (paths a
 * :func:`dataset_digest` — a rendered dataset: what ``sim.dataset`` and the world loaders import.
 * :func:`recipe_digest` — with :func:`code_digest`, every table: the orchestration that names a table's steps
   (which seeds, variants, datasets), so a table that gains a step is made again; its finished steps are reused.
+
+A paper table is a module of the registry ``training/tables/`` and holds both its recipe and its report.  The
+split follows what each part can change.  No table module is in :func:`code_digest`: a step's numbers do not depend
+on which table asks for it, and the steps' keys name what they were made from.  The recipe is
+``training/pipeline.py`` (how steps are trained, evaluated and cached), the registry (``tables/__init__.py``) and
+each table's class less its reporting methods (``markdown``, ``plots``), read as its syntax tree so that a comment
+changes nothing.  The rest of a table's module — its page, targets and plots, and the helpers they call — is
+reporting, like ``training/report.py``: a current table is told again from its record on every run, so a wording
+change rewrites ``results.md`` without making the table again.  ``training/release.py`` copies checkpoints and
+writes their model card; it makes no number, so it is in neither digest.
 """
 
 from __future__ import annotations
@@ -32,8 +42,8 @@ __all__ = [
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("contract", "maps", "model", "sim", "evaluation", "training")
 
-# The sources a table's numbers depend on: these packages, less reporting, the CLIs and this orchestration (what
-# it passes to the steps — seeds, levels, settings — is in every step's key), plus the modules of the shared
+# The sources a table's numbers depend on: these packages, less reporting, the CLIs, the release and the orchestration
+# (what it passes to the steps — seeds, levels, settings — is in every step's key), plus the modules of the shared
 # contract that they import: geometry, the scene format, and the wire format (Table 7 measures the bytes of tiles and
 # deltas). The REST module is not imported, so service work does not invalidate the committed results.
 CODE = ("maps", "model", "sim", "evaluation", "training")
@@ -42,15 +52,18 @@ _NOT_CODE = {
     "training/cli.py",
     "training/eval_cli.py",
     "training/pipeline.py",
+    "training/release.py",
     "training/sources.py",
 }
+_TABLES = "training/tables"  # the paper tables: recipe and report, none of it in the numbers' digest
 
 # What a run is trained by.  The config module's values are in each run's settings themselves, so a new field with a
 # default does not retrain anything.
 _TRAINING = ("training/stage1.py", "training/stage2.py")
 _NOT_TRAINING = {"training/config.py", "training/sources.py"}  # this module names the sources; it trains nothing
 _DATASET = ("sim/dataset.py", "sim/cli.py")
-_RECIPE = ("training/pipeline.py",)
+_RECIPE = ("training/pipeline.py", f"{_TABLES}/__init__.py")
+_REPORTING = frozenset({"markdown", "plots"})  # a table's methods that tell its record, in no digest
 
 
 def _module(name: str, root: Path) -> Path | None:
@@ -100,7 +113,7 @@ def digested_sources(root: Path = ROOT) -> list[Path]:
         path
         for pkg in CODE
         for path in (root / pkg).rglob("*.py")
-        if path.relative_to(root).as_posix() not in _NOT_CODE
+        if path.relative_to(root).as_posix() not in _NOT_CODE and not path.is_relative_to(root / _TABLES)
     ]
     return sorted(imported_sources(paths, root, packages=("contract",)) | {root / "contract" / "__init__.py"})
 
@@ -129,7 +142,24 @@ def dataset_digest(root: Path = ROOT) -> str:
     return _digest(imported_sources(start, root), root)
 
 
+def _table_recipe(path: Path) -> str:
+    """A table module's classes less their reporting methods, as syntax (comments and layout do not count)."""
+    classes = []
+    for node in ast.parse(path.read_text()).body:
+        if isinstance(node, ast.ClassDef):
+            node.body = [n for n in node.body if not (isinstance(n, ast.FunctionDef) and n.name in _REPORTING)] or [
+                ast.Pass()
+            ]
+            classes.append(ast.unparse(node))
+    return "\n".join(classes)
+
+
 @lru_cache
 def recipe_digest(root: Path = ROOT) -> str:
-    """A digest of the orchestration that decides which evaluation steps make up each table."""
-    return _digest([root / p for p in _RECIPE], root)
+    """A digest of the orchestration that decides which evaluation steps make up each table: the pipeline, the
+    registry and each table's class less its reporting methods."""
+    h = hashlib.sha256(_digest([root / p for p in _RECIPE], root).encode())
+    for path in sorted((root / _TABLES).glob("*.py")):
+        if path.name != "__init__.py":
+            h.update(path.relative_to(root).as_posix().encode() + b"\0" + _table_recipe(path).encode() + b"\0")
+    return h.hexdigest()[:16]

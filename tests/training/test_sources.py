@@ -98,3 +98,34 @@ def test_a_dataset_is_rendered_again_when_its_spec_or_renderer_changes(
     (tmp_path / "given" / "manifest.json").write_text("{}")
     assert pl.ensure_data(DataSpec(path=tmp_path / "given")) == tmp_path / "given"  # not ours to render: kept
     assert len(renders) == 3 and dataset_digest() == dataset_digest()
+
+
+def test_a_table_is_made_again_when_its_steps_change_not_its_page(tree: Path) -> None:
+    """The recipe digest covers the pipeline, the registry and each table's class less its reporting methods; no
+    table module is in the numbers' digest."""
+    from nmp.training.sources import code_digest, digested_sources, recipe_digest
+
+    _write(tree, "training/pipeline.py", "STEPS = 1\n")
+    _write(tree, "training/tables/__init__.py", "class Table: ...\n")
+    table = (
+        "TARGET = 4.0\n\n\nclass T:\n    name = 't'\n\n"
+        "    def rows(self, pipeline):\n        return pipeline.evaluate(0)\n\n"
+        "    def markdown(self, record):\n        return f'{TARGET}', []\n"
+    )
+    _write(tree, "training/tables/t.py", table)
+    recipe, code = recipe_digest.__wrapped__(tree), code_digest(tree)
+    assert not any("tables" in p.as_posix() for p in digested_sources(tree))
+    _write(tree, "training/tables/t.py", table.replace("f'{TARGET}'", "f'target {TARGET}'").replace("4.0", "3.0"))
+    _write(tree, "training/tables/t.py", "# a comment\n" + (tree / "training/tables/t.py").read_text())
+    assert recipe_digest.__wrapped__(tree) == recipe and code_digest(tree) == code  # its page, targets, comments
+    _write(tree, "training/tables/t.py", table.replace("evaluate(0)", "evaluate(1)"))
+    assert recipe_digest.__wrapped__(tree) != recipe and code_digest(tree) == code  # a step it is made of
+    _write(tree, "training/tables/t.py", table)
+    _write(tree, "training/tables/__init__.py", "class Table:\n    order = 1\n")
+    assert recipe_digest.__wrapped__(tree) != recipe  # the registry
+
+
+def test_the_repository_recipe_covers_every_registered_table() -> None:
+    from nmp.training import tables
+
+    assert {p.stem for p in (REPO / "training" / "tables").glob("*.py")} - {"__init__"} == set(tables.names())

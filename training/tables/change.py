@@ -1,0 +1,200 @@
+"""Table C — a world that changes (beyond the paper): matched baseline, +NMP with the stale prior and with a
+fresh one, on the changed cells by traversals since the change (training/evaluate_change.py)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from nmp.sim.localization import PoseError
+from nmp.training.config import DataSpec
+from nmp.training.evaluate_change import evaluate_change
+from nmp.training.report import fmt, header, plt, save, timings
+from nmp.training.tables import Table, register_table
+
+if TYPE_CHECKING:
+    from nmp.training.pipeline import Pipeline
+
+
+# The stale-prior targets: +NMP on the changed cells never more than 2 mIoU below the matched baseline, and within
+# 1 mIoU of the fresh prior within 3 traversals.
+STALE_MARGIN = 2.0
+RECOVERY_MARGIN, RECOVERY_TRAVERSALS = 1.0, 3
+_CHANGE_LABEL = {"baseline": "matched baseline", "nmp": "+NMP, stale prior", "nmp_fresh": "+NMP, fresh prior"}
+
+
+@register_table
+class Change(Table):
+    name = "change"
+    order = 50
+    variants = "changing world"
+
+    def evaluate(self, models, dataset, cache, refs, scored, *, threshold: float, progress: bool, desc: str) -> Any:
+        return evaluate_change(models, dataset, cache, refs, threshold=threshold, progress=progress, desc=desc)
+
+    def rows(self, pipeline: Pipeline) -> dict[str, Any]:
+        """``{dataset: {configuration: results}}``: each base's +NMP and matched baseline of the first seed.
+
+        The ablation base comes first, then its ``change`` variants (``"<base> (<variant>)"``: the same
+        changing data, other training), then the other bases. Each also has ``static``: its exact-pose mIoU
+        on the main test areas, where no road changed (what teaching a model to doubt its map costs there).
+        """
+        cfg = pipeline.config
+        seed = cfg.paper.seeds[0]
+        out: dict[str, Any] = {}
+        bases = sorted(cfg.bases, key=lambda b: b.name != cfg.paper.ablation_base)
+        for data in cfg.eval.changing:
+            for base in bases:
+                runs = [(base.name, pipeline)]
+                if base.name == cfg.paper.ablation_base:
+                    runs += [
+                        (f"{base.name} ({p.config.name.removeprefix(cfg.name + '-')})", p)
+                        for p in pipeline.variant_pipelines(self.name)
+                    ]
+                for label, pipe in runs:
+                    vc = pipe.config
+                    res = pipe.evaluate_more(self.name, vc.base(base.name), vc.model.nmp_preset, seed, data)
+                    # the price on roads that did not change: the main test areas (Table 1's step for the main runs)
+                    main = pipe is pipeline
+                    static = pipe.evaluate(
+                        vc.base(base.name),
+                        vc.model.nmp_preset,
+                        seed,
+                        cfg.data,  # the main data, for a variant trained on other data too
+                        pipeline.levels if main else [PoseError()],
+                        pipeline.controlled(cfg.data, seed) if main else False,
+                    )
+                    if not main:
+                        pipeline.absorb(pipe)
+                    if res is not None and static is not None:
+                        out.setdefault(data.name, {})[label] = {
+                            **res,
+                            "static": self._static(static["exact"], cfg.data),
+                        }
+        return out
+
+    @staticmethod
+    def _static(exact: dict[str, Any], data: DataSpec) -> dict[str, Any]:
+        """An exact-pose evaluation in brief: the data and each method's mIoU."""
+        return {"data": data.name, "areas": data.areas, **{m: r["miou"] for m, r in exact["methods"].items()}}
+
+    def markdown(self, record: dict[str, Any]) -> tuple[str, list[str]]:
+        lines = header(record, "Table C — a world that changes (beyond the paper)")
+        lines += [
+            "Each area's road changes from one traversal on (a crossing painted or removed, lanes re-painted, road "
+            "works; `sim/changes.py`). Scored on the changed GT cells only, by traversals since the change "
+            "(0 = the first drive on the new road); seed "
+            f"{record['seeds'][0]}, exact poses. *Stale*: the prior kept every earlier drive; *fresh*: the drives "
+            "before the change never reached it. Agreement: % of changed cells predicted as the new road.",
+            "",
+        ]
+        targets: list[str] = []
+        for data, per_base in record["results"].items():
+            for base, res in per_base.items():
+                kinds = ", ".join(sorted({c["kind"] for c in res["changes"]}))
+                lines += [f"## {data}, {base} ({len(res['changes'])} changed areas: {kinds})", ""]
+                lines += [
+                    "| since change | " + " | ".join(f"{_CHANGE_LABEL[m]} mIoU / agreement" for m in _CHANGE_LABEL)
+                ]
+                lines[-1] += " |"
+                lines += ["|---" * (1 + len(_CHANGE_LABEL)) + "|"]
+                rows = res["by_kind"].get("all", {})
+                for j, row in rows.items():
+                    cells = [
+                        f"{fmt(row[m]['miou'])} / {row[m]['agreement']:.1f}" if m in row else "–" for m in _CHANGE_LABEL
+                    ]
+                    lines += [f"| {j} | " + " | ".join(cells) + " |"]
+                lines += [""]
+                targets += _change_targets(data, base, rows)
+        lines += _change_by_kind(record)
+        lines += _change_static(record)
+        lines += ["## Targets", "", *targets, "", timings(record)]
+        return "\n".join(lines), targets
+
+    def plots(self, record: dict[str, Any], folder: Path) -> list[Path]:
+        panels = [(d, b, r) for d, per_base in record["results"].items() for b, r in per_base.items()]
+        n = max(1, len(panels))
+        fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 3.8), squeeze=False, sharey=True)  # one scale to compare
+        for ax, (data, base, res) in zip(axes[0], panels):
+            rows = res["by_kind"].get("all", {})
+            js = [int(j) for j in rows]
+            for m, label in _CHANGE_LABEL.items():
+                ax.plot(js, [rows[str(j)][m]["miou"] for j in js], marker="o", label=label)
+            ax.set_xticks(js)
+            ax.set_xlabel("traversals since the change")
+            ax.set_ylabel("mIoU on the changed cells")
+            st = res.get("static")
+            static = f"\nunchanged roads: +NMP {st['nmp'] - st['baseline']:+.1f} over baseline" if st else ""
+            ax.set_title(f"{data}, {base}{static}", fontsize=9)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+        fig.suptitle("A world that changes", fontsize=10)
+        fig.tight_layout()
+        return [save(fig, folder / "change.png")]
+
+
+def _change_by_kind(record: dict[str, Any], since: str = "0") -> list[str]:
+    """The first drive on the changed road, per kind of change: where a stale prior shows the old road."""
+    lines = [
+        "## By kind, first drive after the change",
+        "",
+        "| data | configuration | kind | areas | "
+        + " | ".join(f"{_CHANGE_LABEL[m]} mIoU / agreement" for m in _CHANGE_LABEL)
+        + " |",
+        "|---" * (4 + len(_CHANGE_LABEL)) + "|",
+    ]
+    for data, per_base in record["results"].items():
+        for base, res in per_base.items():
+            for kind, rows in sorted(res["by_kind"].items()):
+                if kind == "all" or since not in rows:
+                    continue
+                row = rows[since]
+                areas = sum(c["kind"] == kind for c in res["changes"])
+                cells = [
+                    f"{fmt(row[m]['miou'])} / {row[m]['agreement']:.1f}" if m in row else "–" for m in _CHANGE_LABEL
+                ]
+                lines += [f"| {data} | {base} | {kind} | {areas} | " + " | ".join(cells) + " |"]
+    return [*lines, ""]
+
+
+def _change_static(record: dict[str, Any]) -> list[str]:
+    """Each configuration on roads that did not change (the main test areas, exact poses)."""
+    lines = [
+        "## On roads that did not change (main test areas, exact poses)",
+        "",
+        "| configuration | data | matched baseline | +NMP | gain | +NMP, no prior |",
+        "|---|---|---|---|---|---|",
+    ]
+    seen: set[str] = set()
+    for per_base in record["results"].values():
+        for base, res in per_base.items():
+            st = res.get("static")
+            if st is None or base in seen:
+                continue
+            seen.add(base)
+            gain = st["nmp"] - st["baseline"]
+            lines += [
+                f"| {base} | {st['data']} ({st['areas']}) | {fmt(st['baseline'])} | {fmt(st['nmp'])} | "
+                f"{gain:+.2f} | {fmt(st.get('nmp_no_prior'))} |"
+            ]
+    return [*lines, ""]
+
+
+def _change_targets(data: str, base: str, rows: dict[str, Any]) -> list[str]:
+    if not rows:
+        return [f"- {data}, {base}: no frame saw a changed cell: **not measured**."]
+    worst = min(rows[j]["nmp"]["miou"] - rows[j]["baseline"]["miou"] for j in rows)
+    met = "**met**" if worst >= -STALE_MARGIN else "**missed**"
+    out = [
+        f"- {data}, {base}: stale +NMP vs matched baseline, worst {worst:+.2f} mIoU "
+        f"(target ≥ −{STALE_MARGIN:g}): {met}."
+    ]
+    close = [int(j) for j in rows if rows[j]["nmp"]["miou"] >= rows[j]["nmp_fresh"]["miou"] - RECOVERY_MARGIN]
+    first = min(close) if close else None
+    met = "**met**" if first is not None and first <= RECOVERY_TRAVERSALS else "**missed**"
+    seen = f"at traversal {first} after the change" if first is not None else f"not within the {len(rows)} measured"
+    out.append(
+        f"- {data}, {base}: stale within {RECOVERY_MARGIN:g} mIoU of the fresh prior {seen} "
+        f"(target ≤ {RECOVERY_TRAVERSALS}): {met}."
+    )
+    return out
