@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed-stamp
 # The official nuScenes devkit in its own venv (it pins numpy<2): the round-trip tests load exports with it.
 NUSCENES_STAMP := .venv-nuscenes/.stamp
 
-.PHONY: demo demo-change test fleet lint clean paper paper-table1 paper-table2 paper-table3 paper-table4 paper-table6 paper-table7 paper-table8 paper-change reproduce reproduce-tiny test-packages
+.PHONY: demo demo-change test fleet lint clean paper paper-tables release reproduce reproduce-tiny test-packages
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -53,17 +53,23 @@ test: $(STAMP) $(NUSCENES_STAMP) test-packages lint
 fleet: $(STAMP)
 	$(BIN)/nmp-client fleet examples/straight-road/scene.json --vehicles 8 --out out/fleet
 
-# The paper's tables on our data (docs/training.md): results/paper/<table>/ and the shipped checkpoints.
-# Resumable: finished datasets, runs, evaluations and current tables are skipped (commit results/paper as
-# each table lands, and a fresh machine continues from there).
+# The paper's tables on our data (docs/training.md): results/paper/<table>/ and results/paper/summary.md, nothing
+# outside results/paper and out/paper. Resumable: finished datasets, runs, evaluations and current tables are skipped
+# (commit results/paper as each table lands, and a fresh machine continues from there).
 paper: $(STAMP)
-	$(BIN)/nmp-train paper --config configs/paper.toml --readme README.md
+	$(BIN)/nmp-train paper --config configs/paper.toml
 
-paper-table1 paper-table2 paper-table3 paper-table4 paper-table6 paper-table7 paper-table8: paper-table%: $(STAMP)
-	$(BIN)/nmp-train paper --config configs/paper.toml --table table$* --readme README.md
+# One table of the registry (training/tables/): make paper-table1, make paper-change, ...; make paper-tables lists them.
+paper-%: $(STAMP)
+	$(BIN)/nmp-train paper --config configs/paper.toml --table $*
 
-paper-change: $(STAMP)
-	$(BIN)/nmp-train paper --config configs/paper.toml --table change --readme README.md
+paper-tables: $(STAMP)
+	@$(BIN)/python -c "from nmp.training.tables import names; print(*names())"
+
+# The product's checkpoints: copy the chosen runs of a finished `make paper` into model/checkpoints/ and write
+# their MODEL_CARD.md (the only target of the lab that writes there).
+release: $(STAMP)
+	$(BIN)/nmp-train release --config configs/paper.toml
 
 reproduce: paper
 

@@ -7,13 +7,16 @@ Subcommands::
                      only the main rows and that variant of one base train; the rest from their steps (partial)
     nmp-train status --config configs/paper.toml [--table table3]       per table: current? the steps still to run
     nmp-train carry  --config configs/paper.toml [--variant NAME]       this machine's runs into results/ (to commit)
+    nmp-train release --config configs/paper.toml                      the chosen checkpoints into model/checkpoints/
     nmp-train all    --config configs/paper.toml                        every table (= make paper)
     nmp-train data   --config configs/paper.toml                        render the datasets the config names
     nmp-train stage1 --config configs/paper.toml [--base geometric]
     nmp-train stage2 --config configs/paper.toml [--base geometric] [--preset baseline] [--seed 1]
 
 Every step resumes: finished runs, evaluations and current tables are skipped, an interrupted run
-continues from its last epoch.  Parsing only: the work is in :mod:`training.pipeline`.
+continues from its last epoch.  ``paper`` and ``all`` write under the config's ``results_dir`` (and its ``out_dir``)
+only; ``release`` is the one command that writes into the product.  The table names are the registry's
+(:mod:`training.tables`).  Parsing only: the work is in :mod:`training.pipeline` and :mod:`training.release`.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from pathlib import Path
 import torch
 
 from nmp.training.config import ConfigError, ExperimentConfig, load_config
+from nmp.training.release import ReleaseError
 from nmp.training.state import StaleRunError
 
 __all__ = ["add_common_arguments", "config_from_args", "main"]
@@ -70,13 +74,16 @@ def _cmd_tables(args: argparse.Namespace) -> int:
     for table, record in made.items():
         print(f"{table}: {config.results_dir / table / 'results.md'}")
         print("\n".join(record.get("targets", [])))
-    readme = getattr(args, "readme", None)
-    summary = config.results_dir / "summary.md"
-    if readme is not None and summary.exists():
-        from nmp.training.report import splice_summary
+    return 0
 
-        readme.write_text(splice_summary(readme.read_text(), summary.read_text()))
-        print(f"{readme}: summary block rewritten from {summary}")
+
+def _cmd_release(args: argparse.Namespace) -> int:
+    from nmp.training.release import release
+
+    config = config_from_args(args)
+    for name, what in release(config).items():
+        print(f"{config.ship_dir / name}: {what}")
+    print(f"{config.ship_dir / 'MODEL_CARD.md'}: written from {config.results_dir / 'table1' / 'results.json'}")
     return 0
 
 
@@ -132,15 +139,15 @@ def _parser() -> argparse.ArgumentParser:
         description="Train NMP base models (stage 1) and their prior fusion (stage 2) from a TOML experiment file.",
     )
     sub = ap.add_subparsers(dest="command", required=True)
-    from nmp.training.pipeline import TABLES
+    from nmp.training.tables import names
 
-    p = sub.add_parser("paper", help="make the paper's tables (results/paper/<table>/), skipping current ones")
+    p = sub.add_parser("paper", help="the paper tables into results_dir (results/paper/<table>/), skips current ones")
     add_common_arguments(p)
-    p.add_argument("--table", action="append", choices=TABLES, help="only this table (repeatable; default: all)")
+    p.add_argument("--table", action="append", choices=names(), help="only this table (repeatable; default: all)")
     p.add_argument(
         "--partial",
         action="store_true",
-        help="write the tables from the evaluation steps already made (train and evaluate nothing; ship nothing)",
+        help="write the tables from the evaluation steps already made (train and evaluate nothing)",
     )
     p.add_argument(
         "--variant",
@@ -151,15 +158,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--base", action="append", help="train and evaluate only this base model (repeatable); the rest as --variant"
     )
-    p.add_argument(
-        "--readme",
-        type=Path,
-        help="rewrite the summary block of this file (README.md) from results_dir/summary.md afterwards",
-    )
     p.set_defaults(run=_cmd_tables)
     st = sub.add_parser("status", help="per table: current or not, and the steps still to run; trains nothing")
     add_common_arguments(st)
-    st.add_argument("--table", action="append", choices=TABLES, help="only this table (repeatable; default: all)")
+    st.add_argument("--table", action="append", choices=names(), help="only this table (repeatable; default: all)")
     st.set_defaults(run=_cmd_status)
     c = sub.add_parser(
         "carry", help="copy this machine's runs, finished or not, to results_dir/runs/ to commit before it goes away"
@@ -167,7 +169,12 @@ def _parser() -> argparse.ArgumentParser:
     add_common_arguments(c)
     c.add_argument("--variant", action="append", help="only the main config's runs and this variant's (repeatable)")
     c.set_defaults(run=_cmd_carry)
-    a = sub.add_parser("all", help="every table of the config: data, both stages, evaluations, checkpoints")
+    r = sub.add_parser(
+        "release", help="copy the chosen checkpoints into ship_dir (model/checkpoints/) and write their model card"
+    )
+    add_common_arguments(r)
+    r.set_defaults(run=_cmd_release)
+    a = sub.add_parser("all", help="every table of the config: data, both stages, evaluations (= paper)")
     add_common_arguments(a)
     a.set_defaults(run=_cmd_tables)
     d = sub.add_parser("data", help="render the datasets the config names, if missing")
@@ -193,7 +200,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args.argv = argv
     try:
         return args.run(args)
-    except (ConfigError, FileNotFoundError, KeyError, StaleRunError) as exc:
+    except (ConfigError, FileNotFoundError, KeyError, StaleRunError, ReleaseError) as exc:
         message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc  # str(KeyError) adds quotes
         print(f"nmp-train {args.command}: {message}", file=sys.stderr)
         return 2

@@ -224,8 +224,9 @@ class VariantSpec(_Strict):
     """
 
     name: str = Field(pattern=r"^[a-z0-9][a-z0-9._-]*$")
-    table: Literal["table3", "table7", "table8", "change"] = Field(
-        description="its table: table3 (BEV range), table7 (prior resolution), table8 (split), change (changing world)"
+    table: str = Field(
+        description="its table: one of the registry (training/tables/) that takes variants, e.g. table7 (prior "
+        "resolution); checked against the registry before anything trains"
     )
     model: dict[str, Any] = Field(default_factory=dict, description="ModelSpec fields to replace")
     data: dict[str, Any] = Field(default_factory=dict, description="fields of the main [data.generate] to replace")
@@ -238,7 +239,7 @@ class VariantSpec(_Strict):
 
 
 class PaperSpec(_Strict):
-    """What ``make paper`` runs beyond the main pipeline (training/paper.py): seeds, pose error, ablations."""
+    """What ``make paper`` runs beyond the main pipeline (training/pipeline.py): seeds, pose error, ablations."""
 
     seeds: list[int] = Field([0, 1, 2], min_length=1, description="stage-2 seeds (stage 1 is shared)")
     pose_errors: list[tuple[float, float]] = Field(
@@ -261,7 +262,9 @@ class ExperimentConfig(_Strict):
     threads: int | None = Field(None, ge=1, description="torch intra-op threads (None: torch's default)")
     out_dir: Path = Field(description="runs, logs and feature caches")
     results_dir: Path = Field(description="metrics, tables and plots (default <out_dir>/results)")
-    ship_dir: Path | None = Field(None, description="copy the trained checkpoints here (model/checkpoints for full)")
+    ship_dir: Path | None = Field(
+        None, description="where `nmp-train release` copies the chosen checkpoints (model/checkpoints for paper.toml)"
+    )
     data: DataSpec
     model: ModelSpec = Field(default_factory=ModelSpec)
     bases: list[BaseModelSpec] = Field(min_length=1)

@@ -1,5 +1,5 @@
-"""The tiny configuration end to end (= ``make paper`` at CI size): data, both stages for both encoders and
-every seed and preset, the evaluations, the three tables, shipping, and resuming.
+"""The tiny configuration end to end (= ``make paper`` and ``make release`` at CI size): data, both stages for both
+encoders and every seed and preset, the evaluations, the tables, the release, and resuming.
 
 Checks that the outputs exist and are well-formed, not what the metrics are (a CI-sized run
 learns little).
@@ -45,6 +45,7 @@ def tiny(tmp_path_factory) -> tuple[Path, Path]:
     config = out / "tiny.toml"
     config.write_text(text)
     assert nmp_train(["all", "--config", str(config), "--no-progress"]) == 0  # its wall time: results.json
+    assert nmp_train(["release", "--config", str(config)]) == 0
     return config, out
 
 
@@ -105,7 +106,7 @@ def test_stage2_runs_share_stage1_and_ship(tiny) -> None:
     assert load_checkpoint(ship / "nmp.pt").meta.trained
     card = (ship / "MODEL_CARD.md").read_text()
     assert "| straight | geometric | +NMP |" in card and "commit" in card
-    assert "On a road with no prior yet" in card  # issue 8's control, stated whichever way it came out
+    assert "On a road with no prior yet" in card  # the no-prior control, stated whichever way it came out
 
 
 def test_a_stage2_variant_shares_the_main_stage1_and_baseline(tiny) -> None:
@@ -381,7 +382,7 @@ def test_nmp_train_carry_commits_every_run_and_a_fresh_machine_trains_none_again
 
 def _clone_with_seed1_to_run(config: Path, machine: Path, out: Path, fresh: Path) -> Path:
     """A fresh clone of ``machine``'s committed results in ``fresh``, with the geometric seed-1 steps still to run
-    and no shipping (it would train seed 0 again); its config."""
+    and no ship_dir; its config."""
     shutil.copytree(machine / "results", fresh / "results")
     for step in (fresh / "results" / "steps").glob("geometric-nmp-s1-*.json"):
         step.unlink()
@@ -401,3 +402,51 @@ def _trained(monkeypatch) -> set[str]:
 
     monkeypatch.setattr(Run, "end_epoch", recorded)
     return trained
+
+
+def _files(*roots: Path) -> dict[Path, tuple[int, bytes]]:
+    """Every file under ``roots`` (or the file itself): its mtime and contents."""
+    paths = [p for root in roots for p in ([root] if root.is_file() else root.rglob("*")) if p.is_file()]
+    return {p: (p.stat().st_mtime_ns, p.read_bytes()) for p in paths}
+
+
+def test_make_paper_writes_under_its_results_dir_only(tiny, tmp_path) -> None:
+    """Table 1 made again (where checkpoints used to be shipped) changes nothing in the product: neither the
+    repository's README and checkpoints nor the config's ship_dir; only its results and the log beside its runs."""
+    config_path, out = tiny
+    fresh = tmp_path / "fresh"
+    for part in ("runs", "results"):
+        shutil.copytree(out / part, fresh / part, symlinks=True)
+    (fresh / "results" / "table1" / "results.json").unlink()
+    ship = tmp_path / "ship"
+    ship.mkdir()
+    (ship / "nmp.pt").write_bytes(b"released earlier")
+    text = config_path.read_text().replace(f'out_dir = "{out}"', f'out_dir = "{fresh}"')
+    config = tmp_path / "tiny.toml"
+    config.write_text(text.replace(f'ship_dir = "{out / "ship"}"', f'ship_dir = "{ship}"'))
+    product = (REPO / "README.md", REPO / "model" / "checkpoints")
+    before, product_before = _files(tmp_path), _files(*product)
+    assert nmp_train(["paper", "--config", str(config), "--table", "table1", "--no-progress"]) == 0
+    after = _files(tmp_path)
+    assert _files(*product) == product_before
+    changed = {p for p in after if before.get(p) != after[p]} | set(before) - set(after)
+    assert fresh / "results" / "table1" / "results.json" in changed  # the table was made again
+    assert {p for p in changed if not p.is_relative_to(fresh / "results")} == {fresh / "pipeline.log"}
+
+
+def test_release_writes_the_checkpoints_and_their_model_card(tiny, tmp_path) -> None:
+    config_path, out = tiny
+    ship = tmp_path / "ship"
+    config = tmp_path / "tiny.toml"
+    config.write_text(config_path.read_text().replace(f'ship_dir = "{out / "ship"}"', f'ship_dir = "{ship}"'))
+    assert nmp_train(["release", "--config", str(config)]) == 0
+    assert sorted(p.name for p in ship.iterdir()) == ["MODEL_CARD.md", "geo-base.pt", "geo-baseline.pt", "nmp.pt"]
+    assert (ship / "nmp.pt").read_bytes() == (out / "runs" / "geometric-stage2" / "model.pt").read_bytes()
+    assert (ship / "geo-base.pt").read_bytes() == (out / "runs" / "geometric-stage1" / "model.pt").read_bytes()
+    assert "| straight | geometric | +NMP |" in (ship / "MODEL_CARD.md").read_text()
+    # A config whose Table 1 is not made yet releases nothing
+    fresh = tmp_path / "fresh"
+    config.write_text(config.read_text().replace(f'out_dir = "{out}"', f'out_dir = "{fresh}"'))
+    shutil.rmtree(ship)
+    assert nmp_train(["release", "--config", str(config)]) == 2
+    assert not ship.exists()

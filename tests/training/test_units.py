@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from nmp.contract.geometry import BevSpec, GridSpec, Pose, read_prior
+from nmp.training import tables
 from nmp.training.config import ConfigError, load_config
 from nmp.training.data import FrameRef
 from nmp.training.prior import GlobalPrior
@@ -124,25 +125,27 @@ def test_the_repository_digest_covers_geometry_but_not_the_rest_contract() -> No
     assert not listed & {"contract/api.py", "training/pipeline.py"}
 
 
-def test_readme_carries_the_summary_of_the_committed_tables(tmp_path: Path) -> None:
-    """README's results block is results/paper/summary.md, which is regenerated from the tables' records."""
+def test_the_summary_is_regenerated_from_the_committed_tables(tmp_path: Path) -> None:
+    """results/paper/summary.md (which the README links to) is written from the tables' records: the same rows
+    as the committed one, and every target line of the records it summarises."""
     import shutil
 
     from nmp.training.pipeline import write_summary
-    from nmp.training.report import SUMMARY_BEGIN, SUMMARY_END, splice_summary
 
     results = REPO / "results" / "paper"
+    records = {}
     for table in ("table1", "table4", "table6"):
         if (results / table / "results.json").exists():
             (tmp_path / table).mkdir()
             shutil.copy(results / table / "results.json", tmp_path / table / "results.json")
+            records[table] = json.loads((results / table / "results.json").read_text())
     summary = write_summary(tmp_path).read_text()
-    assert summary == (results / "summary.md").read_text()
-    readme = (REPO / "README.md").read_text()
-    assert readme.count(SUMMARY_BEGIN) == 1 and splice_summary(readme, summary) == readme
-    with pytest.raises(ValueError):
-        splice_summary("no markers here", summary)
-    assert SUMMARY_END in readme
+
+    def rows(text: str) -> list[str]:
+        return [line for line in text.splitlines() if line.startswith("|")]
+
+    assert rows(summary) == rows((results / "summary.md").read_text()) and rows(summary)
+    assert all(t in summary.splitlines() for r in records.values() for t in r.get("targets", []))
 
 
 def test_the_model_section_sets_nmp_config_fields_directly(tmp_path: Path) -> None:
@@ -187,6 +190,21 @@ def test_a_variant_is_the_main_config_with_its_fields_replaced_in_its_own_folder
         config.variant(VariantSpec(name="bad", table="table7", model={"no_such_field": 1}))
     with pytest.raises(ConfigError, match="whole number"):
         config.variant(VariantSpec(name="bad", table="table3", model={"bev_x_range": (-50.0, 50.0)}))
+
+
+def test_a_variant_of_a_table_that_takes_none_fails_before_anything_trains(tmp_path: Path) -> None:
+    from nmp.training import pipeline as pl
+    from nmp.training.config import VariantSpec
+
+    config = load_config(REPO / "configs" / "tiny.toml", out_dir=str(tmp_path / "out"))
+    bad = config.model_copy(
+        update={"paper": config.paper.model_copy(update={"variants": [VariantSpec(name="x", table="table1")]})}
+    )
+    with pytest.raises(
+        ConfigError, match="table 'table1' takes no variants; those that do: .*table7 \\(prior resolution\\)"
+    ):
+        pl.Pipeline(bad, progress=False)
+    assert {v.table for v in config.paper.variants} <= {n for n in tables.names() if tables.get(n).variants}
 
 
 def test_distance_bands_take_columns_ahead_and_behind() -> None:
@@ -267,6 +285,7 @@ def test_a_variant_shares_the_main_baseline_when_only_prior_settings_differ(tmp_
 def test_only_the_variants_and_bases_asked_for_train_the_rest_is_missing(tmp_path, monkeypatch) -> None:
     from nmp.training import pipeline as pl
     from nmp.training.config import load_config
+    from nmp.training.tables import change as change_table
 
     out = tmp_path / "out"  # and no committed steps
     config = load_config(REPO / "configs" / "paper.toml", out_dir=str(out), results_dir=str(out / "results"))
@@ -278,10 +297,10 @@ def test_only_the_variants_and_bases_asked_for_train_the_rest_is_missing(tmp_pat
 
     exact = {"methods": {"baseline": {"miou": 1.0}, "nmp": {"miou": 2.0}}}
     monkeypatch.setattr(pl.Pipeline, "_load_for_eval", load)
-    monkeypatch.setattr(pl, "evaluate_change", lambda *a, **k: {"by_kind": {}})
+    monkeypatch.setattr(change_table, "evaluate_change", lambda *a, **k: {"by_kind": {}})
     monkeypatch.setattr(pl, "evaluate_models", lambda *a, **k: {"exact": exact})
     pipe = pl.Pipeline(config, progress=False, variants=frozenset({"stale-prior-gate"}), bases=frozenset({"geometric"}))
-    rows = pipe.change()
+    rows = tables.get("change").rows(pipe)
     changing, main = config.eval.changing[0].name, config.data.name
     assert loaded == [
         f"paper geometric {changing}",
@@ -315,7 +334,7 @@ def _table_record(results: dict, seeds: tuple[int, ...] = (0,)) -> dict:
 
 
 def test_table3_targets_compare_the_rows_of_one_network() -> None:
-    from nmp.training.report import _table3
+    _table3 = tables.get("table3").markdown
 
     def row(range_m, lift, decoder, gain, near=40.0, far_prior=None):
         reach = [b for b, start in (("0-30", 0), ("30-50", 30), ("50-80", 50)) if range_m[0] / 2 > start]
@@ -376,10 +395,10 @@ def test_every_configured_model_builds(name: str) -> None:
 
 
 def test_the_paper_config_uses_the_prior_resolution_its_table7_picks() -> None:
-    """The committed Table 7 justifies the default (issue 13): a rerun that picks another cell size fails here
+    """The committed Table 7 justifies the default prior resolution: a rerun that picks another cell size fails here
     until the config moves (which retrains every table)."""
     from nmp.training.config import load_config
-    from nmp.training.report import table7_choice
+    from nmp.training.tables.table7 import table7_choice
 
     config = load_config(REPO / "configs" / "paper.toml")
     record = json.loads((REPO / config.results_dir / "table7" / "results.json").read_text())
@@ -390,7 +409,8 @@ def test_the_paper_config_uses_the_prior_resolution_its_table7_picks() -> None:
 
 def test_table7_picks_the_best_resolution_within_the_uplink_budget() -> None:
     from nmp.contract.wire import UPLINK_BUDGET_MB_PER_KM
-    from nmp.training.report import _table7
+
+    _table7 = tables.get("table7").markdown
 
     def row(resolution_m, nmp, uplink, no_prior=(39.0, 39.8)):  # mIoU of each seed, the baseline 40 in all
         methods = {"baseline": {"miou": 40.0}, "nmp": {"miou": nmp[0]}, "nmp_no_prior": {"miou": no_prior[0]}}
@@ -417,12 +437,15 @@ def test_table7_picks_the_best_resolution_within_the_uplink_budget() -> None:
     assert targets[0].startswith("- res-0.3 (0.3 m) against the default (0.6 m): +NMP +4.00 mIoU (gain +4.00)")
     assert "4.00× the storage and 2.00× the uplink" in targets[0]
     assert targets[-2] == (
-        "- within the uplink budget (8 MB/km, issue 11): 0.6 m, 1.2 m (over it: 0.3 m); "
+        "- within the uplink budget (8 MB/km): 0.6 m, 1.2 m (over it: 0.3 m); "
         "of those the best +NMP is 0.6 m (67.00 ± 1.41, 2 seeds), the default."
     )
-    # Issue 8's control for the choice, stated beside it: missed by 0.1 here, met when the gap closes
+    # The no-prior control for the choice, stated beside it: missed by 0.1 here, met when the gap closes
     assert targets[-1].startswith("- where there is no prior yet, 0.6 m's +NMP is -0.60 mIoU against its own")
-    assert "(issue 8's target ≥ −0.5: **missed**)" in targets[-1] and "0.3 m 39.40, 1.2 m 39.40" in targets[-1]
+    assert (
+        "(the no-prior control's target ≥ −0.5: **missed**)" in targets[-1]
+        and "0.3 m 39.40, 1.2 m 39.40" in targets[-1]
+    )
     record["results"]["main"]["by_seed"]["1"]["nmp_no_prior"] = 40.0
     assert "-0.50 mIoU" in _table7(record)[1][-1] and ": met)" in _table7(record)[1][-1]
     record["results"]["res-1.2"]["by_seed"]["1"]["nmp"] = 67.0
