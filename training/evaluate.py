@@ -1,4 +1,4 @@
-"""Evaluation (DESIGN §8, paper Tables 1 and 4): the stage-1 base, the matched baseline and +NMP on the same frames.
+"""Evaluation (paper Tables 1 and 4): the stage-1 base, the matched baseline and +NMP on the same frames.
 
 Per dataset and base model the evaluation scenes are replayed in chronological order (refused if
 they are not) with the global prior starting empty.  Every frame is encoded once: all models of a

@@ -1,4 +1,4 @@
-"""A world that changes (issue 13): once the road has changed, does the prior make the car see the old one?
+"""A world that changes (the change table): once the road has changed, does the prior make the car see the old one?
 
 A changing-world dataset (``nmp-sim dataset --change``) changes one stretch of road per area from a
 chosen traversal on and marks, per frame, the GT cells the change altered.  Scored on those cells

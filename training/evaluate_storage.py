@@ -1,4 +1,4 @@
-"""What a prior resolution costs (issue 13, Table 7): stored MB per km² of mapped road, uplink MB per km driven.
+"""What a prior resolution costs (Table 7): stored MB per km² of mapped road, uplink MB per km driven.
 
 +NMP replays the evaluation frames in time order at exact poses, as in Table 1.  Measured on the tiles it
 builds, with the wire and storage codecs the service uses (``contract.wire``):

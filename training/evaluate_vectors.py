@@ -1,4 +1,4 @@
-"""Vector output (issue 13, paper Table 2 analogue): Chamfer-distance AP of the vectorised predictions.
+"""Vector output (paper Table 2 analogue): Chamfer-distance AP of the vectorised predictions.
 
 The raster methods of :mod:`training.evaluate`, scored as instances instead of cells: each scored
 frame's probabilities (sigmoid of the logits on the decoder's grid, ``config.gt_bev``) become

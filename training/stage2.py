@@ -42,7 +42,7 @@ __all__ = [
 ]
 
 TILE_CELLS = 128
-"""Tile side of the in-memory prior: the tile server's default (DESIGN §2)."""
+"""Tile side of the in-memory prior: the tile server's default tile size."""
 
 
 def lockstep(streams: Sequence[Sequence[FrameRef]], width: int) -> Iterator[list[FrameRef]]:
