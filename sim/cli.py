@@ -2,7 +2,9 @@
 
 Subcommands::
 
-    nmp-sim dataset --world procedural[:SEED] | sumo:NET.xml | berlin | WORLD.json --out DIR [--workers N] ...
+    nmp-sim dataset --world procedural[:SEED] | sumo:NET.xml | NAME | WORLD.json --out DIR [--workers N] ...
+
+(``NAME``: a real network of the SUMO wheel, ``sim.sumo.REAL_NETS``: berlin, braunschweig, a10-motorway.)
     nmp-sim example --out examples/straight-road
     nmp-sim draw-map WORLD.json out.png
     nmp-sim draw-frame SCENE.json out.png --frame K [--vectors FILE.geojson]   (the six cameras as one grid)
@@ -36,7 +38,11 @@ class CliError(Exception):
 
 
 def load_world(spec: str) -> World:
-    """``procedural[:SEED]``, ``procedural-irregular[:SEED]``, ``sumo:PATH``, ``berlin`` or a ``world.json`` path."""
+    """``procedural[:SEED]``, ``procedural-irregular[:SEED]``, ``sumo:PATH``, a real network's name or a ``world.json``.
+
+    The names are those of :data:`sim.sumo.REAL_NETS` (``berlin``, ``braunschweig``, ``a10-motorway``),
+    fetched from the eclipse-sumo wheel on first use.
+    """
     kind, _, arg = spec.partition(":")
     if kind in ("procedural", "procedural-irregular"):
         from nmp.sim.procedural import generate_city
@@ -50,13 +56,15 @@ def load_world(spec: str) -> World:
         from nmp.sim.sumo import load_sumo_net
 
         return load_sumo_net(arg)
-    if spec == "berlin":
-        from nmp.sim.sumo import load_berlin
+    from nmp.sim.sumo import REAL_NETS, load_real_net
 
-        return load_berlin()
+    if spec in REAL_NETS:
+        return load_real_net(spec)
     path = Path(spec)
     if not path.is_file():
-        raise CliError(f"--world {spec}: no such world file (or use procedural[:SEED], sumo:PATH, berlin)")
+        raise CliError(
+            f"--world {spec}: no such world file (or use procedural[:SEED], sumo:PATH, {', '.join(REAL_NETS)})"
+        )
     try:
         return World.load(path)
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
@@ -177,7 +185,8 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument(
         "--world",
         default="procedural",
-        help="procedural[:SEED], procedural-irregular[:SEED], sumo:NET.xml, berlin, or a world.json",
+        help="procedural[:SEED], procedural-irregular[:SEED], sumo:NET.xml, a real network "
+        "(berlin, braunschweig, a10-motorway: sim.sumo.REAL_NETS), or a world.json",
     )
     d.add_argument("--out", type=Path, required=True, help="dataset folder")
     for flag, name in (
@@ -253,7 +262,7 @@ def _parser() -> argparse.ArgumentParser:
     e.set_defaults(run=_cmd_example)
 
     m = sub.add_parser("draw-map", help="picture of a whole world")
-    m.add_argument("world", help="world.json (or procedural[:SEED], sumo:NET.xml, berlin)")
+    m.add_argument("world", help="world.json (or procedural[:SEED], sumo:NET.xml, a real network's name)")
     m.add_argument("out", type=Path)
     m.add_argument("--size", type=int, default=2000, help="longer side in pixels")
     m.set_defaults(run=_cmd_draw_map)

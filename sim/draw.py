@@ -163,15 +163,17 @@ def draw_world(
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``python -m nmp.sim.draw {berlin,procedural,sumo} OUT.png``: draw a world to a PNG."""
+    """``python -m nmp.sim.draw {procedural,sumo,berlin,braunschweig,...} OUT.png``: draw a world to a PNG."""
     import argparse
+
+    from nmp.sim.sumo import REAL_NETS
 
     parser = argparse.ArgumentParser(prog="python -m nmp.sim.draw", description=main.__doc__)
     parser.add_argument(
         "source",
-        choices=["berlin", "procedural", "sumo"],
-        help="berlin: the cached/fetched berlin-se network; procedural: generate_city; "
-        "sumo: any .net.xml given with --net",
+        choices=["procedural", "sumo", *REAL_NETS],
+        help="procedural: generate_city; sumo: any .net.xml given with --net; "
+        f"{', '.join(REAL_NETS)}: a real network of the SUMO wheel (sim.sumo.REAL_NETS), cached or fetched",
     )
     parser.add_argument("out", type=Path, help="PNG to write")
     parser.add_argument("--net", type=Path, help="the .net.xml for source=sumo")
@@ -180,10 +182,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--blocks", type=int, nargs=2, default=(4, 4), help="procedural: blocks in x and y")
     parser.add_argument("--size-px", type=int, default=2000, help="longer side of the image")
     args = parser.parse_args(argv)
-    if args.source == "berlin":
-        from nmp.sim.sumo import load_berlin
+    if args.source in REAL_NETS:
+        from nmp.sim.sumo import load_real_net
 
-        world = load_berlin()
+        world = load_real_net(args.source)
     elif args.source == "sumo":
         from nmp.sim.sumo import load_sumo_net
 

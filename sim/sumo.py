@@ -1,4 +1,4 @@
-"""Import a SUMO ``.net.xml`` road network as a :class:`~sim.world.World`, and fetch the Berlin one.
+"""Import a SUMO ``.net.xml`` road network as a :class:`~sim.world.World`, and fetch the real ones of the SUMO wheel.
 
 SUMO networks are lane-level: every directed ``<edge>`` holds ``<lane>`` children with a centreline
 ``shape`` ("x,y x,y ..."), a ``width`` (default 3.2 m) and permissions (``allow`` / ``disallow``
@@ -63,7 +63,9 @@ __all__ = [
     "BERLIN_MAP_ID",
     "SUMO_VERSION",
     "ImportStats",
+    "REAL_NETS",
     "NetLocation",
+    "RealNet",
     "SumoConnection",
     "SumoEdge",
     "SumoJunction",
@@ -71,11 +73,15 @@ __all__ = [
     "SumoNet",
     "default_cache_dir",
     "fetch_berlin_net",
+    "fetch_real_net",
+    "fetch_real_nets",
     "is_connector",
     "load_berlin",
+    "load_real_net",
     "load_sumo_net",
     "net_to_world",
     "parse_sumo_net",
+    "real_net",
     "street_length_m",
 ]
 
@@ -767,65 +773,180 @@ def default_cache_dir() -> Path:
     return Path(env) if env else Path.home() / ".cache" / "nmp"
 
 
-def fetch_berlin_net(cache_dir: str | os.PathLike[str] | None = None, *, timeout_s: float = 900.0) -> Path:
-    """Path of the south-east Berlin network (5.4 MB), downloading it from PyPI on first use.
+@dataclass(frozen=True)
+class RealNet:
+    """A real (OpenStreetMap-derived) road network shipped inside the pinned eclipse-sumo wheel.
 
-    Runs ``python -m pip download --no-deps --only-binary=:all: eclipse-sumo==SUMO_VERSION`` into a
-    temporary folder (pip's own index configuration applies; the wheel is ~150 MB), extracts
-    only ``sumo/tools/game/DRT/osm.net.xml``, checks its SHA-256, and deletes the wheel.
+    ``member`` is its path in the wheel (a ``.gz`` member is stored decompressed); ``sha256`` is that
+    of the network XML itself (after decompression), measured on eclipse-sumo :data:`SUMO_VERSION`.
     """
-    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    target = cache / f"eclipse-sumo-{SUMO_VERSION}" / "DRT" / "osm.net.xml"
+
+    name: str  # the world name: ``nmp-sim dataset --world NAME``, a training config's ``world = "NAME"``
+    member: str
+    sha256: str
+    map_id: str
+    attribution: str
+    trainable: bool  # False: a test set, never trained on (``berlin``)
+    about: str = ""
+
+    def cache_path(self, cache_dir: str | os.PathLike[str] | None = None) -> Path:
+        """``<cache>/eclipse-sumo-<version>/<member less sumo/tools/game/ and .gz>``."""
+        cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+        rel = self.member.removeprefix(_GAME_DIR).removesuffix(".gz")
+        return cache / f"eclipse-sumo-{SUMO_VERSION}" / rel
+
+
+_GAME_DIR = "sumo/tools/game/"
+
+
+def _credit(member: str, tool: str) -> str:
+    where = member.removeprefix("sumo/")
+    return f"{OSM_ATTRIBUTION}; converted by Eclipse SUMO {tool}, from eclipse-sumo {SUMO_VERSION} {where}"
+
+
+#: The real networks of the wheel, by world name.  One fetch extracts all of them (one ~150 MB download).
+REAL_NETS: dict[str, RealNet] = {
+    net.name: net
+    for net in (
+        RealNet(
+            "berlin",
+            BERLIN_MEMBER,
+            BERLIN_SHA256,
+            BERLIN_MAP_ID,
+            BERLIN_ATTRIBUTION,
+            trainable=False,
+            about="south-east Berlin (Adlershof), the real-road test set: never trained on",
+        ),
+        RealNet(
+            "braunschweig",
+            "sumo/tools/game/bs3d/bs.net.xml",
+            "5785a0d4851a7a664d1e9a600e96fff14962a8bc5d51597a405e84dddd968ed2",
+            "braunschweig-bs3d",
+            _credit("sumo/tools/game/bs3d/bs.net.xml", "netconvert"),
+            trainable=True,
+            about="Braunschweig city streets, about 1.6 km x 1.1 km of roads; no pedestrian crossings",
+        ),
+        RealNet(
+            "a10-motorway",
+            "sumo/tools/game/A10KW/osm.net.xml",
+            "754c47310df312754c8f00046779e2068dad57c018d731fd173e4b5b5884ea01",
+            "a10-kw",
+            _credit("sumo/tools/game/A10KW/osm.net.xml", "netconvert and netedit"),
+            trainable=True,
+            about="the A10 motorway junction near Koenigs Wusterhausen with its ramps and service roads; "
+            "no pedestrian crossings",
+        ),
+    )
+}
+
+
+def real_net(name: str) -> RealNet:
+    """The registered network called ``name``; :class:`~sim.errors.WorldNotFoundError` naming the others if none."""
+    try:
+        return REAL_NETS[name]
+    except KeyError:
+        raise WorldNotFoundError(f"no real network {name!r}; registered: {', '.join(REAL_NETS)}") from None
+
+
+def fetch_real_net(name: str, cache_dir: str | os.PathLike[str] | None = None, *, timeout_s: float = 900.0) -> Path:
+    """Path of the registered network ``name``, fetching the wheel on first use (:func:`fetch_real_nets`)."""
+    target = real_net(name).cache_path(cache_dir)
     if target.is_file():
         return target
-    target.parent.mkdir(parents=True, exist_ok=True)
+    return fetch_real_nets(cache_dir, timeout_s=timeout_s)[name]
+
+
+def fetch_real_nets(cache_dir: str | os.PathLike[str] | None = None, *, timeout_s: float = 900.0) -> dict[str, Path]:
+    """Paths of every registered network (:data:`REAL_NETS`), downloading the wheel once if any is missing.
+
+    Runs ``python -m pip download --no-deps --only-binary=:all: eclipse-sumo==SUMO_VERSION`` into a
+    temporary folder (pip's own index configuration applies; the wheel is ~150 MB), extracts every
+    registered network not yet cached, checks each one's SHA-256, and deletes the wheel.  Every member
+    that checks out is written (atomically) even when another fails; then any failure raises
+    :class:`~sim.errors.FetchError` naming the members at fault.
+    """
+    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    paths = {name: net.cache_path(cache) for name, net in REAL_NETS.items()}
+    missing = [name for name, path in paths.items() if not path.is_file()]
+    if not missing:
+        return paths
+    cache.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=cache, prefix="sumo-wheel-") as tmp:
-        cmd = [
-            sys.executable,
-            "-m",
-            "pip",
-            "download",
-            "--no-deps",
-            "--only-binary=:all:",
-            f"eclipse-sumo=={SUMO_VERSION}",
-            "-d",
-            tmp,
-        ]
-        log.info("downloading eclipse-sumo %s (~150 MB) to extract the Berlin network", SUMO_VERSION)
-        try:
-            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, check=False)
-        except (OSError, subprocess.TimeoutExpired) as err:
-            raise FetchError(f"pip download eclipse-sumo=={SUMO_VERSION} failed: {err}") from None
-        if proc.returncode != 0:
-            tail = (proc.stderr or proc.stdout).strip().splitlines()[-5:]
-            raise FetchError(f"pip download eclipse-sumo=={SUMO_VERSION} failed: " + " | ".join(tail))
-        wheels = sorted(Path(tmp).glob("eclipse_sumo-*.whl"))
-        if not wheels:
-            raise FetchError(f"pip download eclipse-sumo=={SUMO_VERSION} left no wheel in {tmp}")
-        _extract_member(wheels[0], target)
-    return target
+        wheel = _download_wheel(Path(tmp), timeout_s)
+        _extract_members(wheel, [REAL_NETS[name] for name in missing], cache)
+    return paths
 
 
-def _extract_member(wheel: Path, target: Path) -> None:
+def _download_wheel(dest: Path, timeout_s: float) -> Path:
+    cmd = [
+        sys.executable,
+        "-m",
+        "pip",
+        "download",
+        "--no-deps",
+        "--only-binary=:all:",
+        f"eclipse-sumo=={SUMO_VERSION}",
+        "-d",
+        str(dest),
+    ]
+    log.info("downloading eclipse-sumo %s (~150 MB) to extract its real road networks", SUMO_VERSION)
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, check=False)
+    except (OSError, subprocess.TimeoutExpired) as err:
+        raise FetchError(f"pip download eclipse-sumo=={SUMO_VERSION} failed: {err}") from None
+    if proc.returncode != 0:
+        tail = (proc.stderr or proc.stdout).strip().splitlines()[-5:]
+        raise FetchError(f"pip download eclipse-sumo=={SUMO_VERSION} failed: " + " | ".join(tail))
+    wheels = sorted(dest.glob("eclipse_sumo-*.whl"))
+    if not wheels:
+        raise FetchError(f"pip download eclipse-sumo=={SUMO_VERSION} left no wheel in {dest}")
+    return wheels[0]
+
+
+def _extract_members(wheel: Path, nets: list[RealNet], cache: Path) -> None:
+    problems: list[str] = []
     try:
         with zipfile.ZipFile(wheel) as zf:
-            names = zf.namelist()
-            member = next((n for n in names if n in (BERLIN_MEMBER, BERLIN_MEMBER + ".gz")), None)
-            if member is None:
-                raise FetchError(f"{wheel.name}: no {BERLIN_MEMBER} inside")
-            data = zf.read(member)
+            names = set(zf.namelist())
+            for net in nets:
+                plain = net.member.removesuffix(".gz")
+                member = next((n for n in (net.member, plain, plain + ".gz") if n in names), None)
+                if member is None:
+                    problems.append(f"no {net.member} inside")
+                    continue
+                data = zf.read(member)
+                if member.endswith(".gz"):
+                    data = gzip.decompress(data)
+                digest = hashlib.sha256(data).hexdigest()
+                if digest != net.sha256:
+                    problems.append(f"{member}: sha256 {digest} differs from the pinned {net.sha256}")
+                    continue
+                target = net.cache_path(cache)
+                target.parent.mkdir(parents=True, exist_ok=True)
+                partial = target.with_suffix(".partial")
+                partial.write_bytes(data)
+                os.replace(partial, target)  # atomic: a reader never sees half a file
     except zipfile.BadZipFile as err:
         raise FetchError(f"{wheel.name}: not a zip file ({err})") from None
-    if member.endswith(".gz"):
-        data = gzip.decompress(data)
-    digest = hashlib.sha256(data).hexdigest()
-    if digest != BERLIN_SHA256:
-        raise FetchError(f"{wheel.name}:{member}: sha256 {digest} differs from the pinned {BERLIN_SHA256}")
-    partial = target.with_suffix(".partial")
-    partial.write_bytes(data)
-    os.replace(partial, target)  # atomic: a reader never sees half a file
+    if problems:
+        raise FetchError(f"{wheel.name}: " + "; ".join(problems))
+
+
+def load_real_net(name: str, cache_dir: str | os.PathLike[str] | None = None) -> World:
+    """The registered network ``name`` as a World, with its map id and attribution (fetched on first use)."""
+    net = real_net(name)
+    return load_sumo_net(fetch_real_net(name, cache_dir), map_id=net.map_id, attribution=net.attribution)
+
+
+def fetch_berlin_net(cache_dir: str | os.PathLike[str] | None = None, *, timeout_s: float = 900.0) -> Path:
+    """Path of the south-east Berlin network (5.4 MB), ``<cache>/eclipse-sumo-1.28.0/DRT/osm.net.xml``.
+
+    :func:`fetch_real_net` ``("berlin")``: on first use the wheel is downloaded once and every
+    registered network is extracted with it.
+    """
+    return fetch_real_net("berlin", cache_dir, timeout_s=timeout_s)
 
 
 def load_berlin(cache_dir: str | os.PathLike[str] | None = None) -> World:
     """The ``berlin-se`` world (fetched on first use, see :func:`fetch_berlin_net`)."""
-    return load_sumo_net(fetch_berlin_net(cache_dir), map_id=BERLIN_MAP_ID, attribution=BERLIN_ATTRIBUTION)
+    return load_real_net("berlin", cache_dir)
