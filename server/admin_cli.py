@@ -32,10 +32,10 @@ from nmp.server.auth import (
     PUBLIC_KEY_FILENAME,
     SIGNING_KEY_FILENAME,
     RevocationList,
+    auth_dir,
     configured_public_keys,
     operator_name,
     revocations_path,
-    signing_key_for,
     write_private_key,
     write_public_key,
 )
@@ -123,10 +123,31 @@ def _settings(args: argparse.Namespace) -> ServerSettings:
 
 
 def _signing_key(settings: ServerSettings, key_file: Path | None) -> bytes:
-    """The private key to sign with; refused if the server is configured with public keys that do not match it."""
-    pem = signing_key_for(settings, key_file)
+    """The private key to sign with: ``key_file``, else the store's; read only, never created.
+
+    Key material is made by ``nmp-server keygen`` and by the first start of a server on a store,
+    nowhere else: a command pointed at the wrong store must fail, not mint a key no server knows.
+    Refused if the server is configured with public keys that do not match it.
+    """
+    configured = bool(settings.auth_public_key or settings.auth_public_key_file)
+    path = key_file if key_file is not None else auth_dir(settings) / SIGNING_KEY_FILENAME
+    if key_file is None and not path.is_file():
+        if configured:
+            _, source = configured_public_keys(settings)  # configured keys: read, nothing generated
+            raise TokenFormatError(
+                f"no signing key: --key not given and {path} does not exist; a key not among the server's public"
+                f" keys ({source}) would be refused anyway: pass --key FILE"
+            )
+        raise TokenFormatError(
+            f"no signing key at {path} (made by the first start of a server on --store {settings.store}, or by"
+            " nmp-server keygen): pass the server's --store, --key FILE, or (quarantine --server) --token ADMIN_TOKEN"
+        )
+    try:
+        pem = path.read_bytes()
+    except OSError as exc:
+        raise TokenFormatError(f"cannot read the signing key {path}: {exc.strerror or exc}") from None
     kid = key_id(load_private_key(pem).public_key())
-    if settings.auth_public_key or settings.auth_public_key_file:
+    if configured:
         keys, source = configured_public_keys(settings)
         if kid not in keys:
             raise TokenFormatError(f"this signing key (kid {kid}) is not among the server's public keys ({source})")
