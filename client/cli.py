@@ -7,6 +7,10 @@ it mints its own tokens.  ``replay`` keeps the vehicle's tile cache next to that
 instead of downloading them again.  An external server takes ``--token`` (or
 ``NMP_CLIENT_TOKEN``), or ``--signing-key`` to mint one token per vehicle (a test harness
 holding the operator's key).
+
+Pending uploads survive the process: with a cache folder (the default) every observation is
+written to its upload spool before it is uploaded, and one not committed when the process ends
+(the service unreachable, the process killed) is sent by the next run on the same cache folder.
 """
 
 from __future__ import annotations
@@ -24,15 +28,35 @@ from pathlib import Path
 import httpx
 
 from nmp.client.embedded import EmbeddedServer
-from nmp.client.errors import ClientError
+from nmp.client.errors import ClientError, PathError
 from nmp.client.fleet import run_fleet
 from nmp.client.inference import load_frozen_model
 from nmp.client.replay import ReplayOptions, public_summary, replay_scene
+from nmp.client.spool import SpoolError
 from nmp.client.uploader import FULL_TILES, UploadPolicy
 from nmp.contract.scene import SceneError, load_scene
 from nmp.contract.tokens import TokenFormatError, mint_token
 
 DEFAULT_STORE = Path(".nmp/store")
+DEFAULT_CACHE = Path(".nmp/cache")  # the cache (and upload spool) of `replay --server` without --cache-dir
+
+# Exit codes (docs/client.md "Exit codes"; also in `nmp-client replay --help`).
+EXIT_OK = 0  # every update committed (fleet: and the audit found nothing)
+EXIT_AUDIT = 1  # fleet: the commit-log audit found a fault
+EXIT_USAGE = 2  # a bad scene, path, option or token: nothing was driven
+EXIT_SERVICE = 3  # the tile service refused the drive (another model's map layer, a rejected request)
+EXIT_SPOOLED = 4  # updates not yet committed: kept in the upload spool, sent by the next run
+EXIT_LOST = 5  # updates that could not be kept: no spool (--no-cache-dir), or the spool was full
+EXIT_CODES = f"""exit codes:
+  {EXIT_OK}  every update committed
+  {EXIT_AUDIT}  (fleet) the commit-log audit found lost or duplicated updates
+  {EXIT_USAGE}  bad input: scene, path (--store, --cache-dir, --out), option or token; nothing driven
+  {EXIT_SERVICE}  the tile service refused the drive (e.g. a map layer of another model)
+  {EXIT_SPOOLED}  updates not yet committed (service unreachable or went away): they are in the upload
+     spool under the cache folder, and the next run with the same cache folder sends them
+  {EXIT_LOST}  updates not kept: pending at exit without a spool (--no-cache-dir), or frames the full
+     spool refused
+"""
 # ``--uplink``: the upload policies a user picks from (client/uploader.py).
 UPLINKS = {"delta8": UploadPolicy(), "delta16": UploadPolicy(quantise=False), "full": FULL_TILES}
 
@@ -46,7 +70,6 @@ def _server(args, out: Path) -> Iterator[tuple[str, TokenFor]]:
     if args.server:
         yield args.server.rstrip("/"), _external_tokens(args)
         return
-    out.mkdir(parents=True, exist_ok=True)
     server = EmbeddedServer(args.store, log_path=out / "server.log")
     print(f"embedded tile server on {server.url} over store {args.store} (log: {out / 'server.log'})", file=sys.stderr)
     with server as base_url:
@@ -74,11 +97,36 @@ def _model(args):
     return model
 
 
+def usable_folder(path: Path, option: str) -> Path:
+    """``path`` as a folder this process can write in, created if missing; :class:`PathError` (one line) if not."""
+    if path.exists() and not path.is_dir():
+        raise PathError(f"{option} {path}: not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise PathError(f"{option} {path}: cannot create it: {exc.strerror or exc}") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise PathError(f"{option} {path}: not writable")
+    return path
+
+
+def _check_folders(args, out: Path, cache_dir: Path | None) -> None:
+    """Every folder the command writes in, before anything starts: a bad one is one line, exit 2."""
+    if not args.server:
+        usable_folder(args.store, "--store")
+    usable_folder(out, "--out")
+    if cache_dir is not None:
+        usable_folder(cache_dir, "--cache-dir")
+    if args.checkpoint is not None and not args.checkpoint.is_file():
+        raise PathError(f"--checkpoint {args.checkpoint}: no such file")
+
+
 def cmd_replay(args) -> int:
     loaded = load_scene(args.scene)
-    model = _model(args)
     out = args.out or Path("out") / loaded.scene.scene_id
     cache_dir = _replay_cache_dir(args)
+    _check_folders(args, out, cache_dir)
+    model = _model(args)
 
     async def go(url: str, token: str | None) -> dict:
         async with httpx.AsyncClient(base_url=url, timeout=60.0) as http:
@@ -96,22 +144,51 @@ def cmd_replay(args) -> int:
     with _server(args, out) as (url, token_for):
         summary = asyncio.run(go(url, None if token_for is None else token_for(args.writer)))
     _report(public_summary(summary), out / "summary.json")
-    return 0
+    return replay_exit(summary, url)
+
+
+def replay_exit(summary: dict, url: str) -> int:
+    """The exit code of a replay, with its one-line reason on stderr when it is not 0."""
+    spool = summary.get("spool")
+    if spool is not None and spool["refused"]:
+        print(
+            f"error: {spool['refused']} frames were not recorded: the upload spool {spool['folder']} was full"
+            f" (exit {EXIT_LOST})",
+            file=sys.stderr,
+        )
+        return EXIT_LOST
+    if summary["all_uploads_committed"]:
+        return EXIT_OK
+    if spool is not None and spool["pending_observations"]:
+        print(
+            f"error: {spool['pending_observations']} observations ({spool['pending_tile_updates']} tile updates) not"
+            f" committed to {url}: spooled in {spool['folder']}; the next nmp-client run with this cache folder"
+            f" sends them (exit {EXIT_SPOOLED})",
+            file=sys.stderr,
+        )
+        return EXIT_SPOOLED
+    print(
+        f"error: {summary['pending_tiles_at_exit']} tile updates not committed to {url} and not kept: no upload"
+        f" spool without a cache folder (exit {EXIT_LOST})",
+        file=sys.stderr,
+    )
+    return EXIT_LOST
 
 
 def _replay_cache_dir(args) -> Path | None:
-    """``--cache-dir``; by default, with the embedded server, ``cache`` next to its (persistent) store."""
+    """``--cache-dir``; by default ``cache`` next to the embedded server's (persistent) store, or ``.nmp/cache``."""
     if args.no_cache_dir:
         return None
     if args.cache_dir is not None:
         return args.cache_dir
-    return None if args.server else args.store.parent / "cache"
+    return DEFAULT_CACHE if args.server else args.store.parent / "cache"
 
 
 def cmd_fleet(args) -> int:
     scenes = [load_scene(p) for p in args.scenes]
-    model = _model(args)
     out = args.out or Path("out") / "fleet"
+    _check_folders(args, out, args.cache_dir)
+    model = _model(args)
     with _server(args, out) as (url, token_for):
         summary = asyncio.run(
             run_fleet(
@@ -129,7 +206,10 @@ def cmd_fleet(args) -> int:
         )
     brief = {k: v for k, v in summary.items() if k != "per_vehicle"}
     _report(brief, out / "fleet_summary.json")
-    return 0 if summary["audit_ok"] else 1
+    if not summary["audit_ok"]:
+        return EXIT_AUDIT
+    codes = [replay_exit(v, url) for v in summary["per_vehicle"]]
+    return max(codes)
 
 
 def _report(summary: dict, path: Path) -> None:
@@ -178,7 +258,13 @@ def build_parser() -> argparse.ArgumentParser:
             " vehicle gets a --token)",
         )
 
-    r = sub.add_parser("replay", help="replay one scene.json through one vehicle")
+    r = sub.add_parser(
+        "replay",
+        help="replay one scene.json through one vehicle",
+        description="Replay one scene.json through one vehicle: predictions, pictures, summary.json.",
+        epilog=EXIT_CODES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     r.add_argument("scene", type=Path, help="path to scene.json")
     r.add_argument(
         "--writer",
@@ -198,14 +284,25 @@ def build_parser() -> argparse.ArgumentParser:
         "--cache-dir",
         type=Path,
         metavar="DIR",
-        help="keep the vehicle's tile cache here between drives, revalidated with If-None-Match (default: 'cache'"
-        " next to --store, i.e. .nmp/cache, with the embedded server; none with --server)",
+        help="keep the vehicle's tile cache and its upload spool (updates not yet committed) here between drives;"
+        " tiles are revalidated with If-None-Match, spooled updates sent (default: 'cache' next to --store, i.e."
+        " .nmp/cache, with the embedded server; .nmp/cache with --server)",
     )
-    cache.add_argument("--no-cache-dir", action="store_true", help="start with an empty tile cache, keep nothing")
+    cache.add_argument(
+        "--no-cache-dir",
+        action="store_true",
+        help="start with an empty tile cache, keep nothing: no upload spool either, so updates pending at exit"
+        f" are lost (exit {EXIT_LOST})",
+    )
     common(r)
     r.set_defaults(func=cmd_replay)
 
-    f = sub.add_parser("fleet", help="replay scenes with N vehicles at once, then audit the commit log")
+    f = sub.add_parser(
+        "fleet",
+        help="replay scenes with N vehicles at once, then audit the commit log",
+        epilog=EXIT_CODES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     f.add_argument("scenes", type=Path, nargs="+", help="scene.json files; vehicle i drives scenes[i %% len]")
     f.add_argument("--vehicles", type=_positive_int, default=8, help="number of vehicles (default: %(default)s)")
     f.add_argument("--pictures", action="store_true", help="also write per-frame PNGs for every vehicle")
@@ -213,7 +310,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--cache-dir",
         type=Path,
         metavar="DIR",
-        help="keep each vehicle's tile cache in DIR/<writer> between runs (default: none)",
+        help="keep each vehicle's tile cache and upload spool in DIR/<writer> between runs (default: none)",
     )
     common(f)
     f.set_defaults(func=cmd_fleet)
@@ -227,12 +324,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     try:
         return args.func(args)
-    except (SceneError, TokenFormatError) as exc:
+    except (SceneError, TokenFormatError, PathError, SpoolError) as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     except ClientError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 3
+        return EXIT_SERVICE
 
 
 if __name__ == "__main__":

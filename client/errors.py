@@ -5,6 +5,7 @@ ClientError
 ├── RequestRejected     – a 4xx that retrying will not fix (bad payload, unknown map, ...)
 │   └── MapConfigMismatch – the server's map layer has another grid or model than this one
 └── ReplayError         – a scene or option the replay cannot run with
+    └── PathError       – a folder the client cannot use (a file, not writable, cannot be created)
 """
 
 from __future__ import annotations
@@ -33,3 +34,7 @@ class MapConfigMismatch(RequestRejected):
 
 class ReplayError(ClientError):
     """The replay cannot start (bad scene, bad options)."""
+
+
+class PathError(ReplayError):
+    """A folder given on the command line (store, cache, output) that cannot be used."""

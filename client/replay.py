@@ -41,6 +41,7 @@ class ReplayOptions:
     uploader: dict[str, Any] | None = None  # Uploader options, e.g. flush_interval_s (tests shorten it)
     cache_dir: Path | None = None  # keep the tile cache here between drives (None: start empty, keep nothing)
     vectors: bool = False  # also write each frame's local map as GeoJSON (map frame) to out_dir/vectors/
+    spool: dict[str, Any] | None = None  # UploadSpool options (max_entries, max_bytes); the spool lives in cache_dir
 
 
 def percentiles_ms(values: list[float]) -> dict[str, float]:
@@ -85,7 +86,12 @@ async def replay_scene(
         token=options.token,
     )
     vehicle = Vehicle(
-        model, client, compute_lock=compute_lock, uploader_options=options.uploader, cache_dir=options.cache_dir
+        model,
+        client,
+        compute_lock=compute_lock,
+        uploader_options=options.uploader,
+        cache_dir=options.cache_dir,
+        spool_options=options.spool,
     )
     out = options.out_dir
     write_vectors = out is not None and options.vectors
@@ -178,6 +184,7 @@ async def replay_scene(
         "uploads": {k: v for k, v in asdict(up).items() if k != "staleness_s"},
         "pending_tiles_at_exit": vehicle.uploader.pending_tiles,
         "all_uploads_committed": drained,
+        "spool": spool_summary(vehicle),
         "prior": {
             "frames_with_prior": int(frames_with_prior),
             "mean_coverage": round(float(np.mean(coverage)), 4),
@@ -210,6 +217,22 @@ async def replay_scene(
 
 
 _AUDIT_ONLY = ("acked_etags", "acked_observations")
+
+
+def spool_summary(vehicle: Vehicle) -> dict[str, Any] | None:
+    """The upload spool at exit (None: the vehicle kept none): what waits on disk for the next start."""
+    spool = vehicle.spool
+    if spool is None:
+        return None
+    pending = spool.pending()
+    return {
+        "folder": str(spool.folder),
+        "run": spool.run,
+        "pending_observations": len(pending),
+        "pending_tile_updates": sum(len(k) for k in pending.values()),
+        "bytes": spool.bytes,
+        **asdict(spool.stats),
+    }
 
 
 def public_summary(summary: dict[str, Any]) -> dict[str, Any]:

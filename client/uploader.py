@@ -40,6 +40,7 @@ import numpy as np
 
 from nmp.client.cache import TileCache, TileUpload
 from nmp.client.errors import RequestRejected, ServerUnavailable
+from nmp.client.spool import UploadSpool
 from nmp.client.tiles import TileClient, TileWrite
 from nmp.contract import wire
 from nmp.contract.geometry import Pose, TileKey
@@ -58,9 +59,13 @@ class Observation:
     keys: frozenset[TileKey]
     time_s: float = 0.0  # the frame's timestamp (drive time): what staleness is measured from
     outstanding: set[TileKey] = field(default_factory=set)
+    # Taken back from the upload spool of an earlier process (client/spool.py): its time is another
+    # drive's, so it counts as stale at once and is left out of the staleness figures.
+    recovered: bool = False
 
     def __post_init__(self) -> None:
-        self.outstanding = set(self.keys)
+        if not self.outstanding:
+            self.outstanding = set(self.keys)
 
 
 # (observation, tile contents by key, which of them to update) -> updated contents of those tiles
@@ -120,6 +125,7 @@ class Uploader:
         max_backoff_s: float = 4.0,
         run: str | None = None,
         policy: UploadPolicy | None = None,
+        spool: UploadSpool | None = None,
     ) -> None:
         self.client = client
         self.cache = cache
@@ -130,6 +136,8 @@ class Uploader:
         self.max_backoff_s = max_backoff_s
         self.run = run or secrets.token_hex(6)
         self.policy = policy or UploadPolicy()
+        # The observations on disk (None: in memory only); an observation's file goes once no tile needs it.
+        self.spool = spool
         client.compress_writes = self.policy.compress
         self.observations: dict[int, Observation] = {}
         self.acknowledged: dict[TileKey, list[int]] = {}
@@ -200,7 +208,7 @@ class Uploader:
         """Whether a held tile goes out now: the footprint has left it, or its oldest change is stale."""
         if u.key not in self._current:
             return True
-        times = [obs.time_s for s in u.seqs if (obs := self.observations.get(s)) is not None]
+        times = [obs.time_s for s in u.seqs if (obs := self.observations.get(s)) is not None and not obs.recovered]
         return len(times) < len(u.seqs) or self._now - min(times) >= self.policy.max_staleness_s  # squashed: send
 
     def _snapshots(self) -> list[TileUpload]:
@@ -217,8 +225,12 @@ class Uploader:
             return False
         return True
 
-    async def close(self, *, drain_timeout_s: float = 30.0) -> bool:
-        """Stop the loop after trying to commit everything; True if nothing is left pending."""
+    async def close(self, *, drain_timeout_s: float = 30.0, offline_grace_s: float | None = None) -> bool:
+        """Stop the loop after trying to commit everything; True if nothing is left pending.
+
+        With ``offline_grace_s`` (a spool keeps what is left) the drain stops once the service has
+        been unreachable that long during it, instead of waiting out ``drain_timeout_s``.
+        """
         if self._task is not None:
             self._closing = True
             self._stop.set()
@@ -227,9 +239,15 @@ class Uploader:
             self._task = None
         loop = asyncio.get_running_loop()
         deadline = loop.time() + drain_timeout_s
+        offline_since: float | None = None
         while self.cache.dirty_tiles() and loop.time() < deadline:
-            if not await self.flush_once():
-                await asyncio.sleep(min(self._backoff, max(0.0, deadline - loop.time())))
+            if await self.flush_once():
+                offline_since = None
+                continue
+            offline_since = loop.time() if offline_since is None else offline_since
+            if offline_grace_s is not None and loop.time() - offline_since >= offline_grace_s:
+                break
+            await asyncio.sleep(min(self._backoff, max(0.0, deadline - loop.time())))
         return not self.cache.dirty_tiles()
 
     # -- one flush --------------------------------------------------------------------------------
@@ -365,8 +383,10 @@ class Uploader:
                 obs.outstanding.discard(key)
                 if not obs.outstanding:
                     del self.observations[seq]
-                    if committed:
+                    if committed and not obs.recovered:
                         self.stats.staleness_s.append(max(0.0, self._now - obs.time_s))
+            if self.spool is not None:
+                self.spool.release(seq, (key,))
 
     def _committed(self, u: TileUpload, etag: str | None) -> None:
         if self._recovering:
@@ -416,7 +436,11 @@ class Uploader:
             contents.update(self.reapply(obs, contents, targets))
             self.stats.observations_reapplied += 1
         for key in keys:
+            squashed = [p.seq for p in self.cache.get(key).pending if p.squashed]
             self.stats.squashed_dropped += bool(self.cache.rebased(key, *bases[key], local=contents[key]))
+            if self.spool is not None:  # their content left this tile: it no longer waits for them
+                for seq in squashed:
+                    self.spool.release(seq, (key,))
             self.stats.rebases += 1
             self._sent.pop(key, None)
 

@@ -22,6 +22,7 @@ import numpy as np
 from nmp.client.cache import TileCache
 from nmp.client.errors import ServerUnavailable
 from nmp.client.inference import CameraBatch, FrozenModel
+from nmp.client.spool import SPOOL_DIRNAME, SpooledObservation, UploadSpool
 from nmp.client.tiles import TileClient
 from nmp.client.uploader import Observation, Uploader
 from nmp.contract.geometry import BevSpec, GridSpec, Pose, TileKey, footprint_tiles, read_prior, write_prior
@@ -61,6 +62,8 @@ class Vehicle:
         compute_lock: asyncio.Lock | None = None,
         uploader_options: dict | None = None,
         cache_dir: Path | None = None,
+        spool: bool = True,
+        spool_options: dict | None = None,
     ) -> None:
         self.model = model
         self.client = client
@@ -69,6 +72,10 @@ class Vehicle:
         self.cache = TileCache(client)
         self.cache_dir = cache_dir  # the tile cache kept on disk between drives (None: none)
         self.uploader = Uploader(client, self.cache, self._reapply, **(uploader_options or {}))
+        # With a cache folder, pending observations are kept on disk until committed (client/spool.py).
+        self.use_spool = spool and cache_dir is not None
+        self.spool_options = spool_options or {}
+        self.spool: UploadSpool | None = None
         self.prefetch_horizon_s = prefetch_horizon_s
         self.compute_lock = compute_lock or asyncio.Lock()
         self.stats = VehicleStats()
@@ -76,11 +83,20 @@ class Vehicle:
         self._track: deque[tuple[float, Pose]] = deque(maxlen=2)
 
     async def start(self) -> None:
-        """Load the disk cache, create the map layer if needed, start uploading; an unreachable server is not fatal."""
+        """Load the disk cache and the spool, create the map layer if needed, start uploading.
+
+        An unreachable server is not fatal; an unusable spool folder is (:class:`SpoolError`).
+        """
         if self.cache_dir is not None:
+            if self.use_spool:  # first: it refuses a second process on the same folder
+                self.spool = UploadSpool(self.spool_folder, **self.spool_options)
+                self.uploader.spool = self.spool
             # Loaded tiles are unconfirmed: each is revalidated (If-None-Match) when first needed.
             loaded = await asyncio.to_thread(self.cache.load, self.cache_dir)
             log.info("disk cache: %d tiles loaded from %s", loaded, self.cache.folder(self.cache_dir))
+        if self.spool is not None:
+            recovered = await asyncio.to_thread(self.spool.recover)
+            self._restore(recovered)
         try:
             await self.client.ensure_map()
         except ServerUnavailable as exc:
@@ -88,13 +104,55 @@ class Vehicle:
             log.warning("tile service unreachable at start, driving offline: %s", exc)
         self.uploader.start()
 
+    @property
+    def spool_folder(self) -> Path:
+        assert self.cache_dir is not None
+        return self.cache.folder(self.cache_dir) / SPOOL_DIRNAME
+
+    def _restore(self, recovered: list[SpooledObservation]) -> None:
+        """Continue the run the spool belongs to, and put its observations back as pending.
+
+        Each is fused again, in seq order, into the tiles it still owes, on what the cache holds
+        (the disk cache's version, else the empty prior), and those tiles are marked as written
+        without an answer: the process that spooled them may have committed some of them before it
+        died, so a 412 first asks the commit log (``Uploader._settle_unanswered``), then rebases.
+        """
+        assert self.spool is not None and self.spool.run is not None
+        self.uploader.run = self.spool.run
+        self._seq = self.spool.last_seq
+        if not recovered:
+            return
+        for s in recovered:
+            obs = Observation(s.seq, s.pose, s.features, s.keys, s.time_s, recovered=True)
+            keys = sorted(s.keys)
+            contents = self.cache.views(set(footprint_tiles(s.pose, self.bev, self.grid)) | s.keys)
+            self.cache.add_observation(s.seq, self._reapply(obs, contents, keys))
+            self.uploader.observations[s.seq] = obs
+        for upload in self.cache.uploads(len(self.cache.tiles)):
+            self.cache.unanswered(upload)
+        while len(self.uploader.observations) > self.uploader.max_pending:
+            self.uploader._squash_oldest()  # their content is in the tiles; their files stay in the spool
+        log.warning(
+            "upload spool: %d observations of run %s left by an earlier run (%d tile updates) are pending again",
+            len(recovered),
+            self.spool.run,
+            self.spool.stats.recovered_tiles,
+        )
+
     async def close(self, *, drain_timeout_s: float = 30.0) -> bool:
-        """Drain prefetches and uploads, then keep the clean tiles on disk; returns whether every upload committed."""
+        """Drain prefetches and uploads, then keep the clean tiles on disk; returns whether every upload committed.
+
+        With a spool, what is still pending stays in it, and the drain gives up after a few seconds
+        of the service being unreachable instead of waiting out ``drain_timeout_s``.
+        """
         await self.cache.drain_prefetch()
-        drained = await self.uploader.close(drain_timeout_s=drain_timeout_s)
+        grace = 5.0 if self.spool is not None else None
+        drained = await self.uploader.close(drain_timeout_s=drain_timeout_s, offline_grace_s=grace)
         if self.cache_dir is not None:  # after the drain: more tiles are clean, and nothing changes them now
             saved = await asyncio.to_thread(self.cache.save, self.cache_dir)
             log.info("disk cache: %d tiles kept in %s", saved, self.cache.folder(self.cache_dir))
+        if self.spool is not None:
+            self.spool.close()
         return drained
 
     # -- the frame loop ---------------------------------------------------------------------------
@@ -118,8 +176,15 @@ class Vehicle:
 
         written = write_prior(updated, pose, self.bev, self.grid, self.cache.views(keys))
         seq = self._seq = self._seq + 1
-        self.cache.add_observation(seq, written)
-        self.uploader.submit(Observation(seq, pose, current.astype(np.float16), frozenset(written), timestamp))
+        features = current.astype(np.float16)
+        # Durable before it is acknowledged: on disk first, then into the tiles and the upload queue.
+        # A full spool refuses it: this frame's update is not recorded (counted, logged), never half-kept.
+        kept = self.spool is None or await asyncio.to_thread(
+            self.spool.add, SpooledObservation(self.uploader.run, seq, pose, timestamp, frozenset(written), features)
+        )
+        if kept:
+            self.cache.add_observation(seq, written)
+            self.uploader.submit(Observation(seq, pose, features, frozenset(written), timestamp))
 
         latency = time.perf_counter() - t0
         self.stats.frames += 1
