@@ -51,9 +51,12 @@ __all__ = [
     "WireError",
     "WireTooLarge",
     "compress",
+    "MAX_ITEM_HEADER_BYTES",
+    "batch_header_limit",
     "decode_batch",
     "decode_tile",
     "decompress",
+    "decompress_batch",
     "encode_batch",
     "encode_tile",
 ]
@@ -102,26 +105,80 @@ def encode_batch(items: list[dict[str, Any]], payloads: list[bytes]) -> bytes:
     return b"".join([BATCH_MAGIC, struct.pack("<I", len(header)), header, *payloads])
 
 
-def decode_batch(body: bytes) -> tuple[list[dict[str, Any]], list[bytes]]:
-    """Inverse of :func:`encode_batch`; raises :class:`WireError` on any framing fault."""
-    if len(body) < 8 or body[:4] != BATCH_MAGIC:
-        raise WireError("batch body must start with b'NMPB' and a 4-byte header length")
-    (n,) = struct.unpack_from("<I", body, 4)
-    if 8 + n > len(body):
-        raise WireError(f"batch header length {n} runs past the end of the body")
-    shape = "{'tiles': [{..., 'length': n}, ...]}"
+# What one batch item's header entry may take (ETags, an idempotency key, 4096 characters of observations).
+MAX_ITEM_HEADER_BYTES = 8 * 1024
+_BATCH_SHAPE = "{'tiles': [{..., 'length': n}, ...]}"
+
+
+def batch_header_limit(max_items: int) -> int:
+    """The largest batch header (bytes) a batch of at most ``max_items`` items needs."""
+    return 64 + max_items * MAX_ITEM_HEADER_BYTES
+
+
+class _TooManyObjects(Exception):
+    pass
+
+
+def _parse_header(data: bytes, max_items: int | None) -> list[dict[str, Any]]:
+    """The items of a batch header; with ``max_items`` the parse stops at the first object past it.
+
+    Every JSON object of the header (each item, and the header itself) is counted as it is built,
+    so a header of millions of ``{}`` costs what ``max_items`` of them do, not millions of dicts.
+    """
+    count = [0]
+
+    def hook(obj: dict[str, Any]) -> dict[str, Any]:
+        count[0] += 1
+        if count[0] > max_items + 1:  # type: ignore[operator]
+            raise _TooManyObjects
+        return obj
+
     try:
-        header = json.loads(body[8 : 8 + n])
+        header = json.loads(data, object_hook=hook if max_items is not None else None)
+    except _TooManyObjects:
+        raise WireError(f"a batch may carry at most {max_items} tiles") from None
     except (ValueError, RecursionError) as exc:  # RecursionError: a header nested thousands deep
-        raise WireError(f"batch header is not valid JSON of the form {shape}: {str(exc)[:200]}") from None
+        raise WireError(f"batch header is not valid JSON of the form {_BATCH_SHAPE}: {str(exc)[:200]}") from None
     items = header.get("tiles") if isinstance(header, dict) else None
     if not isinstance(items, list) or not all(isinstance(item, dict) for item in items):
-        raise WireError(f"batch header must be a JSON object of the form {shape}")
+        raise WireError(f"batch header must be a JSON object of the form {_BATCH_SHAPE}")
+    if max_items is not None and len(items) > max_items:
+        raise WireError(f"a batch may carry at most {max_items} tiles, got {len(items)}")
+    return items
+
+
+def _lengths(items: list[dict[str, Any]]) -> list[int]:
     lengths = [item.get("length") for item in items]
     for i, length in enumerate(lengths):
         # Exactly an integer: 1e400 parses as inf, 2.0 or "2" would be silently coerced.
         if type(length) is not int or length < 0:
             raise WireError(f"batch item {i}: 'length' must be a non-negative integer, got {length!r}"[:300])
+    return lengths  # type: ignore[return-value]
+
+
+def _header_length(head: bytes, max_header_bytes: int | None) -> int:
+    if len(head) < 8 or head[:4] != BATCH_MAGIC:
+        raise WireError("batch body must start with b'NMPB' and a 4-byte header length")
+    (n,) = struct.unpack_from("<I", head, 4)
+    if max_header_bytes is not None and n > max_header_bytes:
+        raise WireError(f"batch header of {n} bytes exceeds the limit of {max_header_bytes} bytes")
+    return n
+
+
+def decode_batch(
+    body: bytes, *, max_items: int | None = None, max_header_bytes: int | None = None
+) -> tuple[list[dict[str, Any]], list[bytes]]:
+    """Inverse of :func:`encode_batch`; raises :class:`WireError` on any framing fault.
+
+    ``max_items`` and ``max_header_bytes`` (a server's budgets) are checked before the header is
+    parsed past them: a header over the size is refused unparsed, and parsing stops at the first
+    item over the count.
+    """
+    n = _header_length(body[:8], max_header_bytes)
+    if 8 + n > len(body):
+        raise WireError(f"batch header length {n} runs past the end of the body")
+    items = _parse_header(body[8 : 8 + n], max_items)
+    lengths = _lengths(items)
     carried = len(body) - 8 - n
     if sum(lengths) != carried:
         raise WireError(f"batch payloads add up to {sum(lengths)} bytes but the body carries {carried}")
@@ -129,6 +186,57 @@ def decode_batch(body: bytes) -> tuple[list[dict[str, Any]], list[bytes]]:
     for length in lengths:
         payloads.append(body[offset : offset + length])
         offset += length
+    return items, payloads
+
+
+def _read_exact(reader: Any, size: int) -> bytes:
+    parts, got = [], 0
+    while got < size:
+        part = reader.read(size - got)
+        if not part:
+            break
+        parts.append(part)
+        got += len(part)
+    return parts[0] if len(parts) == 1 else b"".join(parts)
+
+
+def decompress_batch(
+    data: bytes, max_size: int, *, max_items: int | None = None, max_header_bytes: int | None = None
+) -> tuple[list[dict[str, Any]], list[bytes]]:
+    """:func:`decode_batch` of a zstd-coded body, decoded as a stream within the budgets.
+
+    The 8-byte prefix and the header are decoded first and checked (header size, item count, the
+    declared payload lengths against ``max_size``) before a payload byte is decoded; then each
+    payload is decoded into its own buffer, so the decoded body is never held twice.  Every
+    frame is read (a body of several frames is one stream); :class:`WireTooLarge` past ``max_size``.
+    """
+    try:
+        with zstandard.ZstdDecompressor().stream_reader(data, read_across_frames=True) as reader:
+            head = _read_exact(reader, 8)
+            n = _header_length(head, max_header_bytes)
+            if 8 + n > max_size:
+                raise WireTooLarge(f"decompressed body exceeds the limit of {max_size} bytes")
+            header = _read_exact(reader, n)
+            if len(header) < n:
+                raise WireError(f"batch header length {n} runs past the end of the body")
+            items = _parse_header(header, max_items)
+            lengths = _lengths(items)
+            if 8 + n + sum(lengths) > max_size:
+                raise WireTooLarge(
+                    f"decompressed body exceeds the limit of {max_size} bytes: its items declare {sum(lengths)} "
+                    "bytes of payloads"
+                )
+            payloads = []
+            for length in lengths:
+                payload = _read_exact(reader, length)
+                if len(payload) < length:
+                    carried = sum(map(len, payloads)) + len(payload)
+                    raise WireError(f"batch payloads add up to {sum(lengths)} bytes but the body carries {carried}")
+                payloads.append(payload)
+            if reader.read(1):
+                raise WireError(f"the body carries more than its payloads add up to ({sum(lengths)} bytes)")
+    except zstandard.ZstdError as exc:
+        raise WireError(f"body is not valid zstd: {exc}") from exc
     return items, payloads
 
 
@@ -140,10 +248,13 @@ def compress(data: bytes) -> bytes:
 
 
 def decompress(data: bytes, max_size: int) -> bytes:
-    """zstd-decode, refusing output over ``max_size`` bytes (a compressed body must not bypass the size limit)."""
+    """zstd-decode every frame, refusing output over ``max_size`` bytes (a compressed body must not bypass the limit).
+
+    A stream reader with a bounded read: nothing past ``max_size + 1`` bytes is ever decoded.
+    """
     try:
-        with zstandard.ZstdDecompressor().stream_reader(data) as reader:
-            out = reader.read(max_size + 1)
+        with zstandard.ZstdDecompressor().stream_reader(data, read_across_frames=True) as reader:
+            out = _read_exact(reader, max_size + 1)
     except zstandard.ZstdError as exc:
         raise WireError(f"body is not valid zstd: {exc}") from exc
     if len(out) > max_size:

@@ -26,7 +26,16 @@ from nmp.server.storage import TileStore, open_store
 
 log = logging.getLogger("nmp.server")
 
-_HTTP_CODES = {404: "not_found", 405: "method_not_allowed", 413: "payload_too_large", 415: "unsupported_media_type"}
+# Every HTTPException Starlette or FastAPI raises gets one of the documented codes (docs/api.md "Errors"):
+# e.g. FastAPI's 400 for a JSON body it cannot parse (50 000 '[' exceed the parser's recursion limit).
+_HTTP_CODES = {
+    400: "invalid_request",
+    404: "not_found",
+    405: "method_not_allowed",
+    413: "payload_too_large",
+    415: "unsupported_media_type",
+    422: "invalid_request",
+}
 
 
 def create_app(settings: ServerSettings | None = None, *, store: TileStore | None = None) -> FastAPI:
@@ -113,7 +122,7 @@ def _install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
-        code = _HTTP_CODES.get(exc.status_code, "http_error")
+        code = _HTTP_CODES.get(exc.status_code, "invalid_request" if exc.status_code < 500 else "internal_error")
         return _error_response(exc.status_code, ErrorBody(error=code, detail=str(exc.detail)), exc.headers)
 
     # Unexpected exceptions are answered by RequestGuard (a handler for Exception would re-raise them).

@@ -24,6 +24,7 @@ are caught, never leaked to a client as a bare 500 traceback.
     ├── MapConfigConflict           409 map_config_conflict
     ├── PreconditionFailed          412 precondition_failed    (carries the current ETag)
     ├── PayloadTooLarge             413 payload_too_large
+    ├── ResponseTooLarge            413 response_too_large     (a batch read that could answer too many bytes)
     ├── UnsupportedMediaType        415 unsupported_media_type
     ├── IdempotencyKeyReused        422 idempotency_key_reused (carries the committed ETag)
     ├── PreconditionRequired        428 precondition_required
@@ -180,6 +181,13 @@ class PreconditionFailed(NmpServerError):
 class PayloadTooLarge(NmpServerError):
     status_code = 413
     code = "payload_too_large"
+
+
+class ResponseTooLarge(NmpServerError):
+    """A batch read whose answer could exceed ``max_batch_read_bytes``: ask for fewer tiles at once."""
+
+    status_code = 413
+    code = "response_too_large"
 
 
 class UnsupportedMediaType(NmpServerError):

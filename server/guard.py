@@ -8,9 +8,19 @@ An ASGI middleware just outside FastAPI's exception handlers (and inside the met
   ``DRAIN_S`` (a "lingering close": most clients send their whole body before they read, and
   would see a reset instead of the 413); if it does not end by then, the connection is closed;
 * a body that stops arriving for ``body_timeout_s`` gets 408 instead of holding a task forever;
-* at most ``max_concurrent_uploads`` tile uploads (single PUTs and batch writes) are in flight: the
-  next one waits up to ``upload_wait_s`` for a slot *before its body is read*, then gets 503
-  ``server_busy``, so upload memory is bounded by the slots times the body limit;
+* a body must also keep an average of ``min_body_rate_bytes_s`` (after ``body_rate_grace_s``) and
+  arrive whole within ``body_deadline_s``: a drip of a byte a second cannot hold a slot (408);
+* a ``/v1`` request that may carry a body (PUT, POST, PATCH, DELETE) has its token checked from the
+  headers *before its body is read*: 401/403 without reading or parsing a byte of it;
+* at most ``max_concurrent_uploads`` tile uploads (single PUTs and batch writes) are in flight, at
+  most ``uploads_per_subject`` of them one token subject's, and at most
+  ``max_upload_bytes_in_flight`` bytes of their bodies (``Content-Length``; the limit when it is
+  unknown or the body is zstd-coded): the next one waits up to ``upload_wait_s`` *before its body is
+  read*, then gets 503 ``server_busy``, so upload memory is bounded by construction;
+* a JSON body (every body that is not an upload) may hold at most ``max_json_elements`` ``,`` and
+  ``{`` (counted as it arrives): what parsing it allocates is bounded, not 20 times its size;
+* reads reserve the bytes they will answer in :attr:`RequestGuard.reads` (:func:`reserve_read`,
+  ``max_read_bytes_in_flight``) until their response is sent; past it 503 ``server_busy``;
 * an unexpected exception is logged once and answered with a JSON 500, without re-raising (which
   made uvicorn log a second traceback and drop the keep-alive connection);
 * a client that disconnected is not an error: nothing is sent, the metrics count it as 499.
@@ -34,7 +44,7 @@ from starlette.requests import ClientDisconnect
 from starlette.responses import JSONResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from nmp.contract.api import API_PREFIX
+from nmp.contract.api import ADMIN_PREFIX, API_PREFIX
 from nmp.server.errors import NmpServerError, OutcomeUnknown, PayloadTooLarge, RequestTimeout, ServerBusy
 from nmp.server.metrics import CLIENT_GONE
 from nmp.server.settings import ServerSettings
@@ -48,6 +58,83 @@ DRAIN_S = 1.0
 
 _TILE_PUT = re.compile(rf"^{re.escape(API_PREFIX)}/maps/[^/]+/tiles/[^/]+/[^/]+$")
 _BATCH_WRITE = re.compile(rf"^{re.escape(API_PREFIX)}/maps/[^/]+/tiles:write$")
+_BATCH_READ = re.compile(rf"^{re.escape(API_PREFIX)}/maps/[^/]+/tiles:read$")
+_BODY_METHODS = frozenset({"PUT", "POST", "PATCH", "DELETE"})
+# The scope key under which a request's reservations (budget, bytes) wait for its response to be sent.
+RESERVED = "nmp.reserved"
+GUARD = "nmp.guard"
+
+
+def required_scope(method: str, path: str) -> str | None:
+    """The token scope a request that may carry a body needs, decided from method and path (None: checked later)."""
+    if method not in _BODY_METHODS or not (path == API_PREFIX or path.startswith(API_PREFIX + "/")):
+        return None
+    if path == ADMIN_PREFIX or path.startswith(ADMIN_PREFIX + "/"):
+        return "admin"
+    if method == "POST" and _BATCH_READ.match(path):
+        return "read"
+    return "write"
+
+
+class Admission:
+    """Slots and bytes in flight, shared fairly: at most ``slots`` holders, ``per_subject`` of one subject,
+    ``nbytes`` bytes (a request larger than all of it is let in alone).  Created on the serving loop."""
+
+    def __init__(self, *, slots: int | None, nbytes: int, per_subject: int | None = None) -> None:
+        self.slots, self.nbytes, self.per_subject = slots, nbytes, per_subject
+        self.held = 0
+        self.bytes_held = 0
+        self.by_subject: dict[str, int] = {}
+        self._changed = asyncio.Condition()
+
+    def _fits(self, nbytes: int, subject: str | None) -> bool:
+        if self.slots is not None and self.held >= self.slots:
+            return False
+        if subject is not None and self.per_subject is not None and self.by_subject.get(subject, 0) >= self.per_subject:
+            return False
+        return self.bytes_held == 0 or self.bytes_held + nbytes <= self.nbytes
+
+    async def acquire(self, nbytes: int, subject: str | None, timeout_s: float) -> bool:
+        """Take a slot and ``nbytes``; False if that was not possible within ``timeout_s``."""
+        try:
+            async with asyncio.timeout(timeout_s), self._changed:
+                await self._changed.wait_for(lambda: self._fits(nbytes, subject))
+                self.held += 1
+                self.bytes_held += nbytes
+                if subject is not None:
+                    self.by_subject[subject] = self.by_subject.get(subject, 0) + 1
+        except TimeoutError:
+            return False
+        return True
+
+    async def release(self, nbytes: int, subject: str | None) -> None:
+        async with self._changed:
+            self.held -= 1
+            self.bytes_held -= nbytes
+            if subject is not None:
+                left = self.by_subject.get(subject, 1) - 1
+                if left:
+                    self.by_subject[subject] = left
+                else:
+                    self.by_subject.pop(subject, None)
+            self._changed.notify_all()
+
+
+async def reserve_read(scope: Scope, nbytes: int, what: str) -> None:
+    """Reserve ``nbytes`` of the reads budget until this request's response is sent; 503 if there is no room.
+
+    Without the guard (a route called some other way) nothing is reserved.
+    """
+    guard: RequestGuard | None = scope.get(GUARD)
+    if guard is None or nbytes <= 0:
+        return
+    budget = guard.reads
+    if not await budget.acquire(nbytes, None, guard.settings.read_wait_s):
+        raise ServerBusy(
+            f"{budget.bytes_held} bytes of reads are being answered (limit {budget.nbytes}); {what} of {nbytes} bytes"
+            " must wait: retry later"
+        )
+    scope.setdefault(RESERVED, []).append((budget, nbytes, None))
 
 
 @dataclass(frozen=True)
@@ -79,8 +166,10 @@ def _declared_length(scope: Scope) -> int | None:
 
 
 def error_response(exc: NmpServerError, *, close: bool = False) -> JSONResponse:
-    """The JSON error of ``exc``; ``Retry-After`` where it has one, ``Connection: close`` when asked."""
+    """The JSON error of ``exc``, with its ``Retry-After``/``WWW-Authenticate``; ``Connection: close`` if asked."""
     headers: dict[str, str] = {}
+    if exc.www_authenticate:
+        headers["WWW-Authenticate"] = exc.www_authenticate
     if exc.etag and exc.status_code == 412:
         headers["ETag"] = exc.etag
     if exc.retry_after is not None:
@@ -93,10 +182,16 @@ def error_response(exc: NmpServerError, *, close: bool = False) -> JSONResponse:
 class _Exchange:
     """One request as the guard sees it: bytes received, whether a response started, why it was cut."""
 
-    def __init__(self, receive: Receive, send: Send, policy: BodyPolicy, body_timeout_s: float) -> None:
+    def __init__(self, receive: Receive, send: Send, policy: BodyPolicy, settings: ServerSettings) -> None:
         self._receive, self._send = receive, send
         self.policy = policy
-        self.body_timeout_s = body_timeout_s
+        self.body_timeout_s = settings.body_timeout_s
+        self.min_rate = settings.min_body_rate_bytes_s
+        self.grace_s = settings.body_rate_grace_s
+        self.deadline_s = settings.body_deadline_s
+        self.json_elements = None if policy.upload else settings.max_json_elements
+        self.elements = 0
+        self.start = asyncio.get_running_loop().time()
         self.received = 0
         self.body_done = False
         self.started = False
@@ -106,14 +201,22 @@ class _Exchange:
     async def receive(self) -> Message:
         if self.body_done or self.abort is not None:
             return await self._receive()  # e.g. waiting for a disconnect: no deadline
+        now = asyncio.get_running_loop().time()
+        # The next message must come before the stall timeout, the total deadline, and the moment the
+        # average rate since the start falls below the minimum (after the grace period).
+        limits = [
+            (now + self.body_timeout_s, f"nothing arrived for {self.body_timeout_s:g} s"),
+            (self.start + self.deadline_s, f"the body did not arrive whole within {self.deadline_s:g} s"),
+        ]
+        if self.min_rate > 0:
+            slow = f"the body arrived slower than {self.min_rate:g} bytes/s (after {self.grace_s:g} s)"
+            limits.append((self.start + self.grace_s + self.received / self.min_rate, slow))
+        when, why = min(limits)
         try:
-            async with asyncio.timeout(self.body_timeout_s):
+            async with asyncio.timeout_at(when):
                 message = await self._receive()
         except TimeoutError:
-            self.abort = RequestTimeout(
-                f"the request body stalled: nothing arrived for {self.body_timeout_s:g} s "
-                f"({self.received} bytes received)"
-            )
+            self.abort = RequestTimeout(f"the request body stalled: {why} ({self.received} bytes received)")
             raise _BodyAbort from None
         if message["type"] == "http.disconnect":
             self.client_gone = True
@@ -125,6 +228,14 @@ class _Exchange:
                     f"request body exceeds the limit of {self.policy.limit} bytes for this endpoint"
                 )
                 raise _BodyAbort
+            if self.json_elements is not None:
+                body = message.get("body", b"")
+                self.elements += body.count(b",") + body.count(b"{")
+                if self.elements > self.json_elements:
+                    self.abort = PayloadTooLarge(
+                        f"the JSON body has more than {self.json_elements} elements (',' and '{{') for this endpoint"
+                    )
+                    raise _BodyAbort
         return message
 
     async def send(self, message: Message) -> None:
@@ -141,13 +252,23 @@ class RequestGuard:
     def __init__(self, app: ASGIApp, settings: ServerSettings) -> None:
         self.app = app
         self.settings = settings
-        self._uploads: asyncio.Semaphore | None = None  # created on the serving loop
+        self._uploads: Admission | None = None  # created on the serving loop
+        self._reads: Admission | None = None
 
     @property
-    def uploads(self) -> asyncio.Semaphore:
+    def uploads(self) -> Admission:
         if self._uploads is None:
-            self._uploads = asyncio.Semaphore(self.settings.max_concurrent_uploads)
+            s = self.settings
+            self._uploads = Admission(
+                slots=s.max_concurrent_uploads, nbytes=s.max_upload_bytes_in_flight, per_subject=s.uploads_per_subject
+            )
         return self._uploads
+
+    @property
+    def reads(self) -> Admission:
+        if self._reads is None:
+            self._reads = Admission(slots=None, nbytes=self.settings.max_read_bytes_in_flight)
+        return self._reads
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -159,33 +280,59 @@ class RequestGuard:
             exc = PayloadTooLarge(f"request body of {declared} bytes exceeds the limit of {policy.limit} bytes")
             await self._refuse(exc, scope, receive, send)
             return
-        if policy.upload and not await self._take_upload_slot():
-            busy = ServerBusy(
-                f"{self.settings.max_concurrent_uploads} uploads are in flight and none finished within "
-                f"{self.settings.upload_wait_s:g} s: retry later"
-            )
-            await self._refuse(busy, scope, receive, send)
+        try:
+            subject = self._check_token(scope)
+        except NmpServerError as exc:  # 401/403 from the headers alone: the body is dropped, never parsed
+            await self._refuse(exc, scope, receive, send)
             return
-        exchange = _Exchange(receive, send, policy, self.settings.body_timeout_s)
+        nbytes = _upload_bytes(scope, declared, policy) if policy.upload else 0
+        if policy.upload and not await self.uploads.acquire(nbytes, subject, self.settings.upload_wait_s):
+            await self._refuse(self._busy(subject), scope, receive, send)
+            return
+        scope[GUARD] = self
+        exchange = _Exchange(receive, send, policy, self.settings)
         try:
             await self._run(scope, exchange)
         finally:
             if policy.upload:
-                self.uploads.release()
+                await self.uploads.release(nbytes, subject)
+            for budget, held, who in scope.pop(RESERVED, ()):
+                await budget.release(held, who)
+
+    def _check_token(self, scope: Scope) -> str | None:
+        """The verified token subject of a request that may carry a body (None: no token or none needed).
+
+        Raises the 401/403 the route's access dependency would, from the headers alone.
+        """
+        needed = required_scope(scope["method"], scope["path"])
+        app = scope.get("app")
+        auth = getattr(getattr(app, "state", None), "auth", None)
+        if needed is None or auth is None or not auth.enabled:
+            return None
+        authorization = None
+        for name, value in scope.get("headers", ()):
+            if name == b"authorization":
+                authorization = value.decode("latin-1")
+                break
+        principal = auth.authenticate(authorization)
+        if needed != "read" or auth.reads == "token":
+            auth.require(principal, needed)
+        return None if principal is None else principal.subject
+
+    def _busy(self, subject: str | None) -> ServerBusy:
+        s, up = self.settings, self.uploads
+        mine = up.by_subject.get(subject, 0) if subject is not None else 0
+        if subject is not None and mine >= s.uploads_per_subject:
+            why = f"{subject!r} has {mine} uploads in flight, its share of the {s.max_concurrent_uploads} slots"
+        else:
+            why = f"{up.held} uploads ({up.bytes_held} bytes) are in flight"
+        return ServerBusy(f"{why}, and none finished within {s.upload_wait_s:g} s: retry later")
 
     @staticmethod
     async def _refuse(exc: NmpServerError, scope: Scope, receive: Receive, send: Send, *, read: bool = False) -> None:
         """Answer ``exc`` to a request whose body was not (all) ``read``: drop the rest first, close if it goes on."""
         ended = read or await _drain(receive)
         await error_response(exc, close=not ended)(scope, receive, send)
-
-    async def _take_upload_slot(self) -> bool:
-        try:
-            async with asyncio.timeout(self.settings.upload_wait_s):
-                await self.uploads.acquire()
-        except TimeoutError:
-            return False
-        return True
 
     async def _run(self, scope: Scope, exchange: _Exchange) -> None:
         try:
@@ -212,6 +359,14 @@ class RequestGuard:
         elif exchange.client_gone:
             scope[CLIENT_GONE] = True
             log.debug("%s %s: client disconnected", scope["method"], scope["path"])
+
+
+def _upload_bytes(scope: Scope, declared: int | None, policy: BodyPolicy) -> int:
+    """What an upload may hold: its ``Content-Length``; the limit if unknown or content-coded (zstd)."""
+    for name, value in scope.get("headers", ()):
+        if name == b"content-encoding" and value.strip().lower() not in (b"", b"identity"):
+            return policy.limit
+    return policy.limit if declared is None else declared
 
 
 async def _drain(receive: Receive) -> bool:

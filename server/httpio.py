@@ -31,14 +31,30 @@ async def read_body(request: Request, limit: int) -> bytes:
     return b"".join(parts)
 
 
-def decode_content(body: bytes, content_encoding: str | None, limit: int) -> bytes:
-    """Undo ``Content-Encoding`` (identity or zstd; anything else is 415), at most ``limit`` bytes out."""
+def _codings(content_encoding: str | None) -> list[str]:
     codings = [c.strip().lower() for c in (content_encoding or "").split(",") if c.strip()]
-    codings = [c for c in codings if c != "identity"]
-    if not codings:
-        return body
-    if codings != ["zstd"]:
+    return [c for c in codings if c != "identity"]
+
+
+def coded(content_encoding: str | None) -> bool:
+    """Whether ``Content-Encoding`` names a coding other than identity."""
+    return bool(_codings(content_encoding))
+
+
+def check_coding(content_encoding: str | None) -> None:
+    """415 unless ``Content-Encoding`` is identity or zstd."""
+    if _codings(content_encoding) not in ([], ["zstd"]):
         raise UnsupportedMediaType(f"Content-Encoding {content_encoding!r} is not supported: send identity or zstd")
+
+
+def decode_content(body: bytes, content_encoding: str | None, limit: int) -> bytes:
+    """Undo ``Content-Encoding`` (identity or zstd; anything else is 415), at most ``limit`` bytes out.
+
+    Every zstd frame is decoded (a body of several frames is one stream), with a bounded streaming read.
+    """
+    if not coded(content_encoding):
+        return body
+    check_coding(content_encoding)
     try:
         return decompress(body, limit)
     except WireTooLarge as exc:

@@ -201,9 +201,46 @@ def protocol_class(*, header_timeout_s: float, max_header_bytes: int, max_connec
     )
 
 
+# Query parameters whose values are secrets (a token sent where it does not belong is refused, and never logged).
+_SECRET_PARAM = re.compile(
+    r"(?i)([?&;](?:access_token|id_token|refresh_token|token|jwt|auth|authorization|bearer|api_key|apikey|key|"
+    r"secret|password|passwd|signature|sig|code)=)[^&;#\s]*"
+)
+# Anything shaped like a JWT (three base64url parts, the first a JSON header), wherever it appears.
+_JWT = re.compile(r"eyJ[A-Za-z0-9_-]{4,}\.[A-Za-z0-9_-]{4,}\.[A-Za-z0-9_-]*")
+REDACTED = "REDACTED"
+
+
+def redact(text: str) -> str:
+    """``text`` (a request target) with token-like query values and JWTs replaced by ``REDACTED``."""
+    text = _SECRET_PARAM.sub(lambda m: m.group(1) + REDACTED, text)
+    return _JWT.sub(REDACTED, text)
+
+
+class RedactFilter(logging.Filter):
+    """On ``uvicorn.access``: the request target of every access-log line goes through :func:`redact`."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if isinstance(record.args, tuple):
+            record.args = tuple(redact(a) if isinstance(a, str) else a for a in record.args)
+        elif isinstance(record.msg, str):
+            record.msg = redact(record.msg)
+        return True
+
+
+def install_redact_filter() -> None:
+    """Put one :class:`RedactFilter` on the ``uvicorn.access`` logger (idempotent)."""
+    access = logging.getLogger("uvicorn.access")
+    if not any(isinstance(f, RedactFilter) for f in access.filters):
+        access.addFilter(RedactFilter())
+
+
 def uvicorn_config(app: Any, settings: ServerSettings, *, max_connections: int | None = None) -> uvicorn.Config:
-    """How ``nmp-server`` runs ``app``: the guarded protocol and the connection limits of ``settings``."""
-    return uvicorn.Config(
+    """How ``nmp-server`` runs ``app``: the guarded protocol and the connection limits of ``settings``.
+
+    The access log (``access_log``) never shows a token: :class:`RedactFilter` rewrites its targets.
+    """
+    config = uvicorn.Config(
         app,
         http=protocol_class(
             header_timeout_s=settings.header_timeout_s,
@@ -217,6 +254,8 @@ def uvicorn_config(app: Any, settings: ServerSettings, *, max_connections: int |
         lifespan="on",
         timeout_graceful_shutdown=5,
     )
+    install_redact_filter()  # after uvicorn.Config, which (re)configures its loggers
+    return config
 
 
 def raise_open_file_limit() -> int:

@@ -46,20 +46,54 @@ class ServerSettings(BaseSettings):
         None, gt=0, description="largest batch-write body, after zstd decoding (unset: max_body_bytes)"
     )
     max_json_body_bytes: int = Field(
-        1 * MiB, gt=0, description="largest JSON body (map creation, batch read) and any other request's body"
+        256 * 1024, gt=0, description="largest JSON body (map creation, batch read) and any other request's body"
     )
     max_batch_tiles: int = Field(256, ge=1, description="most tiles in one batch read or write")
     max_concurrent_uploads: int = Field(
-        16, ge=1, description="tile uploads (PUT, batch write) in flight at once; memory is about 2-3x body per upload"
+        16, ge=1, description="tile uploads (PUT, batch write) in flight at once (see max_upload_bytes_in_flight)"
     )
     upload_wait_s: float = Field(
         30.0, ge=0, description="how long an upload waits for a slot (its body unread) before 503 server_busy"
+    )
+    max_uploads_per_subject: int | None = Field(
+        None, ge=1, description="upload slots one token subject may hold at once (unset: half the slots, at least 1)"
+    )
+    max_upload_bytes_in_flight: int = Field(
+        256 * MiB,
+        gt=0,
+        description="bytes of upload bodies (Content-Length, or the limit when unknown or zstd) in flight at once",
+    )
+    max_tile_bytes: int = Field(
+        16 * MiB, gt=0, description="largest tile (C*T*T*2 bytes) a map may be created with (else 422)"
+    )
+    max_batch_read_bytes: int = Field(
+        64 * MiB,
+        gt=0,
+        description="largest batch-read answer (distinct tiles x tile size): past it 413 response_too_large",
+    )
+    max_read_bytes_in_flight: int = Field(
+        256 * MiB, gt=0, description="bytes of tile reads being answered at once; past it 503 server_busy"
+    )
+    read_wait_s: float = Field(
+        2.0, ge=0, description="how long a read waits for room in max_read_bytes_in_flight before 503 server_busy"
+    )
+    max_json_elements: int = Field(
+        4096,
+        ge=64,
+        description="most ',' and '{' in a JSON body (bounds what parsing it allocates): past it 413",
     )
     max_header_bytes: int = Field(16 * 1024, ge=1024, description="largest request line + headers (h11)")
     header_timeout_s: float = Field(
         10.0, gt=0, description="a connection must send a complete request head within this (slowloris), else closed"
     )
     body_timeout_s: float = Field(30.0, gt=0, description="a request body may stall this long at most, else 408")
+    min_body_rate_bytes_s: float = Field(
+        16 * 1024,
+        ge=0,
+        description="after body_rate_grace_s a body must have arrived at this average rate at least, else 408; 0: off",
+    )
+    body_rate_grace_s: float = Field(5.0, ge=0, description="how long a body may arrive slower than its minimum rate")
+    body_deadline_s: float = Field(120.0, gt=0, description="a request body must have arrived whole by then, else 408")
     keepalive_timeout_s: float = Field(5.0, gt=0, description="idle keep-alive connections are closed after this")
     max_connections: int = Field(
         4096,
@@ -130,6 +164,12 @@ class ServerSettings(BaseSettings):
             self.s3_access_key or os.environ.get("AWS_ACCESS_KEY_ID"),
             self.s3_secret_key or os.environ.get("AWS_SECRET_ACCESS_KEY"),
         )
+
+    @property
+    def uploads_per_subject(self) -> int:
+        """The upload slots one subject may hold (``max_uploads_per_subject``, else half the slots)."""
+        share = self.max_uploads_per_subject or max(1, self.max_concurrent_uploads // 2)
+        return min(share, self.max_concurrent_uploads)
 
     @property
     def batch_body_limit(self) -> int:

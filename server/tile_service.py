@@ -19,7 +19,7 @@ from nmp.contract.api import (
     MapConfig,
 )
 from nmp.contract.geometry import TileKey
-from nmp.contract.wire import WireError, decode_batch
+from nmp.contract.wire import WireError, batch_header_limit, decode_batch
 from nmp.server.conditional import Preconditions, coded_etag
 from nmp.server.delta import materialise
 from nmp.server.errors import (
@@ -45,9 +45,9 @@ _BATCH_HEADER_ROOM = 4096
 
 
 def check_tiles_fit(config: MapConfig, settings: ServerSettings) -> None:
-    """422 for a map whose every tile write would be a 413 (a tile larger than the body limits)."""
+    """422 for a map whose every tile write would be a 413, or whose tile is over ``max_tile_bytes``."""
     nbytes = config.grid().tile_nbytes
-    limit = min(settings.max_body_bytes, settings.batch_body_limit - _BATCH_HEADER_ROOM)
+    limit = min(settings.max_body_bytes, settings.batch_body_limit - _BATCH_HEADER_ROOM, settings.max_tile_bytes)
     if nbytes > limit:
         c, t = config.channels, config.tile_cells
         raise UnprocessableRequest(
@@ -203,10 +203,19 @@ def read_batch(store: TileStore, map_id: str, request: BatchReadRequest) -> tupl
     return items, payloads
 
 
-def parse_batch_write(body: bytes, max_tiles: int) -> list[tuple[BatchWriteItem, bytes]]:
-    """Decode a batch-write body into items and their payloads; :class:`InvalidBatch` on any framing fault."""
+def parse_batch_write(
+    body: bytes | tuple[list[dict], list[bytes]], max_tiles: int
+) -> list[tuple[BatchWriteItem, bytes]]:
+    """Decode a batch-write body (or its already decoded items and payloads) into items and their payloads.
+
+    :class:`InvalidBatch` on any framing fault; the header is parsed within the ``max_tiles`` budget.
+    """
     try:
-        raw_items, payloads = decode_batch(body)
+        raw_items, payloads = (
+            body
+            if isinstance(body, tuple)
+            else decode_batch(body, max_items=max_tiles, max_header_bytes=batch_header_limit(max_tiles))
+        )
     except WireError as exc:
         raise InvalidBatch(str(exc)) from None
     if len(raw_items) > max_tiles:

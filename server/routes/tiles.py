@@ -27,7 +27,14 @@ from nmp.contract.api import (
     TileListing,
     tile_path,
 )
-from nmp.contract.wire import compress, encode_batch
+from nmp.contract.wire import (
+    WireError,
+    WireTooLarge,
+    batch_header_limit,
+    compress,
+    decompress_batch,
+    encode_batch,
+)
 from nmp.server import tile_service
 from nmp.server.auth import AUTH_ERRORS, ReadAccess, WriteAccess
 from nmp.server.deps import (
@@ -41,9 +48,17 @@ from nmp.server.deps import (
     TileKeyDep,
     WriterDep,
 )
-from nmp.server.errors import InvalidRequest
-from nmp.server.guard import run_write
-from nmp.server.httpio import accepts_zstd, check_media_type, decode_content, parse_json_body, read_body
+from nmp.server.errors import InvalidBatch, InvalidRequest, PayloadTooLarge, ResponseTooLarge
+from nmp.server.guard import reserve_read, run_write
+from nmp.server.httpio import (
+    accepts_zstd,
+    check_coding,
+    check_media_type,
+    coded,
+    decode_content,
+    parse_json_body,
+    read_body,
+)
 from nmp.server.metrics import Metrics
 from nmp.server.settings import ServerSettings
 from nmp.server.storage import TileRange, TileStore
@@ -100,6 +115,16 @@ async def _decoded_body(request: Request, content_encoding: str | None, limit: i
     return await run_in_threadpool(decode_content, raw, content_encoding, limit)  # zstd is CPU work
 
 
+def _decode_batch_zstd(raw: bytes, content_encoding: str, limit: int, max_tiles: int) -> tuple[list, list]:
+    check_coding(content_encoding)
+    try:
+        return decompress_batch(raw, limit, max_items=max_tiles, max_header_bytes=batch_header_limit(max_tiles))
+    except WireTooLarge as exc:
+        raise PayloadTooLarge(str(exc)) from None
+    except WireError as exc:
+        raise InvalidBatch(str(exc)) from None
+
+
 def _parse_bbox(text: str) -> tuple[float, float, float, float]:
     try:
         x0, y0, x1, y1 = (float(v) for v in text.split(","))
@@ -116,7 +141,7 @@ def _parse_bbox(text: str) -> tuple[float, float, float, float]:
     dependencies=[ReadAccess],
     responses={
         200: {"content": {BATCH_MEDIA_TYPE: _BINARY}, "description": "batch body"},
-        **_errors(400, 404, 413, 415, 422),
+        **_errors(400, 404, 413, 415, 422, 503),
     },
     openapi_extra=_json_request_body(BatchReadRequest),
 )
@@ -134,7 +159,35 @@ async def read_tiles(
     # Read within the JSON limit, then parse in a worker thread: a big body must not stall the loop.
     body = await read_body(raw, settings.max_json_body_bytes)
     request = await run_in_threadpool(parse_json_body, BatchReadRequest, body)
-    return await run_in_threadpool(_read_tiles, map_id, request, store, settings, metrics, accept_encoding)
+    if len(request.tiles) > settings.max_batch_tiles:
+        raise InvalidRequest(f"a batch may carry at most {settings.max_batch_tiles} tiles, got {len(request.tiles)}")
+    request = _distinct_tiles(request)
+    config = await run_in_threadpool(store.require_config, map_id)
+    zstd = accepts_zstd(accept_encoding)
+    # What the answer can hold at most: every tile named, once, at full size (a 304 or 404 holds less).
+    bound = len(request.tiles) * (config.grid().tile_nbytes + _ITEM_HEADER_BYTES) + 8
+    if bound > settings.max_batch_read_bytes:
+        raise ResponseTooLarge(
+            f"{len(request.tiles)} tiles of {config.grid().tile_nbytes} bytes could make an answer of {bound} bytes, "
+            f"more than the limit of {settings.max_batch_read_bytes} bytes: ask for fewer tiles at once"
+        )
+    await reserve_read(raw.scope, bound * (2 if zstd else 1), "a batch read")  # zstd: the body and its coding
+    return await run_in_threadpool(_read_tiles, map_id, request, store, settings, metrics, zstd)
+
+
+# A batch-read item's share of the answer's header (tx, ty, status, an ETag, length).
+_ITEM_HEADER_BYTES = 160
+
+
+def _distinct_tiles(request: BatchReadRequest) -> BatchReadRequest:
+    """The request with each tile once (its first mention): a tile named 256 times is read and sent once."""
+    seen: set[tuple[int, int]] = set()
+    tiles = []
+    for tile in request.tiles:
+        if (tile.tx, tile.ty) not in seen:
+            seen.add((tile.tx, tile.ty))
+            tiles.append(tile)
+    return request if len(tiles) == len(request.tiles) else BatchReadRequest(tiles=tiles)
 
 
 def _read_tiles(
@@ -143,14 +196,13 @@ def _read_tiles(
     store: TileStore,
     settings: ServerSettings,
     metrics: Metrics,
-    accept_encoding: str | None,
+    zstd: bool,
 ) -> Response:
-    if len(request.tiles) > settings.max_batch_tiles:
-        raise InvalidRequest(f"a batch may carry at most {settings.max_batch_tiles} tiles, got {len(request.tiles)}")
     items, payloads = tile_service.read_batch(store, map_id, request)
     body = encode_batch(items, payloads)
+    del payloads
     headers = dict(_CACHE_HEADERS)
-    if accepts_zstd(accept_encoding):
+    if zstd:
         body = compress(body)
         headers["Content-Encoding"] = "zstd"
     metrics.tile_bytes_out.inc(len(body))
@@ -177,8 +229,16 @@ async def write_tiles(
 ) -> BatchWriteResponse:
     """Many tile writes in one round trip; each tile succeeds or fails on its own (per-tile status)."""
     check_media_type(content_type, BATCH_MEDIA_TYPE, TILE_MEDIA_TYPE)
-    body = await _decoded_body(request, content_encoding, settings.batch_body_limit)
-    entries = await run_in_threadpool(tile_service.parse_batch_write, body, settings.max_batch_tiles)
+    limit, max_tiles = settings.batch_body_limit, settings.max_batch_tiles
+    raw = await read_body(request, limit)
+    if coded(content_encoding):  # decoded as a stream: header and item count checked before any payload
+        decoded = await run_in_threadpool(_decode_batch_zstd, raw, content_encoding, limit, max_tiles)
+        del raw
+        entries = await run_in_threadpool(tile_service.parse_batch_write, decoded, max_tiles)
+        del decoded
+    else:
+        entries = await run_in_threadpool(tile_service.parse_batch_write, raw, max_tiles)
+        del raw
     done = await run_write(
         partial(tile_service.write_batch, store, metrics, map_id, entries, writer=writer), settings.write_timeout_s
     )
@@ -215,6 +275,7 @@ async def get_tile(
     # On the event loop: a 304, or a tile kept in memory, costs one metadata lookup and no thread hop.
     read = tile_service.read_from_metadata(store, map_id, key, **conditions)
     if read is None:
+        await reserve_read(request.scope, _config.grid().tile_nbytes, "a tile read")
         read = await run_in_threadpool(partial(tile_service.read_tile, store, map_id, key, **conditions))
     headers = {"ETag": read.etag, **_CACHE_HEADERS}
     if read.status == 304:
