@@ -97,28 +97,33 @@ def _model(args):
     return model
 
 
-def usable_folder(path: Path, option: str) -> Path:
-    """``path`` as a folder this process can write in, created if missing; :class:`PathError` (one line) if not."""
-    if path.exists() and not path.is_dir():
-        raise PathError(f"{option} {path}: not a folder")
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise PathError(f"{option} {path}: cannot create it: {exc.strerror or exc}") from None
-    if not os.access(path, os.W_OK | os.X_OK):
-        raise PathError(f"{option} {path}: not writable")
-    return path
+def usable_folders(folders: list[tuple[Path, str]]) -> None:
+    """Each ``(path, option)`` as a folder this process can write in, created if missing.
+
+    :class:`PathError` (one line) for the first that is not; nothing is created unless none of
+    them is a file.
+    """
+    for path, option in folders:
+        if path.exists() and not path.is_dir():
+            raise PathError(f"{option} {path}: not a folder")
+    for path, option in folders:
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise PathError(f"{option} {path}: cannot create it: {exc.strerror or exc}") from None
+        if not os.access(path, os.W_OK | os.X_OK):
+            raise PathError(f"{option} {path}: not writable")
 
 
 def _check_folders(args, out: Path, cache_dir: Path | None) -> None:
     """Every folder the command writes in, before anything starts: a bad one is one line, exit 2."""
-    if not args.server:
-        usable_folder(args.store, "--store")
-    usable_folder(out, "--out")
-    if cache_dir is not None:
-        usable_folder(cache_dir, "--cache-dir")
     if args.checkpoint is not None and not args.checkpoint.is_file():
         raise PathError(f"--checkpoint {args.checkpoint}: no such file")
+    folders = [] if args.server else [(args.store, "--store")]
+    folders.append((out, "--out"))
+    if cache_dir is not None:
+        folders.append((cache_dir, "--cache-dir"))
+    usable_folders(folders)
 
 
 def cmd_replay(args) -> int:
