@@ -73,15 +73,16 @@ def main() -> None:
         baseline = _model(config, base, "baseline", base.ship_baseline_as)
         nmp = _model(config, base, config.model.nmp_preset, base.ship_nmp_as)
         prior = torch.rand(1, *nmp.prior_shape) * 2 - 1
+        empty = baseline.empty_prior(1)  # the baseline reads no prior (nor an evidence channel)
         times: dict[str, list[float]] = {"base": [], "nmp": [], "fusion": []}
-        current = torch.randn(1, *nmp.prior_shape)
+        current = torch.randn(1, nmp.config.channels, *nmp.config.bev.shape)
         with torch.inference_mode():
             for k in range(args.warmup + args.iters):
                 if k % 2:  # ABBA order: neither model always runs on the other's warm caches
                     n = _frame_ms(nmp, inputs, prior)
-                    b = _frame_ms(baseline, inputs, prior)
+                    b = _frame_ms(baseline, inputs, empty)
                 else:
-                    b = _frame_ms(baseline, inputs, prior)
+                    b = _frame_ms(baseline, inputs, empty)
                     n = _frame_ms(nmp, inputs, prior)
                 t = time.perf_counter()
                 nmp.fuse(current, prior)

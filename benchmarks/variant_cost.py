@@ -33,7 +33,7 @@ def step_seconds(config: ExperimentConfig, base: str, iters: int) -> float:
     for _ in range(iters + 1):
         t0 = time.perf_counter()
         current = model.encode(images, intrinsics, sensor2ego, image_size=(1600, 900))
-        logits = model.decode(model.fuse(current, torch.zeros_like(current)).prior_next)
+        logits = model.step(current).logits
         logits.float().mean().backward()
         optimizer.step()
         optimizer.zero_grad()

@@ -59,7 +59,8 @@ class FrozenModel:
 
     @property
     def channels(self) -> int:
-        return self.net.config.channels
+        """Channels of a prior tile cell: the features, and the evidence channel of a confidence model."""
+        return self.net.prior_shape[0]
 
     def grid(self, tile_cells: int = 128) -> GridSpec:
         return GridSpec(self.bev.resolution_m, tile_cells, self.channels)
@@ -76,15 +77,16 @@ class FrozenModel:
         return out.prior_next[0].numpy()
 
     @torch.inference_mode()
-    def decode(self, features: np.ndarray) -> np.ndarray:
-        """C × H × W → class probabilities 3 × sH × sW (s = the config's gt_scale)."""
-        return torch.sigmoid(self.net.decode(torch.from_numpy(features)[None]))[0].numpy()
+    def step(self, current: np.ndarray, prior: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(o, p_{t-1})`` → ``(p_t, class probabilities 3 × sH × sW)`` (s = the config's gt_scale)."""
+        out = self.net.step(torch.from_numpy(current)[None], torch.from_numpy(prior)[None])
+        return out.prior_next[0].numpy(), torch.sigmoid(out.logits)[0].numpy()
 
     def run(self, cams: CameraBatch, prior: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One frame: ``(o, p_t, probabilities)``."""
         current = self.encode(cams)
-        updated = self.fuse(current, prior)
-        return current, updated, self.decode(updated)
+        updated, probs = self.step(current, prior)
+        return current, updated, probs
 
 
 def load_frozen_model(checkpoint: Path | None = None) -> FrozenModel:

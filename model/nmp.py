@@ -9,9 +9,14 @@ The baseline (``NMPConfig.preset("baseline")``) is the same base model with the 
 off: it decodes ``o`` and reports ``prior_next = o`` (the replace update), so a client loop needs
 no special case; whether to write that back is the client's choice (``config.uses_prior``).
 
-Prior contract: ``prior`` is the local prior ``p_{t-1}`` read from the tiles (``B×C×H×W``, zeros =
-empty prior).  The returned ``p_t`` is finite and bounded by ``PRIOR_LIMIT`` (the GRU keeps it in
-``[−1, 1]``), so it survives the float16 tile format.  ``fuse`` does not detach the prior; a
+With ``confidence`` the prior carries an evidence channel (``B×(C+1)×H×W``) and the output blends the
+matched baseline's decoder (frozen, ``base_decoder``) with the model's own by that evidence
+(:mod:`model.fusion.evidence`): where the prior holds nothing the logits are the matched baseline's.
+
+Prior contract: ``prior`` is the local prior ``p_{t-1}`` read from the tiles (``B×P×H×W`` with
+``P = prior_shape[0]``, zeros = empty prior).  The returned ``p_t`` is finite and bounded by
+``PRIOR_LIMIT`` (the GRU keeps it in ``[−1, 1]``), so it survives the float16 tile format.
+``fuse`` does not detach the prior; a
 training loop detaches it between frames (paper §4).
 """
 
@@ -30,6 +35,7 @@ from nmp.model.decoder import MapDecoder
 from nmp.model.encoders import BevEncoder, available_encoders, build_encoder, check_camera_inputs
 from nmp.model.encoders.camera import ImageSize
 from nmp.model.fusion import FusionMode, FusionOutput, PriorFusion
+from nmp.model.fusion.evidence import blend_logits
 
 __all__ = ["PRESETS", "NMPConfig", "NMPModel", "NMPOutput"]
 
@@ -75,6 +81,18 @@ class NMPConfig(BaseModel):
         description="a learned per-cell trust in the prior from the disagreement of camera and map, so a road "
         "change can set the old map aside (beyond the paper; model.fusion.prior_gate)",
     )
+    confidence: bool = Field(
+        False,
+        description="an evidence channel stored with the prior, and the output blended by it between the matched "
+        "baseline's decoder (frozen) and the fusion's: without a prior the output is the baseline's (model.fusion."
+        "evidence)",
+    )
+    evidence_step: float = Field(0.5, gt=0.0, le=1.0, description="evidence one observation adds (with confidence)")
+    open_gate: bool = Field(
+        False,
+        description="blend weight 1 everywhere (with confidence): the capacity-matched control, every output "
+        "through the fusion",
+    )
     decoder_channels: int = Field(16, ge=1, description="decoder width at the GT resolution")
     gt_scale: int = Field(2, ge=1, description="GT cells per BEV cell along each axis (decoder upsampling)")
 
@@ -95,6 +113,8 @@ class NMPConfig(BaseModel):
             raise ValueError(f"c2p_dim ({self.c2p_dim}) must be divisible by c2p_heads ({self.c2p_heads})")
         if self.use_pe and not (self.use_c2p or self.fusion == "gru"):
             raise ValueError("use_pe needs use_c2p or fusion='gru': positional embeddings only steer those")
+        if self.open_gate and not self.confidence:
+            raise ValueError("open_gate fixes the confidence blend: it needs confidence")
         return self
 
     @classmethod
@@ -116,6 +136,11 @@ class NMPConfig(BaseModel):
         return self.use_c2p or self.fusion != "none"
 
     @property
+    def evidence(self) -> bool:
+        """Whether the prior carries the evidence channel (a model that reads a prior, with confidence)."""
+        return self.confidence and self.uses_prior
+
+    @property
     def gt_bev(self) -> BevSpec:
         """The decoder's output grid: the BEV footprint ``gt_scale``× finer (0.15 m for 0.3 m × 2 or 0.6 m × 4)."""
         return self.bev.scaled(self.gt_scale)
@@ -125,7 +150,7 @@ class NMPOutput(NamedTuple):
     logits: Tensor
     """``B×3×sH×sW`` logits of divider, crossing, boundary on the GT raster (``s = gt_scale``)."""
     prior_next: Tensor
-    """``B×C×H×W`` updated local prior ``p_t`` to write back to the tiles."""
+    """``B×P×H×W`` updated local prior ``p_t`` to write back to the tiles (``P = prior_shape[0]``)."""
     current: Tensor
     """``B×C×H×W`` current BEV features ``o`` (kept for rebasing an upload on a newer tile)."""
     update_gate: Tensor | None = None
@@ -163,13 +188,20 @@ class NMPModel(nn.Module):
             gru_separable=cfg.gru_separable,
             empty_state=cfg.empty_state,
             prior_gate=cfg.prior_gate,
+            evidence_step=cfg.evidence_step if cfg.evidence else None,
+            open_gate=cfg.open_gate,
         )
-        self.decoder = MapDecoder(
-            in_channels=cfg.channels,
-            num_classes=len(CLASSES),
-            upsampled_channels=cfg.decoder_channels,
-            scale=cfg.gt_scale,
-        )
+        decoder = {
+            "in_channels": cfg.channels,
+            "num_classes": len(CLASSES),
+            "upsampled_channels": cfg.decoder_channels,
+            "scale": cfg.gt_scale,
+        }
+        self.decoder = MapDecoder(**decoder)
+        # The matched baseline's decoder, frozen: what the output is where the prior holds nothing.
+        self.base_decoder: MapDecoder | None = None
+        if cfg.evidence:
+            self.base_decoder = MapDecoder(**decoder).requires_grad_(False).eval()
         self._encoder_frozen = False
 
     @property
@@ -178,8 +210,8 @@ class NMPModel(nn.Module):
 
     @property
     def prior_shape(self) -> tuple[int, int, int]:
-        """``(C, H, W)`` of one local prior."""
-        return (self.config.channels, *self.config.bev.shape)
+        """``(P, H, W)`` of one local prior: ``P = C`` features, plus the evidence channel with confidence."""
+        return (self.fusion.prior_channels, *self.config.bev.shape)
 
     def empty_prior(self, batch_size: int = 1, *, device: torch.device | str | None = None) -> Tensor:
         """The empty local prior: ``B×C×H×W`` zeros."""
@@ -207,12 +239,26 @@ class NMPModel(nn.Module):
             return self.encoder(images, intrinsics, sensor2ego, image_size=image_size)
 
     def fuse(self, current: Tensor, prior: Tensor) -> FusionOutput:
-        """Fuse ``o`` (``B×C×H×W``) with the local prior ``p_{t-1}`` (``B×C×H×W``, zeros = empty)."""
+        """Fuse ``o`` (``B×C×H×W``) with the local prior ``p_{t-1}`` (``B×P×H×W``, zeros = empty)."""
         return self.fusion(current, prior)
 
     def decode(self, features: Tensor) -> Tensor:
-        """``B×C×H×W`` features (``p_t``) → ``B×3×sH×sW`` logits (divider, crossing, boundary)."""
+        """``B×C×H×W`` features → ``B×3×sH×sW`` logits (divider, crossing, boundary) of this model's decoder."""
         return self.decoder(features)
+
+    def logits(self, current: Tensor, fused: FusionOutput) -> Tensor:
+        """The output of one frame: ``p_t`` decoded, blended with the baseline's decoding of ``o`` by the evidence."""
+        if fused.weight is None or self.base_decoder is None:
+            return self.decode(fused.prior_next)
+        features = fused.prior_next[:, : self.config.channels]
+        return blend_logits(self.base_decoder(current), self.decode(features), fused.weight)
+
+    def step(self, current: Tensor, prior: Tensor | None = None) -> NMPOutput:
+        """Fuse ``o`` with ``prior`` (``None`` = empty) and decode: what every frame loop runs."""
+        if prior is None:
+            prior = self.empty_prior(current.shape[0], device=current.device).to(current.dtype)
+        fused = self.fuse(current, prior)
+        return NMPOutput(self.logits(current, fused), fused.prior_next, current, fused.update_gate)
 
     def forward(
         self,
@@ -224,11 +270,7 @@ class NMPModel(nn.Module):
         image_size: ImageSize | None = None,
     ) -> NMPOutput:
         """One frame: encode, fuse with ``prior`` (``None`` = empty prior), decode ``p_t``."""
-        current = self.encode(images, intrinsics, sensor2ego, image_size=image_size)
-        if prior is None:
-            prior = torch.zeros_like(current)
-        fused = self.fuse(current, prior)
-        return NMPOutput(self.decode(fused.prior_next), fused.prior_next, current, fused.update_gate)
+        return self.step(self.encode(images, intrinsics, sensor2ego, image_size=image_size), prior)
 
     @property
     def base_encoder_frozen(self) -> bool:
@@ -248,4 +290,6 @@ class NMPModel(nn.Module):
         super().train(mode)
         if self._encoder_frozen:
             self.encoder.eval()
+        if self.base_decoder is not None:  # the baseline's, as trained: never updated, statistics included
+            self.base_decoder.eval()
         return self

@@ -86,7 +86,7 @@ class BaseModelSpec(_Strict):
 _SET_ELSEWHERE = frozenset({"encoder", "encoder_kwargs", "bev", *(k for s in PRESETS.values() for k in s)})
 # Fields only a model that reads the prior builds with: a matched baseline keeps their defaults, so variants that differ
 # in them only share its run (training.pipeline).
-_PRIOR_ONLY = frozenset({"empty_state", "prior_gate", "ma_alpha"})
+_PRIOR_ONLY = frozenset({"empty_state", "prior_gate", "ma_alpha", "confidence", "evidence_step", "open_gate"})
 _SHARED = tuple(name for name in NMPConfig.model_fields if name not in _SET_ELSEWHERE)
 
 # The [model] keys are NMPConfig's own fields (their types, bounds and defaults), so a new model field can be set from

@@ -119,7 +119,7 @@ def replay(
 def new_prior(model: NMPModel) -> GlobalPrior:
     """An empty global prior on ``model``'s grid (the tiles stage 2 trains on)."""
     cfg = model.config
-    return GlobalPrior(GridSpec(cfg.bev.resolution_m, TILE_CELLS, cfg.channels), cfg.bev)
+    return GlobalPrior(GridSpec(cfg.bev.resolution_m, TILE_CELLS, model.prior_shape[0]), cfg.bev)
 
 
 def prior_step(
@@ -132,16 +132,16 @@ def prior_step(
         current = torch.from_numpy(cache.features(ref).astype(np.float32))[None]
         pose = cache.pose(ref) if poses is None else poses[ref]
         before = prior.read(map_id, pose)
-        fused = model.fuse(current, torch.from_numpy(before)[None])
-        prior.write(map_id, pose, fused.prior_next[0].numpy())
-        return before, model.decode(fused.prior_next)[0]
+        out = model.step(current, torch.from_numpy(before)[None])
+        prior.write(map_id, pose, out.prior_next[0].numpy())
+        return before, out.logits[0]
 
     return step
 
 
 def decode_without_prior(model: NMPModel, current: torch.Tensor) -> torch.Tensor:
     """Logits of a batch of encoded frames with an empty prior (a model without fusion ignores it)."""
-    return model.decode(model.fuse(current, torch.zeros_like(current)).prior_next)
+    return model.step(current).logits
 
 
 PRIOR_TRAVERSALS = 5  # Table 3: a distance band "with ≥ 5 earlier traversals in the prior"

@@ -156,10 +156,16 @@ def train_stage2(
     if run.done:
         run.log.info("%s of %s already complete: %s", name, base.name, run.model_path)
         return run.model_path
+    baseline = None
+    if config.model.nmp_config(base, preset).evidence:
+        # Its output without a prior is the matched baseline's of the same seed: that run comes first.
+        baseline = load_checkpoint(train_stage2(config, base, preset="baseline", seed=seed, progress=progress)).model
     seed_everything(seed)
     stage1 = load_checkpoint(config.run_dir(base.name, "stage1") / "model.pt")
     weights = stage1.meta.extra["class_weight"]
     model = nmp_from_base(config, base, stage1.model, init_decoder=spec.init_decoder_from_base, preset=preset)
+    if baseline is not None:
+        model.base_decoder.load_state_dict(baseline.decoder.state_dict(), strict=True)
     dataset = SimDataset(config.data.path)
     scenes = dataset.scenes("train")
     t0 = time.perf_counter()
@@ -176,7 +182,7 @@ def train_stage2(
     believed = believed_poses(cache.pose, dataset.frames(scenes), spec.pose_error, seed)
     map_id = dataset.map_id
     cfg = model.config
-    prior = GlobalPrior(GridSpec(cfg.bev.resolution_m, TILE_CELLS, cfg.channels), cfg.bev)
+    prior = GlobalPrior(GridSpec(cfg.bev.resolution_m, TILE_CELLS, model.prior_shape[0]), cfg.bev)
     loss_fn = make_loss(config.loss, weights)
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=spec.lr, weight_decay=spec.weight_decay)
@@ -219,7 +225,7 @@ def train_stage2(
                     before = torch.where(mapped, stale, before)
                 gt = torch.from_numpy(np.stack([cache.gt(r) for r in refs]))
                 fused = model.fuse(current, before)
-                logits = model.decode(fused.prior_next)
+                logits = model.logits(current, fused)
                 per_frame = torch.stack([loss_fn(logits[i : i + 1], gt[i : i + 1]) for i in range(len(refs))])
                 loss = per_frame.mean()
                 optimizer.zero_grad(set_to_none=True)

@@ -19,6 +19,11 @@ update.  A zero prior is otherwise ambiguous (a GRU state of 0 is also "features
 training on full priors, out of distribution: the car without a map would do worse than the base
 model.  With ``e`` the fusion can tell "no prior here" apart and learn to pass ``o`` through.
 
+``evidence_step``: the prior carries one more channel, the evidence ``e`` of each cell
+(:mod:`model.fusion.evidence`); the fusion reads and updates it, and returns the blend weight ``g``
+with which the model mixes the matched baseline's decoding with its own.  ``open_gate`` fixes ``g = 1``
+(the capacity-matched control: the same network, every output through the fusion).
+
 With nothing switched on this is the identity (``p_t = o' = o``): the baseline base model.
 ``p_t`` is what gets decoded and written back to the float16 tiles, so it is clamped to
 ``±PRIOR_LIMIT`` (a no-op for the GRU, whose state stays in ``[−1, 1]`` from an empty start).
@@ -33,6 +38,7 @@ from torch import Tensor, nn
 
 from nmp.model.fusion.c2p import C2PAttention
 from nmp.model.fusion.convgru import ConvGRU
+from nmp.model.fusion.evidence import next_evidence, split_prior
 from nmp.model.fusion.moving_average import MovingAverageFusion
 from nmp.model.fusion.positional import PositionalEmbedding
 from nmp.model.fusion.prior_gate import PriorGate
@@ -54,6 +60,8 @@ class FusionOutput(NamedTuple):
     """``B×C×H×W`` GRU update gate ``z_t`` (``None`` unless the update is ``"gru"``)."""
     trust: Tensor | None = None
     """``B×1×H×W`` the prior gate's trust ``t`` in each prior cell (``None`` without ``prior_gate``)."""
+    weight: Tensor | None = None
+    """``B×1×H×W`` blend weight ``g`` of the fusion's decoding against the baseline's (``None`` without evidence)."""
 
 
 class PriorFusion(nn.Module):
@@ -69,6 +77,8 @@ class PriorFusion(nn.Module):
         gru_separable: depthwise-separable ConvGRU convolutions (see :class:`ConvGRU`).
         empty_state: a learned vector for empty prior cells (see module docstring).
         prior_gate: a learned per-cell trust in the prior (see module docstring).
+        evidence_step: ``κ``, the evidence one observation adds; ``None``: the prior has no evidence channel.
+        open_gate: blend weight ``g = 1`` everywhere (needs ``evidence_step``).
     """
 
     def __init__(
@@ -87,13 +97,20 @@ class PriorFusion(nn.Module):
         gru_separable: bool = False,
         empty_state: bool = False,
         prior_gate: bool = False,
+        evidence_step: float | None = None,
+        open_gate: bool = False,
     ) -> None:
         super().__init__()
+        if evidence_step is not None and not 0.0 < evidence_step <= 1.0:
+            raise ValueError(f"evidence_step must be in (0, 1], got {evidence_step}")
+        if open_gate and evidence_step is None:
+            raise ValueError("open_gate sets the blend weight of the evidence channel: it needs evidence_step")
         if update not in ("gru", "moving_average", "none"):
             raise ValueError(f"update must be 'gru', 'moving_average' or 'none', got {update!r}")
         if use_pe and not (use_c2p or update == "gru"):
             raise ValueError("use_pe needs use_c2p or the 'gru' update: positional embeddings only steer those")
         self.update = update
+        self.channels = channels
         grid = {"channels": channels, "height": height, "width": width}
         self.pe_current = PositionalEmbedding(**grid) if use_pe else None
         self.pe_prior = PositionalEmbedding(**grid) if use_pe else None
@@ -107,15 +124,29 @@ class PriorFusion(nn.Module):
         self.empty = nn.Parameter(torch.zeros(1, channels, 1, 1)) if empty_state and uses_prior else None
         # Like e, the gate is off where nothing reads the prior (the matched baseline of a gated model).
         self.gate = PriorGate(channels=channels) if prior_gate and uses_prior else None
+        self.evidence_step = evidence_step if uses_prior else None
+        self.open_gate = open_gate
+
+    @property
+    def prior_channels(self) -> int:
+        """Channels of one prior cell: the features, and the evidence when the prior carries it."""
+        return self.channels + (self.evidence_step is not None)
 
     def forward(self, current: Tensor, prior: Tensor) -> FusionOutput:
-        """``B×C×H×W`` current ``o`` and local prior ``p_{t-1}`` (zeros = empty) → :class:`FusionOutput`."""
-        if prior.shape != current.shape:
-            raise ValueError(
-                f"prior must have the shape of the current features {tuple(current.shape)}, got {tuple(prior.shape)}"
-            )
+        """``B×C×H×W`` current ``o`` and local prior ``p_{t-1}`` (zeros = empty) → :class:`FusionOutput`.
+
+        With an evidence channel the prior is ``B×(C+1)×H×W`` and so is the returned ``p_t``.
+        """
+        want = (current.shape[0], self.prior_channels, *current.shape[2:])
+        if current.shape[1] != self.channels or tuple(prior.shape) != want:
+            got = tuple(prior.shape)
+            raise ValueError(f"prior must have shape {want} for current features {tuple(current.shape)}, got {got}")
+        evidence = None
+        if self.evidence_step is not None:
+            prior, evidence = split_prior(prior)
         if self.empty is not None:
-            empty = (prior == 0).all(dim=1, keepdim=True)
+            # with evidence, "nothing here" is what the evidence says; without, a cell of all-zero features
+            empty = (evidence == 0) if evidence is not None else (prior == 0).all(dim=1, keepdim=True)
             prior = torch.where(empty, self.empty.to(prior.dtype), prior)
         trust = None
         if self.gate is not None:
@@ -135,5 +166,9 @@ class PriorFusion(nn.Module):
         else:
             prior_next = refined
         # Contiguous NCHW out, whatever layout the parts computed in: callers hand p_t to numpy and the tiles.
-        prior_next = prior_next.clamp(-PRIOR_LIMIT, PRIOR_LIMIT).contiguous()
-        return FusionOutput(prior_next, refined, gate, trust)
+        prior_next = prior_next.clamp(-PRIOR_LIMIT, PRIOR_LIMIT)
+        weight = None
+        if evidence is not None:
+            weight = torch.ones_like(evidence) if self.open_gate else evidence * (1.0 if trust is None else trust)
+            prior_next = torch.cat([prior_next, next_evidence(evidence, trust, self.evidence_step)], dim=1)
+        return FusionOutput(prior_next.contiguous(), refined, gate, trust, weight)

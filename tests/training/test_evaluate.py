@@ -33,6 +33,14 @@ class Recorder:
     def decode(self, features: torch.Tensor) -> torch.Tensor:
         return torch.zeros(features.shape[0], 3, *CONFIG.gt_bev.shape)
 
+    @property
+    def prior_shape(self) -> tuple[int, ...]:
+        return (CONFIG.channels, *CONFIG.bev.shape)
+
+    def step(self, current: torch.Tensor, prior: torch.Tensor | None = None) -> SimpleNamespace:
+        fused = self.fuse(current, torch.zeros_like(current) if prior is None else prior)
+        return SimpleNamespace(logits=self.decode(fused.prior_next), prior_next=fused.prior_next)
+
 
 def _refs() -> list[FrameRef]:
     """Every area's traversals in time order; each frame's features are filled with its own rising marker."""

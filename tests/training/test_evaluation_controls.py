@@ -74,7 +74,21 @@ def _logits(n: int, shape: tuple[int, int], columns: np.ndarray) -> torch.Tensor
     return out
 
 
-class Columns:
+class _StandIn:
+    """The frame step of a model (fuse, then decode ``p_t``) from the stand-in's own ``fuse`` and ``decode``."""
+
+    config: Any
+
+    @property
+    def prior_shape(self) -> tuple[int, ...]:
+        return (self.config.channels, *self.config.bev.shape)
+
+    def step(self, current: torch.Tensor, prior: torch.Tensor | None = None) -> SimpleNamespace:
+        fused = self.fuse(current, torch.zeros_like(current) if prior is None else prior)
+        return SimpleNamespace(logits=self.decode(fused.prior_next), prior_next=fused.prior_next)
+
+
+class Columns(_StandIn):
     """A model that predicts every class on a fixed set of GT columns, whatever it sees."""
 
     def __init__(self, config: Any, columns: np.ndarray) -> None:
@@ -88,7 +102,7 @@ class Columns:
         return _logits(features.shape[0], self.config.gt_bev.shape, self.columns)
 
 
-class PriorSensitive:
+class PriorSensitive(_StandIn):
     """+NMP stand-in: the whole raster when the prior it fused held something, ``empty_columns`` when it was empty.
 
     ``p_t`` is 2 everywhere after a non-empty prior and 1 after an empty one (so the prior it writes is never
