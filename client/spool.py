@@ -8,14 +8,16 @@ same cache folder takes them back (:meth:`UploadSpool.recover`), re-fuses each o
 it still owes, and uploads them under the same run id, so the server's observation ids and the
 uploader's log lookup (``Uploader._settle_unanswered``) keep every observation exactly once.
 
-Layout, in the map layer's cache folder (``client.cache.cache_folder``: map id + a digest of grid
-and model, so another model never reads them)::
+Layout, in the cache folder, one folder per map layer named like its tile folder
+(``client.cache.cache_folder``: map id + a digest of grid and model, so another model never reads
+them)::
 
-    spool/run.json                 {"run": "<run id>", "last_seq": N}: the run the files belong to,
-                                   and the highest seq it may have issued (a restart continues after it)
-    spool/obs-<seq>.nmpo           NMPO, u32 header length, JSON header (run, seq, pose, time, tiles,
-                                   shape, sha256), then the float16 features
-    spool/.lock                    flock: one process per spool
+    spool/<map>-<digest>/run.json        {"run": "<run id>", "last_seq": N}: the run the files
+                                         belong to, and the highest seq it may have issued (a
+                                         restart continues after it)
+    spool/<map>-<digest>/obs-<seq>.nmpo  NMPO, u32 header length, JSON header (run, seq, pose,
+                                         time, tiles, shape, sha256), the float16 features
+    spool/<map>-<digest>/.lock           flock: one process per spool
 
 Every file is written to a temp file, fsynced, ``os.replace``d, and the folder fsynced: after a
 crash or a power cut a file is whole or absent.  A removal is followed by an fsync of the folder.

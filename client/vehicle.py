@@ -106,8 +106,8 @@ class Vehicle:
 
     @property
     def spool_folder(self) -> Path:
-        assert self.cache_dir is not None
-        return self.cache.folder(self.cache_dir) / SPOOL_DIRNAME
+        assert self.cache_dir is not None  # beside the map layer's tile folder, named like it
+        return Path(self.cache_dir) / SPOOL_DIRNAME / self.cache.folder(self.cache_dir).name
 
     def _restore(self, recovered: list[SpooledObservation]) -> None:
         """Continue the run the spool belongs to, and put its observations back as pending.

@@ -51,7 +51,7 @@ def replay_cmd(url: str, token: str, tmp_path: Path, out: str) -> list[str]:
 
 
 def spool_folder(tmp_path: Path) -> Path:
-    found = list((tmp_path / "cache").glob("*/spool"))
+    found = list((tmp_path / "cache").glob("spool/*"))
     assert len(found) == 1, found
     return found[0]
 
@@ -117,7 +117,7 @@ def test_a_client_killed_mid_drive_sends_its_spool_on_the_next_run_exactly_once(
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
             deadline = time.monotonic() + 240
-            while not list((tmp_path / "cache").glob("*/spool/obs-000000000006.nmpo")):
+            while not list((tmp_path / "cache").glob("spool/*/obs-000000000006.nmpo")):
                 assert proc.poll() is None and time.monotonic() < deadline, "the drive ended before the kill"
                 time.sleep(0.01)
             os.kill(proc.pid, signal.SIGKILL)
