@@ -32,6 +32,7 @@ from nmp.server.auth import (
     PUBLIC_KEY_FILENAME,
     SIGNING_KEY_FILENAME,
     RevocationList,
+    SharedRevocationList,
     auth_dir,
     configured_public_keys,
     operator_name,
@@ -283,6 +284,9 @@ def _quarantine_local(settings: ServerSettings, operator: str, request: Quaranti
     revocations = RevocationList(revocations_path(settings)) if settings.auth else None
     reason = request.reason or f"quarantined by {operator}"
     with open_store(settings) as store:  # refused (flock) while a server holds it
+        if revocations is not None and getattr(store, "revocation_backend", lambda: None)() is not None:
+            revocations = SharedRevocationList(store.revocation_backend(), file=revocations)  # S3: every replica's
+            revocations.close()  # no polling needed here
         return quarantine.run_quarantine(
             store,
             request.subject,

@@ -56,12 +56,14 @@ def create_app(settings: ServerSettings | None = None, *, store: TileStore | Non
             app.state.auth = await run_in_threadpool(load_authenticator, settings)
         app.state.store = await run_in_threadpool(open_store, settings) if owned else store
         opened = app.state.store
+        await run_in_threadpool(app.state.auth.share_revocations, opened)  # S3 + PostgreSQL: in its database
         recovery = getattr(opened, "recovery", None)
         where = getattr(opened, "root", None) or getattr(opened, "bucket", "memory")
         log.info("store open: %s at %s (%s)", opened.name, where, recovery or "clean")
         try:
             yield
         finally:
+            app.state.auth.close()
             if owned:
                 await run_in_threadpool(opened.close)
 
@@ -75,6 +77,7 @@ def create_app(settings: ServerSettings | None = None, *, store: TileStore | Non
     if store is not None:  # usable without the lifespan too (e.g. httpx.ASGITransport in tests)
         app.state.store = store
         app.state.auth = load_authenticator(settings)
+        app.state.auth.share_revocations(store)
     if settings.cors_origins:  # off by default: no web page may call the API
         app.add_middleware(
             CORSMiddleware,

@@ -29,8 +29,9 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Protocol
 from urllib.parse import urlsplit
 
 import jwt
@@ -55,6 +56,7 @@ from nmp.contract.tokens import (
 )
 from nmp.server.errors import Forbidden, RateLimited, Unauthorized, UnsupportedMediaType
 from nmp.server.settings import ServerSettings
+from nmp.server.storage.base import WriteAuthority
 
 log = logging.getLogger(__name__)
 
@@ -247,15 +249,12 @@ class RevocationList:
         vehicle gets its new token after that).
         """
         self.refresh()
-        token = self._tokens.get(principal.jti)
-        if token is not None:
-            return f"token {principal.jti} was revoked" + (f" ({token.reason})" if token.reason else "")
-        subject = self._subjects.get(principal.subject)
-        if subject is not None and principal.issued_at <= subject.before + skew_s:
-            return f"tokens of {principal.subject!r} issued before {subject.before:.3f} were revoked" + (
-                f" ({subject.reason})" if subject.reason else ""
-            )
-        return None
+        return _why_revoked(self._tokens, self._subjects, principal, skew_s)
+
+    def revoked_now(self, principal: Principal, *, skew_s: float = 0.0) -> str | None:
+        """As :meth:`revoked`, after a fresh look at the file (a ``stat``): where a write commits."""
+        self.refresh(force=True)
+        return self.revoked(principal, skew_s=skew_s)
 
     def snapshot(self) -> Revocations:
         self.refresh(force=True)
@@ -297,6 +296,111 @@ class RevocationList:
         return entry
 
 
+def _why_revoked(
+    tokens: dict[str, RevokedToken], subjects: dict[str, RevokedSubject], principal: Principal, skew_s: float
+) -> str | None:
+    token = tokens.get(principal.jti)
+    if token is not None:
+        return f"token {principal.jti} was revoked" + (f" ({token.reason})" if token.reason else "")
+    subject = subjects.get(principal.subject)
+    if subject is not None and principal.issued_at <= subject.before + skew_s:
+        return f"tokens of {principal.subject!r} issued before {subject.before:.3f} were revoked" + (
+            f" ({subject.reason})" if subject.reason else ""
+        )
+    return None
+
+
+class RevocationBackend(Protocol):
+    """A store that keeps revocations in its shared database (S3 + PostgreSQL: every replica's)."""
+
+    def load_revocations(self) -> Revocations: ...
+
+    def add_revoked_token(self, entry: RevokedToken) -> None: ...
+
+    def add_revoked_subject(self, entry: RevokedSubject) -> None: ...
+
+
+class SharedRevocationList:
+    """Revocations in the store's shared database, so that one made through any replica holds on all.
+
+    Requests check a copy in memory (never a query on the event loop); a background thread reads
+    the table again every ``reload_interval_s`` (0.5 s), so another replica's revocation holds here
+    within a second, and the store checks the table itself in each write's commit transaction.  A
+    revocation file (the one :class:`RevocationList` reads, e.g. edited by ``nmp-server token
+    revoke``) still counts as well: a token either revokes is void.  New revocations go to the database.
+    """
+
+    def __init__(
+        self, backend: RevocationBackend, *, file: RevocationList | None = None, reload_interval_s: float = 0.5
+    ) -> None:
+        self.backend = backend
+        self.file = file
+        self.path = "the store's database" + (f" and {file.path}" if file is not None else "")
+        self.reload_interval_s = reload_interval_s
+        self._tokens: dict[str, RevokedToken] = {}
+        self._subjects: dict[str, RevokedSubject] = {}
+        self._failing = False
+        self._load()  # at start a failure is fatal: never serve without the list
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._poll, name="nmp-revocations", daemon=True)
+        self._thread.start()
+
+    def _load(self) -> None:
+        doc = self.backend.load_revocations()
+        self._tokens = {t.jti: t for t in doc.tokens}
+        self._subjects = {s.subject: s for s in doc.subjects}
+
+    def _poll(self) -> None:
+        while not self._stop.wait(self.reload_interval_s):
+            self.refresh(force=True)
+
+    def refresh(self, *, force: bool = False) -> None:
+        if not force:
+            return  # the background thread keeps the copy fresh
+        try:
+            self._load()
+        except Exception as exc:  # the database is down: keep the previous list (writes fail there anyway)
+            if not self._failing:
+                log.warning("reading the revocations from the database failed; keeping the previous list: %s", exc)
+            self._failing = True
+            return
+        self._failing = False
+
+    def close(self) -> None:
+        self._stop.set()
+
+    def revoked(self, principal: Principal, *, skew_s: float = 0.0) -> str | None:
+        why = _why_revoked(self._tokens, self._subjects, principal, skew_s)
+        if why is None and self.file is not None:
+            why = self.file.revoked(principal, skew_s=skew_s)
+        return why
+
+    def revoked_now(self, principal: Principal, *, skew_s: float = 0.0) -> str | None:
+        # The commit transaction reads the table itself (S3PostgresTileStore._commit); the copy and the file here.
+        if self.file is not None:
+            self.file.refresh(force=True)
+        return self.revoked(principal, skew_s=skew_s)
+
+    def snapshot(self) -> Revocations:
+        self._load()
+        theirs = self.file.snapshot() if self.file is not None else Revocations()
+        tokens = {t.jti: t for t in theirs.tokens} | self._tokens
+        subjects = {s.subject: s for s in theirs.subjects} | self._subjects
+        return Revocations(tokens=list(tokens.values()), subjects=list(subjects.values()))
+
+    def revoke_token(self, jti: str, *, expires_at: float | None = None, reason: str | None = None) -> RevokedToken:
+        entry = RevokedToken(jti=jti, expires_at=expires_at, revoked_at=time.time(), reason=reason)
+        self.backend.add_revoked_token(entry)
+        self._tokens[jti] = entry  # at once here; the others within reload_interval_s
+        return entry
+
+    def revoke_subject(self, subject: str, *, reason: str | None = None) -> RevokedSubject:
+        entry = RevokedSubject(subject=subject, before=time.time(), reason=reason)
+        self.backend.add_revoked_subject(entry)
+        self._subjects[subject] = entry
+        return entry
+
+
 # -- verification ----------------------------------------------------------------------------------
 
 
@@ -327,7 +431,7 @@ class Authenticator:
         *,
         enabled: bool,
         keys: dict[str, Ed25519PublicKey] | None = None,
-        revocations: RevocationList | None = None,
+        revocations: RevocationList | SharedRevocationList | None = None,
         reads: str = "token",
         audience: str = "nmp-tile-service",
         leeway_s: float = 30.0,
@@ -403,6 +507,38 @@ class Authenticator:
         if why is not None:
             raise Unauthorized(why)
         return principal
+
+    def share_revocations(self, store: object) -> None:
+        """Keep revocations in ``store``'s shared database when it has one (S3 + PostgreSQL); blocking."""
+        backend = getattr(store, "revocation_backend", lambda: None)()
+        if not self.enabled or backend is None or isinstance(self.revocations, SharedRevocationList):
+            return
+        assert isinstance(self.revocations, RevocationList)
+        self.revocations = SharedRevocationList(backend, file=self.revocations)
+        log.info("revocations: in the store's database (and %s)", self.revocations.file.path)
+
+    def close(self) -> None:
+        if isinstance(self.revocations, SharedRevocationList):
+            self.revocations.close()
+
+    def authority(self, principal: Principal) -> WriteAuthority:
+        """What a write carries to the store, so that its token is checked again where it commits."""
+        return WriteAuthority(
+            subject=principal.subject,
+            jti=principal.jti,
+            issued_at=principal.issued_at,
+            skew_s=self.leeway_s,
+            check=partial(self.recheck, principal),
+        )
+
+    def recheck(self, principal: Principal) -> None:
+        """401 if the token expired or was revoked since the request began (called with the tile locked)."""
+        if time.time() > principal.expires_at + self.leeway_s:
+            raise Unauthorized("the token expired before the write could commit: nothing was stored")
+        assert self.revocations is not None
+        why = self.revocations.revoked_now(principal, skew_s=self.leeway_s)
+        if why is not None:
+            raise Unauthorized(f"{why}, before the write could commit: nothing was stored")
 
     def require(self, principal: Principal | None, scope: str) -> None:
         if principal is None:

@@ -13,13 +13,13 @@ from fastapi import Depends, Header, Path, Request
 from nmp.contract.api import IDEMPOTENCY_HEADER, MAP_ID_PATTERN, OBSERVATIONS_HEADER, WRITER_HEADER, MapConfig
 from nmp.contract.geometry import TileKey
 from nmp.contract.observations import canonical_observations
-from nmp.server.auth import WritePrincipalDep
+from nmp.server.auth import AuthenticatorDep, WritePrincipalDep
 from nmp.server.errors import InvalidRequest
 from nmp.server.httpio import header_id
 from nmp.server.metrics import Metrics
 from nmp.server.settings import ServerSettings
 from nmp.server.storage import TileStore
-from nmp.server.storage.base import check_tile_key
+from nmp.server.storage.base import WriteAuthority, check_tile_key
 
 
 async def get_store(request: Request) -> TileStore:
@@ -63,6 +63,11 @@ async def writer_id(
     return principal.subject if principal is not None else claimed
 
 
+async def write_authority(principal: WritePrincipalDep, auth: AuthenticatorDep) -> WriteAuthority | None:
+    """The write's token, for the store to check again where the write commits (None with auth off)."""
+    return None if principal is None or not auth.enabled else auth.authority(principal)
+
+
 async def idempotency_key(value: Annotated[str | None, Header(alias=IDEMPOTENCY_HEADER)] = None) -> str | None:
     return header_id(value, IDEMPOTENCY_HEADER, None)
 
@@ -80,5 +85,6 @@ async def observations_header(value: Annotated[str | None, Header(alias=OBSERVAT
 MapConfigDep = Annotated[MapConfig, Depends(existing_map)]
 TileKeyDep = Annotated[TileKey, Depends(tile_key)]
 WriterDep = Annotated[str, Depends(writer_id)]
+WriteAuthorityDep = Annotated[WriteAuthority | None, Depends(write_authority)]
 IdempotencyKeyDep = Annotated[str | None, Depends(idempotency_key)]
 ObservationsDep = Annotated[str | None, Depends(observations_header)]

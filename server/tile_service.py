@@ -32,13 +32,14 @@ from nmp.server.errors import (
     StorageUnavailable,
     TileNotFound,
     TileOutOfRange,
+    Unauthorized,
     UnprocessableRequest,
 )
 from nmp.server.httpio import check_identifier
 from nmp.server.metrics import Metrics
 from nmp.server.settings import ServerSettings
 from nmp.server.storage import TileStore, TileVersion
-from nmp.server.storage.base import check_tile_key
+from nmp.server.storage.base import WriteAuthority, check_tile_key
 
 # Room for a one-tile batch header (item JSON, magic, length) beside the payload.
 _BATCH_HEADER_ROOM = 4096
@@ -145,10 +146,12 @@ def write_tile(
     idempotency_key: str | None,
     observations: str | None = None,
     delta: bool = False,
+    authority: WriteAuthority | None = None,
 ) -> tuple[TileVersion, bool]:
     """``store.put`` with its metrics; ``observations`` (``"<run>:<ranges>"``) goes into the commit.
 
     ``delta``: ``data`` is a tile delta against the version ``if_match`` names (server/delta.py).
+    ``authority``: the write's token, checked again where the store commits (a revocation meanwhile: 401).
     """
     start = time.perf_counter()
     wire_bytes = len(data)
@@ -165,6 +168,7 @@ def write_tile(
             idempotency_key=idempotency_key,
             observations=observations,
             delta_bytes=wire_bytes if delta else None,
+            authority=authority,
         )
     except PreconditionFailed:
         metrics.conflicts.inc()
@@ -253,12 +257,21 @@ def write_batch(
     entries: list[tuple[BatchWriteItem, bytes]],
     *,
     writer: str,
+    authority: WriteAuthority | None = None,
 ) -> BatchWriteResponse:
-    """Each tile is written (or refused) on its own, with the single-tile rules, in request order."""
+    """Each tile is written (or refused) on its own, with the single-tile rules, in request order.
+
+    A token revoked while the batch runs (401 where a tile commits) refuses that tile and every later
+    one; when no tile has committed yet, the whole request is that 401.
+    """
     store.require_config(map_id)
-    results = []
+    results: list[BatchWriteResult] = []
+    revoked: Unauthorized | None = None
     for item, data in entries:
         key = TileKey(item.tx, item.ty)
+        if revoked is not None:
+            results.append(_failed(key, revoked))
+            continue
         try:
             version, created = write_tile(
                 store,
@@ -272,12 +285,20 @@ def write_batch(
                 idempotency_key=item.idempotency_key,
                 observations=item.observations,
                 delta=item.payload == "delta",
+                authority=authority,
             )
             results.append(BatchWriteResult(tx=key.tx, ty=key.ty, status=201 if created else 200, etag=version.etag))
+        except Unauthorized as exc:
+            if not any(r.status in (200, 201) for r in results):
+                raise
+            revoked = exc
+            results.append(_failed(key, exc))
         except NmpServerError as exc:
-            results.append(
-                BatchWriteResult(
-                    tx=key.tx, ty=key.ty, status=exc.status_code, etag=exc.etag, error=f"{exc.code}: {exc.detail}"
-                )
-            )
+            results.append(_failed(key, exc))
     return BatchWriteResponse(tiles=results)
+
+
+def _failed(key: TileKey, exc: NmpServerError) -> BatchWriteResult:
+    return BatchWriteResult(
+        tx=key.tx, ty=key.ty, status=exc.status_code, etag=exc.etag, error=f"{exc.code}: {exc.detail}"
+    )

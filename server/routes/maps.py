@@ -4,12 +4,13 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Query, Response
 from starlette.concurrency import run_in_threadpool
+from fastapi import APIRouter, Depends, Header, Query, Response
 
 from nmp.contract.api import (
     API_PREFIX,
     OBSERVATION_RUN_PATTERN,
+    WRITER_HEADER,
     CommitLog,
     ErrorBody,
     MapConfig,
@@ -19,9 +20,10 @@ from nmp.contract.api import (
 )
 from nmp.contract.geometry import TileKey
 from nmp.server import tile_service
-from nmp.server.auth import AUTH_ERRORS, ReadAccess, WriteAccess
+from nmp.server.auth import AUTH_ERRORS, AuthenticatorDep, Principal, ReadAccess, WriteAccess, read_access
 from nmp.server.deps import MapConfigDep, MapId, SettingsDep, StoreDep
 from nmp.server.errors import InvalidRequest, MapNotFound
+from nmp.server.httpio import header_id
 from nmp.server.storage.base import check_tile_key
 
 router = APIRouter(prefix=f"{API_PREFIX}/maps", tags=["maps"], responses=AUTH_ERRORS)
@@ -72,17 +74,33 @@ def list_commits(
     map_id: MapId,
     _config: MapConfigDep,
     store: StoreDep,
+    auth: AuthenticatorDep,
+    principal: Annotated[Principal | None, Depends(read_access)],
     tx: Annotated[int | None, Query(description="only this tile (with ty)")] = None,
     ty: Annotated[int | None, Query(description="only this tile (with tx)")] = None,
     writer: Annotated[str | None, Query(description="only this writer id")] = None,
     run: Annotated[
         str | None,
-        Query(pattern=OBSERVATION_RUN_PATTERN, description="only commits of observations of this vehicle run"),
+        Query(
+            pattern=OBSERVATION_RUN_PATTERN,
+            description="only commits of observations of this vehicle run: the writer's own (that of `writer`,"
+            " else the caller's token subject)",
+        ),
     ] = None,
     after: Annotated[int, Query(ge=0, le=_MAX_SEQ, description="only commits with seq > after")] = 0,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    claimed_writer: Annotated[str | None, Header(alias=WRITER_HEADER)] = None,
 ) -> CommitLog:
-    """The commit log, oldest first; page with ``after=next_after``."""
+    """The commit log, oldest first; page with ``after=next_after``.
+    A run belongs to its writer: ``run`` selects the commits of (``writer``, ``run``), and without
+    ``writer`` of the caller's own subject (the ``X-NMP-Writer`` header when authentication is off),
+    so another subject's commits naming the same run are never taken for the caller's.
+    """
+    if run is not None and writer is None:
+        if principal is not None:
+            writer = principal.subject
+        elif not auth.enabled:
+            writer = header_id(claimed_writer, WRITER_HEADER, "anonymous") or "anonymous"
     if (tx is None) != (ty is None):
         raise InvalidRequest("give both tx and ty to select one tile, or neither")
     tile = None if tx is None or ty is None else TileKey(tx, ty)

@@ -46,6 +46,7 @@ from nmp.server.deps import (
     SettingsDep,
     StoreDep,
     TileKeyDep,
+    WriteAuthorityDep,
     WriterDep,
 )
 from nmp.server.errors import InvalidBatch, InvalidRequest, PayloadTooLarge, ResponseTooLarge
@@ -224,6 +225,7 @@ async def write_tiles(
     settings: SettingsDep,
     metrics: MetricsDep,
     writer: WriterDep,
+    authority: WriteAuthorityDep,
     content_type: Annotated[str | None, Header()] = None,
     content_encoding: Annotated[str | None, Header()] = None,
 ) -> BatchWriteResponse:
@@ -240,7 +242,8 @@ async def write_tiles(
         entries = await run_in_threadpool(tile_service.parse_batch_write, raw, max_tiles)
         del raw
     done = await run_write(
-        partial(tile_service.write_batch, store, metrics, map_id, entries, writer=writer), settings.write_timeout_s
+        partial(tile_service.write_batch, store, metrics, map_id, entries, writer=writer, authority=authority),
+        settings.write_timeout_s,
     )
     if (retry := tile_service.retry_after(done)) is not None:  # a tile's write failed for now (503, 507)
         response.headers["Retry-After"] = str(retry)
@@ -306,6 +309,7 @@ async def put_tile(
     settings: SettingsDep,
     metrics: MetricsDep,
     writer: WriterDep,
+    authority: WriteAuthorityDep,
     idempotency_key: IdempotencyKeyDep,
     observations: ObservationsDep,
     if_match: Annotated[str | None, Header()] = None,
@@ -329,6 +333,7 @@ async def put_tile(
             writer=writer,
             idempotency_key=idempotency_key,
             observations=observations,
+            authority=authority,
         ),
         settings.write_timeout_s,
     )

@@ -21,7 +21,7 @@ import math
 import re
 import threading
 from abc import ABC, abstractmethod
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -50,7 +50,9 @@ __all__ = [
     "TileRange",
     "TileStore",
     "TileVersion",
+    "WriteAuthority",
     "WriteRequest",
+    "scoped_idempotency_key",
     "check_map_id",
     "decide_write",
     "check_tile_key",
@@ -131,6 +133,38 @@ class PendingWrite:
 
 
 @dataclass(frozen=True)
+class WriteAuthority:
+    """The token a write was let in with, checked again where the write commits.
+
+    The HTTP layer checks a token when the request starts; a revocation (a quarantine) may land
+    while its body is still arriving.  :func:`decide_write` calls :attr:`check` with the tile
+    locked, so a write whose token was revoked meanwhile stores nothing (401).  A backend whose
+    revocations live in its own database (S3 + PostgreSQL) checks them there too, in the commit's
+    transaction, from ``subject``, ``jti`` and ``issued_at``.
+    """
+
+    subject: str
+    jti: str
+    issued_at: float
+    skew_s: float = 0.0  # a subject revocation also voids tokens issued up to this long after it
+    check: Callable[[], None] | None = None  # raises Unauthorized when the token is no longer valid
+
+
+# Idempotency keys belong to their writer: the stored key is "<writer>\x1f<key>" (neither may hold a
+# control character), so another subject's key is another key: no 422 for it, no replay of its answer.
+_KEY_SEPARATOR = "\x1f"
+
+
+def scoped_idempotency_key(writer: str, key: str) -> str:
+    """The stored form of ``writer``'s idempotency key ``key``."""
+    return f"{writer}{_KEY_SEPARATOR}{key}"
+
+
+def _shown_key(stored: str | None) -> str | None:
+    return None if stored is None else stored.rpartition(_KEY_SEPARATOR)[2]
+
+
+@dataclass(frozen=True)
 class WriteRequest:
     """A validated write (payload checked, hashed), not yet decided against the tile's current version."""
 
@@ -143,6 +177,7 @@ class WriteRequest:
     idempotency_key: str | None
     observations: str | None
     delta_bytes: int | None = None
+    authority: WriteAuthority | None = None  # re-checked in the decision (None: authentication is off)
 
 
 def decide_write(
@@ -152,12 +187,15 @@ def decide_write(
 
     ``done`` is the tile's commit that carried the request's idempotency key (if any), ``head`` the
     tile's current version.  Returns the replayed outcome of an earlier commit with the same key, or
-    the :class:`PendingWrite` to make durable; raises what the conditions say (412, 428).
+    the :class:`PendingWrite` to make durable; raises what the conditions say (412, 428), or 401 when
+    the write's token was revoked since the request started (:class:`WriteAuthority`).
     """
+    if request.authority is not None and request.authority.check is not None:
+        request.authority.check()
     if done is not None:
         if done.sha256 != request.sha256:
             raise IdempotencyKeyReused(
-                f"Idempotency-Key {request.idempotency_key!r} already committed different bytes to tile "
+                f"Idempotency-Key {_shown_key(request.idempotency_key)!r} already committed different bytes to tile "
                 f"{request.key} as {done.etag}; use a new key for a new write",
                 etag=done.etag,
             )
@@ -371,21 +409,25 @@ class TileStore(ABC):
         idempotency_key: str | None = None,
         observations: str | None = None,
         delta_bytes: int | None = None,
+        authority: WriteAuthority | None = None,
     ) -> tuple[TileVersion, bool]:
         """Conditionally write a tile; returns the new version and whether the tile was created.
 
         Args:
             if_match: an ``If-Match`` field value: ``*`` (any existing version) or quoted ETags.
             if_none_match: an ``If-None-Match`` field value; ``True`` means ``*`` (create only).
-            idempotency_key: if a commit with this key already exists for this tile, that commit
-                is returned (same ETag, ``created`` as then) instead of evaluating the conditions.
+            idempotency_key: if a commit of this writer with this key already exists for this tile,
+                that commit is returned (same ETag, ``created`` as then) instead of evaluating the
+                conditions.  Keys are the writer's own: another writer's equal key is another key.
             observations: ``"<run>:<ranges>"`` (``contract.observations``), recorded in the commit.
             delta_bytes: ``data`` was made from a tile delta of this size (server/delta.py); the commit records it.
+            authority: the token the write came with, checked again in the decision (:class:`WriteAuthority`).
         Raises:
             MapNotFound, TileOutOfRange, InvalidTile, InvalidPrecondition, InvalidRequest (malformed
                 observations): nothing was stored.
             PreconditionRequired: neither condition given.  PreconditionFailed: stale or existing.
             IdempotencyKeyReused: the key committed different bytes to this tile.
+            Unauthorized: ``authority`` was revoked (or expired) before the write could commit: nothing stored.
         """
         config = self.require_config(map_id)
         check_tile_key(key)
@@ -405,9 +447,10 @@ class TileStore(ABC):
             sha256=hashlib.sha256(data).hexdigest(),
             conditions=conditions,
             writer=writer,
-            idempotency_key=idempotency_key,
+            idempotency_key=None if idempotency_key is None else scoped_idempotency_key(writer, idempotency_key),
             observations=observations,
             delta_bytes=delta_bytes,
+            authority=authority,
         )
         return self._write(request)
 

@@ -54,7 +54,7 @@ import zstandard
 from obstore.store import S3Store
 from zarr.storage import ObjectStore
 
-from nmp.contract.api import Commit, MapConfig
+from nmp.contract.api import Commit, MapConfig, Revocations, RevokedSubject, RevokedToken
 from nmp.contract.geometry import TileKey
 from nmp.server.errors import (
     InsufficientStorage,
@@ -63,12 +63,14 @@ from nmp.server.errors import (
     OutcomeUnknown,
     StorageError,
     StorageUnavailable,
+    Unauthorized,
 )
 from nmp.server.storage import metadata
 from nmp.server.storage.base import (
     HeadRecord,
     PendingWrite,
     TileVersion,
+    WriteAuthority,
     WriteRequest,
     check_map_id,
     decide_write,
@@ -119,6 +121,18 @@ CREATE TABLE IF NOT EXISTS versions (
 CREATE INDEX IF NOT EXISTS versions_by_etag ON versions (map_id, tx, ty, etag);
 """
 _DDL_LOCK = 0x6E6D7000  # pg_advisory_xact_lock key: one replica at a time creates or checks the schema
+# The revocation list every replica shares (server/auth.py SharedRevocationList); made at every open.
+_REVOCATION_SCHEMA = """
+CREATE TABLE IF NOT EXISTS revoked_tokens (
+    jti text PRIMARY KEY, expires_at double precision, revoked_at double precision NOT NULL, reason text
+);
+CREATE TABLE IF NOT EXISTS revoked_subjects (
+    subject text PRIMARY KEY, before double precision NOT NULL, reason text
+);
+"""
+# A write's commit holds this subject's lock shared, a revocation exclusive: a revocation waits for the
+# commits that checked before it, and every commit after it sees it.
+_SUBJECT_LOCK_SQL = "hashtext('nmp-subject:' || %s)"
 _HEAD_COLUMNS = "version, etag, sha256, source, committed"
 
 
@@ -323,6 +337,7 @@ class S3PostgresTileStore(metadata.SqlTileStore):
                     "INSERT INTO nmp_schema (id, version) VALUES (1, %s) ON CONFLICT (id) DO UPDATE SET version = %s",
                     (_SCHEMA_VERSION, _SCHEMA_VERSION),
                 )
+            conn.execute(_REVOCATION_SCHEMA)
             self._open_root_group()
 
     def _open_root_group(self) -> None:
@@ -602,6 +617,55 @@ class S3PostgresTileStore(metadata.SqlTileStore):
         except NmpServerError as exc:
             log.info("could not drop staged row %s (a sweep will, after the grace): %s", name, exc)
 
+    # -- revocations (shared by every replica: server/auth.py SharedRevocationList) -------------
+
+    def revocation_backend(self) -> S3PostgresTileStore:
+        return self
+
+    def load_revocations(self) -> Revocations:
+        doing = "reading the revocations failed"
+        tokens = self._query("SELECT jti, expires_at, revoked_at, reason FROM revoked_tokens", doing=doing)
+        subjects = self._query("SELECT subject, before, reason FROM revoked_subjects", doing=doing)
+        return Revocations(
+            tokens=[RevokedToken(jti=j, expires_at=e, revoked_at=r, reason=why) for j, e, r, why in tokens],
+            subjects=[RevokedSubject(subject=s, before=b, reason=why) for s, b, why in subjects],
+        )
+
+    def add_revoked_token(self, entry: RevokedToken) -> None:
+        with self._connection("revoking the token failed") as conn, conn.transaction():
+            conn.execute(
+                "INSERT INTO revoked_tokens (jti, expires_at, revoked_at, reason) VALUES (%s, %s, %s, %s)"
+                " ON CONFLICT (jti) DO UPDATE SET expires_at = excluded.expires_at,"
+                " revoked_at = excluded.revoked_at, reason = excluded.reason",
+                (entry.jti, entry.expires_at, entry.revoked_at, entry.reason),
+            )
+            # A revoked token that has expired anyway needs no entry any more.
+            conn.execute("DELETE FROM revoked_tokens WHERE expires_at < %s", (time.time() - 86400,))
+
+    def add_revoked_subject(self, entry: RevokedSubject) -> None:
+        with self._connection("revoking the subject failed") as conn, conn.transaction():
+            conn.execute(f"SELECT pg_advisory_xact_lock({_SUBJECT_LOCK_SQL})", (entry.subject,))
+            conn.execute(
+                "INSERT INTO revoked_subjects (subject, before, reason) VALUES (%s, %s, %s)"
+                " ON CONFLICT (subject) DO UPDATE SET before = excluded.before, reason = excluded.reason",
+                (entry.subject, entry.before, entry.reason),
+            )
+
+    def _check_authority(self, conn: psycopg.Connection, authority: WriteAuthority) -> None:
+        """401 when the shared table revokes the write's token (in its commit transaction)."""
+        conn.execute(f"SELECT pg_advisory_xact_lock_shared({_SUBJECT_LOCK_SQL})", (authority.subject,))
+        row = conn.execute(
+            "SELECT reason FROM revoked_tokens WHERE jti = %s UNION ALL"
+            " SELECT reason FROM revoked_subjects WHERE subject = %s AND %s <= before + %s LIMIT 1",
+            (authority.jti, authority.subject, authority.issued_at, authority.skew_s),
+        ).fetchone()
+        if row is not None:
+            raise Unauthorized(
+                f"the token of {authority.subject!r} was revoked"
+                + (f" ({row[0]})" if row[0] else "")
+                + " before the write could commit: nothing was stored"
+            )
+
     def _commit(self, request: WriteRequest, name: str) -> tuple[PendingWrite, str | None] | tuple[TileVersion, bool]:
         """Decide ``request`` with its head row locked and commit it naming staged object ``name``.
 
@@ -613,6 +677,8 @@ class S3PostgresTileStore(metadata.SqlTileStore):
         with self._connection(f"committing tile {r.key} of map {r.map_id!r} failed") as conn:
             try:
                 with conn.transaction():
+                    if r.authority is not None:
+                        self._check_authority(conn, r.authority)
                     while True:
                         row = conn.execute(
                             f"SELECT {_HEAD_COLUMNS} FROM heads WHERE map_id = %s AND tx = %s AND ty = %s FOR UPDATE",

@@ -362,9 +362,10 @@ async def test_batch_write_per_tile_results(client: httpx.AsyncClient, api_store
     assert results[4].error and "invalid_tile" in results[4].error
     assert api_store.get(MAP, TileKey(3, 3)) is None and api_store.get(MAP, TileKey(2, 2)) is None
     assert {c.writer for c in api_store.commits(MAP)[1:]} == {"batcher"}
-    # a zstd-coded batch body, and the idempotent replay of item 1
+    # a zstd-coded batch body, and the idempotent replay of item 1 (by its writer: keys are the writer's own)
     body = compress(encode_batch(items[1:2], payloads[1:2]))
-    r = await client.post(batch_write_path(MAP), content=body, headers={"Content-Encoding": "zstd"})
+    headers = {"Content-Encoding": "zstd", **bearer("batcher", "write")}
+    r = await client.post(batch_write_path(MAP), content=body, headers=headers)
     assert r.json()["tiles"][0]["status"] == 200 and r.json()["tiles"][0]["etag"] == results[1].etag
 
 
