@@ -403,7 +403,9 @@ class Uploader:
         A 412 after an unanswered write may mean that write did commit (the retry carried another
         Idempotency-Key because new frames arrived, so the server could not replay it).  Every
         commit of this run on the tile names its observations; the pending ones among them are
-        committed already and must not be re-applied.
+        committed already and must not be re-applied.  ``commits?run=`` answers only this
+        vehicle's own commits (the server scopes a run to the caller's token subject), so another
+        subject naming this run id cannot make it drop observations it never committed.
         """
         doubtful = [k for k in keys if (t := self.cache.get(k)) is not None and t.unanswered]
         logs = await asyncio.gather(*(self.client.commits(k, run=self.run) for k in doubtful))
