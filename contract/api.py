@@ -198,14 +198,21 @@ HEALTH_PATH = "/healthz"
 METRICS_PATH = "/metrics"
 
 
-class Health(BaseModel):
-    """The body of ``GET /healthz`` (200 once the store is open and requests are served)."""
+DependencyState = Literal["ok", "timeout", "unavailable"]
 
-    status: Literal["ok"] = "ok"
+
+class Health(BaseModel):
+    """The body of ``GET /healthz``: 200 ``ok`` once the store is open and requests are served; 503
+    ``degraded`` while a service the store depends on (backend s3) does not answer its checks."""
+
+    status: Literal["ok", "degraded"] = "ok"
     version: str = Field(description="server package version")
     backend: str = Field(description="storage backend, e.g. 'ZarrTileStore'")
     durable: bool = Field(description="whether acknowledged writes survive a restart")
-    maps: int = Field(description="map layers in the store")
+    maps: int = Field(description="map layers in the store (backend s3: as last read by a background check)")
+    database: DependencyState | None = Field(None, description="backend s3: PostgreSQL, as last checked")
+    object_store: DependencyState | None = Field(None, description="backend s3: the S3 bucket, as last checked")
+    checked_s_ago: float | None = Field(None, description="age of the oldest check behind database/object_store")
 
 
 # -- administration: revocations and quarantine (docs/api.md "Authentication"; admin scope) -------

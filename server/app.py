@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -19,6 +20,7 @@ from nmp.server import __version__
 from nmp.server.auth import load_authenticator
 from nmp.server.errors import NmpServerError
 from nmp.server.guard import RequestGuard, error_response
+from nmp.server.health import HealthMonitor
 from nmp.server.metrics import Metrics, MetricsMiddleware
 from nmp.server.routes import admin, maps, ops, tiles
 from nmp.server.settings import ServerSettings, get_settings
@@ -60,9 +62,16 @@ def create_app(settings: ServerSettings | None = None, *, store: TileStore | Non
         recovery = getattr(opened, "recovery", None)
         where = getattr(opened, "root", None) or getattr(opened, "bucket", "memory")
         log.info("store open: %s at %s (%s)", opened.name, where, recovery or "clean")
+        monitor = app.state.health = HealthMonitor(opened)  # /healthz reads what it last probed
+        probing = None
+        if monitor.active:
+            await monitor.probe()  # the first states, before the first request
+            probing = asyncio.create_task(monitor.run(), name="nmp-health")
         try:
             yield
         finally:
+            if probing is not None:
+                probing.cancel()
             app.state.auth.close()
             if owned:
                 await run_in_threadpool(opened.close)
@@ -76,6 +85,7 @@ def create_app(settings: ServerSettings | None = None, *, store: TileStore | Non
     app.state.settings = settings
     if store is not None:  # usable without the lifespan too (e.g. httpx.ASGITransport in tests)
         app.state.store = store
+        app.state.health = HealthMonitor(store)
         app.state.auth = load_authenticator(settings)
         app.state.auth.share_revocations(store)
     if settings.cors_origins:  # off by default: no web page may call the API

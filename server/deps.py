@@ -1,12 +1,16 @@
 """Dependencies of the routes: the store, settings and metrics of the app, and validated request parts.
 
 They are ``async def`` on purpose: none of them blocks, and FastAPI would run a plain ``def``
-dependency in a worker thread (one thread hop each, per request).
+dependency in a worker thread (one thread hop each, per request).  A cheap store call goes
+through :func:`store_metadata`: on the event loop where the store's metadata is local, else in
+a worker thread under ``read_timeout_s`` (a hung database must never stall the loop).
 """
 
 from __future__ import annotations
 
-from typing import Annotated
+from collections.abc import Callable
+from functools import partial
+from typing import Annotated, TypeVar
 
 from fastapi import Depends, Header, Path, Request
 
@@ -15,11 +19,14 @@ from nmp.contract.geometry import TileKey
 from nmp.contract.observations import canonical_observations
 from nmp.server.auth import AuthenticatorDep, WritePrincipalDep
 from nmp.server.errors import InvalidRequest
+from nmp.server.guard import run_read
 from nmp.server.httpio import header_id
 from nmp.server.metrics import Metrics
 from nmp.server.settings import ServerSettings
 from nmp.server.storage import TileStore
 from nmp.server.storage.base import WriteAuthority, check_tile_key
+
+T = TypeVar("T")
 
 
 async def get_store(request: Request) -> TileStore:
@@ -41,9 +48,18 @@ MetricsDep = Annotated[Metrics, Depends(get_metrics)]
 MapId = Annotated[str, Path(pattern=MAP_ID_PATTERN, description="map id, e.g. 'berlin-se'", examples=["berlin-se"])]
 
 
-async def existing_map(map_id: MapId, store: StoreDep) -> MapConfig:
+async def store_metadata(store: TileStore, settings: ServerSettings, fn: Callable[..., T], *args, **kwargs) -> T:
+    """``fn(*args, **kwargs)``, a cheap metadata call of ``store``: inline when the store's metadata
+    never waits on a service (:attr:`~server.storage.base.TileStore.blocking_metadata`), else in a
+    worker thread, 503 ``storage_unavailable`` after ``read_timeout_s``."""
+    if not store.blocking_metadata:
+        return fn(*args, **kwargs)
+    return await run_read(partial(fn, *args, **kwargs), settings.read_timeout_s)
+
+
+async def existing_map(map_id: MapId, store: StoreDep, settings: SettingsDep) -> MapConfig:
     """The map's config; 404 if there is no such map."""
-    return store.require_config(map_id)
+    return await store_metadata(store, settings, store.require_config, map_id)
 
 
 async def tile_key(

@@ -26,7 +26,8 @@ An ASGI middleware just outside FastAPI's exception handlers (and inside the met
 * a client that disconnected is not an error: nothing is sent, the metrics count it as 499.
 
 It also runs blocking writes with a deadline (:func:`run_write`): a write that has not finished in
-``write_timeout_s`` is answered 503 ``outcome_unknown`` (it may still commit).
+``write_timeout_s`` is answered 503 ``outcome_unknown`` (it may still commit); and blocking reads
+(:func:`run_read`): one not done in ``read_timeout_s`` is answered 503 ``storage_unavailable``.
 """
 
 from __future__ import annotations
@@ -45,7 +46,14 @@ from starlette.responses import JSONResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from nmp.contract.api import ADMIN_PREFIX, API_PREFIX
-from nmp.server.errors import NmpServerError, OutcomeUnknown, PayloadTooLarge, RequestTimeout, ServerBusy
+from nmp.server.errors import (
+    NmpServerError,
+    OutcomeUnknown,
+    PayloadTooLarge,
+    RequestTimeout,
+    ServerBusy,
+    StorageUnavailable,
+)
 from nmp.server.metrics import CLIENT_GONE
 from nmp.server.settings import ServerSettings
 
@@ -395,3 +403,12 @@ async def run_write(fn: Callable[[], T], timeout_s: float) -> T:
         f"the write did not finish within {timeout_s:g} s and may still commit: retry with the same "
         "Idempotency-Key to learn its outcome"
     )
+
+
+async def run_read(fn: Callable[[], T], timeout_s: float) -> T:
+    """Run a blocking store call that changes nothing in a worker thread; 503 ``storage_unavailable``
+    if it is not done within ``timeout_s``, the wait for a free thread included (a hung database
+    holds its threads until its own timeouts end the calls: the bound holds while they pile up)."""
+    with anyio.move_on_after(timeout_s):
+        return await anyio.to_thread.run_sync(fn, abandon_on_cancel=True)
+    raise StorageUnavailable(f"the store did not answer within {timeout_s:g} s; nothing was changed: retry")

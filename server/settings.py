@@ -104,6 +104,9 @@ class ServerSettings(BaseSettings):
     write_timeout_s: float = Field(
         30.0, gt=0, description="a write not finished by then is answered 503 outcome_unknown (it may still commit)"
     )
+    read_timeout_s: float = Field(
+        10.0, gt=0, description="a read's store calls not finished by then are answered 503 storage_unavailable"
+    )
     workers: int = Field(
         1,
         ge=1,

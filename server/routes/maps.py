@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Annotated
 
-from starlette.concurrency import run_in_threadpool
 from fastapi import APIRouter, Depends, Header, Query, Response
 
 from nmp.contract.api import (
@@ -23,6 +23,7 @@ from nmp.server import tile_service
 from nmp.server.auth import AUTH_ERRORS, AuthenticatorDep, Principal, ReadAccess, WriteAccess, read_access
 from nmp.server.deps import MapConfigDep, MapId, SettingsDep, StoreDep
 from nmp.server.errors import InvalidRequest, MapNotFound
+from nmp.server.guard import run_read, run_write
 from nmp.server.httpio import header_id
 from nmp.server.storage.base import check_tile_key
 
@@ -47,33 +48,34 @@ async def put_map(
 ) -> MapInfo:
     """Create a map layer; the same config again is a no-op (200), a different one is 409."""
     tile_service.check_tiles_fit(config, settings)
-    created = await run_in_threadpool(store.create_map, map_id, config)
+    created = await run_write(partial(store.create_map, map_id, config), settings.write_timeout_s)
     if created:
         response.status_code = 201
         response.headers["Location"] = map_path(map_id)
-    info = await run_in_threadpool(store.get_map, map_id)
+    info = await run_read(partial(store.get_map, map_id), settings.read_timeout_s)
     assert info is not None
     return info
 
 
 @router.get("", dependencies=[ReadAccess])
-def list_maps(store: StoreDep) -> MapList:
-    return MapList(maps=store.list_maps())
+async def list_maps(store: StoreDep, settings: SettingsDep) -> MapList:
+    return MapList(maps=await run_read(store.list_maps, settings.read_timeout_s))
 
 
 @router.get("/{map_id}", responses=_ERRORS, dependencies=[ReadAccess])
-def get_map(map_id: MapId, store: StoreDep) -> MapInfo:
-    info = store.get_map(map_id)
+async def get_map(map_id: MapId, store: StoreDep, settings: SettingsDep) -> MapInfo:
+    info = await run_read(partial(store.get_map, map_id), settings.read_timeout_s)
     if info is None:
         raise MapNotFound(map_id)
     return info
 
 
 @router.get("/{map_id}/commits", responses=_ERRORS, dependencies=[ReadAccess])
-def list_commits(
+async def list_commits(
     map_id: MapId,
     _config: MapConfigDep,
     store: StoreDep,
+    settings: SettingsDep,
     auth: AuthenticatorDep,
     principal: Annotated[Principal | None, Depends(read_access)],
     tx: Annotated[int | None, Query(description="only this tile (with ty)")] = None,
@@ -106,5 +108,8 @@ def list_commits(
     tile = None if tx is None or ty is None else TileKey(tx, ty)
     if tile is not None:
         check_tile_key(tile)  # 400 for 2**63 too, before SQLite sees an integer it cannot hold
-    commits = store.commits(map_id, tile=tile, writer=writer, run=run, after=after, limit=limit)
+    commits = await run_read(
+        partial(store.commits, map_id, tile=tile, writer=writer, run=run, after=after, limit=limit),
+        settings.read_timeout_s,
+    )
     return CommitLog(map_id=map_id, commits=commits, next_after=commits[-1].seq if len(commits) == limit else None)

@@ -48,9 +48,10 @@ from nmp.server.deps import (
     TileKeyDep,
     WriteAuthorityDep,
     WriterDep,
+    store_metadata,
 )
 from nmp.server.errors import InvalidBatch, InvalidRequest, PayloadTooLarge, ResponseTooLarge
-from nmp.server.guard import reserve_read, run_write
+from nmp.server.guard import reserve_read, run_read, run_write
 from nmp.server.httpio import (
     accepts_zstd,
     check_coding,
@@ -94,19 +95,19 @@ def _errors(*codes: int) -> dict:
 
 
 @router.get("/tiles", responses=_errors(400, 404, 422), dependencies=[ReadAccess])
-def list_tiles(
+async def list_tiles(
     map_id: MapId,
     config: MapConfigDep,
     store: StoreDep,
+    settings: SettingsDep,
     bbox: Annotated[
         str | None, Query(description="x0,y0,x1,y1 in metres (map frame): tiles intersecting the box")
     ] = None,
 ) -> TileListing:
     """Which tiles are stored (all, or those intersecting ``bbox``), with their ETags."""
     box = None if bbox is None else TileRange.from_bbox(config.grid(), *_parse_bbox(bbox))
-    return TileListing(
-        map_id=map_id, tiles=[TileEntry(tx=h.key.tx, ty=h.key.ty, etag=h.etag) for h in store.list_tiles(map_id, box)]
-    )
+    heads = await run_read(partial(store.list_tiles, map_id, box), settings.read_timeout_s)
+    return TileListing(map_id=map_id, tiles=[TileEntry(tx=h.key.tx, ty=h.key.ty, etag=h.etag) for h in heads])
 
 
 async def _decoded_body(request: Request, content_encoding: str | None, limit: int) -> bytes:
@@ -163,7 +164,7 @@ async def read_tiles(
     if len(request.tiles) > settings.max_batch_tiles:
         raise InvalidRequest(f"a batch may carry at most {settings.max_batch_tiles} tiles, got {len(request.tiles)}")
     request = _distinct_tiles(request)
-    config = await run_in_threadpool(store.require_config, map_id)
+    config = await store_metadata(store, settings, store.require_config, map_id)
     zstd = accepts_zstd(accept_encoding)
     # What the answer can hold at most: every tile named, once, at full size (a 304 or 404 holds less).
     bound = len(request.tiles) * (config.grid().tile_nbytes + _ITEM_HEADER_BYTES) + 8
@@ -173,7 +174,9 @@ async def read_tiles(
             f"more than the limit of {settings.max_batch_read_bytes} bytes: ask for fewer tiles at once"
         )
     await reserve_read(raw.scope, bound * (2 if zstd else 1), "a batch read")  # zstd: the body and its coding
-    return await run_in_threadpool(_read_tiles, map_id, request, store, settings, metrics, zstd)
+    return await run_read(
+        partial(_read_tiles, map_id, request, store, settings, metrics, zstd), settings.read_timeout_s
+    )
 
 
 # A batch-read item's share of the answer's header (tx, ty, status, an ETag, length).
@@ -268,6 +271,7 @@ async def get_tile(
     key: TileKeyDep,
     request: Request,
     store: StoreDep,
+    settings: SettingsDep,
     metrics: MetricsDep,
     if_match: Annotated[str | None, Header()] = None,
     if_none_match: Annotated[str | None, Header()] = None,
@@ -275,11 +279,13 @@ async def get_tile(
 ) -> Response:
     """The tile's bytes and strong ETag; 404 if never written; conditional per RFC 9110."""
     conditions = {"if_match": if_match, "if_none_match": if_none_match, "zstd": accepts_zstd(accept_encoding)}
-    # On the event loop: a 304, or a tile kept in memory, costs one metadata lookup and no thread hop.
-    read = tile_service.read_from_metadata(store, map_id, key, **conditions)
+    # A 304, or a tile kept in memory, costs one metadata lookup: on the event loop (no thread hop)
+    # where the store's metadata is local, in a worker thread under the read deadline where it is not.
+    read = await store_metadata(store, settings, tile_service.read_from_metadata, store, map_id, key, **conditions)
     if read is None:
         await reserve_read(request.scope, _config.grid().tile_nbytes, "a tile read")
-        read = await run_in_threadpool(partial(tile_service.read_tile, store, map_id, key, **conditions))
+        reading = partial(tile_service.read_tile, store, map_id, key, **conditions)
+        read = await run_read(reading, settings.read_timeout_s)
     headers = {"ETag": read.etag, **_CACHE_HEADERS}
     if read.status == 304:
         return Response(status_code=304, headers=headers)

@@ -293,10 +293,22 @@ class TileStore(ABC):
 
     # -- capabilities and lifecycle ------------------------------------------------------------
 
+    # Whether the cheap metadata calls (``map_config``, ``head``, ``read_cached``, ``map_ids``) may wait
+    # on a service across the network.  False only where they read process memory or a local SQLite
+    # file in WAL mode (microseconds, never waiting for a writer): routes then call them on the event
+    # loop (no thread hop on a 304); otherwise in a worker thread under a deadline (server/deps.py).
+    blocking_metadata: bool = True
+
     @property
     @abstractmethod
     def durable(self) -> bool:
         """Whether acknowledged writes survive a restart of the process."""
+
+    def health_checks(self) -> dict[str, Callable[[], object]]:
+        """The services the store depends on (``/healthz`` names them), each with a quick check that
+        blocks and raises when the service fails; server/health.py runs them in the background.
+        None by default: nothing outside the process and its disk."""
+        return {}
 
     @property
     def name(self) -> str:

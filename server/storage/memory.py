@@ -27,6 +27,8 @@ class _Tile:
 
 
 class MemoryTileStore(TileStore):
+    blocking_metadata = False  # dicts in process memory
+
     def __init__(self, *, history_versions: int = 8) -> None:
         super().__init__(history_versions=history_versions)
         self._lock = threading.Lock()  # guards the dicts; tile writes are serialised by the base's tile locks
