@@ -37,9 +37,10 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from datetime import timedelta
@@ -164,6 +165,33 @@ class _Object:
     version: int | None  # the chunk's VERSION_ATTRIBUTE; None if it has none (written by another tool)
 
 
+class AnswerTimeout(psycopg.OperationalError, TimeoutError):
+    """PostgreSQL did not answer within the client's own bound; the connection was closed."""
+
+
+class BoundedConnection(psycopg.Connection):
+    """A connection that waits at most ``answer_timeout_s`` for each answer of PostgreSQL.
+
+    ``statement_timeout`` and ``lock_timeout`` are the server's: a frozen server (SIGSTOP, a paused
+    VM, a host swapping) enforces neither, and its kernel keeps the TCP connection alive, so TCP
+    keepalives never fire.  This bound is the client's: past it the connection is closed and
+    :class:`AnswerTimeout` raised.  The server rolls back the open transaction when it runs again
+    and reads the end of the connection, unless the COMMIT was already sent: then the write may
+    land, which the commit path reports as ``outcome_unknown`` (a retry with the Idempotency-Key
+    finds it).  Needs psycopg >= 3.3 (``Connection.wait(timeout=)``).
+    """
+
+    answer_timeout_s: float | None = None
+
+    def wait(self, gen, interval: float = 0.1, timeout: float | None = None):  # type: ignore[override]
+        bound = self.answer_timeout_s if timeout is None else timeout
+        try:
+            return super().wait(gen, interval=interval, timeout=bound)
+        except psycopg.errors._WaitTimeout:  # raised by psycopg.waiting when ``timeout`` expires
+            self.close()
+            raise AnswerTimeout(f"PostgreSQL did not answer within {bound:g} s (connection closed)") from None
+
+
 def _unavailable(exc: BaseException, doing: str) -> StorageError:
     """A PostgreSQL or S3 failure as the error a client can act on: 507 when the database is full, else 503."""
     if isinstance(exc, StorageError):
@@ -240,17 +268,35 @@ class S3PostgresTileStore(metadata.SqlTileStore):
         )
         self._zstore = ObjectStore(self._s3)
         ms = int(timeout_s * 1000)
+        self._database_url = database_url
+        # The server's own timeouts end a statement (or lock wait) after ``timeout_s``; the client's
+        # (BoundedConnection, a second later) also holds while the server is frozen and enforces nothing.
+        self.answer_timeout_s = timeout_s + 1.0
+        self._connect_kwargs = {
+            "autocommit": True,  # a transaction is always explicit: ``conn.transaction()``
+            "connect_timeout": max(1, math.ceil(min(timeout_s, 3.0))),
+            "options": f"-c statement_timeout={ms} -c lock_timeout={ms}"
+            f" -c idle_in_transaction_session_timeout={4 * ms}",
+            # A peer that vanished (no RST): idle connections are probed, unacknowledged data ends them.
+            "keepalives": 1,
+            "keepalives_idle": max(1, math.ceil(timeout_s)),
+            "keepalives_interval": 1,
+            "keepalives_count": 3,
+            "tcp_user_timeout": int(self.answer_timeout_s * 1000),
+        }
+        self._probe_lock = threading.Lock()
+        self._probe_conn: BoundedConnection | None = None  # the health check's own connection
         self._pool = psycopg_pool.ConnectionPool(
             database_url,
             min_size=1,
             max_size=pool_size,
             timeout=timeout_s,  # waiting for a connection (the database down or every connection busy)
-            kwargs={
-                "autocommit": True,  # a transaction is always explicit: ``conn.transaction()``
-                "connect_timeout": max(1, math.ceil(min(timeout_s, 3.0))),
-                "options": f"-c statement_timeout={ms} -c lock_timeout={ms}"
-                f" -c idle_in_transaction_session_timeout={4 * ms}",
-            },
+            # A connection lost in an outage is retried with a doubling delay; give up soon, so the pool
+            # is not left in a 30 s back-off when the database is back: a request's wait grows it anew.
+            reconnect_timeout=2 * timeout_s,
+            connection_class=BoundedConnection,
+            kwargs=self._connect_kwargs,
+            configure=self._bound_answers,
             open=False,
             name="nmp-s3-postgres",
         )
@@ -271,6 +317,38 @@ class S3PostgresTileStore(metadata.SqlTileStore):
 
     def close(self) -> None:
         self._pool.close()
+        with self._probe_lock:
+            if self._probe_conn is not None:
+                self._probe_conn.close()
+
+    def _bound_answers(self, conn: psycopg.Connection) -> None:
+        if isinstance(conn, BoundedConnection):
+            conn.answer_timeout_s = self.answer_timeout_s
+
+    def health_checks(self) -> dict[str, Callable[[], object]]:
+        return {"database": self._check_database, "object_store": self._check_bucket}
+
+    def _check_database(self) -> None:
+        """``SELECT 1`` on a connection of its own: a pool busy with requests is not a sick database."""
+        with self._probe_lock:
+            try:
+                if self._probe_conn is None or self._probe_conn.closed:
+                    self._probe_conn = BoundedConnection.connect(self._database_url, **self._connect_kwargs)
+                    self._probe_conn.answer_timeout_s = min(self.answer_timeout_s, 2.0)
+                self._probe_conn.execute("SELECT 1")
+            except psycopg.Error as exc:
+                if self._probe_conn is not None:
+                    self._probe_conn.close()
+                    self._probe_conn = None
+                if isinstance(exc, TimeoutError | psycopg.errors.ConnectionTimeout):
+                    raise TimeoutError(f"PostgreSQL: {exc}") from exc
+                raise
+
+    def _check_bucket(self) -> None:
+        try:
+            obstore.head(self._s3, "zarr.json")  # the root group's node: always there
+        except FileNotFoundError:
+            pass  # the bucket answered
 
     # -- PostgreSQL and S3, with their failures converted at this boundary ---------------------
 
