@@ -156,8 +156,20 @@ def decode_tile_file(data: bytes, key: TileKey, grid: GridSpec) -> tuple[str, np
     return header["etag"], tile.copy()
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    """Write ``path`` through a temp file and ``os.replace``: a crash leaves the old file or the new, never half."""
+def fsync_dir(path: Path) -> None:
+    """Make a folder's entries (a rename, a removal) durable."""
+    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_atomic(path: Path, data: bytes, *, durable: bool = False) -> None:
+    """Write ``path`` through a temp file and ``os.replace``: a crash leaves the old file or the new, never half.
+
+    ``durable`` also fsyncs the folder, so the new file survives a power loss once this returns.
+    """
     tmp = path.with_name(f".{path.name}.{os.getpid()}{_TEMP_SUFFIX}")
     try:
         with open(tmp, "wb") as f:
@@ -168,6 +180,8 @@ def _write_atomic(path: Path, data: bytes) -> None:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+    if durable:
+        fsync_dir(path.parent)
 
 
 def _remove(path: Path) -> None:
@@ -379,7 +393,7 @@ class TileCache:
                 try:
                     # The same version as its file (a 304) is not written again: only its time changes.
                     if self._on_disk.get(t.key) != t.etag or not path.is_file():
-                        _write_atomic(path, encode_tile_file(t.key, t.etag, t.base))
+                        write_atomic(path, encode_tile_file(t.key, t.etag, t.base))
                     stamp += 1000
                     os.utime(path, ns=(stamp, stamp))
                 except OSError as exc:

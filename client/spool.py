@@ -44,6 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nmp.client.cache import fsync_dir, write_atomic
 from nmp.contract.geometry import Pose, TileKey
 
 log = logging.getLogger(__name__)
@@ -80,29 +81,6 @@ class SpoolStats:
     recovered_tiles: int = 0  # (observation, tile) pairs they still owed
     refused: int = 0  # observations not recorded because the spool was full
     rejected_files: int = 0  # unreadable spool files found at the start (kept aside, never sent)
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _write_durable(path: Path, data: bytes) -> None:
-    """Write ``path`` whole or not at all, durably: temp file, fsync, rename, fsync of the folder."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
 
 
 def encode_observation(obs: SpooledObservation) -> bytes:
@@ -235,7 +213,7 @@ class UploadSpool:
             return False
         self._full_warned = False
         path = self.folder / f"obs-{obs.seq:012d}.nmpo"
-        _write_durable(path, data)
+        write_atomic(path, data, durable=True)
         self._entries[obs.seq] = _Entry(path, len(data), set(obs.keys))
         self.last_seq = max(self.last_seq, obs.seq)
         self.stats.spooled += 1
@@ -255,12 +233,13 @@ class UploadSpool:
         del self._entries[seq]
         try:
             entry.path.unlink(missing_ok=True)
-            _fsync_dir(self.folder)
+            fsync_dir(self.folder)
         except OSError as exc:  # left behind: the next start finds it committed in the log
             log.warning("upload spool: cannot remove %s: %s", entry.path, exc)
 
     def _write_run(self) -> None:
-        _write_durable(self.folder / RUN_FILE, json.dumps({"run": self.run, "last_seq": self.last_seq}).encode())
+        state = json.dumps({"run": self.run, "last_seq": self.last_seq}).encode()
+        write_atomic(self.folder / RUN_FILE, state, durable=True)
 
     # -- state ---------------------------------------------------------------------------------------
     @property
