@@ -209,6 +209,11 @@ class NMPModel(nn.Module):
         return self.config.bev
 
     @property
+    def feature_shape(self) -> tuple[int, int, int]:
+        """``(C, H, W)`` of the current BEV features ``o`` of one frame."""
+        return (self.config.channels, *self.config.bev.shape)
+
+    @property
     def prior_shape(self) -> tuple[int, int, int]:
         """``(P, H, W)`` of one local prior: ``P = C`` features, plus the evidence channel with confidence."""
         return (self.fusion.prior_channels, *self.config.bev.shape)

@@ -93,7 +93,7 @@ class FeatureCache:
         dataset.check_gt_grid(model.config.gt_bev)
         folder.mkdir(parents=True, exist_ok=True)
         index.unlink(missing_ok=True)  # written last: a half-built cache is never mistaken for a whole one
-        shape = model.prior_shape
+        shape = model.feature_shape
         gt_shape = (3, *model.config.gt_bev.shape)
         feats = np.memmap(folder / "features.f16", dtype=np.float16, mode="w+", shape=(len(refs), *shape))
         gt = np.zeros((len(refs), (int(np.prod(gt_shape)) + 7) // 8), dtype=np.uint8)

@@ -25,7 +25,7 @@ def _current(batch: int = 2) -> torch.Tensor:
 
 def test_the_prior_carries_one_evidence_channel_and_the_baseline_none() -> None:
     model = _model()
-    assert model.prior_shape == (17, *TINY_BEV.shape)
+    assert model.prior_shape == (17, *TINY_BEV.shape) and model.feature_shape == (16, *TINY_BEV.shape)
     assert model.empty_prior(2).shape == (2, 17, *TINY_BEV.shape)
     baseline = NMPModel(tiny_config("baseline", confidence=True))  # reads no prior: nothing to be confident in
     assert baseline.prior_shape == (16, *TINY_BEV.shape) and baseline.base_decoder is None
