@@ -180,8 +180,10 @@ def test_migrate_copies_maps_tiles_versions_and_commits_as_they_are(
 
     # The chain continues: a conditional write on the migrated ETag succeeds, with the next version and seq.
     migrated = store.head("roads", HOT)
-    replayed, _ = store.put("roads", HOT, tile_bytes(4, ROADS), if_match=migrated, idempotency_key="key-4")
-    assert replayed.etag == migrated  # the key's commit came along: a retry there replays it
+    replayed, _ = store.put(
+        "roads", HOT, tile_bytes(4, ROADS), if_match=migrated, idempotency_key="key-4", writer="vehicle-0"
+    )
+    assert replayed.etag == migrated  # the key's commit came along: a retry (by its writer) there replays it
     new, created = store.put("roads", HOT, tile_bytes(9, ROADS), if_match=migrated, writer="vehicle-1")
     assert not created and new.etag.startswith('"6-')
     last = store.commit_log("roads")[-1][0]

@@ -57,7 +57,7 @@ def test_everything_persists_across_reopen(root: Path) -> None:
         assert got is not None and got.data == tile_bytes(2) and got.etag == v2.etag
         assert [c.etag for c in store.commits(MAP)] == [v1.etag, v2.etag]
         # the idempotency record survives too
-        replay, created = store.put(MAP, KEY, tile_bytes(1), if_none_match=True, idempotency_key="k")
+        replay, created = store.put(MAP, KEY, tile_bytes(1), if_none_match=True, writer="w", idempotency_key="k")
         assert replay.etag == v1.etag and created
         v3, _ = store.put(MAP, KEY, tile_bytes(3), if_match=v2.etag)
         assert v3.etag not in (v1.etag, v2.etag)
