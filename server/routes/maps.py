@@ -94,6 +94,7 @@ async def list_commits(
     claimed_writer: Annotated[str | None, Header(alias=WRITER_HEADER)] = None,
 ) -> CommitLog:
     """The commit log, oldest first; page with ``after=next_after``.
+
     A run belongs to its writer: ``run`` selects the commits of (``writer``, ``run``), and without
     ``writer`` of the caller's own subject (the ``X-NMP-Writer`` header when authentication is off),
     so another subject's commits naming the same run are never taken for the caller's.
