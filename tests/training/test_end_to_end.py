@@ -23,6 +23,7 @@ from nmp.training.eval_cli import main as nmp_eval
 from nmp.training.features import encoder_digest
 from nmp.training.pipeline import TABLES, table_digest, table_status
 from nmp.training.stage1 import train_stage1
+from nmp.training.stage2 import train_stage2
 from nmp.training.state import Run
 
 REPO = Path(__file__).resolve().parents[2]
@@ -450,3 +451,34 @@ def test_release_writes_the_checkpoints_and_their_model_card(tiny, tmp_path) -> 
     shutil.rmtree(ship)
     assert nmp_train(["release", "--config", str(config)]) == 2
     assert not ship.exists()
+
+
+def test_the_confidence_model_trains_on_its_baseline_and_is_that_baseline_without_a_prior(tiny, tmp_path) -> None:
+    """Stage 2 with the evidence channel, through the real training and evaluation code: the matched baseline of the
+    same seed is trained first and its decoder taken, so "+NMP with no prior" scores exactly what the baseline does."""
+    config_path, out = tiny
+    text = config_path.read_text().replace(f'out_dir = "{out}"', f'out_dir = "{tmp_path}"')
+    text = text.replace("empty_state = true", "empty_state = true\nconfidence = true\nprior_gate = true")
+    config = load_config(_written(tmp_path / "confidence.toml", text))
+    (tmp_path / "runs").mkdir()
+    shutil.copytree(out / "runs" / "geometric-stage1", tmp_path / "runs" / "geometric-stage1")  # the same stage 1
+    model_path = train_stage2(config, config.base("geometric"), progress=False)
+    model = load_checkpoint(model_path).model
+    baseline = load_checkpoint(tmp_path / "runs" / "geometric-stage2-baseline-s0" / "model.pt").model
+    for a, b in zip(model.base_decoder.state_dict().values(), baseline.decoder.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    with torch.no_grad():
+        current = torch.randn(2, *model.feature_shape, generator=torch.Generator().manual_seed(0))
+        assert torch.equal(model.eval().step(current).logits, baseline.eval().step(current).logits)
+    argv = ["--data", str(out / "data"), "--out", str(tmp_path / "eval"), "--cache", str(tmp_path / "cache")]
+    argv += ["--stage1", str(tmp_path / "runs" / "geometric-stage1" / "model.pt")]
+    argv += ["--baseline", str(tmp_path / "runs" / "geometric-stage2-baseline-s0" / "model.pt")]
+    argv += ["--nmp", str(model_path), "--no-progress"]
+    assert nmp_eval(argv) == 0
+    exact = json.loads((tmp_path / "eval" / "metrics.json").read_text())["levels"]["exact"]
+    assert exact["methods"]["nmp_no_prior"] == exact["methods"]["baseline"]
+
+
+def _written(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
