@@ -41,7 +41,7 @@ pytestmark = [pytest.mark.scaleout, pytest.mark.e2e]
 STORAGE_TIMEOUT_S = 2  # NMP_SERVER_STORAGE_TIMEOUT_S: each statement, connection wait, S3 request
 DEADLINE_S = 8  # NMP_SERVER_READ_TIMEOUT_S and NMP_SERVER_WRITE_TIMEOUT_S
 BOUND_S = DEADLINE_S + 1.5  # every answer while frozen (the slack: a loaded CI machine)
-FREEZE_S = 20  # longer than two waves of requests, each answered within the bound
+FREEZE_S = 40  # a database hung for 40 s: three waves of requests, each answered within the bound
 KEYS = [TileKey(tx, 2) for tx in range(4)]
 OCTETS = {"Content-Type": "application/octet-stream", **IDENTITY}
 JSON = {"Content-Type": "application/json"}
@@ -178,7 +178,7 @@ def test_a_frozen_database_gets_bounded_answers_and_loses_no_acknowledged_write(
         assert body["status"] == "degraded" and body["database"] == "timeout", body
         assert body["object_store"] == "ok" and health.headers.get("Retry-After"), body
 
-        for value in (100.0, 200.0):  # the second wave meets the connections the first one left behind
+        for value in (100.0, 200.0, 300.0):  # later waves meet the connections the first one left behind
             wave = _Wave(replica.url, m, heads, value)
             runner = threading.Thread(target=wave.run)
             runner.start()
@@ -189,7 +189,10 @@ def test_a_frozen_database_gets_bounded_answers_and_loses_no_acknowledged_write(
             wave.check()
             waves.append(wave)
         assert time.monotonic() - frozen_at < FREEZE_S, "the waves took longer than the freeze"
-        time.sleep(max(0.0, FREEZE_S - (time.monotonic() - frozen_at)))
+        while time.monotonic() - frozen_at < FREEZE_S:  # to the end of the freeze, health still answers at once
+            health, took = _health(replica.url)
+            assert took < 1.0 and health.status_code == 503, (took, health.text)
+            time.sleep(0.5)
     finally:
         _signal(cluster, signal.SIGCONT)
 
