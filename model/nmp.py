@@ -155,6 +155,9 @@ class NMPOutput(NamedTuple):
     """``B×C×H×W`` current BEV features ``o`` (kept for rebasing an upload on a newer tile)."""
     update_gate: Tensor | None = None
     """``B×C×H×W`` GRU update gate ``z_t`` or ``None``."""
+    own_logits: Tensor | None = None
+    """The fusion's own decoding of ``p_t`` before the confidence blend (``None`` without confidence): trained
+    too, so the fusion learns to map even while the blend still leans on the baseline."""
 
 
 class NMPModel(nn.Module):
@@ -251,19 +254,23 @@ class NMPModel(nn.Module):
         """``B×C×H×W`` features → ``B×3×sH×sW`` logits (divider, crossing, boundary) of this model's decoder."""
         return self.decoder(features)
 
-    def logits(self, current: Tensor, fused: FusionOutput) -> Tensor:
-        """The output of one frame: ``p_t`` decoded, blended with the baseline's decoding of ``o`` by the evidence."""
+    def logits(self, current: Tensor, fused: FusionOutput) -> tuple[Tensor, Tensor | None]:
+        """The output of one frame, and the fusion's own decoding before the blend (``None`` without confidence).
+
+        With confidence the output is ``p_t`` decoded, blended with the baseline's decoding of ``o`` by the evidence.
+        """
         if fused.weight is None or self.base_decoder is None:
-            return self.decode(fused.prior_next)
-        features = fused.prior_next[:, : self.config.channels]
-        return blend_logits(self.base_decoder(current), self.decode(features), fused.weight)
+            return self.decode(fused.prior_next), None
+        own = self.decode(fused.prior_next[:, : self.config.channels])
+        return blend_logits(self.base_decoder(current), own, fused.weight), own
 
     def step(self, current: Tensor, prior: Tensor | None = None) -> NMPOutput:
         """Fuse ``o`` with ``prior`` (``None`` = empty) and decode: what every frame loop runs."""
         if prior is None:
             prior = self.empty_prior(current.shape[0], device=current.device).to(current.dtype)
         fused = self.fuse(current, prior)
-        return NMPOutput(self.logits(current, fused), fused.prior_next, current, fused.update_gate)
+        logits, own = self.logits(current, fused)
+        return NMPOutput(logits, fused.prior_next, current, fused.update_gate, own)
 
     def forward(
         self,

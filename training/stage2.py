@@ -166,6 +166,8 @@ def train_stage2(
     model = nmp_from_base(config, base, stage1.model, init_decoder=spec.init_decoder_from_base, preset=preset)
     if baseline is not None:
         model.base_decoder.load_state_dict(baseline.decoder.state_dict(), strict=True)
+        if spec.init_decoder_from_base:  # the fusion's decoder starts where the baseline's ended, not at stage 1's
+            model.decoder.load_state_dict(baseline.decoder.state_dict(), strict=True)
     dataset = SimDataset(config.data.path)
     scenes = dataset.scenes("train")
     t0 = time.perf_counter()
@@ -225,9 +227,13 @@ def train_stage2(
                     before = torch.where(mapped, stale, before)
                 gt = torch.from_numpy(np.stack([cache.gt(r) for r in refs]))
                 fused = model.fuse(current, before)
-                logits = model.logits(current, fused)
+                logits, own = model.logits(current, fused)
                 per_frame = torch.stack([loss_fn(logits[i : i + 1], gt[i : i + 1]) for i in range(len(refs))])
                 loss = per_frame.mean()
+                if own is not None:
+                    # The fusion's own map is trained too: else the blend learns to lean on the baseline while the
+                    # fusion is still poor, and then the fusion, seen only through a closed blend, never improves.
+                    loss = loss + torch.stack([loss_fn(own[i : i + 1], gt[i : i + 1]) for i in range(len(refs))]).mean()
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(params, spec.grad_clip)

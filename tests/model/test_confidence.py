@@ -94,3 +94,11 @@ def test_a_checkpoint_keeps_the_baseline_decoder(tmp_path) -> None:
     loaded = load_checkpoint(tmp_path / "m.pt").model
     for a, b in zip(model.base_decoder.state_dict().values(), loaded.base_decoder.state_dict().values()):
         assert torch.equal(a, b)
+
+
+def test_the_fusions_own_map_is_returned_to_be_trained() -> None:
+    model, current = _model(), _current()
+    out = model.step(current)
+    assert out.own_logits is not None and out.own_logits.shape == out.logits.shape
+    assert torch.allclose(out.own_logits, model.decode(out.prior_next[:, :16]))
+    assert NMPModel(tiny_config("nmp")).step(current).own_logits is None  # without confidence the output is it
