@@ -51,8 +51,12 @@ def state_digest(module: torch.nn.Module) -> str:
 
 
 def model_digest(model: NMPModel) -> str:
-    """Short identity of a model (config + weights), e.g. ``nmp-3f2a…``: which model's features a map layer holds."""
-    h = hashlib.sha256(model.config.model_dump_json().encode())
+    """Short identity of a model (config + weights), e.g. ``nmp-3f2a…``: which model's features a map layer holds.
+
+    The config counts by the fields that differ from their defaults, so a release that adds a field (at a default
+    that changes nothing) keeps the identity of every model, and the maps its fleet wrote stay readable.
+    """
+    h = hashlib.sha256(model.config.model_dump_json(exclude_defaults=True).encode())
     h.update(state_digest(model).encode())
     return f"nmp-{h.hexdigest()[:16]}"
 

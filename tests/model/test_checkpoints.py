@@ -8,6 +8,7 @@ import torch
 from nmp.model import (
     CheckpointError,
     CheckpointMeta,
+    NMPConfig,
     NMPModel,
     default_model,
     load_checkpoint,
@@ -95,3 +96,13 @@ def test_model_digest_follows_the_weights_and_the_config(tmp_path: Path) -> None
         next(model.parameters()).add_(1e-3)
     assert model_digest(model) != digest
     assert model_digest(NMPModel(tiny_config("gru"))) != model_digest(NMPModel(tiny_config("nmp")))
+
+
+def test_a_new_config_field_at_its_default_keeps_the_model_identity() -> None:
+    class Later(NMPConfig):  # a later release's config: one more field, at a default that changes nothing
+        future_switch: bool = False
+
+    model = NMPModel(tiny_config("nmp"))
+    later = NMPModel(Later(**tiny_config("nmp").model_dump()))
+    later.load_state_dict(model.state_dict())
+    assert model_digest(later) == model_digest(model)
