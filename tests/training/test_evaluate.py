@@ -13,12 +13,13 @@ from nmp.contract.geometry import Pose
 from nmp.model.testing import tiny_config
 from nmp.training.data import FrameRef
 from nmp.training.evaluate import OutOfOrderError, check_time_order, evaluate_models
+from tests.support.standins import StandIn
 
 CONFIG = tiny_config("nmp")
 AREAS, TRAVERSALS, FRAMES = 2, 3, 4
 
 
-class Recorder:
+class Recorder(StandIn):
     """Stands in for an NMP model: p_t = o (replace), and records what each fusion call read as p_{t-1}."""
 
     def __init__(self) -> None:
@@ -32,14 +33,6 @@ class Recorder:
 
     def decode(self, features: torch.Tensor) -> torch.Tensor:
         return torch.zeros(features.shape[0], 3, *CONFIG.gt_bev.shape)
-
-    @property
-    def prior_shape(self) -> tuple[int, ...]:
-        return (CONFIG.channels, *CONFIG.bev.shape)
-
-    def step(self, current: torch.Tensor, prior: torch.Tensor | None = None) -> SimpleNamespace:
-        fused = self.fuse(current, torch.zeros_like(current) if prior is None else prior)
-        return SimpleNamespace(logits=self.decode(fused.prior_next), prior_next=fused.prior_next)
 
 
 def _refs() -> list[FrameRef]:

@@ -19,6 +19,7 @@ from nmp.model.testing import tiny_config
 from nmp.training.data import FrameRef
 from nmp.training.evaluate import ModelSet, OutOfOrderError
 from nmp.training.evaluate_vectors import evaluate_vectors
+from tests.support.standins import StandIn
 
 CONFIG = tiny_config("nmp")  # BEV 12 m × 6 m; decoder grid 0.15 m (40 × 80 cells)
 AREAS, TRAVERSALS, FRAMES = 2, 2, 3
@@ -89,7 +90,7 @@ class Dataset:
         return torch.from_numpy(np.where(masks, 10.0, -10.0).astype(np.float32))
 
 
-class Decoder:
+class Decoder(StandIn):
     """Stands in for a model: ``oracle`` decodes the GT, ``blind`` nothing, ``from_prior`` the GT only where
     the prior it fused covered its footprint (channel 1 of ``p_t`` records that coverage)."""
 

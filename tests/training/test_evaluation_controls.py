@@ -23,6 +23,7 @@ from nmp.model.testing import tiny_config
 from nmp.training.data import FrameRef
 from nmp.training.evaluate import METHODS, evaluate_models
 from nmp.training.features import FeatureCache
+from tests.support.standins import StandIn
 
 CLASS_KEYS = ("iou_divider", "iou_crossing", "iou_boundary", "miou")
 
@@ -74,21 +75,7 @@ def _logits(n: int, shape: tuple[int, int], columns: np.ndarray) -> torch.Tensor
     return out
 
 
-class _StandIn:
-    """The frame step of a model (fuse, then decode ``p_t``) from the stand-in's own ``fuse`` and ``decode``."""
-
-    config: Any
-
-    @property
-    def prior_shape(self) -> tuple[int, ...]:
-        return (self.config.channels, *self.config.bev.shape)
-
-    def step(self, current: torch.Tensor, prior: torch.Tensor | None = None) -> SimpleNamespace:
-        fused = self.fuse(current, torch.zeros_like(current) if prior is None else prior)
-        return SimpleNamespace(logits=self.decode(fused.prior_next), prior_next=fused.prior_next)
-
-
-class Columns(_StandIn):
+class Columns(StandIn):
     """A model that predicts every class on a fixed set of GT columns, whatever it sees."""
 
     def __init__(self, config: Any, columns: np.ndarray) -> None:
@@ -102,7 +89,7 @@ class Columns(_StandIn):
         return _logits(features.shape[0], self.config.gt_bev.shape, self.columns)
 
 
-class PriorSensitive(_StandIn):
+class PriorSensitive(StandIn):
     """+NMP stand-in: the whole raster when the prior it fused held something, ``empty_columns`` when it was empty.
 
     ``p_t`` is 2 everywhere after a non-empty prior and 1 after an empty one (so the prior it writes is never
