@@ -105,7 +105,11 @@ CROSSING = (5.0, -2.0, 9.0, 2.0)  # x0, y0, x1, y1
 class FixedMap(FrozenModel):
     """A small real model whose decoder always outputs the same ego-frame map: where each element must land is known."""
 
-    def decode(self, features: np.ndarray) -> np.ndarray:
+    def step(self, current: np.ndarray, prior: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        updated, _ = super().step(current, prior)  # the real fusion; only the decoded map is fixed
+        return updated, self.fixed_map()
+
+    def fixed_map(self) -> np.ndarray:
         bev = self.net.config.gt_bev
         centres = bev.cell_centres()  # (H, W, 2) ego x, y
         x, y = centres[..., 0], centres[..., 1]

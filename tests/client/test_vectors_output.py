@@ -73,7 +73,7 @@ def test_the_cli_flag_reaches_the_replay(tmp_path, monkeypatch, fixed_map_model)
 
     async def fake_replay(loaded, model, http, options, **kw):
         seen.append(options)
-        return {"scene_id": loaded.scene.scene_id}
+        return {"scene_id": loaded.scene.scene_id, "all_uploads_committed": True}  # what the exit code reads
 
     monkeypatch.setattr(cli, "replay_scene", fake_replay)
     monkeypatch.setattr(cli, "load_frozen_model", lambda checkpoint=None: fixed_map_model)
