@@ -348,7 +348,7 @@ class ZarrTileStore(metadata.SqlTileStore):
     """
 
     PARAM = "?"  # sqlite3's qmark paramstyle
-    blocking_metadata = True  # a local SQLite file and disk: fast, but a disk can hang too, so never on the event loop
+    blocking_metadata = False  # a local SQLite file in WAL mode: a read never waits for a writer
 
     def __init__(
         self,
