@@ -16,8 +16,8 @@ from tqdm import tqdm
 from nmp.client.inference import CameraBatch, FrozenModel
 from nmp.client.tiles import TileClient
 from nmp.client.vehicle import Vehicle
-from nmp.client.visualize import frame_picture
-from nmp.contract.scene import CLASSES, LoadedScene, load_gt, save_gt
+from nmp.client.visualize import PriorPainter, frame_picture
+from nmp.contract.scene import CLASSES, LoadedScene, load_gt, save_masks
 from nmp.evaluation import ChangedCellsAccumulator, IoUAccumulator
 from nmp.evaluation.vectors import vectorize
 from nmp.maps.vectors import to_geojson
@@ -106,6 +106,11 @@ async def replay_scene(
     touched: set = set()
     frames_with_prior = 0
     coverage: list[float] = []
+    # One PCA basis for the prior panel per map and model, kept beside the tile cache for the next drive.
+    basis_path = None
+    if options.cache_dir is not None:
+        basis_path = options.cache_dir / "prior-pca" / f"{scene.map_id}.{model.model_id}.npz"
+    painter = PriorPainter(basis_path)
     title_tag = "" if model.trained else "  [UNTRAINED WEIGHTS: predictions are not meaningful]"
     bar = tqdm(scene.frames, desc=f"{options.writer} {scene.scene_id}", unit="frame", disable=not options.progress)
     for k, frame in enumerate(bar):
@@ -123,7 +128,7 @@ async def replay_scene(
             if changed_path is not None:
                 changed_cells.add(pred, gt, load_gt(changed_path))
         if out is not None:
-            save_gt(out / "predictions" / f"{k:06d}.png", pred)
+            save_masks(out / "predictions" / f"{k:06d}.png", pred)
             if write_vectors:
                 elements = vectorize(result.probabilities, pred_bev, threshold=ON_THRESHOLD)
                 for el in elements:
@@ -139,9 +144,9 @@ async def replay_scene(
                 (out / "vectors" / f"{k:06d}.geojson").write_text(json.dumps(doc))
             if options.pictures:
                 title = f"{scene.scene_id} frame {k} t={frame.timestamp:.1f}s {frame.weather}{title_tag}"
-                frame_picture(cams.raw, result.probabilities, result.prior, gt, title=title).save(
-                    out / "frames" / f"{k:06d}.png"
-                )
+                frame_picture(
+                    cams.raw, result.probabilities, result.prior, gt, title=title, prior_painter=painter
+                ).save(out / "frames" / f"{k:06d}.png")
         bar.set_postfix(prior=f"{result.prior_coverage:.0%}", queued=vehicle.uploader.pending_tiles)
         if options.on_frame is not None:
             maybe = options.on_frame(k)

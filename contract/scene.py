@@ -161,6 +161,31 @@ def save_gt(path: Path, gt: np.ndarray) -> None:
     Image.fromarray(rgb, mode="RGB").save(path, optimize=True)
 
 
+def save_masks(path: Path, masks: np.ndarray, *, legend: str | None = None) -> None:
+    """``3 × H × W`` boolean masks → a palette PNG a person can look at and :func:`load_gt` reads back.
+
+    Each pixel's index is a bit mask (bit k = ``CLASSES[k]`` on), its palette colour the project's
+    class colour (:mod:`contract.palette`).  The raster stays one pixel per cell, so its legend
+    goes into a PNG text chunk (``legend``), not into pixels.
+    """
+    from PIL import PngImagePlugin
+
+    from nmp.contract.palette import CLASS_HEX, mask_palette  # the palette module imports CLASSES from here
+
+    m = np.asarray(masks, dtype=bool)
+    index = sum((m[k].astype(np.uint8) << k) for k in range(len(CLASSES))).astype(np.uint8)
+    im = Image.frombytes("P", (index.shape[1], index.shape[0]), np.ascontiguousarray(index).tobytes())
+    im.putpalette(mask_palette())
+    info = PngImagePlugin.PngInfo()
+    info.add_text("legend", legend or ", ".join(f"{c} {h}" for c, h in CLASS_HEX.items()))
+    info.add_text("encoding", "pixel index = class bit mask: 1 divider, 2 crossing, 4 boundary")
+    im.save(path, optimize=True, pnginfo=info)
+
+
 def load_gt(path: Path) -> np.ndarray:
-    """PNG → ``3 × H × W`` boolean masks (divider, crossing, boundary)."""
+    """PNG → ``3 × H × W`` boolean masks (divider, crossing, boundary): an RGB GT raster or a :func:`save_masks` one."""
+    with Image.open(path) as im:
+        if im.mode == "P":
+            index = np.asarray(im)
+            return np.stack([(index >> k) & 1 == 1 for k in range(len(CLASSES))])
     return np.moveaxis(load_image(path) > 127, -1, 0)

@@ -24,8 +24,6 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from PIL import Image
-
 from nmp.contract.scene import WEATHERS, LoadedScene, SceneError, load_gt, load_image, load_scene
 from nmp.maps.world import World
 from nmp.sim.changes import CHANGE_KINDS
@@ -130,6 +128,7 @@ def _cmd_draw_map(args: argparse.Namespace) -> int:
 
 
 def _cmd_draw_frame(args: argparse.Namespace) -> int:
+    from nmp.contract.palette import with_legend
     from nmp.sim.viz import camera_grid, draw_on_cameras
 
     loaded = load_scene(args.scene)
@@ -144,12 +143,13 @@ def _cmd_draw_frame(args: argparse.Namespace) -> int:
             raise CliError(str(exc)) from None
         lines = [(el.label, el.points) for el in elements]
         images = draw_on_cameras(images, loaded.scene.cameras, frame.pose(), lines)
-    Image.fromarray(camera_grid(images)).save(args.out)
+    with_legend(camera_grid(images)).save(args.out)  # the cameras are named in the grid, the classes in the legend
     print(f"wrote {args.out}")
     return 0
 
 
 def _cmd_draw_gt(args: argparse.Namespace) -> int:
+    from nmp.contract.palette import with_legend
     from nmp.maps.gt import GT_RANGES, GtRasterizer
     from nmp.sim.viz import gt_image
 
@@ -164,7 +164,7 @@ def _cmd_draw_gt(args: argparse.Namespace) -> int:
         gt = load_gt(path)
     else:
         raise CliError(f"{args.scene}: frames[{args.frame}] has no GT; pass --world WORLD.json to rasterise it")
-    Image.fromarray(gt_image(gt)).save(args.out)
+    with_legend(gt_image(gt)).save(args.out)
     print(f"wrote {args.out}")
     return 0
 

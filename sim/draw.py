@@ -16,16 +16,18 @@ from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 from PIL import Image  # noqa: E402
 
+from nmp.contract.palette import CLASS_HEX  # noqa: E402
 from nmp.maps.world import World  # noqa: E402
 
 __all__ = ["draw_world"]
 
 BACKGROUND = "#eef0e8"
 SURFACE = "#9a9a9a"
-BOUNDARY = "#1e1e1e"
-SOLID_DIVIDER = "#f2c200"  # yellow: solid lines between directions
-DASHED_DIVIDER = "#ffffff"  # white: broken lines between lanes of one direction
-CROSSING = "#e8511e"
+# The map classes in the project's one scheme (contract.palette); solid and broken dividers differ by line style.
+BOUNDARY = CLASS_HEX["boundary"]
+SOLID_DIVIDER = CLASS_HEX["divider"]  # solid lines between directions
+DASHED_DIVIDER = CLASS_HEX["divider"]  # broken lines between lanes of one direction
+CROSSING = CLASS_HEX["crossing"]
 
 
 def _palette() -> Image.Image:
@@ -39,7 +41,6 @@ def _palette() -> Image.Image:
         for c in (
             BOUNDARY,
             SOLID_DIVIDER,
-            DASHED_DIVIDER,
             CROSSING,
             SURFACE,
             "#000000",

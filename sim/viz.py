@@ -8,6 +8,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from nmp.contract.geometry import Pose
+from nmp.contract.palette import BACKGROUND_RGB, CLASS_RGB, DRAW_ORDER
 from nmp.contract.scene import CLASSES, Camera
 from nmp.maps.polyline import arc_lengths, points_at
 from nmp.sim.cameras import CAMERA_NAMES, project
@@ -16,7 +17,6 @@ __all__ = ["GRID_LAYOUT", "camera_grid", "draw_on_cameras", "gt_image"]
 
 #: nuScenes-style layout: front row left-to-right, back row as seen from behind (mirrored).
 GRID_LAYOUT = (("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"), ("CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT"))
-_CLASS_COLOURS = np.array([[255, 90, 60], [60, 200, 255], [255, 230, 80]], dtype=np.uint8)
 
 
 def camera_grid(
@@ -58,7 +58,7 @@ def draw_on_cameras(
             perspective and are cut where they pass behind the camera.
         near_m: points closer than this in front of a camera are not drawn (their projection explodes).
     Returns:
-        camera name → a new image with the lines drawn in the class colours of :func:`gt_image`.
+        camera name → a new image with the lines drawn in the class colours of :mod:`contract.palette`.
     """
     ego = []
     for name, pts in polylines:
@@ -80,7 +80,7 @@ def draw_on_cameras(
             uv, depth = project(cam, pts)
             # Far off-image points are dropped too: PIL draws them, slowly, and nothing of them shows.
             seen = (depth > near_m) & (np.abs(uv[:, 0]) < 50 * cam.width) & (np.abs(uv[:, 1]) < 50 * cam.height)
-            colour = tuple(int(v) for v in _CLASS_COLOURS[c])
+            colour = CLASS_RGB[CLASSES[c]]
             for run in np.split(np.arange(len(pts)), np.flatnonzero(np.diff(seen.astype(np.int8)) != 0) + 1):
                 if seen[run[0]] and len(run) > 1:
                     draw.line([(float(u * sx), float(v * sy)) for u, v in uv[run]], fill=colour, width=width_px)
@@ -89,11 +89,15 @@ def draw_on_cameras(
 
 
 def gt_image(gt: np.ndarray, *, ego_up: bool = True) -> np.ndarray:
-    """``3 × H × W`` masks → an RGB picture; with ``ego_up`` the car drives up the page (x up, y left)."""
+    """``3 × H × W`` masks → an RGB picture in the class colours of :mod:`contract.palette`.
+
+    With ``ego_up`` the car drives up the page (x up, y left).  Add the legend with ``contract.palette.with_legend``.
+    """
     h, w = gt.shape[1:]
-    img = np.full((h, w, 3), 24, dtype=np.uint8)
-    for c in range(3):
-        img[gt[c]] = _CLASS_COLOURS[c]
+    img = np.empty((h, w, 3), dtype=np.uint8)
+    img[...] = BACKGROUND_RGB
+    for name in DRAW_ORDER:
+        img[np.asarray(gt[CLASSES.index(name)], dtype=bool)] = CLASS_RGB[name]
     if ego_up:
         # rows are ego y ascending, columns ego x ascending: rotate so +x points up and +y left.
         img = img.transpose(1, 0, 2)[::-1, ::-1]

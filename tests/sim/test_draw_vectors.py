@@ -7,16 +7,18 @@ import numpy as np
 import pytest
 
 from nmp.contract.geometry import Pose
+from nmp.contract.palette import class_colours
 from nmp.contract.scene import load_image, load_scene
 from nmp.maps.vector_gt import VectorGt
 from nmp.maps.vectors import to_geojson
 from nmp.maps.world import World
 from nmp.sim.cameras import nuscenes_rig, project
 from nmp.sim.cli import main
-from nmp.sim.viz import _CLASS_COLOURS, draw_on_cameras
+from nmp.sim.viz import draw_on_cameras
 
 EXAMPLE = Path(__file__).parents[2] / "examples" / "straight-road"
 RIG = {cam.name: cam for cam in nuscenes_rig()}
+_CLASS_COLOURS = class_colours()
 DIVIDER = tuple(_CLASS_COLOURS[0])
 
 
