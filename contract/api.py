@@ -43,6 +43,20 @@ def tile_path(map_id: str, key: TileKey) -> str:
     return f"{API_PREFIX}/maps/{map_id}/tiles/{key.tx}/{key.ty}"
 
 
+def version_path(map_id: str, key: TileKey, etag: str, *, zstd: bool = False) -> str:
+    """The immutable URL path of one version of a tile (``etag`` as the tile's ETag header gives it).
+
+    Its bytes never change: clients and caches keep them for good (``Cache-Control: immutable``).
+    ``zstd``: the stored zstd bytes, sent with ``Content-Encoding: zstd``; else the raw payload.
+    """
+    return f"{tile_path(map_id, key)}/versions/{etag.strip(chr(34))}{'.zst' if zstd else ''}"
+
+
+def heads_path(map_id: str) -> str:
+    """Freshness of an area in one request: the current ETag of every tile asked for."""
+    return f"{map_path(map_id)}/heads"
+
+
 def batch_read_path(map_id: str) -> str:
     return f"{API_PREFIX}/maps/{map_id}/tiles:read"
 
@@ -101,6 +115,36 @@ class TileEntry(BaseModel):
 class TileListing(BaseModel):
     map_id: str
     tiles: list[TileEntry]
+
+
+# The most tiles one freshness request may name (a 32 × 32 tile area: 1.2 km across at 38.4 m tiles).
+MAX_HEADS_TILES = 1024
+
+
+class HeadsRequest(BaseModel):
+    """``POST /v1/maps/{map_id}/heads``: which versions are current for these tiles (at most
+    :data:`MAX_HEADS_TILES`; ``GET …/heads?bbox=`` asks for the tiles intersecting a box instead)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+    tiles: list[BatchReadTile] = Field(max_length=MAX_HEADS_TILES)
+
+
+class TileHeadEntry(BaseModel):
+    """A stored tile's current version, and where its immutable bytes lie."""
+
+    tx: int
+    ty: int
+    etag: str
+    sha256: str = Field(description="hex SHA-256 of the payload: check what the URL sends against it")
+    url: str = Field(description="the version's immutable URL (raw payload): absolute, or relative to the server")
+    url_zstd: str = Field(description="the same version as its stored zstd bytes (Content-Encoding: zstd)")
+
+
+class TileHeads(BaseModel):
+    """The answer of a freshness request: every asked tile that is stored; one not listed is the empty prior."""
+
+    map_id: str
+    tiles: list[TileHeadEntry]
 
 
 class Commit(BaseModel):

@@ -22,7 +22,7 @@ from nmp.server.errors import NmpServerError
 from nmp.server.guard import RequestGuard, error_response
 from nmp.server.health import HealthMonitor
 from nmp.server.metrics import Metrics, MetricsMiddleware
-from nmp.server.routes import admin, maps, ops, tiles
+from nmp.server.routes import admin, maps, ops, tiles, versions
 from nmp.server.settings import ServerSettings, get_settings
 from nmp.server.storage import TileStore, open_store
 
@@ -105,6 +105,8 @@ def create_app(settings: ServerSettings | None = None, *, store: TileStore | Non
     app.include_router(ops.router)
     app.include_router(maps.router)
     app.include_router(tiles.router)
+    app.include_router(versions.router)
+    app.include_router(versions.front_router)
     app.include_router(admin.router)
     return app
 

@@ -41,7 +41,16 @@ from nmp.server.errors import MapConfigConflict, NmpServerError, StorageUnavaila
 from nmp.server.settings import ServerSettings
 from nmp.server.storage import metadata
 from nmp.server.storage.base import HeadRecord, TileVersion
-from nmp.server.storage.zarr_store import _SCHEMA_VERSION, ARRAY_NAME, META_FILENAME, OFFSET, PENDING_DIR
+from nmp.server.storage.zarr_store import (
+    _SCHEMA_VERSION,
+    ARRAY_NAME,
+    META_FILENAME,
+    OBJECTS_DIR,
+    OFFSET,
+    PENDING_DIR,
+    ZSTD_SUFFIX,
+    object_stem,
+)
 
 if TYPE_CHECKING:  # the scaleout extra: imported by open_store when the target opens
     from nmp.server.storage.s3_postgres import S3PostgresTileStore
@@ -162,7 +171,19 @@ class LocalSource:
             " ORDER BY version",
             (map_id, key.tx, key.ty),
         )
-        return [(v, TileVersion(bytes(payload), etag, sha)) for v, etag, sha, payload in rows]
+        return [
+            (v, TileVersion(bytes(payload) or self._object(map_id, key, etag), etag, sha))
+            for v, etag, sha, payload in rows
+        ]
+
+    def _object(self, map_id: str, key: TileKey, etag: str) -> bytes:
+        """The payload of a kept version that schema 5 keeps as a version object (empty if unreadable:
+        its SHA-256 check then reports it)."""
+        path = self.root / OBJECTS_DIR / map_id / f"{key.tx}.{key.ty}.{object_stem(etag)}{ZSTD_SUFFIX}"
+        try:
+            return zstandard.ZstdDecompressor().decompress(path.read_bytes(), max_output_size=64 << 20)
+        except (OSError, zstandard.ZstdError):
+            return b""
 
     def kept_versions(self, map_id: str) -> list[tuple[int, int, int, str, str]]:
         """``(tx, ty, version, etag, sha256)`` of every kept version, as the target's ``kept_versions``."""

@@ -148,6 +148,11 @@ class ServerSettings(BaseSettings):
     history_versions: int = Field(
         8, ge=0, description="previous versions of each tile whose bytes are kept (what quarantine can restore)"
     )
+    front: bool = Field(
+        False,
+        description="zarr backend: a front (deploy/nginx-front.conf, `make serve`) serves version objects from the"
+        " store's disk; a GET of a tile answers 307 to its immutable version URL. False: the app serves every byte",
+    )
     decoded_cache_mb: int = Field(
         128, ge=0, description="per worker process: decoded tiles kept in memory by ETag for identity GETs; 0: off"
     )

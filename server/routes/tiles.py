@@ -27,6 +27,7 @@ from nmp.contract.api import (
     TileListing,
     tile_path,
 )
+from nmp.contract.geometry import TileKey
 from nmp.contract.wire import (
     WireError,
     WireTooLarge,
@@ -37,6 +38,7 @@ from nmp.contract.wire import (
 )
 from nmp.server import tile_service
 from nmp.server.auth import AUTH_ERRORS, ReadAccess, WriteAccess
+from nmp.server.conditional import coded_etag
 from nmp.server.deps import (
     IdempotencyKeyDep,
     MapConfigDep,
@@ -282,6 +284,10 @@ async def get_tile(
     # A 304, or a tile kept in memory, costs one metadata lookup: on the event loop (no thread hop)
     # where the store's metadata is local, in a worker thread under the read deadline where it is not.
     read = await store_metadata(store, settings, tile_service.read_from_metadata, store, map_id, key, **conditions)
+    if read is None or read.status == 200:  # where a front or a bucket serves the version itself: 307 there
+        located = await store_metadata(store, settings, _located, store, map_id, key, read, conditions["zstd"])
+        if located is not None:
+            return located
     if read is None:
         await reserve_read(request.scope, _config.grid().tile_nbytes, "a tile read")
         reading = partial(tile_service.read_tile, store, map_id, key, **conditions)
@@ -294,6 +300,21 @@ async def get_tile(
     if request.method == "GET":
         metrics.tile_bytes_out.inc(len(read.body))
     return Response(read.body, media_type=TILE_MEDIA_TYPE, headers=headers)
+
+
+def _located(
+    store: TileStore, map_id: str, key: TileKey, read: tile_service.TileRead | None, zstd: bool
+) -> Response | None:
+    """A 307 to the version's immutable location when the store names one (:meth:`TileStore.version_location`)."""
+    if read is not None:  # the 200 decided from metadata: its ETag, without the coding's suffix
+        etag = read.etag.removesuffix('-zstd"') + '"' if read.coding == "zstd" else read.etag
+    elif (etag := store.head(map_id, key)) is None:
+        return None  # 404: the read says so
+    location = store.version_location(map_id, key, etag, zstd=zstd)
+    if location is None:
+        return None
+    headers = {"Location": location, "ETag": coded_etag(etag, "zstd" if zstd else None), **_CACHE_HEADERS}
+    return Response(status_code=307, headers=headers)
 
 
 @router.put(

@@ -44,6 +44,7 @@ def open_store(settings: ServerSettings, *, worker: bool = False) -> TileStore:
         history_versions=settings.history_versions,
         worker=worker,
         decoded_cache_bytes=settings.decoded_cache_mb << 20,
+        front=settings.front,
     )
 
 

@@ -402,6 +402,19 @@ class TileStore(ABC):
             return current
         return TileVersion(compress(current.data), current.etag, current.sha256)
 
+    def read_version(self, map_id: str, key: TileKey, etag: str, *, zstd: bool) -> TileVersion | None:
+        """Version ``etag`` of the tile as sent on the wire (zstd-coded when ``zstd``), if it is kept, else None."""
+        kept = self.version(map_id, key, etag)
+        if kept is None or not zstd:
+            return kept
+        return TileVersion(compress(kept.data), kept.etag, kept.sha256)
+
+    # Where the immutable bytes of version ``etag`` can be fetched without the app: a URL, or a path
+    # relative to the server (a front serving the Zarr store's version objects; a presigned bucket URL).
+    # None: the app serves them.  A GET of the tile then answers 307 to it (server/routes/tiles.py).
+    def version_location(self, map_id: str, key: TileKey, etag: str, *, zstd: bool) -> str | None:
+        return None
+
     def read_cached(self, map_id: str, key: TileKey, etag: str, *, zstd: bool) -> TileVersion | None:
         """Version ``etag`` of the tile as :meth:`read` would send it, if this process holds it in memory.
 

@@ -13,6 +13,9 @@ Tile ``(tx, ty)`` is chunk ``(0, ty + OFFSET, tx + OFFSET)`` with ``OFFSET`` = `
 tile coordinates may be negative.  A missing chunk reads as the fill value: the empty prior.
 
 <store>/nmp-pending/<map>.<tx>.<ty>.<id>  chunk files staged by writes, renamed over their chunk
+<store>/nmp-objects/<map>/<tx>.<ty>.<version>-<sha16>.zst  immutable version objects (the stored chunk of
+                                   that version; the current one is a hard link of its chunk), and beside
+                                   it ``<tx>.<ty>.<version>-<sha16>`` (its decoded bytes, once a front asked)
 
 A write (crash-safety argument in docs/storage.md):
 
@@ -23,9 +26,10 @@ A write (crash-safety argument in docs/storage.md):
    :func:`~server.storage.base.decide_write`: the write transaction is the per-tile lock that every
    worker process sees), appends its commit and moves the head to the new version, naming the
    staged file as its ``source``; one COMMIT (one fsync) makes the whole group durable;
-3. publish: rename each staged file over its chunk (then ack).  A reader of a head whose source
-   still exists reads that file; a write that supersedes a head first publishes the head's source
-   if it still lies staged, so a chunk is only ever replaced by the bytes of its newest head.
+3. publish: hard-link each staged file as its version object (``nmp-objects/``, never rewritten),
+   then rename it over its chunk (then ack).  Readers read the head's object (its staged file
+   until it is linked); a write that supersedes a head first publishes the head's source if it
+   still lies staged, so a chunk is only ever replaced by the bytes of its newest head.
 
 When staging or the group commit fails (disk full, I/O error), the write falls back to the intent
 protocol: an ``intents`` row carrying the payload, rolled forward (staged, committed, published)
@@ -37,8 +41,10 @@ from __future__ import annotations
 
 import errno
 import fcntl
+import hashlib
 import logging
 import os
+import re
 import shutil
 import sqlite3
 import threading
@@ -60,7 +66,7 @@ from zarr.codecs import ZstdCodec
 from zarr.core.buffer import default_buffer_prototype
 from zarr.storage import LocalStore
 
-from nmp.contract.api import Commit, MapConfig
+from nmp.contract.api import Commit, MapConfig, version_path
 from nmp.contract.geometry import TileKey
 from nmp.server.errors import (
     InsufficientStorage,
@@ -86,6 +92,8 @@ log = logging.getLogger(__name__)
 
 META_FILENAME = "nmp-meta.sqlite3"
 PENDING_DIR = "nmp-pending"
+OBJECTS_DIR = "nmp-objects"
+ZSTD_SUFFIX = ".zst"
 MAPS_LOCK = "nmp-maps.lock"
 ARRAY_NAME = "prior"
 LAYOUT = "nmp-prior-v1"
@@ -128,10 +136,17 @@ CREATE TABLE IF NOT EXISTS versions (
 CREATE UNIQUE INDEX IF NOT EXISTS versions_by_tile ON versions (map_id, tx, ty, version);
 CREATE INDEX IF NOT EXISTS intents_by_tile ON intents (map_id, tx, ty);
 """
+# Schema 5: ``versions`` rows are references to version objects (``payload`` empty, ``nbytes`` the
+# payload size, ``source`` the staged file the object is linked from until it is); a row of an older
+# store keeps its payload until opening the store moves it into an object (:meth:`_upgrade_objects`).
 # 1: the first schema.  2: commits and intents record the writer's observation ids ("<run>:<ranges>").
 # 3: heads name the staged file their bytes were written to (``source``; NULL: the chunk holds them).
 # 4: commits and intents record the size of the delta a write travelled as (``delta_bytes``; NULL: a full tile).
-_SCHEMA_VERSION = 4
+# 5: kept versions are references to immutable version objects under nmp-objects/ (no payload copies).
+_SCHEMA_VERSION = 5
+# Room the metadata database (pages) and the store's disk must have left for a write to commit.
+_METADATA_RESERVE_PAGES = 16
+_DISK_RESERVE_BYTES = 8 << 20
 # Columns newer than a store's tables: CREATE TABLE IF NOT EXISTS leaves an existing table as it
 # is, so opening an older store adds them (NULL in old rows: "the write named no observations").
 _ADDED_COLUMNS = (
@@ -140,6 +155,8 @@ _ADDED_COLUMNS = (
     ("heads", "source", "TEXT"),
     ("commits", "delta_bytes", "INTEGER"),
     ("intents", "delta_bytes", "INTEGER"),
+    ("versions", "nbytes", "INTEGER"),
+    ("versions", "source", "TEXT"),
 )
 
 
@@ -150,6 +167,7 @@ class RecoveryReport:
     intents_rolled_forward: int = 0
     partial_files_removed: int = 0
     intents_pending: int = 0  # could not be rolled forward yet (disk full, I/O error): settled on next access
+    objects_removed: int = 0  # version objects no row named (dropped by a commit, then a crash)
 
 
 def _storage_failure(exc: BaseException, doing: str) -> StorageError:
@@ -190,6 +208,14 @@ def _fsync_up(path: Path, top: Path) -> None:
         _fsync(parent)
         if parent == top:
             break
+
+
+def object_stem(etag: str) -> str:
+    """The file-name form of a version's ETag: ``"17-3f9a0c2be4d1a877"`` → ``17-3f9a0c2be4d1a877``."""
+    stem = etag.strip('"')
+    if not re.fullmatch(r"[0-9]{1,19}-[0-9a-f]{16}", stem):
+        raise ValueError(f"{etag!r} is not a version ETag")
+    return stem
 
 
 @dataclass(frozen=True)
@@ -358,8 +384,14 @@ class ZarrTileStore(metadata.SqlTileStore):
         history_versions: int = 8,
         worker: bool = False,
         decoded_cache_bytes: int = 128 << 20,
+        front: bool = False,
     ) -> None:
+        """``front``: a front server (deploy/nginx-front.conf) serves version objects straight from
+        ``nmp-objects/``; :meth:`version_location` then names them, and identity reads leave the
+        decoded bytes beside the stored object for it.  False (the embedded default): the app serves."""
         super().__init__(history_versions=history_versions)
+        self._front = front
+        self.upgraded = 0  # version objects made from an older layout when this store opened
         self._held = _HeldTiles(decoded_cache_bytes)
         self.root = Path(root).resolve()
         self.root.mkdir(parents=True, exist_ok=True)
@@ -379,18 +411,21 @@ class ZarrTileStore(metadata.SqlTileStore):
         self._reader_list: list[sqlite3.Connection] = []
         self._group = _GroupCommit(self._commit_group)
         self._pending = self.root / PENDING_DIR
+        self._objects = self.root / OBJECTS_DIR
         self.recovery = RecoveryReport()
         try:
             self._zstore = LocalStore(self.root)
             self._root_group = self._open_root_group()
             self._db = self._open_db()
-            if not self._pending.is_dir():
-                self._pending.mkdir(exist_ok=True)
-                _fsync(self.root)
+            for folder in (self._pending, self._objects):
+                if not folder.is_dir():
+                    folder.mkdir(exist_ok=True)
+                    _fsync(self.root)
             for map_id, config_json in self._query("SELECT map_id, config FROM maps"):
                 self._load_map(map_id, config_json)
             if not worker:
                 self.recovery = self._recover()
+                self.upgraded = self._upgrade_objects()
         except BaseException:
             self.close()
             raise
@@ -532,6 +567,7 @@ class ZarrTileStore(metadata.SqlTileStore):
         (codec,) = array.compressors  # every map is created with one zstd compressor
         self._codecs[map_id] = numcodecs.zstd.Zstd(level=codec.level, checksum=codec.checksum)
         self._arrays[map_id] = array
+        self._objects_dir(map_id)
         self._configs[map_id] = MapConfig.model_validate_json(config_json)  # last: the map is complete
 
     @contextmanager
@@ -572,6 +608,7 @@ class ZarrTileStore(metadata.SqlTileStore):
                     _remove_tree(map_dir)
                 raise failure from exc
             self._arrays[map_id] = array
+            self._objects_dir(map_id)
             self._codecs[map_id] = numcodecs.zstd.Zstd(level=self._zstd_level)
             self._configs[map_id] = config  # last: a map is visible to requests once it is complete
             return True
@@ -640,7 +677,13 @@ class ZarrTileStore(metadata.SqlTileStore):
                 try:
                     return head, (self._pending / head.source).read_bytes()  # immutable while it exists
                 except FileNotFoundError:
-                    pass  # published meanwhile: the chunk has it
+                    pass  # published meanwhile: its version object has it
+            try:
+                return head, self._object_path(map_id, key, head.etag).read_bytes()  # never rewritten
+            except FileNotFoundError:
+                pass  # replaced and dropped meanwhile, or a head of an older store not upgraded: the chunk
+            except OSError as exc:
+                raise _storage_failure(exc, f"reading tile {key} of map {map_id!r} failed") from exc
             try:
                 data = self._chunk_path(map_id, key).read_bytes()
             except FileNotFoundError:
@@ -679,9 +722,128 @@ class ZarrTileStore(metadata.SqlTileStore):
         if found is None:
             return None
         head, stored = found
-        version = TileVersion(stored if zstd else self._decode(map_id, stored), head.etag, head.sha256)
+        payload = self._verified(map_id, key, head.etag, head.sha256, stored)
+        version = TileVersion(stored if zstd else payload, head.etag, head.sha256)
         self._held.put(map_id, key, version, zstd)
+        if self._front and not zstd:
+            self._leave_identity(map_id, key, head.etag, payload)
         return version
+
+    def _verified(self, map_id: str, key: TileKey, etag: str, sha256: str, stored: bytes) -> bytes:
+        """The payload a stored version decodes to, checked against its SHA-256: a corrupt object is never served."""
+        try:
+            payload = self._decode(map_id, stored)
+        except StorageError as exc:
+            payload, why = None, exc.detail
+        if payload is not None and hashlib.sha256(payload).hexdigest() == sha256:
+            return payload
+        if payload is not None:
+            why = f"its bytes hash to {hashlib.sha256(payload).hexdigest()[:16]}, not {sha256[:16]}"
+        log.error("version %s of tile %s of map %r is corrupt on disk: %s", etag, key, map_id, why)
+        raise StorageError(f"version {etag} of tile {key} of map {map_id!r} is corrupt on disk ({why}); not served")
+
+    # -- version objects -----------------------------------------------------------------------
+
+    def _objects_dir(self, map_id: str) -> Path:
+        folder = self._objects / map_id
+        if not folder.is_dir():  # durable before any object is linked into it
+            folder.mkdir(parents=True, exist_ok=True)
+            _fsync(self._objects)
+        return folder
+
+    def _object_path(self, map_id: str, key: TileKey, etag: str, *, zstd: bool = True) -> Path:
+        """Where version ``etag`` of the tile lies: its stored (zstd) chunk, or with ``zstd=False`` its payload."""
+        name = f"{key.tx}.{key.ty}.{object_stem(etag)}{ZSTD_SUFFIX if zstd else ''}"
+        return self._objects / map_id / name
+
+    def _read_object(self, map_id: str, key: TileKey, etag: str, source: str | None) -> bytes | None:
+        """The stored bytes of version ``etag``: its object, or the staged file it is linked from until it is."""
+        path = self._object_path(map_id, key, etag)
+        for where in (path, None if source is None else self._pending / source, path):
+            if where is None:
+                continue
+            try:
+                return where.read_bytes()
+            except FileNotFoundError:
+                continue
+            except OSError as exc:
+                raise _storage_failure(exc, f"reading version {etag} of tile {key} of map {map_id!r} failed") from exc
+        return None
+
+    def _link_new(self, data: bytes, target: Path) -> None:
+        """Create ``target`` holding ``data`` once: a fsynced temporary file, hard-linked in (never replaced)."""
+        tmp = self._pending / f"{uuid.uuid4().hex}.tmp"
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+            try:
+                os.write(fd, data)
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            try:
+                os.link(tmp, target)
+            except FileExistsError:
+                pass  # written before (same version, same bytes)
+        finally:
+            tmp.unlink(missing_ok=True)
+
+    def _leave_identity(self, map_id: str, key: TileKey, etag: str, payload: bytes) -> None:
+        """Leave a version's decoded bytes beside its object, for the front to send (best effort)."""
+        target = self._object_path(map_id, key, etag, zstd=False)
+        if target.exists():
+            return
+        try:
+            self._link_new(payload, target)
+        except OSError as exc:  # a full disk: the app keeps serving identity reads itself
+            log.info("could not leave the decoded bytes of %s of tile %s of %r: %s", etag, key, map_id, exc)
+
+    def _drop_objects(self, doomed: list[tuple[str, TileKey, str]]) -> None:
+        """Delete version objects no row names any more (after the COMMIT that dropped them)."""
+        for map_id, key, etag in doomed:
+            for zstd in (True, False):
+                try:
+                    self._object_path(map_id, key, etag, zstd=zstd).unlink(missing_ok=True)
+                except OSError as exc:  # left for the sweep at the next start
+                    log.info("could not delete version object %s of tile %s of %r: %s", etag, key, map_id, exc)
+
+    def version(self, map_id: str, key: TileKey, etag: str) -> TileVersion | None:
+        found = self._stored_version(map_id, key, etag)
+        return None if found is None else TileVersion(found[1], etag, found[2])
+
+    def _stored_version(self, map_id: str, key: TileKey, etag: str) -> tuple[bytes, bytes, str] | None:
+        """Version ``etag`` if it is kept: its stored bytes, its payload (checked) and its SHA-256."""
+        self.require_config(map_id)
+        rows = self._read(
+            "SELECT sha256, payload, source FROM versions WHERE map_id = ? AND tx = ? AND ty = ? AND etag = ?",
+            (map_id, key.tx, key.ty, etag),
+        )
+        if rows and rows[0][1]:  # a row of an older store, not moved into an object yet
+            payload = bytes(rows[0][1])
+            return self._codecs[map_id].encode(payload), payload, rows[0][0]
+        if rows:
+            stored = self._read_object(map_id, key, etag, rows[0][2])
+            if stored is not None:
+                return stored, self._verified(map_id, key, etag, rows[0][0], stored), rows[0][0]
+            return None
+        found = self._read_stored(map_id, key)  # not in the history (history_versions = 0): the current one?
+        if found is None or found[0].etag != etag:
+            return None
+        head, stored = found
+        return stored, self._verified(map_id, key, etag, head.sha256, stored), head.sha256
+
+    def read_version(self, map_id: str, key: TileKey, etag: str, *, zstd: bool) -> TileVersion | None:
+        if (held := self._held.get(map_id, key, etag, zstd)) is not None:
+            return held
+        found = self._stored_version(map_id, key, etag)
+        if found is None:
+            return None
+        stored, payload, sha = found
+        if self._front and not zstd:
+            self._leave_identity(map_id, key, etag, payload)
+        return TileVersion(stored if zstd else payload, etag, sha)
+
+    def version_location(self, map_id: str, key: TileKey, etag: str, *, zstd: bool) -> str | None:
+        return version_path(map_id, key, etag, zstd=zstd) if self._front else None
 
     def read_cached(self, map_id: str, key: TileKey, etag: str, *, zstd: bool) -> TileVersion | None:
         if (map_id, key) in self._unsettled:  # :meth:`read` settles a pending intent first
@@ -720,18 +882,32 @@ class ZarrTileStore(metadata.SqlTileStore):
         if name is not None:
             (self._pending / name).unlink(missing_ok=True)
 
-    def _publish(self, map_id: str, key: TileKey, name: str) -> None:
-        """Rename a committed head's staged file over its chunk; a file already published is left alone.
+    def _publish(self, map_id: str, key: TileKey, name: str, etag: str, *, chunk: bool = True) -> None:
+        """Link a committed version's staged file as its version object, then rename it over its chunk.
 
-        Atomic (readers see the old chunk or the new one), and idempotent: once a staged file is
-        gone nobody can move it again, so an older version can never land over a newer one.
+        The link first (a staged file still there is linked again, harmlessly), the rename last: it is
+        atomic (readers see the old chunk or the new one) and happens once — once a staged file is
+        gone nobody can move it again, so an older version can never land over a newer one.  On
+        ext4/xfs the two reach the journal in order, so after a power loss a missing object means the
+        staged file is still there (recovery links it).  ``chunk=False``: a version superseded within
+        its own group commit gets its object, never the chunk.
         """
-        chunk = self._chunk_path(map_id, key)
-        chunk.parent.mkdir(parents=True, exist_ok=True)
+        staged = self._pending / name
         try:
-            os.rename(self._pending / name, chunk)
+            os.link(staged, self._object_path(map_id, key, etag))
+        except FileExistsError:
+            pass  # linked before a crash or by another publisher: the same file
         except FileNotFoundError:
-            pass  # published already (by its writer, the next writer of the tile, or recovery)
+            return  # published already (by its writer, the next writer of the tile, or recovery)
+        if not chunk:
+            staged.unlink(missing_ok=True)
+            return
+        path = self._chunk_path(map_id, key)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            os.rename(staged, path)  # the chunk is now a hard link of the version object
+        except FileNotFoundError:
+            pass
 
     def _head_in(self, db: sqlite3.Connection, map_id: str, key: TileKey) -> _Head | None:
         row = db.execute(
@@ -740,14 +916,17 @@ class ZarrTileStore(metadata.SqlTileStore):
         ).fetchone()
         return None if row is None else _Head(*row)
 
-    def _commit_in(self, db: sqlite3.Connection, write: PendingWrite, head: _Head | None, batch: set[str]) -> None:
+    def _commit_in(
+        self, db: sqlite3.Connection, write: PendingWrite, head: _Head | None, batch: set[str]
+    ) -> list[tuple[str, TileKey, str]]:
         """Append ``write``'s commit and make it the head (inside the caller's write transaction).
 
         The head it replaces must be in its chunk first: its staged file, if still there, is
-        published now (unless it is part of this very group, which is not committed yet).
+        published now (unless it is part of this very group, which is not committed yet).  Returns the
+        version objects that no row names once this commits (delete them after the COMMIT).
         """
         if head is not None and head.source is not None and head.source not in batch:
-            self._publish(write.map_id, write.key, head.source)
+            self._publish(write.map_id, write.key, head.source, head.etag)
         db.execute(
             "INSERT INTO commits (map_id, tx, ty, base_etag, etag, writer, time, sha256, idempotency_key,"
             " observations, delta_bytes) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
@@ -780,7 +959,7 @@ class ZarrTileStore(metadata.SqlTileStore):
                 write.staged,
             ),
         )
-        self._keep_version(db, write)
+        return self._keep_version(db, write, head)
 
     def _write(self, request: WriteRequest) -> tuple[TileVersion, bool]:
         tile = (request.map_id, request.key)
@@ -822,11 +1001,13 @@ class ZarrTileStore(metadata.SqlTileStore):
     def _commit_group(self, batch: list[_Staged]) -> None:
         """Decide, commit and publish every staged write of ``batch``: one directory fsync, one COMMIT."""
         names = {e.name for e in batch}
+        doomed: list[tuple[str, TileKey, str]] = []
         try:
+            self._check_room()  # a full store: the intent protocol decides (507 when even the intent fails)
             _fsync(self._pending)  # the staged files' names are durable before a head names them
             with self._transaction() as db:
                 for e in batch:
-                    e.outcome = self._decide_in(db, e, names)
+                    e.outcome = self._decide_in(db, e, names, doomed)
         except Exception as exc:  # nothing of the group committed: each write tries the intent way
             for e in batch:
                 e.outcome = _FallBack(str(exc))
@@ -841,10 +1022,36 @@ class ZarrTileStore(metadata.SqlTileStore):
                     self._roll_forward(None, e.outcome)
                 except Exception as exc:
                     e.published = exc
-            elif isinstance(e.outcome, PendingWrite):
-                self._unstage(e.name)  # superseded within the group: never to be published
+            elif isinstance(e.outcome, PendingWrite):  # superseded within the group: its object, not the chunk
+                try:
+                    self._publish(e.request.map_id, e.request.key, e.name, e.outcome.etag, chunk=False)
+                except Exception as exc:
+                    e.published = exc
+        self._drop_objects(doomed)
 
-    def _decide_in(self, db: sqlite3.Connection, e: _Staged, batch: set[str]) -> object:
+    def _check_room(self) -> None:
+        """507 before a group commits when the metadata database or the disk is (nearly) full.
+
+        A commit adds only small rows now (no payload copies), which may still fit in a full
+        database's half-empty pages; a store whose metadata cannot grow refuses writes anyway, so
+        that what an operator needs then (a quarantine, an undo) still finds room.
+        """
+        rows = self._query("SELECT * FROM pragma_max_page_count, pragma_page_count, pragma_freelist_count")
+        max_pages, pages, free = rows[0]
+        if max_pages - pages + free < _METADATA_RESERVE_PAGES:
+            raise InsufficientStorage("the metadata database is out of space (full); nothing was stored")
+        try:
+            disk = os.statvfs(self.root)
+        except OSError:
+            return
+        if disk.f_bavail * disk.f_frsize < _DISK_RESERVE_BYTES:
+            raise InsufficientStorage(
+                f"the store is out of space: under {_DISK_RESERVE_BYTES >> 20} MiB free on its disk; nothing was stored"
+            )
+
+    def _decide_in(
+        self, db: sqlite3.Connection, e: _Staged, batch: set[str], doomed: list[tuple[str, TileKey, str]]
+    ) -> object:
         """One write of a group, decided inside the write transaction: what :class:`_Staged` ``outcome`` says."""
         r = e.request
         pending = db.execute(
@@ -867,7 +1074,7 @@ class ZarrTileStore(metadata.SqlTileStore):
         if not isinstance(decided, PendingWrite):
             return decided
         write = replace(decided, staged=e.name)
-        self._commit_in(db, write, head, batch)
+        doomed.extend(self._commit_in(db, write, head, batch))
         return write
 
     # -- tiles: the intent protocol (when staging or the group commit fails) -------------------
@@ -955,6 +1162,7 @@ class ZarrTileStore(metadata.SqlTileStore):
         if intent_id is not None:
             name = self._stage(write.map_id, write.key, write.data)
             try:
+                self._check_room()
                 with self._transaction() as db:
                     if db.execute("DELETE FROM intents WHERE id = ?", (intent_id,)).rowcount == 0:
                         raise _FallBack("committed by another worker")
@@ -966,29 +1174,37 @@ class ZarrTileStore(metadata.SqlTileStore):
                             "modified outside the server"
                         )
                     write = replace(write, staged=name)
-                    self._commit_in(db, write, head, set())
+                    doomed = self._commit_in(db, write, head, set())
             except _FallBack:
                 self._unstage(name)
                 return
             except BaseException:
                 self._unstage(name)
                 raise
+            self._drop_objects(doomed)
         if write.staged is not None:
-            self._publish(write.map_id, write.key, write.staged)
+            self._publish(write.map_id, write.key, write.staged, write.etag)
 
-    def _keep_version(self, db: sqlite3.Connection, write: PendingWrite) -> None:
-        """Keep the committed bytes; drop versions more than ``history_versions`` before it (same transaction)."""
+    def _keep_version(
+        self, db: sqlite3.Connection, write: PendingWrite, head: _Head | None
+    ) -> list[tuple[str, TileKey, str]]:
+        """Keep a reference to the committed version's object (never its bytes); drop the references more
+        than ``history_versions`` before it (same transaction).  Returns the objects dropped."""
         tile = (write.map_id, write.key.tx, write.key.ty)
         if self.history_versions:
             db.execute(
-                "INSERT OR REPLACE INTO versions (map_id, tx, ty, version, etag, sha256, payload)"
-                " VALUES (?, ?, ?, ?, ?, ?, ?)",
-                (*tile, write.version, write.etag, write.sha256, write.data),
+                "INSERT OR REPLACE INTO versions (map_id, tx, ty, version, etag, sha256, payload, nbytes, source)"
+                " VALUES (?, ?, ?, ?, ?, ?, x'', ?, ?)",
+                (*tile, write.version, write.etag, write.sha256, len(write.data), write.staged),
             )
-        db.execute(
-            "DELETE FROM versions WHERE map_id = ? AND tx = ? AND ty = ? AND version < ?",
+        dropped = db.execute(
+            "DELETE FROM versions WHERE map_id = ? AND tx = ? AND ty = ? AND version < ? RETURNING etag",
             (*tile, write.version - self.history_versions),
-        )
+        ).fetchall()
+        doomed = [(write.map_id, write.key, etag) for (etag,) in dropped]
+        if not self.history_versions and head is not None:  # the head it replaces is in no row
+            doomed.append((write.map_id, write.key, head.etag))
+        return doomed
 
     def _load_intent(self, intent_id: int) -> PendingWrite | None:
         rows = self._query(
@@ -1056,17 +1272,104 @@ class ZarrTileStore(metadata.SqlTileStore):
         self._roll_forward(intent_id, write)
 
     def _recover_staged(self) -> int:
-        """Publish every head's staged file still there; delete the staged files no head names."""
+        """Publish every head's staged file still there (a kept version's: as its object); delete the
+        staged files no row names."""
         published = 0
         for path in self._pending.iterdir():
             tile = _staged_tile(path.name)
             head = None if tile is None or tile[0] not in self._configs else self._head_now(*tile)
             if tile is not None and head is not None and head.source == path.name:
-                self._publish(*tile, path.name)
+                self._publish(*tile, path.name, head.etag)
+                published += 1
+                continue
+            kept = (
+                []
+                if tile is None or tile[0] not in self._configs
+                else self._read(
+                    "SELECT etag FROM versions WHERE map_id = ? AND tx = ? AND ty = ? AND source = ?",
+                    (tile[0], tile[1].tx, tile[1].ty, path.name),
+                )
+            )
+            if kept:  # a version superseded within its group commit: its object only
+                self._publish(*tile, path.name, kept[0][0], chunk=False)
                 published += 1
             else:
                 path.unlink(missing_ok=True)  # a write that never committed (or was superseded)
         return published
+
+    def _sweep_objects(self) -> int:
+        """Delete version objects that no head or kept version names (dropped by a commit that then crashed)."""
+        removed = 0
+        for map_id in self._configs:
+            named = {
+                f"{tx}.{ty}.{object_stem(etag)}"
+                for tx, ty, etag in self._read(
+                    "SELECT tx, ty, etag FROM heads WHERE map_id = ? UNION SELECT tx, ty, etag FROM versions"
+                    " WHERE map_id = ?",
+                    (map_id, map_id),
+                )
+            }
+            for path in self._objects_dir(map_id).iterdir():
+                if path.name.removesuffix(ZSTD_SUFFIX) not in named:
+                    path.unlink(missing_ok=True)
+                    removed += 1
+        return removed
+
+    def _upgrade_objects(self) -> int:
+        """Move a store of schema 4 or older to version objects, in place, verified tile by tile.
+
+        Each head whose object is missing gets its chunk hard-linked as the object, once the chunk
+        decodes to the head's SHA-256; each kept version whose payload still lies in SQLite is written
+        as its object (fsynced), checked, and only then its payload emptied (one transaction per
+        map).  Idempotent: a crash in between repeats it.  Returns the objects made.
+        """
+        made = 0
+        for map_id in self._configs:
+            folder = self._objects_dir(map_id)
+            for tx, ty, etag, sha in self._read("SELECT tx, ty, etag, sha256 FROM heads WHERE map_id = ?", (map_id,)):
+                key = TileKey(tx, ty)
+                target = self._object_path(map_id, key, etag)
+                if target.exists():
+                    continue
+                chunk = self._chunk_path(map_id, key)
+                try:
+                    self._verified(map_id, key, etag, sha, chunk.read_bytes())
+                except (OSError, StorageError) as exc:
+                    log.error(
+                        "tile %s of map %r: its chunk is not its head %s, left as it is: %s", key, map_id, etag, exc
+                    )
+                    continue
+                try:
+                    os.link(chunk, target)
+                except FileExistsError:
+                    pass
+                made += 1
+            rows = self._read(
+                "SELECT tx, ty, etag, sha256, payload FROM versions WHERE map_id = ? AND length(payload) > 0", (map_id,)
+            )
+            for tx, ty, etag, sha, payload in rows:
+                key = TileKey(tx, ty)
+                if hashlib.sha256(payload).hexdigest() != sha:
+                    raise StorageError(
+                        f"kept version {etag} of tile {key} of map {map_id!r} does not match its SHA-256"
+                    )
+                target = self._object_path(map_id, key, etag)
+                if not target.exists():
+                    self._link_new(self._codecs[map_id].encode(bytes(payload)), target)
+                    made += 1
+                self._verified(map_id, key, etag, sha, target.read_bytes())
+            if rows or made:
+                _fsync(folder)
+            if rows:
+                with self._transaction() as db:
+                    db.execute(
+                        "UPDATE versions SET nbytes = length(payload), payload = x''"
+                        " WHERE map_id = ? AND length(payload) > 0",
+                        (map_id,),
+                    )
+        if made:
+            log.warning("store %s: %d version objects made from an older layout (verified)", self.root, made)
+        return made
 
     def _recover(self) -> RecoveryReport:
         # LocalStore's temp files of writes that a kill interrupted; zarr listings would return them.
@@ -1077,6 +1380,7 @@ class ZarrTileStore(metadata.SqlTileStore):
                 partial.unlink(missing_ok=True)
                 removed += 1
         done = self._recover_staged()
+        swept = self._sweep_objects()
         pending = 0
         for intent_id, map_id, tx, ty, idem in self._query(
             "SELECT id, map_id, tx, ty, idempotency_key FROM intents ORDER BY id"
@@ -1093,7 +1397,9 @@ class ZarrTileStore(metadata.SqlTileStore):
                 self._unsettled[(map_id, TileKey(tx, ty))] = intent_id
                 self._unsettled_keys[(map_id, TileKey(tx, ty))] = idem
                 pending += 1
-        return RecoveryReport(intents_rolled_forward=done, partial_files_removed=removed, intents_pending=pending)
+        return RecoveryReport(
+            intents_rolled_forward=done, partial_files_removed=removed, intents_pending=pending, objects_removed=swept
+        )
 
 
 def read_tile_with_zarr(store: str | Path, map_id: str, key: TileKey) -> np.ndarray:
