@@ -832,15 +832,16 @@ class ZarrTileStore(metadata.SqlTileStore):
         return stored, self._verified(map_id, key, etag, head.sha256, stored), head.sha256
 
     def read_version(self, map_id: str, key: TileKey, etag: str, *, zstd: bool) -> TileVersion | None:
-        if (held := self._held.get(map_id, key, etag, zstd)) is not None:
-            return held
-        found = self._stored_version(map_id, key, etag)
-        if found is None:
-            return None
-        stored, payload, sha = found
-        if self._front and not zstd:
-            self._leave_identity(map_id, key, etag, payload)
-        return TileVersion(stored if zstd else payload, etag, sha)
+        version = self._held.get(map_id, key, etag, zstd)
+        if version is None:
+            found = self._stored_version(map_id, key, etag)
+            if found is None:
+                return None
+            stored, payload, sha = found
+            version = TileVersion(stored if zstd else payload, etag, sha)
+        if self._front and not zstd:  # the front asked us: it has no file for it yet
+            self._leave_identity(map_id, key, etag, version.data)
+        return version
 
     def version_location(self, map_id: str, key: TileKey, etag: str, *, zstd: bool) -> str | None:
         return version_path(map_id, key, etag, zstd=zstd) if self._front else None
