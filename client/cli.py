@@ -28,7 +28,7 @@ from pathlib import Path
 import httpx
 
 from nmp.client.embedded import EmbeddedServer
-from nmp.client.errors import ClientError, PathError
+from nmp.client.errors import ClientError, PathError, ReplayError
 from nmp.client.fleet import run_fleet
 from nmp.client.inference import load_frozen_model
 from nmp.client.replay import ReplayOptions, public_summary, replay_scene
@@ -217,6 +217,59 @@ def cmd_fleet(args) -> int:
     return max(codes)
 
 
+def cmd_export_map(args) -> int:
+    from tqdm import tqdm
+
+    from nmp.client.export import ExportOptions, export_map
+    from nmp.client.tiles import TileClient
+    from nmp.maps.world import World
+
+    if args.server is None and not (args.store / "zarr.json").is_file():
+        raise PathError(f"--store {args.store}: not a tile store (no zarr.json); run a replay first, or pass --server")
+    usable_folders([(args.out, "--out")])
+    georef = None
+    if args.world is not None:
+        if not args.world.is_file():
+            raise PathError(f"--world {args.world}: no such file")
+        georef = World.load(args.world).georef
+    model = _model(args)
+    options = ExportOptions(out=args.out, halo_cells=args.halo, png_levels=args.levels, georef=georef)
+
+    async def go(url: str, token: str | None) -> tuple:
+        async with httpx.AsyncClient(base_url=url, timeout=120.0) as http:
+            map_id = args.map or await _only_map(http, token)
+            client = TileClient(http, map_id, model.grid(), writer="map-export", model_id=model.model_id, token=token)
+            with tqdm(desc=f"decoding {map_id}", unit="tile", disable=args.quiet) as bar:
+                return await export_map(client, model, options, progress=bar.update)
+
+    if args.server:
+        report = asyncio.run(
+            go(args.server.rstrip("/"), _external_tokens(args) and _external_tokens(args)("map-export"))
+        )
+    else:
+        server = EmbeddedServer(args.store, log_path=args.out / "server.log")
+        with server as url:
+            report = asyncio.run(go(url, server.token("map-export", scope="read")))
+    print(report.line())
+    print(f"elements: {report.elements}; wrote {', '.join(report.written)} in {args.out}", file=sys.stderr)
+    return EXIT_OK
+
+
+async def _only_map(http: httpx.AsyncClient, token: str | None) -> str:
+    """The one map layer of the service (``--map`` is needed when there are several)."""
+    from nmp.contract import api
+
+    resp = await http.get(
+        f"{api.API_PREFIX}/maps", headers={} if token is None else {"Authorization": f"Bearer {token}"}
+    )
+    if resp.status_code != 200:
+        raise ClientError(f"GET {api.API_PREFIX}/maps: HTTP {resp.status_code}")
+    maps = [m.map_id for m in api.MapList.model_validate_json(resp.content).maps]
+    if len(maps) != 1:
+        raise ReplayError(f"the service holds {len(maps)} maps ({', '.join(maps) or 'none'}): pick one with --map")
+    return maps[0]
+
+
 def _report(summary: dict, path: Path) -> None:
     print(json.dumps(summary, indent=2))
     print(f"wrote {path}", file=sys.stderr)
@@ -319,6 +372,27 @@ def build_parser() -> argparse.ArgumentParser:
     )
     common(f)
     f.set_defaults(func=cmd_fleet)
+
+    e = sub.add_parser(
+        "export-map",
+        help="decode a map layer (the fleet's map) into Zarr, z/x/y PNG tiles and GeoJSON",
+        description="Decode the prior of one map layer tile by tile with the model that wrote it, and write class"
+        " probabilities (map.zarr), raster tiles (tiles/{z}/{x}/{y}.png) and vectors (map.geojson) into --out."
+        " Incremental: a re-run decodes only tiles whose ETag (or a neighbour's) changed, and prints the count.",
+    )
+    e.add_argument("--server", help="tile service base URL (default: an embedded one over --store)")
+    e.add_argument("--store", type=Path, default=DEFAULT_STORE, help="local tile store (default: %(default)s)")
+    e.add_argument("--map", help="map id (default: the service's only map)")
+    e.add_argument("--out", type=Path, default=Path("out/map"), help="export folder (default: %(default)s)")
+    e.add_argument("--world", type=Path, help="world.json whose georeference puts the vectors in WGS84 lon/lat")
+    e.add_argument("--halo", type=int, default=8, help="prior cells of each neighbour decoded with a tile (seams)")
+    e.add_argument("--levels", type=int, default=3, help="PNG zoom levels below the native one")
+    e.add_argument("--checkpoint", type=Path, help="model checkpoint (default: the shipped one)")
+    e.add_argument("--quiet", action="store_true", help="no progress bar")
+    auth = e.add_mutually_exclusive_group()
+    auth.add_argument("--token", help="bearer token with read scope for --server (default: $NMP_CLIENT_TOKEN)")
+    auth.add_argument("--signing-key", type=Path, help="for --server: mint a read token with this Ed25519 key")
+    e.set_defaults(func=cmd_export_map)
     return p
 
 

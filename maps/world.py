@@ -35,6 +35,27 @@ class RoadEdge:
         return float(np.linalg.norm(np.diff(self.centerline, axis=0), axis=1).sum())
 
 
+@dataclass(frozen=True)
+class GeoReference:
+    """Where a map frame lies on the Earth: ``projected = map (x, y) + origin_m`` in the CRS ``proj`` (a PROJ string).
+
+    A SUMO/OSM import carries one (netconvert's ``projParameter``, ``origin_m = -netOffset``); a procedural
+    city has none.
+    """
+
+    proj: str
+    origin_m: tuple[float, float] = (0.0, 0.0)
+
+    def to_lonlat(self, xy: np.ndarray) -> np.ndarray:
+        """``(N, 2)`` map-frame metres → ``(N, 2)`` WGS84 longitude, latitude in degrees (needs ``pyproj``)."""
+        from pyproj import CRS, Transformer  # only georeferenced exports need it (the client extra)
+
+        t = Transformer.from_crs(CRS.from_user_input(self.proj), CRS.from_epsg(4326), always_xy=True)
+        pts = np.asarray(xy, dtype=np.float64).reshape(-1, 2) + np.asarray(self.origin_m)
+        lon, lat = t.transform(pts[:, 0], pts[:, 1])
+        return np.column_stack([lon, lat])
+
+
 @dataclass
 class World:
     """The vector map: lane dividers, crossings (polygons), boundaries (curbs), road surface, and the graph."""
@@ -49,6 +70,7 @@ class World:
     # Road works (sim.changes): lines of traffic cones.  GT boundaries (the road ends there for now); the
     # cameras see the cones, not paint or a curb.
     works: list[Line] = field(default_factory=list)
+    georef: GeoReference | None = None  # None: the map frame is a local frame with no place on the Earth
 
     def bounds(self) -> tuple[float, float, float, float]:
         """``(x0, y0, x1, y1)`` of everything in the map."""
@@ -83,6 +105,8 @@ class World:
                 for e in self.edges
             ],
         }
+        if self.georef is not None:  # only then, so the files of worlds without one stay as they were
+            doc["georef"] = {"proj": self.georef.proj, "origin_m": list(self.georef.origin_m)}
         Path(path).write_text(json.dumps(doc))
 
     @classmethod
@@ -100,6 +124,7 @@ class World:
             crossings=[np.asarray(p, dtype=np.float64) for p in doc["crossings"]],
             road_surface=[np.asarray(p, dtype=np.float64) for p in doc["road_surface"]],
             works=[line(d) for d in doc.get("works", [])],
+            georef=GeoReference(doc["georef"]["proj"], tuple(doc["georef"]["origin_m"])) if "georef" in doc else None,
             edges=[
                 RoadEdge(
                     e["start"], e["end"], np.asarray(e["centerline"], dtype=np.float64), e["lanes"], e["speed_mps"]

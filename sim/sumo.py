@@ -55,7 +55,7 @@ import shapely
 from shapely.geometry import LineString, MultiLineString, Polygon
 
 from nmp.maps.surface import buffer_polyline, polygons_of, surface_to_world_parts
-from nmp.maps.world import Line, RoadEdge, World
+from nmp.maps.world import GeoReference, Line, RoadEdge, World
 from nmp.sim.errors import FetchError, NetFormatError, WorldNotFoundError
 
 __all__ = [
@@ -562,7 +562,16 @@ def net_to_world(net: SumoNet, *, map_id: str, attribution: str = "", all_u_turn
         road_surface=road_surface,
         edges=graph,
         attribution=attribution,
+        georef=_georef(net.location),
     )
+
+
+def _georef(location: NetLocation) -> GeoReference | None:
+    """The map frame's place on the Earth: netconvert shifted projected coordinates by ``netOffset``."""
+    if not location.proj or location.proj == "!":  # "!": netconvert's "no projection"
+        return None
+    ox, oy = location.net_offset
+    return GeoReference(location.proj, (-ox, -oy))
 
 
 def _junction_surface(j: SumoJunction, own: list[Polygon], stats: ImportStats) -> list[Polygon]:

@@ -7,7 +7,7 @@ import pytest
 from nmp.client.cli import build_parser
 
 
-@pytest.mark.parametrize("command", ["replay", "fleet"])
+@pytest.mark.parametrize("command", ["replay", "fleet", "export-map"])
 def test_help_of_each_command(command: str, capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as done:
         build_parser().parse_args([command, "--help"])
