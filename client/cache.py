@@ -278,7 +278,10 @@ class TileCache:
         # Tiles held from an earlier answer are revalidated: unchanged ones come back 304, without bytes.
         known = {k: t.etag for k in keys if (t := self.tiles.get(k)) is not None and t.etag is not None}
         try:
-            fetched = await self.client.read(keys, known)
+            # One batch read carrying the held ETags, or (freshness "heads") one heads request for the area
+            # and only the changed tiles by immutable URL (TileClient.fetch).
+            heads = getattr(self.client, "freshness", "batch") == "heads"
+            fetched = await (self.client.fetch if heads else self.client.read)(keys, known)
         except ServerUnavailable as exc:
             self.offline_misses += len(keys)
             log.debug("fetch of %d tiles failed, using the empty prior: %s", len(keys), exc)

@@ -7,8 +7,11 @@ real one.  Transport failures, 5xx and 429 become :class:`ServerUnavailable`, ot
 
 from __future__ import annotations
 
+import asyncio
+import hashlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Literal
 
 import httpx
 import numpy as np
@@ -95,7 +98,12 @@ class TileClient:
         model_id: str | None = None,
         token: str | None = None,
         compress_writes: bool = False,
+        freshness: Literal["batch", "heads"] = "batch",
     ) -> None:
+        """``freshness``: how :meth:`fetch` learns which tiles changed — ``"batch"``: one batch read that
+        carries the held ETags (304 items); ``"heads"``: one ``…/heads`` request for the ETags of the
+        whole area, then only the changed tiles, each from its immutable version URL (a front's or a
+        bucket's, where the server names one: no app in the way)."""
         self.http = http
         self.map_id = map_id
         self.grid = grid
@@ -103,12 +111,14 @@ class TileClient:
         self.token = token  # bearer token (nmp-server token issue); None: whatever ``http`` sends
         self.model_id = model_id  # which model's features the layer holds (None: not checked)
         self.compress_writes = compress_writes  # send batch writes with Content-Encoding: zstd
+        self.freshness = freshness
         self.traffic = Traffic()
         self.outages = 0  # failed requests (connection errors, 5xx), whoever made them
 
-    async def _request(self, method: str, url: str, *, kind: str, **kw) -> httpx.Response:
-        headers = {api.WRITER_HEADER: self.writer, **kw.pop("headers", {})}
-        if self.token is not None:
+    async def _request(self, method: str, url: str, *, kind: str, own: bool = True, **kw) -> httpx.Response:
+        """``own=False``: a URL of another origin (a presigned bucket URL): neither our token nor writer id go."""
+        headers = {api.WRITER_HEADER: self.writer, **kw.pop("headers", {})} if own else kw.pop("headers", {})
+        if self.token is not None and own:
             headers["Authorization"] = f"Bearer {self.token}"
         try:
             resp = await self.http.request(method, url, headers=headers, **kw)
@@ -184,6 +194,72 @@ class TileClient:
                 out[key] = FetchedTile(key, None, None)
         return out
 
+    async def fetch(
+        self, keys: Sequence[TileKey], known: dict[TileKey, str] | None = None
+    ) -> dict[TileKey, FetchedTile]:
+        """:meth:`read`, or the heads way (:attr:`freshness`): one request for the area's ETags, then
+        only the tiles whose ETag is not in ``known``, by immutable URL, in parallel."""
+        if self.freshness == "batch" or not keys:
+            return await self.read(keys, known)
+        known = known or {}
+        heads = await self.heads(keys)
+        out: dict[TileKey, FetchedTile] = {}
+        changed: list[api.TileHeadEntry] = []
+        for k in keys:
+            head = heads.get(k)
+            if head is None:
+                out[k] = FetchedTile(k, None, None)  # never written: the empty prior, nothing to fetch
+            elif known.get(k) == head.etag:
+                out[k] = FetchedTile(k, head.etag, None, not_modified=True)
+                self.traffic.tiles_not_modified += 1
+            else:
+                changed.append(head)
+        tiles = await asyncio.gather(*(self.fetch_version(h) for h in changed))
+        for h, tile in zip(changed, tiles):
+            out[TileKey(h.tx, h.ty)] = FetchedTile(TileKey(h.tx, h.ty), h.etag, tile)
+            self.traffic.tiles_read += 1
+        return out
+
+    async def heads(self, keys: Sequence[TileKey]) -> dict[TileKey, api.TileHeadEntry]:
+        """The current version of every stored tile among ``keys`` (absent: never written), one request
+        per :data:`~contract.api.MAX_HEADS_TILES` tiles."""
+        out: dict[TileKey, api.TileHeadEntry] = {}
+        unique = list(dict.fromkeys(keys))
+        for i in range(0, len(unique), api.MAX_HEADS_TILES):
+            part = unique[i : i + api.MAX_HEADS_TILES]
+            body = api.HeadsRequest(tiles=[api.BatchReadTile(tx=k.tx, ty=k.ty) for k in part]).model_dump_json()
+            resp = await self._request(
+                "POST",
+                api.heads_path(self.map_id),
+                kind="heads",
+                content=body.encode(),
+                headers={"Content-Type": "application/json"},
+            )
+            if resp.status_code != 200:
+                raise RequestRejected(resp.status_code, _error_detail(resp))
+            for entry in api.TileHeads.model_validate_json(resp.content).tiles:
+                out[TileKey(entry.tx, entry.ty)] = entry
+        return out
+
+    async def fetch_version(self, head: api.TileHeadEntry) -> np.ndarray:
+        """One version's payload from its immutable URL, checked against its SHA-256."""
+        url = httpx.URL(head.url)
+        foreign = url.is_absolute_url and (url.scheme, url.host, url.port) != (
+            self.http.base_url.scheme,
+            self.http.base_url.host,
+            self.http.base_url.port,
+        )
+        # A presigned bucket (or CDN) URL carries its own authority: our token is not sent there.
+        resp = await self._request(
+            "GET", head.url, kind="read", own=not foreign, headers={"Accept-Encoding": "identity"}
+        )
+        if resp.status_code != 200:
+            raise RequestRejected(resp.status_code, _error_detail(resp))
+        if hashlib.sha256(resp.content).hexdigest() != head.sha256:
+            self.outages += 1  # a corrupt copy on the way: not a tile to use, try again later
+            raise ServerUnavailable(f"GET {head.url}: the bytes do not hash to the version's SHA-256")
+        return wire.decode_tile(resp.content, self.grid).copy()
+
     async def write(self, writes: Sequence[TileWrite]) -> dict[TileKey, api.BatchWriteResult]:
         """Conditionally write many tiles in one round trip; each tile succeeds or fails on its own."""
         if not writes:
@@ -251,7 +327,11 @@ class TileClient:
         """Raw stored bytes and ETag of one tile (None if never written) — for audits."""
         # identity: a zstd-encoded response is another representation, with its own ETag (RFC 9110 §8.8.3)
         resp = await self._request(
-            "GET", api.tile_path(self.map_id, key), kind="audit", headers={"Accept-Encoding": "identity"}
+            "GET",
+            api.tile_path(self.map_id, key),
+            kind="audit",
+            headers={"Accept-Encoding": "identity"},
+            follow_redirects=True,  # a server with a front answers 307 to the version's immutable URL
         )
         if resp.status_code == 404:
             return None
