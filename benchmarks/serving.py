@@ -1,27 +1,30 @@
-"""Serving at the hardware's pace: nmp-server next to nginx (GETs, 304s) and a raw fsync loop (PUTs).
+"""Serving at the hardware's pace: the single-machine deployment next to nginx static and a raw fsync loop.
 
     python benchmarks/serving.py [--workers 2] [--seconds 4] [--rounds 3]
 
 Needs ``nginx`` and ``wrk`` (Debian: ``apt-get install -y nginx wrk``).  Everything runs on
-loopback in a temporary folder on the disk of ``--tmp``:
+loopback in a temporary folder on the disk of ``--tmp``, in one run, side by side:
 
-* 64 tiles of 32 × 128 × 128 float16 (1 MiB each, standard normal values) are written to a fresh
-  ``nmp-server --workers N`` (auth off: nginx checks no tokens either).  nginx (``worker_processes N``,
-  sendfile) serves the same bytes from files: the identity payloads, and the very zstd bytes
-  nmp-server sends for ``Accept-Encoding: zstd``.
-* GET identity, GET zstd and conditional GET (``If-None-Match`` → 304) are driven by the same
-  ``wrk -t2 -c32`` against both, cycling over the 64 tiles.
-* PUT: writers (threads with httpx) loop If-Match read-modify-writes of their own tile (1, 4, 16
-  writers on distinct tiles) or of one hot tile (16 writers; a 412 re-reads and retries).  The
-  reference is the same number of threads each looping write + fsync + rename + directory fsync of
-  the same bytes, on the same disk.
+* **front**: the deployment ``make serve`` starts (deploy/front.py: ``nmp-server --workers N`` behind
+  its nginx front, which sends version objects from the store's disk; auth off, but every version
+  read still passes the front's cached ``auth_request``);
+* **embedded**: a plain ``nmp-server --workers N`` (no front; the embedded default's code path);
+* **nginx**: nginx static (``worker_processes N``, sendfile) on the very same bytes (the identity
+  payloads and the stored zstd bytes), and a raw write + fsync + rename + directory fsync loop on the
+  same disk for PUTs.
 
-Three interleaved rounds (server, reference, server, reference, …); the table gives medians and
-the median of the per-round ratios.
+64 tiles of 32 × 128 × 128 float16 (1 MiB each) are written to both servers.  GETs: ``wrk -t2 -c32``
+cycling over the 64 tiles — the front on their immutable version URLs, the embedded server on
+``/tiles/{tx}/{ty}``, nginx on the files.  Freshness: tiles whose current ETag a client learns per
+second — the front through ``GET …/heads?bbox=`` (the 64 tiles per request), the embedded server
+through per-tile conditional GETs (304s), nginx through 304s of its files.  PUT: writer threads (httpx)
+loop If-Match read-modify-writes of their own tile (1 and 16 writers), through the front and to the
+embedded server, against the same number of threads running the raw loop.
 
-``--profile DIR`` instead runs each load once under ``py-spy record`` (every server process) and
-prints, per load, the functions where the server spends its time; the raw profiles (collapsed
-stacks, for flamegraph tools or speedscope) stay in DIR.
+Interleaved rounds; the table gives medians and the medians of the per-round ratios.
+
+``--profile DIR`` instead runs each load once under ``py-spy record`` (every process of the front's
+app) and prints, per load, the functions where it spends its time; the raw profiles stay in DIR.
 """
 
 from __future__ import annotations
@@ -43,11 +46,14 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from nmp.contract.api import map_path, tile_path
+from nmp.contract.api import heads_path, map_path, tile_path, version_path
 from nmp.contract.geometry import TileKey
 from nmp.contract.wire import encode_tile
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests.support: the servers the tests use too
+_ROOT = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(_ROOT), str(_ROOT / "deploy")]  # tests.support (the servers the tests use), deploy/front.py
+from front import Front  # noqa: E402
+
 from tests.support import LiveServer  # noqa: E402
 
 MAP = "bench"
@@ -221,7 +227,7 @@ def put_load(url: str, writers: int, hot: bool, seconds: float) -> Load:
 
     def body(i: int, stop: threading.Event, lat: list[float]) -> None:
         key = KEYS[0] if hot else KEYS[i]
-        with httpx.Client(base_url=url, headers=OCTETS, timeout=60) as http:
+        with httpx.Client(base_url=url, headers=OCTETS, timeout=60, follow_redirects=True) as http:
             r = http.get(tile_path(MAP, key))
             etag, tile = r.headers["ETag"], np.frombuffer(r.content, "<f2").reshape(SHAPE).copy()
             while not stop.is_set():
@@ -267,6 +273,8 @@ def raw_load(folder: Path, data: bytes, writers: int, seconds: float) -> Load:
 
 # -- the run ----------------------------------------------------------------------------------------
 
+FRONT, EMBEDDED, REFERENCE = "front", "embedded", "reference"
+
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -277,124 +285,146 @@ def main() -> None:
     p.add_argument("--profile", type=Path, default=None, help="profile each load with py-spy into this folder")
     args = p.parse_args()
     for tool in ("nginx", "wrk") + ((PY_SPY,) if args.profile else ()):
-        if shutil.which(tool) is None:
+        if shutil.which(tool) is None and not Path("/usr/sbin", tool).exists():
             raise SystemExit(f"{tool} is needed: apt-get install -y nginx wrk")
     root = Path(tempfile.mkdtemp(prefix="nmp-serving-", dir=args.tmp))
-    server = LiveServer(
-        root / "store",
-        extra_args=("--workers", str(args.workers)),
-        env={"NMP_SERVER_AUTH": "false"},
-        log_level="warning",
-    )
+    env = {"NMP_SERVER_AUTH": "false"}
+    plain = LiveServer(root / "plain", extra_args=("--workers", str(args.workers)), env=env, log_level="warning")
     try:
-        server.start()
-        if args.profile:
-            profile(server, root, args)
-            return
-        results = run(server, root, args)
+        with Front(root / "store", workers=args.workers, env=env) as front:
+            if args.profile:
+                profile(front, root, args)
+                return
+            plain.start()
+            results = run(front, plain, root, args)
     finally:
-        server.stop()
+        plain.stop()
         shutil.rmtree(root, ignore_errors=True)
     print_table(results, args)
 
 
-def seed(server: LiveServer, root: Path) -> None:
-    """The map and its 64 tiles on the server; nginx's copies (identity and zstd bytes) under ``root/www``."""
+def seed(url: str, www: Path | None) -> None:
+    """The map and its 64 tiles on a server; with ``www``, nginx's copies (identity and zstd bytes)."""
     rng = np.random.default_rng(0)
-    www = root / "www"
-    with httpx.Client(base_url=server.url, headers=OCTETS, timeout=60) as http:
+    with httpx.Client(base_url=url, headers=OCTETS, timeout=60, follow_redirects=True) as http:
         made = http.put(map_path(MAP), json=CONFIG, headers={"Content-Type": "application/json"})
         assert made.status_code == 201, made.text
         for k in KEYS:
             data = encode_tile(rng.standard_normal(SHAPE).astype(np.float16))
             r = http.put(tile_path(MAP, k), content=data, headers={"If-None-Match": "*"})
             assert r.status_code == 201, r.text
-            zstd, _ = _raw_zstd(server.url, k)
+            if www is None:
+                continue
+            zstd = _raw(http, version_path(MAP, k, r.headers["ETag"], zstd=True))
             for kind, body in (("id", data), ("zstd", zstd)):
                 f = www / kind / str(k.tx) / str(k.ty)
                 f.parent.mkdir(parents=True, exist_ok=True)
                 f.write_bytes(body)
 
 
-def get_scripts(root: Path) -> dict[str, tuple[Path, Path]]:
-    """The wrk scripts of the GET loads: (against nmp-server, against nginx)."""
-    paths = {kind: [f"/{kind}/{k.tx}/{k.ty}" for k in KEYS] for kind in ("id", "zstd")}
+def _raw(http: httpx.Client, path: str) -> bytes:
+    with http.stream("GET", path) as r:
+        assert r.status_code == 200, r.status_code
+        return b"".join(r.iter_raw())
+
+
+def current_versions(url: str) -> list[str]:
+    """The 64 tiles' current ETags, learnt in one heads request; each version's URL read once (the first
+    identity read of a version is the app's: it leaves the decoded bytes for the front)."""
+    with httpx.Client(base_url=url, timeout=60) as http:
+        heads = {(t["tx"], t["ty"]): t for t in http.get(heads_path(MAP), params={"bbox": BBOX}).json()["tiles"]}
+        etags = [heads[(k.tx, k.ty)]["etag"] for k in KEYS]
+        for k, e in zip(KEYS, etags):
+            assert http.get(version_path(MAP, k, e), headers={"Accept-Encoding": "identity"}).status_code == 200
+    return etags
+
+
+# The 8 × 8 tiles of KEYS at 38.4 m: one heads request covers them all.
+BBOX = "0,0,307.1,307.1"
+
+
+def run(front: Front, plain: LiveServer, root: Path, args: argparse.Namespace) -> dict[str, list[dict[str, Load]]]:
+    www = root / "www"
+    seed(front.url, www)
+    seed(plain.url, None)
+    ng_paths = {kind: [f"/{kind}/{k.tx}/{k.ty}" for k in KEYS] for kind in ("id", "zstd")}
     tiles = [tile_path(MAP, k) for k in KEYS]
-    return {
-        "GET identity": (
-            wrk_script(root / "id.lua", tiles, [{"Accept-Encoding": "identity"}] * 64),
-            wrk_script(root / "id-ng.lua", paths["id"], [{}] * 64),
-        ),
-        "GET zstd": (
-            wrk_script(root / "zstd.lua", tiles, [{"Accept-Encoding": "zstd"}] * 64),
-            wrk_script(root / "zstd-ng.lua", paths["zstd"], [{}] * 64),
-        ),
-    }
-
-
-def revalidation_script(server: LiveServer, root: Path) -> Path:
-    """The 304 load against the tiles' current ETags (the PUT loads change them)."""
-    current = [_head_etag(server.url, k) for k in KEYS]
-    headers = [{"If-None-Match": e, "Accept-Encoding": "identity"} for e in current]
-    return wrk_script(root / "304.lua", [tile_path(MAP, k) for k in KEYS], headers)
-
-
-def run(server: LiveServer, root: Path, args: argparse.Namespace) -> dict[str, list[tuple[Load, Load | None]]]:
-    seed(server, root)
-    scripts = get_scripts(root)
-    paths = [f"/id/{k.tx}/{k.ty}" for k in KEYS]
-    results: dict[str, list[tuple[Load, Load | None]]] = {}
+    results: dict[str, list[dict[str, Load]]] = {}
     data = encode_tile(np.random.default_rng(1).standard_normal(SHAPE).astype(np.float16))
     with Nginx(root, args.workers) as nginx:
-        ng_etags = [httpx.head(nginx.url + p).headers["ETag"] for p in paths]
+        ng_etags = [httpx.head(nginx.url + p).headers["ETag"] for p in ng_paths["id"]]
+        ng_id = wrk_script(root / "id-ng.lua", ng_paths["id"], [{}] * 64)
+        ng_zstd = wrk_script(root / "zstd-ng.lua", ng_paths["zstd"], [{}] * 64)
+        ng_304 = wrk_script(root / "304-ng.lua", ng_paths["id"], [{"If-None-Match": e} for e in ng_etags])
         for _ in range(args.rounds):
-            scripts["conditional GET → 304"] = (
-                revalidation_script(server, root),
-                wrk_script(root / "304-ng.lua", paths, [{"If-None-Match": e} for e in ng_etags]),
-            )
-            for name, (ours, theirs) in scripts.items():
-                mine = wrk(server.url, ours, args.seconds)
-                ref = wrk(nginx.url, theirs, args.seconds)
-                if "304" in name and mine.mb_s / mine.rate > 0.01:  # MB per answer: bodies, not 304s
-                    raise RuntimeError(f"{name}: {mine.mb_s / mine.rate * 1e6:.0f} bytes per answer, not 304s")
-                results.setdefault(name, []).append((mine, ref))
-            for writers, hot in ((1, False), (4, False), (16, False), (16, True)):
-                name = (
-                    f"PUT, {writers} writer{'s' if writers > 1 else ''}, {'one hot tile' if hot else 'distinct tiles'}"
+            etags = current_versions(front.url)
+            plain_etags = [_head_etag(plain.url, k) for k in KEYS]
+            versions = {z: [version_path(MAP, k, e, zstd=z) for k, e in zip(KEYS, etags)] for z in (False, True)}
+            loads: dict[str, dict[str, object]] = {
+                "GET 1 MiB, identity": {
+                    FRONT: (front.url, wrk_script(root / "id-f.lua", versions[False], [{}] * 64)),
+                    EMBEDDED: (plain.url, wrk_script(root / "id-e.lua", tiles, [{"Accept-Encoding": "identity"}] * 64)),
+                    REFERENCE: (nginx.url, ng_id),
+                },
+                "GET 1 MiB, stored zstd": {
+                    FRONT: (front.url, wrk_script(root / "z-f.lua", versions[True], [{}] * 64)),
+                    EMBEDDED: (plain.url, wrk_script(root / "z-e.lua", tiles, [{"Accept-Encoding": "zstd"}] * 64)),
+                    REFERENCE: (nginx.url, ng_zstd),
+                },
+                "freshness (tiles/s)": {
+                    FRONT: (front.url, wrk_script(root / "heads.lua", [f"{heads_path(MAP)}?bbox={BBOX}"], [{}])),
+                    EMBEDDED: (
+                        plain.url,
+                        wrk_script(
+                            root / "304-e.lua",
+                            tiles,
+                            [{"If-None-Match": e, "Accept-Encoding": "identity"} for e in plain_etags],
+                        ),
+                    ),
+                    REFERENCE: (nginx.url, ng_304),
+                },
+            }
+            for name, targets in loads.items():
+                got: dict[str, Load] = {}
+                for who, (url, script) in targets.items():
+                    load = wrk(url, script, args.seconds)
+                    per_answer = load.mb_s / load.rate
+                    if name.startswith("freshness") and who == FRONT:
+                        if per_answer > 0.1:  # MB per answer: one small JSON of 64 heads
+                            raise RuntimeError(f"{name}: {per_answer * 1e6:.0f} bytes per heads answer")
+                        load = Load(load.rate * len(KEYS), load.mb_s, load.p50_ms, load.p99_ms)
+                    elif name.startswith("freshness") and per_answer > 0.01:
+                        raise RuntimeError(f"{name} ({who}): {per_answer * 1e6:.0f} bytes per answer, not 304s")
+                    elif name.startswith("GET") and per_answer < 0.9:
+                        raise RuntimeError(f"{name} ({who}): {per_answer * 1e6:.0f} bytes per answer, not tiles")
+                    got[who] = load
+                results.setdefault(name, []).append(got)
+            for writers in (16, 1):
+                name = f"PUT, {writers} writer{'s' if writers > 1 else ''}, distinct tiles"
+                results.setdefault(name, []).append(
+                    {
+                        FRONT: put_load(front.url, writers, False, args.seconds),
+                        EMBEDDED: put_load(plain.url, writers, False, args.seconds),
+                        REFERENCE: raw_load(root / "raw", data, writers, args.seconds),
+                    }
                 )
-                mine = put_load(server.url, writers, hot, args.seconds)
-                ref = None if hot else raw_load(root / "raw", data, writers, args.seconds)
-                results.setdefault(name, []).append((mine, ref))
     return results
 
 
-def profile(server: LiveServer, root: Path, args: argparse.Namespace, top: int = 12) -> None:
-    """Each load once under py-spy; per load, the functions with the most samples (self and total)."""
-    seed(server, root)
+def profile(front: Front, root: Path, args: argparse.Namespace, top: int = 12) -> None:
+    """Each load once under py-spy (every process of the front's app); per load, the functions with the most samples."""
+    seed(front.url, root / "www")
+    current_versions(front.url)
     args.profile.mkdir(parents=True, exist_ok=True)
-    loads = {name: (lambda s=ours: wrk(server.url, s, args.seconds)) for name, (ours, _) in get_scripts(root).items()}
-    loads["conditional GET → 304"] = lambda: wrk(server.url, revalidation_script(server, root), args.seconds)
-    for writers in (1, 16):
-        loads[f"PUT, {writers} writers"] = lambda w=writers: put_load(server.url, w, False, args.seconds)
+    heads = wrk_script(root / "heads.lua", [f"{heads_path(MAP)}?bbox={BBOX}"], [{}])
+    loads = {"freshness (heads)": lambda: wrk(front.url, heads, args.seconds)}
+    for writers in (16, 1):
+        loads[f"PUT, {writers} writers"] = lambda w=writers: put_load(front.url, w, False, args.seconds)
     for name, load in loads.items():
         out = args.profile / (re.sub(r"\W+", "-", name).strip("-").lower() + ".txt")
         spy = subprocess.Popen(
-            [
-                PY_SPY,
-                "record",
-                "--pid",
-                str(server.process.pid),
-                "--subprocesses",
-                "--format",
-                "raw",
-                "--duration",
-                f"{args.seconds:g}",
-                "--rate",
-                "250",
-                "--output",
-                str(out),
-                "--nonblocking",
-            ],
+            [PY_SPY, "record", "--pid", str(front.app.pid), "--subprocesses", "--format", "raw"]  # type: ignore[union-attr]
+            + ["--duration", f"{args.seconds:g}", "--rate", "250", "--output", str(out), "--nonblocking"],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
         )
@@ -434,39 +464,28 @@ def _head_etag(url: str, key: TileKey) -> str:
     return httpx.head(url + tile_path(MAP, key), headers={"Accept-Encoding": "identity"}).headers["ETag"]
 
 
-def _raw_zstd(url: str, key: TileKey) -> tuple[bytes, str]:
-    """The zstd bytes nmp-server sends, undecoded, and their ETag."""
-    with httpx.Client(base_url=url) as http:
-        with http.stream("GET", tile_path(MAP, key), headers={"Accept-Encoding": "zstd"}) as r:
-            assert r.headers["Content-Encoding"] == "zstd"
-            return b"".join(r.iter_raw()), r.headers["ETag"]
+def _describe(load: Load, unit: str) -> str:
+    return f"{load.rate:,.0f} {unit}, p50 {load.p50_ms:.1f} ms, p99 {load.p99_ms:.1f} ms"
 
 
-def print_table(results: dict[str, list[tuple[Load, Load | None]]], args: argparse.Namespace) -> None:
+def print_table(results: dict[str, list[dict[str, Load]]], args: argparse.Namespace) -> None:
     med = statistics.median
-    print(f"nmp-server --workers {args.workers} vs nginx (worker_processes {args.workers}) and a raw fsync loop;")
+    print(f"front = make serve (nmp-server --workers {args.workers} behind nginx); embedded = nmp-server alone;")
+    print(f"reference = nginx static (worker_processes {args.workers}) on the same bytes, or the raw fsync loop;")
     print(f"{args.rounds} interleaved rounds of {args.seconds:g} s, medians; wrk -t2 -c32 for GETs; 1 MiB tiles")
     print()
-    print("| figure | nmp-server | reference | ratio |")
-    print("|---|---|---|---|")
+    print("| figure | front | embedded | reference | front / ref | embedded / ref |")
+    print("|---|---|---|---|---|---|")
     for name, rounds in results.items():
-        mine = [m for m, _ in rounds]
-        unit = "commits/s" if name.startswith("PUT") else "req/s"
-        ours = (
-            f"{med(m.rate for m in mine):,.0f} {unit}, {med(m.mb_s for m in mine):,.0f} MB/s, "
-            f"p50 {med(m.p50_ms for m in mine):.1f} ms, p99 {med(m.p99_ms for m in mine):.1f} ms"
-        )
-        refs = [r for _, r in rounds if r is not None]
-        if not refs:
-            print(f"| {name} | {ours} | – | – |")
-            continue
-        label = "raw fsync loop" if name.startswith("PUT") else "nginx"
-        theirs = (
-            f"{label} {med(r.rate for r in refs):,.0f}/s, {med(r.mb_s for r in refs):,.0f} MB/s, "
-            f"p50 {med(r.p50_ms for r in refs):.1f} ms, p99 {med(r.p99_ms for r in refs):.1f} ms"
-        )
-        ratio = med(m.rate / r.rate for m, r in rounds if r is not None)
-        print(f"| {name} | {ours} | {theirs} | {ratio:.2f} |")
+        unit = "commits/s" if name.startswith("PUT") else ("tiles/s" if name.startswith("fresh") else "req/s")
+
+        def median_load(who: str, rounds: list[dict[str, Load]] = rounds) -> Load:
+            loads = [r[who] for r in rounds]
+            return Load(*(med(getattr(x, f) for x in loads) for f in ("rate", "mb_s", "p50_ms", "p99_ms")))
+
+        ratio = {who: med(r[who].rate / r[REFERENCE].rate for r in rounds) for who in (FRONT, EMBEDDED)}
+        cells = [_describe(median_load(w), unit) for w in (FRONT, EMBEDDED, REFERENCE)]
+        print(f"| {name} | {' | '.join(cells)} | **{ratio[FRONT]:.2f}** | {ratio[EMBEDDED]:.2f} |")
 
 
 if __name__ == "__main__":

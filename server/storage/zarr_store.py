@@ -392,6 +392,10 @@ class ZarrTileStore(metadata.SqlTileStore):
         super().__init__(history_versions=history_versions)
         self._front = front
         self.upgraded = 0  # version objects made from an older layout when this store opened
+        self._doomed: list[tuple[str, TileKey, str]] = []  # version objects to delete (no row names them)
+        self._doomed_cv = threading.Condition()
+        self._deleter: threading.Thread | None = None
+        self._deleting = threading.Lock()
         self._held = _HeldTiles(decoded_cache_bytes)
         self.root = Path(root).resolve()
         self.root.mkdir(parents=True, exist_ok=True)
@@ -484,6 +488,7 @@ class ZarrTileStore(metadata.SqlTileStore):
         return db
 
     def close(self) -> None:
+        self.drain_deletes()
         with self._db_lock:
             if self._db is not None:
                 self._db.close()
@@ -798,7 +803,41 @@ class ZarrTileStore(metadata.SqlTileStore):
             log.info("could not leave the decoded bytes of %s of tile %s of %r: %s", etag, key, map_id, exc)
 
     def _drop_objects(self, doomed: list[tuple[str, TileKey, str]]) -> None:
-        """Delete version objects no row names any more (after the COMMIT that dropped them)."""
+        """Delete version objects no row names any more (after the COMMIT that dropped them), in the
+        background: freeing a megabyte's blocks takes a millisecond or two, which no writer should wait
+        for.  One the process dies before deleting is removed by the sweep at the next start."""
+        if not doomed:
+            return
+        with self._doomed_cv:
+            self._doomed.extend(doomed)
+            if self._deleter is None or not self._deleter.is_alive():
+                self._deleter = threading.Thread(target=self._delete_doomed, name="nmp-object-deleter", daemon=True)
+                self._deleter.start()
+            self._doomed_cv.notify()
+
+    def _delete_doomed(self) -> None:
+        while True:
+            with self._doomed_cv:
+                while not self._doomed:
+                    if not self._doomed_cv.wait(timeout=5.0) and not self._doomed:
+                        self._deleter = None
+                        return  # idle: a later drop starts a new thread
+                batch, self._doomed = self._doomed, []
+                self._deleting.acquire()
+            try:
+                self._unlink_objects(batch)
+            finally:
+                self._deleting.release()
+
+    def drain_deletes(self) -> None:
+        """Delete every version object queued for deletion now (close does; tests look at the folder)."""
+        with self._doomed_cv:
+            batch, self._doomed = self._doomed, []
+        self._unlink_objects(batch)
+        with self._deleting:  # the deleter's batch in progress, if any
+            pass
+
+    def _unlink_objects(self, doomed: list[tuple[str, TileKey, str]]) -> None:
         for map_id, key, etag in doomed:
             for zstd in (True, False):
                 try:

@@ -37,6 +37,7 @@ def test_every_version_is_an_object_and_the_metadata_holds_references(store: Zar
     rows = store._query("SELECT etag, length(payload), nbytes FROM versions ORDER BY version")
     assert [r[0] for r in rows] == etags[-4:]  # the head and 3 before it
     assert all(n == 0 and size == len(tile_bytes(1)) for _, n, size in rows)  # references, no bytes
+    store.drain_deletes()  # dropped versions' objects are deleted in the background
     objects = sorted(p.name for p in (store.root / OBJECTS_DIR / MAP).iterdir())
     assert objects == sorted(f"{KEY.tx}.{KEY.ty}.{e.strip(chr(34))}.zst" for e in etags[-4:])  # the oldest dropped
     head = store._object_path(MAP, KEY, etags[-1])
