@@ -1,45 +1,54 @@
-"""The scale-out :class:`TileStore`: Zarr v3 chunks in an S3 bucket, versions and the commit log in PostgreSQL.
+"""The scale-out :class:`TileStore`: immutable tile versions in S3; references and the commit log in PostgreSQL.
 
 Several server processes (replicas, on any number of machines) share one bucket and one database;
 docs/storage.md, "The scale-out backend (S3 + PostgreSQL)", has the protocol and why it is safe.
-The bucket holds exactly the Zarr layout of :class:`~server.storage.zarr_store.ZarrTileStore`
-(same groups, array, attributes, codecs, one chunk per tile), so zarr-python reads it straight from
-the bucket (``zarr.storage.ObjectStore``)::
+Every committed version of a tile is an object of its own, written once (``If-None-Match: *``) and
+never modified; the bucket also holds exactly the Zarr layout of
+:class:`~server.storage.zarr_store.ZarrTileStore` (same groups, array, attributes, codecs, one chunk
+per tile: the *current* version, copied there), so zarr-python reads it straight from the bucket
+(``zarr.storage.ObjectStore``)::
 
-    <bucket>/zarr.json                          root group; attributes["nmp"] describe the layout
-    <bucket>/<map_id>/zarr.json                 one group per map; attributes["nmp"]["config"]
-    <bucket>/<map_id>/prior/zarr.json           the map layer's array
-    <bucket>/<map_id>/prior/c/0/<cy>/<cx>       one chunk per written tile (zstd), metadata nmp-version
-    <bucket>/nmp-pending/<map>.<tx>.<ty>.<id>   chunks staged by writes, copied to their chunk key
+    <bucket>/zarr.json                            root group; attributes["nmp"] describe the layout
+    <bucket>/<map_id>/zarr.json                   one group per map; attributes["nmp"]["config"]
+    <bucket>/<map_id>/prior/zarr.json             the map layer's array
+    <bucket>/<map_id>/prior/c/0/<cy>/<cx>         the current version's chunk (zstd); nmp-version, nmp-etag
+    <bucket>/nmp-versions/<map_id>/<tx>.<ty>/<id> one immutable object per version (the zstd chunk bytes)
 
-PostgreSQL holds ``maps``, ``heads`` (current version per tile, and the staged object it still
-lies in: ``source``), ``commits``, ``staged`` (writes staged but not committed), ``versions``
-(history payloads, bytea) and ``log_seq`` (the commit log's sequence).  A write:
+PostgreSQL holds ``maps``, ``heads`` (current version per tile: its version object ``object``, and
+``source`` while that object is not yet copied to the chunk key), ``commits``, ``staged`` (version
+objects written but not committed), ``versions`` (the kept history: references to version objects
+with ETag, SHA-256 and size, never their bytes) and ``log_seqs`` (one commit sequence per map).
+A write is two PostgreSQL transactions:
 
-1. stage: a ``staged`` row, then the zstd chunk as a new object under ``nmp-pending/``;
+1. stage: one statement inserts the ``staged`` row and reads the head and the idempotency key's
+   commit (the early check: a stale ``If-Match`` is a 412 before a megabyte is sent); then the zstd
+   chunk is PUT, once, as a new version object;
 2. commit: one transaction locks the head row (``SELECT … FOR UPDATE``; a create inserts it with
    ``ON CONFLICT DO NOTHING``), decides with :func:`~server.storage.base.decide_write`, moves the
-   head to the new version with ``source`` = the staged object, deletes the ``staged`` row (a sweep
-   that took it first makes the commit fail, nothing stored), keeps the payload in ``versions``
-   and appends the commit;
-3. publish: with the head row locked again, PUT the chunk key (only if the head still names this
-   source), clear ``source``, then delete the staged object.  The write is acknowledged after (2):
-   its bytes are durable in the staged object, which readers read while ``source`` is set.
+   head to the new version object, deletes the ``staged`` row (a sweep that took it first makes the
+   commit fail, nothing stored), references the version in ``versions``, PUTs the chunk key while it
+   holds the row lock (the publish: an older version never lands over a newer one), then takes the
+   map's next sequence number and appends the commit.  COMMIT.
 
-Any replica rolls a half-published head forward (a read of a head committed more than
-``publish_grace_s`` ago, and the sweep at open); the sweep also deletes staged objects no head
-and no ``staged`` row names.  A PostgreSQL or S3 failure is a 503 ``storage_unavailable`` (or
-``outcome_unknown`` when the COMMIT itself failed), within a few seconds (connect, statement and
-S3 timeouts).
+A publish that failed (S3 down) leaves ``source`` set: readers read the version object, and any
+replica rolls it forward (a read of a head committed more than ``publish_grace_s`` ago, the next
+write, the sweep at open).  The sweep also deletes version objects that no row names.  Reads of a
+version need no replica at all: :meth:`S3PostgresTileStore.version_location` hands out a
+short-lived presigned GET URL of the version object.  A PostgreSQL or S3 failure is a 503
+``storage_unavailable`` (or ``outcome_unknown`` when the COMMIT itself failed), within a few
+seconds (connect, statement and S3 timeouts).  A database of the first layout (versions as bytea,
+one global sequence) is upgraded in place at open: :meth:`S3PostgresTileStore.upgrade`.
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
 import threading
 import time
 import uuid
+from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
@@ -52,6 +61,7 @@ import psycopg
 import psycopg_pool
 import zarr
 import zstandard
+from obstore.exceptions import AlreadyExistsError
 from obstore.store import S3Store
 from zarr.storage import ObjectStore
 
@@ -88,38 +98,65 @@ from nmp.server.storage.zarr_store import (
 log = logging.getLogger(__name__)
 
 VERSION_ATTRIBUTE = "nmp-version"  # S3 user metadata of a chunk object: the head version its bytes are
+ETAG_ATTRIBUTE = "nmp-etag"  # ... and that version's ETag (a chunk of an aborted commit has another one)
+SHA256_ATTRIBUTE = "nmp-sha256"  # S3 user metadata of a version object: the SHA-256 of the payload it decodes to
+VERSIONS_DIR = "nmp-versions"  # <bucket>/nmp-versions/<map>/<tx>.<ty>/<id>: one immutable object per version
+# What a presigned GET of a version object answers with (set when the object is written, never changed).
+_VERSION_OBJECT_ATTRIBUTES = {
+    "Content-Type": "application/octet-stream",
+    "Cache-Control": "public, max-age=31536000, immutable",
+}
 
+# nmp_schema.version stays 1 (the tables' generation); nmp_layout.version says how tile bytes are kept:
+# 1 (implied when nmp_layout is missing): payloads as bytea in ``versions``, one global ``log_seq`` row;
+# 2: version objects in the bucket, references in ``versions``, one sequence per map (``log_seqs``).
 _SCHEMA_VERSION = 1
+_LAYOUT_VERSION = 2
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS nmp_schema (id integer PRIMARY KEY CHECK (id = 1), version integer NOT NULL);
+CREATE TABLE IF NOT EXISTS nmp_layout (id integer PRIMARY KEY CHECK (id = 1), version integer NOT NULL);
 CREATE TABLE IF NOT EXISTS maps (map_id text PRIMARY KEY, config text NOT NULL, created double precision NOT NULL);
 CREATE TABLE IF NOT EXISTS heads (
     map_id text NOT NULL, tx integer NOT NULL, ty integer NOT NULL,
     version bigint NOT NULL, etag text NOT NULL, sha256 text NOT NULL, nbytes integer NOT NULL,
-    source text, committed double precision NOT NULL,
+    source text, committed double precision NOT NULL, object text,
     PRIMARY KEY (map_id, ty, tx)
 );
 CREATE INDEX IF NOT EXISTS heads_by_source ON heads (source) WHERE source IS NOT NULL;
 CREATE TABLE IF NOT EXISTS commits (
-    seq bigint PRIMARY KEY,
+    seq bigint NOT NULL,
     map_id text NOT NULL, tx integer NOT NULL, ty integer NOT NULL,
     base_etag text, etag text NOT NULL, writer text NOT NULL, time double precision NOT NULL,
-    sha256 text NOT NULL, idempotency_key text, observations text, delta_bytes integer
+    sha256 text NOT NULL, idempotency_key text, observations text, delta_bytes integer,
+    PRIMARY KEY (map_id, seq)
 );
-CREATE INDEX IF NOT EXISTS commits_by_map ON commits (map_id, seq);
 CREATE INDEX IF NOT EXISTS commits_by_tile ON commits (map_id, tx, ty, seq);
 CREATE INDEX IF NOT EXISTS commits_by_writer ON commits (map_id, writer, seq);
 CREATE UNIQUE INDEX IF NOT EXISTS commits_by_idempotency_key
     ON commits (map_id, tx, ty, idempotency_key) WHERE idempotency_key IS NOT NULL;
-CREATE TABLE IF NOT EXISTS log_seq (id integer PRIMARY KEY CHECK (id = 1), seq bigint NOT NULL);
-INSERT INTO log_seq (id, seq) VALUES (1, 0) ON CONFLICT DO NOTHING;
+CREATE TABLE IF NOT EXISTS log_seqs (map_id text PRIMARY KEY, seq bigint NOT NULL);
 CREATE TABLE IF NOT EXISTS staged (name text PRIMARY KEY, created timestamptz NOT NULL DEFAULT now());
 CREATE TABLE IF NOT EXISTS versions (
     map_id text NOT NULL, tx integer NOT NULL, ty integer NOT NULL,
-    version bigint NOT NULL, etag text NOT NULL, sha256 text NOT NULL, payload bytea NOT NULL,
+    version bigint NOT NULL, etag text NOT NULL, sha256 text NOT NULL, nbytes integer, object text,
     PRIMARY KEY (map_id, tx, ty, version)
 );
 CREATE INDEX IF NOT EXISTS versions_by_etag ON versions (map_id, tx, ty, etag);
+"""
+# A database of layout 1 gets what layout 2 adds; its payloads move to the bucket in upgrade() (no
+# lock held across it).  Every map's sequence continues after the global one, so every ``after=``
+# cursor a client holds stays valid; dropping ``log_seq`` makes a server of layout 1 still running on
+# this database fail its writes (503) instead of writing bytes into ``versions``.
+_UPGRADE_TO_LAYOUT_2 = """
+ALTER TABLE heads ADD COLUMN IF NOT EXISTS object text;
+ALTER TABLE versions ADD COLUMN IF NOT EXISTS nbytes integer, ADD COLUMN IF NOT EXISTS object text,
+    ALTER COLUMN payload DROP NOT NULL;
+ALTER TABLE commits DROP CONSTRAINT IF EXISTS commits_pkey;
+ALTER TABLE commits ADD PRIMARY KEY (map_id, seq);
+DROP INDEX IF EXISTS commits_by_map;
+CREATE TABLE log_seqs (map_id text PRIMARY KEY, seq bigint NOT NULL);
+INSERT INTO log_seqs (map_id, seq) SELECT map_id, (SELECT seq FROM log_seq WHERE id = 1) FROM maps;
+DROP TABLE log_seq;
 """
 _DDL_LOCK = 0x6E6D7000  # pg_advisory_xact_lock key: one replica at a time creates or checks the schema
 # The revocation list every replica shares (server/auth.py SharedRevocationList); made at every open.
@@ -134,7 +171,7 @@ CREATE TABLE IF NOT EXISTS revoked_subjects (
 # A write's commit holds this subject's lock shared, a revocation exclusive: a revocation waits for the
 # commits that checked before it, and every commit after it sees it.
 _SUBJECT_LOCK_SQL = "hashtext('nmp-subject:' || %s)"
-_HEAD_COLUMNS = "version, etag, sha256, source, committed"
+_HEAD_COLUMNS = "version, etag, sha256, source, committed, object"
 
 
 @dataclass(frozen=True)
@@ -143,7 +180,8 @@ class SweepReport:
 
     heads_published: int = 0  # committed heads whose staged object was copied to the chunk key
     abandoned_removed: int = 0  # staged rows (and objects) of writes that never committed, past the grace
-    orphans_removed: int = 0  # staged objects that no head and no staged row names
+    orphans_removed: int = 0  # staged or version objects that no head, version or staged row names
+    versions_upgraded: int = 0  # tiles whose bytea payloads moved to version objects (a layout-1 database)
 
 
 @dataclass(frozen=True)
@@ -151,8 +189,9 @@ class _Head:
     version: int
     etag: str
     sha256: str
-    source: str | None  # the staged object (name under nmp-pending/) the bytes still lie in; None: the chunk
+    source: str | None  # the version object not yet copied to the chunk key (see _object_key); None: published
     committed: float  # the writer's clock, seconds since the epoch
+    object: str | None = None  # the version object holding these bytes; None: a layout-1 head not upgraded yet
 
     @property
     def record(self) -> HeadRecord:
@@ -163,6 +202,50 @@ class _Head:
 class _Object:
     data: bytes
     version: int | None  # the chunk's VERSION_ATTRIBUTE; None if it has none (written by another tool)
+    etag: str | None = None  # the chunk's ETAG_ATTRIBUTE (written since layout 2)
+
+
+class _Settled(Exception):
+    """The early check (before staging) already decided a write: an idempotent replay's outcome."""
+
+    def __init__(self, outcome: tuple[TileVersion, bool]) -> None:
+        super().__init__("settled before staging")
+        self.outcome = outcome
+
+
+def _object_key(name: str) -> str:
+    """The bucket key of a staged or version object as ``staged``, ``heads`` and ``versions`` name it.
+
+    Layout 2 names version objects by their whole key (under ``nmp-versions/``); a layout-1 database
+    named staged objects by their file name under ``nmp-pending/`` (its unfinished writes, swept).
+    """
+    return name if name.startswith(f"{VERSIONS_DIR}/") else f"{PENDING_DIR}/{name}"
+
+
+class _Locations:
+    """(map, tile, ETag) → the key of that version's object: immutable once committed, so never stale.
+
+    Bounded (least recently used goes first); a version evicted from the history answers 404 at the
+    bucket, as a URL signed for it before would.
+    """
+
+    def __init__(self, capacity: int = 1 << 16) -> None:
+        self._keys: OrderedDict[tuple[str, int, int, str], str] = OrderedDict()
+        self._capacity = capacity
+        self._lock = threading.Lock()
+
+    def get(self, map_id: str, key: TileKey, etag: str) -> str | None:
+        with self._lock:
+            found = self._keys.get((map_id, key.tx, key.ty, etag))
+            if found is not None:
+                self._keys.move_to_end((map_id, key.tx, key.ty, etag))
+            return found
+
+    def put(self, map_id: str, key: TileKey, etag: str, object_key: str) -> None:
+        with self._lock:
+            self._keys[(map_id, key.tx, key.ty, etag)] = object_key
+            if len(self._keys) > self._capacity:
+                self._keys.popitem(last=False)
 
 
 class AnswerTimeout(psycopg.OperationalError, TimeoutError):
@@ -252,9 +335,17 @@ class S3PostgresTileStore(metadata.SqlTileStore):
         pool_size: int = 16,
         publish_grace_s: float = 2.0,
         abandoned_grace_s: float = 600.0,
+        presign_reads: bool = True,
+        presign_ttl_s: float = 300.0,
+        public_s3_url: str | None = None,
     ) -> None:
         super().__init__(history_versions=history_versions)
         self.bucket = bucket
+        # version_location: presigned GET URLs of version objects, valid this long, for the bucket as
+        # clients reach it (``public_s3_url``; default ``s3_url``).  Off: the app serves every read.
+        self.presign_reads = presign_reads
+        self.presign_ttl_s = presign_ttl_s
+        self._locations = _Locations()
         self._zstd_level = zstd_level
         self._held = _HeldTiles(decoded_cache_bytes)
         self.publish_grace_s = publish_grace_s  # a reader leaves a fresh head's publish to its writer this long
@@ -267,6 +358,15 @@ class S3PostgresTileStore(metadata.SqlTileStore):
             s3_url, bucket, region=region, access_key=access_key, secret_key=secret_key, timeout_s=timeout_s
         )
         self._zstore = ObjectStore(self._s3)
+        # Signing is local (no request): a second client only to sign for the address clients use.
+        self._signer = (
+            self._s3
+            if public_s3_url in (None, s3_url)
+            else open_bucket(
+                public_s3_url, bucket, region=region, access_key=access_key, secret_key=secret_key, timeout_s=timeout_s
+            )
+        )
+        self._legacy_payloads = False  # versions still has layout 1's payload column (upgrade() not finished)
         ms = int(timeout_s * 1000)
         self._database_url = database_url
         # The server's own timeouts end a statement (or lock wait) after ``timeout_s``; the client's
@@ -378,14 +478,46 @@ class S3PostgresTileStore(metadata.SqlTileStore):
         except Exception as exc:  # obstore's errors, timeouts included
             raise _unavailable(exc, doing) from exc
         version = got.attributes.get(VERSION_ATTRIBUTE)
-        return _Object(data, None if version is None else int(version))
+        etag = got.attributes.get(ETAG_ATTRIBUTE)
+        return _Object(data, None if version is None else int(version), None if etag is None else str(etag))
 
-    def _put_object(self, key: str, data: bytes, doing: str, *, version: int | None = None) -> None:
+    def _put_object(
+        self, key: str, data: bytes, doing: str, *, version: int | None = None, etag: str | None = None
+    ) -> None:
+        """PUT a chunk key (overwritten: the current version's copy), with the head version it holds."""
         attributes = {} if version is None else {VERSION_ATTRIBUTE: str(version)}
+        if etag is not None:
+            attributes[ETAG_ATTRIBUTE] = etag
         try:
             obstore.put(self._s3, key, data, attributes=attributes)
         except Exception as exc:
             raise _unavailable(exc, doing) from exc
+
+    def _create_version_object(self, key: str, chunk: bytes, sha256: str, doing: str) -> bool:
+        """Write a version object once (``If-None-Match: *``); False if ``key`` exists already.
+
+        Nothing ever overwrites a version object: a second write of the same key fails at S3, so an
+        acknowledged version's bytes can only change by a hand outside the server (which reads detect:
+        the object's SHA-256 is checked against the row that names it).
+        """
+        try:
+            obstore.put(
+                self._s3, key, chunk, mode="create", attributes={**_VERSION_OBJECT_ATTRIBUTES, SHA256_ATTRIBUTE: sha256}
+            )
+        except AlreadyExistsError:
+            return False
+        except Exception as exc:
+            raise _unavailable(exc, doing) from exc
+        return True
+
+    def _version_bytes(self, map_id: str, key: str, sha256: str, doing: str) -> bytes:
+        """The stored (zstd) bytes of version object ``key``, checked: they decode to the payload ``sha256`` names."""
+        got = self._get_object(key, doing)
+        if got is None:
+            raise StorageError(f"{doing}: version object {key} is gone")
+        if hashlib.sha256(self._decode(map_id, got.data)).hexdigest() != sha256:
+            raise StorageError(f"{doing}: version object {key} does not hold the bytes its row names (sha256)")
+        return got.data
 
     def _delete_object(self, key: str) -> bool:
         """Best effort: an object left behind is found by the next sweep."""
@@ -409,14 +541,41 @@ class S3PostgresTileStore(metadata.SqlTileStore):
                     f"the metadata database has schema version {row[0]}, expected at most {_SCHEMA_VERSION}"
                     " (written by a newer server?)"
                 )
-            if row is None or row[0] != _SCHEMA_VERSION:
-                conn.execute(_SCHEMA)
-                conn.execute(
-                    "INSERT INTO nmp_schema (id, version) VALUES (1, %s) ON CONFLICT (id) DO UPDATE SET version = %s",
-                    (_SCHEMA_VERSION, _SCHEMA_VERSION),
+            layout = None if row is None else 1
+            if conn.execute("SELECT to_regclass('nmp_layout') IS NOT NULL").fetchone()[0]:
+                layout = conn.execute("SELECT version FROM nmp_layout").fetchone()[0]
+            if layout is not None and layout > _LAYOUT_VERSION:
+                raise StorageError(
+                    f"the metadata database has layout version {layout}, expected at most {_LAYOUT_VERSION}"
+                    " (written by a newer server?)"
                 )
+            if layout == 1:
+                log.warning("metadata database of layout 1: upgrading to layout %d", _LAYOUT_VERSION)
+                conn.execute(_UPGRADE_TO_LAYOUT_2)
+            if layout != _LAYOUT_VERSION:
+                conn.execute(_SCHEMA)
+                for table, version in (("nmp_schema", _SCHEMA_VERSION), ("nmp_layout", _LAYOUT_VERSION)):
+                    conn.execute(
+                        f"INSERT INTO {table} (id, version) VALUES (1, %s) ON CONFLICT (id) DO UPDATE SET version = %s",
+                        (version, version),
+                    )
             conn.execute(_REVOCATION_SCHEMA)
+            self._legacy_payloads = self._has_payload_column(conn)
             self._open_root_group()
+
+    def _has_payload_column_now(self) -> bool:
+        with self._connection("reading the schema failed") as conn:
+            return self._has_payload_column(conn)
+
+    @staticmethod
+    def _has_payload_column(conn: psycopg.Connection) -> bool:
+        return (
+            conn.execute(
+                "SELECT 1 FROM information_schema.columns WHERE table_schema = current_schema()"
+                " AND table_name = 'versions' AND column_name = 'payload'"
+            ).fetchone()
+            is not None
+        )
 
     def _open_root_group(self) -> None:
         try:
@@ -431,12 +590,14 @@ class S3PostgresTileStore(metadata.SqlTileStore):
             raise _unavailable(exc, f"opening bucket {self.bucket!r} failed") from exc
 
     def sweep(self) -> SweepReport:
-        """Publish every committed head still in its staged object; delete staged objects of dead writes.
+        """Finish what stopped replicas left: upgrade layout-1 tiles, publish every committed head whose chunk
+        was not copied yet, delete the staged objects of dead writes and every object no row names.
 
         Safe while other replicas write: a publish holds the head row's lock and checks ``source``;
-        an object is deleted only when, in one snapshot, no head and no ``staged`` row names it (an
-        object exists only after its row, and a commit swaps the row for the head atomically).
+        an object is deleted only when, in one snapshot, no head, no kept version and no ``staged`` row
+        names it (an object exists only after its row, and a commit swaps the row for the head atomically).
         """
+        upgraded = self.upgrade()
         published = 0
         for map_id, tx, ty, source in self._query(
             "SELECT map_id, tx, ty, source FROM heads WHERE source IS NOT NULL", doing="sweep failed"
@@ -449,20 +610,141 @@ class S3PostgresTileStore(metadata.SqlTileStore):
             doing="sweep failed",
         )
         for (name,) in abandoned:
-            self._delete_object(f"{PENDING_DIR}/{name}")
+            self._delete_object(_object_key(name))
         try:
-            listed = [m["path"] for m in obstore.list(self._s3, prefix=f"{PENDING_DIR}/").collect()]
+            listed = [
+                m["path"]
+                for prefix in (PENDING_DIR, VERSIONS_DIR)
+                for m in obstore.list(self._s3, prefix=f"{prefix}/").collect()
+            ]
         except Exception as exc:
             raise _unavailable(exc, "sweep: listing staged objects failed") from exc
-        names = [path.rsplit("/", 1)[-1] for path in listed]
+        # Rows name layout-1 staged objects by their name under nmp-pending/, version objects by their key.
+        names = [path.removeprefix(f"{PENDING_DIR}/") for path in listed]
         orphans = self._query(
-            "SELECT n FROM unnest(%s::text[]) AS n WHERE NOT EXISTS (SELECT 1 FROM staged WHERE name = n)"
-            " AND NOT EXISTS (SELECT 1 FROM heads WHERE source = n)",
+            "SELECT n FROM unnest(%s::text[]) AS n EXCEPT SELECT name FROM staged"
+            " EXCEPT SELECT source FROM heads WHERE source IS NOT NULL"
+            " EXCEPT SELECT object FROM heads WHERE object IS NOT NULL"
+            " EXCEPT SELECT object FROM versions WHERE object IS NOT NULL",
             (names,),
             doing="sweep failed",
         )
-        removed = sum(self._delete_object(f"{PENDING_DIR}/{name}") for (name,) in orphans)
-        return SweepReport(heads_published=published, abandoned_removed=len(abandoned), orphans_removed=removed)
+        removed = sum(self._delete_object(_object_key(name)) for (name,) in orphans)
+        return SweepReport(
+            heads_published=published,
+            abandoned_removed=len(abandoned),
+            orphans_removed=removed,
+            versions_upgraded=upgraded,
+        )
+
+    # -- upgrading a layout-1 database in place -----------------------------------------------
+
+    def upgrade(self) -> int:
+        """Move every bytea payload of a layout-1 database into a version object, tile by tile; tiles upgraded.
+
+        Each tile in one transaction with its head row locked: every kept payload (checked against its
+        SHA-256) is written as ``nmp-versions/<map>/<tx>.<ty>/v<version>`` (``If-None-Match: *``; an
+        object a cut-off run left is checked instead), read back and checked, and only then does its row
+        name it (and drop the payload); a head whose version was not kept gets its object from its staged
+        object or chunk the same way.  Idempotent, safe while replicas of this layout write (theirs are
+        layout-2 rows already) and on several replicas at once.  When no payload is left, the column goes.
+        """
+        if not self._legacy_payloads and not self._query("SELECT 1 FROM heads WHERE object IS NULL LIMIT 1"):
+            return 0
+        tiles = self._query(
+            "SELECT map_id, tx, ty FROM heads WHERE object IS NULL"
+            " UNION SELECT map_id, tx, ty FROM versions WHERE object IS NULL ORDER BY 1, 3, 2",
+            doing="upgrading the metadata database failed",
+        )
+        done, failed = 0, 0
+        for map_id, tx, ty in tiles:
+            try:
+                done += self.map_config(map_id) is not None and self._upgrade_tile(map_id, TileKey(tx, ty))
+            except NmpServerError as exc:  # this tile stays as it is (readable as before); the others go on
+                failed += 1
+                log.error("upgrade: tile (%d, %d) of map %r not upgraded: %s", tx, ty, map_id, exc)
+        if failed:
+            log.error("upgrade: %d tiles not upgraded (retried at the next open); %d upgraded", failed, done)
+        elif self._legacy_payloads:
+            with self._connection("upgrading the metadata database failed") as conn, conn.transaction():
+                conn.execute("SELECT pg_advisory_xact_lock(%s)", (_DDL_LOCK,))
+                left = conn.execute(
+                    "SELECT (SELECT count(*) FROM versions WHERE object IS NULL)"
+                    " + (SELECT count(*) FROM heads WHERE object IS NULL)"
+                ).fetchone()[0]
+                if not left and self._has_payload_column(conn):
+                    conn.execute("ALTER TABLE versions DROP COLUMN payload")
+            if left:
+                log.error("upgrade: %d rows still name no version object (a map without its array?)", left)
+            else:
+                self._legacy_payloads = False
+                log.warning("metadata database upgraded to layout 2: %d tiles' versions moved to objects", done)
+        return done
+
+    def _upgrade_tile(self, map_id: str, key: TileKey) -> bool:
+        """One tile of :meth:`upgrade`; False if there was nothing left to do (another replica did it)."""
+        doing = f"upgrading tile {key} of map {map_id!r} to version objects"
+        tile = (map_id, key.tx, key.ty)
+        base = f"{VERSIONS_DIR}/{map_id}/{key.tx}.{key.ty}"
+        with self._connection(doing) as conn, conn.transaction():
+            row = conn.execute(
+                f"SELECT {_HEAD_COLUMNS} FROM heads WHERE map_id = %s AND tx = %s AND ty = %s FOR UPDATE", tile
+            ).fetchone()
+            head = None if row is None else _Head(*row)
+            try:
+                legacy = conn.execute(
+                    "SELECT version, sha256, payload FROM versions"
+                    " WHERE map_id = %s AND tx = %s AND ty = %s AND object IS NULL ORDER BY version",
+                    tile,
+                ).fetchall()
+            except psycopg.errors.UndefinedColumn:
+                return False  # another replica finished the upgrade and dropped the column meanwhile
+            for version, sha256, payload in legacy:
+                data = bytes(payload)
+                if hashlib.sha256(data).hexdigest() != sha256:
+                    raise StorageError(f"{doing}: the kept payload of version {version} does not match its SHA-256")
+                name = f"{base}/v{version}"
+                self._write_checked(map_id, name, self._codecs[map_id].encode(data), sha256, doing)
+                conn.execute(
+                    "UPDATE versions SET object = %s, nbytes = %s, payload = NULL"
+                    " WHERE map_id = %s AND tx = %s AND ty = %s AND version = %s",
+                    (name, len(data), *tile, version),
+                )
+            if head is None or head.object is not None:
+                return bool(legacy)
+            kept = conn.execute(
+                "SELECT object FROM versions WHERE map_id = %s AND tx = %s AND ty = %s AND version = %s",
+                (*tile, head.version),
+            ).fetchone()
+            name = kept[0] if kept else f"{base}/v{head.version}"
+            if not kept:  # not in the history (history_versions = 0): the bytes are where readers find them
+                stored = None
+                if head.source is not None:
+                    stored = self._get_object(_object_key(head.source), doing)
+                if stored is None:
+                    stored = self._get_object(self._chunk_key(map_id, key), doing)
+                    if stored is not None and stored.version not in (None, head.version):
+                        stored = None
+                if stored is None:
+                    raise StorageError(
+                        f"{doing}: the bytes of its head {head.etag} are neither staged nor in the chunk"
+                    )
+                self._write_checked(map_id, name, stored.data, head.sha256, doing)
+            # A head still in its layout-1 staged object is published from the new object instead (the old
+            # one is then named by no row: the sweep deletes it).
+            conn.execute(
+                "UPDATE heads SET object = %s, source = CASE WHEN source IS NULL THEN NULL ELSE %s END"
+                " WHERE map_id = %s AND tx = %s AND ty = %s",
+                (name, name, *tile),
+            )
+        return True
+
+    def _write_checked(self, map_id: str, name: str, chunk: bytes, sha256: str, doing: str) -> None:
+        """Write version object ``name`` once (or find it from a cut-off run) and read it back, checked."""
+        if hashlib.sha256(self._decode(map_id, chunk)).hexdigest() != sha256:
+            raise StorageError(f"{doing}: the bytes for {name} do not match the SHA-256 of their row")
+        self._create_version_object(name, chunk, sha256, doing)
+        self._version_bytes(map_id, name, sha256, doing)
 
     # -- maps ----------------------------------------------------------------------------------
 
@@ -535,51 +817,49 @@ class S3PostgresTileStore(metadata.SqlTileStore):
     def _read_stored(self, map_id: str, key: TileKey) -> tuple[_Head, bytes] | None:
         """The head row and the stored (zstd) chunk bytes of its version; no lock, from any replica.
 
-        A head's bytes are in its staged object while ``source`` names it (staged objects are never
-        rewritten), then in the chunk, whose ``nmp-version`` says which version it holds.
+        A head's bytes are in its version object while ``source`` names it (checked against the head's
+        SHA-256: never rewritten, but a hand outside the server could), then also in the chunk, whose
+        ``nmp-etag`` says which version it holds.  A chunk that holds another is put back (below).
         """
         for _ in range(16):
             head = self._head_now(map_id, key)
             if head is None:
                 return None
             if head.source is not None:
-                staged = self._get_object(f"{PENDING_DIR}/{head.source}", f"reading tile {key} of map {map_id!r}")
+                doing = f"reading tile {key} of map {map_id!r}"
+                staged = self._get_object(_object_key(head.source), doing)
                 if staged is not None:
+                    if hashlib.sha256(self._decode(map_id, staged.data)).hexdigest() != head.sha256:
+                        raise StorageError(f"{doing}: version object {head.source} does not hold its head's bytes")
                     if time.time() - head.committed > self.publish_grace_s:  # its writer stopped before publishing
                         try:
                             self._publish(map_id, key, head.source, staged.data, wait=False)
                         except NmpServerError as exc:
                             log.info("rolling tile %s of %r forward failed (it stays readable): %s", key, map_id, exc)
                     return head, staged.data
-                # gone: published meanwhile (the chunk has it) or superseded (the head moved on)
+                # gone: a layout-1 staged object published meanwhile (the chunk has it), or the head moved on
             chunk = self._get_object(self._chunk_key(map_id, key), f"reading tile {key} of map {map_id!r}")
-            if chunk is not None and chunk.version == head.version:
+            if chunk is not None and _holds(chunk, head):
                 return head, chunk.data
             again = self._head_now(map_id, key)
             if again == head and head.source is None:  # not a write in flight: the chunk contradicts its head
                 if chunk is not None and chunk.version is None:
                     return head, chunk.data  # a chunk without our metadata (another tool's): the head is unchanged
-                # Missing, or an older version's PUT that landed late (a request that timed out at the
-                # client but reached S3 after a newer publish): put the head's bytes back from `versions`.
+                # Missing, an older version's PUT that landed late (a request that timed out at the client
+                # but reached S3 after a newer publish), or the PUT of a commit that never finished: put the
+                # head's bytes back from its version object.
                 repaired = self._repair_chunk(map_id, key, head)
                 if repaired is not None:
                     return head, repaired
         raise StorageUnavailable(f"tile {key} of map {map_id!r} changed under 16 reads in a row: retry")
 
     def _repair_chunk(self, map_id: str, key: TileKey, head: _Head) -> bytes | None:
-        """Rewrite the chunk of published head ``head`` from its payload in ``versions``; None if the head moved on."""
+        """Rewrite the chunk of published head ``head`` from its version object; None if the head moved on."""
         doing = f"repairing the chunk of tile {key} of map {map_id!r}"
-        rows = self._query(
-            "SELECT payload FROM versions WHERE map_id = %s AND tx = %s AND ty = %s AND version = %s",
-            (map_id, key.tx, key.ty, head.version),
-            doing=doing,
-        )
-        if not rows:
-            raise StorageError(
-                f"tile {key} of map {map_id!r}: the chunk does not hold the head's version {head.version} "
-                "and its payload is not kept (history_versions = 0)"
-            )
-        chunk = self._codecs[map_id].encode(bytes(rows[0][0]))
+        if head.object is None:  # a layout-1 head: its bytes get an object first
+            self._upgrade_tile(map_id, key)
+            return None  # read the head again
+        chunk = self._version_bytes(map_id, head.object, head.sha256, doing)
         with self._connection(doing) as conn, conn.transaction():
             row = conn.execute(
                 "SELECT version, source FROM heads WHERE map_id = %s AND tx = %s AND ty = %s FOR UPDATE",
@@ -587,7 +867,7 @@ class S3PostgresTileStore(metadata.SqlTileStore):
             ).fetchone()
             if row is None or (row[0], row[1]) != (head.version, None):
                 return None
-            self._put_object(self._chunk_key(map_id, key), chunk, doing, version=head.version)
+            self._put_object(self._chunk_key(map_id, key), chunk, doing, version=head.version, etag=head.etag)
         log.warning("tile %s of %r: the chunk did not hold version %d; rewritten", key, map_id, head.version)
         return chunk
 
@@ -616,6 +896,56 @@ class S3PostgresTileStore(metadata.SqlTileStore):
         self._held.put(map_id, key, version, zstd)
         return version
 
+    def _kept(self, map_id: str, key: TileKey, etag: str) -> tuple[str, str] | None:
+        """``(object key, sha256)`` of kept version ``etag`` of the tile (the head or the history); None if not kept."""
+        rows = self._query(
+            "SELECT object, sha256 FROM heads WHERE map_id = %s AND tx = %s AND ty = %s AND etag = %s"
+            " UNION ALL SELECT object, sha256 FROM versions WHERE map_id = %s AND tx = %s AND ty = %s AND etag = %s"
+            " LIMIT 1",
+            (map_id, key.tx, key.ty, etag) * 2,
+        )
+        if not rows:
+            return None
+        if rows[0][0] is None:  # a layout-1 row not upgraded yet: upgrade the tile, then it names its object
+            self._upgrade_tile(map_id, key)
+            return self._kept(map_id, key, etag)
+        return rows[0][0], rows[0][1]
+
+    def read_version(self, map_id: str, key: TileKey, etag: str, *, zstd: bool) -> TileVersion | None:
+        self.require_config(map_id)
+        kept = self._kept(map_id, key, etag)  # first: the held copy of a version dropped from the history is not kept
+        if kept is None:
+            return None
+        if (held := self._held.get(map_id, key, etag, zstd)) is not None:
+            return held
+        stored = self._version_bytes(map_id, kept[0], kept[1], f"reading version {etag} of tile {key} of {map_id!r}")
+        return TileVersion(stored if zstd else self._decode(map_id, stored), etag, kept[1])
+
+    def version(self, map_id: str, key: TileKey, etag: str) -> TileVersion | None:
+        return self.read_version(map_id, key, etag, zstd=False)
+
+    def version_location(self, map_id: str, key: TileKey, etag: str, *, zstd: bool) -> str | None:
+        """A presigned GET URL (``presign_ttl_s``) of version ``etag``'s object: its stored zstd bytes.
+
+        None for identity (the object holds the zstd representation only; the app decodes it), when
+        ``presign_reads`` is off, and for a version that is not kept.  Costs no S3 request, and no
+        PostgreSQL query for a version this process has located before.
+        """
+        if not (zstd and self.presign_reads):
+            return None
+        self.require_config(map_id)
+        name = self._locations.get(map_id, key, etag)
+        if name is None:
+            kept = self._kept(map_id, key, etag)
+            if kept is None:
+                return None
+            name = kept[0]
+            self._locations.put(map_id, key, etag, name)
+        try:
+            return obstore.sign(self._signer, "GET", name, timedelta(seconds=self.presign_ttl_s))
+        except Exception as exc:
+            raise _unavailable(exc, f"signing a URL for version {etag} of tile {key} of {map_id!r} failed") from exc
+
     def read_cached(self, map_id: str, key: TileKey, etag: str, *, zstd: bool) -> TileVersion | None:
         return self._held.get(map_id, key, etag, zstd)
 
@@ -642,54 +972,70 @@ class S3PostgresTileStore(metadata.SqlTileStore):
         raise TypeError("S3PostgresTileStore decides writes in PostgreSQL (_write), never under a process lock")
 
     def _write(self, request: WriteRequest) -> tuple[TileVersion, bool]:
-        # Refuse a stale write before staging a megabyte (decided again, for real, in the transaction).
-        done = None
-        if request.idempotency_key is not None:
-            done = self._commit_by_idempotency_key(request.map_id, request.key, request.idempotency_key)
-        early = decide_write(request, done, None if done else self._head_record(request.map_id, request.key))
-        if not isinstance(early, PendingWrite):
-            return early
         chunk = self._codecs[request.map_id].encode(request.data)
-        name = self._stage(request, chunk)
         try:
-            outcome = self._commit(request, name)
+            name = self._stage(request, chunk)  # the early check, then the version object
+        except _Settled as settled:
+            return settled.outcome
+        try:
+            outcome = self._commit(request, name, chunk)
         except OutcomeUnknown:
-            raise  # the head may name the staged object: leave it (the sweep deletes it if not)
+            raise  # the head may name the version object: leave it (the sweep deletes it if not)
         except BaseException:
             self._unstage(name)
             raise
         if not isinstance(outcome[0], PendingWrite):
             self._unstage(name)
             return outcome  # replayed: a commit with this idempotency key landed since the early check
-        write, superseded = outcome
-        try:
-            self._publish(write.map_id, write.key, name, chunk)
-        except NmpServerError as exc:  # committed and readable from the staged object: rolled forward later
-            log.warning(
-                "publishing tile %s of %r failed (committed; rolled forward later): %s", write.key, write.map_id, exc
-            )
-        if superseded is not None:  # a head its writer never published: nothing will copy it now
-            self._delete_object(f"{PENDING_DIR}/{superseded}")
+        write, dropped = outcome
+        for old in dropped:  # versions past the history (their rows went in the commit)
+            self._delete_object(_object_key(old))
+        self._locations.put(write.map_id, write.key, write.etag, name)
         version = TileVersion(write.data, write.etag, write.sha256)
         self._held.put(write.map_id, write.key, version, zstd=False)
         return version, write.base_etag is None
 
     def _stage(self, request: WriteRequest, chunk: bytes) -> str:
-        """A ``staged`` row, then the chunk as a new object under ``nmp-pending/``; its name.  Nothing is
-        committed: a failure here is a 503 with nothing stored."""
-        name = f"{request.map_id}.{request.key.tx}.{request.key.ty}.{uuid.uuid4().hex}"
-        # The row first: an object without one is an orphan any sweep may delete.
-        self._query("INSERT INTO staged (name) VALUES (%s) RETURNING name", (name,), doing="staging the write failed")
+        """Register the write and check it early, in one statement; then write its version object; its name.
+
+        The ``staged`` row comes first (an object without one is an orphan any sweep may delete), in the
+        same statement that reads the head and the commit carrying the idempotency key: a write the
+        conditions refuse (412, 428; its row dropped again) or one that replays raises before a megabyte
+        travels (:class:`_Settled` carries a replay's outcome).  Nothing is committed: a failure here
+        is a 503 with nothing stored.
+        """
+        r = request
+        name = f"{VERSIONS_DIR}/{r.map_id}/{r.key.tx}.{r.key.ty}/{uuid.uuid4().hex}"
+        commit_columns = ", ".join(f"c.{column}" for column in metadata.COMMIT_COLUMNS.split(", "))
+        row = self._query(
+            "WITH s AS (INSERT INTO staged (name) VALUES (%s) RETURNING name)"
+            f" SELECT h.version, h.etag, h.sha256, {commit_columns} FROM s"
+            " LEFT JOIN heads h ON h.map_id = %s AND h.tx = %s AND h.ty = %s"
+            " LEFT JOIN commits c ON c.map_id = %s AND c.tx = %s AND c.ty = %s AND c.idempotency_key = %s",
+            (name, r.map_id, r.key.tx, r.key.ty, r.map_id, r.key.tx, r.key.ty, r.idempotency_key),
+            doing="staging the write failed",
+        )[0]
+        head = None if row[0] is None else HeadRecord(*row[:3])
+        done = None if row[3] is None else metadata.commit_from_row(row[3:])
         try:
-            self._put_object(f"{PENDING_DIR}/{name}", chunk, "staging the write failed")
+            early = decide_write(request, done, None if done else head)
+            if not isinstance(early, PendingWrite):
+                raise _Settled(early)
+        except BaseException:
+            self._unstage(name, written=False)
+            raise
+        try:
+            if not self._create_version_object(name, chunk, r.sha256, "staging the write failed"):
+                raise StorageError(f"version object {name} exists already (a name of this write's own)")
         except BaseException:
             self._unstage(name)
             raise
         return name
 
-    def _unstage(self, name: str) -> None:
+    def _unstage(self, name: str, *, written: bool = True) -> None:
         """Drop a write that did not commit (best effort: the sweep finds what is left)."""
-        self._delete_object(f"{PENDING_DIR}/{name}")
+        if written:
+            self._delete_object(_object_key(name))
         try:
             self._query("DELETE FROM staged WHERE name = %s RETURNING name", (name,))
         except NmpServerError as exc:
@@ -744,11 +1090,16 @@ class S3PostgresTileStore(metadata.SqlTileStore):
                 + " before the write could commit: nothing was stored"
             )
 
-    def _commit(self, request: WriteRequest, name: str) -> tuple[PendingWrite, str | None] | tuple[TileVersion, bool]:
-        """Decide ``request`` with its head row locked and commit it naming staged object ``name``.
+    def _commit(
+        self, request: WriteRequest, name: str, chunk: bytes
+    ) -> tuple[PendingWrite, list[str]] | tuple[TileVersion, bool]:
+        """Decide ``request`` with its head row locked, commit it naming version object ``name``, and
+        publish ``chunk`` (its bytes) to the chunk key before the COMMIT, still holding the row lock.
 
-        Returns the committed write and the staged object of the head it replaced (if that head was
-        never published), or the replayed outcome of an earlier commit with the idempotency key.
+        Returns the committed write and the version objects it dropped from the history (to delete
+        once committed), or the replayed outcome of an earlier commit with the idempotency key.  The
+        map's sequence row is the last lock taken, after the chunk PUT: a commit holds it for the
+        length of two statements and the COMMIT, and commits of other maps never wait on it.
         """
         r, tile = request, (request.map_id, request.key.tx, request.key.ty)
         committing = False
@@ -781,8 +1132,14 @@ class S3PostgresTileStore(metadata.SqlTileStore):
                             f"the staged chunk of this write to tile {r.key} of {r.map_id!r} was swept as abandoned"
                             " (the write took longer than the grace); nothing was stored"
                         )
-                    self._keep_version(conn, write)
-                    (seq,) = conn.execute("UPDATE log_seq SET seq = seq + 1 WHERE id = 1 RETURNING seq").fetchone()
+                    dropped = self._keep_version(conn, write, head)
+                    # The publish, under the row lock: no newer version of the tile can commit meanwhile.
+                    self._publish(write.map_id, write.key, name, chunk, conn=conn)
+                    (seq,) = conn.execute(
+                        "INSERT INTO log_seqs (map_id, seq) VALUES (%s, 1)"
+                        " ON CONFLICT (map_id) DO UPDATE SET seq = log_seqs.seq + 1 RETURNING seq",
+                        (r.map_id,),
+                    ).fetchone()
                     conn.execute(
                         f"INSERT INTO commits ({metadata.COMMIT_COLUMNS}, idempotency_key)"
                         " VALUES (%s, %s, %s, %s, %s, %s, %s, %s, %s, %s, %s, %s)",
@@ -808,71 +1165,116 @@ class S3PostgresTileStore(metadata.SqlTileStore):
                         "same Idempotency-Key to learn the outcome"
                     ) from exc
                 raise
-        return write, None if head is None else head.source
+        return write, dropped
 
     def _move_head(self, conn: psycopg.Connection, write: PendingWrite, head: _Head | None) -> bool:
-        """Compare-and-set the head row to ``write`` (naming its staged object); False if a create lost a race."""
+        """Compare-and-set the head row to ``write`` (its version object, not yet published); False if a
+        create lost a race."""
         tile = (write.map_id, write.key.tx, write.key.ty)
-        values = (write.version, write.etag, write.sha256, len(write.data), write.staged, write.time.timestamp())
+        values = (
+            write.version,
+            write.etag,
+            write.sha256,
+            len(write.data),
+            write.staged,
+            write.time.timestamp(),
+            write.staged,
+        )
         if head is None:
             cur = conn.execute(
-                "INSERT INTO heads (map_id, tx, ty, version, etag, sha256, nbytes, source, committed)"
-                " VALUES (%s, %s, %s, %s, %s, %s, %s, %s, %s) ON CONFLICT DO NOTHING",
+                "INSERT INTO heads (map_id, tx, ty, version, etag, sha256, nbytes, source, committed, object)"
+                " VALUES (%s, %s, %s, %s, %s, %s, %s, %s, %s, %s) ON CONFLICT DO NOTHING",
                 (*tile, *values),
             )
         else:
             cur = conn.execute(
-                "UPDATE heads SET version = %s, etag = %s, sha256 = %s, nbytes = %s, source = %s, committed = %s"
-                " WHERE map_id = %s AND tx = %s AND ty = %s AND version = %s",
+                "UPDATE heads SET version = %s, etag = %s, sha256 = %s, nbytes = %s, source = %s, committed = %s,"
+                " object = %s WHERE map_id = %s AND tx = %s AND ty = %s AND version = %s",
                 (*values, *tile, head.version),
             )
             if cur.rowcount != 1:  # the row is locked FOR UPDATE: nobody can have moved it
                 raise StorageError(f"tile {write.key} of {write.map_id!r}: the locked head row changed")
         return cur.rowcount == 1
 
-    def _keep_version(self, conn: psycopg.Connection, write: PendingWrite) -> None:
-        """Keep the committed bytes; drop versions more than ``history_versions`` before it (same transaction)."""
+    def _keep_version(self, conn: psycopg.Connection, write: PendingWrite, head: _Head | None) -> list[str]:
+        """Reference the committed version in the history; drop the references more than ``history_versions``
+        before it (same transaction).  Returns the version objects no row names any more (deleted after
+        the COMMIT; one the delete misses is an orphan the sweep removes)."""
         tile = (write.map_id, write.key.tx, write.key.ty)
         if self.history_versions:
             conn.execute(
-                "INSERT INTO versions (map_id, tx, ty, version, etag, sha256, payload)"
-                " VALUES (%s, %s, %s, %s, %s, %s, %s)",
-                (*tile, write.version, write.etag, write.sha256, write.data),
+                "INSERT INTO versions (map_id, tx, ty, version, etag, sha256, nbytes, object)"
+                " VALUES (%s, %s, %s, %s, %s, %s, %s, %s)",
+                (*tile, write.version, write.etag, write.sha256, len(write.data), write.staged),
             )
-        conn.execute(
-            "DELETE FROM versions WHERE map_id = %s AND tx = %s AND ty = %s AND version <= %s",
+        dropped = conn.execute(
+            "DELETE FROM versions WHERE map_id = %s AND tx = %s AND ty = %s AND version <= %s RETURNING object",
             (*tile, write.version - self.history_versions - 1),
-        )
+        ).fetchall()
+        gone = [name for (name,) in dropped if name is not None]
+        if not self.history_versions and head is not None and head.object is not None:
+            gone.append(head.object)  # no history: the replaced head's object is named by nothing now
+        return gone
 
-    def _publish(self, map_id: str, key: TileKey, name: str, chunk: bytes | None = None, *, wait: bool = True) -> bool:
-        """Copy a committed head's staged object to its chunk key, with the head row locked; True if done here.
+    def _publish(
+        self,
+        map_id: str,
+        key: TileKey,
+        name: str,
+        chunk: bytes | None = None,
+        *,
+        wait: bool = True,
+        conn: psycopg.Connection | None = None,
+    ) -> bool:
+        """Copy a committed head's version object to its chunk key, with the head row locked; True if done here.
 
-        Only while the head still names ``name``: the PUT happens under the row lock that any newer
-        commit of the tile must take first, so an older version never lands over a newer one.
-        ``wait=False``: give up at once if another replica holds the row (it is publishing or committing).
+        Only while the head still names ``name`` as its ``source``: the PUT happens under the row lock
+        that any newer commit of the tile must take first, so an older version never lands over a newer
+        one.  ``wait=False``: give up at once if another replica holds the row (it is publishing or
+        committing).  ``conn``: inside that transaction (the commit's own, the row locked already); an
+        S3 failure then leaves ``source`` set (readers read the version object; rolled forward later).
         """
+        if conn is None:
+            with self._connection(f"publishing tile {key} of map {map_id!r} failed") as own, own.transaction():
+                published = self._publish_locked(own, map_id, key, name, chunk, wait=wait)
+        else:
+            try:
+                with conn.transaction():  # a savepoint: a failed publish leaves the commit intact
+                    published = self._publish_locked(conn, map_id, key, name, chunk, wait=True)
+            except NmpServerError as exc:
+                log.warning("publishing tile %s of %r failed (committed; rolled forward later): %s", key, map_id, exc)
+                return False
+        if published and not name.startswith(f"{VERSIONS_DIR}/"):
+            self._delete_object(_object_key(name))  # a layout-1 staged object: its bytes are in the chunk now
+        return published
+
+    def _publish_locked(
+        self, conn: psycopg.Connection, map_id: str, key: TileKey, name: str, chunk: bytes | None, *, wait: bool
+    ) -> bool:
         tile = (map_id, key.tx, key.ty)
-        with self._connection(f"publishing tile {key} of map {map_id!r} failed") as conn, conn.transaction():
-            row = conn.execute(
-                "SELECT version, source FROM heads WHERE map_id = %s AND tx = %s AND ty = %s FOR UPDATE"
-                + ("" if wait else " SKIP LOCKED"),
-                tile,
-            ).fetchone()
-            if row is None or row[1] != name:
-                return False  # published already, superseded, or locked by another replica
-            if chunk is None:
-                staged = self._get_object(f"{PENDING_DIR}/{name}", f"publishing tile {key} of map {map_id!r}")
+        row = conn.execute(
+            "SELECT version, source, etag, sha256 FROM heads WHERE map_id = %s AND tx = %s AND ty = %s FOR UPDATE"
+            + ("" if wait else " SKIP LOCKED"),
+            tile,
+        ).fetchone()
+        if row is None or row[1] != name:
+            return False  # published already, superseded, or locked by another replica
+        version, _, etag, sha256 = row
+        if chunk is None:
+            doing = f"publishing tile {key} of map {map_id!r}"
+            if name.startswith(f"{VERSIONS_DIR}/"):
+                chunk = self._version_bytes(map_id, name, sha256, doing)
+            else:
+                staged = self._get_object(_object_key(name), doing)
                 if staged is None:
                     raise StorageError(
                         f"tile {key} of map {map_id!r}: its head names staged object {name}, which is gone"
                     )
                 chunk = staged.data
-            self._put_object(self._chunk_key(map_id, key), chunk, "publishing the chunk failed", version=row[0])
-            conn.execute(
-                "UPDATE heads SET source = NULL WHERE map_id = %s AND tx = %s AND ty = %s AND source = %s",
-                (*tile, name),
-            )
-        self._delete_object(f"{PENDING_DIR}/{name}")
+        self._put_object(self._chunk_key(map_id, key), chunk, "publishing the chunk failed", version=version, etag=etag)
+        conn.execute(
+            "UPDATE heads SET source = NULL WHERE map_id = %s AND tx = %s AND ty = %s AND source = %s", (*tile, name)
+        )
         return True
 
     # -- importing another store's maps as they are (server/migrate.py: nmp-server migrate) ---------
@@ -924,11 +1326,13 @@ class S3PostgresTileStore(metadata.SqlTileStore):
                 raise MapConfigConflict("; ".join(refused))
             if len(offsets) > 1:
                 raise StorageError(f"the maps of the import from {source} carry different seq offsets {offsets}")
-            (log_seq,) = conn.execute("SELECT seq FROM log_seq WHERE id = 1").fetchone()
             offset = offsets.pop() if offsets else 0
             if not configs.keys() - set(fresh) and seq_range is not None:  # nothing claimed yet: choose
+                # Seqs are per map now, but an import keeps them apart from every map's log as before, so
+                # that logs migrated from several stores still merge into one order by seq.
                 taken = conn.execute("SELECT 1 FROM commits WHERE seq BETWEEN %s AND %s LIMIT 1", seq_range).fetchone()
-                offset = 0 if taken is None else log_seq + 1 - seq_range[0]
+                (last,) = conn.execute("SELECT coalesce(max(seq), 0) FROM commits").fetchone()
+                offset = 0 if taken is None else last + 1 - seq_range[0]
             root = zarr.open_group(store=self._zstore, mode="r+")
             for map_id in fresh:
                 try:
@@ -943,8 +1347,12 @@ class S3PostgresTileStore(metadata.SqlTileStore):
                     "INSERT INTO nmp_imports (map_id, source, seq_offset, started) VALUES (%s, %s, %s, %s)",
                     (map_id, source, offset, time.time()),
                 )
-            if seq_range is not None:
-                conn.execute("UPDATE log_seq SET seq = greatest(seq, %s) WHERE id = 1", (seq_range[1] + offset,))
+            if seq_range is not None:  # each imported map's sequence continues after the imported seqs
+                conn.execute(
+                    "INSERT INTO log_seqs (map_id, seq) SELECT m, %s FROM unnest(%s::text[]) AS m"
+                    " ON CONFLICT (map_id) DO UPDATE SET seq = greatest(log_seqs.seq, excluded.seq)",
+                    (seq_range[1] + offset, list(configs)),
+                )
         for map_id, config in configs.items():
             self._load_map(map_id, config.model_dump_json())
         return offset
@@ -976,24 +1384,31 @@ class S3PostgresTileStore(metadata.SqlTileStore):
             raise StorageError(
                 f"tile {key} of map {map_id!r} is at {existing.etag} in the target, not the source's {head.etag}"
             )
-        # The chunk first: a head without source reads its chunk (checked by nmp-version).  A chunk
-        # whose row never lands is overwritten by the next import of the tile.
-        self._put_object(self._chunk_key(map_id, key), chunk, doing, version=head.version)
+        # The objects first, each written once and read back checked (a cut-off import finds its own and
+        # checks them), then the chunk: a head without source reads its chunk (checked by nmp-etag).  A
+        # chunk or an object whose rows never land is overwritten by / named in the next import of the tile.
+        base = f"{VERSIONS_DIR}/{map_id}/{key.tx}.{key.ty}"
+        for n, v in versions:
+            self._write_checked(map_id, f"{base}/v{n}", self._codecs[map_id].encode(v.data), v.sha256, doing)
+        head_object = f"{base}/v{head.version}"
+        if head.version not in {n for n, _ in versions}:
+            self._write_checked(map_id, head_object, chunk, head.sha256, doing)
+        self._put_object(self._chunk_key(map_id, key), chunk, doing, version=head.version, etag=head.etag)
         tile = (map_id, key.tx, key.ty)
         committed = max((c.time.timestamp() for c, _ in commits), default=time.time())
         with self._connection(doing) as conn, conn.transaction():
             cur = conn.execute(
-                "INSERT INTO heads (map_id, tx, ty, version, etag, sha256, nbytes, source, committed)"
-                " VALUES (%s, %s, %s, %s, %s, %s, %s, NULL, %s) ON CONFLICT DO NOTHING",
-                (*tile, head.version, head.etag, head.sha256, nbytes, committed),
+                "INSERT INTO heads (map_id, tx, ty, version, etag, sha256, nbytes, source, committed, object)"
+                " VALUES (%s, %s, %s, %s, %s, %s, %s, NULL, %s, %s) ON CONFLICT DO NOTHING",
+                (*tile, head.version, head.etag, head.sha256, nbytes, committed, head_object),
             )
             if cur.rowcount != 1:
                 raise StorageError(f"tile {key} of map {map_id!r} was written in the target while it was imported")
             with conn.cursor() as c:
                 c.executemany(
-                    "INSERT INTO versions (map_id, tx, ty, version, etag, sha256, payload)"
-                    " VALUES (%s, %s, %s, %s, %s, %s, %s)",
-                    [(*tile, n, v.etag, v.sha256, v.data) for n, v in versions],
+                    "INSERT INTO versions (map_id, tx, ty, version, etag, sha256, nbytes, object)"
+                    " VALUES (%s, %s, %s, %s, %s, %s, %s, %s)",
+                    [(*tile, n, v.etag, v.sha256, len(v.data), f"{base}/v{n}") for n, v in versions],
                 )
                 c.executemany(
                     f"INSERT INTO commits ({metadata.COMMIT_COLUMNS}, idempotency_key)"
@@ -1036,6 +1451,11 @@ class S3PostgresTileStore(metadata.SqlTileStore):
         return self._query(
             "SELECT tx, ty, version, etag, sha256 FROM versions WHERE map_id = %s ORDER BY tx, ty, version", (map_id,)
         )
+
+
+def _holds(chunk: _Object, head: _Head) -> bool:
+    """Whether a chunk object holds ``head``'s version: its ``nmp-etag`` (layout 2), else its ``nmp-version``."""
+    return chunk.etag == head.etag if chunk.etag is not None else chunk.version == head.version
 
 
 def read_tile_from_bucket(zarr_store: ObjectStore, map_id: str, key: TileKey) -> np.ndarray:
