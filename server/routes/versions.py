@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import re
+from collections import OrderedDict
 from functools import partial
 from typing import Annotated
 
@@ -108,6 +109,34 @@ def _entries(store: TileStore, map_id: str, keys: list[TileKey] | None, box: Til
     return TileHeads(map_id=map_id, tiles=tiles).model_dump_json().encode()
 
 
+class _Answers:
+    """Heads answers by (store, map, tiles asked), reused while :meth:`TileStore.heads_version` says no head
+    changed: a fleet polling one area costs one metadata read per poll, not a listing and its JSON."""
+
+    def __init__(self, size: int = 512) -> None:
+        self.size = size
+        self._answers: OrderedDict[tuple, tuple[object, bytes]] = OrderedDict()
+
+    def get(self, store: TileStore, map_id: str, keys: list[TileKey] | None, box: TileRange | None) -> bytes:
+        stamp = store.heads_version()
+        if stamp is None:
+            return _entries(store, map_id, keys, box)
+        ask = (id(store), map_id, box, None if keys is None else tuple(keys))
+        held = self._answers.get(ask)
+        if held is not None and held[0] == stamp:
+            self._answers.move_to_end(ask)
+            return held[1]
+        body = _entries(store, map_id, keys, box)
+        if keys is None or len(keys) <= 256:  # bounded memory: at most size answers of a modest size
+            self._answers[ask] = (stamp, body)
+            if len(self._answers) > self.size:
+                self._answers.popitem(last=False)
+        return body
+
+
+_ANSWERS = _Answers()
+
+
 def _heads_response(body: bytes) -> Response:
     return Response(body, media_type=JSON_MEDIA_TYPE, headers={"Cache-Control": "no-cache"})
 
@@ -125,7 +154,7 @@ async def heads_in_box(
     area = (box.tx1 - box.tx0 + 1) * (box.ty1 - box.ty0 + 1)
     if area > MAX_HEADS_TILES:
         raise InvalidRequest(f"bbox covers {area} tiles; a heads request may cover at most {MAX_HEADS_TILES}")
-    return _heads_response(await store_metadata(store, settings, _entries, store, map_id, None, box))
+    return _heads_response(await store_metadata(store, settings, _ANSWERS.get, store, map_id, None, box))
 
 
 @router.post(
@@ -152,7 +181,7 @@ async def heads_of_tiles(
         check_tile_key(k)
     if not keys:
         return _heads_response(TileHeads(map_id=map_id, tiles=[]).model_dump_json().encode())
-    return _heads_response(await store_metadata(store, settings, _entries, store, map_id, keys, None))
+    return _heads_response(await store_metadata(store, settings, _ANSWERS.get, store, map_id, keys, None))
 
 
 async def _parse_off_loop(body: bytes) -> HeadsRequest:

@@ -409,6 +409,11 @@ class TileStore(ABC):
             return kept
         return TileVersion(compress(kept.data), kept.etag, kept.sha256)
 
+    def heads_version(self) -> object | None:
+        """A value that changes whenever any tile's head changes (compared by equality, within the calling
+        thread), so an answer built from the heads can be reused until it does; None: no such signal."""
+        return None
+
     # Where the immutable bytes of version ``etag`` can be fetched without the app: a URL, or a path
     # relative to the server (a front serving the Zarr store's version objects; a presigned bucket URL).
     # None: the app serves them.  A GET of the tile then answers 307 to it (server/routes/tiles.py).

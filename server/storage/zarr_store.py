@@ -882,6 +882,10 @@ class ZarrTileStore(metadata.SqlTileStore):
             self._leave_identity(map_id, key, etag, version.data)
         return version
 
+    def heads_version(self) -> object | None:
+        # SQLite's data_version changes on this (the thread's read-only) connection when any other commits.
+        return threading.get_ident(), self._read("PRAGMA data_version")[0][0]
+
     def version_location(self, map_id: str, key: TileKey, etag: str, *, zstd: bool) -> str | None:
         return version_path(map_id, key, etag, zstd=zstd) if self._front else None
 
