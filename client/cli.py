@@ -233,7 +233,7 @@ def cmd_export_map(args) -> int:
             raise PathError(f"--world {args.world}: no such file")
         georef = World.load(args.world).georef
     model = _model(args)
-    options = ExportOptions(out=args.out, halo_cells=args.halo, png_levels=args.levels, georef=georef)
+    options = ExportOptions(out=args.out, halo_cells=args.halo, png_levels=args.levels, georef=georef, turns=args.turns)
 
     async def go(url: str, token: str | None) -> tuple:
         async with httpx.AsyncClient(base_url=url, timeout=120.0) as http:
@@ -387,6 +387,14 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--world", type=Path, help="world.json whose georeference puts the vectors in WGS84 lon/lat")
     e.add_argument("--halo", type=int, default=8, help="prior cells of each neighbour decoded with a tile (seams)")
     e.add_argument("--levels", type=int, default=3, help="PNG zoom levels below the native one")
+    e.add_argument(
+        "--turns",
+        type=int,
+        choices=[1, 4],
+        default=4,
+        help="decode each tile at this many quarter turns and keep the surest (4, default: the decoder learnt on"
+        " ego-aligned features, and a car heading north wrote them a quarter turn off), or as it lies (1)",
+    )
     e.add_argument("--checkpoint", type=Path, help="model checkpoint (default: the shipped one)")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
     auth = e.add_mutually_exclusive_group()

@@ -20,9 +20,11 @@ digest of the ETags of its 3 × 3 neighbourhood (and the model and halo).  A re-
 tiles whose digest changed: a tile that was written, and its neighbours.  The decoded tiles are kept
 in ``cache/``; the Zarr array, PNG tiles and vectors are rebuilt from there.
 
-The decoder was trained on ego-aligned BEV features; a map tile holds the same features resampled onto
-the map-aligned grid, so roads not along an ego axis at the time of writing are decoded off the
-orientation the decoder learnt.  A road along the map's x or y axis decodes as it would in a frame.
+Orientation: the decoder was trained on ego-aligned BEV features, and its sub-cell upsampling says where
+inside a cell a line runs in the ego frame.  A tile holds the features resampled onto the map grid, so
+those written by a car heading north lie a quarter turn from how the decoder saw them; each tile is
+decoded at four quarter turns and the one the decoder is surest of is kept (:func:`decode_windows`).
+Resampling also blurs that sub-cell detail, so thin dividers come out weaker than in the per-frame maps.
 """
 
 from __future__ import annotations
@@ -74,6 +76,7 @@ class ExportOptions:
     png_levels: int = 3  # zoom levels below the native one (each halves the resolution)
     georef: GeoReference | None = None
     batch: int = 8  # tiles decoded per forward pass
+    turns: int = 4  # quarter turns each tile is decoded at, the surest kept (decode_windows); 1: as it lies
 
 
 @dataclass
@@ -111,13 +114,13 @@ class _Manifest:
     def __init__(self, path: Path) -> None:
         self.path = path
         self.meta: dict[str, Any] = {}
-        self.tiles: dict[TileKey, dict[str, str]] = {}
+        self.tiles: dict[TileKey, dict[str, Any]] = {}
         if path.is_file():
             doc = json.loads(path.read_text())
             if doc.get("version") == MANIFEST_VERSION:
                 self.meta = {k: v for k, v in doc.items() if k != "tiles"}
                 self.tiles = {
-                    TileKey(t["tx"], t["ty"]): {"etag": t["etag"], "digest": t["digest"]} for t in doc["tiles"]
+                    TileKey(t["tx"], t["ty"]): {k: t[k] for k in t if k not in ("tx", "ty")} for t in doc["tiles"]
                 }
 
     def save(self, meta: dict[str, Any]) -> None:
@@ -137,20 +140,40 @@ def load_probabilities(out: Path, key: TileKey) -> np.ndarray:
 
 
 @torch.inference_mode()
-def decode_windows(model: FrozenModel, windows: np.ndarray, halo: int) -> np.ndarray:
+def decode_windows(
+    model: FrozenModel, windows: np.ndarray, halo: int, *, turns: int = 4
+) -> tuple[np.ndarray, list[int]]:
     """``B × P × (T+2h) × (T+2h)`` prior windows → ``B × 3 × sT × sT`` probabilities of the middle tiles.
+
+    The decoder learnt on ego-aligned features: a car heading north wrote its features a quarter turn
+    from how the decoder saw them, and the decoder's sub-cell upsampling puts a divider in the wrong
+    place of the cell if they are decoded as they lie.  So each window is decoded at ``turns``
+    quarter turns (1: as it lies) and the one the decoder is surest of (lowest mean binary entropy over
+    the observed cells) is kept; returns the probabilities and the quarter turns chosen per tile.
 
     Cells whose prior is empty (all channels zero) come out NaN: nothing was seen there.
     """
     net = model.net
-    feats = torch.from_numpy(windows[:, : net.config.channels].astype(np.float32))
-    probs = torch.sigmoid(net.decode(feats)).numpy()
     s = net.config.gt_scale
     t = windows.shape[-1] - 2 * halo
-    probs = probs[:, :, s * halo : s * (halo + t), s * halo : s * (halo + t)]
     empty = ~np.any(windows[:, :, halo : halo + t, halo : halo + t] != 0, axis=1)
     empty = empty.repeat(s, axis=1).repeat(s, axis=2)
-    return np.where(empty[:, None], np.nan, probs).astype(np.float32)
+    feats = windows[:, : net.config.channels].astype(np.float32)
+    best: np.ndarray | None = None
+    best_entropy = np.full(len(windows), np.inf)
+    chosen = np.zeros(len(windows), dtype=int)
+    for k in range(turns):
+        turned = torch.from_numpy(np.ascontiguousarray(np.rot90(feats, k, axes=(2, 3))))
+        probs = np.rot90(torch.sigmoid(net.decode(turned)).numpy(), -k, axes=(2, 3))
+        probs = probs[:, :, s * halo : s * (halo + t), s * halo : s * (halo + t)]
+        q = np.clip(probs, 1e-6, 1 - 1e-6)
+        entropy = -(q * np.log(q) + (1 - q) * np.log(1 - q)).sum(axis=1)  # B × sT × sT
+        mean = np.where(empty, 0.0, entropy).sum(axis=(1, 2)) / np.maximum((~empty).sum(axis=(1, 2)), 1)
+        better = mean < best_entropy - 1e-9  # ties keep the earlier turn: as it lies first
+        best = probs.copy() if best is None else np.where(better[:, None, None, None], probs, best)
+        best_entropy, chosen = np.where(better, mean, best_entropy), np.where(better, k, chosen)
+    assert best is not None
+    return np.where(empty[:, None], np.nan, best).astype(np.float32), [int(k) for k in chosen]
 
 
 def _window(key: TileKey, tiles: dict[TileKey, np.ndarray], grid: GridSpec, halo: int) -> np.ndarray:
@@ -198,7 +221,7 @@ async def export_map(client: TileClient, model: FrozenModel, options: ExportOpti
 
     (out / "cache").mkdir(parents=True, exist_ok=True)
     manifest = _Manifest(out / "manifest.json")
-    salt = f"{model.model_id}|halo={options.halo_cells}"
+    salt = f"{model.model_id}|halo={options.halo_cells}|turns={options.turns}"
     if manifest.meta.get("salt") != salt:
         manifest.tiles = {}  # another model or halo: everything is decoded again
     digests = {k: _digest(k, etags, salt) for k in etags}
@@ -221,9 +244,10 @@ async def export_map(client: TileClient, model: FrozenModel, options: ExportOpti
         for b in range(0, len(keys), options.batch):
             part = keys[b : b + options.batch]
             windows = np.stack([_window(k, tiles, grid, options.halo_cells) for k in part])
-            for k, probs in zip(part, decode_windows(model, windows, options.halo_cells)):
-                np.save(_cache_path(out, k), probs.astype(np.float16))
-                manifest.tiles[k] = {"etag": etags[k], "digest": digests[k]}
+            probs, turns = decode_windows(model, windows, options.halo_cells, turns=options.turns)
+            for k, tile_probs, turn in zip(part, probs, turns):
+                np.save(_cache_path(out, k), tile_probs.astype(np.float16))
+                manifest.tiles[k] = {"etag": etags[k], "digest": digests[k], "quarter_turns": turn}
             if progress is not None:
                 progress(len(part))
 
