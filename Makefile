@@ -29,7 +29,7 @@ demo-change: $(STAMP)
 	for k in 1 2 3; do $(BIN)/nmp-client replay examples/crossing-removed/after/scene.json --store out/demo-change/store --out out/demo-change/after-$$k || exit 1; done
 	$(BIN)/python -c "import json; [print(r, {k: round(v, 2) for k, v in json.load(open(f'out/demo-change/{r}/summary.json'))['metrics_changed_cells'].items()}) for r in ('before', 'after-1', 'after-2', 'after-3')]"
 
-# The single-machine deployment (docs/deployment.md, "One machine"): nmp-server behind its nginx front, which sends
+# The single-machine deployment (docs/storage.md, "The single-machine front"): nmp-server behind its nginx front, which sends
 # tile versions from the store's disk; NMP_SERVER_* settings apply to the app (e.g. NMP_SERVER_STORE=/data/nmp).
 serve: $(STAMP)
 	$(BIN)/python deploy/front.py --port $${NMP_FRONT_PORT:-8080}

@@ -1,4 +1,4 @@
-"""Immutable tile versions and how a client learns which are current (docs/api.md, "Versions").
+"""Immutable tile versions and how a client learns which are current (docs/storage.md, "Version objects").
 
 * ``GET /v1/maps/{map_id}/tiles/{tx}/{ty}/versions/{version}[.zst]``: the bytes of one version,
   ``Cache-Control: immutable``.  In the single-machine deployment the front (deploy/nginx-front.conf)
@@ -113,8 +113,8 @@ class _Answers:
     """Heads answers by (store, map, tiles asked), reused while :meth:`TileStore.heads_version` says no head
     changed: a fleet polling one area costs one metadata read per poll, not a listing and its JSON."""
 
-    def __init__(self, size: int = 512) -> None:
-        self.size = size
+    def __init__(self, size: int = 256, max_answer_bytes: int = 32 << 10) -> None:
+        self.size, self.max_answer_bytes = size, max_answer_bytes
         self._answers: OrderedDict[tuple, tuple[object, bytes]] = OrderedDict()
 
     def get(self, store: TileStore, map_id: str, keys: list[TileKey] | None, box: TileRange | None) -> bytes:
@@ -127,7 +127,7 @@ class _Answers:
             self._answers.move_to_end(ask)
             return held[1]
         body = _entries(store, map_id, keys, box)
-        if keys is None or len(keys) <= 256:  # bounded memory: at most size answers of a modest size
+        if len(body) <= self.max_answer_bytes:  # bounded memory: at most size × max_answer_bytes per process
             self._answers[ask] = (stamp, body)
             if len(self._answers) > self.size:
                 self._answers.popitem(last=False)
