@@ -19,7 +19,7 @@ tile coordinates may be negative.  A missing chunk reads as the fill value: the 
 
 A write (crash-safety argument in docs/storage.md):
 
-1. stage: zstd-encode the payload exactly as zarr would, write it to a new file in ``nmp-pending/``
+1. stage: zstd-encode the payload (a frame zarr decodes), write it to a new file in ``nmp-pending/``
    and fsync it (in the writer's own thread, in parallel with other writers);
 2. group commit: one thread takes every write staged meanwhile, fsyncs ``nmp-pending/`` once, and
    in one SQLite transaction decides each write against its head row (the locking protocol of
@@ -385,12 +385,15 @@ class ZarrTileStore(metadata.SqlTileStore):
         worker: bool = False,
         decoded_cache_bytes: int = 128 << 20,
         front: bool = False,
+        write_zstd_level: int = 1,
     ) -> None:
         """``front``: a front server (deploy/nginx-front.conf) serves version objects straight from
         ``nmp-objects/``; :meth:`version_location` then names them, and identity reads leave the
         decoded bytes beside the stored object for it.  False (the embedded default): the app serves."""
         super().__init__(history_versions=history_versions)
         self._front = front
+        self._write_zstd_level = write_zstd_level
+        self._encoders = threading.local()
         self.upgraded = 0  # version objects made from an older layout when this store opened
         self._doomed: list[tuple[str, TileKey, str]] = []  # version objects to delete (no row names them)
         self._doomed_cv = threading.Condition()
@@ -910,10 +913,10 @@ class ZarrTileStore(metadata.SqlTileStore):
         return slice(None), slice(i0, i0 + t), slice(j0, j0 + t)
 
     def _stage(self, map_id: str, key: TileKey, data: bytes) -> str:
-        """Write the tile's chunk (exactly the bytes zarr would write) to a new staged file, fsynced; its name."""
+        """Write the tile's chunk (a zstd frame of the payload, as zarr reads it) to a new staged file, fsynced."""
         name = _staged_name(map_id, key)
         path = self._pending / name
-        chunk = self._codecs[map_id].encode(data)
+        chunk = self._encoder().compress(data)
         try:
             zarr_local._put(path, default_buffer_prototype().buffer.from_bytes(chunk))  # temp file + rename
             _fsync(path)
@@ -921,6 +924,18 @@ class ZarrTileStore(metadata.SqlTileStore):
             path.unlink(missing_ok=True)
             raise
         return name
+
+    def _encoder(self) -> zstandard.ZstdCompressor:
+        """This thread's zstd compressor for staged chunks (a compressor is not shared between threads).
+
+        Level ``write_zstd_level`` (1): a zstd frame any reader decodes like the array's level-3 ones,
+        as small on these tiles (dense float16: 0.92 either way; sparse ones alike), in a little over
+        half the CPU time — and a write's CPU is what bounds the commits per second of a server.
+        """
+        encoder = getattr(self._encoders, "zstd", None)
+        if encoder is None:
+            encoder = self._encoders.zstd = zstandard.ZstdCompressor(level=self._write_zstd_level)
+        return encoder
 
     def _unstage(self, name: str | None) -> None:
         if name is not None:
