@@ -36,6 +36,14 @@ class ServerSettings(BaseSettings):
         description="PostgreSQL URL for versions and the commit log (backend s3), e.g. postgresql://h/db",
         repr=False,
     )
+    s3_presign_reads: bool = Field(
+        False,
+        description="backend s3: a GET of a tile answers 307 to a presigned URL of its version object in the bucket"
+        " (the replica sends no S3 request; clients must reach the bucket and follow redirects). False: the app serves",
+    )
+    s3_public_url: str | None = Field(
+        None, description="backend s3: the S3 endpoint as clients reach it, for presigned URLs; unset: s3_url"
+    )
     storage_timeout_s: float = Field(
         5.0, gt=0, le=60, description="backend s3: bound on each PostgreSQL statement and S3 request (then 503)"
     )

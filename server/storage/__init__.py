@@ -67,4 +67,6 @@ def _open_s3_store(settings: ServerSettings, *, worker: bool) -> TileStore:
         worker=worker,
         decoded_cache_bytes=settings.decoded_cache_mb << 20,
         timeout_s=settings.storage_timeout_s,
+        presign_reads=settings.s3_presign_reads,
+        public_s3_url=settings.s3_public_url,
     )

@@ -80,6 +80,8 @@ from nmp.server.storage import metadata
 from nmp.server.storage.base import (
     HeadRecord,
     PendingWrite,
+    TileHead,
+    TileRange,
     TileVersion,
     WriteAuthority,
     WriteRequest,
@@ -119,7 +121,7 @@ CREATE TABLE IF NOT EXISTS maps (map_id text PRIMARY KEY, config text NOT NULL, 
 CREATE TABLE IF NOT EXISTS heads (
     map_id text NOT NULL, tx integer NOT NULL, ty integer NOT NULL,
     version bigint NOT NULL, etag text NOT NULL, sha256 text NOT NULL, nbytes integer NOT NULL,
-    source text, committed double precision NOT NULL, object text,
+    source text, committed double precision NOT NULL, object text, identity boolean NOT NULL DEFAULT false,
     PRIMARY KEY (map_id, ty, tx)
 );
 CREATE INDEX IF NOT EXISTS heads_by_source ON heads (source) WHERE source IS NOT NULL;
@@ -139,6 +141,7 @@ CREATE TABLE IF NOT EXISTS staged (name text PRIMARY KEY, created timestamptz NO
 CREATE TABLE IF NOT EXISTS versions (
     map_id text NOT NULL, tx integer NOT NULL, ty integer NOT NULL,
     version bigint NOT NULL, etag text NOT NULL, sha256 text NOT NULL, nbytes integer, object text,
+    identity boolean NOT NULL DEFAULT false,
     PRIMARY KEY (map_id, tx, ty, version)
 );
 CREATE INDEX IF NOT EXISTS versions_by_etag ON versions (map_id, tx, ty, etag);
@@ -148,8 +151,10 @@ CREATE INDEX IF NOT EXISTS versions_by_etag ON versions (map_id, tx, ty, etag);
 # cursor a client holds stays valid; dropping ``log_seq`` makes a server of layout 1 still running on
 # this database fail its writes (503) instead of writing bytes into ``versions``.
 _UPGRADE_TO_LAYOUT_2 = """
-ALTER TABLE heads ADD COLUMN IF NOT EXISTS object text;
+ALTER TABLE heads ADD COLUMN IF NOT EXISTS object text,
+    ADD COLUMN IF NOT EXISTS identity boolean NOT NULL DEFAULT false;
 ALTER TABLE versions ADD COLUMN IF NOT EXISTS nbytes integer, ADD COLUMN IF NOT EXISTS object text,
+    ADD COLUMN IF NOT EXISTS identity boolean NOT NULL DEFAULT false,
     ALTER COLUMN payload DROP NOT NULL;
 ALTER TABLE commits DROP CONSTRAINT IF EXISTS commits_pkey;
 ALTER TABLE commits ADD PRIMARY KEY (map_id, seq);
@@ -213,6 +218,11 @@ class _Settled(Exception):
         self.outcome = outcome
 
 
+def _identity_key(name: str) -> str:
+    """The identity object beside version object ``name``: the payload itself, for clients that want no coding."""
+    return f"{name}.identity"
+
+
 def _object_key(name: str) -> str:
     """The bucket key of a staged or version object as ``staged``, ``heads`` and ``versions`` name it.
 
@@ -223,27 +233,30 @@ def _object_key(name: str) -> str:
 
 
 class _Locations:
-    """(map, tile, ETag) → the key of that version's object: immutable once committed, so never stale.
+    """(map, tile, ETag) → the key of that version's object, and whether its identity object was made.
 
-    Bounded (least recently used goes first); a version evicted from the history answers 404 at the
-    bucket, as a URL signed for it before would.
+    Both immutable once true, so never stale; bounded (least recently used goes first).  A version
+    dropped from the history answers 404 at the bucket, as a URL signed for it before would.
     """
 
     def __init__(self, capacity: int = 1 << 16) -> None:
-        self._keys: OrderedDict[tuple[str, int, int, str], str] = OrderedDict()
+        self._keys: OrderedDict[tuple[str, int, int, str], tuple[str, bool]] = OrderedDict()
         self._capacity = capacity
         self._lock = threading.Lock()
 
-    def get(self, map_id: str, key: TileKey, etag: str) -> str | None:
+    def get(self, map_id: str, key: TileKey, etag: str, *, zstd: bool = True) -> str | None:
+        """The object to send for that coding (zstd: the version object; identity: its identity object, if made)."""
         with self._lock:
             found = self._keys.get((map_id, key.tx, key.ty, etag))
-            if found is not None:
-                self._keys.move_to_end((map_id, key.tx, key.ty, etag))
-            return found
+            if found is None:
+                return None
+            self._keys.move_to_end((map_id, key.tx, key.ty, etag))
+        name, identity = found
+        return name if zstd else _identity_key(name) if identity else None
 
-    def put(self, map_id: str, key: TileKey, etag: str, object_key: str) -> None:
+    def put(self, map_id: str, key: TileKey, etag: str, name: str, *, identity: bool = False) -> None:
         with self._lock:
-            self._keys[(map_id, key.tx, key.ty, etag)] = object_key
+            self._keys[(map_id, key.tx, key.ty, etag)] = (name, identity)
             if len(self._keys) > self._capacity:
                 self._keys.popitem(last=False)
 
@@ -335,7 +348,7 @@ class S3PostgresTileStore(metadata.SqlTileStore):
         pool_size: int = 16,
         publish_grace_s: float = 2.0,
         abandoned_grace_s: float = 600.0,
-        presign_reads: bool = True,
+        presign_reads: bool = False,
         presign_ttl_s: float = 300.0,
         public_s3_url: str | None = None,
     ) -> None:
@@ -619,17 +632,23 @@ class S3PostgresTileStore(metadata.SqlTileStore):
             ]
         except Exception as exc:
             raise _unavailable(exc, "sweep: listing staged objects failed") from exc
-        # Rows name layout-1 staged objects by their name under nmp-pending/, version objects by their key.
+        # Rows name layout-1 staged objects by their name under nmp-pending/, version objects by their key
+        # (an identity object goes with the version object it sits beside).
         names = [path.removeprefix(f"{PENDING_DIR}/") for path in listed]
-        orphans = self._query(
-            "SELECT n FROM unnest(%s::text[]) AS n EXCEPT SELECT name FROM staged"
-            " EXCEPT SELECT source FROM heads WHERE source IS NOT NULL"
-            " EXCEPT SELECT object FROM heads WHERE object IS NOT NULL"
-            " EXCEPT SELECT object FROM versions WHERE object IS NOT NULL",
-            (names,),
-            doing="sweep failed",
+        orphans = {
+            name
+            for (name,) in self._query(
+                "SELECT n FROM unnest(%s::text[]) AS n EXCEPT SELECT name FROM staged"
+                " EXCEPT SELECT source FROM heads WHERE source IS NOT NULL"
+                " EXCEPT SELECT object FROM heads WHERE object IS NOT NULL"
+                " EXCEPT SELECT object FROM versions WHERE object IS NOT NULL",
+                ([name.removesuffix(".identity") for name in names],),
+                doing="sweep failed",
+            )
+        }
+        removed = sum(
+            self._delete_object(_object_key(name)) for name in names if name.removesuffix(".identity") in orphans
         )
-        removed = sum(self._delete_object(_object_key(name)) for (name,) in orphans)
         return SweepReport(
             heads_published=published,
             abandoned_removed=len(abandoned),
@@ -881,7 +900,7 @@ class S3PostgresTileStore(metadata.SqlTileStore):
             raise StorageError(f"a stored chunk of map {map_id!r} decodes to {len(data)} bytes, not {nbytes}")
         return data
 
-    def read(self, map_id: str, key: TileKey, *, zstd: bool) -> TileVersion | None:
+    def _read_tile(self, map_id: str, key: TileKey, *, zstd: bool) -> TileVersion | None:
         self.require_config(map_id)
         head = self._head_now(map_id, key)
         if head is None:
@@ -896,51 +915,116 @@ class S3PostgresTileStore(metadata.SqlTileStore):
         self._held.put(map_id, key, version, zstd)
         return version
 
-    def _kept(self, map_id: str, key: TileKey, etag: str) -> tuple[str, str] | None:
-        """``(object key, sha256)`` of kept version ``etag`` of the tile (the head or the history); None if not kept."""
+    def read(self, map_id: str, key: TileKey, *, zstd: bool) -> TileVersion | None:
+        version = self._read_tile(map_id, key, zstd=zstd)
+        if version is not None and not zstd:  # a client's identity GET came to the app: next time, the bucket's
+            self._leave_identity(map_id, key, version)
+        return version
+
+    def _kept(self, map_id: str, key: TileKey, etag: str) -> tuple[str, str, bool] | None:
+        """``(object key, sha256, identity object made)`` of kept version ``etag`` of the tile (the head or the
+        history); None if not kept.  Remembered in :class:`_Locations` for :meth:`version_location`."""
         rows = self._query(
-            "SELECT object, sha256 FROM heads WHERE map_id = %s AND tx = %s AND ty = %s AND etag = %s"
-            " UNION ALL SELECT object, sha256 FROM versions WHERE map_id = %s AND tx = %s AND ty = %s AND etag = %s"
-            " LIMIT 1",
+            "SELECT object, sha256, identity FROM heads WHERE map_id = %s AND tx = %s AND ty = %s AND etag = %s"
+            " UNION ALL SELECT object, sha256, identity FROM versions"
+            " WHERE map_id = %s AND tx = %s AND ty = %s AND etag = %s LIMIT 1",
             (map_id, key.tx, key.ty, etag) * 2,
         )
         if not rows:
             return None
-        if rows[0][0] is None:  # a layout-1 row not upgraded yet: upgrade the tile, then it names its object
+        name, sha256, identity = rows[0]
+        if name is None:  # a layout-1 row not upgraded yet: upgrade the tile, then it names its object
             self._upgrade_tile(map_id, key)
             return self._kept(map_id, key, etag)
-        return rows[0][0], rows[0][1]
+        self._locations.put(map_id, key, etag, name, identity=identity)
+        return name, sha256, identity
 
     def read_version(self, map_id: str, key: TileKey, etag: str, *, zstd: bool) -> TileVersion | None:
         self.require_config(map_id)
         kept = self._kept(map_id, key, etag)  # first: the held copy of a version dropped from the history is not kept
         if kept is None:
             return None
-        if (held := self._held.get(map_id, key, etag, zstd)) is not None:
-            return held
-        stored = self._version_bytes(map_id, kept[0], kept[1], f"reading version {etag} of tile {key} of {map_id!r}")
-        return TileVersion(stored if zstd else self._decode(map_id, stored), etag, kept[1])
+        version = self._held.get(map_id, key, etag, zstd)
+        if version is None:
+            doing = f"reading version {etag} of tile {key} of {map_id!r}"
+            stored = self._version_bytes(map_id, kept[0], kept[1], doing)
+            version = TileVersion(stored if zstd else self._decode(map_id, stored), etag, kept[1])
+        if not zstd and not kept[2]:
+            self._leave_identity(map_id, key, version)
+        return version
 
     def version(self, map_id: str, key: TileKey, etag: str) -> TileVersion | None:
-        return self.read_version(map_id, key, etag, zstd=False)
+        self.require_config(map_id)
+        kept = self._kept(map_id, key, etag)
+        if kept is None:
+            return None
+        if (held := self._held.get(map_id, key, etag, False)) is not None:
+            return held
+        stored = self._version_bytes(map_id, kept[0], kept[1], f"reading version {etag} of tile {key} of {map_id!r}")
+        return TileVersion(self._decode(map_id, stored), etag, kept[1])
+
+    def _leave_identity(self, map_id: str, key: TileKey, version: TileVersion) -> None:
+        """Write version ``version``'s identity object (its payload, once) beside its zstd one, and mark it.
+
+        Version objects hold the zstd chunk; a client asking for identity gets its first GET of a
+        version from the app (which has the payload at hand), and every later one, from any client,
+        by a presigned URL of this object.  Best effort: a failure only keeps the app serving it.
+        """
+        if not self.presign_reads or self._locations.get(map_id, key, version.etag, zstd=False) is not None:
+            return
+        name = self._locations.get(map_id, key, version.etag)
+        if name is None:
+            kept = self._kept(map_id, key, version.etag)
+            if kept is None or kept[2]:
+                return
+            name = kept[0]
+        doing = f"leaving the identity object of version {version.etag} of tile {key} of {map_id!r}"
+        try:
+            self._create_version_object(_identity_key(name), version.data, version.sha256, doing)
+            self._query(
+                "WITH h AS (UPDATE heads SET identity = true WHERE map_id = %s AND tx = %s AND ty = %s AND object = %s"
+                " RETURNING 1) UPDATE versions SET identity = true"
+                " WHERE map_id = %s AND tx = %s AND ty = %s AND object = %s RETURNING 1",
+                (map_id, key.tx, key.ty, name) * 2,
+                doing=doing,
+            )
+        except NmpServerError as exc:
+            log.info("%s failed (the app keeps serving it): %s", doing, exc)
+            return
+        self._locations.put(map_id, key, version.etag, name, identity=True)
+
+    def list_tiles(self, map_id: str, bbox: TileRange | None = None) -> list[TileHead]:
+        """The heads, as every SQL backend lists them; the version objects they name are remembered on the way
+        (an area's freshness answer then locates each tile without another query)."""
+        self.require_config(map_id)
+        sql, args = metadata.tiles_query(map_id, bbox, self.PARAM)
+        listing = "SELECT tx, ty, etag, sha256, nbytes FROM heads "  # the shared query, two columns added
+        if not sql.startswith(listing):
+            raise TypeError(f"metadata.tiles_query changed its columns: {sql[:80]!r}")
+        sql = sql.replace(listing, "SELECT tx, ty, etag, sha256, nbytes, object, identity FROM heads ", 1)
+        rows = self._read(sql, args)
+        for tx, ty, etag, _, _, name, identity in rows:
+            if name is not None:
+                self._locations.put(map_id, TileKey(tx, ty), etag, name, identity=identity)
+        return metadata.tile_heads([row[:5] for row in rows])
 
     def version_location(self, map_id: str, key: TileKey, etag: str, *, zstd: bool) -> str | None:
-        """A presigned GET URL (``presign_ttl_s``) of version ``etag``'s object: its stored zstd bytes.
+        """A presigned GET URL (``presign_ttl_s``) of version ``etag``'s object: the stored zstd bytes, or with
+        ``zstd=False`` its identity object once the app has served that version once (:meth:`_leave_identity`).
 
-        None for identity (the object holds the zstd representation only; the app decodes it), when
-        ``presign_reads`` is off, and for a version that is not kept.  Costs no S3 request, and no
-        PostgreSQL query for a version this process has located before.
+        None when ``presign_reads`` is off, for a version that is not kept, and for identity before then.
+        Costs no S3 request, and no PostgreSQL query for a version this process has located before
+        (a write, a listing, an earlier call).
         """
-        if not (zstd and self.presign_reads):
+        if not self.presign_reads:
             return None
         self.require_config(map_id)
-        name = self._locations.get(map_id, key, etag)
+        name = self._locations.get(map_id, key, etag, zstd=zstd)
         if name is None:
             kept = self._kept(map_id, key, etag)
-            if kept is None:
+            if kept is None or not (zstd or kept[2]):
                 return None
-            name = kept[0]
-            self._locations.put(map_id, key, etag, name)
+            name = kept[0] if zstd else _identity_key(kept[0])
         try:
             return obstore.sign(self._signer, "GET", name, timedelta(seconds=self.presign_ttl_s))
         except Exception as exc:
@@ -950,7 +1034,7 @@ class S3PostgresTileStore(metadata.SqlTileStore):
         return self._held.get(map_id, key, etag, zstd)
 
     def get(self, map_id: str, key: TileKey) -> TileVersion | None:
-        return self.read(map_id, key, zstd=False)
+        return self._read_tile(map_id, key, zstd=False)
 
     def head(self, map_id: str, key: TileKey) -> str | None:
         self.require_config(map_id)
@@ -1208,13 +1292,14 @@ class S3PostgresTileStore(metadata.SqlTileStore):
                 (*tile, write.version, write.etag, write.sha256, len(write.data), write.staged),
             )
         dropped = conn.execute(
-            "DELETE FROM versions WHERE map_id = %s AND tx = %s AND ty = %s AND version <= %s RETURNING object",
+            "DELETE FROM versions WHERE map_id = %s AND tx = %s AND ty = %s AND version <= %s"
+            " RETURNING object, identity",
             (*tile, write.version - self.history_versions - 1),
         ).fetchall()
-        gone = [name for (name,) in dropped if name is not None]
+        gone = [(name, identity) for name, identity in dropped if name is not None]
         if not self.history_versions and head is not None and head.object is not None:
-            gone.append(head.object)  # no history: the replaced head's object is named by nothing now
-        return gone
+            gone.append((head.object, True))  # no history: the replaced head's object is named by nothing now
+        return [key for name, identity in gone for key in ((name, _identity_key(name)) if identity else (name,))]
 
     def _publish(
         self,

@@ -122,7 +122,7 @@ def test_a_commit_is_two_transactions_and_no_payload_in_the_wal(
 
 
 def test_reads_of_any_version_need_no_replica(open_replica, monkeypatch: pytest.MonkeyPatch) -> None:
-    store = open_replica()
+    store = open_replica(presign_reads=True)
     store.create_map(MAP, CONFIG)
     v1, _ = store.put(MAP, KEY, tile_bytes(1), if_none_match=True)
     v2, _ = store.put(MAP, KEY, tile_bytes(2), if_match=v1.etag)
@@ -136,21 +136,33 @@ def test_reads_of_any_version_need_no_replica(open_replica, monkeypatch: pytest.
         assert got.status_code == 200 and "immutable" in got.headers["cache-control"]
         assert got.content == store._codecs[MAP].encode(tile_bytes(value))
     assert got.content == store.read(MAP, KEY, zstd=True).data
-    assert store.version_location(MAP, KEY, v2.etag, zstd=False) is None  # identity: the object holds zstd only
+    # Identity: the object holds zstd; the app serves a version's first identity GET and leaves its payload
+    # beside it, and from then on any replica hands out the bucket's URL for it.
+    assert store.version_location(MAP, KEY, v1.etag, zstd=False) is None
+    assert store.read_version(MAP, KEY, v1.etag, zstd=False).data == tile_bytes(1)
+    assert store.read(MAP, KEY, zstd=False).data == tile_bytes(2)
+    del gets[:]
+    other = open_replica(worker=True, presign_reads=True)
+    for v, value in ((v1, 1), (v2, 2)):
+        url = other.version_location(MAP, KEY, v.etag, zstd=False)
+        assert httpx.get(url).content == tile_bytes(value) and gets == []
     assert store.version_location(MAP, KEY, '"9-0000000000000000"', zstd=True) is None  # not a kept version
-    assert open_replica(presign_reads=False).version_location(MAP, KEY, v2.etag, zstd=True) is None
+    assert open_replica().version_location(MAP, KEY, v2.etag, zstd=True) is None  # off unless the deployment says
 
 
 def test_each_version_is_an_object_written_once_and_a_corrupted_one_is_never_served(open_replica) -> None:
-    store = open_replica(history_versions=2)
+    store = open_replica(history_versions=2, presign_reads=True)
     store.create_map(MAP, CONFIG)
     v, _ = store.put(MAP, KEY, tile_bytes(0), if_none_match=True)
     for i in range(1, 5):
+        store.read(MAP, KEY, zstd=False)  # each version read once as identity: its identity object is made
         v, _ = store.put(MAP, KEY, tile_bytes(i), if_match=v.etag)
     prefix = f"{VERSIONS_DIR}/{MAP}/{KEY.tx}.{KEY.ty}/"
     objects = {m["path"] for m in obstore.list(store._s3, prefix=prefix).collect()}
     named = {o for (o,) in store._query("SELECT object FROM versions UNION SELECT object FROM heads")}
-    assert objects == named and len(objects) == 3  # the head and two before it; older ones deleted with their rows
+    assert len(named) == 3  # the head and two before it; older ones deleted with their rows (and identity objects)
+    assert objects == named | {f"{o}.identity" for (o,) in store._query("SELECT object FROM versions WHERE identity")}
+    assert store.sweep().orphans_removed == 0
     (current,) = store._query("SELECT object FROM heads")[0]
     stored = bytes(obstore.get(store._s3, current).bytes())
     assert not store._create_version_object(current, b"other bytes", "0" * 64, "test")  # If-None-Match: *
