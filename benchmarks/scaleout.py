@@ -17,11 +17,13 @@ Auth is off (as in serving.py).  The replicas reach S3 through a counting ``Bala
 SeaweedFS, which counts their S3 requests and request bytes (obstore has no counter).
 
 Then the costs of one request on the s3 backend, for capacity planning: PostgreSQL transactions
-(``pg_stat_database.xact_commit``), rows written, WAL bytes and database growth per commit, S3
-requests and bytes per commit, and the same for a GET of a tile the replica does not hold yet
-(cold) and of one it holds (warm).  PostgreSQL publishes a session's statistics when the session
-ends, so each measured batch runs on a freshly started replica that is stopped before the counters
-are read, and the cost of a start and stop alone is subtracted.
+(``pg_stat_database.xact_commit``), rows written, WAL bytes (``pg_current_wal_lsn`` before and
+after) and database growth per commit, S3 requests and bytes per commit, and per GET: a version's
+first identity GET (the app serves it and leaves its identity object in the bucket), later identity
+GETs and zstd GETs (307 to a presigned URL of the version object: the replica sends no S3 request).
+PostgreSQL publishes a session's statistics when the session ends, so each measured batch runs on
+a freshly started replica that is stopped before the counters are read; what a replica costs by
+starting, stopping and idling (health checks) is measured and subtracted (``costs``).
 """
 
 from __future__ import annotations
@@ -123,6 +125,7 @@ class _At:
 def s3_replica(root: Path, s3_url: str, bucket: str, dsn: str, s3: SeaweedS3) -> LiveServer:
     env = {
         **NO_AUTH,
+        "NMP_SERVER_S3_PRESIGN_READS": "true",  # GETs of a version: 307 to the bucket
         "NMP_SERVER_S3_ACCESS_KEY": s3.access_key,
         "NMP_SERVER_S3_SECRET_KEY": s3.secret_key,
         "NMP_SERVER_S3_REGION": s3.region,
@@ -131,49 +134,92 @@ def s3_replica(root: Path, s3_url: str, bucket: str, dsn: str, s3: SeaweedS3) ->
     return LiveServer(root, backend="s3", extra_args=args, env=env)
 
 
+IDENTITY = {**serving.OCTETS, "Accept-Encoding": "identity"}
+ZSTD = {**serving.OCTETS, "Accept-Encoding": "zstd"}
+
+
 def costs(replica: LiveServer, meter: CostMeter, commits: int) -> dict[str, dict[str, float]]:
-    """Per commit, per cold GET and per warm GET, each batch on a fresh replica, the start and stop subtracted."""
+    """Per commit and per GET, each batch on a fresh replica; what a replica costs by itself is subtracted.
+
+    A replica costs PostgreSQL something by just running (its health check's ``SELECT 1`` once a
+    second) and once per start and stop; both are measured idle and subtracted.  A replica's first
+    request also loads the map's config (one query): the commit figure is the difference between a
+    batch of ``commits + 1`` and one of 1 commit.  GETs do not follow the redirect: what the replica
+    answers is counted (a 307 to a version object in the bucket, or the bytes); the redirects are
+    followed afterwards, outside the batch, to check the bytes.
+    """
     keys = serving.KEYS
 
-    def batch(work: Callable[[httpx.Client], None]) -> dict[str, float]:
+    def batch(work: Callable[[httpx.Client], None]) -> tuple[dict[str, float], float]:
         before = meter.read()
         replica.start()
         with httpx.Client(base_url=replica.url, headers=serving.OCTETS, timeout=60) as http:
+            began = time.perf_counter()
             work(http)
+            elapsed = time.perf_counter() - began
         replica.stop()
-        return meter.diff(meter.read(), before)
+        return meter.diff(meter.read(), before), elapsed
 
-    def commit_loop(http: httpx.Client) -> None:
-        tile = np.random.default_rng(2).standard_normal(serving.SHAPE).astype(np.float16)
-        etag = http.head(tile_path(serving.MAP, keys[0])).headers["ETag"]
-        for i in range(commits):
-            tile[0, 0, 0] = i
-            w = http.put(tile_path(serving.MAP, keys[0]), content=encode_tile(tile), headers={"If-Match": etag})
-            assert w.status_code == 200, w.text
-            etag = w.headers["ETag"]
-
-    def get_all(times: int) -> Callable[[httpx.Client], None]:
+    def commit_loop(n: int) -> Callable[[httpx.Client], None]:
         def work(http: httpx.Client) -> None:
-            for _ in range(times):
-                for k in keys:
-                    assert http.get(tile_path(serving.MAP, k)).status_code == 200
+            tile = np.random.default_rng(n).standard_normal(serving.SHAPE).astype(np.float16)
+            etag = http.head(tile_path(serving.MAP, keys[0])).headers["ETag"]
+            for i in range(n):
+                tile[0, 0, 0] = i
+                w = http.put(tile_path(serving.MAP, keys[0]), content=encode_tile(tile), headers={"If-Match": etag})
+                assert w.status_code == 200, w.text
+                etag = w.headers["ETag"]
 
         return work
 
+    located: list[str] = []
+
+    def get_all(headers: dict[str, str], status: int) -> Callable[[httpx.Client], None]:
+        def work(http: httpx.Client) -> None:
+            for k in keys:
+                r = http.get(tile_path(serving.MAP, k), headers=headers)
+                assert r.status_code == status, (r.status_code, r.headers)
+                if status == 307:
+                    located.append(r.headers["Location"])
+
+        return work
+
+    def new_versions(http: httpx.Client) -> None:  # versions no client has read yet (not measured)
+        rng = np.random.default_rng(7)
+        for k in keys:
+            etag = http.head(tile_path(serving.MAP, k)).headers["ETag"]
+            tile = rng.standard_normal(serving.SHAPE).astype(np.float16)
+            assert http.put(tile_path(serving.MAP, k), content=encode_tile(tile), headers={"If-Match": etag}).is_success
+
     replica.stop()
-    idle = batch(lambda http: None)
-    written = batch(commit_loop)
-    cold = batch(get_all(1))
-    cold_and_warm = batch(get_all(3))
+    idle, _ = batch(lambda http: None)
+    waited, waited_s = batch(lambda http: time.sleep(5.0))
+    per_second = {k: (v - idle.get(k, 0)) / waited_s for k, v in waited.items()}
 
-    def per(total: dict[str, float], n: int, *minus: dict[str, float]) -> dict[str, float]:
-        return {k: (v - sum(m.get(k, 0) for m in minus)) / n for k, v in total.items()}
+    def net(result: tuple[dict[str, float], float], n: int, base: tuple[dict[str, float], float]) -> dict[str, float]:
+        (total, seconds), (minus, minus_s) = result, base
+        return {
+            k: (v - minus.get(k, 0) - per_second.get(k, 0) * (seconds - minus_s)) / n
+            for k, v in total.items()
+            if k != "pg_db_growth_bytes" or n > 1
+        }
 
+    one_commit = batch(commit_loop(1))
+    written = batch(commit_loop(commits + 1))
+    batch(new_versions)
+    first_identity = batch(get_all(IDENTITY, 200))  # the app serves each version once, leaving its identity object
+    later_identity = batch(get_all(IDENTITY, 307))
+    zstd = batch(get_all(ZSTD, 307))
+    for url in located:  # the bucket answers with the version's bytes (signed for 5 minutes)
+        assert httpx.get(url).status_code == 200, url
+    no_work = (idle, 0.0)
     return {
         "start + stop of a replica (once)": idle,
-        "per commit (If-Match PUT, 1 MiB tile)": per(written, commits, idle),
-        "per GET, tile not held by the replica": per(cold, len(keys), idle),
-        "per GET, tile held (warm)": per(cold_and_warm, 2 * len(keys), idle, cold),
+        "idle replica, per second": per_second,
+        "per commit (If-Match PUT, 1 MiB tile)": net(written, commits, one_commit),
+        "per GET identity, a version's first": net(first_identity, len(keys), no_work),
+        "per GET identity, later (307)": net(later_identity, len(keys), no_work),
+        "per GET zstd (307)": net(zstd, len(keys), no_work),
     }
 
 
@@ -221,7 +267,7 @@ def main() -> None:
         for r in two:
             r.stop()
 
-        print(f"costs: {args.commits} commits, 64 cold and 128 warm GETs on the 's3, 1 replica' store", flush=True)
+        print(f"costs: {args.commits} commits, 3 × 64 GETs on the 's3, 1 replica' store", flush=True)
         cost = costs(one, CostMeter(pg, "one", s3_counter), args.commits)
         assert s3_counter.counts.unparsed == 0, "a chunked S3 request: the S3 counts are incomplete"
         total = time.perf_counter() - began
@@ -247,11 +293,15 @@ def print_tables(results: dict[str, dict[str, serving.Load]], cost: dict[str, di
         row = (put.rate, put.p50_ms, put.p99_ms, get.rate, get.mb_s, get.p99_ms)
         print(f"{label:18}" + "".join(f"{v:12.1f}" for v in row))
     fields = sorted({k for c in cost.values() for k in c}, key=_field_order)
-    print("\ncosts on the s3 backend (PostgreSQL: pg_stat_database, WAL; S3: requests counted at a balancer in front)")
-    print("  columns: start+stop of a replica (once) | per commit | per GET, tile not held | per GET, tile held")
-    print("  (rows include TOAST chunks of the 1 MiB payload; batches are subtracted, so ±0.05 is noise)")
+    print("\ncosts on the s3 backend (PostgreSQL: pg_stat_database, WAL; S3: the replica's requests, counted at a")
+    print("balancer in front of SeaweedFS; a client following a 307 fetches from the bucket, not counted here)")
+    labels = list(cost)
+    for i, label in enumerate(labels):
+        print(f"  column {i + 1}: {label}")
+    print("  (batches on fresh replicas, idle costs subtracted: ±0.05 is noise, e.g. an autovacuum worker's visit)")
+    print(f"  {'':20}" + "".join(f"{i + 1:>12}" for i in range(len(labels))))
     for k in fields:
-        print(f"  {k:20}" + "".join(f"{c.get(k, 0):>14.{0 if 'bytes' in k else 2}f}" for c in cost.values()))
+        print(f"  {k:20}" + "".join(f"{c.get(k, 0):>12.{0 if 'bytes' in k else 2}f}" for c in cost.values()))
 
 
 def _field_order(name: str) -> tuple[int, str]:
