@@ -1273,7 +1273,7 @@ class S3PostgresTileStore(metadata.SqlTileStore):
         else:
             cur = conn.execute(
                 "UPDATE heads SET version = %s, etag = %s, sha256 = %s, nbytes = %s, source = %s, committed = %s,"
-                " object = %s WHERE map_id = %s AND tx = %s AND ty = %s AND version = %s",
+                " object = %s, identity = false WHERE map_id = %s AND tx = %s AND ty = %s AND version = %s",
                 (*values, *tile, head.version),
             )
             if cur.rowcount != 1:  # the row is locked FOR UPDATE: nobody can have moved it

@@ -157,6 +157,7 @@ def test_each_version_is_an_object_written_once_and_a_corrupted_one_is_never_ser
     for i in range(1, 5):
         store.read(MAP, KEY, zstd=False)  # each version read once as identity: its identity object is made
         v, _ = store.put(MAP, KEY, tile_bytes(i), if_match=v.etag)
+        assert store.version_location(MAP, KEY, v.etag, zstd=False) is None  # not for the new version: not yet
     prefix = f"{VERSIONS_DIR}/{MAP}/{KEY.tx}.{KEY.ty}/"
     objects = {m["path"] for m in obstore.list(store._s3, prefix=prefix).collect()}
     named = {o for (o,) in store._query("SELECT object FROM versions UNION SELECT object FROM heads")}
