@@ -108,18 +108,13 @@ class CostMeter:
 
 
 def measure(label: str, url: str, root: Path, seconds: float, writers: int) -> dict[str, serving.Load]:
-    serving.seed(_At(url), root)
-    script = serving.get_scripts(root)["GET identity"][0]
+    serving.seed(url, None)
+    root.mkdir(parents=True, exist_ok=True)
+    paths = [tile_path(serving.MAP, k) for k in serving.KEYS]
+    script = serving.wrk_script(root / "get-identity.lua", paths, [{"Accept-Encoding": "identity"}] * len(paths))
     out = {"PUT": serving.put_load(url, writers, hot=False, seconds=seconds), "GET": serving.wrk(url, script, seconds)}
     print(f"  {label}: {out['PUT'].rate:.1f} commits/s, {out['GET'].rate:.0f} GET/s", flush=True)
     return out
-
-
-@dataclass
-class _At:
-    """What ``serving.seed`` needs of a server: its URL (here also a balancer's)."""
-
-    url: str
 
 
 def s3_replica(root: Path, s3_url: str, bucket: str, dsn: str, s3: SeaweedS3) -> LiveServer:
