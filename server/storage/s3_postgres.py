@@ -50,6 +50,7 @@ import time
 import uuid
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from datetime import timedelta
@@ -113,6 +114,7 @@ _VERSION_OBJECT_ATTRIBUTES = {
 # 1 (implied when nmp_layout is missing): payloads as bytea in ``versions``, one global ``log_seq`` row;
 # 2: version objects in the bucket, references in ``versions``, one sequence per map (``log_seqs``).
 _SCHEMA_VERSION = 1
+_LEAVING_AT_ONCE = 64  # identity objects queued for the background thread at most (a later read asks again)
 _LAYOUT_VERSION = 2
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS nmp_schema (id integer PRIMARY KEY CHECK (id = 1), version integer NOT NULL);
@@ -359,6 +361,10 @@ class S3PostgresTileStore(metadata.SqlTileStore):
         self.presign_reads = presign_reads
         self.presign_ttl_s = presign_ttl_s
         self._locations = _Locations()
+        # Identity objects are left by one background thread (_leave_identity_soon), each version once.
+        self._leaver: ThreadPoolExecutor | None = ThreadPoolExecutor(1, thread_name_prefix="nmp-s3-identity")
+        self._leaving: set[tuple[str, TileKey, str]] = set()
+        self._leaving_lock = threading.Lock()
         self._zstd_level = zstd_level
         self._held = _HeldTiles(decoded_cache_bytes)
         self.publish_grace_s = publish_grace_s  # a reader leaves a fresh head's publish to its writer this long
@@ -429,6 +435,10 @@ class S3PostgresTileStore(metadata.SqlTileStore):
         return True
 
     def close(self) -> None:
+        with self._leaving_lock:
+            leaver, self._leaver = self._leaver, None
+        if leaver is not None:
+            leaver.shutdown(wait=True)  # at most _LEAVING_AT_ONCE PUTs, each within the S3 timeout
         self._pool.close()
         with self._probe_lock:
             if self._probe_conn is not None:
@@ -506,17 +516,19 @@ class S3PostgresTileStore(metadata.SqlTileStore):
         except Exception as exc:
             raise _unavailable(exc, doing) from exc
 
-    def _create_version_object(self, key: str, chunk: bytes, sha256: str, doing: str) -> bool:
+    def _create_version_object(self, key: str, chunk: bytes, sha256: str, doing: str, *, zstd: bool = True) -> bool:
         """Write a version object once (``If-None-Match: *``); False if ``key`` exists already.
 
         Nothing ever overwrites a version object: a second write of the same key fails at S3, so an
         acknowledged version's bytes can only change by a hand outside the server (which reads detect:
-        the object's SHA-256 is checked against the row that names it).
+        the object's SHA-256 is checked against the row that names it).  A zstd object is served with
+        ``Content-Encoding: zstd``, as the app's own zstd version URL is (obstore reads the bytes as stored).
         """
+        attributes = {**_VERSION_OBJECT_ATTRIBUTES, SHA256_ATTRIBUTE: sha256}
+        if zstd:
+            attributes["Content-Encoding"] = "zstd"
         try:
-            obstore.put(
-                self._s3, key, chunk, mode="create", attributes={**_VERSION_OBJECT_ATTRIBUTES, SHA256_ATTRIBUTE: sha256}
-            )
+            obstore.put(self._s3, key, chunk, mode="create", attributes=attributes)
         except AlreadyExistsError:
             return False
         except Exception as exc:
@@ -918,7 +930,7 @@ class S3PostgresTileStore(metadata.SqlTileStore):
     def read(self, map_id: str, key: TileKey, *, zstd: bool) -> TileVersion | None:
         version = self._read_tile(map_id, key, zstd=zstd)
         if version is not None and not zstd:  # a client's identity GET came to the app: next time, the bucket's
-            self._leave_identity(map_id, key, version)
+            self._leave_identity_soon(map_id, key, version)
         return version
 
     def _kept(self, map_id: str, key: TileKey, etag: str) -> tuple[str, str, bool] | None:
@@ -950,7 +962,7 @@ class S3PostgresTileStore(metadata.SqlTileStore):
             stored = self._version_bytes(map_id, kept[0], kept[1], doing)
             version = TileVersion(stored if zstd else self._decode(map_id, stored), etag, kept[1])
         if not zstd and not kept[2]:
-            self._leave_identity(map_id, key, version)
+            self._leave_identity_soon(map_id, key, version)
         return version
 
     def version(self, map_id: str, key: TileKey, etag: str) -> TileVersion | None:
@@ -962,6 +974,30 @@ class S3PostgresTileStore(metadata.SqlTileStore):
             return held
         stored = self._version_bytes(map_id, kept[0], kept[1], f"reading version {etag} of tile {key} of {map_id!r}")
         return TileVersion(self._decode(map_id, stored), etag, kept[1])
+
+    def _leave_identity_soon(self, map_id: str, key: TileKey, version: TileVersion) -> None:
+        """:meth:`_leave_identity` in this store's background thread, once per version: never on the
+        request's path (a GET served from memory answers at once; the next one is a 307)."""
+        if not self.presign_reads or self._locations.get(map_id, key, version.etag, zstd=False) is not None:
+            return
+        job = (map_id, key, version.etag)
+        with self._leaving_lock:
+            if job in self._leaving or self._leaver is None or len(self._leaving) >= _LEAVING_AT_ONCE:
+                return  # queued already, closed, or busy (a later read of the version asks again)
+            self._leaving.add(job)
+
+        def leave() -> None:
+            try:
+                self._leave_identity(map_id, key, version)
+            finally:
+                with self._leaving_lock:
+                    self._leaving.discard(job)
+
+        try:
+            self._leaver.submit(leave)
+        except RuntimeError:  # closed meanwhile
+            with self._leaving_lock:
+                self._leaving.discard(job)
 
     def _leave_identity(self, map_id: str, key: TileKey, version: TileVersion) -> None:
         """Write version ``version``'s identity object (its payload, once) beside its zstd one, and mark it.
@@ -980,7 +1016,7 @@ class S3PostgresTileStore(metadata.SqlTileStore):
             name = kept[0]
         doing = f"leaving the identity object of version {version.etag} of tile {key} of {map_id!r}"
         try:
-            self._create_version_object(_identity_key(name), version.data, version.sha256, doing)
+            self._create_version_object(_identity_key(name), version.data, version.sha256, doing, zstd=False)
             self._query(
                 "WITH h AS (UPDATE heads SET identity = true WHERE map_id = %s AND tx = %s AND ty = %s AND object = %s"
                 " RETURNING 1) UPDATE versions SET identity = true"
@@ -1031,7 +1067,10 @@ class S3PostgresTileStore(metadata.SqlTileStore):
             raise _unavailable(exc, f"signing a URL for version {etag} of tile {key} of {map_id!r} failed") from exc
 
     def read_cached(self, map_id: str, key: TileKey, etag: str, *, zstd: bool) -> TileVersion | None:
-        return self._held.get(map_id, key, etag, zstd)
+        held = self._held.get(map_id, key, etag, zstd)
+        if held is not None and not zstd:  # served from memory (its writer's replica): the bucket's copy, later
+            self._leave_identity_soon(map_id, key, held)
+        return held
 
     def get(self, map_id: str, key: TileKey) -> TileVersion | None:
         return self._read_tile(map_id, key, zstd=False)

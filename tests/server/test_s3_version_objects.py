@@ -22,13 +22,14 @@ import zarr
 from numcodecs.zstd import Zstd
 from zarr.storage import ObjectStore
 
-from nmp.contract.api import MapConfig
+from nmp.contract.api import MapConfig, heads_path, map_path, tile_path
 from nmp.contract.geometry import TileKey
 from nmp.contract.wire import encode_tile
 from nmp.server.errors import StorageError
 from nmp.server.storage import s3_postgres
 from nmp.server.storage.s3_postgres import PENDING_DIR, VERSIONS_DIR, S3PostgresTileStore, read_tile_from_bucket
 from nmp.server.storage.zarr_store import create_map_nodes
+from tests.support import LiveServer
 from tests.support.store_suite import CONFIG, KEY, MAP, tile_bytes
 
 pytestmark = pytest.mark.scaleout
@@ -73,6 +74,11 @@ def _database_counters(database_url: str) -> tuple[int, str]:
 def _wal_bytes(database_url: str, later: str, earlier: str) -> int:
     with psycopg.connect(database_url, autocommit=True) as conn:
         return int(conn.execute("SELECT pg_wal_lsn_diff(%s, %s)", (later, earlier)).fetchone()[0])
+
+
+def _settled(store: S3PostgresTileStore) -> None:
+    """Wait for the identity objects the store is leaving in its background thread (FIFO, one thread)."""
+    store._leaver.submit(lambda: None).result(timeout=30)
 
 
 def _tiles(count: int) -> list[bytes]:
@@ -132,15 +138,19 @@ def test_reads_of_any_version_need_no_replica(open_replica, monkeypatch: pytest.
     urls = {v.etag: store.version_location(MAP, KEY, v.etag, zstd=True) for v in (v1, v2)}
     assert gets == []  # the replica asked the bucket for nothing
     for v, value in ((v1, 1), (v2, 2)):  # the current version and one of the history, straight from the bucket
-        got = httpx.get(urls[v.etag])
-        assert got.status_code == 200 and "immutable" in got.headers["cache-control"]
-        assert got.content == store._codecs[MAP].encode(tile_bytes(value))
-    assert got.content == store.read(MAP, KEY, zstd=True).data
+        with httpx.stream("GET", urls[v.etag], headers={"Accept-Encoding": "zstd"}) as got:
+            assert got.status_code == 200 and "immutable" in got.headers["cache-control"]
+            assert got.headers["content-encoding"] == "zstd"  # as the app's own zstd version URL answers
+            stored = b"".join(got.iter_raw())
+        assert stored == store._codecs[MAP].encode(tile_bytes(value))
+    assert stored == store.read(MAP, KEY, zstd=True).data
+    assert httpx.get(urls[v2.etag]).content == tile_bytes(2)  # a client that decodes zstd gets the payload
     # Identity: the object holds zstd; the app serves a version's first identity GET and leaves its payload
     # beside it, and from then on any replica hands out the bucket's URL for it.
     assert store.version_location(MAP, KEY, v1.etag, zstd=False) is None
     assert store.read_version(MAP, KEY, v1.etag, zstd=False).data == tile_bytes(1)
     assert store.read(MAP, KEY, zstd=False).data == tile_bytes(2)
+    _settled(store)
     del gets[:]
     other = open_replica(worker=True, presign_reads=True)
     for v, value in ((v1, 1), (v2, 2)):
@@ -158,6 +168,7 @@ def test_each_version_is_an_object_written_once_and_a_corrupted_one_is_never_ser
         store.read(MAP, KEY, zstd=False)  # each version read once as identity: its identity object is made
         v, _ = store.put(MAP, KEY, tile_bytes(i), if_match=v.etag)
         assert store.version_location(MAP, KEY, v.etag, zstd=False) is None  # not for the new version: not yet
+    _settled(store)
     prefix = f"{VERSIONS_DIR}/{MAP}/{KEY.tx}.{KEY.ty}/"
     objects = {m["path"] for m in obstore.list(store._s3, prefix=prefix).collect()}
     named = {o for (o,) in store._query("SELECT object FROM versions UNION SELECT object FROM heads")}
@@ -333,3 +344,39 @@ def test_a_layout_1_database_is_upgraded_in_place_tile_by_tile(open_replica, s3_
     assert again.version("map-b", TileKey(1, 1), _etag(1, tile_bytes(7))).data == tile_bytes(7)
     assert not again._has_payload_column_now()
     old.conn.close()
+
+
+@pytest.mark.e2e
+def test_a_replica_with_presigned_reads_redirects_every_read_to_the_bucket(
+    tmp_path, s3_server, bucket: str, database_url: str
+) -> None:
+    env = {
+        "NMP_SERVER_AUTH": "false",
+        "NMP_SERVER_S3_PRESIGN_READS": "true",
+        "NMP_SERVER_S3_ACCESS_KEY": s3_server.access_key,
+        "NMP_SERVER_S3_SECRET_KEY": s3_server.secret_key,
+        "NMP_SERVER_S3_REGION": s3_server.region,
+    }
+    args = ("--s3-url", s3_server.endpoint_url, "--bucket", bucket, "--database-url", database_url)
+    with LiveServer(tmp_path / "replica", backend="s3", extra_args=args, env=env) as replica:  # started
+        http = httpx.Client(base_url=replica.url, timeout=30)
+        assert http.put(map_path(MAP), json=CONFIG.model_dump()).status_code == 201
+        octets = {"Content-Type": "application/octet-stream"}
+        put = http.put(tile_path(MAP, KEY), content=tile_bytes(3), headers={**octets, "If-None-Match": "*"})
+        assert put.status_code == 201
+        identity, zstd = {"Accept-Encoding": "identity"}, {"Accept-Encoding": "zstd"}
+        first = http.get(tile_path(MAP, KEY), headers=identity)  # the app serves a version's first identity GET
+        assert first.status_code == 200 and first.content == tile_bytes(3)
+        deadline = time.monotonic() + 10  # ... and leaves its identity object in the background
+        while http.get(tile_path(MAP, KEY), headers=identity).status_code == 200 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        for headers in (identity, zstd):  # then every read of it is a 307 to its immutable object
+            moved = http.get(tile_path(MAP, KEY), headers=headers)
+            assert moved.status_code == 307 and moved.headers["Location"].startswith(s3_server.endpoint_url)
+            assert httpx.get(moved.headers["Location"]).content == tile_bytes(3)
+        # The area's freshness answer names the bucket's URLs too (one listing, no query per tile).
+        heads = http.get(heads_path(MAP), params={"bbox": "-15,25,-9,31"}).json()["tiles"]
+        assert [(h["tx"], h["ty"], h["etag"]) for h in heads] == [(KEY.tx, KEY.ty, put.headers["ETag"])]
+        for field in ("url", "url_zstd"):
+            assert httpx.get(heads[0][field]).content == tile_bytes(3)
+        http.close()
