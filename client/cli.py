@@ -233,7 +233,9 @@ def cmd_export_map(args) -> int:
             raise PathError(f"--world {args.world}: no such file")
         georef = World.load(args.world).georef
     model = _model(args)
-    options = ExportOptions(out=args.out, halo_cells=args.halo, png_levels=args.levels, georef=georef, turns=args.turns)
+    options = ExportOptions(
+        out=args.out, halo_cells=args.halo, png_levels=args.levels, georef=georef, orientations=args.orientations
+    )
 
     async def go(url: str, token: str | None) -> tuple:
         async with httpx.AsyncClient(base_url=url, timeout=120.0) as http:
@@ -388,12 +390,11 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--halo", type=int, default=8, help="prior cells of each neighbour decoded with a tile (seams)")
     e.add_argument("--levels", type=int, default=3, help="PNG zoom levels below the native one")
     e.add_argument(
-        "--turns",
-        type=int,
-        choices=[1, 4],
-        default=4,
-        help="decode each tile at this many quarter turns and keep the surest (4, default: the decoder learnt on"
-        " ego-aligned features, and a car heading north wrote them a quarter turn off), or as it lies (1)",
+        "--orientations",
+        type=_positive_int,
+        default=12,
+        help="decode each tile turned by this many angles and keep the surest (default: %(default)s; the decoder"
+        " learnt on ego-aligned features, and a tile holds them turned by the writing car's heading); 1: as it lies",
     )
     e.add_argument("--checkpoint", type=Path, help="model checkpoint (default: the shipped one)")
     e.add_argument("--quiet", action="store_true", help="no progress bar")

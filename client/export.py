@@ -21,10 +21,10 @@ tiles whose digest changed: a tile that was written, and its neighbours.  The de
 in ``cache/``; the Zarr array, PNG tiles and vectors are rebuilt from there.
 
 Orientation: the decoder was trained on ego-aligned BEV features, and its sub-cell upsampling says where
-inside a cell a line runs in the ego frame.  A tile holds the features resampled onto the map grid, so
-those written by a car heading north lie a quarter turn from how the decoder saw them; each tile is
-decoded at four quarter turns and the one the decoder is surest of is kept (:func:`decode_windows`).
-Resampling also blurs that sub-cell detail, so thin dividers come out weaker than in the per-frame maps.
+inside a cell a line runs in the ego frame.  A tile holds the features resampled onto the map grid,
+turned by the heading of the car that wrote them; each tile is decoded at ``orientations`` angles and the
+decoding the decoder is surest of is kept (:func:`decode_windows`).  The resampling also blurs that
+sub-cell detail, so thin dividers come out weaker than in the per-frame maps.
 """
 
 from __future__ import annotations
@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 import shapely
 import torch
+import torch.nn.functional as F
 from PIL import Image
 from shapely.geometry import mapping
 
@@ -76,7 +77,7 @@ class ExportOptions:
     png_levels: int = 3  # zoom levels below the native one (each halves the resolution)
     georef: GeoReference | None = None
     batch: int = 8  # tiles decoded per forward pass
-    turns: int = 4  # quarter turns each tile is decoded at, the surest kept (decode_windows); 1: as it lies
+    orientations: int = 12  # angles each tile is decoded at, the surest kept (decode_windows); 1: as it lies
 
 
 @dataclass
@@ -139,17 +140,32 @@ def load_probabilities(out: Path, key: TileKey) -> np.ndarray:
     return np.load(_cache_path(out, key)).astype(np.float32)
 
 
+def _rotate(images: torch.Tensor, theta: float) -> torch.Tensor:
+    """``B × C × N × N`` turned by ``theta`` radians about their centre (bilinear; zeros outside)."""
+    c, s = math.cos(theta), math.sin(theta)
+    affine = torch.tensor([[c, -s, 0.0], [s, c, 0.0]], dtype=images.dtype).expand(images.shape[0], 2, 3)
+    grid = F.affine_grid(affine, list(images.shape), align_corners=False)
+    return F.grid_sample(images, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+
+
+def rotation_halo(tile_cells: int) -> int:
+    """The halo that keeps a tile inside its window at any turn: (√2 − 1)/2 of the tile, and a cell."""
+    return math.ceil((math.sqrt(2) - 1) / 2 * tile_cells) + 1
+
+
 @torch.inference_mode()
 def decode_windows(
-    model: FrozenModel, windows: np.ndarray, halo: int, *, turns: int = 4
-) -> tuple[np.ndarray, list[int]]:
+    model: FrozenModel, windows: np.ndarray, halo: int, *, orientations: int = 12
+) -> tuple[np.ndarray, list[float]]:
     """``B × P × (T+2h) × (T+2h)`` prior windows → ``B × 3 × sT × sT`` probabilities of the middle tiles.
 
-    The decoder learnt on ego-aligned features: a car heading north wrote its features a quarter turn
-    from how the decoder saw them, and the decoder's sub-cell upsampling puts a divider in the wrong
-    place of the cell if they are decoded as they lie.  So each window is decoded at ``turns``
-    quarter turns (1: as it lies) and the one the decoder is surest of (lowest mean binary entropy over
-    the observed cells) is kept; returns the probabilities and the quarter turns chosen per tile.
+    The decoder learnt on ego-aligned features: its sub-cell upsampling says where inside a cell a line
+    runs in the frame of the car that saw it, and a tile holds those features resampled onto the map
+    grid, turned by that car's heading.  So each window is turned by ``orientations`` evenly spaced
+    angles (1: only as it lies), decoded, turned back, and the decoding the decoder is surest of (lowest
+    mean binary entropy over the observed cells) is kept.  Returns the probabilities and the angle
+    (degrees) chosen per tile.  With more than one orientation, ``halo`` should be at least
+    :func:`rotation_halo` so the turned window still covers its tile.
 
     Cells whose prior is empty (all channels zero) come out NaN: nothing was seen there.
     """
@@ -158,22 +174,23 @@ def decode_windows(
     t = windows.shape[-1] - 2 * halo
     empty = ~np.any(windows[:, :, halo : halo + t, halo : halo + t] != 0, axis=1)
     empty = empty.repeat(s, axis=1).repeat(s, axis=2)
-    feats = windows[:, : net.config.channels].astype(np.float32)
+    feats = torch.from_numpy(windows[:, : net.config.channels].astype(np.float32))
     best: np.ndarray | None = None
     best_entropy = np.full(len(windows), np.inf)
-    chosen = np.zeros(len(windows), dtype=int)
-    for k in range(turns):
-        turned = torch.from_numpy(np.ascontiguousarray(np.rot90(feats, k, axes=(2, 3))))
-        probs = np.rot90(torch.sigmoid(net.decode(turned)).numpy(), -k, axes=(2, 3))
-        probs = probs[:, :, s * halo : s * (halo + t), s * halo : s * (halo + t)]
+    chosen = np.zeros(len(windows))
+    for k in range(orientations):
+        theta = 2 * math.pi * k / orientations
+        logits = net.decode(feats if k == 0 else _rotate(feats, theta))
+        probs = torch.sigmoid(logits) if k == 0 else _rotate(torch.sigmoid(logits), -theta)
+        probs = probs.numpy()[:, :, s * halo : s * (halo + t), s * halo : s * (halo + t)]
         q = np.clip(probs, 1e-6, 1 - 1e-6)
         entropy = -(q * np.log(q) + (1 - q) * np.log(1 - q)).sum(axis=1)  # B × sT × sT
         mean = np.where(empty, 0.0, entropy).sum(axis=(1, 2)) / np.maximum((~empty).sum(axis=(1, 2)), 1)
-        better = mean < best_entropy - 1e-9  # ties keep the earlier turn: as it lies first
+        better = mean < best_entropy - 1e-9  # ties keep the earlier angle: as it lies first
         best = probs.copy() if best is None else np.where(better[:, None, None, None], probs, best)
-        best_entropy, chosen = np.where(better, mean, best_entropy), np.where(better, k, chosen)
+        best_entropy, chosen = np.where(better, mean, best_entropy), np.where(better, np.degrees(theta), chosen)
     assert best is not None
-    return np.where(empty[:, None], np.nan, best).astype(np.float32), [int(k) for k in chosen]
+    return np.where(empty[:, None], np.nan, best).astype(np.float32), [round(float(a), 1) for a in chosen]
 
 
 def _window(key: TileKey, tiles: dict[TileKey, np.ndarray], grid: GridSpec, halo: int) -> np.ndarray:
@@ -221,7 +238,9 @@ async def export_map(client: TileClient, model: FrozenModel, options: ExportOpti
 
     (out / "cache").mkdir(parents=True, exist_ok=True)
     manifest = _Manifest(out / "manifest.json")
-    salt = f"{model.model_id}|halo={options.halo_cells}|turns={options.turns}"
+    halo = options.halo_cells if options.orientations == 1 else max(options.halo_cells, rotation_halo(grid.tile_cells))
+    halo = min(halo, grid.tile_cells)  # the window is the 3 × 3 neighbourhood
+    salt = f"{model.model_id}|halo={halo}|orientations={options.orientations}"
     if manifest.meta.get("salt") != salt:
         manifest.tiles = {}  # another model or halo: everything is decoded again
     digests = {k: _digest(k, etags, salt) for k in etags}
@@ -243,11 +262,11 @@ async def export_map(client: TileClient, model: FrozenModel, options: ExportOpti
         tiles = await _fetch(client, {n for k in keys for n in _neighbours(k) if n in etags})
         for b in range(0, len(keys), options.batch):
             part = keys[b : b + options.batch]
-            windows = np.stack([_window(k, tiles, grid, options.halo_cells) for k in part])
-            probs, turns = decode_windows(model, windows, options.halo_cells, turns=options.turns)
-            for k, tile_probs, turn in zip(part, probs, turns):
+            windows = np.stack([_window(k, tiles, grid, halo) for k in part])
+            probs, angles = decode_windows(model, windows, halo, orientations=options.orientations)
+            for k, tile_probs, angle in zip(part, probs, angles):
                 np.save(_cache_path(out, k), tile_probs.astype(np.float16))
-                manifest.tiles[k] = {"etag": etags[k], "digest": digests[k], "quarter_turns": turn}
+                manifest.tiles[k] = {"etag": etags[k], "digest": digests[k], "orientation_deg": angle}
             if progress is not None:
                 progress(len(part))
 
@@ -259,7 +278,8 @@ async def export_map(client: TileClient, model: FrozenModel, options: ExportOpti
         "resolution_m": grid.resolution_m / scale,
         "prior_resolution_m": grid.resolution_m,
         "tile_cells": grid.tile_cells * scale,
-        "halo_cells": options.halo_cells,
+        "halo_cells": halo,
+        "orientations": options.orientations,
         "threshold": options.threshold,
         "georef": None
         if options.georef is None
