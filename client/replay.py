@@ -7,7 +7,7 @@ import math
 from collections.abc import Awaitable, Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import httpx
 import numpy as np
@@ -42,6 +42,9 @@ class ReplayOptions:
     cache_dir: Path | None = None  # keep the tile cache here between drives (None: start empty, keep nothing)
     vectors: bool = False  # also write each frame's local map as GeoJSON (map frame) to out_dir/vectors/
     spool: dict[str, Any] | None = None  # UploadSpool options (max_entries, max_bytes); the spool lives in cache_dir
+    # How the tile cache learns what changed (TileClient): "heads" — one request for the area's ETags, then
+    # only changed tiles by immutable URL (a front or bucket serves them); a server without it: "batch".
+    freshness: Literal["batch", "heads"] = "heads"
 
 
 def percentiles_ms(values: list[float]) -> dict[str, float]:
@@ -84,6 +87,7 @@ async def replay_scene(
         writer=options.writer,
         model_id=model.model_id,
         token=options.token,
+        freshness=options.freshness,
     )
     vehicle = Vehicle(
         model,
@@ -198,6 +202,7 @@ async def replay_scene(
             "hits": vehicle.cache.hits,
             "misses": vehicle.cache.misses,
             "offline": vehicle.cache.offline_misses,
+            "freshness": client.freshness,  # as used at the end: "batch" when the server had no heads request
             "disk": {
                 "loaded": vehicle.cache.disk_loaded,
                 "saved": vehicle.cache.disk_saved,

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import hashlib
+import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
@@ -19,6 +20,8 @@ import numpy as np
 from nmp.client.errors import MapConfigMismatch, RequestRejected, ServerUnavailable
 from nmp.contract import api, wire
 from nmp.contract.geometry import GridSpec, TileKey
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -83,6 +86,18 @@ def _error_detail(resp: httpx.Response) -> str:
         return api.ErrorBody.model_validate_json(resp.content).detail
     except ValueError:
         return resp.text[:200]
+
+
+def _route_missing(resp: httpx.Response) -> bool:
+    """Whether ``resp`` says the server has no such route (404 other than ``map_not_found``, or 405)."""
+    if resp.status_code == 405:
+        return True
+    if resp.status_code != 404:
+        return False
+    try:
+        return api.ErrorBody.model_validate_json(resp.content).error != "map_not_found"
+    except ValueError:
+        return True  # not our JSON error at all (a proxy's page): no such route behind it
 
 
 class TileClient:
@@ -198,11 +213,17 @@ class TileClient:
         self, keys: Sequence[TileKey], known: dict[TileKey, str] | None = None
     ) -> dict[TileKey, FetchedTile]:
         """:meth:`read`, or the heads way (:attr:`freshness`): one request for the area's ETags, then
-        only the tiles whose ETag is not in ``known``, by immutable URL, in parallel."""
+        only the tiles whose ETag is not in ``known``, by immutable URL, in parallel.
+
+        A server without the heads request (an older one: 404 that is not ``map_not_found``, or 405)
+        turns this client to ``"batch"`` for good; a version dropped between the heads answer and its
+        GET (404: newer writes pushed it out of the kept history) is read by the batch read instead."""
         if self.freshness == "batch" or not keys:
             return await self.read(keys, known)
         known = known or {}
         heads = await self.heads(keys)
+        if heads is None:
+            return await self.read(keys, known)
         out: dict[TileKey, FetchedTile] = {}
         changed: list[api.TileHeadEntry] = []
         for k in keys:
@@ -214,15 +235,25 @@ class TileClient:
                 self.traffic.tiles_not_modified += 1
             else:
                 changed.append(head)
-        tiles = await asyncio.gather(*(self.fetch_version(h) for h in changed))
+        tiles = await asyncio.gather(*(self.fetch_version(h) for h in changed), return_exceptions=True)
+        gone: list[TileKey] = []
         for h, tile in zip(changed, tiles):
-            out[TileKey(h.tx, h.ty)] = FetchedTile(TileKey(h.tx, h.ty), h.etag, tile)
-            self.traffic.tiles_read += 1
+            key = TileKey(h.tx, h.ty)
+            if isinstance(tile, RequestRejected) and tile.status == 404:
+                gone.append(key)
+            elif isinstance(tile, BaseException):
+                raise tile
+            else:
+                out[key] = FetchedTile(key, h.etag, tile)
+                self.traffic.tiles_read += 1
+        if gone:
+            out.update(await self.read(gone, known))
         return out
 
-    async def heads(self, keys: Sequence[TileKey]) -> dict[TileKey, api.TileHeadEntry]:
+    async def heads(self, keys: Sequence[TileKey]) -> dict[TileKey, api.TileHeadEntry] | None:
         """The current version of every stored tile among ``keys`` (absent: never written), one request
-        per :data:`~contract.api.MAX_HEADS_TILES` tiles."""
+        per :data:`~contract.api.MAX_HEADS_TILES` tiles.  None: the server has no heads request (then
+        :attr:`freshness` becomes ``"batch"``)."""
         out: dict[TileKey, api.TileHeadEntry] = {}
         unique = list(dict.fromkeys(keys))
         for i in range(0, len(unique), api.MAX_HEADS_TILES):
@@ -235,6 +266,10 @@ class TileClient:
                 content=body.encode(),
                 headers={"Content-Type": "application/json"},
             )
+            if _route_missing(resp):
+                log.info("%s has no heads request (an older server): freshness by batch read", self.http.base_url)
+                self.freshness = "batch"
+                return None
             if resp.status_code != 200:
                 raise RequestRejected(resp.status_code, _error_detail(resp))
             for entry in api.TileHeads.model_validate_json(resp.content).tiles:
