@@ -188,7 +188,7 @@ def costs(replica: LiveServer, meter: CostMeter, commits: int) -> dict[str, dict
 
     replica.stop()
     idle, _ = batch(lambda http: None)
-    waited, waited_s = batch(lambda http: time.sleep(5.0))
+    waited, waited_s = batch(lambda http: time.sleep(10.0))
     per_second = {k: (v - idle.get(k, 0)) / waited_s for k, v in waited.items()}
 
     def net(result: tuple[dict[str, float], float], n: int, base: tuple[dict[str, float], float]) -> dict[str, float]:
