@@ -53,6 +53,8 @@ def test_cli_replay_twice_reads_the_prior_the_first_run_wrote(tmp_path):
         assert summary["all_uploads_committed"] and summary["tiles"]["written"] > 0
         assert set(summary["metrics"]) >= {"iou_divider", "iou_crossing", "iou_boundary", "miou"}
         assert summary["latency_ms"]["p50"] > 0 and summary["bytes"]["down"] > 0 and summary["bytes"]["up"] > 0
+        # The vehicle learns what changed by the area's heads request (one per fetch), not per-tile 304s.
+        assert summary["cache"]["freshness"] == "heads" and summary["bytes"]["by_kind"]["heads"]["requests"] > 0
         summaries.append(summary)
     first, second = summaries
     assert first["prior"]["frames_with_prior"] < first["frames"]  # frame 0 of run 1 sees the empty prior
