@@ -76,7 +76,7 @@ class ExportOptions:
     threshold: float = 0.5  # a cell is on where its probability exceeds this (vectors), as in replay
     png_levels: int = 3  # zoom levels below the native one (each halves the resolution)
     georef: GeoReference | None = None
-    batch: int = 8  # tiles decoded per forward pass
+    batch: int = 4  # tiles decoded per forward pass (each ~0.3 GB of decoder activations at 1024² cells)
     orientations: int = 12  # angles each tile is decoded at, the surest kept (decode_windows); 1: as it lies
 
 
