@@ -185,7 +185,8 @@ def main(argv: list[str] | None = None) -> int:
         "name": args.name,
         "dataset": str(args.dataset),
         "world": made_by.get("generate", {}).get("world", world.map_id),
-        "dataset_config": made_by.get("generate"),
+        # made_by.json where the lab pipeline made the dataset, else the config nmp-sim wrote into its manifest
+        "dataset_config": made_by.get("generate") or json.loads((args.dataset / "manifest.json").read_text())["config"],
         "areas": args.areas,
         "model": model.model_id,
         "commit": commit + ("+dirty" if dirty else ""),
