@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed-stamp
 # The official nuScenes devkit in its own venv (it pins numpy<2): the round-trip tests load exports with it.
 NUSCENES_STAMP := .venv-nuscenes/.stamp
 
-.PHONY: demo demo-change serve test fleet lint clean paper paper-tables release reproduce reproduce-tiny test-packages
+.PHONY: demo demo-change serve test fleet lint clean paper paper-tables release reproduce reproduce-tiny test-packages viewer-assets
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -15,8 +15,30 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
+# The web map's Leaflet (docs/api.md "The web map"), fetched at install time from the npm registry, checked against
+# its pinned integrity, into server/viewer/vendor/ (gitignored; package data when present). Nothing at run time.
+LEAFLET_VERSION   := 1.9.4
+LEAFLET_INTEGRITY := sha512-nxS1ynzJOmOlHp+iL3FyWqK89GtNL8U8rvlMOsQdTTssxZwCXh8N2NB3GDQOL+YR3XnWyZAxwQixURb+FA74PA==
+LEAFLET           := server/viewer/vendor/leaflet
+LEAFLET_STAMP     := $(LEAFLET)/.leaflet-$(LEAFLET_VERSION)
+
+viewer-assets: $(LEAFLET_STAMP)
+
+$(LEAFLET_STAMP):
+	@command -v npm >/dev/null || { echo "the web map needs npm to fetch leaflet@$(LEAFLET_VERSION) (apt-get install -y npm)"; exit 1; }
+	rm -rf $(LEAFLET) $(LEAFLET).part && mkdir -p $(LEAFLET).part
+	cd $(LEAFLET).part && npm pack --silent leaflet@$(LEAFLET_VERSION) >/dev/null
+	@got=$$($(PYTHON) -c "import base64, hashlib, sys; print('sha512-' + base64.b64encode(hashlib.sha512(open(sys.argv[1], 'rb').read()).digest()).decode())" $(LEAFLET).part/leaflet-$(LEAFLET_VERSION).tgz); \
+	  [ "$$got" = "$(LEAFLET_INTEGRITY)" ] || { echo "leaflet-$(LEAFLET_VERSION).tgz: integrity $$got, pinned $(LEAFLET_INTEGRITY)"; exit 1; }
+	tar -xzf $(LEAFLET).part/leaflet-$(LEAFLET_VERSION).tgz -C $(LEAFLET).part package/dist package/LICENSE
+	mkdir -p $(LEAFLET)/images
+	cp $(LEAFLET).part/package/dist/leaflet.js $(LEAFLET).part/package/dist/leaflet.css $(LEAFLET).part/package/LICENSE $(LEAFLET)/
+	cp $(LEAFLET).part/package/dist/images/*.png $(LEAFLET)/images/
+	rm -rf $(LEAFLET).part
+	touch $@
+
 # Replay the example drive twice through the embedded tile server: the second run reads the prior the first wrote.
-demo: $(STAMP)
+demo: $(STAMP) $(LEAFLET_STAMP)
 	$(BIN)/nmp-client replay examples/straight-road/scene.json --out out/demo/run-1
 	$(BIN)/nmp-client replay examples/straight-road/scene.json --out out/demo/run-2
 	$(BIN)/python -c "import json; [print(r, json.load(open(f'out/demo/{r}/summary.json'))['prior']) for r in ('run-1', 'run-2')]"
@@ -31,28 +53,30 @@ demo-change: $(STAMP)
 
 # The single-machine deployment (docs/storage.md, "The single-machine front"): nmp-server behind its nginx front, which sends
 # tile versions from the store's disk; NMP_SERVER_* settings apply to the app (e.g. NMP_SERVER_STORE=/data/nmp).
-serve: $(STAMP)
+serve: $(STAMP) $(LEAFLET_STAMP)
 	$(BIN)/python deploy/front.py --port $${NMP_FRONT_PORT:-8080}
 
 $(NUSCENES_STAMP): interop/nuscenes/devkit-requirements.txt $(STAMP)
 	$(BIN)/python -m nmp.interop.nuscenes.devkit .venv-nuscenes
 
 # Debian packages some tests need: PostgreSQL (the scale-out tests start their own on 127.0.0.1,
-# tests/scaleout_fixtures.py), nginx (`nginx -t` of deploy/nginx.conf) and docker-compose (`config` of
-# docker-compose.yml; no engine is needed). Installed here when missing and we can (root, apt-get); else a
-# hint, and those tests skip (under CI=true they fail). The S3 server, SeaweedFS, comes with the dev extra.
+# tests/scaleout_fixtures.py), nginx (`nginx -t` of deploy/nginx.conf), docker-compose (`config` of docker-compose.yml;
+# no engine is needed) and chromium (the web map's browser test, tests/server/test_viewer_browser.py). Installed here
+# when missing and we can (root, apt-get); else a hint, and those tests skip (under CI=true they fail). The S3 server,
+# SeaweedFS, comes with the dev extra.
 test-packages: $(STAMP)
 	@missing=""; \
 	$(BIN)/python -c 'from tests.support.services import postgres_bindir; postgres_bindir()' 2>/dev/null || missing="$$missing postgresql"; \
 	command -v nginx >/dev/null || [ -x /usr/sbin/nginx ] || missing="$$missing nginx"; \
 	command -v docker-compose >/dev/null || missing="$$missing docker-compose"; \
+	command -v chromium >/dev/null || missing="$$missing chromium"; \
 	if [ -z "$$missing" ]; then :; \
 	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
 	  echo "installing for the tests: apt-get install -y$$missing"; \
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing >/dev/null; \
 	else echo "some tests need:$$missing (sudo apt-get install -y$$missing)"; fi
 
-test: $(STAMP) $(NUSCENES_STAMP) test-packages lint
+test: $(STAMP) $(NUSCENES_STAMP) $(LEAFLET_STAMP) test-packages lint
 	$(BIN)/python -m pytest
 
 fleet: $(STAMP)

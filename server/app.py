@@ -22,7 +22,7 @@ from nmp.server.errors import NmpServerError
 from nmp.server.guard import RequestGuard, error_response
 from nmp.server.health import HealthMonitor
 from nmp.server.metrics import Metrics, MetricsMiddleware
-from nmp.server.routes import admin, maps, ops, tiles, versions
+from nmp.server.routes import admin, maps, ops, tiles, versions, viewer
 from nmp.server.settings import ServerSettings, get_settings
 from nmp.server.storage import TileStore, open_store
 
@@ -108,6 +108,7 @@ def create_app(settings: ServerSettings | None = None, *, store: TileStore | Non
     app.include_router(versions.router)
     app.include_router(versions.front_router)
     app.include_router(admin.router)
+    app.include_router(viewer.router)  # the web map: static files only
     return app
 
 

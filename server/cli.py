@@ -70,6 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
         shown = "" if field.default is None else f"; default {field.default}"
         limits.add_argument("--" + name.replace("_", "-"), type=kind, help=f"{field.description}{shown}")
     add_auth_arguments(p)
+    p.add_argument(
+        "--viewer-export", metavar="DIR", help="an `nmp-client export-map` folder the web map (/viewer/) shows"
+    )
     p.epilog = COMMANDS_EPILOG + " | nmp-server migrate --from DIR --to s3://BUCKET (docs/storage.md)"
     p.add_argument("--log-level", choices=["critical", "error", "warning", "info", "debug"])
     p.add_argument("--access-log", action="store_true", default=None, help="log every request")
@@ -110,6 +113,7 @@ def main(argv: list[str] | None = None) -> int:
         **auth_arguments(args),
         "log_level": args.log_level,
         "access_log": args.access_log,
+        "viewer_export": args.viewer_export,
     }
     settings = ServerSettings(**{k: v for k, v in given.items() if v is not None})
     if missing := settings.missing_for_backend():

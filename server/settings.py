@@ -164,6 +164,15 @@ class ServerSettings(BaseSettings):
     decoded_cache_mb: int = Field(
         128, ge=0, description="per worker process: decoded tiles kept in memory by ETag for identity GETs; 0: off"
     )
+    # -- the web map (server/routes/viewer.py, docs/api.md "The web map") --
+    viewer_export: Path | None = Field(
+        None, description="an `nmp-client export-map` folder whose decoded raster and vectors the web map shows"
+    )
+    viewer_assets: Path | None = Field(
+        None,
+        description="folder with Leaflet (leaflet.js, leaflet.css, images/) for the web map; default the package's"
+        " viewer/vendor/leaflet, which `make viewer-assets` fills",
+    )
 
     def missing_for_backend(self) -> list[str]:
         """The settings the chosen backend needs but lacks, as ``"s3_url (NMP_SERVER_S3_URL, --s3-url)"``."""
