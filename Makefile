@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed-stamp
 # The official nuScenes devkit in its own venv (it pins numpy<2): the round-trip tests load exports with it.
 NUSCENES_STAMP := .venv-nuscenes/.stamp
 
-.PHONY: demo demo-change serve test fleet lint clean paper paper-tables release reproduce reproduce-tiny test-packages viewer-assets
+.PHONY: demo demo-change viewer serve test fleet lint clean paper paper-tables release reproduce reproduce-tiny test-packages viewer-assets
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -42,6 +42,19 @@ demo: $(STAMP) $(LEAFLET_STAMP)
 	$(BIN)/nmp-client replay examples/straight-road/scene.json --out out/demo/run-1
 	$(BIN)/nmp-client replay examples/straight-road/scene.json --out out/demo/run-2
 	$(BIN)/python -c "import json; [print(r, json.load(open(f'out/demo/{r}/summary.json'))['prior']) for r in ('run-1', 'run-2')]"
+	@echo "the web map of this store: make viewer  (then http://127.0.0.1:$(VIEWER_PORT)/viewer/ with the token it prints)"
+
+# The web map of the demo's store (docs/api.md "The web map"): nmp-server over .nmp/store (with out/map as the decoded
+# map where `nmp-client export-map` wrote it), then its URL and a read token (the key is the server's). Ctrl-C stops it.
+VIEWER_PORT ?= 8000
+VIEWER_STORE ?= .nmp/store
+viewer: $(STAMP) $(LEAFLET_STAMP)
+	@$(BIN)/nmp-server --store $(VIEWER_STORE) --port $(VIEWER_PORT) $$([ -f out/map/tiles/tiles.json ] && echo --viewer-export out/map) & \
+	server=$$!; trap 'kill $$server' INT TERM; \
+	for i in $$(seq 300); do [ -f $(VIEWER_STORE)/_nmp_auth/signing-key.pem ] && break; sleep 0.1; done; \
+	echo "web map: http://127.0.0.1:$(VIEWER_PORT)/viewer/   token (read scope, 12 h):"; \
+	$(BIN)/nmp-server token issue --store $(VIEWER_STORE) --subject operator --scope read --ttl 12h; \
+	wait $$server
 
 # A road that changes (docs/changing-world.md): one drive before a crossing is removed, then three after, through
 # one embedded store; each summary's metrics_changed_cells scores the cells that changed (agreement: % seen as new).
