@@ -12,28 +12,29 @@
   const HISTORY_PAGE = 50;
 
   const MODES = {
-    coverage: { title: "Coverage", legend: coverageLegend, colour: () => "#4c9be8" },
+    coverage: { title: "Coverage", legend: coverageLegend, colour: () => "#9e9ac8" },
     freshness: { title: "Freshness (age of the head)", legend: freshnessLegend, colour: (t) => bucketColour(FRESHNESS, ageS(t)) },
     commits: { title: "Commits per tile", legend: commitsLegend, colour: (t) => bucketColour(COMMITS, t.commits) },
     writer: { title: "Last writer", legend: writerLegend, colour: (t) => writerColour(t.writer) },
   };
-  // Sequential (light = old / few → dark = fresh / many), from ColorBrewer's YlGnBu and YlOrRd.
+  // The tile layers keep clear of the class colours (orange, sky blue, bluish green: contract/palette.py), which
+  // the decoded map draws on top: sequential ColorBrewer RdPu (freshness) and Purples (commits), light = old / few.
   const FRESHNESS = [
-    { below: 3600, label: "< 1 hour", colour: "#253494" },
-    { below: 86400, label: "< 1 day", colour: "#2c7fb8" },
-    { below: 7 * 86400, label: "< 1 week", colour: "#41b6c4" },
-    { below: 30 * 86400, label: "< 30 days", colour: "#a1dab4" },
-    { below: Infinity, label: "older", colour: "#ffffcc" },
+    { below: 3600, label: "< 1 hour", colour: "#7a0177" },
+    { below: 86400, label: "< 1 day", colour: "#c51b8a" },
+    { below: 7 * 86400, label: "< 1 week", colour: "#f768a1" },
+    { below: 30 * 86400, label: "< 30 days", colour: "#fbb4b9" },
+    { below: Infinity, label: "older", colour: "#feebe2" },
   ];
   const COMMITS = [
-    { below: 2, label: "1", colour: "#ffffb2" },
-    { below: 4, label: "2–3", colour: "#fecc5c" },
-    { below: 8, label: "4–7", colour: "#fd8d3c" },
-    { below: 16, label: "8–15", colour: "#f03b20" },
-    { below: Infinity, label: "16 or more", colour: "#bd0026" },
+    { below: 2, label: "1", colour: "#f2f0f7" },
+    { below: 4, label: "2–3", colour: "#cbc9e2" },
+    { below: 8, label: "4–7", colour: "#9e9ac8" },
+    { below: 16, label: "8–15", colour: "#756bb1" },
+    { below: Infinity, label: "16 or more", colour: "#54278f" },
   ];
-  // Paul Tol's muted scheme; writers past the eighth share the grey.
-  const WRITER_COLOURS = ["#cc6677", "#332288", "#ddcc77", "#117733", "#88ccee", "#882255", "#44aa99", "#999933"];
+  // Paul Tol's muted scheme less its cyan, green, sand and teal (the classes' hues); past the sixth, grey.
+  const WRITER_COLOURS = ["#cc6677", "#332288", "#882255", "#aa4499", "#999933", "#661100"];
   const OTHER_WRITERS = "#bbbbbb";
 
   const state = {

@@ -2,8 +2,8 @@
 
 The operator types the token into the page's form; the page must then draw every layer without a console
 error, with a legend, and show a clicked tile's commit history.  Under CI=true a missing chromium fails the
-test (CI installs it: make test-packages); elsewhere it skips.  ``NMP_VIEWER_SCREENSHOT=docs/img/viewer.png``
-saves the screenshot where the README shows it.
+test (CI installs it: make test-packages); elsewhere it skips.  ``NMP_VIEWER_SCREENSHOT=FILE`` saves the last
+screenshot (the README's picture was taken the same way, of `make demo`'s store and its export-map).
 """
 
 from __future__ import annotations
@@ -115,7 +115,7 @@ def pixel(png: bytes, point: dict) -> tuple[int, int, int]:
         return im.convert("RGB").getpixel((point["x"], point["y"]))
 
 
-def near(a: tuple[int, ...], b: tuple[int, ...], tol: int = 40) -> bool:
+def near(a: tuple[int, ...], b: tuple[int, ...], tol: int = 8) -> bool:
     return max(abs(int(p) - int(q)) for p, q in zip(a, b)) <= tol
 
 
@@ -150,7 +150,7 @@ def test_the_web_map_draws_its_layers_and_a_tiles_history(browser: Chromium, ser
 
     # coverage: non-blank where tiles exist, the map's background where none does
     shot = browser.screenshot()
-    coverage = blended("#4c9be8")
+    coverage = blended("#9e9ac8")
     for tx, ty in [(0, 0), (1, 0), (-1, 1)]:
         assert near(pixel(shot, centre(browser, tx, ty)), coverage), (tx, ty)
     assert near(pixel(shot, centre(browser, *EMPTY_TILE)), MAP_BACKGROUND, tol=6)
@@ -162,8 +162,8 @@ def test_the_web_map_draws_its_layers_and_a_tiles_history(browser: Chromium, ser
     # commits per tile and last writer: each tile in its bucket's or writer's colour, with a legend
     choose_layer(browser, "Commits per tile")
     shot = browser.screenshot()
-    assert near(pixel(shot, centre(browser, 0, 0)), blended("#fecc5c"))  # 3 commits: "2–3"
-    assert near(pixel(shot, centre(browser, -1, 1)), blended("#ffffb2"))  # 1
+    assert near(pixel(shot, centre(browser, 0, 0)), blended("#cbc9e2"))  # 3 commits: "2–3"
+    assert near(pixel(shot, centre(browser, -1, 1)), blended("#f2f0f7"))  # 1
     assert "16 or more" in browser.evaluate("document.getElementById('legend').innerText")
     choose_layer(browser, "Last writer")
     shot = browser.screenshot()
@@ -173,7 +173,7 @@ def test_the_web_map_draws_its_layers_and_a_tiles_history(browser: Chromium, ser
     assert near(pixel(shot, centre(browser, 0, 0)), blended("#332288"))  # car-2
     choose_layer(browser, "Freshness (age of the head)")
     shot = browser.screenshot()
-    assert near(pixel(shot, centre(browser, 0, 0)), blended("#253494"))  # written a moment ago: "< 1 hour"
+    assert near(pixel(shot, centre(browser, 0, 0)), blended("#7a0177"))  # written a moment ago: "< 1 hour"
 
     # a click on a tile: its commit history from the commits endpoint, newest last
     p = centre(browser, 0, 0)
