@@ -237,6 +237,7 @@
       className: "nmp-export-raster",
       pane: "export",
     });
+    raster.on("load", () => (document.body.dataset.raster = "drawn")); // every visible PNG tile in place
     state.overlays.raster = raster;
     state.layersControl.addOverlay(raster, `decoded map (${meta.name})`);
     raster.addTo(state.map);
@@ -311,7 +312,7 @@
       state.rects.addLayer(rect);
     }
     restyle();
-    if (state.tiles.size) state.map.fitBounds(state.rects.getBounds(), { padding: [20, 20] });
+    if (state.tiles.size) state.map.fitBounds(state.rects.getBounds(), { padding: [20, 20], animate: false });
     $("hint").hidden = state.tiles.size === 0;
   }
 

@@ -17,6 +17,8 @@ import pytest
 
 from nmp.contract.palette import palette_json
 from nmp.server.app import create_app
+from nmp.server.auth import read_access
+from nmp.server.routes import viewer
 from nmp.server.routes.viewer import DEFAULT_ASSETS, PAGE_DIR, PAGE_POLICY
 from nmp.server.settings import ServerSettings
 from nmp.server.storage import MemoryTileStore
@@ -115,6 +117,14 @@ async def test_without_an_export_folder_its_routes_say_so(tmp_path: Path) -> Non
         assert (await c.get("/viewer/config.json")).json() == {"export": False}
         r = await c.get("/viewer/export/tiles.json", headers=bearer("operator", "read"))
         assert r.status_code == 404 and "--viewer-export" in r.json()["detail"]
+
+
+def test_the_exports_routes_need_read_access() -> None:
+    """The decoded map is the fleet's product, as the tiles are: its files need what a tile read needs."""
+    export = [r for r in viewer.router.routes if "/export/" in r.path]
+    assert len(export) == 3
+    for route in export:
+        assert read_access in {d.call for d in route.dependant.dependencies}, route.path
 
 
 def test_the_page_loads_nothing_from_elsewhere() -> None:

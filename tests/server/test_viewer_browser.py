@@ -145,8 +145,8 @@ def test_the_web_map_draws_its_layers_and_a_tiles_history(browser: Chromium, ser
     browser.type_text(token)
     browser.evaluate("document.querySelector('#token-form button[type=submit]').click()")
     assert browser.wait_for("document.body.dataset.ready") == MAP
-    browser.wait_for("document.querySelectorAll('.nmp-export-raster canvas').length > 0")
-    browser.pump(1.0)  # the export's PNG tiles arrive
+    browser.wait_for("document.body.dataset.raster === 'drawn' && nmpViewer.state.overlays.vectors !== undefined")
+    browser.pump(0.6)  # the tiles fade in (Leaflet: 0.2 s)
 
     # coverage: non-blank where tiles exist, the map's background where none does
     shot = browser.screenshot()
