@@ -52,7 +52,8 @@
     rects: null,
     legend: null,
     layersControl: null,
-    overlays: {},
+    overlays: {}, // the export's layers: raster, vectors
+    vectorsNote: null,
     history: null,
   };
   const $ = (id) => document.getElementById(id);
@@ -149,7 +150,7 @@
     if (state.partial) box.append(el("div", { class: "note", text: "from the first commits of a long log only" }));
     const shown = Object.values(state.overlays).some((layer) => state.map.hasLayer(layer));
     if (shown) box.append(...classLegend());
-    if (state.overlays.vectorsNote) box.append(el("div", { class: "note", text: state.overlays.vectorsNote }));
+    if (shown && state.vectorsNote) box.append(el("div", { class: "note", text: state.vectorsNote }));
   }
 
   // ---- the map ------------------------------------------------------------------------------------------------
@@ -239,11 +240,11 @@
     });
     raster.on("load", () => (document.body.dataset.raster = "drawn")); // every visible PNG tile in place
     state.overlays.raster = raster;
-    state.layersControl.addOverlay(raster, `decoded map (${meta.name})`);
-    raster.addTo(state.map);
+    showExportFor(state.mapId || meta.name);
+    raster.nmpName = `decoded map (${meta.name})`;
     getJson("export/map.geojson").then((doc) => {
       if (doc.reference_frame !== "map") {
-        state.overlays.vectorsNote = "vectors are in WGS84: open map.geojson in a GIS";
+        state.vectorsNote = "vectors are in WGS84: open map.geojson in a GIS";
         renderLegend();
         return;
       }
@@ -254,10 +255,26 @@
         pane: "export",
       });
       state.overlays.vectors = vectors;
-      state.layersControl.addOverlay(vectors, `vectors (${doc.features.length})`);
-      vectors.addTo(state.map);
+      vectors.nmpName = `vectors (${doc.features.length})`;
+      showExportFor(state.mapId || meta.name);
       renderLegend();
     }, showError);
+  }
+
+  // An export is of one map: its layers are offered while that map is shown.
+  function showExportFor(mapId) {
+    const ours = state.exportMeta && state.exportMeta.name === mapId;
+    for (const layer of [state.overlays.raster, state.overlays.vectors]) {
+      if (!layer) continue;
+      if (ours && !layer.nmpListed) {
+        state.layersControl.addOverlay(layer, layer.nmpName);
+        layer.addTo(state.map);
+      } else if (!ours && layer.nmpListed) {
+        state.map.removeLayer(layer);
+        state.layersControl.removeLayer(layer);
+      }
+      layer.nmpListed = ours;
+    }
   }
 
   // ---- data: the map's tiles and its commit log ----------------------------------------------------------------
@@ -265,6 +282,7 @@
   async function loadMap(mapId) {
     state.mapId = mapId;
     setStatus(`loading ${mapId}…`);
+    showExportFor(mapId);
     const info = await getJson(mapPath(mapId));
     state.grid = { tileM: info.config.resolution_m * info.config.tile_cells };
     const listing = await getJson(`${mapPath(mapId)}/tiles`);
@@ -408,9 +426,8 @@
       e.preventDefault();
       const value = $("token").value.trim();
       $("token").value = "";
-      if (!value) return;
-      state.token = value;
-      sessionStorage.setItem(TOKEN_KEY, value);
+      state.token = value || null; // none: a server whose reads are open
+      if (value) sessionStorage.setItem(TOKEN_KEY, value);
       connect().then(markReady, showError);
     });
     $("forget").addEventListener("click", forget);

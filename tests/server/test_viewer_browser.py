@@ -27,6 +27,7 @@ from tests.support.live import LiveServer
 pytestmark = pytest.mark.e2e
 
 MAP = "viewer-map"
+OTHER_MAP = "another-map"
 CONFIG = MapConfig(resolution_m=0.6, tile_cells=16, channels=4)  # 9.6 m tiles
 TILE_M = 9.6
 # (tx, ty) → the writers of its commits, oldest first
@@ -103,6 +104,10 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
                 r = c.put(f"/v1/maps/{MAP}/tiles/{tx}/{ty}", content=tile, headers=condition)
                 r.raise_for_status()
                 etag = r.headers["ETag"]
+        other = clients["car-1"]  # a second map, which the export is not of
+        other.put(f"/v1/maps/{OTHER_MAP}", json=CONFIG.model_dump()).raise_for_status()
+        tile = np.zeros(CONFIG.channels * CONFIG.tile_cells**2, dtype="<f2").tobytes()
+        other.put(f"/v1/maps/{OTHER_MAP}/tiles/0/0", content=tile, headers={"If-None-Match": "*"}).raise_for_status()
         for c in clients.values():
             c.close()
         yield live
@@ -190,6 +195,16 @@ def test_the_web_map_draws_its_layers_and_a_tiles_history(browser: Chromium, ser
     (tmp_path / "viewer.png").write_bytes(shot)
     if target := os.environ.get("NMP_VIEWER_SCREENSHOT"):
         Path(target).write_bytes(shot)
+
+    # another map: its tiles, without the export's layers (the export is of viewer-map)
+    browser.evaluate(
+        f"(s => {{ s.value = {json.dumps(OTHER_MAP)}; s.dispatchEvent(new Event('change')); }})"
+        "(document.getElementById('map-select'))"
+    )
+    assert browser.wait_for(f"document.body.dataset.ready === {json.dumps(OTHER_MAP)}")
+    assert "stored tile (1)" in browser.evaluate("document.getElementById('legend').innerText")
+    assert "decoded map" not in browser.evaluate("document.querySelector('.leaflet-control-layers').innerText")
+    assert "Decoded map" not in browser.evaluate("document.getElementById('legend').innerText")
 
     # no console errors; only this origin; the token in headers only, never in a URL
     assert browser.console_errors() == []
