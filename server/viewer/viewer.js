@@ -72,6 +72,10 @@
     return node;
   }
 
+  function escapeHtml(text) {
+    return String(text).replace(/[&<>"']/g, (c) => `&#${c.charCodeAt(0)};`);
+  }
+
   function headers() {
     return state.token ? { Authorization: "Bearer " + state.token } : {};
   }
@@ -241,7 +245,7 @@
     raster.on("load", () => (document.body.dataset.raster = "drawn")); // every visible PNG tile in place
     state.overlays.raster = raster;
     showExportFor(state.mapId || meta.name);
-    raster.nmpName = `decoded map (${meta.name})`;
+    raster.nmpName = `decoded map (${escapeHtml(meta.name)})`; // Leaflet's layer control takes HTML
     getJson("export/map.geojson").then((doc) => {
       if (doc.reference_frame !== "map") {
         state.vectorsNote = "vectors are in WGS84: open map.geojson in a GIS";
