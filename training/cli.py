@@ -3,7 +3,7 @@
 Subcommands::
 
     nmp-train paper  --config configs/paper.toml [--table table1 ...]   make results/paper/<table>/ (resumable)
-    nmp-train paper  --config configs/paper.toml --table change --variant stale-prior-gate --base geometric
+    nmp-train paper  --config configs/paper.toml --table change --variant no-confidence --base geometric
                      only the main rows and that variant of one base train; the rest from their steps (partial)
     nmp-train status --config configs/paper.toml [--table table3]       per table: current? the steps still to run
     nmp-train carry  --config configs/paper.toml [--variant NAME]       this machine's runs into results/ (to commit)
@@ -115,7 +115,7 @@ def _cmd_data(args: argparse.Namespace) -> int:
     from nmp.training.pipeline import ensure_data
 
     config = config_from_args(args)
-    for data in [config.data, *config.eval.heldout]:
+    for data in [config.data, *config.train_also, *config.eval.heldout, *config.eval.changing]:
         print(ensure_data(data, log=logging.getLogger("nmp.data")))
     return 0
 

@@ -21,6 +21,7 @@ from nmp.contract.scene import CLASSES
 from nmp.model import PRESETS, NMPConfig
 from nmp.sim.dataset import DatasetConfig
 from nmp.sim.localization import PoseError
+from nmp.sim.sumo import REAL_NETS
 
 __all__ = [
     "BaseModelSpec",
@@ -36,6 +37,12 @@ __all__ = [
     "Stage2Spec",
     "load_config",
 ]
+
+
+def trainable_world(world: str) -> bool:
+    """Whether a world may be trained on: not a real network kept as a test set (``berlin``, docs/worlds.md)."""
+    net = REAL_NETS.get(world)
+    return net is None or net.trainable
 
 
 class ConfigError(ValueError):
@@ -254,6 +261,10 @@ class PaperSpec(_Strict):
     variants: list[VariantSpec] = Field(
         default_factory=list, description="the other configurations of tables 3, 7 and 8"
     )
+    capacity_control: bool = Field(
+        True,
+        description="Table 1's capacity-matched control: the +NMP architecture trained with the prior always empty",
+    )
 
 
 class ExperimentConfig(_Strict):
@@ -266,6 +277,11 @@ class ExperimentConfig(_Strict):
         None, description="where `nmp-train release` copies the chosen checkpoints (model/checkpoints for paper.toml)"
     )
     data: DataSpec
+    train_also: list[DataSpec] = Field(
+        default_factory=list,
+        description="more datasets whose train areas join stage 1 and 2 (e.g. real road networks); their "
+        "geography split's test areas are the validation set every choice of `make paper` is made on",
+    )
     model: ModelSpec = Field(default_factory=ModelSpec)
     bases: list[BaseModelSpec] = Field(min_length=1)
     loss: LossSpec = Field(default_factory=LossSpec)
@@ -293,6 +309,12 @@ class ExperimentConfig(_Strict):
             self.model.nmp_config(self.bases[0], preset)
         if self.paper.ablation_base not in names:
             raise ValueError(f"paper.ablation_base {self.paper.ablation_base!r} is not one of the bases {names}")
+        named = [d.name for d in (self.data, *self.train_also, *self.eval.heldout, *self.eval.changing)]
+        if len(set(named)) != len(named):
+            raise ValueError(f"dataset names must be unique (they name steps and caches), got {named}")
+        for d in (self.data, *self.train_also):
+            if d.generate is not None and not trainable_world(d.generate.world):
+                raise ValueError(f"dataset {d.name!r}: world {d.generate.world!r} is a test set, never trained on")
         if len(self.loss.pos_weight) != len(CLASSES):
             raise ValueError("loss.pos_weight needs one value per class")
         for v in self.paper.variants:  # a variant that cannot be built fails now too
@@ -333,10 +355,42 @@ class ExperimentConfig(_Strict):
             path = self.data.path.with_name(f"{self.data.path.name}-{v.name}")
             raw["data"] = {**raw["data"], "name": f"{self.data.name}-{v.name}", "path": path}
             raw["data"]["generate"] = {**raw["data"]["generate"], **v.data}
+            # the networks trained beside it are rendered at the same GT range and image size (one model trains on
+            # all); the rest of the change (the naive split, changes of the road) is the main dataset's alone
+            shared = {k: v.data[k] for k in ("gt_range", "height", "width") if k in v.data}
+            if shared:
+                raw["train_also"] = [
+                    {
+                        **d,
+                        "name": f"{d['name']}-{v.name}",
+                        "path": Path(d["path"]).with_name(f"{Path(d['path']).name}-{v.name}"),
+                        "generate": {**d["generate"], **shared},
+                    }
+                    for d in raw["train_also"]
+                    if d["generate"] is not None
+                ]
         try:
             return ExperimentConfig.model_validate(raw)
         except ValidationError as exc:
             raise ConfigError(f"variant {v.name!r}: {exc.errors()[0]['msg']}") from None
+
+    def capacity_control(self) -> ExperimentConfig:
+        """Table 1's capacity-matched control: this +NMP, every seed and base, trained with the prior always empty
+        (every traversal blind) and, for the confidence blend, the blend held open so that the fusion's own path —
+        the parameters the matched baseline lacks — makes every output.  Scored with the empty prior, what +NMP
+        gains over it is the prior's value, not its capacity's.  The same stage 1 and matched baselines."""
+        raw = self.model_dump()
+        raw.update(
+            name=f"{self.name}-capacity-control",
+            out_dir=self.out_dir / "variants" / "capacity-control",
+            results_dir=self.results_dir / "variants" / "capacity-control",
+            ship_dir=None,
+            model={**raw["model"], **({"open_gate": True} if self.model.confidence else {})},
+            stage2={**raw["stage2"], "prior_dropout": 1.0, "stale_prior": 0.0},
+            eval={**raw["eval"], "changing": []},
+            paper={**raw["paper"], "variants": [], "capacity_control": False},
+        )
+        return ExperimentConfig.model_validate(raw)
 
 
 def load_config(path: str | Path, **overrides: Any) -> ExperimentConfig:

@@ -23,7 +23,7 @@ from nmp.contract.geometry import BevSpec, Pose
 from nmp.contract.scene import LoadedScene, load_gt, load_scene
 from nmp.sim.localization import PoseError, perturb_poses, traversal_rng
 
-__all__ = ["FrameInputs", "FrameRef", "SimDataset", "believed_poses", "collate", "load_frame"]
+__all__ = ["FrameInputs", "FrameRef", "SimDataset", "TrainingSet", "believed_poses", "collate", "load_frame"]
 
 
 @dataclass(frozen=True)
@@ -66,6 +66,10 @@ class SimDataset:
     @property
     def map_id(self) -> str:
         return self.manifest["map_id"]
+
+    def map_id_of(self, ref: FrameRef) -> str:
+        """The map a frame's prior lives in (one dataset: its own; :class:`TrainingSet`: the frame's dataset's)."""
+        return self.map_id
 
     def record(self, scene: str) -> dict:
         """The manifest entry of a scene: area, split, traversal, start_time, weather, frames."""
@@ -209,3 +213,52 @@ def collate(
 def batches(items: Sequence, size: int) -> Iterator[list]:
     for k in range(0, len(items), size):
         yield list(items[k : k + size])
+
+
+class TrainingSet(SimDataset):
+    """Several datasets' train splits as one: the main dataset's scenes by their own names, each further
+    dataset's as ``<name>::<scene>`` (and its areas as ``<name>::<area>``), so frames, streams, GT and the
+    prior's map id route to the dataset a frame came from.  One main dataset alone is that dataset unchanged."""
+
+    SEP = "::"
+
+    def __init__(self, main: str | Path, also: Sequence[tuple[str, str | Path]] = ()) -> None:
+        super().__init__(main)
+        self.also = {name: SimDataset(root) for name, root in also}
+        if len(self.also) != len(also) or any(self.SEP in name for name in self.also):
+            raise ValueError(f"training datasets need unique names without {self.SEP!r}: {[n for n, _ in also]}")
+        for name, ds in self.also.items():
+            if ds.map_id == self.map_id or ds.image_hw != self.image_hw:
+                raise ValueError(
+                    f"{ds.root}: trains with {self.root} only as another map ({ds.map_id}) at the same image size"
+                )
+            for rec in ds.manifest["traversals"]:
+                self._records[f"{name}{self.SEP}{rec['scene']}"] = {**rec, "area": f"{name}{self.SEP}{rec['area']}"}
+
+    def _route(self, rel: str) -> tuple[SimDataset, str]:
+        name, sep, inner = rel.partition(self.SEP)
+        return (self.also[name], inner) if sep else (self, rel)
+
+    def scene(self, rel: str) -> LoadedScene:
+        ds, inner = self._route(rel)
+        return SimDataset.scene(ds, inner)
+
+    def scenes(self, split: str) -> list[str]:
+        """Every dataset's scenes of ``split``: the main's, then each further one's (prefixed)."""
+        out = SimDataset.scenes(self, split)
+        for name, ds in self.also.items():
+            out += [f"{name}{self.SEP}{s}" for s in ds.scenes(split)]
+        return out
+
+    def map_id_of(self, ref: FrameRef) -> str:
+        ds, _ = self._route(ref.scene)
+        return ds.map_id
+
+    def check_gt_grid(self, bev: BevSpec) -> None:
+        for ds in (self, *self.also.values()):
+            SimDataset.check_gt_grid(ds, bev)
+
+    @property
+    def names(self) -> list[str]:
+        """Every dataset's folder name, the main's first: what the training data is."""
+        return [self.root.name, *(ds.root.name for ds in self.also.values())]

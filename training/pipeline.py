@@ -244,6 +244,7 @@ class Pipeline:
         self.log = run_logger(f"{config.name}-pipeline", config.out_dir / "pipeline.log")
         self.timings: dict[str, float] = {}
         self.code = code_digest()
+        self._control: Pipeline | None = None
         if main is None:
             tables.check_variants(config)  # a variant of a table that takes none fails now, not after training
 
@@ -258,7 +259,22 @@ class Pipeline:
 
     @property
     def datasets(self) -> list[DataSpec]:
+        """The test sets of the tables: the main dataset's test areas and the held-out ones."""
         return [self.config.data, *self.config.eval.heldout]
+
+    @property
+    def validation(self) -> list[DataSpec]:
+        """What every choice is made on: the test areas of the ``[[train_also]]`` networks, never a test set."""
+        return [d.model_copy(update={"areas": "test"}) for d in self.config.train_also]
+
+    def validation_step(self, base: BaseModelSpec, seed: int) -> dict[str, dict[str, Any]]:
+        """Per validation set, this pipeline's stage 1 / matched baseline / +NMP at exact poses (missing: left out)."""
+        preset = self.config.model.nmp_preset
+        out = {}
+        for data in self.validation:
+            if (res := self.evaluate(base, preset, seed, data, [PoseError()], False)) is not None:
+                out[data.name] = res
+        return out
 
     def data(self, data: DataSpec) -> Path:
         return self.timed(f"data {data.name}", ensure_data, data, log=self.log)
@@ -272,7 +288,8 @@ class Pipeline:
             _share(self.config.run_dir(base.name, "stage1"), main.config.run_dir(base.name, "stage1"))
             _share(self.config.out_dir / "features" / base.name, main.config.out_dir / "features" / base.name)
             return self.run_path(base, "stage1")
-        self.data(self.config.data)
+        for data in (self.config.data, *self.config.train_also):
+            self.data(data)
         settings = self._restore(base, "stage1", stage1_settings(self.config, base))
         path = self.timed(f"stage 1 {base.name}", train_stage1, self.config, base, progress=self.progress)
         run = self.config.run_dir(base.name, "stage1")
@@ -505,6 +522,21 @@ class Pipeline:
             for v in cfg.paper.variants
             if v.table == table
         ]
+
+    def capacity_control(self) -> Pipeline | None:
+        """Table 1's capacity-matched control (:meth:`ExperimentConfig.capacity_control`): its own +NMP runs on this
+        pipeline's stage 1 and matched baselines; None where the config has none."""
+        if self.main is not None or not self.config.paper.capacity_control:
+            return None
+        if self._control is None:
+            self._control = Pipeline(
+                self.config.capacity_control(),
+                progress=self.progress,
+                partial=self.partial,
+                main=self,
+                bases=self.run_bases,
+            )
+        return self._control
 
     def absorb(self, pipe: Pipeline) -> None:
         """A variant's missing steps and timings are the table's."""

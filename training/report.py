@@ -51,6 +51,7 @@ LABEL = {
     "nmp": "+NMP",
     "nmp_intra": "+NMP intra-trip",
     "nmp_no_prior": "+NMP, no prior",
+    "capacity_control": "capacity-matched control (+NMP trained and run with no prior)",
 }
 METRICS = [*(f"iou_{c}" for c in CLASSES), "miou"]
 NO_PRIOR_MARGIN = 0.5  # the no-prior control: +NMP without a prior ≥ matched baseline − 0.5 mIoU

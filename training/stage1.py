@@ -12,7 +12,7 @@ import torch
 from nmp.contract.scene import CLASSES
 from nmp.model import CheckpointMeta, MapLoss, NMPModel, load_checkpoint, save_checkpoint
 from nmp.training.config import BaseModelSpec, ExperimentConfig, LossSpec
-from nmp.training.data import FrameRef, SimDataset, batches, collate, load_frame
+from nmp.training.data import FrameRef, SimDataset, TrainingSet, batches, collate, load_frame
 from nmp.training.progress import bar
 from nmp.training.sources import dataset_digest, training_digest
 from nmp.training.state import Run, epoch_rng, seed_everything, warmup_cosine
@@ -61,10 +61,11 @@ def stage1_settings(config: ExperimentConfig, base: BaseModelSpec) -> dict:
     return {
         "seed": config.seed,
         "data": str(config.data.path),
+        **({"train_also": [str(d.path) for d in config.train_also]} if config.train_also else {}),
         # The code: a model or training change retrains (``Run`` sets the old weights aside), and a renderer change
         # renders a generated dataset again, so a run trained on the old one is stale too.
         "code": training_digest(),
-        "data_code": dataset_digest() if config.data.generate is not None else None,
+        "data_code": dataset_digest() if any(d.generate for d in (config.data, *config.train_also)) else None,
         # The base model alone: fusion fields and new fields at their defaults do not make a stage-1 run stale,
         # so every fusion ablation and stage-2 seed shares one stage 1.
         "model": config.model.nmp_config(base, "baseline").model_dump(
@@ -83,7 +84,7 @@ def train_stage1(config: ExperimentConfig, base: BaseModelSpec, *, progress: boo
         run.log.info("stage 1 of %s already complete: %s", base.name, run.model_path)
         return run.model_path
     seed_everything(config.seed)
-    dataset = SimDataset(config.data.path)
+    dataset = training_set(config)
     dataset.check_gt_grid(config.model.nmp_config(base, "baseline").gt_bev)
     refs = dataset.frames(dataset.scenes("train"))
     per_epoch = min(len(refs), spec.frames_per_epoch or len(refs))
@@ -129,12 +130,13 @@ def train_stage1(config: ExperimentConfig, base: BaseModelSpec, *, progress: boo
         run.end_epoch(epoch, model, optimizer, scheduler, history)
     meta = CheckpointMeta(
         trained=True,
-        description=f"{base.name} base model (stage 1, no prior): {config.name} config, dataset {dataset.root.name}",
+        description=f"{base.name} base model (stage 1, no prior): {config.name} config, data {'+'.join(dataset.names)}",
         extra={
             "stage": 1,
             "experiment": config.name,
             "base": base.name,
             "dataset": dataset.manifest.get("map_id"),
+            "datasets": [dataset.map_id, *(d.map_id for d in dataset.also.values())],
             "train_frames": len(refs),
             "epochs": spec.epochs,
             "class_weight": weights,
@@ -144,6 +146,11 @@ def train_stage1(config: ExperimentConfig, base: BaseModelSpec, *, progress: boo
     save_checkpoint(run.model_path, model.eval(), meta=meta)
     run.log.info("stage 1 %s done: %s", base.name, run.model_path)
     return run.model_path
+
+
+def training_set(config: ExperimentConfig) -> TrainingSet:
+    """The train areas of ``[data]`` and every ``[[train_also]]`` dataset, as one."""
+    return TrainingSet(config.data.path, [(d.name, d.path) for d in config.train_also])
 
 
 def load_stage1(config: ExperimentConfig, base: BaseModelSpec) -> NMPModel:

@@ -22,11 +22,11 @@ import torch
 from nmp.contract.geometry import GridSpec
 from nmp.model import CheckpointMeta, NMPModel, load_checkpoint, save_checkpoint
 from nmp.training.config import BaseModelSpec, ExperimentConfig
-from nmp.training.data import FrameRef, SimDataset, believed_poses
+from nmp.training.data import FrameRef, believed_poses
 from nmp.training.features import FeatureCache
 from nmp.training.prior import GlobalPrior
 from nmp.training.progress import bar
-from nmp.training.stage1 import make_loss, stage1_settings
+from nmp.training.stage1 import make_loss, stage1_settings, training_set
 from nmp.training.state import Run, epoch_rng, seed_everything, warmup_cosine
 
 __all__ = [
@@ -168,11 +168,11 @@ def train_stage2(
         model.base_decoder.load_state_dict(baseline.decoder.state_dict(), strict=True)
         if spec.init_decoder_from_base:  # the fusion's decoder starts where the baseline's ended, not at stage 1's
             model.decoder.load_state_dict(baseline.decoder.state_dict(), strict=True)
-    dataset = SimDataset(config.data.path)
+    dataset = training_set(config)
     scenes = dataset.scenes("train")
     t0 = time.perf_counter()
     cache = FeatureCache.build(
-        feature_folder(config, base.name, config.data.name, "train"),
+        feature_folder(config, base.name, "+".join([config.data.name, *(d.name for d in config.train_also)]), "train"),
         model,
         dataset,
         dataset.frames(scenes),
@@ -182,7 +182,6 @@ def train_stage2(
     run.log.info("feature cache of %d train frames ready in %.1f s", len(cache), time.perf_counter() - t0)
     streams = dataset.streams(scenes)
     believed = believed_poses(cache.pose, dataset.frames(scenes), spec.pose_error, seed)
-    map_id = dataset.map_id
     cfg = model.config
     prior = GlobalPrior(GridSpec(cfg.bev.resolution_m, TILE_CELLS, model.prior_shape[0]), cfg.bev)
     loss_fn = make_loss(config.loss, weights)
@@ -218,9 +217,8 @@ def train_stage2(
                 poses = [believed[r] for r in refs]
                 current = torch.from_numpy(np.stack([cache.features(r) for r in refs]).astype(np.float32))
                 current = block_dropout(current, spec.current_dropout, spec.dropout_block_cells, gen)
-                before = torch.from_numpy(
-                    np.stack([empty if r.scene in blind else prior.read(map_id, p) for r, p in zip(refs, poses)])
-                )
+                read = [empty if r.scene in blind else prior.read(dataset.map_id_of(r), p) for r, p in zip(refs, poses)]
+                before = torch.from_numpy(np.stack(read))
                 if spec.stale_prior > 0 and cfg.uses_prior:  # a blind drive keeps its empty prior
                     mapped = torch.tensor([r.scene not in blind for r in refs]).view(-1, 1, 1, 1)
                     stale = stale_prior(before, current, spec.stale_prior, spec.dropout_block_cells, gen)
@@ -245,7 +243,7 @@ def train_stage2(
                         losses["blind"].append(per_frame[i].item())
                         continue
                     if cfg.uses_prior:
-                        prior.write(map_id, pose, after[i])
+                        prior.write(dataset.map_id_of(ref), pose, after[i])
                     losses["first" if ref.traversal == 0 else "later"].append(per_frame[i].item())
                 if fused.update_gate is not None:
                     gates.append(fused.update_gate.detach().mean().item())
@@ -269,7 +267,7 @@ def train_stage2(
         trained=True,
         description=(
             f"{base.name} base model, stage 2 ({preset}, seed {seed}) on a frozen encoder: "
-            f"{config.name} config, dataset {dataset.root.name}"
+            f"{config.name} config, data {'+'.join(dataset.names)}"
         ),
         extra={
             "stage": 2,

@@ -37,6 +37,7 @@ def tiny(tmp_path_factory) -> tuple[Path, Path]:
     text = text.replace('out_dir = "out/train-tiny"', f'out_dir = "{out}"\nship_dir = "{out / "ship"}"')
     text = text.replace('path = "out/train-tiny/data"', f'path = "{out / "data"}"')
     text = text.replace('path = "out/train-tiny/changing"', f'path = "{out / "changing"}"')
+    text = text.replace('path = "out/train-tiny/second"', f'path = "{out / "second"}"')
     text = text.replace('"examples/straight-road/world.json"', f'"{REPO / "examples/straight-road/world.json"}"')
     text = re.sub(
         r'(\[\[bases\]\]\nname = "geometric")',
@@ -78,7 +79,7 @@ def test_table1_has_every_seed_level_method_and_the_fair_gain(tiny) -> None:
         for label, per_seed in levels.items():
             assert set(per_seed) == {"0", "1"}
             for r in per_seed.values():
-                want = METHODS if label == "exact" else METHODS - {"nmp_intra"}
+                want = METHODS | {"capacity_control"} if label == "exact" else METHODS - {"nmp_intra"}
                 assert set(r["methods"]) == want
                 assert all(set(s) == SUMMARY for s in r["methods"].values())
                 assert r["scored_frames"] > 0 and r["replayed_frames"] > r["scored_frames"]
@@ -86,6 +87,9 @@ def test_table1_has_every_seed_level_method_and_the_fair_gain(tiny) -> None:
                 g = r["methods"]["nmp"]["miou"] - r["methods"]["baseline"]["miou"]
                 assert r["gain"]["miou"] == pytest.approx(g, abs=1e-3)
                 assert [int(k) for k in r["by_traversals"]] == [0, 1, 2]
+                if label == "exact":  # the capacity-matched control: its own run, scored with no prior
+                    g = r["methods"]["nmp"]["miou"] - r["methods"]["capacity_control"]["miou"]
+                    assert r["gain_over_control"]["miou"] == pytest.approx(g, abs=1e-3)
         curve = levels["exact"]["0"]["by_prior_traversals"]
         assert {"0", "1", "2", "baseline", "nmp_no_prior"} <= set(curve)
         assert len({curve[k]["nmp"]["frames"] for k in "012"} | {curve["baseline"]["frames"]}) == 1
@@ -97,11 +101,22 @@ def test_stage2_runs_share_stage1_and_ship(tiny) -> None:
     for base in ("geometric", "lss"):
         stage1 = load_checkpoint(runs / f"{base}-stage1" / "model.pt")
         assert stage1.meta.trained and not stage1.config.uses_prior
+        assert len(stage1.meta.extra["datasets"]) == 2  # [data] and [[train_also]], two maps
         for name in ("stage2", "stage2-nmp-s1", "stage2-baseline-s0", "stage2-baseline-s1"):
             stage2 = load_checkpoint(runs / f"{base}-{name}" / "model.pt")
             assert stage2.meta.trained and stage2.config.uses_prior == ("baseline" not in name)
             assert encoder_digest(stage1.model) == encoder_digest(stage2.model)
     assert (runs / "geometric-stage2-moving_average-s0" / "model.pt").is_file()  # the ablation
+    control = out / "variants" / "capacity-control" / "runs"
+    for base in ("geometric", "lss"):  # the control trains its own +NMP per seed, on the main stage 1 and baselines
+        assert (control / f"{base}-stage1").is_symlink() and (control / f"{base}-stage2-baseline-s1").is_symlink()
+        for name in ("stage2", "stage2-nmp-s1"):
+            epoch = load_checkpoint(control / f"{base}-{name}" / "model.pt").meta.extra["history"]["0"]
+            # every traversal driven blind: no frame ever read a prior
+            assert epoch["blind_traversals"] > 0 and epoch["loss_first_traversal"] is None
+            assert epoch["loss_later_traversals"] is None and epoch["prior_tiles"] == 0
+    # stage 2 drives the train area of each map (one each), each writing the prior of its own map
+    assert "stage 2 geometric (nmp, seed 0): 2 areas" in (runs / "geometric-stage2" / "train.log").read_text()
     ship = out / "ship"
     assert sorted(p.name for p in ship.iterdir()) == ["MODEL_CARD.md", "geo-base.pt", "geo-baseline.pt", "nmp.pt"]
     assert load_checkpoint(ship / "nmp.pt").meta.trained
@@ -165,7 +180,9 @@ def test_nmp_eval_by_path_reproduces_table1(tiny, tmp_path) -> None:
     argv += ["--nmp", str(runs / "lss-stage2" / "model.pt"), "--no-progress"]
     assert nmp_eval(argv) == 0
     again = json.loads((tmp_path / "eval" / "metrics.json").read_text())["levels"]["exact"]
-    assert again["methods"] == t1["straight"]["lss"]["exact"]["0"]["methods"]
+    table = dict(t1["straight"]["lss"]["exact"]["0"]["methods"])
+    del table["capacity_control"]  # its own run's, which nmp-eval is not given
+    assert again["methods"] == table
     assert nmp_eval([*argv[:-1], "--stage1", str(tmp_path / "missing.pt")]) == 2
 
 
@@ -211,9 +228,11 @@ def test_committed_steps_are_reused_on_a_fresh_machine(tiny, tmp_path) -> None:
 def test_a_partial_table_is_marked_trains_nothing_and_is_not_current(tiny, tmp_path) -> None:
     config_path, out = tiny
     fresh = tmp_path / "partial"
-    shutil.copytree(out / "results" / "steps", fresh / "results" / "steps")
-    for step in (fresh / "results" / "steps").glob("*-s1-*.json"):
-        step.unlink()  # the second seed is still to run
+    control = Path("variants") / "capacity-control" / "steps"  # Table 1's capacity-matched control
+    for steps in (Path("steps"), control):
+        shutil.copytree(out / "results" / steps, fresh / "results" / steps)
+        for step in (fresh / "results" / steps).glob("*-s1-*.json"):
+            step.unlink()  # the second seed is still to run
     config = fresh / "tiny.toml"
     config.write_text(config_path.read_text().replace(f'out_dir = "{out}"', f'out_dir = "{fresh}"'))
     argv = ["paper", "--config", str(config), "--table", "table1", "--partial", "--no-progress"]
@@ -222,6 +241,8 @@ def test_a_partial_table_is_marked_trains_nothing_and_is_not_current(tiny, tmp_p
     assert not record["complete"] and sorted(record["missing_steps"]) == [
         "geometric-nmp-s1-straight",
         "lss-nmp-s1-straight",
+        "tiny-capacity-control: geometric-nmp-s1-straight",
+        "tiny-capacity-control: lss-nmp-s1-straight",
     ]
     assert set(record["results"]["straight"]["lss"]["exact"]) == {"0"}
     assert "Partial table" in (fresh / "results" / "table1" / "results.md").read_text()
@@ -301,6 +322,10 @@ def test_table7_sets_resolutions_against_storage_and_uplink(tiny) -> None:
     assert (out / "variants" / "res-1.2" / "runs").is_dir()  # its own stage 1 and stage 2
     for r in rows.values():  # mIoU of every stage-2 seed, not only the first
         assert set(r["by_seed"]) == {"0", "1"} and r["by_seed"]["0"]["nmp"] == r["exact"]["methods"]["nmp"]["miou"]
+        # ... and on the validation set (the second map's test areas), where the choice is made
+        assert set(r["validation"]) == {"second"} and set(r["validation"]["second"]) == {"0", "1"}
+    step = json.loads((out / "results" / "steps" / "geometric-nmp-s0-second.json").read_text())
+    assert step["key"]["data"]["areas"] == "test"
 
 
 def test_table8_scores_both_splits_on_the_same_frames(tiny) -> None:
@@ -432,7 +457,8 @@ def test_make_paper_writes_under_its_results_dir_only(tiny, tmp_path) -> None:
     assert _files(*product) == product_before
     changed = {p for p in after if before.get(p) != after[p]} | set(before) - set(after)
     assert fresh / "results" / "table1" / "results.json" in changed  # the table was made again
-    assert {p for p in changed if not p.is_relative_to(fresh / "results")} == {fresh / "pipeline.log"}
+    logs = {fresh / "pipeline.log", fresh / "variants" / "capacity-control" / "pipeline.log"}  # beside the runs
+    assert {p for p in changed if not p.is_relative_to(fresh / "results")} == logs
 
 
 def test_release_writes_the_checkpoints_and_their_model_card(tiny, tmp_path) -> None:

@@ -94,6 +94,59 @@ def test_config_errors_name_the_key(tmp_path: Path) -> None:
         load_config(tmp_path / "missing.toml")
 
 
+def test_the_real_road_test_set_is_never_trained_on_and_dataset_names_are_unique(tmp_path: Path) -> None:
+    tiny = (REPO / "configs" / "tiny.toml").read_text()
+    bad = tmp_path / "bad.toml"
+    bad.write_text(tiny.replace('world = "procedural:1"', 'world = "berlin"'))
+    with pytest.raises(ConfigError, match="'berlin' is a test set, never trained on"):
+        load_config(bad)
+    bad.write_text(tiny.replace('name = "second"', 'name = "straight"'))
+    with pytest.raises(ConfigError, match="dataset names must be unique"):
+        load_config(bad)
+    config = load_config(REPO / "configs" / "paper.toml")
+    assert {d.generate.world for d in config.train_also} == {"braunschweig", "a10-motorway"}
+    assert "berlin" in {d.generate.world for d in config.eval.heldout}
+
+
+def test_the_capacity_control_is_the_nmp_trained_blind_on_the_same_stage1() -> None:
+    from nmp.training.stage1 import stage1_settings
+
+    config = load_config(REPO / "configs" / "tiny.toml")
+    control = config.capacity_control()
+    assert control.stage2.prior_dropout == 1.0 and control.stage2.stale_prior == 0.0
+    assert control.paper.seeds == config.paper.seeds and [b.name for b in control.bases] == ["geometric", "lss"]
+    assert control.model.open_gate == config.model.confidence  # the confidence blend held open: its own path
+    assert control.out_dir != config.out_dir and control.results_dir != config.results_dir
+    for base in config.bases:
+        assert stage1_settings(control, base) == stage1_settings(config, base)
+
+
+def test_a_training_set_routes_each_frame_to_its_own_dataset_and_map(tmp_path: Path, monkeypatch) -> None:
+    from nmp.training.data import SimDataset, TrainingSet
+
+    def dataset(name: str, map_id: str) -> Path:
+        root = tmp_path / name
+        root.mkdir()
+        scenes = [f"scenes/a0-t{k}" for k in range(2)]
+        (root / "splits.json").write_text(json.dumps({"train": scenes, "chronological": scenes}))
+        records = [{"scene": s, "area": "area-0", "traversal": k, "start_time": k} for k, s in enumerate(scenes)]
+        (root / "manifest.json").write_text(json.dumps({"map_id": map_id, "traversals": records}))
+        return root
+
+    monkeypatch.setattr(SimDataset, "image_hw", property(lambda self: (32, 88)))
+    both = TrainingSet(dataset("city", "city-0"), [("real", dataset("real", "real-1"))])
+    assert both.scenes("train") == ["scenes/a0-t0", "scenes/a0-t1", "real::scenes/a0-t0", "real::scenes/a0-t1"]
+    # the same area name in two maps is two areas, each driven as its own stream
+    assert {both.record(s)["area"] for s in both.scenes("train")} == {"area-0", "real::area-0"}
+    ref = FrameRef("real::scenes/a0-t1", 0, "real::area-0", 1, "clear", 0.0)
+    assert (
+        both.map_id_of(ref) == "real-1" and both.map_id_of(FrameRef("scenes/a0-t1", 0, "area-0", 1, "", 0)) == "city-0"
+    )
+    assert both.names == ["city", "real"]
+    with pytest.raises(ValueError, match="as another map"):
+        TrainingSet(tmp_path / "city", [("again", tmp_path / "city")])
+
+
 def test_code_digest_follows_the_contract_modules_the_numbers_import(tmp_path: Path) -> None:
     from nmp.training.sources import code_digest, digested_sources
 
@@ -299,17 +352,17 @@ def test_only_the_variants_and_bases_asked_for_train_the_rest_is_missing(tmp_pat
     monkeypatch.setattr(pl.Pipeline, "_load_for_eval", load)
     monkeypatch.setattr(change_table, "evaluate_change", lambda *a, **k: {"by_kind": {}})
     monkeypatch.setattr(pl, "evaluate_models", lambda *a, **k: {"exact": exact})
-    pipe = pl.Pipeline(config, progress=False, variants=frozenset({"stale-prior-gate"}), bases=frozenset({"geometric"}))
+    pipe = pl.Pipeline(config, progress=False, variants=frozenset({"no-confidence"}), bases=frozenset({"geometric"}))
     rows = tables.get("change").rows(pipe)
     changing, main = config.eval.changing[0].name, config.data.name
     assert loaded == [
         f"paper geometric {changing}",
         f"paper geometric {main}",
-        f"paper-stale-prior-gate geometric {changing}",
-        f"paper-stale-prior-gate geometric {main}",
+        f"paper-no-confidence geometric {changing}",
+        f"paper-no-confidence geometric {main}",
     ]
-    assert sorted(rows[changing]) == ["geometric", "geometric (stale-prior-gate)"]
-    others = {v.name for v in config.paper.variants if v.table == "change"} - {"stale-prior-gate"}
+    assert sorted(rows[changing]) == ["geometric", "geometric (no-confidence)"]
+    others = {v.name for v in config.paper.variants if v.table == "change"} - {"no-confidence"}
     assert {m.split(":")[0] for m in pipe.missing if ":" in m} == {f"paper-{v}" for v in others}
     assert f"change-lss-nmp-s0-{changing}" in pipe.missing
     with pytest.raises(KeyError, match="unknown variants"):
@@ -402,65 +455,72 @@ def test_the_paper_config_uses_the_prior_resolution_its_table7_picks() -> None:
 
     config = load_config(REPO / "configs" / "paper.toml")
     record = json.loads((REPO / config.results_dir / "table7" / "results.json").read_text())
+    if not any(r.get("validation") for r in record["results"].values()):
+        pytest.xfail("the committed Table 7 predates the real-road validation split: it makes no choice yet")
     choice = table7_choice(record)
     assert choice is not None
     assert record["results"][choice]["resolution_m"] == config.model.resolution_m
 
 
-def test_table7_picks_the_best_resolution_within_the_uplink_budget() -> None:
+def test_table7_picks_on_the_validation_sets_within_the_uplink_budget_never_on_the_test_areas() -> None:
     from nmp.contract.wire import UPLINK_BUDGET_MB_PER_KM
+    from nmp.training.tables.table7 import table7_choice
 
     _table7 = tables.get("table7").markdown
 
-    def row(resolution_m, nmp, uplink, no_prior=(39.0, 39.8)):  # mIoU of each seed, the baseline 40 in all
+    def row(resolution_m, nmp, uplink, validation, no_prior=(39.0, 39.8)):  # mIoU per seed, the baseline 40 in all
         methods = {"baseline": {"miou": 40.0}, "nmp": {"miou": nmp[0]}, "nmp_no_prior": {"miou": no_prior[0]}}
         exact = {"methods": methods, "gain": {"miou": nmp[0] - 40.0}}
         by_seed = {
             str(i): {"baseline": 40.0, "nmp": v, "nmp_no_prior": n} for i, (v, n) in enumerate(zip(nmp, no_prior))
         }
         storage = {"stored_mb_per_km2": 100.0 / resolution_m**2, "uplink_mb_per_km": uplink}
-        return {"resolution_m": resolution_m, "exact": exact, "by_seed": by_seed, "storage": storage}
+
+        def seeds(baseline: float, shift: float) -> dict:
+            return {
+                str(i): {"baseline": baseline, "nmp": v + shift, "nmp_no_prior": baseline}
+                for i, v in enumerate(validation)
+            }
+
+        val = {"real-a": seeds(30.0, 0.0), "real-b": seeds(32.0, 2.0)}
+        return {"resolution_m": resolution_m, "validation": val, "exact": exact, "by_seed": by_seed, "storage": storage}
 
     record = _table_record(
         {
-            "res-0.3": row(0.3, [70.0, 72.0], 2 * UPLINK_BUDGET_MB_PER_KM),  # the most accurate, but over the budget
-            "main": row(0.6, [66.0, 68.0], UPLINK_BUDGET_MB_PER_KM),  # on the budget fits it
-            "res-1.2": row(1.2, [69.0, 63.0], 1.0),  # its first seed beats the default, its mean does not
+            # the most accurate everywhere, but over the budget
+            "res-0.3": row(0.3, [70.0, 72.0], 2 * UPLINK_BUDGET_MB_PER_KM, [60.0, 60.0]),
+            # the best on the test areas (67.0), not on the validation sets (52.0)
+            "main": row(0.6, [66.0, 68.0], UPLINK_BUDGET_MB_PER_KM, [50.0, 52.0]),
+            # worse on the test areas (66.0), the best on the validation sets (54.0): it is the choice
+            "res-1.2": row(1.2, [69.0, 63.0], 1.0, [53.0, 53.0]),
         },
         seeds=(0, 1),
     )
+    assert table7_choice(record) == "res-1.2"
     markdown, targets = _table7(record)
     row_main = (
-        "| main | 0.6 | 2 | 40.00 ± 0.00 | 67.00 ± 1.41 | 27.00 ± 1.41 | 39.40 ± 0.57 | -0.60 ± 0.57 | 277.78 | 8.00 |"
+        "| main | 0.6 | 2 | 31.00 | 52.00 | 40.00 ± 0.00 | 67.00 ± 1.41 | 27.00 ± 1.41 | 39.40 ± 0.57 | -0.60 ± 0.57 "
+        "| 277.78 | 8.00 |"
     )
     assert row_main in markdown
     assert targets[0].startswith("- res-0.3 (0.3 m) against the default (0.6 m): +NMP +4.00 mIoU (gain +4.00)")
     assert "4.00× the storage and 2.00× the uplink" in targets[0]
     assert targets[-2] == (
-        "- within the uplink budget (8 MB/km): 0.6 m, 1.2 m (over it: 0.3 m); "
-        "of those the best +NMP is 0.6 m (67.00 ± 1.41, 2 seeds), the default."
+        "- within the uplink budget (8 MB/km): 0.6 m, 1.2 m (over it: 0.3 m); of those the best +NMP on the "
+        "validation sets is 1.2 m (54.00; on the test areas 66.00 ± 4.24, 2 seeds), not the default (67.00 ± 1.41)."
     )
-    # The no-prior control for the choice, stated beside it: missed by 0.1 here, met when the gap closes
-    assert targets[-1].startswith("- where there is no prior yet, 0.6 m's +NMP is -0.60 mIoU against its own")
-    assert (
-        "(the no-prior control's target ≥ −0.5: **missed**)" in targets[-1]
-        and "0.3 m 39.40, 1.2 m 39.40" in targets[-1]
-    )
-    record["results"]["main"]["by_seed"]["1"]["nmp_no_prior"] = 40.0
-    assert "-0.50 mIoU" in _table7(record)[1][-1] and ": met)" in _table7(record)[1][-1]
-    record["results"]["res-1.2"]["by_seed"]["1"]["nmp"] = 67.0
-    assert _table7(record)[1][-2].endswith(
-        "the best +NMP is 1.2 m (68.00 ± 1.41, 2 seeds), not the default (67.00 ± 1.41)."
-    )
-    # A record made before by_seed: the first seed's mIoU, one seed per row
+    # The no-prior control for the choice, stated beside it
+    assert targets[-1].startswith("- where there is no prior yet, 1.2 m's +NMP is -0.60 mIoU against its own")
+    # The validation sets move, the choice follows; the test areas' numbers never do
+    record["results"]["main"]["validation"]["real-a"]["1"]["nmp"] = 65.0
+    assert table7_choice(record) == "main" and _table7(record)[1][-2].endswith("the default.")
+    record["results"]["res-1.2"]["by_seed"]["0"]["nmp"] = 99.0
+    assert table7_choice(record) == "main"
+    # A record without validation results: no choice at all
     for r in record["results"].values():
-        del r["by_seed"]
-    assert _table7(record)[1][-2].endswith("the best +NMP is 1.2 m (69.00, 1 seed), not the default (66.00).")
-    assert "1.2 m's +NMP is -1.00 mIoU" in _table7(record)[1][-1]
-    # ... and one from before +NMP without a prior was kept: no column to fill, no control to state
-    for r in record["results"].values():
-        del r["exact"]["methods"]["nmp_no_prior"]
-    assert _table7(record)[1][-1].endswith("not the default (66.00).")
+        del r["validation"]
+    assert table7_choice(record) is None
+    assert _table7(record)[1][-1].endswith("Table 7 makes no choice (the test areas never pick).")
 
 
 def test_a_run_is_carried_only_when_the_same_settings_made_it_and_it_is_further_on(tmp_path) -> None:

@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Any
 from matplotlib.ticker import MaxNLocator
 
 from nmp.contract.scene import CLASSES
+from nmp.sim.localization import PoseError
 from nmp.training.report import (
     LABEL,
     METRICS,
@@ -32,6 +33,7 @@ if TYPE_CHECKING:
 
 
 NOISE_TARGET = 4.0  # the gain under localisation error: at 0.5 m / 0.5°, +NMP ≥ matched baseline + 4 mIoU
+CONTROL_TARGET = 4.0  # the prior's value: +NMP ≥ the capacity-matched control + 4 mIoU on every test set
 
 
 @register_table
@@ -40,8 +42,13 @@ class Table1(Table):
     order = 10
 
     def rows(self, pipeline: Pipeline) -> dict[str, Any]:
-        """``{dataset: {base: {level: {seed: results}}}}`` for the config's NMP preset."""
+        """``{dataset: {base: {level: {seed: results}}}}`` for the config's NMP preset.
+
+        At exact poses each seed's results also hold the capacity-matched control (``methods["capacity_control"]``:
+        the same architecture trained and scored with the prior always empty) and +NMP's gain over it.
+        """
         cfg = pipeline.config
+        control = pipeline.capacity_control()
         out: dict[str, Any] = {}
         for seed in cfg.paper.seeds:
             for base in cfg.bases:
@@ -49,8 +56,18 @@ class Table1(Table):
                     res = pipeline.evaluate(
                         base, cfg.model.nmp_preset, seed, data, pipeline.levels, pipeline.controlled(data, seed)
                     )
+                    if control is not None:  # made (or named missing) whether or not +NMP's step is there yet
+                        ctrl = control.evaluate(base, cfg.model.nmp_preset, seed, data, [PoseError()], False)
+                        if res is not None and ctrl is not None:
+                            exact = res["exact"]
+                            exact["methods"]["capacity_control"] = ctrl["exact"]["methods"]["nmp_no_prior"]
+                            exact["gain_over_control"] = {
+                                m: exact["methods"]["nmp"][m] - exact["methods"]["capacity_control"][m] for m in METRICS
+                            }
                     for label, r in (res or {}).items():
                         out.setdefault(data.name, {}).setdefault(base.name, {}).setdefault(label, {})[str(seed)] = r
+        if control is not None:
+            pipeline.absorb(control)
         return out
 
     def markdown(self, record: dict[str, Any]) -> tuple[str, list[str]]:
@@ -69,11 +86,24 @@ class Table1(Table):
                 "|---|---|" + "---|" * (len(CLASSES) + 1),
             ]
             for base, per_seed in exact.items():
-                for method in ("base", "baseline", "nmp", "nmp_no_prior"):
+                for method in ("base", "baseline", "capacity_control", "nmp", "nmp_no_prior"):
+                    if method == "capacity_control" and not any("gain_over_control" in r for r in per_seed.values()):
+                        continue
                     cells = [ms(seed_values(per_seed, method, m)) for m in METRICS]
                     lines.append(f"| {base} | {LABEL[method]} | " + " | ".join(cells) + " |")
                 gains = [ms([r["gain"][m] for r in per_seed.values()]) for m in METRICS]
                 lines.append(f"| {base} | **gain over matched baseline** | " + " | ".join(gains) + " |")
+                over = [r["gain_over_control"] for r in per_seed.values() if "gain_over_control" in r]
+                if over:
+                    cells = [ms([g[m] for g in over]) for m in METRICS]
+                    lines.append(
+                        f"| {base} | **gain over capacity control** (the prior's value) | " + " | ".join(cells) + " |"
+                    )
+                    g, _ = mean_std([o["miou"] for o in over])
+                    targets.append(
+                        f"- {data}, {base}: +NMP over the capacity-matched control {g:+.2f} mIoU "
+                        f"(target ≥ +{CONTROL_TARGET:g}): **{'met' if g >= CONTROL_TARGET else 'missed'}**."
+                    )
                 no_prior = no_prior_gap(per_seed)
                 first, _ = mean_std([(r["first_drive_vs_baseline"] or {}).get("miou") for r in per_seed.values()])
                 ok = no_prior >= -NO_PRIOR_MARGIN

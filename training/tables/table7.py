@@ -35,13 +35,22 @@ def _fits_budget(row: dict[str, Any]) -> bool:
     return row["storage"]["uplink_mb_per_km"] <= UPLINK_BUDGET_MB_PER_KM
 
 
-def table7_choice(record: dict[str, Any]) -> str | None:
-    """The configuration Table 7 picks: the best mean +NMP within the uplink budget (None: none fits).
+def validation_miou(row: dict[str, Any], method: str = "nmp") -> float | None:
+    """A row's mean mIoU of ``method`` on the validation sets (real road networks' held-out areas), over the seeds
+    made and then the sets; None where the row has no validation result."""
+    sets = row.get("validation") or {}
+    per_set = [mean_std([s[method] for s in seeds.values()])[0] for seeds in sets.values() if seeds]
+    return sum(per_set) / len(per_set) if per_set else None
 
-    The budget decides which resolutions a fleet can run at all; accuracy then picks among those.
+
+def table7_choice(record: dict[str, Any]) -> str | None:
+    """The configuration Table 7 picks: the best +NMP on the validation sets within the uplink budget.
+
+    The budget decides which resolutions a fleet can run at all; accuracy on the validation sets then picks among
+    those — never the test areas' numbers (None: no row within the budget has a validation result).
     """
-    fits = {n: r for n, r in record["results"].items() if _fits_budget(r)}
-    return max(fits, key=lambda n: mean_std(_table7_seeds(fits[n], "nmp"))[0], default=None)
+    fits = {n: v for n, r in record["results"].items() if _fits_budget(r) and (v := validation_miou(r)) is not None}
+    return max(fits, key=fits.__getitem__, default=None)
 
 
 @register_table
@@ -54,11 +63,12 @@ class Table7(Table):
         return measure_storage(models, dataset, cache, refs, progress=progress, desc=desc)
 
     def rows(self, pipeline: Pipeline) -> dict[str, Any]:
-        """``{configuration: {"resolution_m", "exact", "by_seed", "storage"}}``: the main resolution and its variants.
+        """``{configuration: {"resolution_m", "validation", "exact", "by_seed", "storage"}}``: the main resolution
+        and its variants.
 
-        ``exact`` and ``storage`` are the first seed's; ``by_seed`` is the mIoU of every seed (matched baseline,
-        +NMP, +NMP without a prior), because the rows can differ by less than one seed's spread and the default
-        is chosen on those differences.
+        ``validation`` is the mIoU of every seed on each validation set (``[[train_also]]``'s held-out areas of real
+        road networks): the choice is made there.  ``exact`` and ``storage`` are the first seed's on the test areas;
+        ``by_seed`` is the test areas' mIoU of every seed (matched baseline, +NMP, +NMP without a prior).
         """
         out: dict[str, Any] = {}
         seeds = pipeline.config.paper.seeds
@@ -71,8 +81,15 @@ class Table7(Table):
             for seed in seeds[1:]:
                 if (more := pipeline.configuration_step(pipe, base, seed)) is not None:
                     by_seed[str(seed)] = more
+            validation: dict[str, dict[str, dict[str, float]]] = {}
+            for seed in seeds:
+                for vname, v in pipe.validation_step(base, seed).items():
+                    validation.setdefault(vname, {})[str(seed)] = {
+                        m: v["exact"]["methods"][m]["miou"] for m in ("baseline", "nmp", "nmp_no_prior")
+                    }
             out[name] = {
                 "resolution_m": vc.model.resolution_m,
+                "validation": validation,
                 "exact": res["exact"],
                 "by_seed": {
                     s: {m: r["exact"]["methods"][m]["miou"] for m in ("baseline", "nmp", "nmp_no_prior")}
@@ -92,9 +109,13 @@ class Table7(Table):
             "(float16, zstd) over the mapped area; uplink: per traversal the changed cells of each tile as one 8-bit "
             "delta, zstd (the client's default), over the km driven (`training/evaluate_storage.py`).",
             "",
-            "| configuration | prior cell (m) | seeds | matched baseline | +NMP | gain | +NMP, no prior "
+            "The choice is made on the **validation** columns: the held-out areas of the real road networks trained "
+            "on (`[[train_also]]`), never on the test areas the other columns score.",
+            "",
+            "| configuration | prior cell (m) | seeds | validation: matched baseline | validation: +NMP "
+            "| matched baseline | +NMP | gain | +NMP, no prior "
             "| no prior − baseline | stored MB / km² | uplink MB / km |",
-            "|---|---|---|---|---|---|---|---|---|---|",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         rows = sorted(record["results"].items(), key=lambda kv: kv[1]["resolution_m"])
         nmp = {name: _table7_seeds(r, "nmp") for name, r in rows}
@@ -105,7 +126,8 @@ class Table7(Table):
         for name, r in rows:
             st = r["storage"]
             lines += [
-                f"| {name} | {r['resolution_m']:g} | {len(nmp[name])} | {ms(baseline[name])} | "
+                f"| {name} | {r['resolution_m']:g} | {len(nmp[name])} | {fmt(validation_miou(r, 'baseline'))} | "
+                f"{fmt(validation_miou(r))} | {ms(baseline[name])} | "
                 f"{ms(nmp[name])} | {ms(gain[name])} | {ms(no_prior[name])} | "
                 f"{ms(no_prior_gap[name])} | {fmt(st['stored_mb_per_km2'])} | {fmt(st['uplink_mb_per_km'])} |"
             ]
@@ -131,10 +153,15 @@ class Table7(Table):
             verdict += ", ".join(f"{r['resolution_m']:g} m" for _, r in fits) or "none"
             verdict += f" (over it: {', '.join(over)})" if over else ""
             control = None
+            if table7_choice(record) is None:
+                verdict += "; no row has a validation result: Table 7 makes no choice (the test areas never pick)."
             if (name := table7_choice(record)) is not None:
                 r = record["results"][name]
                 seeds = f"{len(nmp[name])} seed" + ("s" if len(nmp[name]) > 1 else "")
-                verdict += f"; of those the best +NMP is {r['resolution_m']:g} m ({ms(nmp[name])}, {seeds})"
+                verdict += (
+                    f"; of those the best +NMP on the validation sets is {r['resolution_m']:g} m "
+                    f"({fmt(validation_miou(r))}; on the test areas {ms(nmp[name])}, {seeds})"
+                )
                 verdict += ", the default." if name == "main" else f", not the default ({ms(nmp['main'])})."
                 if no_prior_gap[name]:  # the choice is on +NMP; the no-prior control is stated beside it, not folded in
                     gap = mean_std(no_prior_gap[name])[0]
