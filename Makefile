@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed-stamp
 # The official nuScenes devkit in its own venv (it pins numpy<2): the round-trip tests load exports with it.
 NUSCENES_STAMP := .venv-nuscenes/.stamp
 
-.PHONY: demo demo-change viewer serve test fleet lint clean paper paper-tables release reproduce reproduce-tiny test-packages viewer-assets
+.PHONY: demo demo-change viewer serve test fleet lint clean paper paper-tables release reproduce reproduce-tiny test-packages viewer-assets viewer-assets-if-possible
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -24,6 +24,10 @@ LEAFLET_STAMP     := $(LEAFLET)/.leaflet-$(LEAFLET_VERSION)
 
 viewer-assets: $(LEAFLET_STAMP)
 
+# demo and serve run without it (the web map answers 503 saying how to install it); make test and make viewer need it.
+viewer-assets-if-possible:
+	@$(MAKE) -s --no-print-directory $(LEAFLET_STAMP) || echo "(the web map stays off without Leaflet: make viewer-assets)"
+
 $(LEAFLET_STAMP):
 	@command -v npm >/dev/null || { echo "the web map needs npm to fetch leaflet@$(LEAFLET_VERSION) (apt-get install -y npm)"; exit 1; }
 	rm -rf $(LEAFLET) $(LEAFLET).part && mkdir -p $(LEAFLET).part
@@ -38,7 +42,7 @@ $(LEAFLET_STAMP):
 	touch $@
 
 # Replay the example drive twice through the embedded tile server: the second run reads the prior the first wrote.
-demo: $(STAMP) $(LEAFLET_STAMP)
+demo: $(STAMP) viewer-assets-if-possible
 	$(BIN)/nmp-client replay examples/straight-road/scene.json --out out/demo/run-1
 	$(BIN)/nmp-client replay examples/straight-road/scene.json --out out/demo/run-2
 	$(BIN)/python -c "import json; [print(r, json.load(open(f'out/demo/{r}/summary.json'))['prior']) for r in ('run-1', 'run-2')]"
@@ -66,7 +70,7 @@ demo-change: $(STAMP)
 
 # The single-machine deployment (docs/storage.md, "The single-machine front"): nmp-server behind its nginx front, which sends
 # tile versions from the store's disk; NMP_SERVER_* settings apply to the app (e.g. NMP_SERVER_STORE=/data/nmp).
-serve: $(STAMP) $(LEAFLET_STAMP)
+serve: $(STAMP) viewer-assets-if-possible
 	$(BIN)/python deploy/front.py --port $${NMP_FRONT_PORT:-8080}
 
 $(NUSCENES_STAMP): interop/nuscenes/devkit-requirements.txt $(STAMP)
