@@ -7,7 +7,10 @@ For each pass ``k`` (traversal ``k`` of every chosen area, driven in order throu
 server with the shipped model), the map layer is exported (``client/export.py``, incremental) and each
 decoded tile is scored against the world's GT raster of the same cells (``maps/gt.py``, the HDMapNet
 protocol of the per-frame tables: 0.15 m, 5 px lines, filled crossings) over the cells the fleet has
-observed (non-empty prior).  Beside it, the per-frame mIoU of the same pass (what the cars decoded live).
+observed (non-empty prior); and the export's own vectors (``map.geojson``, the whole map one set) against the
+world's map elements cut to the observed cells, by Chamfer-distance AP at 0.5 / 1.0 / 1.5 m
+(``evaluation/vector_ap.py``, the protocol of the per-frame Table 2).  Beside it, the per-frame mIoU and AP of
+the same pass (what the cars decoded live, scored at the frame's true pose).
 Writes ``results/global-map/<name>.json`` and ``.md`` with the commit and the configuration.
 """
 
@@ -24,6 +27,9 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+import shapely
+import shapely.affinity
+from shapely.geometry import LineString, Polygon, box
 
 from nmp.client.embedded import EmbeddedServer
 from nmp.client.export import ExportOptions, export_map, load_probabilities
@@ -33,7 +39,10 @@ from nmp.client.tiles import TileClient
 from nmp.contract.geometry import BevSpec, Pose, TileKey
 from nmp.contract.scene import CLASSES, load_scene
 from nmp.evaluation import IoUAccumulator
+from nmp.evaluation.vector_ap import VectorAPAccumulator
 from nmp.maps.gt import GtRasterizer
+from nmp.maps.vector_gt import VectorGt
+from nmp.maps.vectors import MapElement, from_geojson, read_geojson
 from nmp.maps.world import World
 
 REPO = Path(__file__).resolve().parents[1]
@@ -52,14 +61,43 @@ def scenes_by_pass(dataset: Path, areas: str) -> list[list[Path]]:
     return [passes[k] for k in sorted(passes)]
 
 
+def observed_region(seen: np.ndarray, bev: BevSpec) -> Polygon:
+    """The cells of ``seen`` (``H × W`` bool on ``bev``) as one (multi)polygon in ``bev``'s frame, metres."""
+    r, (x0, y0) = bev.resolution_m, (bev.x_range[0], bev.y_range[0])
+    boxes = []
+    for row in np.flatnonzero(seen.any(axis=1)):
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], seen[row].astype(np.int8), [0]])))
+        for c0, c1 in zip(edges[::2], edges[1::2]):  # runs of seen cells [c0, c1)
+            boxes.append(box(x0 + c0 * r, y0 + row * r, x0 + c1 * r, y0 + (row + 1) * r))
+    return shapely.unary_union(boxes)
+
+
+def clip_elements(
+    elements: list[MapElement], region, *, min_length_m: float = 1.0, min_area_m2: float = 1.0
+) -> list[MapElement]:
+    """The parts of ``elements`` inside ``region``, as instances (VectorGt's noise filter on the pieces)."""
+    out = []
+    for el in elements:
+        for g in shapely.get_parts(el.geometry.intersection(region)):
+            if el.label == "crossing" and isinstance(g, Polygon) and g.area >= min_area_m2:
+                out.append(MapElement(el.label, Polygon(g.exterior), el.score))
+            elif el.label != "crossing" and isinstance(g, LineString) and g.length >= min_length_m:
+                out.append(MapElement(el.label, g, el.score))
+    return out
+
+
 def score_export(out: Path, world: World, manifest: dict) -> dict:
-    """Per-class IoU (%) of the exported map against the GT over the observed cells, and the observed area."""
+    """The exported map against the GT over the observed cells: IoU (%) per class, vector AP, the observed area.
+
+    IoU tile by tile on the decoded rasters.  AP on the exported vectors themselves (``map.geojson``), the whole
+    map one set, against the world's map elements cut to the observed cells.
+    """
     gt_of = GtRasterizer(world)
     r, st = manifest["resolution_m"], manifest["tile_cells"]
     half = st * r / 2
     bev = BevSpec((-half, half), (-half, half), r)
     acc = IoUAccumulator()
-    observed_cells = 0
+    observed_cells, region = 0, []
     for t in manifest["tiles"]:
         key = TileKey(t["tx"], t["ty"])
         probs = load_probabilities(out, key)
@@ -67,10 +105,53 @@ def score_export(out: Path, world: World, manifest: dict) -> dict:
         if not seen.any():
             continue
         # yaw 0: the BEV rows are map y ascending and the columns map x, as a tile's cells are
-        gt = gt_of(Pose((key.tx + 0.5) * st * r, (key.ty + 0.5) * st * r, 0.0), bev)
+        centre = Pose((key.tx + 0.5) * st * r, (key.ty + 0.5) * st * r, 0.0)
+        gt = gt_of(centre, bev)
         acc.add((np.nan_to_num(probs) > ON_THRESHOLD) & seen, gt & seen)
+        region.append(shapely.affinity.translate(observed_region(seen, bev), centre.x, centre.y))
         observed_cells += int(seen.sum())
-    return {**acc.summary(), "observed_km2": round(observed_cells * r * r / 1e6, 4)}
+    ap = VectorAPAccumulator()
+    if region:
+        observed = shapely.unary_union(region)
+        x0, y0, x1, y1 = observed.bounds
+        everywhere = BevSpec((x0, x1), (y0, y1), r)  # the map frame itself (pose 0), cut to the observed cells
+        ap.add(exported_elements(out), clip_elements(VectorGt(world)(Pose(0.0, 0.0, 0.0), everywhere), observed))
+    return {**acc.summary(), **_ap_summary(ap), "observed_km2": round(observed_cells * r * r / 1e6, 4)}
+
+
+def exported_elements(out: Path) -> list[MapElement]:
+    """The export's ``map.geojson`` as map-frame elements (WGS84 coordinates taken back through its georef)."""
+    doc = json.loads((out / "map.geojson").read_text())
+    elements = from_geojson(doc)
+    if doc.get("reference_frame") != "WGS84":
+        return elements
+    from pyproj import CRS, Transformer
+
+    georef = doc["georef"]
+    back = Transformer.from_crs(CRS.from_epsg(4326), CRS.from_user_input(georef["proj"]), always_xy=True)
+    origin = np.asarray(georef["origin_m"], dtype=np.float64)
+
+    def to_map(lonlat: np.ndarray) -> np.ndarray:
+        x, y = back.transform(lonlat[:, 0], lonlat[:, 1])
+        return np.column_stack([x, y]) - origin
+
+    return [el.transformed(to_map) for el in elements]
+
+
+def _ap_summary(ap: VectorAPAccumulator) -> dict:
+    """The AP figures kept in a row: per class (mean over thresholds), mAP, and the instance counts."""
+    s = ap.summary()
+    keep = [f"ap_{c}" for c in CLASSES] + ["map"] + [f"gt_{c}" for c in CLASSES] + [f"pred_{c}" for c in CLASSES]
+    return {k: None if s[k] != s[k] else s[k] for k in keep}  # NaN (a class with no GT instance) → null
+
+
+def add_per_frame(
+    acc: VectorAPAccumulator, scene_path: Path, vectors_dir: Path, world_vectors: VectorGt, bev: BevSpec
+) -> None:
+    """Add one replayed scene's per-frame vectors (the replay's ``vectors/``) against the GT at each frame's pose."""
+    for k, frame in enumerate(load_scene(scene_path).scene.frames):
+        pose = frame.pose()
+        acc.add(read_geojson(vectors_dir / f"{k:06d}.geojson", pose), world_vectors(pose, bev))
 
 
 def per_frame(summaries: list[dict]) -> dict:
@@ -100,16 +181,28 @@ def table(record: dict) -> str:
         "exported map (`nmp-client export-map`, the prior of all drives so far decoded tile by tile). *Per-frame*: "
         "what the cars decoded live during that pass (frame-weighted over its scenes).",
         "",
-        "| pass | drives | observed km² | global divider | crossing | boundary | **global mIoU** | per-frame mIoU |",
-        "|---|---|---|---|---|---|---|---|",
+        "Chamfer-distance AP (%, mean over 0.5 / 1.0 / 1.5 m; evaluation/vector_ap.py). *Global*: the export's "
+        "`map.geojson` (the whole map one set) matched against the world's map elements cut to the observed cells. "
+        "*Per-frame*: each frame's vectors against the GT of its window at its true pose, as in Table 2.",
+        "",
+        "| pass | drives | observed km² | global divider | crossing | boundary | **global mIoU** | per-frame mIoU "
+        "| global AP divider | crossing | boundary | **global mAP** | per-frame mAP |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in record["rows"]:
         g, f = r["global"], r["per_frame"]
         lines.append(
             f"| {r['pass']} | {r['drives']} | {g['observed_km2']:.3f} | {g['iou_divider']:.1f} | "
-            f"{g['iou_crossing']:.1f} | {g['iou_boundary']:.1f} | **{g['miou']:.1f}** | {f['miou']:.1f} |"
+            f"{g['iou_crossing']:.1f} | {g['iou_boundary']:.1f} | **{g['miou']:.1f}** | {f['miou']:.1f} | "
+            f"{_pct(g.get('ap_divider'))} | {_pct(g.get('ap_crossing'))} | {_pct(g.get('ap_boundary'))} | "
+            f"**{_pct(g.get('map'))}** | {_pct(f.get('map'))} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def _pct(value: float | None) -> str:
+    """An AP cell: one decimal, "–" where not measured or where the class has no GT instance (NaN)."""
+    return "–" if value is None or value != value else f"{value:.1f}"
 
 
 def plot(folder: Path) -> Path:
@@ -119,30 +212,38 @@ def plot(folder: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.0, 3.8))
+    fig, (ax, ax_ap) = plt.subplots(1, 2, figsize=(10.0, 3.8))
     for k, path in enumerate(sorted(folder.glob("*.json"))):
         record = json.loads(path.read_text())
         drives = [r["drives"] for r in record["rows"]]
-        ax.plot(
-            drives,
-            [r["global"]["miou"] for r in record["rows"]],
-            "-o",
-            color=f"C{k}",
-            label=f"{record['name']}: global map",
-        )
-        ax.plot(
-            drives,
-            [r["per_frame"]["miou"] for r in record["rows"]],
-            "--",
-            marker="x",
-            color=f"C{k}",
-            label=f"{record['name']}: per-frame",
-        )
-    ax.set_xlabel("drives that built the map")
+        for axis, metric in ((ax, "miou"), (ax_ap, "map")):
+            if not all(metric in r["global"] for r in record["rows"]):
+                continue  # a record from before the AP was measured
+            style = dict(color=f"C{k}")
+            axis.plot(
+                drives,
+                [r["global"][metric] for r in record["rows"]],
+                "-o",
+                label=f"{record['name']}: global map",
+                **style,
+            )
+            axis.plot(
+                drives,
+                [r["per_frame"][metric] for r in record["rows"]],
+                "--",
+                marker="x",
+                label=f"{record['name']}: per-frame",
+                **style,
+            )
     ax.set_ylabel("mIoU (%) over the observed cells")
-    ax.set_title("The fleet's map against the GT")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    ax_ap.set_ylabel("Chamfer mAP (%), 0.5 / 1.0 / 1.5 m")
+    for axis in (ax, ax_ap):
+        axis.set_xlabel("drives that built the map")
+        axis.grid(alpha=0.3)
+        axis.legend(fontsize=7)
+    fig.suptitle(
+        "The fleet's map against the GT: the exported global map (solid) and the cars' per-frame maps (dashed)"
+    )
     fig.tight_layout()
     path = folder / "global-map.png"
     fig.savefig(path, dpi=110)
@@ -205,15 +306,25 @@ def main(argv: list[str] | None = None) -> int:
 
 async def _run(url: str, args, passes, world: World, export_dir: Path, model) -> list[dict]:
     rows = []
+    world_vectors = VectorGt(world)
     async with httpx.AsyncClient(base_url=url, timeout=120.0) as http:
         for k, scenes in enumerate(passes[: args.passes], start=1):
             t0 = time.monotonic()
-            summaries = []
+            summaries, frame_ap = [], VectorAPAccumulator()
             for path in scenes:
                 loaded = load_scene(path)
                 writer = f"vehicle-{k:02d}"
-                options = ReplayOptions(writer=writer, token=_token(url, writer), pictures=False, progress=False)
+                drive = export_dir.parent / "drives" / f"{k:02d}-{loaded.scene.scene_id}"
+                options = ReplayOptions(
+                    writer=writer,
+                    token=_token(url, writer),
+                    pictures=False,
+                    progress=False,
+                    out_dir=drive,
+                    vectors=True,
+                )
                 summaries.append(await replay_scene(loaded, model, http, options))
+                add_per_frame(frame_ap, path, drive / "vectors", world_vectors, model.net.config.gt_bev)
             client = TileClient(
                 http, loaded.scene.map_id, model.grid(), writer="map-export", model_id=model.model_id, token=_token(url)
             )
@@ -225,7 +336,7 @@ async def _run(url: str, args, passes, world: World, export_dir: Path, model) ->
                 "tiles": report.tiles,
                 "decoded": report.decoded,
                 "global": score_export(export_dir, world, manifest),
-                "per_frame": per_frame(summaries),
+                "per_frame": {**per_frame(summaries), **_ap_summary(frame_ap)},
                 "elements": report.elements,
                 "seconds": round(time.monotonic() - t0, 1),
             }
