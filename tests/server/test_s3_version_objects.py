@@ -63,12 +63,21 @@ def open_replica(s3_server, bucket: str, database_url: str) -> Iterator[Callable
 
 
 def _database_counters(database_url: str) -> tuple[int, str]:
-    """``(committed transactions of the database, WAL position)``, from a session of its own."""
-    time.sleep(0.5)  # closed sessions publish their statistics as they exit
+    """``(committed transactions of the database, WAL position)``, from a session of its own.
+
+    Closed sessions publish their statistics as they exit, a moment later on a busy machine: read until
+    two readings 0.3 s apart agree (at most 5 s).
+    """
     with psycopg.connect(database_url, autocommit=True) as conn:
-        return conn.execute(
-            "SELECT xact_commit, pg_current_wal_lsn()::text FROM pg_stat_database WHERE datname = current_database()"
-        ).fetchone()
+        sql = "SELECT xact_commit, pg_current_wal_lsn()::text FROM pg_stat_database WHERE datname = current_database()"
+        last, deadline = None, time.monotonic() + 5.0
+        while True:
+            time.sleep(0.3)
+            conn.execute("SELECT pg_stat_clear_snapshot()")  # a fresh look at the statistics, not this session's cache
+            now = conn.execute(sql).fetchone()
+            if (last is not None and now[0] == last[0]) or time.monotonic() > deadline:
+                return now
+            last = now
 
 
 def _wal_bytes(database_url: str, later: str, earlier: str) -> int:
@@ -107,11 +116,13 @@ def test_a_commit_is_two_transactions_and_no_payload_in_the_wal(
         return after[0] - before[0], _wal_bytes(database_url, after[1], before[1])
 
     # A replica's first write also loads the map's config: one commit's batch is subtracted with it.
+    # PostgreSQL's count: an autovacuum worker visiting the database adds a transaction now and then, so the
+    # least of three tries (what another session adds is never negative) ...
     one_xacts, one_wal = batch(1)
-    xacts, wal = batch(21)
-    per_commit_xacts, per_commit_wal = (xacts - one_xacts) / 20, (wal - one_wal) / 20
-    # PostgreSQL's count (an autovacuum worker visiting the database adds one now and then) ...
-    assert per_commit_xacts <= 2.1, per_commit_xacts
+    tries = [batch(21) for _ in range(3)]
+    per_commit_xacts = min((xacts - one_xacts) / 20 for xacts, _ in tries)
+    per_commit_wal = min((wal - one_wal) / 20 for _, wal in tries)
+    assert per_commit_xacts <= 2.1, [(xacts - one_xacts) / 20 for xacts, _ in tries]
     # ... and exactly, as the replica opens them: every pooled connection use is one statement or one block.
     used: list[str] = []
     connection = S3PostgresTileStore._connection
