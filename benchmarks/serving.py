@@ -17,9 +17,10 @@ loopback in a temporary folder on the disk of ``--tmp``, in one run, side by sid
 cycling over the 64 tiles — the front on their immutable version URLs, the embedded server on
 ``/tiles/{tx}/{ty}``, nginx on the files.  Freshness: tiles whose current ETag a client learns per
 second — the front through ``GET …/heads?bbox=`` (the 64 tiles per request), the embedded server
-through per-tile conditional GETs (304s), nginx through 304s of its files.  PUT: writer threads (httpx)
-loop If-Match read-modify-writes of their own tile (1 and 16 writers), through the front and to the
-embedded server, against the same number of threads running the raw loop.
+through per-tile conditional GETs (304s), nginx through 304s of its files.  PUT: writers loop If-Match
+read-modify-writes of their own tile (1 and 16 writers; ``wrk`` with one connection per writer and a Lua
+script that takes each answer's ETag, or ``--put-client httpx`` threads, which spend the same two cores in
+Python), through the front and to the embedded server, against as many threads running the raw loop.
 
 Interleaved rounds; the table gives medians and the medians of the per-round ratios.
 
@@ -246,6 +247,73 @@ def put_load(url: str, writers: int, hot: bool, seconds: float) -> Load:
     return _load(*_run_threads(writers, seconds, body), 2 * int(np.prod(SHAPE)))
 
 
+PUT_LUA = """\
+-- {writers} writers, one connection each (wrk -t{writers} -c{writers}): thread k read-modify-writes tile k.
+local paths = {{ {paths} }}
+local etags = {{ {etags} }}
+local n = 0
+function setup(thread)
+  n = n + 1
+  thread:set("id", n)
+end
+function init(args)
+  path, etag = paths[id], etags[id]
+  local f = assert(io.open("{body}", "rb"))
+  body = f:read("*a")
+  f:close()
+  k = 0
+end
+function request()
+  -- the modification: one low byte of a float16 (even offset, little-endian), so the value stays finite
+  k = k + 1
+  local at = 2 * ((k * 7919) % (#body / 2)) + 1
+  body = body:sub(1, at - 1) .. string.char((body:byte(at) + 1) % 256) .. body:sub(at + 1)
+  return wrk.format("PUT", path, {{["If-Match"] = etag, ["Content-Type"] = "application/octet-stream"}}, body)
+end
+function response(status, headers, _)
+  -- 200: our new version; 412: someone else's (its ETag rides on the answer), so the next PUT rebases on it
+  etag = headers["etag"] or headers["ETag"] or etag
+end
+"""
+
+
+def put_wrk(url: str, root: Path, writers: int, seconds: float) -> Load:
+    """If-Match read-modify-writes from ``wrk`` (C, no Python in the load generator): commits/s and latency."""
+    keys = KEYS[:writers]
+    etags = [_head_etag(url, k) for k in keys]
+    body = root / "put-body"
+    body.write_bytes(encode_tile(np.random.default_rng(2).standard_normal(SHAPE).astype(np.float16)))
+    script = root / f"put-{writers}.lua"
+    script.write_text(
+        PUT_LUA.format(
+            writers=writers,
+            paths=", ".join(lua(tile_path(MAP, k)) for k in keys),
+            etags=", ".join(lua(e) for e in etags),
+            body=body,
+        )
+    )
+    out = subprocess.run(
+        ["wrk", f"-t{writers}", f"-c{writers}", f"-d{seconds:g}s", "--latency", "-s", str(script), url],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    non2xx = re.search(r"Non-2xx or 3xx responses: (\d+)", out)
+    if non2xx:
+        raise RuntimeError(f"PUT {url}: {non2xx.group(1)} answers were not 200\n{out}")
+    rate = float(re.search(r"Requests/sec:\s+([\d.]+)", out).group(1))
+    p50 = _ms(re.search(r"\s50%\s+(\S+)", out).group(1))
+    p99 = _ms(re.search(r"\s99%\s+(\S+)", out).group(1))
+    return Load(rate, rate * body.stat().st_size / 1e6, p50, p99)
+
+
+def put(args: argparse.Namespace, url: str, root: Path, writers: int) -> Load:
+    """The PUT load of ``--put-client``: wrk (the default) or Python threads (httpx, as measured before)."""
+    if args.put_client == "httpx":
+        return put_load(url, writers, False, args.seconds)
+    return put_wrk(url, root, writers, args.seconds)
+
+
 def raw_load(folder: Path, data: bytes, writers: int, seconds: float) -> Load:
     """Each thread: write + fsync + rename over its file + fsync of the folder, in a loop."""
     folder.mkdir(parents=True, exist_ok=True)
@@ -283,6 +351,12 @@ def main() -> None:
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--tmp", type=Path, default=None, help="folder on the disk to measure (default: the system's)")
     p.add_argument("--profile", type=Path, default=None, help="profile each load with py-spy into this folder")
+    p.add_argument(
+        "--put-client",
+        choices=["wrk", "httpx"],
+        default="wrk",
+        help="the PUT load generator: wrk (C, one connection per writer) or httpx threads (Python, on the same cores)",
+    )
     args = p.parse_args()
     for tool in ("nginx", "wrk") + ((PY_SPY,) if args.profile else ()):
         if shutil.which(tool) is None and not Path("/usr/sbin", tool).exists():
@@ -403,8 +477,8 @@ def run(front: Front, plain: LiveServer, root: Path, args: argparse.Namespace) -
                 name = f"PUT, {writers} writer{'s' if writers > 1 else ''}, distinct tiles"
                 results.setdefault(name, []).append(
                     {
-                        FRONT: put_load(front.url, writers, False, args.seconds),
-                        EMBEDDED: put_load(plain.url, writers, False, args.seconds),
+                        FRONT: put(args, front.url, root, writers),
+                        EMBEDDED: put(args, plain.url, root, writers),
                         REFERENCE: raw_load(root / "raw", data, writers, args.seconds),
                     }
                 )
@@ -419,7 +493,7 @@ def profile(front: Front, root: Path, args: argparse.Namespace, top: int = 12) -
     heads = wrk_script(root / "heads.lua", [f"{heads_path(MAP)}?bbox={BBOX}"], [{}])
     loads = {"freshness (heads)": lambda: wrk(front.url, heads, args.seconds)}
     for writers in (16, 1):
-        loads[f"PUT, {writers} writers"] = lambda w=writers: put_load(front.url, w, False, args.seconds)
+        loads[f"PUT, {writers} writers"] = lambda w=writers: put(args, front.url, root, w)
     for name, load in loads.items():
         out = args.profile / (re.sub(r"\W+", "-", name).strip("-").lower() + ".txt")
         spy = subprocess.Popen(
