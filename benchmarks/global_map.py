@@ -86,11 +86,13 @@ def clip_elements(
     return out
 
 
-def score_export(out: Path, world: World, manifest: dict) -> dict:
+def score_export(out: Path, world: World, manifest: dict, window_m: tuple[float, float] = (60.0, 30.0)) -> dict:
     """The exported map against the GT over the observed cells: IoU (%) per class, vector AP, the observed area.
 
-    IoU tile by tile on the decoded rasters.  AP on the exported vectors themselves (``map.geojson``), the whole
-    map one set, against the world's map elements cut to the observed cells.
+    IoU tile by tile on the decoded rasters.  AP on the exported vectors themselves (``map.geojson``) against the
+    world's map elements cut to the observed cells: in map-aligned windows of ``window_m`` (the per-frame BEV's
+    size; both sides cut to each window, each window a "frame", so an instance is as long as in the per-frame
+    tables), and the whole map as one set (``whole_*``: a road's line is then one instance end to end).
     """
     gt_of = GtRasterizer(world)
     r, st = manifest["resolution_m"], manifest["tile_cells"]
@@ -110,13 +112,52 @@ def score_export(out: Path, world: World, manifest: dict) -> dict:
         acc.add((np.nan_to_num(probs) > ON_THRESHOLD) & seen, gt & seen)
         region.append(shapely.affinity.translate(observed_region(seen, bev), centre.x, centre.y))
         observed_cells += int(seen.sum())
-    ap = VectorAPAccumulator()
+    whole, windowed = VectorAPAccumulator(), VectorAPAccumulator()
     if region:
         observed = shapely.unary_union(region)
         x0, y0, x1, y1 = observed.bounds
         everywhere = BevSpec((x0, x1), (y0, y1), r)  # the map frame itself (pose 0), cut to the observed cells
-        ap.add(exported_elements(out), clip_elements(VectorGt(world)(Pose(0.0, 0.0, 0.0), everywhere), observed))
-    return {**acc.summary(), **_ap_summary(ap), "observed_km2": round(observed_cells * r * r / 1e6, 4)}
+        predicted = exported_elements(out)
+        truth = clip_elements(VectorGt(world)(Pose(0.0, 0.0, 0.0), everywhere), observed)
+        whole.add(predicted, truth)
+        add_windows(windowed, predicted, truth, observed, window_m)
+    return {
+        **acc.summary(),
+        **_ap_summary(windowed),
+        **{f"whole_{k}": v for k, v in _ap_summary(whole).items()},
+        "window_m": list(window_m),
+        "observed_km2": round(observed_cells * r * r / 1e6, 4),
+    }
+
+
+def add_windows(
+    acc: VectorAPAccumulator,
+    predicted: list[MapElement],
+    truth: list[MapElement],
+    observed,
+    size_m: tuple[float, float],
+) -> None:
+    """Both sides cut into the ``size_m`` windows over ``observed`` (the GT to the observed part), one frame each."""
+    for window in windows(observed, size_m):
+        acc.add(clip_elements(predicted, window), clip_elements(truth, window.intersection(observed)))
+
+
+def windows(region, size_m: tuple[float, float]) -> list[Polygon]:
+    """Axis-aligned ``size_m`` (x, y) windows on a grid over ``region``'s bounds, those that overlap it."""
+    x0, y0, x1, y1 = region.bounds
+    wx, wy = size_m
+    out = []
+    for gx in np.arange(np.floor(x0 / wx) * wx, x1, wx):
+        for gy in np.arange(np.floor(y0 / wy) * wy, y1, wy):
+            cell = box(gx, gy, gx + wx, gy + wy)
+            if cell.intersects(region) and cell.intersection(region).area > 0:
+                out.append(cell)
+    return out
+
+
+def _window(bev: BevSpec) -> tuple[float, float]:
+    """The per-frame BEV's extent (x, y), metres: the size of the windows the global map's AP is taken in."""
+    return (bev.x_range[1] - bev.x_range[0], bev.y_range[1] - bev.y_range[0])
 
 
 def exported_elements(out: Path) -> list[MapElement]:
@@ -182,12 +223,14 @@ def table(record: dict) -> str:
         "what the cars decoded live during that pass (frame-weighted over its scenes).",
         "",
         "Chamfer-distance AP (%, mean over 0.5 / 1.0 / 1.5 m; evaluation/vector_ap.py). *Global*: the export's "
-        "`map.geojson` (the whole map one set) matched against the world's map elements cut to the observed cells. "
-        "*Per-frame*: each frame's vectors against the GT of its window at its true pose, as in Table 2.",
+        "`map.geojson` against the world's map elements cut to the observed cells, both cut into map-aligned windows "
+        "the size of the per-frame BEV (each window one frame); *whole map*: the same, the map one set (a road's line "
+        "one instance end to end). *Per-frame*: each frame's vectors against the GT of its BEV at its true pose, as "
+        "in Table 2.",
         "",
         "| pass | drives | observed km² | global divider | crossing | boundary | **global mIoU** | per-frame mIoU "
-        "| global AP divider | crossing | boundary | **global mAP** | per-frame mAP |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| global AP divider | crossing | boundary | **global mAP** | whole-map mAP | per-frame mAP |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in record["rows"]:
         g, f = r["global"], r["per_frame"]
@@ -195,7 +238,7 @@ def table(record: dict) -> str:
             f"| {r['pass']} | {r['drives']} | {g['observed_km2']:.3f} | {g['iou_divider']:.1f} | "
             f"{g['iou_crossing']:.1f} | {g['iou_boundary']:.1f} | **{g['miou']:.1f}** | {f['miou']:.1f} | "
             f"{_pct(g.get('ap_divider'))} | {_pct(g.get('ap_crossing'))} | {_pct(g.get('ap_boundary'))} | "
-            f"**{_pct(g.get('map'))}** | {_pct(f.get('map'))} |"
+            f"**{_pct(g.get('map'))}** | {_pct(g.get('whole_map'))} | {_pct(f.get('map'))} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -335,7 +378,7 @@ async def _run(url: str, args, passes, world: World, export_dir: Path, model) ->
                 "drives": sum(len(p) for p in passes[:k]),
                 "tiles": report.tiles,
                 "decoded": report.decoded,
-                "global": score_export(export_dir, world, manifest),
+                "global": score_export(export_dir, world, manifest, _window(model.net.config.gt_bev)),
                 "per_frame": {**per_frame(summaries), **_ap_summary(frame_ap)},
                 "elements": report.elements,
                 "seconds": round(time.monotonic() - t0, 1),

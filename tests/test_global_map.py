@@ -131,3 +131,20 @@ def test_a_wgs84_export_comes_back_to_the_map_frame(global_map, tmp_path) -> Non
     (back,) = global_map.exported_elements(tmp_path)
     assert back.label == "divider" and back.score == pytest.approx(0.9)
     np.testing.assert_allclose(back.points, line, atol=1e-3)
+
+
+def test_windows_score_a_road_line_as_the_per_frame_tables_do(global_map) -> None:
+    """A 100 m line exported in two pieces with a 6 m gap: a miss as one whole-map instance, found per window."""
+    truth = [MapElement("divider", LineString([(0, 5), (100, 5)]))]
+    predicted = [
+        MapElement("divider", LineString([(0, 5), (57, 5)])),
+        MapElement("divider", LineString([(63, 5), (100, 5)])),
+    ]
+    observed = Polygon([(0, 0), (100, 0), (100, 10), (0, 10)])
+    whole, windowed = VectorAPAccumulator(), VectorAPAccumulator()
+    whole.add(predicted, truth)
+    global_map.add_windows(windowed, predicted, truth, observed, (60.0, 30.0))
+    assert [w.bounds for w in global_map.windows(observed, (60.0, 30.0))] == [(0, 0, 60, 30), (60, 0, 120, 30)]
+    assert whole.summary()["ap_divider"] == pytest.approx(0.0)
+    assert windowed.summary()["gt_divider"] == 2
+    assert windowed.summary()["ap_divider"] == pytest.approx(100.0)  # each window's piece is found, 3 m short
