@@ -80,6 +80,9 @@ class WireTooLarge(WireError):
     """A compressed body that decodes to more than the allowed size (HTTP 413 rather than 400)."""
 
 
+_F16_EXPONENT = 0x7C00  # the exponent bits of an IEEE 754 half float
+
+
 def encode_tile(tile: np.ndarray) -> bytes:
     """``C × T × T`` array → payload bytes (float16 little-endian, C-order)."""
     return np.ascontiguousarray(tile, dtype=_TILE_DTYPE).tobytes()
@@ -91,9 +94,12 @@ def decode_tile(data: bytes, grid: GridSpec, *, check_finite: bool = True) -> np
         c, t = grid.channels, grid.tile_cells
         raise WireError(f"tile payload must be exactly {grid.tile_nbytes} bytes ({c}×{t}×{t} float16), got {len(data)}")
     tile = np.frombuffer(data, dtype=_TILE_DTYPE).reshape(grid.tile_shape)
-    if check_finite and not np.isfinite(tile).all():
-        bad = int((~np.isfinite(tile)).sum())
-        raise WireError(f"tile payload contains {bad} NaN/Inf values")
+    if check_finite:
+        # NaN and Inf are the float16s whose exponent bits are all ones: an integer test, ~15x np.isfinite's speed
+        # on half floats (every PUT pays it)
+        not_finite = (np.frombuffer(data, dtype="<u2") & _F16_EXPONENT) == _F16_EXPONENT
+        if not_finite.any():
+            raise WireError(f"tile payload contains {int(not_finite.sum())} NaN/Inf values")
     return tile
 
 
