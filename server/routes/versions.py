@@ -46,12 +46,15 @@ IMMUTABLE = "public, max-age=31536000, immutable"
 _VERSION = re.compile(r"([0-9]{1,19}-[0-9a-f]{16})(\.zst)?")
 
 
-@router.get(
-    "/tiles/{tx}/{ty}/versions/{version}",
-    response_class=Response,
-    dependencies=[ReadAccess],
-    responses={200: {"content": {TILE_MEDIA_TYPE: {}}, "description": "the version's bytes"}, **_errors(404)},
-)
+_VERSION_READ = {
+    "response_class": Response,
+    "dependencies": [ReadAccess],
+    "responses": {200: {"content": {TILE_MEDIA_TYPE: {}}, "description": "the version's bytes"}, **_errors(404)},
+}
+
+
+@router.get("/tiles/{tx}/{ty}/versions/{version}", operation_id="get_version", **_VERSION_READ)
+@router.head("/tiles/{tx}/{ty}/versions/{version}", operation_id="head_version", **_VERSION_READ)
 async def get_version(
     map_id: MapId,
     config: MapConfigDep,

@@ -47,6 +47,9 @@ async def test_a_version_url_serves_its_bytes_for_good(setup: tuple[httpx.AsyncC
 
     assert zstandard.ZstdDecompressor().decompress(raw) == tile_bytes(1)
     assert (await client.get(version_path(MAP, KEY, etag), headers={"If-None-Match": etag})).status_code == 304
+    head = await client.head(version_path(MAP, KEY, etag))  # what a plain HTTP client asks first
+    assert head.status_code == 200 and head.content == b"" and head.headers["ETag"] == etag
+    assert int(head.headers["Content-Length"]) == len(tile_bytes(1))
     missing = await client.get(version_path(MAP, KEY, '"9-0123456789abcdef"'))
     assert missing.status_code == 404 and missing.json()["error"] == "not_found"
     bad = await client.get(tile_path(MAP, KEY) + "/versions/..%2F..%2Fetc")
