@@ -16,7 +16,6 @@ import argparse
 import resource
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -27,32 +26,26 @@ from nmp.contract.api import MapConfig
 from nmp.server.storage.zarr_store import ZarrTileStore
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from serving import CONFIG, KEYS, SHAPE, raw_load  # noqa: E402  # the same tiles and the same reference loop
+from serving import CONFIG, KEYS, SHAPE, _run_threads, raw_load  # noqa: E402  # the same tiles, threads and reference
 
 
 def store_load(store: ZarrTileStore, writers: int, seconds: float) -> tuple[float, float, float]:
     """``(commits/s, user ms per commit, system ms per commit)`` of ``writers`` threads for ``seconds``."""
     tile = np.random.default_rng(0).standard_normal(SHAPE).astype(np.float16)
     etags = {k: store.put("bench", k, tile.tobytes(), if_none_match=True)[0].etag for k in KEYS[:writers]}
-    stop, counts = threading.Event(), [0] * writers
 
-    def run(i: int) -> None:
+    def body(i: int, stop, latencies: list[float]) -> None:
         key, own = KEYS[i], tile.copy()
         while not stop.is_set():
-            own.flat[counts[i] % own.size] += 1  # the modification
+            own.flat[len(latencies) % own.size] += 1  # the modification
+            t0 = time.perf_counter()
             etags[key] = store.put("bench", key, own.tobytes(), if_match=etags[key])[0].etag
-            counts[i] += 1
+            latencies.append(time.perf_counter() - t0)
 
-    threads = [threading.Thread(target=run, args=(i,)) for i in range(writers)]
-    r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
-    for t in threads:
-        t.start()
-    time.sleep(seconds)
-    stop.set()
-    for t in threads:
-        t.join()
-    wall, r1 = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF)
-    n = max(sum(counts), 1)
+    r0 = resource.getrusage(resource.RUSAGE_SELF)
+    latencies, wall = _run_threads(writers, seconds, body)
+    r1 = resource.getrusage(resource.RUSAGE_SELF)
+    n = max(len(latencies), 1)
     return n / wall, (r1.ru_utime - r0.ru_utime) / n * 1e3, (r1.ru_stime - r0.ru_stime) / n * 1e3
 
 
