@@ -550,3 +550,30 @@ def test_a_run_is_carried_only_when_the_same_settings_made_it_and_it_is_further_
     assert _carry(committed, local, "now")
     assert (local / "model.pt").read_bytes() == b"done" and (local / "settings.json").read_text() == "now"
     assert not _carry(tmp_path / "absent", committed)
+
+
+def _change_rows(stale: list[float], fresh: list[float], baseline: list[float]) -> dict:
+    return {
+        str(j): {"nmp": {"miou": s}, "nmp_fresh": {"miou": f}, "baseline": {"miou": b}}
+        for j, (s, f, b) in enumerate(zip(stale, fresh, baseline))
+    }
+
+
+def test_the_change_targets_are_issue_30s_for_the_default_model() -> None:
+    """Stale within 2 of the baseline and within 1 of the fresh prior by traversal 2; unchanged roads within 1."""
+    from nmp.training.tables.change import UNCHANGED_REFERENCE, _change_targets
+
+    ref = UNCHANGED_REFERENCE["geometric"]
+    static = {"data": "city0", "nmp": ref - 0.9}
+    good = _change_targets("c", "geometric", _change_rows([40, 44, 49], [48, 49, 49.5], [41.5, 41, 41]), static)
+    assert [line.endswith("**met**.") for line in good] == [True, True, True]
+    late = _change_targets("c", "geometric", _change_rows([40, 44, 47, 49], [48, 49, 49.5, 49.5], [41] * 4), static)
+    assert late[2].endswith("**missed**.")  # recovered at traversal 3, one too late
+    worse = _change_targets("c", "geometric", _change_rows([39.4, 49], [48, 49.5], [41.5, 41]), static)
+    assert worse[1].endswith("**missed**.")  # 2.1 below the matched baseline on the first drive after the change
+    taxed = _change_targets(
+        "c", "geometric", _change_rows([40, 49], [48, 49.5], [41, 41]), {**static, "nmp": ref - 1.1}
+    )
+    assert taxed[0].endswith("**missed**.")  # costs more than 1 mIoU where the road did not change
+    variant = _change_targets("c", "geometric (stale-prior)", _change_rows([40, 49], [48, 49.5], [41, 41]), static)
+    assert len(variant) == 2  # a variant is measured, not held to the default's unchanged-road target

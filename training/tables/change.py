@@ -16,10 +16,13 @@ if TYPE_CHECKING:
     from nmp.training.pipeline import Pipeline
 
 
-# The stale-prior targets: +NMP on the changed cells never more than 2 mIoU below the matched baseline, and within
-# 1 mIoU of the fresh prior within 3 traversals.
+# The stale-prior targets (issue 30, for the default model): +NMP on the changed cells never more than 2 mIoU below
+# the matched baseline, within 1 mIoU of the fresh prior within 2 traversals, and on roads that did not change at
+# most 1 mIoU below +NMP before the confidence blend — UNCHANGED_REFERENCE: each base's +NMP on city0's test areas
+# (exact poses, seed 0) in results/paper/change at commit ab869f6 (code digest 2c8a6335038501aa).
 STALE_MARGIN = 2.0
-RECOVERY_MARGIN, RECOVERY_TRAVERSALS = 1.0, 3
+RECOVERY_MARGIN, RECOVERY_TRAVERSALS = 1.0, 2
+UNCHANGED_REFERENCE, UNCHANGED_MARGIN = {"geometric": 69.40, "lss": 63.90}, 1.0
 _CHANGE_LABEL = {"baseline": "matched baseline", "nmp": "+NMP, stale prior", "nmp_fresh": "+NMP, fresh prior"}
 
 
@@ -105,7 +108,7 @@ class Change(Table):
                     ]
                     lines += [f"| {j} | " + " | ".join(cells) + " |"]
                 lines += [""]
-                targets += _change_targets(data, base, rows)
+                targets += _change_targets(data, base, rows, res.get("static"))
         lines += _change_by_kind(record)
         lines += _change_static(record)
         lines += ["## Targets", "", *targets, "", timings(record)]
@@ -180,15 +183,23 @@ def _change_static(record: dict[str, Any]) -> list[str]:
     return [*lines, ""]
 
 
-def _change_targets(data: str, base: str, rows: dict[str, Any]) -> list[str]:
+def _change_targets(data: str, base: str, rows: dict[str, Any], static: dict[str, Any] | None = None) -> list[str]:
     if not rows:
         return [f"- {data}, {base}: no frame saw a changed cell: **not measured**."]
+    out = []
+    if static is not None and base in UNCHANGED_REFERENCE:  # a default model (a variant's label carries its name)
+        ref = UNCHANGED_REFERENCE[base]
+        met = "**met**" if static["nmp"] >= ref - UNCHANGED_MARGIN else "**missed**"
+        out.append(
+            f"- {static['data']}, {base}: +NMP on roads that did not change {static['nmp']:.2f} against "
+            f"{ref:.2f} before the confidence blend (target ≥ −{UNCHANGED_MARGIN:g}): {met}."
+        )
     worst = min(rows[j]["nmp"]["miou"] - rows[j]["baseline"]["miou"] for j in rows)
     met = "**met**" if worst >= -STALE_MARGIN else "**missed**"
-    out = [
+    out.append(
         f"- {data}, {base}: stale +NMP vs matched baseline, worst {worst:+.2f} mIoU "
         f"(target ≥ −{STALE_MARGIN:g}): {met}."
-    ]
+    )
     close = [int(j) for j in rows if rows[j]["nmp"]["miou"] >= rows[j]["nmp_fresh"]["miou"] - RECOVERY_MARGIN]
     first = min(close) if close else None
     met = "**met**" if first is not None and first <= RECOVERY_TRAVERSALS else "**missed**"
