@@ -10,6 +10,7 @@ with the decoder of the model that wrote it, and writes into ``--out``::
     tiles/{z}/{x}/{y}.png  raster tiles for a viewer (tiles/tiles.json says how they lie), legend.png beside
     map.geojson          the vectorised map: dividers and boundaries as LineStrings, crossings as Polygons;
                          WGS84 longitude/latitude when the world has a georeference (``--world``), else map frame
+    map-frame.geojson    with a georeference: the same vectors in map-frame metres (what the web map draws)
     palette.json/.css    the class colours (contract/palette.py)
 
 Seams: a tile is decoded together with a halo of ``halo_cells`` from its eight neighbours and cropped
@@ -62,6 +63,7 @@ BATCH_READ = 256  # the most tiles one batch read may name (contract.api.BatchRe
 PNG_TILE_PX = 256
 #: Vectorise in windows of this many cells a side (plus an overlap each side), so a city fits in memory.
 VECTOR_WINDOW_PX = 2048
+PLANAR_GEOJSON = "map-frame.geojson"  # a georeferenced export's vectors again, in map-frame metres
 VECTOR_OVERLAP_PX = 128
 
 
@@ -293,6 +295,11 @@ async def export_map(client: TileClient, model: FrozenModel, options: ExportOpti
     elements = _vectorize(out, keys, st, r, options.threshold)
     report.elements = {c: sum(el.label == c for el in elements) for c in CLASSES}
     report.written.append(str(_write_geojson(out / "map.geojson", elements, meta, options.georef)))
+    planar = out / PLANAR_GEOJSON
+    if options.georef is not None:  # the web map draws the map frame (it has no projection library)
+        report.written.append(str(_write_geojson(planar, elements, meta, None)))
+    else:
+        planar.unlink(missing_ok=True)  # map.geojson is in the map frame itself
     report.written += [str(p) for p in write_palette(out)]
     with_legend(np.zeros((1, 1, 3), np.uint8)).save(out / "legend.png")
     manifest.save(meta)

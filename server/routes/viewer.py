@@ -135,6 +135,12 @@ async def export_geojson(export: ExportDir) -> Response:
     return _export_file(export, Path("map.geojson"), "application/geo+json")
 
 
+@router.get("/export/map-frame.geojson", dependencies=[ReadAccess], response_model=None)
+async def export_planar_geojson(export: ExportDir) -> Response:
+    """A georeferenced export's vectors in map-frame metres (the page's frame); 404 for an export in the map frame."""
+    return _export_file(export, Path("map-frame.geojson"), "application/geo+json")
+
+
 @router.get("/export/tiles/{z}/{x}/{y}.png", dependencies=[ReadAccess], response_model=None)
 async def export_png(export: ExportDir, z: Coord, x: Coord, y: Coord) -> Response:
     """A raster tile of the export; 204 where nothing was decoded (a viewer draws nothing, and logs no error)."""

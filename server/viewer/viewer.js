@@ -246,23 +246,26 @@
     state.overlays.raster = raster;
     showExportFor(state.mapId || meta.name);
     raster.nmpName = `decoded map (${escapeHtml(meta.name)})`; // Leaflet's layer control takes HTML
-    getJson("export/map.geojson").then((doc) => {
-      if (doc.reference_frame !== "map") {
-        state.vectorsNote = "vectors are in WGS84: open map.geojson in a GIS";
+    // A georeferenced export's map.geojson is in WGS84; its map-frame copy is what this page's frame can draw.
+    getJson("export/map.geojson")
+      .then((doc) => (doc.reference_frame === "map" ? doc : getJson("export/map-frame.geojson").catch(() => null)))
+      .then((doc) => {
+        if (!doc) {
+          state.vectorsNote = "vectors in WGS84 only (an older export): export again to draw them, or open map.geojson in a GIS";
+          renderLegend();
+          return;
+        }
+        const colours = state.palette.colours;
+        const vectors = L.geoJSON(doc, {
+          style: (f) => ({ color: colours[f.properties.class], weight: 2, fillOpacity: 0.35 }),
+          interactive: false,
+          pane: "export",
+        });
+        state.overlays.vectors = vectors;
+        vectors.nmpName = `vectors (${doc.features.length})`;
+        showExportFor(state.mapId || meta.name);
         renderLegend();
-        return;
-      }
-      const colours = state.palette.colours;
-      const vectors = L.geoJSON(doc, {
-        style: (f) => ({ color: colours[f.properties.class], weight: 2, fillOpacity: 0.35 }),
-        interactive: false,
-        pane: "export",
-      });
-      state.overlays.vectors = vectors;
-      vectors.nmpName = `vectors (${doc.features.length})`;
-      showExportFor(state.mapId || meta.name);
-      renderLegend();
-    }, showError);
+      }, showError);
   }
 
   // An export is of one map: its layers are offered while that map is shown.

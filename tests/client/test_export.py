@@ -154,6 +154,13 @@ async def test_vectors_in_wgs84_where_the_world_has_a_georeference(tmp_path, ser
     assert ((lat > 52.0) & (lat < 52.6)).all()
     doc = json.loads((out / "map.geojson").read_text())
     assert doc["reference_frame"] == "WGS84" and doc["georef"]["proj"].startswith("+proj=utm")
+    # the same vectors in map-frame metres beside it, for the web map (which has no projection library)
+    planar = json.loads((out / "map-frame.geojson").read_text())
+    assert planar["reference_frame"] == "map" and len(planar["features"]) == len(doc["features"])
+    x, _ = shapely.get_coordinates(shapely.from_geojson(json.dumps(planar))).T
+    assert ((x >= 0.0) & (x <= 19.2)).all()
+    await export_map(client, decoder, ExportOptions(out=out, png_levels=0))  # again without: no stale copy is left
+    assert not (out / "map-frame.geojson").exists()
 
 
 async def test_another_models_layer_is_refused(tmp_path, service, decoder) -> None:

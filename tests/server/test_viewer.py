@@ -110,6 +110,9 @@ async def test_the_export_needs_a_read_token_and_answers_204_where_nothing_was_d
     assert (await client.get("/viewer/export/tiles/3/a/5.png", headers=read)).status_code == 422
     geo = await client.get("/viewer/export/map.geojson", headers=read)
     assert geo.headers["content-type"] == "application/geo+json"
+    # a map-frame export has no planar copy: the page draws map.geojson itself
+    assert (await client.get("/viewer/export/map-frame.geojson", headers=read)).status_code == 404
+    assert (await client.get("/viewer/export/map-frame.geojson")).status_code == 401
 
 
 async def test_without_an_export_folder_its_routes_say_so(tmp_path: Path) -> None:
@@ -122,7 +125,7 @@ async def test_without_an_export_folder_its_routes_say_so(tmp_path: Path) -> Non
 def test_the_exports_routes_need_read_access() -> None:
     """The decoded map is the fleet's product, as the tiles are: its files need what a tile read needs."""
     export = [r for r in viewer.router.routes if "/export/" in r.path]
-    assert len(export) == 3
+    assert len(export) == 4
     for route in export:
         assert read_access in {d.call for d in route.dependant.dependencies}, route.path
 
