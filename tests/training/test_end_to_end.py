@@ -508,3 +508,15 @@ def test_the_confidence_model_trains_on_its_baseline_and_is_that_baseline_withou
 def _written(path: Path, text: str) -> Path:
     path.write_text(text)
     return path
+
+
+def test_table6_chooses_the_fusion_on_the_validation_set(tiny) -> None:
+    from nmp.training.tables.table6 import table6_choice
+
+    _, out = tiny
+    record = json.loads((out / "results" / "table6" / "results.json").read_text())
+    for per_preset in record["results"].values():
+        assert set(per_preset) == {"moving_average", "nmp"}
+        assert all(set(r["validation"]) == {"second"} for r in per_preset.values())  # [[train_also]]'s held-out areas
+    assert table6_choice(record) in {"moving_average", "nmp"}
+    assert "the choice, on the validation sets" in (out / "results" / "table6" / "results.md").read_text()

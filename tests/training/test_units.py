@@ -577,3 +577,41 @@ def test_the_change_targets_are_issue_30s_for_the_default_model() -> None:
     assert taxed[0].endswith("**missed**.")  # costs more than 1 mIoU where the road did not change
     variant = _change_targets("c", "geometric (stale-prior)", _change_rows([40, 49], [48, 49.5], [41, 41]), static)
     assert len(variant) == 2  # a variant is measured, not held to the default's unchanged-road target
+
+
+def test_table6_picks_the_fusion_on_the_validation_sets_never_on_the_test_sets() -> None:
+    from nmp.training.tables.table6 import table6_choice
+
+    def row(test: float, validation: dict[str, float]) -> dict:
+        methods = {
+            m: {"miou": v, **dict.fromkeys(("iou_divider", "iou_crossing", "iou_boundary"), v)}
+            for m, v in (("baseline", 40.0), ("nmp", test))
+        }
+        return {"methods": methods, "gain": {"miou": test - 40.0}, "validation": validation}
+
+    record = _table_record(
+        {
+            "city": {
+                "c2p": row(60.0, {"real-a": 40.0, "real-b": 44.0}),  # best on the test set
+                "nmp": row(58.0, {"real-a": 43.0, "real-b": 44.0}),  # best on the validation sets: chosen
+            }
+        }
+    )
+    assert table6_choice(record) == "nmp"
+    text, targets = tables.get("table6").markdown(record)
+    assert targets[-1].startswith("- the choice, on the validation sets: ") and "43.50" in targets[-1]
+    for r in record["results"]["city"].values():
+        r["validation"] = {}
+    assert table6_choice(record) is None and "makes no choice" in tables.get("table6").markdown(record)[1][-1]
+
+
+def test_the_paper_config_uses_the_fusion_its_table6_picks() -> None:
+    """The committed Table 6 justifies the default fusion: a rerun that picks another fails here until the config
+    moves (which retrains every table)."""
+    from nmp.training.tables.table6 import table6_choice
+
+    config = load_config(REPO / "configs" / "paper.toml")
+    record = json.loads((REPO / config.results_dir / "table6" / "results.json").read_text())
+    if table6_choice(record) is None:
+        pytest.xfail("the committed Table 6 predates the real-road validation split: it makes no choice yet")
+    assert table6_choice(record) == config.model.nmp_preset

@@ -14,24 +14,46 @@ if TYPE_CHECKING:
     from nmp.training.pipeline import Pipeline
 
 
+def table6_validation(record: dict[str, Any]) -> dict[str, float]:
+    """Each preset's +NMP mIoU on the validation sets, their mean (presets without a validation result left out)."""
+    out: dict[str, float] = {}
+    for per_preset in record["results"].values():
+        for preset, r in per_preset.items():
+            if (sets := r.get("validation")) and preset not in out:
+                out[preset] = sum(sets.values()) / len(sets)
+    return out
+
+
+def table6_choice(record: dict[str, Any]) -> str | None:
+    """The fusion Table 6 picks: the best +NMP on the validation sets, never on the test sets (None: no validation)."""
+    scores = table6_validation(record)
+    return max(scores, key=scores.__getitem__, default=None)
+
+
 @register_table
 class Table6(Table):
     name = "table6"
     order = 30
 
     def rows(self, pipeline: Pipeline) -> dict[str, Any]:
+        """``{test set: {preset: exact-pose results + "validation"}}``; ``validation``: the preset's +NMP mIoU on each
+        validation set (real road networks' held-out areas), where the choice of the fusion is made."""
         cfg = pipeline.config
         base = cfg.base(cfg.paper.ablation_base)
         seed = cfg.paper.seeds[0]
         out: dict[str, Any] = {}
         for preset in cfg.paper.ablation_presets:
+            validation = {}
+            for data in pipeline.validation:
+                if (res := pipeline.evaluate(base, preset, seed, data, [PoseError()], False)) is not None:
+                    validation[data.name] = res["exact"]["methods"]["nmp"]["miou"]
             for data in pipeline.datasets:
                 if preset == cfg.model.nmp_preset:  # Table 1's own step (one file per base, preset, seed, data)
                     res = pipeline.evaluate(base, preset, seed, data, pipeline.levels, pipeline.controlled(data, seed))
                 else:
                     res = pipeline.evaluate(base, preset, seed, data, [PoseError()], False)
                 if res is not None:
-                    out.setdefault(data.name, {})[preset] = res["exact"]
+                    out.setdefault(data.name, {})[preset] = {**res["exact"], "validation": validation}
         return out
 
     def markdown(self, record: dict[str, Any]) -> tuple[str, list[str]]:
@@ -62,6 +84,13 @@ class Table6(Table):
                 )
             )
             lines.append("")
+        choice = table6_choice(record)
+        targets.append(
+            f"- the choice, on the validation sets: {PRESET_LABEL.get(choice, choice)} "
+            f"(mean +NMP mIoU {table6_validation(record)[choice]:.2f}); the paper config's default follows it."
+            if choice is not None
+            else "- no validation result (no `[[train_also]]` real road networks): this table makes no choice."
+        )
         lines += ["## Findings", "", *targets, ""]
         return "\n".join(lines), targets
 
