@@ -520,3 +520,12 @@ def test_table6_chooses_the_fusion_on_the_validation_set(tiny) -> None:
         assert all(set(r["validation"]) == {"second"} for r in per_preset.values())  # [[train_also]]'s held-out areas
     assert table6_choice(record) in {"moving_average", "nmp"}
     assert "the choice, on the validation sets" in (out / "results" / "table6" / "results.md").read_text()
+
+
+def test_the_epochs_table_scores_the_main_run_on_the_validation_set(tiny) -> None:
+    from nmp.training.tables.epochs import epochs_choice
+
+    _, out = tiny
+    record = json.loads((out / "results" / "epochs" / "results.json").read_text())
+    assert list(record["results"]) == ["main"] and set(record["results"]["main"]["validation"]) == {"second"}
+    assert epochs_choice(record) == "main"

@@ -559,7 +559,7 @@ def _change_rows(stale: list[float], fresh: list[float], baseline: list[float]) 
     }
 
 
-def test_the_change_targets_are_issue_30s_for_the_default_model() -> None:
+def test_the_change_targets_hold_the_default_model_to_its_changed_and_unchanged_roads() -> None:
     """Stale within 2 of the baseline and within 1 of the fresh prior by traversal 2; unchanged roads within 1."""
     from nmp.training.tables.change import UNCHANGED_REFERENCE, _change_targets
 
@@ -615,3 +615,40 @@ def test_the_paper_config_uses_the_fusion_its_table6_picks() -> None:
     if table6_choice(record) is None:
         pytest.xfail("the committed Table 6 predates the real-road validation split: it makes no choice yet")
     assert table6_choice(record) == config.model.nmp_preset
+
+
+def test_the_epochs_table_picks_on_the_validation_sets() -> None:
+    from nmp.training.tables.epochs import epochs_choice
+
+    def row(epochs: int, test: float, validation: dict[str, float]) -> dict:
+        methods = {"baseline": {"miou": 40.0}, "nmp": {"miou": test}}
+        return {"epochs": epochs, "validation": validation, "exact": {"methods": methods}}
+
+    record = _table_record(
+        {
+            "main": row(4, 58.0, {"real-a": 41.0, "real-b": 43.0}),
+            "epochs-6": row(6, 61.0, {"real-a": 40.0, "real-b": 42.0}),  # best on the test areas: not chosen
+            "epochs-2": row(2, 55.0, {"real-a": 42.0, "real-b": 43.0}),  # best on the validation sets
+        }
+    )
+    assert epochs_choice(record) == "epochs-2"
+    text, findings = tables.get("epochs").markdown(record)
+    assert findings == [
+        "- the choice, on the validation sets: 2 epochs (epochs-2, mean +NMP 42.50); the paper config's stage 2 "
+        "follows it."
+    ]
+    assert text.index("| epochs-2 | 2 |") < text.index("| main | 4 |") < text.index("| epochs-6 | 6 |")
+    for r in record["results"].values():
+        r["validation"] = {}
+    assert epochs_choice(record) is None
+
+
+def test_the_paper_config_trains_stage_2_as_long_as_its_epochs_table_picks() -> None:
+    from nmp.training.tables.epochs import epochs_choice
+
+    config = load_config(REPO / "configs" / "paper.toml")
+    path = REPO / config.results_dir / "epochs" / "results.json"
+    record = json.loads(path.read_text()) if path.is_file() else None
+    if record is None or epochs_choice(record) is None:
+        pytest.xfail("the epochs table has not been made with the real-road validation sets yet: no choice")
+    assert record["results"][epochs_choice(record)]["epochs"] == config.stage2.epochs

@@ -87,4 +87,4 @@ def check_variants(config: ExperimentConfig) -> None:
 
 
 # The tables register themselves as they are imported.
-from nmp.training.tables import change, table1, table2, table3, table4, table6, table7, table8  # noqa: E402, F401
+from nmp.training.tables import change, epochs, table1, table2, table3, table4, table6, table7, table8  # noqa: E402, F401

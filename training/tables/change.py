@@ -16,7 +16,7 @@ if TYPE_CHECKING:
     from nmp.training.pipeline import Pipeline
 
 
-# The stale-prior targets (issue 30, for the default model): +NMP on the changed cells never more than 2 mIoU below
+# The stale-prior targets (for the default model): +NMP on the changed cells never more than 2 mIoU below
 # the matched baseline, within 1 mIoU of the fresh prior within 2 traversals, and on roads that did not change at
 # most 1 mIoU below +NMP before the confidence blend — UNCHANGED_REFERENCE: each base's +NMP on city0's test areas
 # (exact poses, seed 0) in results/paper/change at commit ab869f6 (code digest 2c8a6335038501aa).
