@@ -316,6 +316,8 @@ class Pipeline:
                 main.config.run_dir(base.name, stage2_name(main.config, preset, seed)),
             )
             return self.run_path(base, name)
+        # A confidence-blend model builds on its matched baseline: this pipeline's, which a variant shares with its main
+        baseline = None if preset == "baseline" else self.stage2(base, "baseline", seed)
         self._restore(base, stage2_name(self.config, preset, seed), stage2_settings(self.config, base, preset, seed))
         return self.timed(
             f"stage 2 {base.name} {preset} s{seed}",
@@ -325,6 +327,7 @@ class Pipeline:
             preset=preset,
             seed=seed,
             progress=self.progress,
+            baseline_path=baseline,
         )
 
     def _same_baseline(self, base: BaseModelSpec, main: Pipeline, main_base: BaseModelSpec, seed: int) -> bool:

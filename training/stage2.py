@@ -141,12 +141,15 @@ def train_stage2(
     preset: str | None = None,
     seed: int | None = None,
     progress: bool = True,
+    baseline_path: Path | None = None,
 ) -> Path:
     """Train (or resume, or skip when finished) a stage-2 model on top of ``base``'s frozen encoder.
 
     ``preset`` (default ``config.model.nmp_preset``) picks the fusion; ``"baseline"`` is the matched
     baseline: the same epochs, block dropout, data and decoder fine-tuning with the fusion off.
     ``seed`` (default ``config.seed``) seeds stage 2 only: every seed shares one stage 1.
+    ``baseline_path``: the matched baseline of ``seed`` a confidence-blend model builds on, where the caller has it
+    (a variant shares its main config's, made with other prior-only settings); by default this config's is trained.
     """
     spec = config.stage2
     preset = preset or config.model.nmp_preset
@@ -159,7 +162,9 @@ def train_stage2(
     baseline = None
     if config.model.nmp_config(base, preset).evidence:
         # Its output without a prior is the matched baseline's of the same seed: that run comes first.
-        baseline = load_checkpoint(train_stage2(config, base, preset="baseline", seed=seed, progress=progress)).model
+        if baseline_path is None:
+            baseline_path = train_stage2(config, base, preset="baseline", seed=seed, progress=progress)
+        baseline = load_checkpoint(baseline_path).model
     seed_everything(seed)
     stage1 = load_checkpoint(config.run_dir(base.name, "stage1") / "model.pt")
     weights = stage1.meta.extra["class_weight"]

@@ -23,7 +23,7 @@ from nmp.training.eval_cli import main as nmp_eval
 from nmp.training.features import encoder_digest
 from nmp.training.pipeline import TABLES, table_digest, table_status
 from nmp.training.stage1 import train_stage1
-from nmp.training.stage2 import train_stage2
+from nmp.training.stage2 import stage2_name, train_stage2
 from nmp.training.state import Run
 
 REPO = Path(__file__).resolve().parents[2]
@@ -529,3 +529,23 @@ def test_the_epochs_table_scores_the_main_run_on_the_validation_set(tiny) -> Non
     record = json.loads((out / "results" / "epochs" / "results.json").read_text())
     assert list(record["results"]) == ["main"] and set(record["results"]["main"]["validation"]) == {"second"}
     assert epochs_choice(record) == "main"
+
+
+def test_a_capacity_control_of_the_confidence_blend_builds_on_the_shared_baseline(tiny, tmp_path) -> None:
+    """The control (prior_dropout 1) shares the main matched baseline, made with prior_dropout 0.25: the blend's
+    stage 2 builds on that run, where re-checking it against the control's own settings refused to start."""
+    config_path, out = tiny
+    copy = tmp_path / "out"  # the runs, on the fixture's data
+    shutil.copytree(out, copy, symlinks=True, ignore=shutil.ignore_patterns("data", "changing", "second"))
+    text = config_path.read_text().replace(f'out_dir = "{out}"', f'out_dir = "{copy}"')
+    config = tmp_path / "tiny-confidence.toml"
+    config.write_text(text.replace("empty_state = true", "empty_state = true\nconfidence = true"))
+    cfg = load_config(config)
+    control = pipeline.Pipeline(cfg, progress=False).capacity_control()
+    base = control.config.base("geometric")
+    seed = cfg.paper.seeds[0]
+    shutil.rmtree(control.config.run_dir("geometric", stage2_name(control.config, cfg.model.nmp_preset, seed)))
+    assert control.stage2(base, cfg.model.nmp_preset, seed).is_file()
+    shared = control.config.run_dir("geometric", stage2_name(control.config, "baseline", seed))
+    assert shared.is_symlink()
+    assert shared.resolve() == cfg.run_dir("geometric", stage2_name(cfg, "baseline", seed)).resolve()
