@@ -306,30 +306,47 @@ def test_a_variant_shares_the_main_baseline_when_only_prior_settings_differ(tmp_
 
     config = load_config(REPO / "configs" / "paper.toml", out_dir=str(tmp_path / "out"))
     main = pl.Pipeline(config, progress=False)
-    trained: list[str] = []
-    monkeypatch.setattr(main, "stage2", lambda base, preset, seed: trained.append(f"main {preset}"))
-    monkeypatch.setattr(
-        pl, "train_stage2", lambda cfg, base, preset, seed, progress: trained.append(f"{cfg.name} {preset}")
-    )
+    trained: list[str] = []  # each call: a finished run is not trained again, so a repeat costs nothing
+    built_on: dict[str, Path | None] = {}  # what each +NMP run was handed as its matched baseline
+
+    def main_stage2(base, preset, seed):
+        trained.append(f"main {preset}")
+        return Path(f"main-{preset}.pt")
+
+    def train(cfg, base, preset, seed, progress, baseline_path=None):
+        trained.append(f"{cfg.name} {preset}")
+        if preset != "baseline":
+            built_on[cfg.name] = baseline_path
+        return Path(f"{cfg.name}-{preset}.pt")
+
+    monkeypatch.setattr(main, "stage2", main_stage2)
+    monkeypatch.setattr(pl, "train_stage2", train)
     base = config.paper.ablation_base
     variants = (
         VariantSpec(name="stale", table="change", stage2={"stale_prior": 0.25}),
         VariantSpec(name="gated", table="change", model={"prior_gate": True}, stage2={"prior_dropout": 0.2}),
         VariantSpec(name="slower", table="change", stage2={"lr": 1e-4}),  # trains the baseline differently
     )
+    shared = {}
     for v in variants:
         variant = pl.Pipeline(config.variant(v), progress=False, main=main)
         for preset in ("baseline", variant.config.model.nmp_preset):
             variant.stage2(variant.config.base(base), preset, 0)
+        shared[variant.config.name] = variant.run_path(variant.config.base(base), "stage2-baseline-s0")
     nmp = config.model.nmp_preset
-    assert trained == [
+    assert list(dict.fromkeys(trained)) == [
         "main baseline",
         f"paper-stale {nmp}",
-        "main baseline",
         f"paper-gated {nmp}",
         "paper-slower baseline",
         f"paper-slower {nmp}",
     ]
+    # a +NMP run builds on the matched baseline of its own pipeline: the main one where shared, its own where not
+    assert built_on == {
+        "paper-stale": shared["paper-stale"],
+        "paper-gated": shared["paper-gated"],
+        "paper-slower": Path("paper-slower-baseline.pt"),
+    }
     runs = tmp_path / "out" / "variants"
     assert (runs / "stale" / "runs" / f"{base}-stage2-baseline-s0").is_symlink()
     assert not (runs / "slower" / "runs" / f"{base}-stage2-baseline-s0").exists()
