@@ -43,7 +43,7 @@ from nmp.evaluation.vector_ap import VectorAPAccumulator
 from nmp.maps.gt import GtRasterizer
 from nmp.maps.vector_gt import VectorGt
 from nmp.maps.vectors import MapElement, from_geojson, read_geojson
-from nmp.maps.world import World
+from nmp.maps.world import GeoReference, World
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -166,17 +166,8 @@ def exported_elements(out: Path) -> list[MapElement]:
     elements = from_geojson(doc)
     if doc.get("reference_frame") != "WGS84":
         return elements
-    from pyproj import CRS, Transformer
-
-    georef = doc["georef"]
-    back = Transformer.from_crs(CRS.from_epsg(4326), CRS.from_user_input(georef["proj"]), always_xy=True)
-    origin = np.asarray(georef["origin_m"], dtype=np.float64)
-
-    def to_map(lonlat: np.ndarray) -> np.ndarray:
-        x, y = back.transform(lonlat[:, 0], lonlat[:, 1])
-        return np.column_stack([x, y]) - origin
-
-    return [el.transformed(to_map) for el in elements]
+    georef = GeoReference(doc["georef"]["proj"], tuple(doc["georef"]["origin_m"]))
+    return [el.transformed(georef.from_lonlat) for el in elements]
 
 
 def _ap_summary(ap: VectorAPAccumulator) -> dict:

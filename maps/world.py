@@ -55,6 +55,15 @@ class GeoReference:
         lon, lat = t.transform(pts[:, 0], pts[:, 1])
         return np.column_stack([lon, lat])
 
+    def from_lonlat(self, lonlat: np.ndarray) -> np.ndarray:
+        """``(N, 2)`` WGS84 longitude, latitude in degrees → ``(N, 2)`` map-frame metres (:meth:`to_lonlat` undone)."""
+        from pyproj import CRS, Transformer
+
+        t = Transformer.from_crs(CRS.from_epsg(4326), CRS.from_user_input(self.proj), always_xy=True)
+        pts = np.asarray(lonlat, dtype=np.float64).reshape(-1, 2)
+        x, y = t.transform(pts[:, 0], pts[:, 1])
+        return np.column_stack([x, y]) - np.asarray(self.origin_m)
+
 
 @dataclass
 class World:
