@@ -372,13 +372,19 @@ def test_only_the_variants_and_bases_asked_for_train_the_rest_is_missing(tmp_pat
     pipe = pl.Pipeline(config, progress=False, variants=frozenset({"no-confidence"}), bases=frozenset({"geometric"}))
     rows = tables.get("change").rows(pipe)
     changing, main = config.eval.changing[0].name, config.data.name
+    validation = [v.name for v in config.train_also]  # the unchanged validation sets, what doubting the map costs
     assert loaded == [
         f"paper geometric {changing}",
         f"paper geometric {main}",
         f"paper-no-confidence geometric {changing}",
         f"paper-no-confidence geometric {main}",
+        # the changing validation sets: only stale-prior candidates (no-confidence is not one), beside the unchanged
+        f"paper geometric {validation[0]}-changing",
+        *(f"paper geometric {v}" for v in validation),
+        f"paper geometric {validation[1]}-changing",
     ]
     assert sorted(rows[changing]) == ["geometric", "geometric (no-confidence)"]
+    assert sorted(rows[f"{validation[0]}-changing"]) == ["geometric"]
     others = {v.name for v in config.paper.variants if v.table == "change"} - {"no-confidence"}
     assert {m.split(":")[0] for m in pipe.missing if ":" in m} == {f"paper-{v}" for v in others}
     assert f"change-lss-nmp-s0-{changing}" in pipe.missing
@@ -594,6 +600,83 @@ def test_the_change_targets_hold_the_default_model_to_its_changed_and_unchanged_
     assert taxed[0].endswith("**missed**.")  # costs more than 1 mIoU where the road did not change
     variant = _change_targets("c", "geometric (stale-prior)", _change_rows([40, 49], [48, 49.5], [41, 41]), static)
     assert len(variant) == 2  # a variant is measured, not held to the default's unchanged-road target
+
+
+def test_the_changing_validation_sets_are_the_trained_networks_held_out_areas_changed() -> None:
+    from nmp.training.config import load_config
+    from nmp.training.tables.change import stale_prior_candidate, validation_changing
+
+    config = load_config(REPO / "configs" / "paper.toml")
+    assert validation_changing(config) == {"braunschweig-changing", "a10-motorway-changing"}
+    assert "city2-changing" not in validation_changing(config)  # a grid city never trained on: the test set
+    bs = next(d for d in config.eval.changing if d.name == "braunschweig-changing")
+    # another render seed would be another geography split: its "held-out" areas may have been trained on
+    moved = bs.model_copy(update={"generate": bs.generate.model_copy(update={"seed": 9})})
+    every = bs.model_copy(update={"areas": "all"})  # every area, the trained ones too
+    for wrong in (moved, every):
+        other = config.model_copy(update={"eval": config.eval.model_copy(update={"changing": [wrong]})})
+        assert validation_changing(other) == set()
+    candidates = {v.name for v in config.paper.variants if stale_prior_candidate(config, config.variant(v))}
+    assert candidates == {"stale-prior", "stale-prior-0.1"}  # not no-confidence (model), changes-seen (data)
+
+
+def _stale_validation(stale: list[float], baseline: list[float], prior: float, unchanged: float) -> dict:
+    rows = _change_rows(stale, stale, baseline)
+    for row in rows.values():
+        for method in row.values():
+            method["agreement"] = 50.0
+    static = {"braunschweig": {"baseline": 40.0, "nmp": unchanged}, "a10-motorway": {"baseline": 50.0, "nmp": 52.0}}
+    return {
+        "by_kind": {"all": rows},
+        "changes": [],
+        "validation": True,
+        "stale_prior": prior,
+        "static_validation": static,
+    }
+
+
+def test_the_change_table_picks_the_stale_prior_fraction_on_the_validation_sets() -> None:
+    from nmp.training.tables.change import change_choice
+
+    test_set = {"geometric": _stale_validation([30], [45], 0.0, 44.0)}
+    for key in ("validation", "stale_prior", "static_validation"):
+        del test_set["geometric"][key]
+    record = _table_record(
+        {
+            "city2-changing": test_set,  # a test set: never part of the choice
+            "braunschweig-changing": {
+                "geometric": _stale_validation([35, 44], [41, 41], 0.0, 44.0),  # 6 below on the changed cells
+                "geometric (stale-prior-0.1)": _stale_validation([39.5, 44], [41, 41], 0.1, 43.0),  # eligible, best
+                "geometric (stale-prior)": _stale_validation([40, 44], [41, 41], 0.25, 42.0),  # eligible
+            },
+        }
+    )
+    assert change_choice(record) == "geometric (stale-prior-0.1)"
+    text, findings = tables.get("change").markdown(record)
+    assert findings[0] == (
+        "- the stale-prior choice, on the validation sets: 0.1 (geometric (stale-prior-0.1)); the paper config's "
+        "stage 2 does **not** follow it yet."
+    )
+    assert "| braunschweig-changing | geometric (stale-prior-0.1) | 0.1 | -1.50 | 47.50 |" in text
+    assert not any("braunschweig-changing" in f for f in findings[1:])  # a validation set is held to no target
+    # none eligible: the one closest to the stale-prior target, whatever it costs on unchanged roads
+    worse = record["results"]["braunschweig-changing"]
+    worse["geometric (stale-prior-0.1)"]["by_kind"]["all"]["0"]["nmp"]["miou"] = 38.0
+    worse["geometric (stale-prior)"]["by_kind"]["all"]["0"]["nmp"]["miou"] = 38.5
+    assert change_choice(record) == "geometric (stale-prior)"
+    assert change_choice(_table_record({"city2-changing": test_set})) is None
+
+
+def test_the_paper_config_trains_with_the_stale_prior_fraction_the_change_table_chose() -> None:
+    from nmp.training.config import load_config
+    from nmp.training.tables.change import change_choice
+
+    config = load_config(REPO / "configs" / "paper.toml")
+    record = json.loads((REPO / config.results_dir / "change" / "results.json").read_text())
+    if change_choice(record) is None:
+        pytest.xfail("the committed change table predates the changing validation sets: it makes no choice yet")
+    chosen = next(r[change_choice(record)] for r in record["results"].values() if change_choice(record) in r)
+    assert chosen["stale_prior"] == config.stage2.stale_prior
 
 
 def test_table6_picks_the_fusion_on_the_validation_sets_never_on_the_test_sets() -> None:

@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from nmp.sim.localization import PoseError
-from nmp.training.config import DataSpec
+from nmp.training.config import DataSpec, ExperimentConfig
 from nmp.training.evaluate_change import evaluate_change
 from nmp.training.report import fmt, header, plt, save, timings
 from nmp.training.tables import Table, register_table
@@ -24,6 +24,59 @@ STALE_MARGIN = 2.0
 RECOVERY_MARGIN, RECOVERY_TRAVERSALS = 1.0, 2
 UNCHANGED_REFERENCE, UNCHANGED_MARGIN = {"geometric": 69.40, "lss": 63.90}, 1.0
 _CHANGE_LABEL = {"baseline": "matched baseline", "nmp": "+NMP, stale prior", "nmp_fresh": "+NMP, fresh prior"}
+
+
+def validation_changing(cfg: ExperimentConfig) -> set[str]:
+    """The changing datasets that are validation sets: a ``[[train_also]]`` network rendered again, with changes,
+    and scored on the held-out areas of the same geography split — the areas its unchanged twin keeps out of
+    training.  The stale-prior choice is made on them; every other changing dataset is a test set."""
+    out = set()
+    for data in cfg.eval.changing:
+        g = data.generate
+        if data.areas != "test" or g is None:
+            continue
+        if any(
+            t.generate is not None and t.generate.model_copy(update={"changes": g.changes}) == g for t in cfg.train_also
+        ):
+            out.add(data.name)
+    return out
+
+
+def stale_prior_candidate(main: ExperimentConfig, variant: ExperimentConfig) -> bool:
+    """Whether ``variant`` is one answer to "what fraction of stale prior to train with": the main config with
+    another ``stage2.stale_prior`` and nothing else changed."""
+    same = variant.stage2.model_copy(update={"stale_prior": main.stage2.stale_prior})
+    return same == main.stage2 and variant.model == main.model and variant.data == main.data
+
+
+def _worst_stale(res: dict[str, Any]) -> float | None:
+    """Stale +NMP minus the matched baseline on the changed cells, at its worst traversal since the change."""
+    rows = res["by_kind"].get("all", {})
+    return min((r["nmp"]["miou"] - r["baseline"]["miou"] for r in rows.values()), default=None)
+
+
+def change_choice(record: dict[str, Any]) -> str | None:
+    """The stale-prior configuration the change table picks, on the validation sets only (None: none made).
+
+    Eligible: never more than ``STALE_MARGIN`` below the matched baseline on the changed cells of any changing
+    validation set (the stale-prior target).  Among those, the best +NMP on the unchanged validation sets (what
+    doubting the map costs); when none is eligible, the one closest to the target.
+    """
+    worst: dict[str, list[float]] = {}
+    static: dict[str, float] = {}
+    for per_config in record["results"].values():
+        for name, res in per_config.items():
+            if not res.get("validation") or (w := _worst_stale(res)) is None:
+                continue
+            worst.setdefault(name, []).append(w)
+            sets = res["static_validation"].values()
+            static[name] = sum(s["nmp"] for s in sets) / len(sets)
+    if not worst:
+        return None
+    eligible = [n for n, ws in worst.items() if min(ws) >= -STALE_MARGIN]
+    if eligible:
+        return max(eligible, key=static.__getitem__)
+    return max(worst, key=lambda n: min(worst[n]))
 
 
 @register_table
@@ -46,7 +99,11 @@ class Change(Table):
         seed = cfg.paper.seeds[0]
         out: dict[str, Any] = {}
         bases = sorted(cfg.bases, key=lambda b: b.name != cfg.paper.ablation_base)
+        validation = validation_changing(cfg)
         for data in cfg.eval.changing:
+            if data.name in validation:
+                out[data.name] = self._validation_rows(pipeline, data)
+                continue
             for base in bases:
                 runs = [(base.name, pipeline)]
                 if base.name == cfg.paper.ablation_base:
@@ -77,6 +134,38 @@ class Change(Table):
         return out
 
     @staticmethod
+    def _validation_rows(pipeline: Pipeline, data: DataSpec) -> dict[str, Any]:
+        """A changing validation set: the ablation base's stale-prior candidates (the main config and the variants
+        that differ from it only in ``stage2.stale_prior``), each with its exact-pose mIoU on the unchanged
+        validation sets as ``static_validation`` — the two sides of the choice, both off the test areas."""
+        cfg = pipeline.config
+        seed = cfg.paper.seeds[0]
+        base = cfg.base(cfg.paper.ablation_base)
+        out: dict[str, Any] = {}
+        runs = [(base.name, pipeline)] + [
+            (f"{base.name} ({p.config.name.removeprefix(cfg.name + '-')})", p)
+            for p in pipeline.variant_pipelines("change")
+            if stale_prior_candidate(cfg, p.config)
+        ]
+        for label, pipe in runs:
+            vc = pipe.config
+            res = pipe.evaluate_more("change", vc.base(base.name), vc.model.nmp_preset, seed, data)
+            static = {
+                name: {m: r["exact"]["methods"][m]["miou"] for m in ("baseline", "nmp")}
+                for name, r in pipe.validation_step(vc.base(base.name), seed).items()
+            }
+            if pipe is not pipeline:
+                pipeline.absorb(pipe)
+            if res is not None and static:
+                out[label] = {
+                    **res,
+                    "validation": True,
+                    "stale_prior": vc.stage2.stale_prior,
+                    "static_validation": static,
+                }
+        return out
+
+    @staticmethod
     def _static(exact: dict[str, Any], data: DataSpec) -> dict[str, Any]:
         """An exact-pose evaluation in brief: the data and each method's mIoU."""
         return {"data": data.name, "areas": data.areas, **{m: r["miou"] for m, r in exact["methods"].items()}}
@@ -95,7 +184,8 @@ class Change(Table):
         for data, per_base in record["results"].items():
             for base, res in per_base.items():
                 kinds = ", ".join(sorted({c["kind"] for c in res["changes"]}))
-                lines += [f"## {data}, {base} ({len(res['changes'])} changed areas: {kinds})", ""]
+                role = "validation set, " if res.get("validation") else ""
+                lines += [f"## {data}, {base} ({role}{len(res['changes'])} changed areas: {kinds})", ""]
                 lines += [
                     "| since change | " + " | ".join(f"{_CHANGE_LABEL[m]} mIoU / agreement" for m in _CHANGE_LABEL)
                 ]
@@ -108,9 +198,13 @@ class Change(Table):
                     ]
                     lines += [f"| {j} | " + " | ".join(cells) + " |"]
                 lines += [""]
-                targets += _change_targets(data, base, rows, res.get("static"))
+                if not res.get("validation"):  # a validation set chooses; the targets are the test sets'
+                    targets += _change_targets(data, base, rows, res.get("static"))
+        choice, findings = _change_choice_lines(record)
         lines += _change_by_kind(record)
         lines += _change_static(record)
+        lines += choice
+        targets = findings + targets
         lines += ["## Targets", "", *targets, "", timings(record)]
         return "\n".join(lines), targets
 
@@ -181,6 +275,43 @@ def _change_static(record: dict[str, Any]) -> list[str]:
                 f"{gain:+.2f} | {fmt(st.get('nmp_no_prior'))} |"
             ]
     return [*lines, ""]
+
+
+def _change_choice_lines(record: dict[str, Any]) -> tuple[list[str], list[str]]:
+    """The stale-prior choice: each candidate on the changing validation sets and the unchanged ones, and the
+    finding (which fraction, and whether the paper config's stage 2 trains with it)."""
+    rows = [(d, n, r) for d, per in record["results"].items() for n, r in per.items() if r.get("validation")]
+    if not rows:
+        return [], []
+    lines = [
+        "## The stale-prior choice (validation sets only)",
+        "",
+        "Made on the changing validation sets (a real network trained on, changed, its held-out areas) and the "
+        "unchanged validation sets, never on a test set: eligible where stale +NMP stays within "
+        f"{STALE_MARGIN:g} mIoU of the matched baseline on the changed cells; of those, the best +NMP on the "
+        "unchanged validation sets.",
+        "",
+        "| changing validation set | configuration | stale_prior | stale − baseline, worst | "
+        "unchanged validation: +NMP (mean) |",
+        "|---|---|---|---|---|",
+    ]
+    for data, name, res in rows:
+        static = [s["nmp"] for s in res["static_validation"].values()]
+        lines += [
+            f"| {data} | {name} | {res['stale_prior']:g} | {fmt(_worst_stale(res))} | "
+            f"{fmt(sum(static) / len(static))} |"
+        ]
+    choice = change_choice(record)
+    if choice is None:
+        return [*lines, ""], ["- the stale-prior choice: no validation result yet."]
+    chosen = next(r for _, n, r in rows if n == choice)
+    main = next((r for _, n, r in rows if "(" not in n), None)  # the main config's label is the bare base name
+    follows = main is not None and main["stale_prior"] == chosen["stale_prior"]
+    finding = (
+        f"- the stale-prior choice, on the validation sets: {chosen['stale_prior']:g} ({choice}); the paper "
+        f"config's stage 2 {'follows it' if follows else 'does **not** follow it yet'}."
+    )
+    return [*lines, ""], [finding]
 
 
 def _change_targets(data: str, base: str, rows: dict[str, Any], static: dict[str, Any] | None = None) -> list[str]:
