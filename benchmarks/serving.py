@@ -357,6 +357,12 @@ def main() -> None:
         default="wrk",
         help="the PUT load generator: wrk (C, one connection per writer) or httpx threads (Python, on the same cores)",
     )
+    p.add_argument(
+        "--only",
+        choices=["get", "put"],
+        default=None,
+        help="run only the GET and freshness loads, or only the PUT loads (quicker turns while working on one side)",
+    )
     args = p.parse_args()
     for tool in ("nginx", "wrk") + ((PY_SPY,) if args.profile else ()):
         if shutil.which(tool) is None and not Path("/usr/sbin", tool).exists():
@@ -458,7 +464,7 @@ def run(front: Front, plain: LiveServer, root: Path, args: argparse.Namespace) -
                     REFERENCE: (nginx.url, ng_304),
                 },
             }
-            for name, targets in loads.items():
+            for name, targets in loads.items() if args.only != "put" else ():
                 got: dict[str, Load] = {}
                 for who, (url, script) in targets.items():
                     load = wrk(url, script, args.seconds)
@@ -473,7 +479,7 @@ def run(front: Front, plain: LiveServer, root: Path, args: argparse.Namespace) -
                         raise RuntimeError(f"{name} ({who}): {per_answer * 1e6:.0f} bytes per answer, not tiles")
                     got[who] = load
                 results.setdefault(name, []).append(got)
-            for writers in (16, 1):
+            for writers in (16, 1) if args.only != "get" else ():
                 name = f"PUT, {writers} writer{'s' if writers > 1 else ''}, distinct tiles"
                 results.setdefault(name, []).append(
                     {

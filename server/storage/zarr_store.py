@@ -60,10 +60,8 @@ from time import sleep  # (not `import time`: commit rows have a `time` field)
 import numcodecs.zstd
 import numpy as np
 import zarr
-import zarr.storage._local as zarr_local
 import zstandard
 from zarr.codecs import ZstdCodec
-from zarr.core.buffer import default_buffer_prototype
 from zarr.storage import LocalStore
 
 from nmp.contract.api import Commit, MapConfig, version_path
@@ -232,10 +230,6 @@ class _Head:
         return HeadRecord(self.version, self.etag, self.sha256)
 
 
-def _staged_name(map_id: str, key: TileKey) -> str:
-    return f"{map_id}.{key.tx}.{key.ty}.{uuid.uuid4().hex}"
-
-
 def _staged_tile(name: str) -> tuple[str, TileKey] | None:
     """The map and tile a staged file's name belongs to (map ids may contain dots: split from the right)."""
     parts = name.rsplit(".", 3)
@@ -283,6 +277,56 @@ def create_map_nodes(root: zarr.Group, map_id: str, config: MapConfig, zstd_leve
     )
 
 
+SLOT_PREFIX = "slot."  # a staging file made ahead (empty until a write fills it): its name carries no tile
+_SLOTS_PER_REFILL = 32
+
+
+class _Slots:
+    """Empty staging files made ahead, whose names are durable before any write fills one.
+
+    A staged write fills a slot and fsyncs it.  The slot's name became durable with its batch (one
+    folder fsync per ``_SLOTS_PER_REFILL`` new slots), so a group commit needs no folder fsync of its
+    own: a write costs the disk one fsync of its bytes plus its share of the group's COMMIT.  Slots
+    are this process's own; the next start deletes the ones left empty (:meth:`ZarrTileStore._recover_staged`).
+    """
+
+    def __init__(self, folder: Path, per_refill: int = _SLOTS_PER_REFILL) -> None:
+        self._folder = folder
+        self._per_refill = per_refill
+        self._free: list[str] = []
+        self._lock = threading.Lock()
+
+    def take(self) -> str:
+        with self._lock:
+            if not self._free:
+                made: list[str] = []
+                try:
+                    for _ in range(self._per_refill):
+                        name = f"{SLOT_PREFIX}{uuid.uuid4().hex}"
+                        os.close(os.open(self._folder / name, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644))
+                        made.append(name)
+                    _fsync(self._folder)
+                except BaseException:
+                    for name in made:
+                        (self._folder / name).unlink(missing_ok=True)
+                    raise
+                self._free = made
+            return self._free.pop()
+
+    def discard(self) -> None:
+        """Delete the free slots (a clean stop)."""
+        with self._lock:
+            for name in self._free:
+                (self._folder / name).unlink(missing_ok=True)
+            self._free.clear()
+
+
+def _fill(path: Path, data: bytes) -> None:
+    """Write ``data`` into the empty slot ``path`` (no new name: nothing for a folder fsync to make durable)."""
+    with path.open("r+b") as f:
+        f.write(data)
+
+
 class _FallBack(Exception):
     """A staged write that the group commit could not make durable: it goes the intent way instead."""
 
@@ -295,6 +339,7 @@ class _Staged:
     name: str
     outcome: object = None  # PendingWrite (committed), a replayed (TileVersion, created), or an exception
     published: BaseException | None = None  # why publishing the committed write failed, if it did
+    newest: bool = True  # the group's last write of its tile: it gets the chunk, the others only their object
     done: bool = field(default=False)
 
 
@@ -385,7 +430,7 @@ class ZarrTileStore(metadata.SqlTileStore):
         worker: bool = False,
         decoded_cache_bytes: int = 128 << 20,
         front: bool = False,
-        write_zstd_level: int = 1,
+        write_zstd_level: int = -1,
     ) -> None:
         """``front``: a front server (deploy/nginx-front.conf) serves version objects straight from
         ``nmp-objects/``; :meth:`version_location` then names them, and identity reads leave the
@@ -419,6 +464,7 @@ class ZarrTileStore(metadata.SqlTileStore):
         self._group = _GroupCommit(self._commit_group)
         self._pending = self.root / PENDING_DIR
         self._objects = self.root / OBJECTS_DIR
+        self._slots = _Slots(self._pending)
         self.recovery = RecoveryReport()
         try:
             self._zstore = LocalStore(self.root)
@@ -492,6 +538,8 @@ class ZarrTileStore(metadata.SqlTileStore):
 
     def close(self) -> None:
         self.drain_deletes()
+        if self._db is not None:
+            self._slots.discard()
         with self._db_lock:
             if self._db is not None:
                 self._db.close()
@@ -914,11 +962,11 @@ class ZarrTileStore(metadata.SqlTileStore):
 
     def _stage(self, map_id: str, key: TileKey, data: bytes) -> str:
         """Write the tile's chunk (a zstd frame of the payload, as zarr reads it) to a new staged file, fsynced."""
-        name = _staged_name(map_id, key)
-        path = self._pending / name
         chunk = self._encoder().compress(data)
+        name = self._slots.take()
+        path = self._pending / name
         try:
-            zarr_local._put(path, default_buffer_prototype().buffer.from_bytes(chunk))  # temp file + rename
+            _fill(path, chunk)
             _fsync(path)
         except BaseException:
             path.unlink(missing_ok=True)
@@ -928,9 +976,11 @@ class ZarrTileStore(metadata.SqlTileStore):
     def _encoder(self) -> zstandard.ZstdCompressor:
         """This thread's zstd compressor for staged chunks (a compressor is not shared between threads).
 
-        Level ``write_zstd_level`` (1): a zstd frame any reader decodes like the array's level-3 ones,
-        as small on these tiles (dense float16: 0.92 either way; sparse ones alike), in a little over
-        half the CPU time — and a write's CPU is what bounds the commits per second of a server.
+        Level ``write_zstd_level`` (-1, zstd's fast mode): a zstd frame any reader decodes like the
+        array's level-3 ones, in a tenth of level 1's CPU time (0.14 against 1.3 ms per 1 MiB tile),
+        for 8 % more bytes on dense tiles (float16 features: 1.00 against 0.92 of the payload) and
+        about as few on sparse ones (0.24 against 0.22) — a write's CPU is what bounds the commits per
+        second of a server (benchmarks/store_writes.py: 4.5 → 3.3 ms of CPU per commit).
         """
         encoder = getattr(self._encoders, "zstd", None)
         if encoder is None:
@@ -1041,6 +1091,7 @@ class ZarrTileStore(metadata.SqlTileStore):
         self._group.submit(entry)
         outcome = entry.outcome
         if isinstance(outcome, PendingWrite):
+            self._publish_own(entry, outcome)
             if entry.published is not None:
                 cause = _storage_failure(entry.published, "publishing the chunk failed").detail
                 raise OutcomeUnknown(
@@ -1058,12 +1109,12 @@ class ZarrTileStore(metadata.SqlTileStore):
         return outcome  # type: ignore[return-value]  # replayed
 
     def _commit_group(self, batch: list[_Staged]) -> None:
-        """Decide, commit and publish every staged write of ``batch``: one directory fsync, one COMMIT."""
+        """Decide and commit every staged write of ``batch`` in one COMMIT (each writer then publishes its own,
+        :meth:`_publish_own`).  No folder fsync: the writes were staged in slots, whose names are durable."""
         names = {e.name for e in batch}
         doomed: list[tuple[str, TileKey, str]] = []
         try:
             self._check_room()  # a full store: the intent protocol decides (507 when even the intent fails)
-            _fsync(self._pending)  # the staged files' names are durable before a head names them
             with self._transaction() as db:
                 for e in batch:
                     e.outcome = self._decide_in(db, e, names, doomed)
@@ -1076,17 +1127,20 @@ class ZarrTileStore(metadata.SqlTileStore):
             if isinstance(e.outcome, PendingWrite):
                 newest[(e.request.map_id, e.request.key)] = e
         for e in batch:
-            if isinstance(e.outcome, PendingWrite) and newest[(e.request.map_id, e.request.key)] is e:
-                try:
-                    self._roll_forward(None, e.outcome)
-                except Exception as exc:
-                    e.published = exc
-            elif isinstance(e.outcome, PendingWrite):  # superseded within the group: its object, not the chunk
-                try:
-                    self._publish(e.request.map_id, e.request.key, e.name, e.outcome.etag, chunk=False)
-                except Exception as exc:
-                    e.published = exc
+            e.newest = newest.get((e.request.map_id, e.request.key)) is e
         self._drop_objects(doomed)
+
+    def _publish_own(self, entry: _Staged, write: PendingWrite) -> None:
+        """A committed write publishes itself, in its writer's thread after the group commit: the next group
+        need not wait for this one's links and renames.  Safe in any order (see :meth:`_publish`): the next
+        writer of the tile publishes this version first if it is still staged, and a staged file moves once."""
+        try:
+            if entry.newest:
+                self._roll_forward(None, write)
+            else:  # superseded within its group: its object, never the chunk
+                self._publish(write.map_id, write.key, entry.name, write.etag, chunk=False)
+        except Exception as exc:
+            entry.published = exc
 
     def _check_room(self) -> None:
         """507 before a group commits when the metadata database or the disk is (nearly) full.
@@ -1335,7 +1389,13 @@ class ZarrTileStore(metadata.SqlTileStore):
         staged files no row names."""
         published = 0
         for path in self._pending.iterdir():
-            tile = _staged_tile(path.name)
+            if path.name.startswith(SLOT_PREFIX):
+                if path.stat().st_size == 0:
+                    path.unlink(missing_ok=True)  # a slot no write filled
+                    continue
+                tile = self._slot_tile(path.name)
+            else:
+                tile = _staged_tile(path.name)  # staged before slots: the name says the tile
             head = None if tile is None or tile[0] not in self._configs else self._head_now(*tile)
             if tile is not None and head is not None and head.source == path.name:
                 self._publish(*tile, path.name, head.etag)
@@ -1355,6 +1415,15 @@ class ZarrTileStore(metadata.SqlTileStore):
             else:
                 path.unlink(missing_ok=True)  # a write that never committed (or was superseded)
         return published
+
+    def _slot_tile(self, name: str) -> tuple[str, TileKey] | None:
+        """The map and tile whose head or kept version names the filled slot ``name`` (None: none does)."""
+        rows = self._read(
+            "SELECT map_id, tx, ty FROM heads WHERE source = ?"
+            " UNION SELECT map_id, tx, ty FROM versions WHERE source = ?",
+            (name, name),
+        )
+        return (rows[0][0], TileKey(rows[0][1], rows[0][2])) if rows else None
 
     def _sweep_objects(self) -> int:
         """Delete version objects that no head or kept version names (dropped by a commit that then crashed)."""

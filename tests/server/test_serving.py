@@ -17,6 +17,7 @@ from nmp.server.app import create_app
 from nmp.server.errors import PreconditionFailed
 from nmp.server.settings import ServerSettings
 from nmp.server.storage import ZarrTileStore
+from nmp.server.storage.zarr_store import SLOT_PREFIX
 from tests.support.store_suite import CONFIG, KEY, MAP, tile_bytes
 
 
@@ -90,7 +91,9 @@ def test_concurrent_writes_share_a_commit(store: ZarrTileStore) -> None:
         t.join()
     assert sum(groups) == 40 and len(groups) < 40 and max(groups) > 1  # writes shared COMMITs
     assert all(store.get(MAP, TileKey(i, 0)).data == tile_bytes(3) for i in range(8))
-    assert not any(store._pending.iterdir())  # every staged file was published
+    # every staged write was published: what is left are slots made ahead that no write filled yet
+    left = list(store._pending.iterdir())
+    assert left and all(p.name.startswith(SLOT_PREFIX) and p.stat().st_size == 0 for p in left)
 
 
 def test_two_store_instances_decide_writes_in_sqlite(store: ZarrTileStore) -> None:

@@ -75,7 +75,8 @@ def chunks_full(monkeypatch: pytest.MonkeyPatch, where: str = "write") -> Iterat
     """Chunk files cannot be written ("write": before the rename) or synced ("fsync": after it)."""
     with monkeypatch.context() as patch:
         if where == "write":
-            patch.setattr(zarr_local, "_put", _enospc)
+            patch.setattr(zarr_local, "_put", _enospc)  # zarr's own chunk writes
+            patch.setattr(zarr_backend, "_fill", _enospc)  # the store's staged writes (into slots made ahead)
         else:
             patch.setattr(zarr_backend, "_fsync", _enospc)
         yield

@@ -15,7 +15,7 @@ from nmp.contract.wire import encode_tile
 from nmp.server.errors import StorageError
 from nmp.server.storage import ZarrTileStore, read_tile_with_zarr
 from nmp.server.storage.base import validate_payload
-from nmp.server.storage.zarr_store import META_FILENAME
+from nmp.server.storage.zarr_store import META_FILENAME, SLOT_PREFIX
 from tests.support.store_suite import CONFIG, KEY, MAP, TileStoreSuite, tile_bytes
 
 
@@ -96,6 +96,32 @@ def test_a_failed_apply_is_settled_before_the_next_access(root: Path, monkeypatc
         got = store.get(MAP, KEY)  # rolls the intent forward first
         assert got is not None and got.data == tile_bytes(2)
         assert store.commits(MAP)[-1].etag == got.etag
+
+
+def test_a_write_killed_before_its_publish_is_published_from_its_slot_at_the_next_start(
+    root: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Staged writes fill slots made ahead (no tile in their names): recovery finds each one's tile by the row
+    that names it, publishes what committed and deletes what did not, and the slots no write filled."""
+    with ZarrTileStore(root) as store:
+        store.create_map(MAP, CONFIG)
+        v1, _ = store.put(MAP, KEY, tile_bytes(1), if_none_match=True)
+        with monkeypatch.context() as patch:
+            patch.setattr(ZarrTileStore, "_publish_own", lambda *args: None)  # killed after its COMMIT
+            v2, _ = store.put(MAP, KEY, tile_bytes(2), if_match=v1.etag)
+        committed = store._query("SELECT source FROM heads")[0][0]
+        assert committed.startswith(SLOT_PREFIX) and (store._pending / committed).stat().st_size > 0
+        torn = store._pending / store._slots.take()  # filled, never committed (killed before its group commit)
+        torn.write_bytes(b"half a chunk")
+        free = [p for p in store._pending.iterdir() if p.stat().st_size == 0]
+        assert free  # made ahead, never filled
+        store._slots._free.clear()  # "kill": a clean stop would delete the free slots itself
+    with ZarrTileStore(root) as store:
+        assert not any(store._pending.iterdir())  # published, deleted, deleted
+        got = store.get(MAP, KEY)
+        assert got is not None and got.data == tile_bytes(2) and got.etag == v2.etag
+        assert encode_tile(read_tile_with_zarr(root, MAP, KEY)) == tile_bytes(2)  # what plain zarr reads
+        assert store._object_path(MAP, KEY, v2.etag).is_file()
 
 
 def test_orphan_partial_files_are_swept(root: Path) -> None:
