@@ -41,7 +41,9 @@ import tempfile
 import textwrap
 import threading
 import time
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from functools import partial
 from pathlib import Path
 
 import httpx
@@ -73,6 +75,39 @@ class Load:
     mb_s: float
     p50_ms: float
     p99_ms: float
+    cpu_ms: float | None = None  # the server's CPU (every process of it) per request, where measured
+
+
+def _tree_cpu_s(pid: int) -> float:
+    """User + system CPU seconds of ``pid`` and its live descendants (a server's workers)."""
+    parents: dict[int, int] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue  # gone meanwhile
+        parents[int(stat.parent.name)] = int(fields[1])
+    tree, todo = set(), [pid]
+    while todo:
+        p = todo.pop()
+        tree.add(p)
+        todo += [c for c, parent in parents.items() if parent == p and c not in tree]
+    total = 0.0
+    for p in tree:
+        try:
+            fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return total
+
+
+def with_cpu(pid: int, seconds: float, load: Callable[[], Load]) -> Load:
+    """``load()`` (``seconds`` long) and the CPU the server ``pid`` spent per request meanwhile."""
+    before = _tree_cpu_s(pid)
+    got = load()
+    spent = _tree_cpu_s(pid) - before
+    return replace(got, cpu_ms=spent / max(got.rate * seconds, 1.0) * 1e3)
 
 
 # -- GETs: wrk --------------------------------------------------------------------------------------
@@ -483,8 +518,10 @@ def run(front: Front, plain: LiveServer, root: Path, args: argparse.Namespace) -
                 name = f"PUT, {writers} writer{'s' if writers > 1 else ''}, distinct tiles"
                 results.setdefault(name, []).append(
                     {
-                        FRONT: put(args, front.url, root, writers),
-                        EMBEDDED: put(args, plain.url, root, writers),
+                        FRONT: with_cpu(front.app.pid, args.seconds, partial(put, args, front.url, root, writers)),
+                        EMBEDDED: with_cpu(
+                            plain.process.pid, args.seconds, partial(put, args, plain.url, root, writers)
+                        ),
                         REFERENCE: raw_load(root / "raw", data, writers, args.seconds),
                     }
                 )
@@ -545,7 +582,8 @@ def _head_etag(url: str, key: TileKey) -> str:
 
 
 def _describe(load: Load, unit: str) -> str:
-    return f"{load.rate:,.0f} {unit}, p50 {load.p50_ms:.1f} ms, p99 {load.p99_ms:.1f} ms"
+    cpu = "" if load.cpu_ms is None else f", server CPU {load.cpu_ms:.1f} ms each"
+    return f"{load.rate:,.0f} {unit}, p50 {load.p50_ms:.1f} ms, p99 {load.p99_ms:.1f} ms{cpu}"
 
 
 def print_table(results: dict[str, list[dict[str, Load]]], args: argparse.Namespace) -> None:
@@ -561,7 +599,11 @@ def print_table(results: dict[str, list[dict[str, Load]]], args: argparse.Namesp
 
         def median_load(who: str, rounds: list[dict[str, Load]] = rounds) -> Load:
             loads = [r[who] for r in rounds]
-            return Load(*(med(getattr(x, f) for x in loads) for f in ("rate", "mb_s", "p50_ms", "p99_ms")))
+            cpu = [x.cpu_ms for x in loads if x.cpu_ms is not None]
+            return Load(
+                *(med(getattr(x, f) for x in loads) for f in ("rate", "mb_s", "p50_ms", "p99_ms")),
+                cpu_ms=med(cpu) if cpu else None,
+            )
 
         ratio = {who: med(r[who].rate / r[REFERENCE].rate for r in rounds) for who in (FRONT, EMBEDDED)}
         cells = [_describe(median_load(w), unit) for w in (FRONT, EMBEDDED, REFERENCE)]
