@@ -96,6 +96,20 @@ def changing(tmp_path_factory) -> Path:
     return out
 
 
+def test_a_changing_world_keeps_the_geography_split_of_its_unchanged_twin(changing: Path, tmp_path: Path):
+    """The changing validation sets of `make paper` are a trained network rendered again with changes and scored on
+    its held-out areas: that holds only while the areas and the split do not depend on the changes."""
+    manifest = json.loads((changing / "manifest.json").read_text())
+    config = DatasetConfig(**{**manifest["config"], "changes": ()})
+    write_dataset(generate_city(0, blocks=(5, 5)), tmp_path, config, progress=False, workers=1)
+    twin = json.loads((tmp_path / "manifest.json").read_text())
+    assert (
+        json.loads((tmp_path / "splits.json").read_text())["geography"]
+        == json.loads((changing / "splits.json").read_text())["geography"]
+    )
+    assert twin["areas"] == manifest["areas"]
+
+
 def test_dataset_records_the_change_and_the_changed_cells(changing: Path):
     manifest = json.loads((changing / "manifest.json").read_text())
     placed = {c["area"]: c for c in manifest["changes"]}
