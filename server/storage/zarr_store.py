@@ -961,7 +961,7 @@ class ZarrTileStore(metadata.SqlTileStore):
         return slice(None), slice(i0, i0 + t), slice(j0, j0 + t)
 
     def _stage(self, map_id: str, key: TileKey, data: bytes) -> str:
-        """Write the tile's chunk (a zstd frame of the payload, as zarr reads it) to a new staged file, fsynced."""
+        """Write the tile's chunk (a zstd frame of the payload, as zarr reads it) into a slot, fsynced; its name."""
         chunk = self._encoder().compress(data)
         name = self._slots.take()
         path = self._pending / name
