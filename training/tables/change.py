@@ -49,6 +49,11 @@ def stale_prior_candidate(main: ExperimentConfig, variant: ExperimentConfig) -> 
     return same == main.stage2 and variant.model == main.model and variant.data == main.data
 
 
+def _variant_label(base: str, main: ExperimentConfig, variant: ExperimentConfig) -> str:
+    """A variant's configuration in the table: ``"<base> (<variant>)"``."""
+    return f"{base} ({variant.name.removeprefix(main.name + '-')})"
+
+
 def _worst_stale(res: dict[str, Any]) -> float | None:
     """Stale +NMP minus the matched baseline on the changed cells, at its worst traversal since the change."""
     rows = res["by_kind"].get("all", {})
@@ -108,8 +113,7 @@ class Change(Table):
                 runs = [(base.name, pipeline)]
                 if base.name == cfg.paper.ablation_base:
                     runs += [
-                        (f"{base.name} ({p.config.name.removeprefix(cfg.name + '-')})", p)
-                        for p in pipeline.variant_pipelines(self.name)
+                        (_variant_label(base.name, cfg, p.config), p) for p in pipeline.variant_pipelines(self.name)
                     ]
                 for label, pipe in runs:
                     vc = pipe.config
@@ -143,7 +147,7 @@ class Change(Table):
         base = cfg.base(cfg.paper.ablation_base)
         out: dict[str, Any] = {}
         runs = [(base.name, pipeline)] + [
-            (f"{base.name} ({p.config.name.removeprefix(cfg.name + '-')})", p)
+            (_variant_label(base.name, cfg, p.config), p)
             for p in pipeline.variant_pipelines("change")
             if stale_prior_candidate(cfg, p.config)
         ]
