@@ -19,8 +19,8 @@ SeaweedFS, which counts their S3 requests and request bytes (obstore has no coun
 Then the costs of one request on the s3 backend, for capacity planning: PostgreSQL transactions
 (``pg_stat_database.xact_commit``), rows written, WAL bytes (``pg_current_wal_lsn`` before and
 after) and database growth per commit, S3 requests and bytes per commit, and per GET: a version's
-first identity GET (the app serves it and leaves its identity object in the bucket), later identity
-GETs and zstd GETs (307 to a presigned URL of the version object: the replica sends no S3 request).
+first identity GET, later identity GETs and zstd GETs (each a 307 to a presigned URL of the version
+object or of the identity object its write left beside it: the replica sends no S3 request).
 PostgreSQL publishes a session's statistics when the session ends, so each measured batch runs on
 a freshly started replica that is stopped before the counters are read; what a replica costs by
 starting, stopping and idling (health checks) is measured and subtracted (``costs``).
@@ -202,7 +202,7 @@ def costs(replica: LiveServer, meter: CostMeter, commits: int) -> dict[str, dict
     one_commit = batch(commit_loop(1))
     written = batch(commit_loop(commits + 1))
     batch(new_versions)
-    first_identity = batch(get_all(IDENTITY, 200))  # the app serves each version once, leaving its identity object
+    first_identity = batch(get_all(IDENTITY, 307))  # each write left its identity object: no read comes to the app
     later_identity = batch(get_all(IDENTITY, 307))
     zstd = batch(get_all(ZSTD, 307))
     for url in located:  # the bucket answers with the version's bytes (signed for 5 minutes)
@@ -212,7 +212,7 @@ def costs(replica: LiveServer, meter: CostMeter, commits: int) -> dict[str, dict
         "start + stop of a replica (once)": idle,
         "idle replica, per second": per_second,
         "per commit (If-Match PUT, 1 MiB tile)": net(written, commits, one_commit),
-        "per GET identity, a version's first": net(first_identity, len(keys), no_work),
+        "per GET identity, a version's first (307)": net(first_identity, len(keys), no_work),
         "per GET identity, later (307)": net(later_identity, len(keys), no_work),
         "per GET zstd (307)": net(zstd, len(keys), no_work),
     }

@@ -257,6 +257,11 @@ def _load(latencies: list[float], wall: float, nbytes: int) -> Load:
     return Load(len(latencies) / wall, len(latencies) * nbytes / wall / 1e6, float(q[0]), float(q[1]))
 
 
+def _etag(r: httpx.Response) -> str:
+    """The tile's ETag: the server's answer names it, a 307 too (a bucket it led to has its own)."""
+    return (r.history[0] if r.history else r).headers["ETag"]
+
+
 def put_load(url: str, writers: int, hot: bool, seconds: float) -> Load:
     """If-Match read-modify-writes: commits/s and PUT latency (a 412 re-reads and retries)."""
     rng = np.random.default_rng(writers)
@@ -265,7 +270,7 @@ def put_load(url: str, writers: int, hot: bool, seconds: float) -> Load:
         key = KEYS[0] if hot else KEYS[i]
         with httpx.Client(base_url=url, headers=OCTETS, timeout=60, follow_redirects=True) as http:
             r = http.get(tile_path(MAP, key))
-            etag, tile = r.headers["ETag"], np.frombuffer(r.content, "<f2").reshape(SHAPE).copy()
+            etag, tile = _etag(r), np.frombuffer(r.content, "<f2").reshape(SHAPE).copy()
             while not stop.is_set():
                 tile[0, 0, i] = rng.standard_normal()  # the modification
                 t0 = time.perf_counter()
@@ -275,7 +280,7 @@ def put_load(url: str, writers: int, hot: bool, seconds: float) -> Load:
                     etag = w.headers["ETag"]
                 elif w.status_code == 412:  # rebase: read the new version, apply again
                     r = http.get(tile_path(MAP, key))
-                    etag, tile = r.headers["ETag"], np.frombuffer(r.content, "<f2").reshape(SHAPE).copy()
+                    etag, tile = _etag(r), np.frombuffer(r.content, "<f2").reshape(SHAPE).copy()
                 else:
                     raise RuntimeError(f"PUT {w.status_code}: {w.text}")
 

@@ -372,4 +372,5 @@ class TileClient:
             return None
         if resp.status_code != 200:
             raise RequestRejected(resp.status_code, _error_detail(resp))
-        return resp.content, resp.headers["ETag"]
+        # The tile's ETag is the server's: a bucket that a 307 led to names its object with its own.
+        return resp.content, (resp.history[0] if resp.history else resp).headers["ETag"]

@@ -361,7 +361,12 @@ class S3PostgresTileStore(metadata.SqlTileStore):
         self.presign_reads = presign_reads
         self.presign_ttl_s = presign_ttl_s
         self._locations = _Locations()
-        # Identity objects are left by one background thread (_leave_identity_soon), each version once.
+        # With presigned reads a write also leaves its identity object (its payload), PUT beside the version
+        # object in this pool, so no version's identity GET comes to a replica; versions written before
+        # (or imported) get theirs from one background thread (_leave_identity_soon), each version once.
+        self._beside: ThreadPoolExecutor | None = (
+            ThreadPoolExecutor(pool_size, thread_name_prefix="nmp-s3-identity-put") if presign_reads else None
+        )
         self._leaver: ThreadPoolExecutor | None = ThreadPoolExecutor(1, thread_name_prefix="nmp-s3-identity")
         self._leaving: set[tuple[str, TileKey, str]] = set()
         self._leaving_lock = threading.Lock()
@@ -434,11 +439,18 @@ class S3PostgresTileStore(metadata.SqlTileStore):
     def durable(self) -> bool:
         return True
 
+    @property
+    def _identity_at_write(self) -> bool:
+        """Whether a write leaves its identity object beside its version object (with presigned reads)."""
+        return self._beside is not None
+
     def close(self) -> None:
         with self._leaving_lock:
             leaver, self._leaver = self._leaver, None
         if leaver is not None:
             leaver.shutdown(wait=True)  # at most _LEAVING_AT_ONCE PUTs, each within the S3 timeout
+        if self._beside is not None:
+            self._beside.shutdown(wait=True)  # the writes' own: each within the S3 timeout
         self._pool.close()
         with self._probe_lock:
             if self._probe_conn is not None:
@@ -1113,7 +1125,7 @@ class S3PostgresTileStore(metadata.SqlTileStore):
         write, dropped = outcome
         for old in dropped:  # versions past the history (their rows went in the commit)
             self._delete_object(_object_key(old))
-        self._locations.put(write.map_id, write.key, write.etag, name)
+        self._locations.put(write.map_id, write.key, write.etag, name, identity=self._identity_at_write)
         version = TileVersion(write.data, write.etag, write.sha256)
         self._held.put(write.map_id, write.key, version, zstd=False)
         return version, write.base_etag is None
@@ -1148,9 +1160,24 @@ class S3PostgresTileStore(metadata.SqlTileStore):
             self._unstage(name, written=False)
             raise
         try:
-            if not self._create_version_object(name, chunk, r.sha256, "staging the write failed"):
+            beside = None
+            if self._beside is not None:  # its identity object, at the same time
+                beside = self._beside.submit(
+                    self._create_version_object,
+                    _identity_key(name),
+                    r.data,
+                    r.sha256,
+                    "staging the write failed",
+                    zstd=False,
+                )
+            created = self._create_version_object(name, chunk, r.sha256, "staging the write failed")
+            if beside is not None:
+                created = beside.result() and created
+            if not created:
                 raise StorageError(f"version object {name} exists already (a name of this write's own)")
         except BaseException:
+            if beside is not None:
+                beside.exception()  # finished, either way, before the objects are deleted
             self._unstage(name)
             raise
         return name
@@ -1159,6 +1186,8 @@ class S3PostgresTileStore(metadata.SqlTileStore):
         """Drop a write that did not commit (best effort: the sweep finds what is left)."""
         if written:
             self._delete_object(_object_key(name))
+            if self._beside is not None:
+                self._delete_object(_identity_key(name))
         try:
             self._query("DELETE FROM staged WHERE name = %s RETURNING name", (name,))
         except NmpServerError as exc:
@@ -1305,15 +1334,15 @@ class S3PostgresTileStore(metadata.SqlTileStore):
         )
         if head is None:
             cur = conn.execute(
-                "INSERT INTO heads (map_id, tx, ty, version, etag, sha256, nbytes, source, committed, object)"
-                " VALUES (%s, %s, %s, %s, %s, %s, %s, %s, %s, %s) ON CONFLICT DO NOTHING",
-                (*tile, *values),
+                "INSERT INTO heads (map_id, tx, ty, version, etag, sha256, nbytes, source, committed, object,"
+                " identity) VALUES (%s, %s, %s, %s, %s, %s, %s, %s, %s, %s, %s) ON CONFLICT DO NOTHING",
+                (*tile, *values, self._identity_at_write),
             )
         else:
             cur = conn.execute(
                 "UPDATE heads SET version = %s, etag = %s, sha256 = %s, nbytes = %s, source = %s, committed = %s,"
-                " object = %s, identity = false WHERE map_id = %s AND tx = %s AND ty = %s AND version = %s",
-                (*values, *tile, head.version),
+                " object = %s, identity = %s WHERE map_id = %s AND tx = %s AND ty = %s AND version = %s",
+                (*values, self._identity_at_write, *tile, head.version),
             )
             if cur.rowcount != 1:  # the row is locked FOR UPDATE: nobody can have moved it
                 raise StorageError(f"tile {write.key} of {write.map_id!r}: the locked head row changed")
@@ -1326,9 +1355,17 @@ class S3PostgresTileStore(metadata.SqlTileStore):
         tile = (write.map_id, write.key.tx, write.key.ty)
         if self.history_versions:
             conn.execute(
-                "INSERT INTO versions (map_id, tx, ty, version, etag, sha256, nbytes, object)"
-                " VALUES (%s, %s, %s, %s, %s, %s, %s, %s)",
-                (*tile, write.version, write.etag, write.sha256, len(write.data), write.staged),
+                "INSERT INTO versions (map_id, tx, ty, version, etag, sha256, nbytes, object, identity)"
+                " VALUES (%s, %s, %s, %s, %s, %s, %s, %s, %s)",
+                (
+                    *tile,
+                    write.version,
+                    write.etag,
+                    write.sha256,
+                    len(write.data),
+                    write.staged,
+                    self._identity_at_write,
+                ),
             )
         dropped = conn.execute(
             "DELETE FROM versions WHERE map_id = %s AND tx = %s AND ty = %s AND version <= %s"

@@ -8,6 +8,7 @@ Runs against the session's PostgreSQL and SeaweedFS servers (tests/scaleout_fixt
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import threading
 import time
@@ -22,6 +23,7 @@ import zarr
 from numcodecs.zstd import Zstd
 from zarr.storage import ObjectStore
 
+from nmp.client.tiles import TileClient
 from nmp.contract.api import MapConfig, heads_path, map_path, tile_path
 from nmp.contract.geometry import TileKey
 from nmp.contract.wire import encode_tile
@@ -156,17 +158,21 @@ def test_reads_of_any_version_need_no_replica(open_replica, monkeypatch: pytest.
         assert stored == store._codecs[MAP].encode(tile_bytes(value))
     assert stored == store.read(MAP, KEY, zstd=True).data
     assert httpx.get(urls[v2.etag]).content == tile_bytes(2)  # a client that decodes zstd gets the payload
-    # Identity: the object holds zstd; the app serves a version's first identity GET and leaves its payload
-    # beside it, and from then on any replica hands out the bucket's URL for it.
-    assert store.version_location(MAP, KEY, v1.etag, zstd=False) is None
-    assert store.read_version(MAP, KEY, v1.etag, zstd=False).data == tile_bytes(1)
-    assert store.read(MAP, KEY, zstd=False).data == tile_bytes(2)
-    _settled(store)
-    del gets[:]
+    # Identity: the version object holds zstd; each write left its payload beside it, so any replica hands
+    # out the bucket's URL for it too, from the first read on, and never asks the bucket for the bytes.
+    del gets[:]  # (the read of the head above)
     other = open_replica(worker=True, presign_reads=True)
     for v, value in ((v1, 1), (v2, 2)):
         url = other.version_location(MAP, KEY, v.etag, zstd=False)
         assert httpx.get(url).content == tile_bytes(value) and gets == []
+    # A version written without presigned reads (or imported) has none: the app serves its first identity
+    # GET and leaves the object in the background, and from then on the bucket serves it.
+    plain = open_replica(worker=True)
+    v3, _ = plain.put(MAP, KEY, tile_bytes(3), if_match=v2.etag)
+    assert other.version_location(MAP, KEY, v3.etag, zstd=False) is None
+    assert other.read_version(MAP, KEY, v3.etag, zstd=False).data == tile_bytes(3)
+    _settled(other)
+    assert httpx.get(store.version_location(MAP, KEY, v3.etag, zstd=False)).content == tile_bytes(3)
     assert store.version_location(MAP, KEY, '"9-0000000000000000"', zstd=True) is None  # not a kept version
     assert open_replica().version_location(MAP, KEY, v2.etag, zstd=True) is None  # off unless the deployment says
 
@@ -176,15 +182,13 @@ def test_each_version_is_an_object_written_once_and_a_corrupted_one_is_never_ser
     store.create_map(MAP, CONFIG)
     v, _ = store.put(MAP, KEY, tile_bytes(0), if_none_match=True)
     for i in range(1, 5):
-        store.read(MAP, KEY, zstd=False)  # each version read once as identity: its identity object is made
-        v, _ = store.put(MAP, KEY, tile_bytes(i), if_match=v.etag)
-        assert store.version_location(MAP, KEY, v.etag, zstd=False) is None  # not for the new version: not yet
-    _settled(store)
+        v, _ = store.put(MAP, KEY, tile_bytes(i), if_match=v.etag)  # each with its identity object
+        assert httpx.get(store.version_location(MAP, KEY, v.etag, zstd=False)).content == tile_bytes(i)
     prefix = f"{VERSIONS_DIR}/{MAP}/{KEY.tx}.{KEY.ty}/"
     objects = {m["path"] for m in obstore.list(store._s3, prefix=prefix).collect()}
     named = {o for (o,) in store._query("SELECT object FROM versions UNION SELECT object FROM heads")}
     assert len(named) == 3  # the head and two before it; older ones deleted with their rows (and identity objects)
-    assert objects == named | {f"{o}.identity" for (o,) in store._query("SELECT object FROM versions WHERE identity")}
+    assert objects == named | {f"{o}.identity" for o in named}
     assert store.sweep().orphans_removed == 0
     (current,) = store._query("SELECT object FROM heads")[0]
     stored = bytes(obstore.get(store._s3, current).bytes())
@@ -376,15 +380,13 @@ def test_a_replica_with_presigned_reads_redirects_every_read_to_the_bucket(
         put = http.put(tile_path(MAP, KEY), content=tile_bytes(3), headers={**octets, "If-None-Match": "*"})
         assert put.status_code == 201
         identity, zstd = {"Accept-Encoding": "identity"}, {"Accept-Encoding": "zstd"}
-        first = http.get(tile_path(MAP, KEY), headers=identity)  # the app serves a version's first identity GET
-        assert first.status_code == 200 and first.content == tile_bytes(3)
-        deadline = time.monotonic() + 10  # ... and leaves its identity object in the background
-        while http.get(tile_path(MAP, KEY), headers=identity).status_code == 200 and time.monotonic() < deadline:
-            time.sleep(0.1)
-        for headers in (identity, zstd):  # then every read of it is a 307 to its immutable object
+        for headers in (identity, zstd):  # every read, the first too, is a 307 to its immutable object
             moved = http.get(tile_path(MAP, KEY), headers=headers)
             assert moved.status_code == 307 and moved.headers["Location"].startswith(s3_server.endpoint_url)
             assert httpx.get(moved.headers["Location"]).content == tile_bytes(3)
+        # A client that follows the 307 keeps the tile's ETag (the bucket names its object with its own).
+        audit = TileClient(httpx.AsyncClient(base_url=replica.url, timeout=30), MAP, CONFIG.grid())
+        assert asyncio.run(audit.get_bytes(KEY)) == (tile_bytes(3), put.headers["ETag"])
         # The area's freshness answer names the bucket's URLs too (one listing, no query per tile).
         heads = http.get(heads_path(MAP), params={"bbox": "-15,25,-9,31"}).json()["tiles"]
         assert [(h["tx"], h["ty"], h["etag"]) for h in heads] == [(KEY.tx, KEY.ty, put.headers["ETag"])]
