@@ -340,6 +340,7 @@ class _Staged:
     outcome: object = None  # PendingWrite (committed), a replayed (TileVersion, created), or an exception
     published: BaseException | None = None  # why publishing the committed write failed, if it did
     newest: bool = True  # the group's last write of its tile: it gets the chunk, the others only their object
+    taken: bool = False  # in a group that is committing or syncing
     done: bool = field(default=False)
 
 
@@ -347,11 +348,14 @@ class _GroupCommit:
     """Writers hand in staged writes; whoever finds no commit running commits everything queued, in one go.
 
     No thread waits for a timer: a write that arrives at an idle store is committed at once, and
-    the writes that arrive while a commit (its fsync) runs share the next one.
+    the writes that arrive while a commit runs share the next one.  ``sync`` (the WAL's fsync) runs
+    after the COMMIT and outside the turn: the next group's transaction goes on meanwhile, and the
+    fsyncs of overlapping groups share the disk's flushes.  A write is done once its group's sync is.
     """
 
-    def __init__(self, commit: Callable[[list[_Staged]], None]) -> None:
+    def __init__(self, commit: Callable[[list[_Staged]], None], sync: Callable[[list[_Staged]], None]) -> None:
         self._commit = commit
+        self._sync = sync
         self._cv = threading.Condition()
         self._queue: list[_Staged] = []
         self._busy = False
@@ -360,17 +364,24 @@ class _GroupCommit:
         with self._cv:
             self._queue.append(entry)
             while not entry.done:
-                if self._busy:
+                if self._busy or entry.taken:  # a commit runs, or this write's group is syncing
                     self._cv.wait()
                     continue
                 batch, self._queue = self._queue, []
+                for e in batch:
+                    e.taken = True
                 self._busy = True
                 self._cv.release()
                 try:
-                    self._commit(batch)
+                    try:
+                        self._commit(batch)
+                    finally:
+                        with self._cv:
+                            self._busy = False  # the next group may begin
+                            self._cv.notify_all()
+                    self._sync(batch)
                 finally:
                     self._cv.acquire()
-                    self._busy = False
                     for e in batch:
                         e.done = True
                     self._cv.notify_all()
@@ -461,7 +472,7 @@ class ZarrTileStore(metadata.SqlTileStore):
         self._db: sqlite3.Connection | None = None
         self._readers = threading.local()  # one read-only connection per thread: reads never wait for a COMMIT
         self._reader_list: list[sqlite3.Connection] = []
-        self._group = _GroupCommit(self._commit_group)
+        self._group = _GroupCommit(self._commit_group, self._sync_group)
         self._pending = self.root / PENDING_DIR
         self._objects = self.root / OBJECTS_DIR
         self._slots = _Slots(self._pending)
@@ -520,7 +531,9 @@ class ZarrTileStore(metadata.SqlTileStore):
     def _open_db(self) -> sqlite3.Connection:
         db = sqlite3.connect(self.root / META_FILENAME, isolation_level=None, check_same_thread=False)
         db.execute("PRAGMA journal_mode=WAL")
-        db.execute("PRAGMA synchronous=FULL")  # a commit that returned is on disk
+        # A COMMIT writes its WAL frames; _transaction (or the group commit) then fsyncs the WAL outside
+        # the write lock, so the next transaction need not wait for the disk (docs/storage.md).
+        db.execute("PRAGMA synchronous=NORMAL")
         db.execute("PRAGMA foreign_keys=ON")
         (version,) = db.execute("PRAGMA user_version").fetchone()
         if version not in range(_SCHEMA_VERSION + 1):
@@ -582,8 +595,40 @@ class ZarrTileStore(metadata.SqlTileStore):
         except sqlite3.Error as exc:
             raise _storage_failure(exc, "metadata query failed") from exc
 
+    def sqlite_synchronous(self) -> int:
+        """The write connection's ``PRAGMA synchronous`` (1 = NORMAL: :meth:`_sync_wal` makes commits durable)."""
+        with self._db_lock:
+            return self._connection().execute("PRAGMA synchronous").fetchone()[0]
+
+    def _sync_wal(self) -> None:
+        """Make every COMMIT that returned so far durable: fdatasync the WAL (``synchronous=NORMAL`` does not).
+
+        SQLite's own checkpoints sync the WAL before they copy it and the database after, so frames
+        that a checkpoint moved are on disk either way; the file is opened by name each time, because
+        SQLite may reset it (never while this store's connection is open, but cheaply safe).
+        """
+        try:
+            fd = os.open(self.root / f"{META_FILENAME}-wal", os.O_RDONLY)
+        except FileNotFoundError:
+            return  # checkpointed and removed: in the database file, synced by the checkpoint
+        try:
+            os.fdatasync(fd)
+        finally:
+            os.close(fd)
+
     @contextmanager
-    def _transaction(self) -> Iterator[sqlite3.Connection]:
+    def _transaction(self, *, sync: bool = True) -> Iterator[sqlite3.Connection]:
+        """One write transaction, durable when the block exits (``sync=False``: the caller syncs the WAL)."""
+        with self._locked_transaction() as db:
+            yield db
+        if sync:
+            try:
+                self._sync_wal()
+            except OSError as exc:
+                raise OutcomeUnknown(f"the metadata commit may not be on disk (fsync of its log failed: {exc})") from exc
+
+    @contextmanager
+    def _locked_transaction(self) -> Iterator[sqlite3.Connection]:
         with self._db_lock:
             db = self._connection()
             try:
@@ -1115,7 +1160,7 @@ class ZarrTileStore(metadata.SqlTileStore):
         doomed: list[tuple[str, TileKey, str]] = []
         try:
             self._check_room()  # a full store: the intent protocol decides (507 when even the intent fails)
-            with self._transaction() as db:
+            with self._transaction(sync=False) as db:  # synced by _sync_group, outside the turn
                 for e in batch:
                     e.outcome = self._decide_in(db, e, names, doomed)
         except Exception as exc:  # nothing of the group committed: each write tries the intent way
@@ -1129,6 +1174,18 @@ class ZarrTileStore(metadata.SqlTileStore):
         for e in batch:
             e.newest = newest.get((e.request.map_id, e.request.key)) is e
         self._drop_objects(doomed)
+
+    def _sync_group(self, batch: list[_Staged]) -> None:
+        """The group's COMMIT made durable; if the WAL's fsync fails, its writes are committed but not known
+        to be on disk: each answers ``outcome_unknown`` (a retry with its Idempotency-Key learns the outcome)."""
+        if not any(isinstance(e.outcome, PendingWrite) for e in batch):
+            return
+        try:
+            self._sync_wal()
+        except OSError as exc:
+            for e in batch:
+                if isinstance(e.outcome, PendingWrite):
+                    e.published = exc
 
     def _publish_own(self, entry: _Staged, write: PendingWrite) -> None:
         """A committed write publishes itself, in its writer's thread after the group commit: the next group

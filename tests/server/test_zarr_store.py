@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import hashlib
+import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -12,7 +14,7 @@ import zarr
 
 from nmp.contract.geometry import TileKey
 from nmp.contract.wire import encode_tile
-from nmp.server.errors import StorageError
+from nmp.server.errors import OutcomeUnknown, StorageError
 from nmp.server.storage import ZarrTileStore, read_tile_with_zarr
 from nmp.server.storage.base import validate_payload
 from nmp.server.storage.zarr_store import META_FILENAME, SLOT_PREFIX
@@ -172,3 +174,71 @@ def test_metadata_lives_beside_the_hierarchy(root: Path) -> None:
         store.create_map(MAP, CONFIG)
     assert (root / META_FILENAME).is_file()
     assert zarr.open_group(str(root), mode="r").attrs["nmp"]["layout"] == "nmp-prior-v1"
+
+
+def test_every_acknowledged_write_waited_for_a_wal_fsync_that_began_after_its_commit(
+    root: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """SQLite runs with ``synchronous=NORMAL``: a COMMIT only writes the WAL. The store fsyncs the WAL itself,
+    outside the write lock (so the next group commits meanwhile), and answers a write only after an fsync of
+    the WAL that started after its COMMIT returned: what a power cut cannot take back."""
+    events: list[tuple[str, float, float]] = []  # (what, start, end)
+    lock = threading.Lock()
+    real_commit, real_sync = ZarrTileStore._commit_group, ZarrTileStore._sync_wal
+
+    def commit_group(self: ZarrTileStore, batch) -> None:
+        real_commit(self, batch)
+        with lock:
+            events.extend(("commit", e.request.idempotency_key.rpartition("\x1f")[2], time.monotonic()) for e in batch)
+
+    def sync_wal(self: ZarrTileStore) -> None:
+        start = time.monotonic()
+        real_sync(self)
+        with lock:
+            events.append(("sync", start, time.monotonic()))
+
+    monkeypatch.setattr(ZarrTileStore, "_commit_group", commit_group)
+    monkeypatch.setattr(ZarrTileStore, "_sync_wal", sync_wal)
+    with ZarrTileStore(root) as store:
+        store.create_map(MAP, CONFIG)
+        keys = [TileKey(i, 0) for i in range(8)]
+        answered: dict[str, float] = {}
+
+        def writer(i: int) -> None:
+            etag = None
+            for n in range(6):
+                name = f"w{i}-{n}"
+                kw = {"if_match": etag} if etag else {"if_none_match": True}
+                etag = store.put(MAP, keys[i], tile_bytes(n), idempotency_key=name, **kw)[0].etag
+                answered[name] = time.monotonic()
+
+        threads = [threading.Thread(target=writer, args=(i,)) for i in range(8)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert store.sqlite_synchronous() == 1  # NORMAL: the store's own fsync is the durability
+    committed = {name: at for what, name, at in events if what == "commit"}
+    syncs = [(start, end) for what, start, end in events if what == "sync"]
+    assert len(answered) == 48 and set(answered) <= set(committed)
+    late = [n for n, at in answered.items() if not any(committed[n] <= s and e <= at for s, e in syncs)]
+    assert late == []
+
+
+def test_a_failed_wal_fsync_answers_outcome_unknown_and_the_write_is_kept(
+    root: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    with ZarrTileStore(root) as store:
+        store.create_map(MAP, CONFIG)
+        v1, _ = store.put(MAP, KEY, tile_bytes(1), if_none_match=True)
+
+        def broken(self: ZarrTileStore) -> None:
+            raise OSError(5, "Input/output error")
+
+        with monkeypatch.context() as m:
+            m.setattr(ZarrTileStore, "_sync_wal", broken)
+            with pytest.raises(OutcomeUnknown, match="Idempotency-Key"):
+                store.put(MAP, KEY, tile_bytes(2), if_match=v1.etag, idempotency_key="k2")
+        replay, created = store.put(MAP, KEY, tile_bytes(2), if_match=v1.etag, idempotency_key="k2")
+        assert not created and store.get(MAP, KEY).data == tile_bytes(2)  # committed: the retry learns it
+        assert [c.etag for c in store.commits(MAP)] == [v1.etag, replay.etag]
