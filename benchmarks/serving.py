@@ -299,16 +299,22 @@ end
 function init(args)
   path, etag = paths[id], etags[id]
   local f = assert(io.open("{body}", "rb"))
-  body = f:read("*a")
+  local base = f:read("*a")
   f:close()
+  -- 8 modifications made once (one low byte of a float16: even offset, little-endian, so the value stays
+  -- finite), sent in turn: consecutive PUTs differ, and no 1 MiB string is rebuilt per request (that cost
+  -- the load generator ~2.8 ms a request, on the cores the server is measured on)
+  bodies = {{}}
+  for v = 1, 8 do
+    local at = 2 * ((id * 7919 + v * 104729) % (#base / 2)) + 1
+    bodies[v] = base:sub(1, at - 1) .. string.char((base:byte(at) + v) % 256) .. base:sub(at + 1)
+  end
   k = 0
 end
 function request()
-  -- the modification: one low byte of a float16 (even offset, little-endian), so the value stays finite
   k = k + 1
-  local at = 2 * ((k * 7919) % (#body / 2)) + 1
-  body = body:sub(1, at - 1) .. string.char((body:byte(at) + 1) % 256) .. body:sub(at + 1)
-  return wrk.format("PUT", path, {{["If-Match"] = etag, ["Content-Type"] = "application/octet-stream"}}, body)
+  local headers = {{["If-Match"] = etag, ["Content-Type"] = "application/octet-stream"}}
+  return wrk.format("PUT", path, headers, bodies[k % 8 + 1])
 end
 function response(status, headers, _)
   -- 200: our new version; 412: someone else's (its ETag rides on the answer), so the next PUT rebases on it

@@ -625,7 +625,7 @@ class ZarrTileStore(metadata.SqlTileStore):
             try:
                 self._sync_wal()
             except OSError as exc:
-                raise OutcomeUnknown(f"the metadata commit may not be on disk (fsync of its log failed: {exc})") from exc
+                raise OutcomeUnknown(f"the metadata commit may not be on disk (its log's fsync failed: {exc})") from exc
 
     @contextmanager
     def _locked_transaction(self) -> Iterator[sqlite3.Connection]:
