@@ -14,10 +14,10 @@ from typing import Annotated, TypeVar
 
 from fastapi import Depends, Header, Path, Request
 
-from nmp.contract.api import IDEMPOTENCY_HEADER, MAP_ID_PATTERN, OBSERVATIONS_HEADER, WRITER_HEADER, MapConfig
+from nmp.contract.api import MAP_ID_PATTERN, OBSERVATIONS_HEADER, WRITER_HEADER, MapConfig
 from nmp.contract.geometry import TileKey
 from nmp.contract.observations import canonical_observations
-from nmp.server.auth import AuthenticatorDep, WritePrincipalDep
+from nmp.server.auth import Authenticator, AuthenticatorDep, Principal, WritePrincipalDep
 from nmp.server.errors import InvalidRequest
 from nmp.server.guard import run_read
 from nmp.server.httpio import header_id
@@ -62,33 +62,32 @@ async def existing_map(map_id: MapId, store: StoreDep, settings: SettingsDep) ->
     return await store_metadata(store, settings, store.require_config, map_id)
 
 
-async def tile_key(
-    tx: Annotated[int, Path(description="tile column (x east), may be negative")],
-    ty: Annotated[int, Path(description="tile row (y north), may be negative")],
-) -> TileKey:
+TileX = Annotated[int, Path(description="tile column (x east), may be negative")]
+TileY = Annotated[int, Path(description="tile row (y north), may be negative")]
+
+
+async def tile_key(tx: TileX, ty: TileY) -> TileKey:
     key = TileKey(tx, ty)
     check_tile_key(key)
     return key
 
 
-async def writer_id(
-    principal: WritePrincipalDep, value: Annotated[str | None, Header(alias=WRITER_HEADER)] = None
-) -> str:
+# The parts of a write, as plain functions: the dependencies below call them, and so does the single-tile
+# PUT, which reads its headers itself (no dependency graph to solve on the hottest write path).
+
+
+def writer_of(principal: Principal | None, claimed: str | None) -> str:
     """Who the commit log records: the token's subject; the client's claim only when auth is off."""
-    claimed = header_id(value, WRITER_HEADER, "anonymous") or "anonymous"  # checked either way
-    return principal.subject if principal is not None else claimed
+    claim = header_id(claimed, WRITER_HEADER, "anonymous") or "anonymous"  # checked either way
+    return principal.subject if principal is not None else claim
 
 
-async def write_authority(principal: WritePrincipalDep, auth: AuthenticatorDep) -> WriteAuthority | None:
+def authority_of(principal: Principal | None, auth: Authenticator) -> WriteAuthority | None:
     """The write's token, for the store to check again where the write commits (None with auth off)."""
     return None if principal is None or not auth.enabled else auth.authority(principal)
 
 
-async def idempotency_key(value: Annotated[str | None, Header(alias=IDEMPOTENCY_HEADER)] = None) -> str | None:
-    return header_id(value, IDEMPOTENCY_HEADER, None)
-
-
-async def observations_header(value: Annotated[str | None, Header(alias=OBSERVATIONS_HEADER)] = None) -> str | None:
+def observations_of(value: str | None) -> str | None:
     """The write's observation ids, ``"<run>:<ranges>"``, canonical; 400 when malformed."""
     if value is None:
         return None
@@ -98,9 +97,17 @@ async def observations_header(value: Annotated[str | None, Header(alias=OBSERVAT
         raise InvalidRequest(f"{OBSERVATIONS_HEADER}: {exc}") from None
 
 
+async def writer_id(
+    principal: WritePrincipalDep, value: Annotated[str | None, Header(alias=WRITER_HEADER)] = None
+) -> str:
+    return writer_of(principal, value)
+
+
+async def write_authority(principal: WritePrincipalDep, auth: AuthenticatorDep) -> WriteAuthority | None:
+    return authority_of(principal, auth)
+
+
 MapConfigDep = Annotated[MapConfig, Depends(existing_map)]
 TileKeyDep = Annotated[TileKey, Depends(tile_key)]
 WriterDep = Annotated[str, Depends(writer_id)]
 WriteAuthorityDep = Annotated[WriteAuthority | None, Depends(write_authority)]
-IdempotencyKeyDep = Annotated[str | None, Depends(idempotency_key)]
-ObservationsDep = Annotated[str | None, Depends(observations_header)]

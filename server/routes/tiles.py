@@ -18,7 +18,10 @@ from starlette.concurrency import run_in_threadpool
 from nmp.contract.api import (
     API_PREFIX,
     BATCH_MEDIA_TYPE,
+    IDEMPOTENCY_HEADER,
+    OBSERVATIONS_HEADER,
     TILE_MEDIA_TYPE,
+    WRITER_HEADER,
     BatchReadRequest,
     BatchWriteResponse,
     BatchWriteResult,
@@ -37,20 +40,24 @@ from nmp.contract.wire import (
     encode_batch,
 )
 from nmp.server import tile_service
-from nmp.server.auth import AUTH_ERRORS, ReadAccess, WriteAccess
+from nmp.server.auth import AUTH_ERRORS, ReadAccess, WriteAccess, WritePrincipalDep
 from nmp.server.conditional import coded_etag
 from nmp.server.deps import (
-    IdempotencyKeyDep,
     MapConfigDep,
     MapId,
     MetricsDep,
-    ObservationsDep,
     SettingsDep,
     StoreDep,
     TileKeyDep,
+    TileX,
+    TileY,
     WriteAuthorityDep,
     WriterDep,
+    authority_of,
+    existing_map,
+    observations_of,
     store_metadata,
+    writer_of,
 )
 from nmp.server.errors import InvalidBatch, InvalidRequest, PayloadTooLarge, ResponseTooLarge
 from nmp.server.guard import reserve_read, run_read, run_write
@@ -60,12 +67,14 @@ from nmp.server.httpio import (
     check_media_type,
     coded,
     decode_content,
+    header_id,
     parse_json_body,
     read_body,
 )
 from nmp.server.metrics import Metrics
 from nmp.server.settings import ServerSettings
 from nmp.server.storage import TileRange, TileStore
+from nmp.server.storage.base import check_tile_key
 
 router = APIRouter(prefix=f"{API_PREFIX}/maps/{{map_id}}", tags=["tiles"], responses=AUTH_ERRORS)
 
@@ -320,7 +329,6 @@ def _located(
 @router.put(
     "/tiles/{tx}/{ty}",
     status_code=200,
-    dependencies=[WriteAccess],
     responses={
         201: {"model": BatchWriteResult, "description": "created"},
         **_errors(400, 404, 412, 413, 415, 422, 428),
@@ -329,29 +337,41 @@ def _located(
 )
 async def put_tile(
     map_id: MapId,
-    _config: MapConfigDep,
-    key: TileKeyDep,
+    tx: TileX,
+    ty: TileY,
     request: Request,
-    store: StoreDep,
-    settings: SettingsDep,
-    metrics: MetricsDep,
-    writer: WriterDep,
-    authority: WriteAuthorityDep,
-    idempotency_key: IdempotencyKeyDep,
-    observations: ObservationsDep,
+    principal: WritePrincipalDep,
     if_match: Annotated[str | None, Header()] = None,
     if_none_match: Annotated[str | None, Header()] = None,
     content_type: Annotated[str | None, Header()] = None,
     content_encoding: Annotated[str | None, Header()] = None,
+    writer_claim: Annotated[str | None, Header(alias=WRITER_HEADER)] = None,
+    idempotency_value: Annotated[str | None, Header(alias=IDEMPOTENCY_HEADER)] = None,
+    observations_value: Annotated[str | None, Header(alias=OBSERVATIONS_HEADER)] = None,
 ) -> JSONResponse:
-    """Replace (``If-Match``) or create (``If-None-Match: *``) the tile; 412 with the current ETag when stale."""
+    """Replace (``If-Match``) or create (``If-None-Match: *``) the tile; 412 with the current ETag when stale.
+
+    The hottest write path has one dependency, its access, and reads its other parts itself, in the order
+    the other writes' dependencies check them (map, tile key, writer, idempotency key, observations): a
+    graph of a dozen dependencies cost FastAPI about 0.6 ms of CPU per PUT to solve (8.6 → 8.0 ms a commit
+    under 16 writers, interleaved runs; benchmarks/serving.py prints a PUT's server CPU).
+    """
+    state = request.app.state
+    store: TileStore = state.store
+    settings: ServerSettings = state.settings
+    await existing_map(map_id, store, settings)
+    key = TileKey(tx, ty)
+    check_tile_key(key)
+    writer = writer_of(principal, writer_claim)
+    idempotency_key = header_id(idempotency_value, IDEMPOTENCY_HEADER, None)
+    observations = observations_of(observations_value)
     check_media_type(content_type, TILE_MEDIA_TYPE)
     data = await _decoded_body(request, content_encoding, settings.max_body_bytes)
     version, created = await run_write(
         partial(
             tile_service.write_tile,
             store,
-            metrics,
+            state.metrics,
             map_id,
             key,
             data,
@@ -360,7 +380,7 @@ async def put_tile(
             writer=writer,
             idempotency_key=idempotency_key,
             observations=observations,
-            authority=authority,
+            authority=authority_of(principal, state.auth),
         ),
         settings.write_timeout_s,
     )
