@@ -675,8 +675,10 @@ def test_the_paper_config_trains_with_the_stale_prior_fraction_the_change_table_
     record = json.loads((REPO / config.results_dir / "change" / "results.json").read_text())
     if change_choice(record) is None:
         pytest.xfail("the committed change table predates the changing validation sets: it makes no choice yet")
-    chosen = next(r[change_choice(record)] for r in record["results"].values() if change_choice(record) in r)
-    assert chosen["stale_prior"] == config.stage2.stale_prior
+    choice = change_choice(record)
+    # the choice's rows on the changing validation sets (its test-set row carries no stale_prior)
+    chosen = [r[choice] for r in record["results"].values() if r.get(choice, {}).get("validation")]
+    assert chosen and all(row["stale_prior"] == config.stage2.stale_prior for row in chosen)
 
 
 def test_table6_picks_the_fusion_on_the_validation_sets_never_on_the_test_sets() -> None:
