@@ -595,11 +595,6 @@ class ZarrTileStore(metadata.SqlTileStore):
         except sqlite3.Error as exc:
             raise _storage_failure(exc, "metadata query failed") from exc
 
-    def sqlite_synchronous(self) -> int:
-        """The write connection's ``PRAGMA synchronous`` (1 = NORMAL: :meth:`_sync_wal` makes commits durable)."""
-        with self._db_lock:
-            return self._connection().execute("PRAGMA synchronous").fetchone()[0]
-
     def _sync_wal(self) -> None:
         """Make every COMMIT that returned so far durable: fdatasync the WAL (``synchronous=NORMAL`` does not).
 

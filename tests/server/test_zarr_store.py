@@ -217,7 +217,8 @@ def test_every_acknowledged_write_waited_for_a_wal_fsync_that_began_after_its_co
             t.start()
         for t in threads:
             t.join()
-        assert store.sqlite_synchronous() == 1  # NORMAL: the store's own fsync is the durability
+        # NORMAL (1), on the write connection: the store's own fsync is the durability
+        assert store._connection().execute("PRAGMA synchronous").fetchone()[0] == 1
     committed = {name: at for what, name, at in events if what == "commit"}
     syncs = [(start, end) for what, start, end in events if what == "sync"]
     assert len(answered) == 48 and set(answered) <= set(committed)
