@@ -397,6 +397,7 @@ def main() -> None:
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--tmp", type=Path, default=None, help="folder on the disk to measure (default: the system's)")
     p.add_argument("--profile", type=Path, default=None, help="profile each load with py-spy into this folder")
+    p.add_argument("--gil", action="store_true", help="with --profile: sample only the threads holding the GIL")
     p.add_argument(
         "--put-client",
         choices=["wrk", "httpx"],
@@ -552,7 +553,8 @@ def profile(front: Front, root: Path, args: argparse.Namespace, top: int = 12) -
         out = args.profile / (re.sub(r"\W+", "-", name).strip("-").lower() + ".txt")
         spy = subprocess.Popen(
             [PY_SPY, "record", "--pid", str(front.app.pid), "--subprocesses", "--format", "raw"]  # type: ignore[union-attr]
-            + ["--duration", f"{args.seconds:g}", "--rate", "250", "--output", str(out), "--nonblocking"],
+            + ["--duration", f"{args.seconds:g}", "--rate", "250", "--output", str(out), "--nonblocking"]
+            + (["--gil"] if args.gil else []),
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
         )

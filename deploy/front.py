@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import secrets
 import shutil
 import signal
 import socket
@@ -53,6 +54,7 @@ def render(
     app_port: int,
     workers: int,
     authz_cache_s: float = 5.0,
+    front_secret: str,
 ) -> Path:
     """deploy/nginx-front.conf with its placeholders filled in, written to ``run/nginx.conf``."""
     for sub in ("body", "proxy", "fastcgi", "uwsgi", "scgi", "authz"):
@@ -67,6 +69,7 @@ def render(
         app_host=app_host,
         app_port=app_port,
         authz_cache_s=f"{authz_cache_s:g}",
+        front_secret=front_secret,
     )
     path = run / "nginx.conf"
     path.write_text(text)
@@ -113,6 +116,7 @@ class Front:
         self.authz_cache_s = authz_cache_s
         self.log_level = log_level
         self.run = Path(tempfile.mkdtemp(prefix="nmp-front-"))
+        self.secret = secrets.token_urlsafe(32)  # lets the app trust the body files nginx names
         self.app: subprocess.Popen | None = None
         self.nginx: subprocess.Popen | None = None
 
@@ -127,6 +131,7 @@ class Front:
     def __enter__(self) -> Front:
         self.store.mkdir(parents=True, exist_ok=True)
         env = {**os.environ, **self.env, "NMP_SERVER_FRONT": "true", "PYTHONUNBUFFERED": "1"}
+        env |= {"NMP_SERVER_FRONT_SECRET": self.secret, "NMP_SERVER_FRONT_BODY_DIR": str(self.run / "body")}
         args = ["--store", str(self.store), "--host", "127.0.0.1", "--port", str(self.app_port)]
         args += ["--workers", str(self.workers), "--log-level", self.log_level]
         log = (self.run / "app.log").open("ab")
@@ -142,6 +147,7 @@ class Front:
                 app_port=self.app_port,
                 workers=self.nginx_workers,
                 authz_cache_s=self.authz_cache_s,
+                front_secret=self.secret,
             )
             self.nginx = subprocess.Popen([nginx_binary(), "-c", str(conf), "-g", "daemon off;"])
             _wait(self.url + "/healthz", time.monotonic() + 20, [self.app, self.nginx])

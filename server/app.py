@@ -19,6 +19,7 @@ from nmp.contract.api import IDEMPOTENCY_HEADER, WRITER_HEADER, ErrorBody
 from nmp.server import __version__
 from nmp.server.auth import load_authenticator
 from nmp.server.errors import NmpServerError
+from nmp.server.front_body import FrontBody
 from nmp.server.guard import RequestGuard, error_response
 from nmp.server.health import HealthMonitor
 from nmp.server.metrics import Metrics, MetricsMiddleware
@@ -101,6 +102,8 @@ def create_app(settings: ServerSettings | None = None, *, store: TileStore | Non
     # Added first, so it runs inside the metrics: body limits, upload cap, unexpected errors (server/guard.py).
     app.add_middleware(RequestGuard, settings=settings)
     app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
+    # Outermost: a body the front wrote to disk becomes the request's body before anything counts it.
+    app.add_middleware(FrontBody, secret=settings.front_secret, folder=settings.front_body_dir)
     _install_error_handlers(app)
     app.include_router(ops.router)
     app.include_router(maps.router)

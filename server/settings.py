@@ -161,6 +161,12 @@ class ServerSettings(BaseSettings):
         description="zarr backend: a front (deploy/nginx-front.conf, `make serve`) serves version objects from the"
         " store's disk; a GET of a tile answers 307 to its immutable version URL. False: the app serves every byte",
     )
+    front_secret: str | None = Field(
+        None,
+        description="the front's shared secret (deploy/front.py makes one at each start): with it, a request may"
+        " name the file its body was written to (X-NMP-Body-File, server/front_body.py); unset: never",
+    )
+    front_body_dir: Path | None = Field(None, description="the folder the front writes request bodies to")
     decoded_cache_mb: int = Field(
         128, ge=0, description="per worker process: decoded tiles kept in memory by ETag for identity GETs; 0: off"
     )

@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import shutil
+import socket
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
 import pytest
 
-from nmp.contract.api import heads_path, map_path, tile_path
+from nmp.contract.api import MapConfig, heads_path, map_path, tile_path
 from nmp.contract.geometry import TileKey
 from tests.support.store_suite import CONFIG, MAP, tile_bytes
 
@@ -73,3 +75,60 @@ def test_the_front_asks_the_app_whether_a_token_may_read(tmp_path: Path) -> None
         assert "Bearer" in r.headers.get("WWW-Authenticate", "")
         bad = httpx.get(front.url + url, headers={"Authorization": "Bearer not-a-token"})
         assert bad.status_code == 401
+
+
+def _put_head(front: Front, key: TileKey, nbytes: int) -> bytes:
+    return (
+        f"PUT {tile_path(MAP, key)} HTTP/1.1\r\nHost: {front.host}\r\nContent-Type: application/octet-stream\r\n"
+        f"If-None-Match: *\r\nContent-Length: {nbytes}\r\nConnection: close\r\n\r\n"
+    ).encode()
+
+
+def test_a_tile_put_reaches_the_app_as_a_file_the_front_wrote(front: Front) -> None:
+    big = MapConfig(resolution_m=0.5, tile_cells=128, channels=32)  # 1 MiB tiles: past nginx's body buffer
+    with httpx.Client(base_url=front.url, headers=OCTETS) as http:
+        assert http.put(map_path(MAP), json=big.model_dump(), headers={"Content-Type": "application/json"}).is_success
+    body = tile_bytes(5, big)
+    half = len(body) // 2
+    with socket.create_connection((front.host, front.port), timeout=10) as s:
+        s.sendall(_put_head(front, KEY, len(body)) + body[:half])
+        deadline = time.monotonic() + 5
+        while not any((front.run / "body").iterdir()) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        (held,) = (front.run / "body").iterdir()  # nginx holds the body, on disk, before the app sees the PUT
+        assert 0 < held.stat().st_size <= half
+        s.sendall(body[half:])
+        answer = s.makefile("rb").read()
+    assert answer.startswith(b"HTTP/1.1 201"), answer[:200]
+    deadline = time.monotonic() + 5
+    while any((front.run / "body").iterdir()) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert not any((front.run / "body").iterdir())  # nginx removes it once the request ends
+    with httpx.Client(base_url=front.url, headers=OCTETS, follow_redirects=True) as http:
+        assert http.get(tile_path(MAP, KEY)).content == body
+        chunked = http.put(  # no Content-Length: nginx still writes the file, the app still reads it whole
+            tile_path(MAP, TileKey(0, 0)), content=iter([body[:1000], body[1000:]]), headers={"If-None-Match": "*"}
+        )
+        assert chunked.status_code == 201, chunked.text
+        assert http.get(tile_path(MAP, TileKey(0, 0))).content == body
+
+
+def test_the_app_trusts_a_body_file_only_from_its_front(front: Front) -> None:
+    """A client that reaches the app, or sends the front's headers through it, cannot make it read a file."""
+    victim = front.run / "body" / "0000000042"
+    victim.write_bytes(tile_bytes(6))
+    forged = {"X-NMP-Body-File": str(victim), "X-NMP-Front-Secret": "guessed", "If-None-Match": "*"}
+    with httpx.Client(headers=OCTETS) as http:
+        made = http.put(
+            front.url + map_path(MAP), json=CONFIG.model_dump(), headers={"Content-Type": "application/json"}
+        )
+        assert made.is_success
+        for url in (front.app_url, front.url):
+            r = http.put(url + tile_path(MAP, KEY), content=b"", headers=forged)
+            assert r.status_code in (400, 422), r.text
+        # through the front the forged file name is replaced by nginx's own: the sent body is what is written
+        r = http.put(
+            front.url + tile_path(MAP, KEY), content=tile_bytes(7), headers={**forged, "X-NMP-Front-Secret": ""}
+        )
+        assert r.status_code == 201, r.text
+        assert http.get(front.url + tile_path(MAP, KEY), follow_redirects=True).content == tile_bytes(7)
