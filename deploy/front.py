@@ -55,6 +55,7 @@ def render(
     workers: int,
     authz_cache_s: float = 5.0,
     front_secret: str,
+    put_bodies_per_token: int = 16,
 ) -> Path:
     """deploy/nginx-front.conf with its placeholders filled in, written to ``run/nginx.conf``."""
     for sub in ("body", "proxy", "fastcgi", "uwsgi", "scgi", "authz"):
@@ -70,6 +71,7 @@ def render(
         app_port=app_port,
         authz_cache_s=f"{authz_cache_s:g}",
         front_secret=front_secret,
+        put_bodies_per_token=put_bodies_per_token,
     )
     path = run / "nginx.conf"
     path.write_text(text)
@@ -105,6 +107,7 @@ class Front:
         nginx_workers: int | None = None,
         env: dict[str, str] | None = None,
         authz_cache_s: float = 5.0,
+        put_bodies_per_token: int = 16,
         log_level: str = "warning",
     ) -> None:
         self.store = Path(store)
@@ -114,6 +117,7 @@ class Front:
         self.nginx_workers = nginx_workers or workers
         self.env = env or {}
         self.authz_cache_s = authz_cache_s
+        self.put_bodies_per_token = put_bodies_per_token
         self.log_level = log_level
         self.run = Path(tempfile.mkdtemp(prefix="nmp-front-"))
         self.secret = secrets.token_urlsafe(32)  # lets the app trust the body files nginx names
@@ -148,6 +152,7 @@ class Front:
                 workers=self.nginx_workers,
                 authz_cache_s=self.authz_cache_s,
                 front_secret=self.secret,
+                put_bodies_per_token=self.put_bodies_per_token,
             )
             self.nginx = subprocess.Popen([nginx_binary(), "-c", str(conf), "-g", "daemon off;"])
             _wait(self.url + "/healthz", time.monotonic() + 20, [self.app, self.nginx])

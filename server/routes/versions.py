@@ -29,7 +29,7 @@ from nmp.contract.api import (
     version_path,
 )
 from nmp.contract.geometry import TileKey
-from nmp.server.auth import AUTH_ERRORS, ReadAccess
+from nmp.server.auth import AUTH_ERRORS, ReadAccess, WriteAccess
 from nmp.server.conditional import coded_etag
 from nmp.server.deps import MapConfigDep, MapId, MetricsDep, SettingsDep, StoreDep, TileKeyDep, store_metadata
 from nmp.server.errors import InvalidRequest, NotFound
@@ -194,4 +194,11 @@ async def _parse_off_loop(body: bytes) -> HeadsRequest:
 @front_router.get("/authorize", status_code=204, dependencies=[ReadAccess])
 async def authorize_read() -> Response:
     """204 when the request's token may read tiles (the front's ``auth_request``; it caches the answer briefly)."""
+    return Response(status_code=204)
+
+
+@front_router.get("/authorize-write", status_code=204, dependencies=[WriteAccess])
+async def authorize_write() -> Response:
+    """204 when the request's token may write tiles: the front asks before it stores a tile PUT's body (the
+    write itself is checked again by its route)."""
     return Response(status_code=204)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import re
 import shutil
 import socket
 import sys
@@ -14,6 +16,7 @@ import pytest
 
 from nmp.contract.api import MapConfig, heads_path, map_path, tile_path
 from nmp.contract.geometry import TileKey
+from tests.support.auth import TEST_PUBLIC_KEY, bearer
 from tests.support.store_suite import CONFIG, MAP, tile_bytes
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "deploy"))
@@ -132,3 +135,61 @@ def test_the_app_trusts_a_body_file_only_from_its_front(front: Front) -> None:
         )
         assert r.status_code == 201, r.text
         assert http.get(front.url + tile_path(MAP, KEY), follow_redirects=True).content == tile_bytes(7)
+
+
+def _answer_to_partial_put(front: Front, key: TileKey, nbytes: int, headers: dict[str, str]) -> bytes:
+    """Send a PUT's head and the first KiB of its body only: what the front answers without the rest."""
+    extra = "".join(f"{k}: {v}\r\n" for k, v in headers.items())
+    with socket.create_connection((front.host, front.port), timeout=10) as s:
+        s.sendall(_put_head(front, key, nbytes).replace(b"\r\n\r\n", f"\r\n{extra}\r\n".encode()) + b"\0" * 1024)
+        answer = s.makefile("rb")
+        head = b"".join(iter(answer.readline, b"\r\n"))  # not until the close: nginx lingers for the rest
+        length = int(re.search(rb"Content-Length: (\d+)", head, re.IGNORECASE).group(1))
+        return head + b"\r\n" + answer.read(length)
+
+
+def test_the_front_stores_no_body_of_a_put_it_would_refuse(tmp_path: Path) -> None:
+    """A PUT whose token may not write is answered before its body is read; one token holds at most
+    ``put_bodies_per_token`` bodies on the front's disk at once (the rest: 503 server_busy)."""
+    big = MapConfig(resolution_m=0.5, tile_cells=128, channels=32)
+    body = tile_bytes(8, big)
+    env = {
+        "NMP_SERVER_AUTH": "true",
+        "NMP_SERVER_AUTH_PUBLIC_KEY": TEST_PUBLIC_KEY.decode(),
+        "NMP_SERVER_AUTH_REVOCATIONS_FILE": str(tmp_path / "revoked.json"),
+    }
+    with Front(tmp_path / "store", workers=1, env=env, put_bodies_per_token=2) as front:
+        admin = {**bearer(), "Content-Type": "application/json"}
+        assert httpx.put(front.url + map_path(MAP), json=big.model_dump(), headers=admin).is_success
+        for headers, status, code in (
+            ({}, 401, "unauthorized"),
+            ({"Authorization": "Bearer not-a-token"}, 401, "unauthorized"),
+            (bearer("reader", "read"), 403, "insufficient_scope"),
+        ):
+            answer = _answer_to_partial_put(front, KEY, len(body), headers)
+            assert answer.startswith(f"HTTP/1.1 {status}".encode()), answer[:300]
+            assert json.loads(answer.split(b"\r\n\r\n", 1)[1])["error"] == code, answer
+        writer = bearer("vehicle-1", "write")
+        held = []
+        HELD = 300_000  # past nginx's 256 KiB body buffer: the body is in a file
+        for i in range(2):  # two bodies of vehicle-1 on the front's disk, not yet complete
+            s = socket.create_connection((front.host, front.port), timeout=10)
+            auth = f"Authorization: {writer['Authorization']}\r\n\r\n".encode()
+            s.sendall(_put_head(front, TileKey(i, 5), len(body)).replace(b"\r\n\r\n", b"\r\n" + auth) + body[:HELD])
+            held.append(s)
+        deadline = time.monotonic() + 5
+        while len(list((front.run / "body").iterdir())) < 2 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        third = _answer_to_partial_put(front, TileKey(2, 5), len(body), writer)
+        assert third.startswith(b"HTTP/1.1 503"), third[:300]
+        assert json.loads(third.split(b"\r\n\r\n", 1)[1])["error"] == "server_busy"
+        other = httpx.put(
+            front.url + tile_path(MAP, TileKey(3, 5)),
+            content=body,
+            headers={**bearer("vehicle-2", "write"), **OCTETS, "If-None-Match": "*"},
+        )
+        assert other.status_code == 201, other.text  # another token is not held up
+        for s in held:
+            s.sendall(body[HELD:])
+            assert s.makefile("rb").read().startswith(b"HTTP/1.1 201")
+            s.close()
