@@ -5,7 +5,9 @@
 Starts ``nmp-server --workers N`` on a loopback port with ``NMP_SERVER_FRONT=true`` (a GET of a tile
 answers 307 to its immutable version URL) and nginx on ``--host:--port`` with deploy/nginx-front.conf:
 nginx sends version objects from the store's disk itself (sendfile), asks the app once per token
-whether it may read (cached ``--authz-cache-s``), and passes everything else to the app.  Every other
+whether it may read (cached ``--authz-cache-s``), receives each tile PUT's body into a file the app
+reads (after asking whether the token may write; at most ``--put-bodies-per-token`` at once), and
+passes everything else to the app.  Every other
 ``NMP_SERVER_*`` setting applies to the app as usual (auth, limits, history).  Ctrl-C (or SIGTERM)
 stops both.  Needs nginx (Debian: ``apt-get install -y nginx``; /usr/sbin/nginx is found).
 """
@@ -186,6 +188,12 @@ def main() -> None:
     p.add_argument("--port", type=int, default=8080)
     p.add_argument("--workers", type=int, default=2, help="app worker processes and nginx worker_processes")
     p.add_argument("--authz-cache-s", type=float, default=5.0, help="how long nginx reuses a token's read decision")
+    p.add_argument(
+        "--put-bodies-per-token",
+        type=int,
+        default=16,
+        help="tile PUT bodies one token may have on nginx's disk at once",
+    )
     args = p.parse_args()
     stop = False
 
@@ -196,7 +204,12 @@ def main() -> None:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     with Front(
-        args.store, host=args.host, port=args.port, workers=args.workers, authz_cache_s=args.authz_cache_s
+        args.store,
+        host=args.host,
+        port=args.port,
+        workers=args.workers,
+        authz_cache_s=args.authz_cache_s,
+        put_bodies_per_token=args.put_bodies_per_token,
     ) as front:
         print(f"nmp front on {front.url} (app {front.app_url}, store {args.store.resolve()}); Ctrl-C stops", flush=True)
         while not stop and front.app.poll() is None and front.nginx.poll() is None:  # type: ignore[union-attr]
