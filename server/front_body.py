@@ -18,7 +18,6 @@ import os
 import stat
 from pathlib import Path
 
-import anyio
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from nmp.server.errors import InvalidRequest
@@ -26,7 +25,7 @@ from nmp.server.guard import error_response
 
 BODY_FILE = b"x-nmp-body-file"
 FRONT_SECRET = b"x-nmp-front-secret"
-_IN_LOOP_BYTES = 4 << 20  # read smaller bodies on the loop (a page-cache copy); larger ones in a thread
+_CHUNK_BYTES = 1 << 20  # a body message: one 1 MiB tile, a page-cache copy on the loop (0.1 ms)
 
 
 class FrontBody:
@@ -51,52 +50,56 @@ class FrontBody:
             await self.app(scope, receive, send)
             return
         try:
-            body = await self._body_of(named, claimed)
+            fd, size = self._open(named, claimed)
         except InvalidRequest as exc:
             await error_response(exc)(scope, receive, send)
             return
         headers = [(k, v) for k, v in scope["headers"] if k not in (BODY_FILE, FRONT_SECRET, b"content-length")]
-        headers.append((b"content-length", str(len(body)).encode()))
-        given = False
+        headers.append((b"content-length", str(size).encode()))
+        offset, given = 0, False
 
         async def from_file() -> Message:
-            nonlocal given
+            # Read when the route asks, a megabyte at a time, as a socket would give it: the upload guard
+            # admits the request by its Content-Length first, and a refused one is drained chunk by chunk.
+            nonlocal offset, given
             if given:
                 return await receive()  # the connection's own messages (a disconnect)
-            given = True
-            return {"type": "http.request", "body": body, "more_body": False}
+            chunk = b"" if fd is None else _read_at(fd, offset, min(_CHUNK_BYTES, size - offset))
+            offset += len(chunk)
+            given = offset >= size
+            return {"type": "http.request", "body": chunk, "more_body": not given}
 
-        await self.app({**scope, "headers": headers}, from_file, send)
+        try:
+            await self.app({**scope, "headers": headers}, from_file, send)
+        finally:
+            if fd is not None:
+                os.close(fd)
 
-    async def _body_of(self, named: bytes | None, claimed: bytes | None) -> bytes:
+    def _open(self, named: bytes | None, claimed: bytes | None) -> tuple[int | None, int]:
+        """The open body file the front named and its size (None, 0: the request has no body)."""
         if self.secret is None or claimed is None or not hmac.compare_digest(claimed, self.secret):
             raise InvalidRequest("X-NMP-Body-File and X-NMP-Front-Secret are the front's own headers")
         if named is None:
-            return b""  # nginx names no file for a request without a body
+            return None, 0  # nginx names no file for a request without a body
         folder, _, name = os.fsdecode(named).rpartition("/")
         if self.folder is None or folder != self.folder or not name.isdigit():  # nginx names them by number
             raise InvalidRequest("the body file is not in the front's body folder")
-        path = os.path.join(folder, name)
         try:
-            fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
+            fd = os.open(os.path.join(folder, name), os.O_RDONLY | os.O_NOFOLLOW)
         except OSError as exc:
             raise InvalidRequest(f"the front's body file cannot be read: {exc.strerror}") from exc
-        try:
-            info = os.fstat(fd)
-            if not stat.S_ISREG(info.st_mode):
-                raise InvalidRequest("the front's body file is not a regular file")
-            if info.st_size <= _IN_LOOP_BYTES:
-                return _read_all(fd, info.st_size)
-            return await anyio.to_thread.run_sync(_read_all, fd, info.st_size)
-        finally:
+        info = os.fstat(fd)
+        if not stat.S_ISREG(info.st_mode):
             os.close(fd)
+            raise InvalidRequest("the front's body file is not a regular file")
+        return fd, info.st_size
 
 
-def _read_all(fd: int, size: int) -> bytes:
-    data = os.pread(fd, size, 0)
-    while len(data) < size:  # pread may return less than asked of a large file
-        more = os.pread(fd, size - len(data), len(data))
+def _read_at(fd: int, offset: int, size: int) -> bytes:
+    data = os.pread(fd, size, offset)
+    while len(data) < size:  # pread may return less than asked
+        more = os.pread(fd, size - len(data), offset + len(data))
         if not more:
-            break
+            raise OSError(f"the front's body file ended at {offset + len(data)} bytes, before its {size}")
         data += more
     return data

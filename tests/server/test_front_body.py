@@ -11,6 +11,7 @@ import pytest
 
 from nmp.contract.api import TILE_MEDIA_TYPE, tile_path
 from nmp.contract.geometry import TileKey
+from nmp.server import front_body
 from nmp.server.app import create_app
 from nmp.server.settings import ServerSettings
 from nmp.server.storage import MemoryTileStore
@@ -100,12 +101,18 @@ async def test_an_app_without_a_front_secret_trusts_no_body_file(store, folder: 
     assert store.get(MAP, KEY) is None
 
 
-async def test_limits_apply_to_the_file_as_to_a_sent_body(store, folder: Path) -> None:
-    (folder / "0000000008").write_bytes(os.urandom(70_000))
+async def test_limits_apply_to_the_file_as_to_a_sent_body(store, folder: Path, monkeypatch) -> None:
+    """Refused by its size before the route reads it, and never held whole: read a megabyte at a time."""
+    reads: list[int] = []
+    real = front_body._read_at
+    monkeypatch.setattr(front_body, "_read_at", lambda fd, at, n: reads.append(n) or real(fd, at, n))
+    (folder / "0000000008").write_bytes(os.urandom(5 << 19))  # 2.5 MiB
     settings = ServerSettings(
-        backend="memory", auth=False, front_secret=SECRET, front_body_dir=folder, max_body_bytes=65_536
+        backend="memory", auth=False, front_secret=SECRET, front_body_dir=folder, max_body_bytes=1 << 20
     )
     transport = httpx.ASGITransport(app=create_app(settings, store=store))
     async with httpx.AsyncClient(transport=transport, base_url="http://nmp.test") as client:
         r = await client.put(tile_path(MAP, KEY), headers=_from_front(folder / "0000000008"))
     assert r.status_code == 413 and r.json()["error"] == "payload_too_large", r.text
+    assert max(reads, default=0) <= 1 << 20  # only the guard's drain reads it, chunk by chunk
+    assert store.get(MAP, KEY) is None
