@@ -8,7 +8,8 @@ only with the front's secret (``X-NMP-Front-Secret``, made by deploy/front.py at
 nginx and the app alone) and only for a regular file directly inside the front's body folder; any other
 request carrying these headers is refused (400), so a client cannot make the app read a file of its
 choosing.  The routes see an ordinary request: its ``Content-Length`` is the file's size and its body
-arrives as one message, so every limit, guard and route works as it does without the front.
+arrives a megabyte at a time when it is read (after the upload guard admitted it), so every limit,
+guard and memory budget works as it does without the front.
 """
 
 from __future__ import annotations
