@@ -213,22 +213,30 @@ class Change(Table):
         return "\n".join(lines), targets
 
     def plots(self, record: dict[str, Any], folder: Path) -> list[Path]:
-        panels = [(d, b, r) for d, per_base in record["results"].items() for b, r in per_base.items()]
-        n = max(1, len(panels))
-        fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 3.8), squeeze=False, sharey=True)  # one scale to compare
-        for ax, (data, base, res) in zip(axes[0], panels):
-            rows = res["by_kind"].get("all", {})
-            js = [int(j) for j in rows]
-            for m, label in _CHANGE_LABEL.items():
-                ax.plot(js, [rows[str(j)][m]["miou"] for j in js], marker="o", label=label)
-            ax.set_xticks(js)
-            ax.set_xlabel("traversals since the change")
-            ax.set_ylabel("mIoU on the changed cells")
-            st = res.get("static")
-            static = f"\nunchanged roads: +NMP {st['nmp'] - st['baseline']:+.1f} over baseline" if st else ""
-            ax.set_title(f"{data}, {base}{static}", fontsize=9)
-            ax.grid(alpha=0.3)
-            ax.legend(fontsize=7)
+        # a row per data set, a column per configuration: along a row the configurations share a scale
+        datas = list(record["results"]) or ["(none)"]
+        configs = list(dict.fromkeys(b for per_base in record["results"].values() for b in per_base)) or ["(none)"]
+        fig, axes = plt.subplots(
+            len(datas), len(configs), figsize=(4.2 * len(configs), 3.4 * len(datas)), squeeze=False, sharey="row"
+        )
+        for i, data in enumerate(datas):
+            for k, base in enumerate(configs):
+                ax, res = axes[i][k], record["results"].get(data, {}).get(base)
+                if res is None:
+                    ax.axis("off")
+                    continue
+                rows = res["by_kind"].get("all", {})
+                js = [int(j) for j in rows]
+                for m, label in _CHANGE_LABEL.items():
+                    ax.plot(js, [rows[str(j)][m]["miou"] for j in js], marker="o", label=label)
+                ax.set_xticks(js)
+                ax.set_xlabel("traversals since the change")
+                ax.set_ylabel("mIoU on the changed cells")
+                st = res.get("static")
+                static = f"\nunchanged roads: +NMP {st['nmp'] - st['baseline']:+.1f} over baseline" if st else ""
+                ax.set_title(f"{data}, {base}{static}", fontsize=9)
+                ax.grid(alpha=0.3)
+                ax.legend(fontsize=7)
         fig.suptitle("A world that changes", fontsize=10)
         fig.tight_layout()
         return [save(fig, folder / "change.png")]
