@@ -80,10 +80,11 @@ def test_the_front_asks_the_app_whether_a_token_may_read(tmp_path: Path) -> None
         assert bad.status_code == 401
 
 
-def _put_head(front: Front, key: TileKey, nbytes: int) -> bytes:
+def _put_head(front: Front, key: TileKey, nbytes: int, headers: dict[str, str] | None = None) -> bytes:
+    extra = "".join(f"{k}: {v}\r\n" for k, v in (headers or {}).items())
     return (
         f"PUT {tile_path(MAP, key)} HTTP/1.1\r\nHost: {front.host}\r\nContent-Type: application/octet-stream\r\n"
-        f"If-None-Match: *\r\nContent-Length: {nbytes}\r\nConnection: close\r\n\r\n"
+        f"If-None-Match: *\r\nContent-Length: {nbytes}\r\nConnection: close\r\n{extra}\r\n"
     ).encode()
 
 
@@ -139,9 +140,8 @@ def test_the_app_trusts_a_body_file_only_from_its_front(front: Front) -> None:
 
 def _answer_to_partial_put(front: Front, key: TileKey, nbytes: int, headers: dict[str, str]) -> bytes:
     """Send a PUT's head and the first KiB of its body only: what the front answers without the rest."""
-    extra = "".join(f"{k}: {v}\r\n" for k, v in headers.items())
     with socket.create_connection((front.host, front.port), timeout=10) as s:
-        s.sendall(_put_head(front, key, nbytes).replace(b"\r\n\r\n", f"\r\n{extra}\r\n".encode()) + b"\0" * 1024)
+        s.sendall(_put_head(front, key, nbytes, headers) + b"\0" * 1024)
         answer = s.makefile("rb")
         head = b"".join(iter(answer.readline, b"\r\n"))  # not until the close: nginx lingers for the rest
         length = int(re.search(rb"Content-Length: (\d+)", head, re.IGNORECASE).group(1))
@@ -174,8 +174,7 @@ def test_the_front_stores_no_body_of_a_put_it_would_refuse(tmp_path: Path) -> No
         HELD = 300_000  # past nginx's 256 KiB body buffer: the body is in a file
         for i in range(2):  # two bodies of vehicle-1 on the front's disk, not yet complete
             s = socket.create_connection((front.host, front.port), timeout=10)
-            auth = f"Authorization: {writer['Authorization']}\r\n\r\n".encode()
-            s.sendall(_put_head(front, TileKey(i, 5), len(body)).replace(b"\r\n\r\n", b"\r\n" + auth) + body[:HELD])
+            s.sendall(_put_head(front, TileKey(i, 5), len(body), writer) + body[:HELD])
             held.append(s)
         deadline = time.monotonic() + 5
         while len(list((front.run / "body").iterdir())) < 2 and time.monotonic() < deadline:
