@@ -93,8 +93,11 @@ test-packages: $(STAMP)
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing >/dev/null; \
 	else echo "some tests need:$$missing (sudo apt-get install -y$$missing)"; fi
 
+# Three workers on the two cores: most of the long tests wait (outages, SIGKILLs, timeouts) rather than compute.
+# One file per worker at a time (--dist loadfile), so a module's or a session's servers and fixtures start once per worker.
+TEST_WORKERS ?= 3
 test: $(STAMP) $(NUSCENES_STAMP) $(LEAFLET_STAMP) test-packages lint
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile
 
 fleet: $(STAMP)
 	$(BIN)/nmp-client fleet examples/straight-road/scene.json --vehicles 8 --out out/fleet
