@@ -200,7 +200,10 @@ def carry_runs(config: ExperimentConfig, variants: list[str] | None = None) -> l
     _check_names("variants", variants, [v.name for v in config.paper.variants])
     carried = []
     chosen = [v for v in config.paper.variants if variants is None or v.name in variants]
-    for cfg in [config, *(config.variant(v) for v in chosen)]:
+    configs = [config, *(config.variant(v) for v in chosen)]
+    if config.paper.capacity_control:  # Table 1's own control: its +NMP runs live under variants/capacity-control
+        configs.append(config.capacity_control())
+    for cfg in configs:
         for run in sorted((cfg.out_dir / "runs").glob("*")):
             made_by = run / "settings.json"
             if run.is_symlink() or not made_by.is_file():

@@ -393,6 +393,8 @@ def test_nmp_train_carry_commits_every_run_and_a_fresh_machine_trains_none_again
     carried = {p.name for p in (machine / "results" / "runs").iterdir()}
     assert {"geometric-stage2-nmp-s1", "lss-stage2-baseline-s1", "geometric-stage1"} <= carried
     assert (machine / "results" / "variants" / "range-102x51" / "runs" / "geometric-stage2").is_dir()
+    control = machine / "results" / "variants" / "capacity-control" / "runs"  # Table 1's control, never named
+    assert (control / "geometric-stage2-nmp-s1" / "model.pt").is_file()
     trained = _trained(monkeypatch)
     argv = ["paper", "--config", str(_clone_with_seed1_to_run(config, machine, out, fresh)), "--table", "table1"]
     argv.append("--no-progress")
@@ -407,11 +409,12 @@ def test_nmp_train_carry_commits_every_run_and_a_fresh_machine_trains_none_again
 
 
 def _clone_with_seed1_to_run(config: Path, machine: Path, out: Path, fresh: Path) -> Path:
-    """A fresh clone of ``machine``'s committed results in ``fresh``, with the geometric seed-1 steps still to run
-    and no ship_dir; its config."""
+    """A fresh clone of ``machine``'s committed results in ``fresh``, with the geometric seed-1 steps (the capacity
+    control's too) still to run and no ship_dir; its config."""
     shutil.copytree(machine / "results", fresh / "results")
-    for step in (fresh / "results" / "steps").glob("geometric-nmp-s1-*.json"):
-        step.unlink()
+    for steps in (fresh / "results" / "steps", fresh / "results" / "variants" / "capacity-control" / "steps"):
+        for step in steps.glob("geometric-nmp-s1-*.json"):
+            step.unlink()
     text = config.read_text().replace(f'out_dir = "{machine}"', f'out_dir = "{fresh}"')
     (fresh / "tiny.toml").write_text(text.replace(f'ship_dir = "{out / "ship"}"', ""))
     return fresh / "tiny.toml"
