@@ -11,7 +11,11 @@ loopback in a temporary folder on the disk of ``--tmp``, in one run, side by sid
 * **embedded**: a plain ``nmp-server --workers N`` (no front; the embedded default's code path);
 * **nginx**: nginx static (``worker_processes N``, sendfile) on the very same bytes (the identity
   payloads and the stored zstd bytes), and a raw write + fsync + rename + directory fsync loop on the
-  same disk for PUTs.
+  same disk for PUTs;
+* **ceiling** (PUTs only): the same ``wrk`` bodies to nginx's own PUT (its DAV module: a temporary file
+  and a rename, no fsync, no app).  With the CPU of nginx, ``wrk`` and the raw loop it prints what this
+  machine leaves any app behind the front at the targets: CPU a commit at the raw loop's rate, and for one
+  writer the time a commit cannot go below.
 
 64 tiles of 32 × 128 × 128 float16 (1 MiB each) are written to both servers.  GETs: ``wrk -t2 -c32``
 cycling over the 64 tiles — the front on their immutable version URLs, the embedded server on
@@ -33,6 +37,7 @@ from __future__ import annotations
 import argparse
 import os
 import re
+import resource
 import shutil
 import statistics
 import subprocess
@@ -76,6 +81,7 @@ class Load:
     p50_ms: float
     p99_ms: float
     cpu_ms: float | None = None  # the server's CPU (every process of it) per request, where measured
+    client_cpu_ms: float | None = None  # the load generator's CPU per request (wrk; where measured)
 
 
 def _tree_cpu_s(pid: int) -> float:
@@ -184,6 +190,15 @@ http {{
     server {{
         listen 127.0.0.1:{port};
         root {root}/www;
+        # the PUT ceiling: nginx stores a body itself (temporary file, rename; no fsync, no app), with the
+        # front's body settings, so what HTTP and the load generator alone cost is measured beside the rest
+        location /dav/ {{
+            dav_methods PUT;
+            create_full_put_path on;
+            client_max_body_size 4m;
+            client_body_buffer_size 256k;
+            client_body_temp_path {root}/dav-body;
+        }}
     }}
 }}
 """
@@ -209,6 +224,10 @@ class Nginx:
 
     def __exit__(self, *exc: object) -> None:
         subprocess.run(["nginx", "-c", str(self.root / "nginx.conf"), "-s", "stop"], check=False)
+
+    @property
+    def pid(self) -> int:
+        return int((self.root / "nginx.pid").read_text())
 
     @property
     def url(self) -> str:
@@ -313,7 +332,8 @@ function init(args)
 end
 function request()
   k = k + 1
-  local headers = {{["If-Match"] = etag, ["Content-Type"] = "application/octet-stream"}}
+  local headers = {{["Content-Type"] = "application/octet-stream"}}
+  if etag ~= "" then headers["If-Match"] = etag end  -- "": the ceiling's unconditional PUTs
   return wrk.format("PUT", path, headers, bodies[k % 8 + 1])
 end
 function response(status, headers, _)
@@ -326,31 +346,49 @@ end
 def put_wrk(url: str, root: Path, writers: int, seconds: float) -> Load:
     """If-Match read-modify-writes from ``wrk`` (C, no Python in the load generator): commits/s and latency."""
     keys = KEYS[:writers]
-    etags = [_head_etag(url, k) for k in keys]
+    return wrk_puts(url, root, [tile_path(MAP, k) for k in keys], [_head_etag(url, k) for k in keys], seconds)
+
+
+def put_ceiling(nginx: Nginx, root: Path, writers: int, seconds: float) -> Load:
+    """The same bodies from the same ``wrk`` to nginx's own PUT (no app, no fsync), with nginx's and wrk's CPU."""
+    paths = [f"/dav/tile-{i}" for i in range(writers)]
+    return with_cpu(nginx.pid, seconds, partial(wrk_puts, nginx.url, root, paths, [""] * writers, seconds))
+
+
+def wrk_puts(url: str, root: Path, paths: list[str], etags: list[str], seconds: float) -> Load:
+    """``len(paths)`` writers, one connection each, PUTting 1 MiB bodies to their own path (If-Match its ETag)."""
+    writers = len(paths)
     body = root / "put-body"
     body.write_bytes(encode_tile(np.random.default_rng(2).standard_normal(SHAPE).astype(np.float16)))
     script = root / f"put-{writers}.lua"
     script.write_text(
         PUT_LUA.format(
             writers=writers,
-            paths=", ".join(lua(tile_path(MAP, k)) for k in keys),
+            paths=", ".join(lua(p) for p in paths),
             etags=", ".join(lua(e) for e in etags),
             body=body,
         )
     )
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     out = subprocess.run(
         ["wrk", f"-t{writers}", f"-c{writers}", f"-d{seconds:g}s", "--latency", "-s", str(script), url],
         capture_output=True,
         text=True,
         check=True,
     ).stdout
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     non2xx = re.search(r"Non-2xx or 3xx responses: (\d+)", out)
     if non2xx:
         raise RuntimeError(f"PUT {url}: {non2xx.group(1)} answers were not 200\n{out}")
     rate = float(re.search(r"Requests/sec:\s+([\d.]+)", out).group(1))
     p50 = _ms(re.search(r"\s50%\s+(\S+)", out).group(1))
     p99 = _ms(re.search(r"\s99%\s+(\S+)", out).group(1))
-    return Load(rate, rate * body.stat().st_size / 1e6, p50, p99)
+    client = _cpu_s(after) - _cpu_s(before)
+    return Load(rate, rate * body.stat().st_size / 1e6, p50, p99, client_cpu_ms=client / max(rate * seconds, 1) * 1e3)
+
+
+def _cpu_s(usage: resource.struct_rusage) -> float:
+    return usage.ru_utime + usage.ru_stime
 
 
 def put(args: argparse.Namespace, url: str, root: Path, writers: int) -> Load:
@@ -382,12 +420,15 @@ def raw_load(folder: Path, data: bytes, writers: int, seconds: float) -> Load:
                 os.close(dfd)
             lat.append(time.perf_counter() - t0)
 
-    return _load(*_run_threads(writers, seconds, body), len(data))
+    before = _cpu_s(resource.getrusage(resource.RUSAGE_SELF))  # this process does nothing else meanwhile
+    load = _load(*_run_threads(writers, seconds, body), len(data))
+    spent = _cpu_s(resource.getrusage(resource.RUSAGE_SELF)) - before
+    return replace(load, cpu_ms=spent / max(load.rate * seconds, 1.0) * 1e3)
 
 
 # -- the run ----------------------------------------------------------------------------------------
 
-FRONT, EMBEDDED, REFERENCE = "front", "embedded", "reference"
+FRONT, EMBEDDED, REFERENCE, CEILING = "front", "embedded", "reference", "ceiling"
 
 
 def main() -> None:
@@ -535,6 +576,7 @@ def run(front: Front, plain: LiveServer, root: Path, args: argparse.Namespace) -
                             plain.process.pid, args.seconds, partial(put, args, plain.url, root, writers)
                         ),
                         REFERENCE: raw_load(root / "raw", data, writers, args.seconds),
+                        CEILING: put_ceiling(nginx, root, writers, args.seconds),
                     }
                 )
     return results
@@ -621,6 +663,39 @@ def print_table(results: dict[str, list[dict[str, Load]]], args: argparse.Namesp
         ratio = {who: med(r[who].rate / r[REFERENCE].rate for r in rounds) for who in (FRONT, EMBEDDED)}
         cells = [_describe(median_load(w), unit) for w in (FRONT, EMBEDDED, REFERENCE)]
         print(f"| {name} | {' | '.join(cells)} | **{ratio[FRONT]:.2f}** | {ratio[EMBEDDED]:.2f} |")
+    for name, rounds in results.items():
+        if CEILING in rounds[0]:
+            print_put_budget(name, rounds)
+
+
+def print_put_budget(name: str, rounds: list[dict[str, Load]]) -> None:
+    """What this machine leaves a PUT's app, from the ceiling (nginx storing the body itself) and the raw loop.
+
+    Two bounds, medians over the rounds.  CPU: at the raw loop's rate the machine's cores give ``cores / rate``
+    of CPU a commit; the load generator and nginx receiving the body (the ceiling's CPU) and the bytes' own
+    durable write (the raw loop's CPU) come off it, and the rest is what any app may spend.  Time: one writer
+    waits for each answer, so a commit takes at least the ceiling's round trip plus the raw loop's.
+    """
+    med = statistics.median
+    cores = len(os.sched_getaffinity(0))
+    raw, ceiling = (med(r[w].rate for r in rounds) for w in (REFERENCE, CEILING))
+    transport = med(r[CEILING].cpu_ms + r[CEILING].client_cpu_ms for r in rounds)
+    durable = med(r[REFERENCE].cpu_ms for r in rounds)
+    app = med(r[FRONT].cpu_ms for r in rounds)
+    budget = cores * 1e3 / raw
+    left = budget - transport - durable
+    print(f"\n{name}: the ceiling, nginx storing the same bodies itself (no app, no fsync), {ceiling:,.0f}/s.")
+    print(
+        f"  CPU at the raw loop's {raw:,.0f}/s: {budget:.2f} ms a commit on {cores} cores; wrk + nginx receiving"
+        f" the body {transport:.2f}, the durable write (raw loop) {durable:.2f}: {left:.2f} ms left for an app"
+        f" at 1.0x; the front's app spends {app:.2f}"
+    )
+    if "1 writer," in name:  # one writer: its commits are one after another
+        front_ms, floor_ms = 1e3 / med(r[FRONT].rate for r in rounds), 1e3 / ceiling + 1e3 / raw
+        print(
+            f"  time: a commit takes the front {front_ms:.2f} ms; the ceiling's round trip plus the raw loop's"
+            f" {floor_ms:.2f} ms, so an app behind this front stays below {(1e3 / raw) / floor_ms:.2f}x the raw loop"
+        )
 
 
 if __name__ == "__main__":
