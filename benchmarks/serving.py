@@ -101,11 +101,17 @@ def _tree_cpu_s(pid: int) -> float:
     total = 0.0
     for p in tree:
         try:
-            fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
+            total += sum(proc_cpu_s(p))
         except OSError:
             continue
-        total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
     return total
+
+
+def proc_cpu_s(pid: int) -> tuple[float, float]:
+    """User and system CPU seconds of ``pid`` (from /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    tick = os.sysconf("SC_CLK_TCK")
+    return int(fields[11]) / tick, int(fields[12]) / tick
 
 
 def with_cpu(pid: int, seconds: float, load: Callable[[], Load]) -> Load:

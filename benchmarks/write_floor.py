@@ -38,7 +38,7 @@ from nmp.contract.geometry import TileKey
 from nmp.contract.wire import encode_tile
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from serving import KEYS, MAP, SHAPE, _free_port, _tree_cpu_s, raw_load, wrk_puts  # noqa: E402  # the same loads
+from serving import KEYS, MAP, SHAPE, _free_port, _tree_cpu_s, proc_cpu_s, raw_load, wrk_puts  # noqa: E402  # the same loads
 
 SOURCE = Path(__file__).resolve().parent / "native" / "write_floor.c"
 FRONT_CONF = """\
@@ -79,13 +79,6 @@ def build(out: Path) -> Path:
     return binary
 
 
-def _cpu(pid: int) -> tuple[float, float]:
-    """User and system CPU seconds of ``pid``."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    tick = os.sysconf("SC_CLK_TCK")
-    return int(fields[11]) / tick, int(fields[12]) / tick
-
-
 def heads(store: Path) -> dict[TileKey, str]:
     """The current ETag of every tile, as an If-Match value (the next round's starting point)."""
     with sqlite3.connect(store / "meta.db") as db:
@@ -123,10 +116,10 @@ def run(way: str, binary: Path, args: argparse.Namespace) -> None:
             ratios = []
             for _ in range(args.rounds):
                 etags = heads(root / "store")
-                u0, s0 = _cpu(server.pid)
+                u0, s0 = proc_cpu_s(server.pid)
                 n0 = _tree_cpu_s(nginx) if nginx else 0.0
                 load = wrk_puts(url, root, [tile_path(MAP, k) for k in keys], [etags[k] for k in keys], args.seconds)
-                u1, s1 = _cpu(server.pid)
+                u1, s1 = proc_cpu_s(server.pid)
                 n1 = _tree_cpu_s(nginx) if nginx else 0.0
                 raw = raw_load(root / "raw", tile, writers, args.seconds)
                 per = 1e3 / max(load.rate * args.seconds, 1.0)
