@@ -604,7 +604,7 @@ def test_the_change_targets_hold_the_default_model_to_its_changed_and_unchanged_
 
 def test_the_changing_validation_sets_are_the_trained_networks_held_out_areas_changed() -> None:
     from nmp.training.config import load_config
-    from nmp.training.tables.change import stale_prior_candidate, validation_changing
+    from nmp.training.tables.change import change_candidate, validation_changing
 
     config = load_config(REPO / "configs" / "paper.toml")
     assert validation_changing(config) == {"braunschweig-changing", "a10-motorway-changing"}
@@ -616,11 +616,16 @@ def test_the_changing_validation_sets_are_the_trained_networks_held_out_areas_ch
     for wrong in (moved, every):
         other = config.model_copy(update={"eval": config.eval.model_copy(update={"changing": [wrong]})})
         assert validation_changing(other) == set()
-    candidates = {v.name for v in config.paper.variants if stale_prior_candidate(config, config.variant(v))}
-    assert candidates == {"stale-prior", "stale-prior-0.1"}  # not no-confidence (model), changes-seen (data)
+    candidates = {v.name for v in config.paper.variants if change_candidate(config, config.variant(v))}
+    # the stale-prior fractions and the training drives of a city that changes; not no-confidence (the model)
+    assert candidates == {"stale-prior", "stale-prior-0.1", "changes-seen", "changes-seen-no-stale"}
+    elsewhere = config.model_copy(update={"data": config.data.model_copy(update={"areas": "all"})})
+    assert not change_candidate(config, elsewhere)  # other scored areas are other data, not other training drives
 
 
-def _stale_validation(stale: list[float], baseline: list[float], prior: float, unchanged: float) -> dict:
+def _stale_validation(
+    stale: list[float], baseline: list[float], prior: float, unchanged: float, changes: list[str] | None = None
+) -> dict:
     rows = _change_rows(stale, stale, baseline)
     for row in rows.values():
         for method in row.values():
@@ -631,6 +636,7 @@ def _stale_validation(stale: list[float], baseline: list[float], prior: float, u
         "changes": [],
         "validation": True,
         "stale_prior": prior,
+        "training_changes": changes or [],
         "static_validation": static,
     }
 
@@ -639,7 +645,7 @@ def test_the_change_table_picks_the_stale_prior_fraction_on_the_validation_sets(
     from nmp.training.tables.change import change_choice
 
     test_set = {"geometric": _stale_validation([30], [45], 0.0, 44.0)}
-    for key in ("validation", "stale_prior", "static_validation"):
+    for key in ("validation", "stale_prior", "training_changes", "static_validation"):
         del test_set["geometric"][key]
     record = _table_record(
         {
@@ -654,10 +660,17 @@ def test_the_change_table_picks_the_stale_prior_fraction_on_the_validation_sets(
     assert change_choice(record) == "geometric (stale-prior-0.1)"
     text, findings = tables.get("change").markdown(record)
     assert findings[0] == (
-        "- the stale-prior choice, on the validation sets: 0.1 (geometric (stale-prior-0.1)); the paper config's "
-        "stage 2 does **not** follow it yet."
+        "- the change-training choice, on the validation sets: stale_prior 0.1, changes in training: none "
+        "(geometric (stale-prior-0.1)); the paper config does **not** follow it yet."
     )
-    assert "| braunschweig-changing | geometric (stale-prior-0.1) | 0.1 | -1.50 | 47.50 |" in text
+    assert "| braunschweig-changing | geometric (stale-prior-0.1) | 0.1 | none | -1.50 | 47.50 |" in text
+    # training drives of a city that changes compete on the same terms: eligible and better where nothing changed
+    seen = _stale_validation([40, 44], [41, 41], 0.0, 45.0, ["crossing-added", "road-works"])
+    record["results"]["braunschweig-changing"]["geometric (changes-seen)"] = seen
+    assert change_choice(record) == "geometric (changes-seen)"
+    text, findings = tables.get("change").markdown(record)
+    assert "stale_prior 0, changes in training: crossing-added, road-works (geometric (changes-seen))" in findings[0]
+    del record["results"]["braunschweig-changing"]["geometric (changes-seen)"]
     assert not any("braunschweig-changing" in f for f in findings[1:])  # a validation set is held to no target
     # none eligible: the one closest to the stale-prior target, whatever it costs on unchanged roads
     worse = record["results"]["braunschweig-changing"]
@@ -667,9 +680,9 @@ def test_the_change_table_picks_the_stale_prior_fraction_on_the_validation_sets(
     assert change_choice(_table_record({"city2-changing": test_set})) is None
 
 
-def test_the_paper_config_trains_with_the_stale_prior_fraction_the_change_table_chose() -> None:
+def test_the_paper_config_trains_for_change_as_the_change_table_chose() -> None:
     from nmp.training.config import load_config
-    from nmp.training.tables.change import change_choice
+    from nmp.training.tables.change import change_choice, training_changes
 
     config = load_config(REPO / "configs" / "paper.toml")
     record = json.loads((REPO / config.results_dir / "change" / "results.json").read_text())
@@ -678,7 +691,10 @@ def test_the_paper_config_trains_with_the_stale_prior_fraction_the_change_table_
     choice = change_choice(record)
     # the choice's rows on the changing validation sets (its test-set row carries no stale_prior)
     chosen = [r[choice] for r in record["results"].values() if r.get(choice, {}).get("validation")]
-    assert chosen and all(row["stale_prior"] == config.stage2.stale_prior for row in chosen)
+    assert chosen
+    for row in chosen:
+        assert row["stale_prior"] == config.stage2.stale_prior
+        assert row.get("training_changes", []) == training_changes(config)
 
 
 def test_table6_picks_the_fusion_on_the_validation_sets_never_on_the_test_sets() -> None:

@@ -29,7 +29,7 @@ _CHANGE_LABEL = {"baseline": "matched baseline", "nmp": "+NMP, stale prior", "nm
 def validation_changing(cfg: ExperimentConfig) -> set[str]:
     """The changing datasets that are validation sets: a ``[[train_also]]`` network rendered again, with changes,
     and scored on the held-out areas of the same geography split — the areas its unchanged twin keeps out of
-    training.  The stale-prior choice is made on them; every other changing dataset is a test set."""
+    training.  The change training is chosen on them; every other changing dataset is a test set."""
     out = set()
     for data in cfg.eval.changing:
         g = data.generate
@@ -42,11 +42,25 @@ def validation_changing(cfg: ExperimentConfig) -> set[str]:
     return out
 
 
-def stale_prior_candidate(main: ExperimentConfig, variant: ExperimentConfig) -> bool:
-    """Whether ``variant`` is one answer to "what fraction of stale prior to train with": the main config with
-    another ``stage2.stale_prior`` and nothing else changed."""
-    same = variant.stage2.model_copy(update={"stale_prior": main.stage2.stale_prior})
-    return same == main.stage2 and variant.model == main.model and variant.data == main.data
+def change_candidate(main: ExperimentConfig, variant: ExperimentConfig) -> bool:
+    """Whether ``variant`` is one answer to "how to train for a road that changes": the main config with another
+    ``stage2.stale_prior``, training drives of a city that changes (the main data rendered again with
+    ``changes``), or both, and nothing else changed."""
+    same_stage2 = variant.stage2.model_copy(update={"stale_prior": main.stage2.stale_prior}) == main.stage2
+    mine, theirs = main.data.generate, variant.data.generate
+    same_data = variant.data == main.data or (
+        variant.data.areas == main.data.areas
+        and mine is not None
+        and theirs is not None
+        and theirs.model_copy(update={"changes": mine.changes}) == mine
+    )
+    return same_stage2 and same_data and variant.model == main.model
+
+
+def training_changes(config: ExperimentConfig) -> list[str]:
+    """The kinds of change the training drives of ``config``'s main data hold (empty: a city that never changes)."""
+    g = config.data.generate
+    return [c.kind for c in g.changes] if g is not None else []
 
 
 def _variant_label(base: str, main: ExperimentConfig, variant: ExperimentConfig) -> str:
@@ -61,7 +75,7 @@ def _worst_stale(res: dict[str, Any]) -> float | None:
 
 
 def change_choice(record: dict[str, Any]) -> str | None:
-    """The stale-prior configuration the change table picks, on the validation sets only (None: none made).
+    """The change-training configuration the change table picks, on the validation sets only (None: none made).
 
     Eligible: never more than ``STALE_MARGIN`` below the matched baseline on the changed cells of any changing
     validation set (the stale-prior target).  Among those, the best +NMP on the unchanged validation sets (what
@@ -139,9 +153,10 @@ class Change(Table):
 
     @staticmethod
     def _validation_rows(pipeline: Pipeline, data: DataSpec) -> dict[str, Any]:
-        """A changing validation set: the ablation base's stale-prior candidates (the main config and the variants
-        that differ from it only in ``stage2.stale_prior``), each with its exact-pose mIoU on the unchanged
-        validation sets as ``static_validation`` — the two sides of the choice, both off the test areas."""
+        """A changing validation set: the ablation base's change-training candidates (the main config and the
+        variants that differ from it only in ``stage2.stale_prior`` or in changes in the training drives), each
+        with its exact-pose mIoU on the unchanged validation sets as ``static_validation`` — the two sides of the
+        choice, both off the test areas."""
         cfg = pipeline.config
         seed = cfg.paper.seeds[0]
         base = cfg.base(cfg.paper.ablation_base)
@@ -149,7 +164,7 @@ class Change(Table):
         runs = [(base.name, pipeline)] + [
             (_variant_label(base.name, cfg, p.config), p)
             for p in pipeline.variant_pipelines("change")
-            if stale_prior_candidate(cfg, p.config)
+            if change_candidate(cfg, p.config)
         ]
         for label, pipe in runs:
             vc = pipe.config
@@ -165,6 +180,7 @@ class Change(Table):
                     **res,
                     "validation": True,
                     "stale_prior": vc.stage2.stale_prior,
+                    "training_changes": training_changes(vc),
                     "static_validation": static,
                 }
         return out
@@ -290,40 +306,48 @@ def _change_static(record: dict[str, Any]) -> list[str]:
 
 
 def _change_choice_lines(record: dict[str, Any]) -> tuple[list[str], list[str]]:
-    """The stale-prior choice: each candidate on the changing validation sets and the unchanged ones, and the
-    finding (which fraction, and whether the paper config's stage 2 trains with it)."""
+    """The change-training choice: each candidate on the changing validation sets and the unchanged ones, and the
+    finding (which stale-prior fraction and training drives, and whether the paper config trains with them)."""
     rows = [(d, n, r) for d, per in record["results"].items() for n, r in per.items() if r.get("validation")]
     if not rows:
         return [], []
     lines = [
-        "## The stale-prior choice (validation sets only)",
+        "## The change-training choice (validation sets only)",
         "",
         "Made on the changing validation sets (a real network trained on, changed, its held-out areas) and the "
         "unchanged validation sets, never on a test set: eligible where stale +NMP stays within "
         f"{STALE_MARGIN:g} mIoU of the matched baseline on the changed cells; of those, the best +NMP on the "
         "unchanged validation sets.",
         "",
-        "| changing validation set | configuration | stale_prior | stale − baseline, worst | "
+        "| changing validation set | configuration | stale_prior | changes in training | stale − baseline, worst | "
         "unchanged validation: +NMP (mean) |",
-        "|---|---|---|---|---|",
+        "|---|---|---|---|---|---|",
     ]
     for data, name, res in rows:
         static = [s["nmp"] for s in res["static_validation"].values()]
         lines += [
-            f"| {data} | {name} | {res['stale_prior']:g} | {fmt(_worst_stale(res))} | "
+            f"| {data} | {name} | {res['stale_prior']:g} | {_kinds(res)} | {fmt(_worst_stale(res))} | "
             f"{fmt(sum(static) / len(static))} |"
         ]
     choice = change_choice(record)
     if choice is None:
-        return [*lines, ""], ["- the stale-prior choice: no validation result yet."]
+        return [*lines, ""], ["- the change-training choice: no validation result yet."]
     chosen = next(r for _, n, r in rows if n == choice)
     main = next((r for _, n, r in rows if "(" not in n), None)  # the main config's label is the bare base name
-    follows = main is not None and main["stale_prior"] == chosen["stale_prior"]
+    follows = main is not None and all(
+        main.get(k, []) == chosen.get(k, []) for k in ("stale_prior", "training_changes")
+    )
     finding = (
-        f"- the stale-prior choice, on the validation sets: {chosen['stale_prior']:g} ({choice}); the paper "
-        f"config's stage 2 {'follows it' if follows else 'does **not** follow it yet'}."
+        f"- the change-training choice, on the validation sets: stale_prior {chosen['stale_prior']:g}, changes in "
+        f"training: {_kinds(chosen)} ({choice}); the paper config "
+        f"{'follows it' if follows else 'does **not** follow it yet'}."
     )
     return [*lines, ""], [finding]
+
+
+def _kinds(res: dict[str, Any]) -> str:
+    """The training drives' kinds of change in a validation row ("none": a city that never changes)."""
+    return ", ".join(res.get("training_changes", [])) or "none"
 
 
 def _change_targets(data: str, base: str, rows: dict[str, Any], static: dict[str, Any] | None = None) -> list[str]:
