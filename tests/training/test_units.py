@@ -670,6 +670,7 @@ def test_the_change_table_picks_the_stale_prior_fraction_on_the_validation_sets(
     assert change_choice(record) == "geometric (changes-seen)"
     text, findings = tables.get("change").markdown(record)
     assert "stale_prior 0, changes in training: crossing-added, road-works (geometric (changes-seen))" in findings[0]
+    assert findings[0].endswith("does **not** follow it yet.")  # same stale_prior as the main config, other drives
     del record["results"]["braunschweig-changing"]["geometric (changes-seen)"]
     assert not any("braunschweig-changing" in f for f in findings[1:])  # a validation set is held to no target
     # none eligible: the one closest to the stale-prior target, whatever it costs on unchanged roads
