@@ -257,15 +257,35 @@ def _no_prior_limitation(table1: dict[str, Any]) -> list[str]:
     ]
 
 
+def _fusion(model: Any) -> str:
+    """The fusion a preset switches on, in the paper's words (the C2P details only where it attends)."""
+    label = PRESET_LABEL.get(model.nmp_preset, model.nmp_preset)
+    if "C2P" not in label:
+        return label
+    return f"{label}; C2P {model.c2p_dim}-d, {model.c2p_heads} heads, {model.c2p_window}×{model.c2p_window} windows"
+
+
+def _dataset(spec: Any) -> str:
+    """One training dataset of the card: its path, and the world and render settings it was made with."""
+    gen = spec.generate
+    if gen is None:
+        return f"`{spec.path}`"
+    return (
+        f"`{spec.path}`: world `{gen.world}`, {gen.areas} areas × {gen.traversals} traversals of "
+        f"{gen.scene_seconds:g} s at 2 Hz, images {gen.height}×{gen.width}, "
+        f"{gen.test_fraction:.0%} of the areas held out"
+    )
+
+
 def write_model_card(path: Path, *, config: Any, table1: dict[str, Any], shipped: dict[str, str]) -> None:
     """``MODEL_CARD.md`` next to the released checkpoints: what they are, how made, how good, where not to trust."""
-    gen = config.data.generate
     lines = [
         "# Model card: shipped NMP checkpoints",
         "",
         f"Trained by `make paper` (`{table1['command']}`, experiment `{config.name}`) at commit "
         f"`{table1['commit']}` (config digest `{table1['config_digest']}`, code digest `{table1['code_digest']}`). "
-        f"The files are the first stage-2 seed ({config.paper.seeds[0]}) of results/paper/table1.",
+        f"The files are the first stage-2 seed ({config.paper.seeds[0]}) of the Table 1 made at that commit "
+        f"(`git show {table1['commit'][:7]}:{config.results_dir}/table1/results.md`).",
         "",
         "## Files",
         "",
@@ -280,21 +300,24 @@ def write_model_card(path: Path, *, config: Any, table1: dict[str, Any], shipped
         f"BEV {config.model.bev_x_range[1] - config.model.bev_x_range[0]:g} m × "
         f"{config.model.bev_y_range[1] - config.model.bev_y_range[0]:g} m at {config.model.resolution_m} m per cell "
         f"(the prior map's resolution), decoded {config.model.gt_scale}× finer; C = {config.model.channels}; fusion "
-        f"`{config.model.nmp_preset}` (PE + C2P {config.model.c2p_dim}-d, {config.model.c2p_heads} heads, "
-        f"{config.model.c2p_window}×{config.model.c2p_window} windows + ConvGRU)"
-        + ("; a learned 'no prior' state for empty cells." if config.model.empty_state else "."),
+        f"`{config.model.nmp_preset}` ({_fusion(config.model)})"
+        + ("; a learned 'no prior' state for empty cells" if config.model.empty_state else "")
+        + (
+            "; each cell's evidence kept with the prior, and the output blended with the matched baseline's own "
+            "decoding by trust × evidence (with no prior it is the matched baseline's output)."
+            if config.model.confidence and config.model.prior_gate
+            else "."
+        ),
         "",
         *(f"- `{b.name}`: encoder `{b.encoder}` {json.dumps(b.encoder_kwargs)}" for b in config.bases),
         "",
         "## Training data",
         "",
-        f"Simulated (`nmp-sim dataset`): `{config.data.path}`"
-        + (
-            f", world `{gen.world}`, {gen.areas} areas × {gen.traversals} traversals of {gen.scene_seconds:g} s at "
-            f"2 Hz, images {gen.height}×{gen.width}, mixed weather (clear/rain/night/night-rain), traffic."
-            if gen
-            else "."
-        ),
+        "Simulated (`nmp-sim dataset`), mixed weather (clear/rain/night/night-rain), traffic; the train areas of "
+        "each (a geography split):",
+        "",
+        *(f"- {_dataset(d)}" for d in (config.data, *config.train_also)),
+        "",
         f"Stage 1: single frames of the train areas, {config.stage1.epochs} epochs. Stage 2 (matched baseline and "
         f"+NMP alike): the encoder frozen, {config.stage2.epochs} epochs over each train area's traversals in time "
         f"order, {config.stage2.current_dropout:.0%} of BEV blocks of the current features dropped, "

@@ -22,6 +22,7 @@ from nmp.training.config import load_config
 from nmp.training.eval_cli import main as nmp_eval
 from nmp.training.features import encoder_digest
 from nmp.training.pipeline import TABLES, table_digest, table_status
+from nmp.training.report import PRESET_LABEL
 from nmp.training.stage1 import train_stage1
 from nmp.training.stage2 import stage2_name, train_stage2
 from nmp.training.state import Run
@@ -473,7 +474,12 @@ def test_release_writes_the_checkpoints_and_their_model_card(tiny, tmp_path) -> 
     assert sorted(p.name for p in ship.iterdir()) == ["MODEL_CARD.md", "geo-base.pt", "geo-baseline.pt", "nmp.pt"]
     assert (ship / "nmp.pt").read_bytes() == (out / "runs" / "geometric-stage2" / "model.pt").read_bytes()
     assert (ship / "geo-base.pt").read_bytes() == (out / "runs" / "geometric-stage1" / "model.pt").read_bytes()
-    assert "| straight | geometric | +NMP |" in (ship / "MODEL_CARD.md").read_text()
+    card = (ship / "MODEL_CARD.md").read_text()
+    assert "| straight | geometric | +NMP |" in card
+    released = load_config(config)  # the card names every dataset trained on, and the fusion its preset switches on
+    assert all(f"`{d.path}`" in card for d in (released.data, *released.train_also))
+    assert f"fusion `{released.model.nmp_preset}` ({PRESET_LABEL[released.model.nmp_preset]}" in card
+    assert f"git show {json.loads((out / 'results' / 'table1' / 'results.json').read_text())['commit'][:7]}:" in card
     # A config whose Table 1 is not made yet releases nothing
     fresh = tmp_path / "fresh"
     config.write_text(config.read_text().replace(f'out_dir = "{out}"', f'out_dir = "{fresh}"'))
