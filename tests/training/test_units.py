@@ -501,6 +501,14 @@ def test_every_configured_model_builds(name: str) -> None:
                 NMPModel(cfg.model.nmp_config(base, preset))
 
 
+def test_make_paper_makes_the_tables_that_choose_a_default_before_those_that_train_with_it() -> None:
+    """A fresh retrain (make paper) learns each default before it trains the tables at the defaults."""
+    order = tables.names()
+    choosers = ("table7", "table6", "epochs", "change")
+    assert order[: len(choosers)] == choosers
+    assert order.index("table1") < min(order.index(t) for t in ("table4", "table2", "table8", "table3"))
+
+
 def test_the_paper_config_uses_the_prior_resolution_its_table7_picks() -> None:
     """The committed Table 7 justifies the default prior resolution: a rerun that picks another cell size fails here
     until the config moves (which retrains every table)."""

@@ -29,8 +29,9 @@ class Table:
 
     name: ClassVar[str]
     order: ClassVar[int]
-    """``make paper`` makes the tables in this order: what Table 1's runs already give first, the variants' own
-    training last, so that an interrupted run has the cheap tables committed."""
+    """``make paper`` makes the tables in this order: the tables that choose a default first (resolution, fusion,
+    epochs, change training: each decides what every later table trains), then Table 1 and what its runs already
+    give, the other variants' own training last, so that an interrupted run has the cheap tables committed."""
     variants: ClassVar[str | None] = None
     """What its ``[[paper.variants]]`` vary (None: it takes none)."""
 

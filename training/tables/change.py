@@ -110,7 +110,7 @@ def change_choice(record: dict[str, Any]) -> str | None:
 @register_table
 class Change(Table):
     name = "change"
-    order = 50
+    order = 7
     variants = "changing world"
 
     def evaluate(self, models, dataset, cache, refs, scored, *, threshold: float, progress: bool, desc: str) -> Any:

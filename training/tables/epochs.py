@@ -28,7 +28,7 @@ def epochs_choice(record: dict[str, Any]) -> str | None:
 @register_table
 class Epochs(Table):
     name = "epochs"
-    order = 75
+    order = 6
     variants = "stage-2 epochs"
 
     def rows(self, pipeline: Pipeline) -> dict[str, Any]:

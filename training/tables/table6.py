@@ -33,7 +33,7 @@ def table6_choice(record: dict[str, Any]) -> str | None:
 @register_table
 class Table6(Table):
     name = "table6"
-    order = 30
+    order = 5
 
     def rows(self, pipeline: Pipeline) -> dict[str, Any]:
         """``{test set: {preset: exact-pose results + "validation"}}``; ``validation``: the preset's +NMP mIoU on each

@@ -56,7 +56,7 @@ def table7_choice(record: dict[str, Any]) -> str | None:
 @register_table
 class Table7(Table):
     name = "table7"
-    order = 70
+    order = 4
     variants = "prior resolution"
 
     def evaluate(self, models, dataset, cache, refs, scored, *, threshold: float, progress: bool, desc: str) -> Any:
