@@ -633,7 +633,7 @@ def run_tables(
             "config_digest": config_digest(config),
             "code_digest": code_digest(),
             "command": command,
-            "seeds": config.paper.seeds,
+            "seeds": config.paper.seeds[:1] if tables.get(table).first_seed_only else config.paper.seeds,
             "threads": torch.get_num_threads(),
             "seconds": round(time.perf_counter() - t0, 1),
             "timings": pipe.timings,

@@ -64,6 +64,10 @@ def test_every_table_is_written_with_its_provenance(tiny) -> None:
         record = json.loads((folder / "results.json").read_text())
         assert record["digest"] == table_digest(config, table)
         assert record["commit"] and record["config_digest"] and record["code_digest"]
+        # a table scored on the first stage-2 seed alone says so (it once printed every seed of the config)
+        one_seed = {"change", "epochs", "table2", "table3", "table6", "table8"}
+        seeds = config.paper.seeds[:1] if table in one_seed else config.paper.seeds
+        assert record["seeds"] == seeds and f"Stage-2 seeds: {seeds}" in (folder / "results.md").read_text()
         assert (folder / "results.md").read_text().startswith("# Table")
         assert record["targets"], "every table states its targets or findings"
         for png in folder.glob("*.png"):

@@ -639,6 +639,11 @@ def test_the_change_targets_hold_the_default_model_to_its_changed_and_unchanged_
     assert taxed[0].endswith("**missed**.")  # costs more than 1 mIoU where the road did not change
     variant = _change_targets("c", "geometric (stale-prior)", _change_rows([40, 49], [48, 49.5], [41, 41]), static)
     assert len(variant) == 2  # a variant is measured, not held to the default's unchanged-road target
+    rows = _change_rows([40, 49], [48, 49.5], [41, 41])
+    cheap = _change_targets("c", "geometric", rows, static, without={"nmp": static["nmp"] + 0.95})
+    dear = _change_targets("c", "geometric", rows, static, without={"nmp": static["nmp"] + 1.05})
+    # the matched side: the same model without the change handling, one line more, 1 mIoU allowed
+    assert len(cheap) == 4 and cheap[1].endswith("**met**.") and dear[1].endswith("**missed**.")
 
 
 def test_the_changing_validation_sets_are_the_validation_networks_changed() -> None:

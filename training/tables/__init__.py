@@ -34,6 +34,8 @@ class Table:
     give, the other variants' own training last, so that an interrupted run has the cheap tables committed."""
     variants: ClassVar[str | None] = None
     """What its ``[[paper.variants]]`` vary (None: it takes none)."""
+    first_seed_only: ClassVar[bool] = False
+    """Whether its steps are the first stage-2 seed's alone; its record's ``seeds`` then names that seed only."""
 
     def rows(self, pipeline: Pipeline) -> dict[str, Any]:
         """The table's results from its evaluation steps (``pipeline.missing`` names those still to run)."""

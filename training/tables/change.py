@@ -23,6 +23,9 @@ if TYPE_CHECKING:
 STALE_MARGIN = 2.0
 RECOVERY_MARGIN, RECOVERY_TRAVERSALS = 1.0, 2
 UNCHANGED_REFERENCE, UNCHANGED_MARGIN = {"geometric": 69.40, "lss": 63.90}, 1.0
+# The change variant that is the default less its change handling (no evidence channel, no trust gate): the
+# matched reference of that target, as the reference above is not (it predates the fusion Table 6 picks).
+WITHOUT_CHANGE_HANDLING = "no-confidence"
 _CHANGE_LABEL = {"baseline": "matched baseline", "nmp": "+NMP, stale prior", "nmp_fresh": "+NMP, fresh prior"}
 
 
@@ -111,6 +114,7 @@ def change_choice(record: dict[str, Any]) -> str | None:
 class Change(Table):
     name = "change"
     order = 7
+    first_seed_only = True
     variants = "changing world"
 
     def evaluate(self, models, dataset, cache, refs, scored, *, threshold: float, progress: bool, desc: str) -> Any:
@@ -228,7 +232,8 @@ class Change(Table):
                     lines += [f"| {j} | " + " | ".join(cells) + " |"]
                 lines += [""]
                 if not res.get("validation"):  # a validation set chooses; the targets are the test sets'
-                    targets += _change_targets(data, base, rows, res.get("static"))
+                    without = per_base.get(f"{base} ({WITHOUT_CHANGE_HANDLING})", {}).get("static")
+                    targets += _change_targets(data, base, rows, res.get("static"), without)
         choice, findings = _change_choice_lines(record)
         lines += _change_by_kind(record)
         lines += _change_static(record)
@@ -359,7 +364,13 @@ def _kinds(res: dict[str, Any]) -> str:
     return ", ".join(res.get("training_changes", [])) or "none"
 
 
-def _change_targets(data: str, base: str, rows: dict[str, Any], static: dict[str, Any] | None = None) -> list[str]:
+def _change_targets(
+    data: str,
+    base: str,
+    rows: dict[str, Any],
+    static: dict[str, Any] | None = None,
+    without: dict[str, Any] | None = None,
+) -> list[str]:
     if not rows:
         return [f"- {data}, {base}: no frame saw a changed cell: **not measured**."]
     out = []
@@ -369,6 +380,14 @@ def _change_targets(data: str, base: str, rows: dict[str, Any], static: dict[str
         out.append(
             f"- {static['data']}, {base}: +NMP on roads that did not change {static['nmp']:.2f} against "
             f"{ref:.2f} before the confidence blend (target ≥ −{UNCHANGED_MARGIN:g}): {met}."
+        )
+    if static is not None and without is not None:  # the matched side of the same target: one switch apart
+        cost = without["nmp"] - static["nmp"]
+        met = "**met**" if cost <= UNCHANGED_MARGIN else "**missed**"
+        out.append(
+            f"- {static['data']}, {base}: what the change handling costs on roads that did not change, against the "
+            f"same model without it ({WITHOUT_CHANGE_HANDLING}, {without['nmp']:.2f}): {cost:.2f} mIoU "
+            f"(target ≤ {UNCHANGED_MARGIN:g}): {met}."
         )
     worst = min(rows[j]["nmp"]["miou"] - rows[j]["baseline"]["miou"] for j in rows)
     met = "**met**" if worst >= -STALE_MARGIN else "**missed**"

@@ -29,6 +29,7 @@ def epochs_choice(record: dict[str, Any]) -> str | None:
 class Epochs(Table):
     name = "epochs"
     order = 6
+    first_seed_only = True
     variants = "stage-2 epochs"
 
     def rows(self, pipeline: Pipeline) -> dict[str, Any]:

@@ -23,6 +23,7 @@ _AP_CLASSES = ("divider", "crossing", "boundary", "mAP")
 class Table2(Table):
     name = "table2"
     order = 40
+    first_seed_only = True
 
     def evaluate(self, models, dataset, cache, refs, scored, *, threshold: float, progress: bool, desc: str) -> Any:
         return evaluate_vectors(models, dataset, cache, refs, scored, threshold=threshold, progress=progress, desc=desc)

@@ -23,6 +23,7 @@ def _network(r: dict[str, Any]) -> str:
 class Table3(Table):
     name = "table3"
     order = 80
+    first_seed_only = True
     variants = "BEV range"
 
     def rows(self, pipeline: Pipeline) -> dict[str, Any]:

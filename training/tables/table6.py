@@ -34,6 +34,7 @@ def table6_choice(record: dict[str, Any]) -> str | None:
 class Table6(Table):
     name = "table6"
     order = 5
+    first_seed_only = True
 
     def rows(self, pipeline: Pipeline) -> dict[str, Any]:
         """``{test set: {preset: exact-pose results + "validation"}}``; ``validation``: the preset's +NMP mIoU on each

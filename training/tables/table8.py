@@ -18,6 +18,7 @@ if TYPE_CHECKING:
 class Table8(Table):
     name = "table8"
     order = 60
+    first_seed_only = True
     variants = "split"
 
     def rows(self, pipeline: Pipeline) -> dict[str, Any]:
