@@ -799,11 +799,20 @@ def test_the_epochs_table_picks_on_the_validation_sets() -> None:
     )
     assert epochs_choice(record) == "epochs-2"
     text, findings = tables.get("epochs").markdown(record)
-    assert findings == [
+    assert findings == [  # the main row trains 4: the config does not follow the choice until it moves
         "- the choice, on the validation sets: 2 epochs (epochs-2, mean +NMP 42.50); the paper config's stage 2 "
-        "follows it."
+        "does **not** follow it yet (`[stage2] epochs = 4`)."
     ]
     assert text.index("| epochs-2 | 2 |") < text.index("| main | 4 |") < text.index("| epochs-6 | 6 |")
+    record["results"]["main"]["validation"] = {"real-a": 44.0, "real-b": 44.0}
+    assert (
+        tables.get("epochs").markdown(record)[1][0].endswith("42.50); the paper config's stage 2 follows it.") is False
+    )
+    assert (
+        tables.get("epochs")
+        .markdown(record)[1][0]
+        .endswith("(main, mean +NMP 44.00); the paper config's stage 2 follows it.")
+    )
     for r in record["results"].values():
         r["validation"] = {}
     assert epochs_choice(record) is None

@@ -69,10 +69,15 @@ class Epochs(Table):
         if choice is None:
             finding = "- no validation result (no `[[train_also]]` real road networks): this table makes no choice."
         else:
-            chosen = record["results"][choice]
+            chosen, main = record["results"][choice], record["results"].get("main")
+            follows = (
+                "follows it"
+                if main is not None and main["epochs"] == chosen["epochs"]
+                else "does **not** follow it yet" + (f" (`[stage2] epochs = {main['epochs']}`)" if main else "")
+            )
             finding = (
                 f"- the choice, on the validation sets: {chosen['epochs']} epochs ({choice}, mean +NMP "
-                f"{epochs_validation(chosen):.2f}); the paper config's stage 2 follows it."
+                f"{epochs_validation(chosen):.2f}); the paper config's stage 2 {follows}."
             )
         lines += ["", "## Findings", "", finding, "", timings(record)]
         return "\n".join(lines), [finding]
