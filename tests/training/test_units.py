@@ -786,39 +786,49 @@ def test_the_paper_config_uses_the_fusion_its_table6_picks() -> None:
 def test_the_epochs_table_picks_on_the_validation_sets() -> None:
     from nmp.training.tables.epochs import epochs_choice
 
-    def row(epochs: int, test: float, validation: dict[str, float]) -> dict:
+    def row(epochs: int, test: float, validation: dict[str, float], stage1: int = 4) -> dict:
         methods = {"baseline": {"miou": 40.0}, "nmp": {"miou": test}}
-        return {"epochs": epochs, "validation": validation, "exact": {"methods": methods}}
+        baseline = {s: v - 5.0 for s, v in validation.items()}
+        return {
+            "stage1_epochs": stage1,
+            "epochs": epochs,
+            "validation": validation,
+            "validation_baseline": baseline,
+            "exact": {"methods": methods},
+        }
 
     record = _table_record(
         {
             "main": row(4, 58.0, {"real-a": 41.0, "real-b": 43.0}),
             "epochs-6": row(6, 61.0, {"real-a": 40.0, "real-b": 42.0}),  # best on the test areas: not chosen
             "epochs-2": row(2, 55.0, {"real-a": 42.0, "real-b": 43.0}),  # best on the validation sets
+            "stage1-8": row(4, 57.0, {"real-a": 41.5, "real-b": 42.5}, stage1=8),
         }
     )
     assert epochs_choice(record) == "epochs-2"
     text, findings = tables.get("epochs").markdown(record)
     assert findings == [  # the main row trains 4: the config does not follow the choice until it moves
-        "- the choice, on the validation sets: 2 epochs (epochs-2, mean +NMP 42.50); the paper config's stage 2 "
-        "does **not** follow it yet (`[stage2] epochs = 4`)."
+        "- the choice, on the validation sets: stage 1 4, stage 2 2 epochs (epochs-2, mean +NMP 42.50); the paper "
+        "config's training does **not** follow it yet (`[stage1] epochs = 4`, `[stage2] epochs = 4`)."
     ]
-    assert text.index("| epochs-2 | 2 |") < text.index("| main | 4 |") < text.index("| epochs-6 | 6 |")
+    assert text.index("| epochs-2 | 4 | 2 |") < text.index("| main | 4 | 4 |") < text.index("| epochs-6 | 4 | 6 |")
+    assert text.index("| epochs-6 | 4 | 6 |") < text.index("| stage1-8 | 8 | 4 |")  # sorted by stage 1, then stage 2
+    assert "| 42.50 | 37.50 | 40.00 | 55.00 |" in text  # validation mean, its matched baseline, the test columns
     record["results"]["main"]["validation"] = {"real-a": 44.0, "real-b": 44.0}
-    assert (
-        tables.get("epochs").markdown(record)[1][0].endswith("42.50); the paper config's stage 2 follows it.") is False
-    )
     assert (
         tables.get("epochs")
         .markdown(record)[1][0]
-        .endswith("(main, mean +NMP 44.00); the paper config's stage 2 follows it.")
+        .endswith("(main, mean +NMP 44.00); the paper config's training follows it.")
     )
+    record["results"]["stage1-8"]["validation"] = {"real-a": 45.0, "real-b": 45.0}  # same stage 2, longer stage 1
+    assert epochs_choice(record) == "stage1-8"
+    assert "training does **not** follow it yet (`[stage1] epochs = 4`" in tables.get("epochs").markdown(record)[1][0]
     for r in record["results"].values():
         r["validation"] = {}
     assert epochs_choice(record) is None
 
 
-def test_the_paper_config_trains_stage_2_as_long_as_its_epochs_table_picks() -> None:
+def test_the_paper_config_trains_both_stages_as_long_as_its_epochs_table_picks() -> None:
     from nmp.training.tables.epochs import epochs_choice
 
     config = load_config(REPO / "configs" / "paper.toml")
@@ -826,4 +836,6 @@ def test_the_paper_config_trains_stage_2_as_long_as_its_epochs_table_picks() -> 
     record = json.loads(path.read_text()) if path.is_file() else None
     if record is None or epochs_choice(record) is None:
         pytest.xfail("the epochs table has not been made with the real-road validation sets yet: no choice")
-    assert record["results"][epochs_choice(record)]["epochs"] == config.stage2.epochs
+    chosen = record["results"][epochs_choice(record)]
+    assert chosen["epochs"] == config.stage2.epochs
+    assert chosen.get("stage1_epochs", config.stage1.epochs) == config.stage1.epochs  # older records: stage 1 as now

@@ -57,7 +57,7 @@ def validation_changing(cfg: ExperimentConfig) -> set[str]:
 def change_candidate(main: ExperimentConfig, variant: ExperimentConfig) -> bool:
     """Whether ``variant`` is one answer to "how to train for a road that changes": the main config with another
     ``stage2.stale_prior``, training drives of a city that changes (the main data rendered again with
-    ``changes``), or both, and nothing else changed."""
+    ``changes``), or both, and nothing else changed (a longer stage 1, say, answers another question)."""
     same_stage2 = variant.stage2.model_copy(update={"stale_prior": main.stage2.stale_prior}) == main.stage2
     mine, theirs = main.data.generate, variant.data.generate
     same_data = variant.data == main.data or (
@@ -66,7 +66,7 @@ def change_candidate(main: ExperimentConfig, variant: ExperimentConfig) -> bool:
         and theirs is not None
         and theirs.model_copy(update={"changes": mine.changes}) == mine
     )
-    return same_stage2 and same_data and variant.model == main.model
+    return same_stage2 and same_data and variant.model == main.model and variant.stage1 == main.stage1
 
 
 def training_changes(config: ExperimentConfig) -> list[str]:
