@@ -20,9 +20,9 @@ def epochs_validation(row: dict[str, Any]) -> float | None:
     return sum(sets.values()) / len(sets) if sets else None
 
 
-def budget(row: dict[str, Any]) -> tuple[int | None, int]:
-    """``(stage-1 epochs, stage-2 epochs)`` of a row (stage 1 None: a record made before it was recorded)."""
-    return row.get("stage1_epochs"), row["epochs"]
+def budget(row: dict[str, Any]) -> tuple[int, int]:
+    """``(stage-1 epochs, stage-2 epochs)`` of a row (stage 1 0: a record made before it was recorded)."""
+    return row.get("stage1_epochs") or 0, row["epochs"]
 
 
 def epochs_choice(record: dict[str, Any]) -> str | None:
@@ -58,7 +58,7 @@ class Epochs(Table):
 
     def markdown(self, record: dict[str, Any]) -> tuple[str, list[str]]:
         lines = header(record, "Table E — stage-1 and stage-2 epochs")
-        rows = sorted(record["results"].items(), key=lambda kv: (kv[1].get("stage1_epochs") or 0, kv[1]["epochs"]))
+        rows = sorted(record["results"].items(), key=lambda kv: budget(kv[1]))
         sets = sorted({s for _, r in rows for s in r.get("validation", {})})
         lines += [
             "Each row its own stage 2 of that many epochs, on its own stage 1 where the stage-1 epochs differ (the "
@@ -106,10 +106,10 @@ class Epochs(Table):
 
     def plots(self, record: dict[str, Any], folder: Path) -> list[Path]:
         fig, ax = plt.subplots(figsize=(4.8, 3.4))
-        groups = sorted({r.get("stage1_epochs") or 0 for r in record["results"].values()})
+        groups = sorted({budget(r)[0] for r in record["results"].values()})
         for stage1 in groups:  # one curve per stage-1 length, over stage 2's
             rows = sorted(
-                (r for r in record["results"].values() if (r.get("stage1_epochs") or 0) == stage1),
+                (r for r in record["results"].values() if budget(r)[0] == stage1),
                 key=lambda r: r["epochs"],
             )
             epochs = [r["epochs"] for r in rows]
