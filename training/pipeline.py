@@ -36,6 +36,7 @@ from typing import Any
 
 import torch
 
+from nmp.model import PRESETS
 from nmp.sim.localization import PoseError
 from nmp.training import tables
 from nmp.training.config import BaseModelSpec, DataSpec, ExperimentConfig
@@ -43,7 +44,7 @@ from nmp.training.data import SimDataset
 from nmp.training.evaluate import ModelSet, evaluate_models
 from nmp.training.features import FeatureCache
 from nmp.training.report import paper_summary, write_table
-from nmp.training.sources import CODE, ROOT, code_digest, dataset_digest, recipe_digest, training_digest
+from nmp.training.sources import CODE, ROOT, code_digest, dataset_digest, recipe_digest
 from nmp.training.stage1 import stage1_settings, train_stage1
 from nmp.training.stage2 import feature_folder, stage2_name, stage2_settings, train_stage2
 from nmp.training.state import load_state, run_logger
@@ -196,8 +197,23 @@ def _check_names(kind: str, asked: list[str] | None, known: list[str]) -> None:
         raise KeyError(f"unknown {kind} {sorted(set(asked) - set(known))}; the config has {known}")
 
 
+def _asked_for(config: ExperimentConfig, settings: str) -> bool:
+    """Whether a run's ``settings.json`` is one that ``config`` asks for now: a stage 1 of one of its bases, or a
+    stage 2 on one with any preset at the seed it records — so a run of the current code under an older config (a
+    shorter stage 1, say) is not committed as if a fresh machine could resume it."""
+    seed = json.loads(settings).get("stage2_seed")
+    for base in config.bases:
+        if settings == _settings_text(stage1_settings(config, base)):
+            return True
+        if seed is not None and any(
+            settings == _settings_text(stage2_settings(config, base, preset, seed)) for preset in PRESETS
+        ):
+            return True
+    return False
+
+
 def carry_runs(config: ExperimentConfig, variants: list[str] | None = None) -> list[Path]:
-    """Copy every run in ``out_dir/runs/`` that the current training code made, finished or not, to
+    """Copy every run in ``out_dir/runs/`` that the current config asks for (:func:`_asked_for`), finished or not, to
     ``results_dir/runs/`` (the main config's and the named variants', default all) to be committed; returns them."""
     _check_names("variants", variants, [v.name for v in config.paper.variants])
     carried = []
@@ -210,8 +226,8 @@ def carry_runs(config: ExperimentConfig, variants: list[str] | None = None) -> l
             made_by = run / "settings.json"
             if run.is_symlink() or not made_by.is_file():
                 continue  # a run shared with the main config is carried there
-            if json.loads(made_by.read_text()).get("code") != training_digest():
-                continue
+            if not _asked_for(cfg, made_by.read_text()):
+                continue  # older code or an older config: nothing would resume it
             if _carry(run, target := _carried(cfg, run)):
                 carried.append(target)
     return carried

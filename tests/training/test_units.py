@@ -614,6 +614,33 @@ def test_a_run_is_carried_only_when_the_same_settings_made_it_and_it_is_further_
     assert not _carry(tmp_path / "absent", committed)
 
 
+def test_carry_commits_only_the_runs_the_config_asks_for_now(tmp_path: Path) -> None:
+    from nmp.training.pipeline import _settings_text, carry_runs
+    from nmp.training.stage1 import stage1_settings
+    from nmp.training.stage2 import stage2_settings
+
+    config = load_config(REPO / "configs" / "tiny.toml")
+    config = config.model_copy(update={"out_dir": tmp_path / "out", "results_dir": tmp_path / "results"})
+    config = config.model_copy(update={"paper": config.paper.model_copy(update={"capacity_control": False})})
+    base = config.bases[0]
+    older = config.model_copy(update={"stage1": config.stage1.model_copy(update={"epochs": config.stage1.epochs + 1})})
+
+    def run(name: str, settings: dict) -> None:
+        folder = config.out_dir / "runs" / name
+        folder.mkdir(parents=True)
+        (folder / "settings.json").write_text(_settings_text(settings))
+        (folder / "model.pt").write_bytes(b"weights")
+
+    run("stage1-now", stage1_settings(config, base))
+    run("stage2-now", stage2_settings(config, base, "c2p", 1))
+    run("stage1-older-config", stage1_settings(older, base))  # the same code, a stage 1 the config no longer trains
+    run("stage2-older-config", stage2_settings(older, base, "c2p", 1))
+    run("stage2-older-code", {**stage2_settings(config, base, "gru", 0), "code": "0" * 16})
+    carried = carry_runs(config, variants=[])
+    assert sorted(p.name for p in carried) == ["stage1-now", "stage2-now"]
+    assert sorted(p.name for p in (config.results_dir / "runs").iterdir()) == ["stage1-now", "stage2-now"]
+
+
 def _change_rows(stale: list[float], fresh: list[float], baseline: list[float]) -> dict:
     return {
         str(j): {"nmp": {"miou": s}, "nmp_fresh": {"miou": f}, "baseline": {"miou": b}}
