@@ -105,27 +105,26 @@ class Epochs(Table):
         return "\n".join(lines), [finding]
 
     def plots(self, record: dict[str, Any], folder: Path) -> list[Path]:
-        fig, ax = plt.subplots(figsize=(4.8, 3.4))
-        groups = sorted({budget(r)[0] for r in record["results"].values()})
-        for stage1 in groups:  # one curve per stage-1 length, over stage 2's
-            rows = sorted(
-                (r for r in record["results"].values() if budget(r)[0] == stage1),
-                key=lambda r: r["epochs"],
-            )
-            epochs = [r["epochs"] for r in rows]
-            label = f", stage 1 {stage1}" if stage1 and len(groups) > 1 else ""
-            if any(epochs_validation(r) is not None for r in rows):
-                ax.plot(epochs, [epochs_validation(r) for r in rows], marker="o", label=f"+NMP, validation mean{label}")
-            ax.plot(
-                epochs,
-                [r["exact"]["methods"]["nmp"]["miou"] for r in rows],
-                marker="s",
-                label=f"+NMP, test areas{label}",
-            )
-        ax.set_xlabel("stage-2 epochs")
-        ax.set_ylabel("mIoU")
-        ax.set_title("Table E: stage-1 and stage-2 epochs", fontsize=9)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        # One panel per stage swept, the other stage held: the validation mean the choice is made on, +NMP and the
+        # matched baseline, so a longer stage that lifts one and not the other shows.
+        rows = [r for r in record["results"].values() if epochs_validation(r) is not None]
+        fig, axes = plt.subplots(1, 2, figsize=(8.0, 3.4), sharey=True)
+        for ax, swept in zip(axes, (1, 0)):  # budget() index: 1 stage 2, 0 stage 1
+            held = 1 - swept
+            for value in sorted({budget(r)[held] for r in rows}):
+                line = sorted((r for r in rows if budget(r)[held] == value), key=lambda r: budget(r)[swept])
+                if len({budget(r)[swept] for r in line}) < 2:
+                    continue
+                x = [budget(r)[swept] for r in line]
+                tag = f"stage {held + 1} {value}"
+                ax.plot(x, [epochs_validation(r) for r in line], marker="o", label=f"+NMP, {tag}")
+                baseline = [epochs_validation({"validation": r.get("validation_baseline")}) for r in line]
+                ax.plot(x, baseline, marker="s", linestyle="--", label=f"matched baseline, {tag}")
+            ax.set_xlabel(f"stage-{swept + 1} epochs")
+            ax.grid(alpha=0.3)
+            if ax.lines:
+                ax.legend(fontsize=7)
+        axes[0].set_ylabel("validation mean mIoU")
+        fig.suptitle("Table E: stage-1 and stage-2 epochs (real-road validation sets)", fontsize=9)
         fig.tight_layout()
         return [save(fig, folder / "epochs.png")]
