@@ -201,7 +201,10 @@ def _asked_for(config: ExperimentConfig, settings: str) -> bool:
     """Whether a run's ``settings.json`` is one that ``config`` asks for now: a stage 1 of one of its bases, or a
     stage 2 on one with any preset at the seed it records — so a run of the current code under an older config (a
     shorter stage 1, say) is not committed as if a fresh machine could resume it."""
-    seed = json.loads(settings).get("stage2_seed")
+    try:
+        seed = json.loads(settings).get("stage2_seed")
+    except (ValueError, AttributeError):  # a torn or foreign settings.json: nothing the config asks for
+        return False
     for base in config.bases:
         if settings == _settings_text(stage1_settings(config, base)):
             return True

@@ -636,6 +636,9 @@ def test_carry_commits_only_the_runs_the_config_asks_for_now(tmp_path: Path) -> 
     run("stage1-older-config", stage1_settings(older, base))  # the same code, a stage 1 the config no longer trains
     run("stage2-older-config", stage2_settings(older, base, "c2p", 1))
     run("stage2-older-code", {**stage2_settings(config, base, "gru", 0), "code": "0" * 16})
+    torn = config.out_dir / "runs" / "torn"
+    torn.mkdir()
+    (torn / "settings.json").write_text('{"stage2_se')  # a write cut short: skipped, not a crash
     carried = carry_runs(config, variants=[])
     assert sorted(p.name for p in carried) == ["stage1-now", "stage2-now"]
     assert sorted(p.name for p in (config.results_dir / "runs").iterdir()) == ["stage1-now", "stage2-now"]
