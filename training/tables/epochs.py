@@ -20,6 +20,11 @@ def epochs_validation(row: dict[str, Any]) -> float | None:
     return sum(sets.values()) / len(sets) if sets else None
 
 
+def epochs_validation_baseline(row: dict[str, Any]) -> float | None:
+    """A row's matched-baseline mIoU on the validation sets, their mean (None: none recorded)."""
+    return epochs_validation({"validation": row.get("validation_baseline")})
+
+
 def budget(row: dict[str, Any]) -> tuple[int, int]:
     """``(stage-1 epochs, stage-2 epochs)`` of a row (stage 1 0: a record made before it was recorded)."""
     return row.get("stage1_epochs") or 0, row["epochs"]
@@ -74,7 +79,7 @@ class Epochs(Table):
         for name, r in rows:
             methods = r["exact"]["methods"]
             cells = [fmt(r.get("validation", {}).get(s)) for s in sets]
-            baseline = epochs_validation({"validation": r.get("validation_baseline")})
+            baseline = epochs_validation_baseline(r)
             lines.append(
                 f"| {name} | {r.get('stage1_epochs') or '–'} | {r['epochs']} | "
                 + "".join(f"{c} | " for c in cells)
@@ -118,7 +123,7 @@ class Epochs(Table):
                 x = [budget(r)[swept] for r in line]
                 tag = f"stage {held + 1} {value}"
                 ax.plot(x, [epochs_validation(r) for r in line], marker="o", label=f"+NMP, {tag}")
-                baseline = [epochs_validation({"validation": r.get("validation_baseline")}) for r in line]
+                baseline = [epochs_validation_baseline(r) for r in line]
                 ax.plot(x, baseline, marker="s", linestyle="--", label=f"matched baseline, {tag}")
             ax.set_xlabel(f"stage-{swept + 1} epochs")
             ax.grid(alpha=0.3)
