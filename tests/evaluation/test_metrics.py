@@ -34,15 +34,28 @@ def test_intersections_and_unions_are_summed_over_frames_not_averaged() -> None:
 
 
 def test_a_class_absent_from_gt() -> None:
-    """Absent from GT and never predicted: no IoU (NaN) and left out of mIoU; predicted anyway: IoU 0."""
+    """A class with no GT cell in the set has no IoU and is left out of mIoU, predicted or not."""
     acc = IoUAccumulator()
     gt = _masks([[1, 1, 0, 0]], [[0, 0, 0, 0]], [[0, 0, 1, 0]])
     acc.add(_masks([[1, 1, 0, 0]], [[0, 0, 0, 0]], [[0, 0, 1, 0]]), gt)
     assert math.isnan(acc.iou()["crossing"])
     assert acc.miou() == pytest.approx(100.0)  # the mean of divider and boundary only
+    assert acc.summary()["false_positives_crossing"] == 0
     acc.add(_masks([[0, 0, 0, 0]], [[1, 0, 0, 0]], [[0, 0, 0, 0]]), _masks([[0] * 4], [[0] * 4], [[0] * 4]))
-    assert acc.iou()["crossing"] == 0.0  # a false positive of an absent class counts against it
-    assert acc.miou() == pytest.approx(200 / 3)
+    assert math.isnan(acc.iou()["crossing"])  # still absent from GT: one false-positive cell does not add a class
+    assert acc.miou() == pytest.approx(100.0)
+    assert acc.false_positives() == {"crossing": 1}  # reported beside, where IoU cannot count it
+    assert "false_positives_divider" not in acc.summary()
+
+
+def test_methods_on_one_set_are_averaged_over_the_same_classes() -> None:
+    """The class set follows the GT only: a method that predicts an absent class is not scored on more classes."""
+    gt = _masks([[1, 1, 0, 0]], [[0, 0, 0, 0]], [[0, 0, 1, 1]])
+    quiet, noisy = IoUAccumulator(), IoUAccumulator()
+    quiet.add(_masks([[1, 0, 0, 0]], [[0, 0, 0, 0]], [[0, 0, 1, 1]]), gt)
+    noisy.add(_masks([[1, 0, 0, 0]], [[0, 0, 0, 1]], [[0, 0, 1, 1]]), gt)
+    assert quiet.miou() == pytest.approx((50 + 100) / 2) == noisy.miou()
+    assert (quiet.false_positives(), noisy.false_positives()) == ({"crossing": 0}, {"crossing": 1})
 
 
 def test_shape_mismatch_is_refused() -> None:
