@@ -274,6 +274,21 @@ def test_status_names_the_steps_still_to_run_and_writes_nothing(tiny, tmp_path, 
     assert not (fresh / "runs").exists()  # only the pipelines' logs are written, beside the runs
 
 
+def test_status_names_a_missing_rows_validation_steps_too(tiny, tmp_path, capsys) -> None:
+    """A Table 7 row missing its test-area step still names its validation steps (they are made with it)."""
+    config_path, out = tiny
+    fresh = tmp_path / "status"
+    shutil.copytree(out / "results", fresh / "results")
+    steps = fresh / "results" / "variants" / "res-1.2" / "steps"
+    for name in ("geometric-nmp-s0-straight", "geometric-nmp-s0-second"):
+        (steps / f"{name}.json").unlink()
+    config = fresh / "tiny.toml"
+    config.write_text(config_path.read_text().replace(f'out_dir = "{out}"', f'out_dir = "{fresh}"'))
+    assert nmp_train(["status", "--config", str(config), "--table", "table7"]) == 0
+    line = capsys.readouterr().out.splitlines()[1]
+    assert "tiny-res-1.2: geometric-nmp-s0-straight" in line and "tiny-res-1.2: geometric-nmp-s0-second" in line
+
+
 def test_the_change_table_scores_stale_and_fresh_priors_on_the_changed_cells(tiny) -> None:
     _, out = tiny
     record = json.loads((out / "results" / "change" / "results.json").read_text())

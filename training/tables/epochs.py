@@ -49,9 +49,9 @@ class Epochs(Table):
         seed = pipeline.config.paper.seeds[0]
         out: dict[str, Any] = {}
         for name, pipe, base, res in pipeline.configurations(self.name):
+            scored = pipe.validation_step(base, seed)  # before a missing row is skipped: status names these steps too
             if res is None:
                 continue
-            scored = pipe.validation_step(base, seed)
             out[name] = {
                 "stage1_epochs": pipe.config.stage1.epochs,
                 "epochs": pipe.config.stage2.epochs,

@@ -75,18 +75,18 @@ class Table7(Table):
         for name, pipe, base, res in pipeline.configurations(self.name):
             vc = pipe.config
             storage = pipe.evaluate_more(self.name, base, vc.model.nmp_preset, seeds[0], vc.data)
+            validation: dict[str, dict[str, dict[str, float]]] = {}
+            for seed in seeds:  # asked for before a missing row is skipped, so that status names these steps too
+                for vname, v in pipe.validation_step(base, seed).items():
+                    validation.setdefault(vname, {})[str(seed)] = {
+                        m: v["exact"]["methods"][m]["miou"] for m in ("baseline", "nmp", "nmp_no_prior")
+                    }
             if res is None or storage is None:
                 continue
             by_seed = {str(seeds[0]): res}
             for seed in seeds[1:]:
                 if (more := pipeline.configuration_step(pipe, base, seed)) is not None:
                     by_seed[str(seed)] = more
-            validation: dict[str, dict[str, dict[str, float]]] = {}
-            for seed in seeds:
-                for vname, v in pipe.validation_step(base, seed).items():
-                    validation.setdefault(vname, {})[str(seed)] = {
-                        m: v["exact"]["methods"][m]["miou"] for m in ("baseline", "nmp", "nmp_no_prior")
-                    }
             out[name] = {
                 "resolution_m": vc.model.resolution_m,
                 "validation": validation,
