@@ -269,6 +269,7 @@ class Pipeline:
         self.timings: dict[str, float] = {}
         self.code = code_digest()
         self._control: Pipeline | None = None
+        self._siblings: dict[str, Pipeline] = {}  # variants whose stage 1 others share (:meth:`_stage1_owner`)
         if main is None:
             tables.check_variants(config)  # a variant of a table that takes none fails now, not after training
 
@@ -305,13 +306,12 @@ class Pipeline:
         return self.timed(f"data {data.name}", ensure_data, data, log=self.log)
 
     def train_stage1(self, base: BaseModelSpec) -> Path:
-        main = self.main
-        main_base = main.config.base(base.name) if main is not None else None
-        if main_base is not None and stage1_settings(self.config, base) == stage1_settings(main.config, main_base):
+        owner = self._stage1_owner(base)
+        if owner is not self:
             # the same stage 1 (a variant of stage 2 only): link its run and the frozen encoder's feature caches
-            main.train_stage1(main_base)
-            _share(self.config.run_dir(base.name, "stage1"), main.config.run_dir(base.name, "stage1"))
-            _share(self.config.out_dir / "features" / base.name, main.config.out_dir / "features" / base.name)
+            owner.train_stage1(owner.config.base(base.name))
+            _share(self.config.run_dir(base.name, "stage1"), owner.config.run_dir(base.name, "stage1"))
+            _share(self.config.out_dir / "features" / base.name, owner.config.out_dir / "features" / base.name)
             return self.run_path(base, "stage1")
         for data in (self.config.data, *self.config.train_also):
             self.data(data)
@@ -320,6 +320,35 @@ class Pipeline:
         run = self.config.run_dir(base.name, "stage1")
         _carry(run, _carried(self.config, run), settings)  # to be committed
         return path
+
+    def _stage1_owner(self, base: BaseModelSpec) -> Pipeline:
+        """Whose run this pipeline's stage 1 of ``base`` is: the main config's where the settings are the same; else,
+        of the variants with these settings (config order), the first with it finished (here or committed), else the
+        first. Variants that leave the main config only after a stage 1 of their own (the epochs table's stage-2
+        rows on `stage1-4`'s) train it once between them, not once each."""
+        main = self.main
+        settings = stage1_settings(self.config, base)
+        if main is None or stage1_settings(main.config, main.config.base(base.name)) == settings:
+            return main or self
+        same = [
+            cfg
+            for v in main.config.paper.variants
+            if stage1_settings(cfg := main.config.variant(v), cfg.base(base.name)) == settings
+        ]
+        text = _settings_text(settings)
+
+        def finished(cfg: ExperimentConfig) -> bool:  # its own run, not a link to another's
+            run = cfg.run_dir(base.name, "stage1")
+            return any(_progress(r, text) == math.inf and not r.is_symlink() for r in (run, _carried(cfg, run)))
+
+        owner = next((cfg for cfg in same if finished(cfg)), same[0] if same else self.config)
+        if owner.name == self.config.name:
+            return self
+        if owner.name not in main._siblings:
+            main._siblings[owner.name] = Pipeline(
+                owner, progress=self.progress, partial=self.partial, main=main, bases=self.run_bases
+            )
+        return main._siblings[owner.name]
 
     def _restore(self, base: BaseModelSpec, stage: str, settings: dict[str, Any]) -> str:
         """Carry the committed run of ``stage`` back if it is further on than this machine's; its settings text."""

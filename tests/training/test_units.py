@@ -330,6 +330,41 @@ def test_a_variant_shares_the_main_stage1_only_when_its_base_is_the_same(tmp_pat
     assert not (tmp_path / "out" / "variants" / "cheap" / "runs" / f"{base}-stage1").exists()
 
 
+def test_variants_with_one_stage1_apart_from_the_main_train_it_once(tmp_path, monkeypatch) -> None:
+    """epochs-2 / 4 / 6 and stage1-4 share a 4-epoch stage 1 that is not the main one: one of them trains it and
+    the rest link it — the one that has it finished (here or committed), else the first in config order."""
+    from nmp.training import pipeline as pl
+    from nmp.training.stage1 import stage1_settings
+
+    config = load_config(
+        REPO / "configs" / "paper.toml", out_dir=str(tmp_path / "out"), results_dir=str(tmp_path / "results")
+    )
+    variants = {v.name: config.variant(v) for v in config.paper.variants}
+    four = ["epochs-2", "epochs-4", "epochs-6", "stage1-4"]
+    base = config.base(config.paper.ablation_base)
+    assert len({json.dumps(stage1_settings(variants[n], base), sort_keys=True, default=str) for n in four}) == 1
+
+    def owners(main: pl.Pipeline) -> set[str]:
+        return {pl.Pipeline(variants[n], progress=False, main=main)._stage1_owner(base).config.name for n in four}
+
+    assert owners(pl.Pipeline(config, progress=False)) == {"paper-epochs-2"}  # none made yet: the first
+    committed = variants["stage1-4"].results_dir / "runs" / f"{base.name}-stage1"
+    committed.mkdir(parents=True)
+    (committed / "settings.json").write_text(pl._settings_text(stage1_settings(variants["stage1-4"], base)))
+    (committed / "model.pt").write_bytes(b"weights")
+    trained: list[str] = []
+    monkeypatch.setattr(pl, "train_stage1", lambda cfg, base, progress: trained.append(cfg.name))
+    monkeypatch.setattr(pl, "ensure_data", lambda data, log=None: data.path)
+    main = pl.Pipeline(config, progress=False)
+    assert owners(main) == {"paper-stage1-4"}  # the one committed finished
+    for name in four:
+        pl.Pipeline(variants[name], progress=False, main=main).train_stage1(base)
+    assert set(trained) == {"paper-stage1-4"}
+    link = variants["epochs-2"].run_dir(base.name, "stage1")
+    assert link.is_symlink() and link.resolve() == variants["stage1-4"].run_dir(base.name, "stage1").resolve()
+    assert (link / "model.pt").read_bytes() == b"weights"  # carried back from the commit, then shared
+
+
 def test_a_variant_shares_the_main_baseline_when_only_prior_settings_differ(tmp_path, monkeypatch) -> None:
     from nmp.training import pipeline as pl
     from nmp.training.config import VariantSpec, load_config
