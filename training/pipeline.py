@@ -308,7 +308,7 @@ class Pipeline:
     def train_stage1(self, base: BaseModelSpec) -> Path:
         owner = self._stage1_owner(base)
         if owner is not self:
-            # the same stage 1 (a variant of stage 2 only): link its run and the frozen encoder's feature caches
+            # the main config's stage 1 or a sibling variant's: link its run and its frozen encoder's feature caches
             owner.train_stage1(owner.config.base(base.name))
             _share(self.config.run_dir(base.name, "stage1"), owner.config.run_dir(base.name, "stage1"))
             _share(self.config.out_dir / "features" / base.name, owner.config.out_dir / "features" / base.name)
