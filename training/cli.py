@@ -45,8 +45,14 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bars (logs only)")
 
 
+def add_seeds_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--seeds", type=int, nargs="+", metavar="SEED", help="only these stage-2 seeds (overrides [paper] seeds)"
+    )
+
+
 def config_from_args(args: argparse.Namespace) -> ExperimentConfig:
-    config = load_config(args.config, out_dir=args.out_dir, threads=args.threads)
+    config = load_config(args.config, out_dir=args.out_dir, threads=args.threads, seeds=getattr(args, "seeds", None))
     if config.threads:
         torch.set_num_threads(config.threads)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s", stream=sys.stderr)
@@ -143,6 +149,7 @@ def _parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("paper", help="the paper tables into results_dir (results/paper/<table>/), skips current ones")
     add_common_arguments(p)
+    add_seeds_argument(p)
     p.add_argument("--table", action="append", choices=names(), help="only this table (repeatable; default: all)")
     p.add_argument(
         "--partial",
@@ -161,6 +168,7 @@ def _parser() -> argparse.ArgumentParser:
     p.set_defaults(run=_cmd_tables)
     st = sub.add_parser("status", help="per table: current or not, and the steps still to run; trains nothing")
     add_common_arguments(st)
+    add_seeds_argument(st)
     st.add_argument("--table", action="append", choices=names(), help="only this table (repeatable; default: all)")
     st.set_defaults(run=_cmd_status)
     c = sub.add_parser(

@@ -410,8 +410,9 @@ def _rendered_alike(datasets: list[dict[str, Any]], shared: dict[str, Any], vari
     ]
 
 
-def load_config(path: str | Path, **overrides: Any) -> ExperimentConfig:
-    """Read and validate a TOML experiment file; ``overrides`` replace top-level keys (e.g. ``out_dir``)."""
+def load_config(path: str | Path, *, seeds: list[int] | None = None, **overrides: Any) -> ExperimentConfig:
+    """Read and validate a TOML experiment file; ``overrides`` replace top-level keys (e.g. ``out_dir``), ``seeds``
+    the ``[paper]`` stage-2 seeds (a run of one seed of a three-seed config names the committed config file)."""
     path = Path(path)
     try:
         raw = tomllib.loads(path.read_text())
@@ -420,6 +421,8 @@ def load_config(path: str | Path, **overrides: Any) -> ExperimentConfig:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
     raw.update({k: v for k, v in overrides.items() if v is not None})
+    if seeds is not None:
+        raw["paper"] = {**raw.get("paper", {}), "seeds": seeds}
     try:
         return ExperimentConfig.model_validate(raw)
     except ValidationError as exc:

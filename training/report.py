@@ -28,6 +28,8 @@ __all__ = [
     "LABEL",
     "METRICS",
     "NO_PRIOR_MARGIN",
+    "NO_PRIOR_SEED_MARGIN",
+    "NO_PRIOR_TARGET",
     "PRESET_LABEL",
     "bar_chart",
     "evaluation_markdown",
@@ -37,6 +39,8 @@ __all__ = [
     "mean_std",
     "ms",
     "no_prior_gap",
+    "no_prior_gaps",
+    "no_prior_met",
     "paper_summary",
     "save",
     "seed_values",
@@ -54,7 +58,14 @@ LABEL = {
     "capacity_control": "capacity-matched control (+NMP trained and run with no prior)",
 }
 METRICS = [*(f"iou_{c}" for c in CLASSES), "miou"]
-NO_PRIOR_MARGIN = 0.5  # the no-prior control: +NMP without a prior ≥ matched baseline − 0.5 mIoU
+# The no-prior control: +NMP without a prior ≥ matched baseline − 0.2 mIoU over the seeds, and every seed − 0.5
+NO_PRIOR_MARGIN, NO_PRIOR_SEED_MARGIN = 0.2, 0.5
+NO_PRIOR_TARGET = f"target: mean ≥ −{NO_PRIOR_MARGIN:g}, every seed ≥ −{NO_PRIOR_SEED_MARGIN:g}"
+
+
+def no_prior_met(gaps: list[float]) -> bool:
+    """Whether the no-prior control's gaps (one per seed) meet :data:`NO_PRIOR_TARGET`."""
+    return bool(gaps) and mean_std(gaps)[0] >= -NO_PRIOR_MARGIN and min(gaps) >= -NO_PRIOR_SEED_MARGIN
 
 
 def mean_std(values: list[float | None]) -> tuple[float, float]:
@@ -80,9 +91,14 @@ def seed_values(per_seed: dict[str, Any], method: str, metric: str = "miou", gro
     return [r[group].get(method, {}).get(metric) for r in per_seed.values()]
 
 
+def no_prior_gaps(per_seed: dict[str, Any]) -> list[float]:
+    """The no-prior control: +NMP without a prior minus the matched baseline (mIoU), one per seed."""
+    return [r["no_prior_vs_baseline"]["miou"] for r in per_seed.values()]
+
+
 def no_prior_gap(per_seed: dict[str, Any]) -> float:
-    """The no-prior control: +NMP without a prior minus the matched baseline (mIoU), mean over the seeds."""
-    return mean_std([r["no_prior_vs_baseline"]["miou"] for r in per_seed.values()])[0]
+    """:func:`no_prior_gaps`, mean over the seeds."""
+    return mean_std(no_prior_gaps(per_seed))[0]
 
 
 def header(record: dict[str, Any], title: str) -> list[str]:
@@ -238,23 +254,40 @@ def evaluation_markdown(results: dict[str, dict[str, Any]], title: str) -> str:
 
 
 def _no_prior_limitation(table1: dict[str, Any]) -> list[str]:
-    """Where no prior exists yet: +NMP against its matched baseline over Table 1's rows (the no-prior control)."""
-    gaps = {
-        f"{data} {base}": no_prior_gap(levels["exact"])
-        for data, per_base in table1["results"].items()
-        for base, levels in per_base.items()
-    }
+    """Where no prior is read: +NMP against its matched baseline over Table 1's rows, the outage and the first drive.
+
+    The no-prior control empties the prior for the whole drive (the tile service out); a first drive over an
+    unmapped road still fills the prior from its own frames, so it is told apart (``first_drive_vs_baseline``).
+    """
+
+    def over_rows(field: str) -> dict[str, float]:
+        return {
+            f"{data} {base}": mean_std([(r.get(field) or {}).get("miou") for r in levels["exact"].values()])[0]
+            for data, per_base in table1["results"].items()
+            for base, levels in per_base.items()
+        }
+
+    gaps = over_rows("no_prior_vs_baseline")
     if not gaps:
         return []
     lo, hi = min(gaps.values()), max(gaps.values())
-    where = "On a road with no prior yet (unmapped, or while the tile service is out),"
-    if lo >= -NO_PRIOR_MARGIN:
-        return [f"- {where} +NMP is within {NO_PRIOR_MARGIN:g} mIoU of its matched baseline ({lo:+.2f} to {hi:+.2f})."]
-    worst = min(gaps, key=gaps.get)
-    return [
-        f"- {where} +NMP is {lo:+.2f} to {hi:+.2f} mIoU against its matched baseline (mean over the seeds, Table 1; "
-        f"worst: {worst}): there the `*-baseline.pt` of the same base sees slightly better."
-    ]
+    where = "When the prior reads empty for the whole drive (the tile service out),"
+    rows = [levels["exact"] for per_base in table1["results"].values() for levels in per_base.values()]
+    if all(no_prior_met(no_prior_gaps(per_seed)) for per_seed in rows):
+        lines = [f"- {where} +NMP is {lo:+.2f} to {hi:+.2f} mIoU against its matched baseline ({NO_PRIOR_TARGET})."]
+    else:
+        worst = min(gaps, key=gaps.get)
+        lines = [
+            f"- {where} +NMP is {lo:+.2f} to {hi:+.2f} mIoU against its matched baseline (mean over the seeds, "
+            f"Table 1; worst: {worst}): there the `*-baseline.pt` of the same base sees slightly better."
+        ]
+    first = [v for v in over_rows("first_drive_vs_baseline").values() if not math.isnan(v)]
+    if first:
+        lines.append(
+            f"- On a first drive over an unmapped road (the prior holding only that drive's own frames) +NMP is "
+            f"{min(first):+.2f} to {max(first):+.2f} mIoU against its matched baseline."
+        )
+    return lines
 
 
 def _fusion(model: Any) -> str:
@@ -326,8 +359,8 @@ def write_model_card(path: Path, *, config: Any, table1: dict[str, Any], shipped
         "",
         "## Evaluation",
         "",
-        "See results/paper/table1/results.md (all datasets, seeds, localisation error levels). Exact poses, "
-        "first seed:",
+        f"All datasets, seeds and localisation error levels: `git show {table1['commit'][:7]}:"
+        f"{config.results_dir}/table1/results.md`. Exact poses, first seed:",
         "",
         "| data | base model | method | mIoU |",
         "|---|---|---|---|",

@@ -8,7 +8,8 @@ Four digests, each over the Python files that can change what it stamps (paths a
   through the project's packages.  An evaluation or report change leaves the runs current; a model change does not.
 * :func:`dataset_digest` — a rendered dataset: what ``sim.dataset`` and the world loaders import.
 * :func:`recipe_digest` — with :func:`code_digest`, every table: the orchestration that names a table's steps
-  (which seeds, variants, datasets), so a table that gains a step is made again; its finished steps are reused.
+  (which seeds, variants, datasets), read as syntax, so a table that gains a step is made again (its finished steps
+  are reused) and a comment makes nothing again.
 
 A paper table is a module of the registry ``training/tables/`` and holds both its recipe and its report.  The
 split follows what each part can change.  No table module is in :func:`code_digest`: a step's numbers do not depend
@@ -160,8 +161,10 @@ def _table_recipe(path: Path) -> str:
 @lru_cache
 def recipe_digest(root: Path = ROOT) -> str:
     """A digest of the orchestration that decides which evaluation steps make up each table: the pipeline, the
-    registry and each table's class less its reporting methods."""
-    h = hashlib.sha256(_digest([root / p for p in _RECIPE], root).encode())
+    registry and each table's class less its reporting methods, all as syntax (a comment re-makes no table)."""
+    h = hashlib.sha256()
+    for p in _RECIPE:
+        h.update(p.encode() + b"\0" + ast.unparse(ast.parse((root / p).read_text())).encode() + b"\0")
     for path in sorted((root / _TABLES).glob("*.py")):
         if path.name != "__init__.py":
             h.update(path.relative_to(root).as_posix().encode() + b"\0" + _table_recipe(path).encode() + b"\0")

@@ -127,7 +127,7 @@ def test_stage2_runs_share_stage1_and_ship(tiny) -> None:
     assert load_checkpoint(ship / "nmp.pt").meta.trained
     card = (ship / "MODEL_CARD.md").read_text()
     assert "| straight | geometric | +NMP |" in card and "commit" in card
-    assert "On a road with no prior yet" in card  # the no-prior control, stated whichever way it came out
+    assert "When the prior reads empty for the whole drive" in card  # the no-prior control, whichever way it came out
 
 
 def test_a_stage2_variant_shares_the_main_stage1_and_baseline(tiny) -> None:
@@ -498,7 +498,11 @@ def test_release_writes_the_checkpoints_and_their_model_card(tiny, tmp_path) -> 
     released = load_config(config)  # the card names every dataset trained on, and the fusion its preset switches on
     assert all(f"`{d.path}`" in card for d in (released.data, *released.train_also))
     assert f"fusion `{released.model.nmp_preset}` ({PRESET_LABEL[released.model.nmp_preset]}" in card
-    assert f"git show {json.loads((out / 'results' / 'table1' / 'results.json').read_text())['commit'][:7]}:" in card
+    made_at = json.loads((out / "results" / "table1" / "results.json").read_text())["commit"][:7]
+    pinned = f"git show {made_at}:{released.results_dir}/table1/results.md"
+    assert pinned in card and card.count("table1/results.md") == card.count(pinned)  # each link names its commit
+    # the outage (prior empty all drive) and the first drive over an unmapped road are two lines, not one
+    assert "When the prior reads empty for the whole drive" in card and "On a first drive over an unmapped road" in card
     # A config whose Table 1 is not made yet releases nothing
     fresh = tmp_path / "fresh"
     config.write_text(config.read_text().replace(f'out_dir = "{out}"', f'out_dir = "{fresh}"'))

@@ -134,6 +134,11 @@ def test_a_table_is_made_again_when_its_steps_change_not_its_page(tree: Path) ->
     _write(tree, "training/tables/t.py", table.replace("evaluate(0)", "evaluate(1)"))
     assert recipe_digest.__wrapped__(tree) != recipe and code_digest(tree) == code  # a step it is made of
     _write(tree, "training/tables/t.py", table)
+    _write(tree, "training/pipeline.py", "# how many steps\nSTEPS = 1  # one\n")
+    assert recipe_digest.__wrapped__(tree) == recipe  # the pipeline's comments
+    _write(tree, "training/pipeline.py", "STEPS = 2\n")
+    assert recipe_digest.__wrapped__(tree) != recipe  # the pipeline
+    _write(tree, "training/pipeline.py", "STEPS = 1\n")
     _write(tree, "training/tables/__init__.py", "class Table:\n    order = 1\n")
     assert recipe_digest.__wrapped__(tree) != recipe  # the registry
 

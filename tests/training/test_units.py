@@ -94,6 +94,21 @@ def test_config_errors_name_the_key(tmp_path: Path) -> None:
         load_config(tmp_path / "missing.toml")
 
 
+def test_seeds_given_on_the_command_line_are_the_config_with_those_seeds(tmp_path: Path) -> None:
+    """``--seeds 0`` is the committed config with ``seeds = [0]``: the same digest as that file, so the same table."""
+    from nmp.training.cli import _parser
+    from nmp.training.pipeline import config_digest
+
+    paper = REPO / "configs" / "paper.toml"
+    one = tmp_path / "paper-s0.toml"
+    one.write_text(paper.read_text().replace("seeds = [0, 1, 2]", "seeds = [0]"))
+    assert load_config(one).paper.seeds == [0] and load_config(paper).paper.seeds == [0, 1, 2]
+    assert config_digest(load_config(paper, seeds=[0])) == config_digest(load_config(one))
+    assert _parser().parse_args(["paper", "--config", str(paper), "--seeds", "0", "2"]).seeds == [0, 2]
+    with pytest.raises(ConfigError, match="paper.seeds"):
+        load_config(paper, seeds=[])
+
+
 def test_the_real_road_test_set_is_never_trained_on_and_dataset_names_are_unique(tmp_path: Path) -> None:
     tiny = (REPO / "configs" / "tiny.toml").read_text()
     bad = tmp_path / "bad.toml"

@@ -13,7 +13,7 @@ from nmp.sim.localization import PoseError
 from nmp.training.report import (
     LABEL,
     METRICS,
-    NO_PRIOR_MARGIN,
+    NO_PRIOR_TARGET,
     bar_chart,
     first_of,
     fmt,
@@ -21,6 +21,8 @@ from nmp.training.report import (
     mean_std,
     ms,
     no_prior_gap,
+    no_prior_gaps,
+    no_prior_met,
     plt,
     save,
     seed_values,
@@ -106,10 +108,10 @@ class Table1(Table):
                     )
                 no_prior = no_prior_gap(per_seed)
                 first, _ = mean_std([(r["first_drive_vs_baseline"] or {}).get("miou") for r in per_seed.values()])
-                ok = no_prior >= -NO_PRIOR_MARGIN
+                ok = no_prior_met(no_prior_gaps(per_seed))
                 targets.append(
                     f"- {data}, {base}: +NMP without a prior vs matched baseline {no_prior:+.2f} mIoU "
-                    f"(target ≥ −{NO_PRIOR_MARGIN}): **{'met' if ok else 'missed'}**; first drive (traversal 0, "
+                    f"({NO_PRIOR_TARGET}): **{'met' if ok else 'missed'}**; first drive (traversal 0, "
                     f"intra-trip prior only) {first:+.2f}."
                 )
             levels = list(first_of(per_base))

@@ -6,11 +6,18 @@ from pathlib import Path
 from typing import Any
 
 from nmp.contract.scene import CLASSES
-from nmp.training.report import LABEL, METRICS, bar_chart, header, mean_std, ms, seed_values
+from nmp.training.report import LABEL, METRICS, bar_chart, first_of, header, mean_std, ms, seed_values
 from nmp.training.tables import register_table
 from nmp.training.tables.table1 import Table1
 
-INTER_TARGET = 3.0  # the inter-trip target: inter-trip ≥ intra-trip + 3 mIoU
+# What earlier drives must add: inter-trip ≥ intra-trip + 3 mIoU on real road networks, + 4 on the
+# procedural cities, whose drives the model was trained on the like of.
+INTER_TARGET_REAL, INTER_TARGET_PROCEDURAL = 3.0, 4.0
+
+
+def inter_target(map_id: str) -> float:
+    """The inter-over-intra target of a test set, from its world's map id (``sim.procedural`` names its ``city-*``)."""
+    return INTER_TARGET_PROCEDURAL if map_id.startswith("city-") else INTER_TARGET_REAL
 
 
 @register_table
@@ -45,10 +52,11 @@ class Table4(Table1):
                     [r["methods"]["nmp_intra"]["miou"] - r["methods"]["baseline"]["miou"] for r in per_seed.values()]
                 )
                 lines.append(f"| {base} | inter − intra | | | | **{d:+.2f}** |")
+                target = inter_target(first_of(per_seed)["map_id"])
                 targets.append(
                     f"- {data}, {base}: intra-trip over matched baseline {intra:+.2f}; "
                     f"inter-trip over intra-trip {d:+.2f} "
-                    f"mIoU (target ≥ +{INTER_TARGET:g}): **{'met' if d >= INTER_TARGET else 'missed'}**."
+                    f"mIoU (target ≥ +{target:g}): **{'met' if d >= target else 'missed'}**."
                 )
             lines.append("")
         lines += ["## Targets", "", *targets, ""]

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Any
 
 from nmp.contract.wire import UPLINK_BUDGET_MB_PER_KM
 from nmp.training.evaluate_storage import measure_storage
-from nmp.training.report import LABEL, NO_PRIOR_MARGIN, fmt, header, mean_std, ms, plt, save, timings
+from nmp.training.report import LABEL, NO_PRIOR_TARGET, fmt, header, mean_std, ms, no_prior_met, plt, save, timings
 from nmp.training.tables import Table, register_table
 
 if TYPE_CHECKING:
@@ -165,13 +165,13 @@ class Table7(Table):
                 verdict += ", the default." if name == "main" else f", not the default ({ms(nmp['main'])})."
                 if no_prior_gap[name]:  # the choice is on +NMP; the no-prior control is stated beside it, not folded in
                     gap = mean_std(no_prior_gap[name])[0]
-                    met = "met" if gap >= -NO_PRIOR_MARGIN else "**missed**"
+                    met = "met" if no_prior_met(no_prior_gap[name]) else "**missed**"
                     others = ", ".join(
                         f"{o['resolution_m']:g} m {mean_std(no_prior[n])[0]:.2f}" for n, o in rows if n != name
                     )
                     control = (
                         f"- where there is no prior yet, {r['resolution_m']:g} m's +NMP is {gap:+.2f} mIoU against its "
-                        f"own matched baseline (the no-prior control's target ≥ −{NO_PRIOR_MARGIN:g}: {met}); "
+                        f"own matched baseline (the no-prior control, {NO_PRIOR_TARGET}: {met}); "
                         "in absolute terms its "
                         f"+NMP without a prior is {mean_std(no_prior[name])[0]:.2f} ({others} at the others)."
                     )
