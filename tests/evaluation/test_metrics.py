@@ -76,3 +76,18 @@ def test_changed_cells_count_only_inside_the_mask():
     s = acc.summary()
     assert s["iou_boundary"] == 50.0 and np.isnan(s["iou_divider"]) and s["miou"] == 50.0
     assert s["agreement"] == 50.0 and s["cells"] == 4 and s["frames"] == 1
+
+
+def test_agreement_counts_removed_cells_predicted_empty() -> None:
+    """A crossing removed: its changed cells hold no GT.  Predicting nothing there agrees with the new road;
+    still predicting the old crossing does not.  Half the changed cells still predicted: agreement 50 %."""
+    gt = np.zeros((3, 4, 4), dtype=bool)  # the crossing is gone
+    changed = np.zeros_like(gt)
+    changed[1, 1:3, :] = True  # where it was: 8 cells
+    pred = np.zeros_like(gt)
+    pred[1, 1, :] = True  # the old crossing still seen on 4 of them, the other 4 predicted empty
+    acc = ChangedCellsAccumulator()
+    assert acc.add(pred, gt, changed)
+    s = acc.summary()
+    assert s["cells"] == 8 and s["agreement"] == 50.0
+    assert np.isnan(s["iou_crossing"]) and s["false_positives_crossing"] == 4  # IoU cannot score it

@@ -129,3 +129,24 @@ def test_thresholds_are_configurable_and_validated() -> None:
         VectorAPAccumulator(thresholds=())
     with pytest.raises(ValueError):
         VectorAPAccumulator(spacing_m=0.0)
+
+
+def test_matching_follows_score_not_list_order() -> None:
+    """Two predictions on one GT line, the less confident listed first: the confident one (on the line) takes
+    it and the other is the false positive, ranked last: AP 100.  Matching in list order would make the
+    confident one the false positive, ranked first: AP 50."""
+    acc = VectorAPAccumulator()
+    acc.add([_line(0.05, score=0.5), _line(0.0, score=0.9)], [_line(0.0)])
+    assert acc.ap()["divider"] == pytest.approx({0.5: 100.0, 1.0: 100.0, 1.5: 100.0})
+
+
+def test_a_prediction_whose_nearest_gt_is_taken_is_a_false_positive() -> None:
+    """The protocol (module docstring, docs/vectors.md step 3): a prediction goes to its nearest GT instance
+    and is a false positive when that one is taken, even if another GT instance lies within the threshold.
+
+    GT lines at y = 0 and y = 1 m; predictions at y = 0 (score 0.9) and y = 0.05 m (0.8): the second's
+    nearest GT is taken by the first, so TP then FP over 2 GT: AP 50 at every threshold (falling back to
+    the 0.95 m-away GT at y = 1 would make it 100 at 1.0 and 1.5 m)."""
+    acc = VectorAPAccumulator()
+    acc.add([_line(0.0, score=0.9), _line(0.05, score=0.8)], [_line(0.0), _line(1.0)])
+    assert acc.ap()["divider"] == pytest.approx({0.5: 50.0, 1.0: 50.0, 1.5: 50.0})

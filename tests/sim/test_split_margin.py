@@ -1,7 +1,8 @@
 """The geography split keeps a gap: no train or test frame lies within the margin of the split line.
 
 Checked with plain geometry here (signed distance of each ego position to the line), not with
-``SplitLine.side_of``, on splits and a dataset the real code produces.
+``SplitLine.side_of``, on splits and a dataset the real code produces; ``side_of`` itself on points placed
+by hand either side of a line.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import numpy as np
 import pytest
 
 from nmp.contract.scene import load_scene
-from nmp.sim.dataset import DatasetConfig, plan_areas, write_dataset
+from nmp.sim.dataset import DatasetConfig, SplitLine, plan_areas, write_dataset
 from nmp.sim.drive import route_path
 from nmp.sim.example import straight_road
 
@@ -87,3 +88,25 @@ def test_dataset_frames_keep_the_margin(dataset: Path) -> None:
     # at_m is rounded to the millimetre in splits.json
     _assert_clear(distances, MARGIN_M - 1e-3, dataset.name)
     assert set(splits["train"]).isdisjoint(splits["test"] + splits["test_prior"])
+
+
+@pytest.mark.parametrize("axis", ["x", "y"])
+@pytest.mark.parametrize("test_side", [1, -1])
+def test_side_of_keeps_the_margin_on_both_sides(axis: str, test_side: int) -> None:
+    """Points within the margin of the line, on either side, belong to neither split; beyond it, to the split
+    of their side (the test side is ``test_side``, the train side the other)."""
+    line = SplitLine(axis=axis, at=100.0, test_side=test_side, margin_m=MARGIN_M)
+
+    def at(*offsets: float) -> np.ndarray:
+        """Points at signed ``offsets`` (m) from the line, positive towards the test side."""
+        along = 100.0 + test_side * np.asarray(offsets)
+        across = np.full_like(along, 7.0)
+        return np.stack([along, across] if axis == "x" else [across, along], axis=1)
+
+    for d in (0.5, 3.0, 8.0, 9.9):
+        assert line.side_of(at(d)) is None, f"{d} m on the test side"
+        assert line.side_of(at(-d)) is None, f"{d} m on the train side"
+    assert line.side_of(at(10.5, 30.0)) == "test"
+    assert line.side_of(at(-10.5, -30.0)) == "train"
+    assert line.side_of(at(-30.0, 30.0)) is None  # across the line
+    assert line.side_of(at(-30.0, -8.0)) is None  # one point within the margin

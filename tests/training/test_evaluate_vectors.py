@@ -202,3 +202,34 @@ def test_real_tiny_models_run_end_to_end(tmp_path: Path) -> None:
     for summary in out["methods"].values():
         assert summary["frames"] == out["frames"] and summary["gt_boundary"] > 0
         assert all(math.isnan(v) or 0.0 <= v <= 100.0 for k, v in summary.items() if k.startswith(("ap_", "map")))
+
+
+class Moderate(Decoder):
+    """The oracle with unconfident logits: the GT as ±0.4 (probabilities 0.60 / 0.40), not ±10."""
+
+    def decode(self, features: torch.Tensor) -> torch.Tensor:
+        return super().decode(features) * 0.04
+
+
+def test_moderate_logits_still_vectorise(tmp_path: Path) -> None:
+    """Vectorising thresholds the sigmoid of the logits: an oracle emitting logits ±0.4 still scores mAP 100
+    (the logits themselves, read as probabilities, would be below 0.5 everywhere)."""
+    refs = _refs()
+    data = Dataset(tmp_path, refs)
+    oracle = Moderate(data, "oracle")
+    first = torch.from_numpy(data.features(refs[0]).astype(np.float32))[None]
+    assert float(oracle.decode(first).abs().max()) == pytest.approx(0.4)
+    models = SimpleNamespace(base=oracle, baseline=oracle, nmp=Moderate(data, "oracle", True))
+    out = evaluate_vectors(models, data, data, refs, _later(refs), methods=("base", "baseline", "nmp"), progress=False)
+    for method in ("base", "baseline", "nmp"):
+        assert out["methods"][method]["map"] == pytest.approx(100.0), method
+
+
+def test_each_vector_method_is_scored_from_its_own_model(tmp_path: Path) -> None:
+    """Stage 1 blind, the matched baseline an oracle, +NMP blind: mAP 0 / 100 / 0."""
+    refs = _refs()
+    data = Dataset(tmp_path, refs)
+    models = _models(data, baseline="oracle", nmp="blind", base="blind")
+    out = evaluate_vectors(models, data, data, refs, _later(refs), methods=("base", "baseline", "nmp"), progress=False)
+    got = {m: out["methods"][m]["map"] for m in ("base", "baseline", "nmp")}
+    assert got == pytest.approx({"base": 0.0, "baseline": 100.0, "nmp": 0.0})

@@ -194,3 +194,97 @@ def test_iou_counts_the_whole_raster_far_ahead_and_far_behind(tmp_path: Path) ->
     _assert_rows(result["first_drive"], every, "first drive")
     _assert_rows(result["by_range"]["near"], dict.fromkeys(METHODS, 100.0), "range:near")
     _assert_rows(result["by_range"]["far"], dict.fromkeys(METHODS, 0.0), "range:far")
+
+
+class Fixed(StandIn):
+    """A model whose logits are the same ``3 × H × W`` tensor for every frame, whatever it sees."""
+
+    def __init__(self, config: Any, logits: torch.Tensor) -> None:
+        self.config = config
+        self.logits = logits
+
+    def fuse(self, current: torch.Tensor, prior: torch.Tensor) -> SimpleNamespace:
+        return SimpleNamespace(prior_next=current)
+
+    def decode(self, features: torch.Tensor) -> torch.Tensor:
+        return self.logits.expand(features.shape[0], *self.logits.shape).clone()
+
+
+def _fixed_models(config: Any, logits: torch.Tensor) -> SimpleNamespace:
+    return SimpleNamespace(base=Fixed(config, logits), baseline=Fixed(config, logits), nmp=Fixed(config, logits))
+
+
+def _evaluate_everywhere_gt(
+    tmp_path: Path, config: Any, logits: torch.Tensor, traversals: int = 2, **kwargs: Any
+) -> dict[str, Any]:
+    """``evaluate_models`` with GT every cell of every class, every method decoding ``logits``, later drives scored."""
+    refs = _refs(areas=1, traversals=traversals, frames=2)
+    gt = np.ones((3, *config.gt_bev.shape), dtype=bool)
+    cache = _write_cache(tmp_path / "cache", config, refs, gt)
+    scored = {r.scene for r in refs if r.traversal > 0}
+    models = _fixed_models(config, logits)
+    (result,) = evaluate_models(models, Dataset(), cache, refs, scored, progress=False, **kwargs).values()
+    return result
+
+
+def test_predictions_threshold_the_sigmoid_not_the_logits(tmp_path: Path) -> None:
+    """Logit +0.3 (probability 0.574) on half the columns, −0.3 (0.426) elsewhere, GT everywhere.
+
+    At threshold 0.5 the half is predicted: IoU 50; at 0.6 nothing is: IoU 0.  Thresholding the logits
+    themselves would predict nothing at 0.5.
+    """
+    config = tiny_config("nmp")
+    width = config.gt_bev.width
+    logits = torch.full((3, *config.gt_bev.shape), -0.3)
+    logits[..., : width // 2] = 0.3
+    assert float(torch.sigmoid(torch.tensor(0.3))) == pytest.approx(0.574, abs=1e-3)
+    half = _evaluate_everywhere_gt(tmp_path / "t05", config, logits, threshold=0.5)
+    _assert_rows(half["methods"], dict.fromkeys(METHODS, 50.0), "threshold 0.5")
+    none = _evaluate_everywhere_gt(tmp_path / "t06", config, logits, threshold=0.6)
+    _assert_rows(none["methods"], dict.fromkeys(METHODS, 0.0), "threshold 0.6")
+
+
+def test_each_class_is_scored_from_its_own_channel(tmp_path: Path) -> None:
+    """Divider predicted on 10 % of the columns, crossing on 30 %, boundary on 60 %; GT everywhere.
+
+    Per-class IoU 10 / 30 / 60 for every method, on the scored frames and on the first drive; classes read
+    from the wrong channels would swap them.
+    """
+    config = tiny_config("nmp")
+    width = config.gt_bev.width
+    logits = torch.full((3, *config.gt_bev.shape), -10.0)
+    for c, share in enumerate((0.1, 0.3, 0.6)):
+        logits[c][:, torch.from_numpy(_first(width, share))] = 10.0
+    result = _evaluate_everywhere_gt(tmp_path, config, logits)
+    for group in ("methods", "first_drive"):
+        for method in METHODS:
+            row = result[group][method]
+            got = (row["iou_divider"], row["iou_crossing"], row["iou_boundary"])
+            assert got == pytest.approx((10.0, 30.0, 60.0)), f"{group} {method}: {got}"
+            assert row["miou"] == pytest.approx(100.0 / 3)
+
+
+def test_iou_counts_the_edge_rows(tmp_path: Path) -> None:
+    """Predicted only on the first and the last row of the raster, GT everywhere: IoU = 2 rows / H rows.
+
+    An IoU that left out the raster's border rows would say 0.
+    """
+    config = tiny_config("nmp")
+    height = config.gt_bev.height
+    logits = torch.full((3, *config.gt_bev.shape), -10.0)
+    logits[:, [0, height - 1], :] = 10.0
+    result = _evaluate_everywhere_gt(tmp_path, config, logits)
+    every = dict.fromkeys(METHODS, 100.0 * 2 / height)
+    _assert_rows(result["methods"], every, "all scored frames")
+    _assert_rows(result["first_drive"], every, "first drive")
+
+
+def test_band_prior_takes_frames_with_five_earlier_traversals(tmp_path: Path) -> None:
+    """Six traversals of one area, two frames each, later ones scored: the ``0-30`` m band holds traversals
+    1–5 (10 frames); its ``band_prior`` row (≥ 5 earlier traversals in the prior) traversal 5 only (2 frames)."""
+    config = tiny_config("nmp")
+    logits = torch.full((3, *config.gt_bev.shape), 10.0)
+    result = _evaluate_everywhere_gt(tmp_path, config, logits, traversals=6, bands_m=(30.0,))
+    assert set(result["by_band"]) == set(result["by_band_prior"]) == {"0-30"}
+    assert {m: row["frames"] for m, row in result["by_band"]["0-30"].items()} == dict.fromkeys(METHODS, 10)
+    assert {m: row["frames"] for m, row in result["by_band_prior"]["0-30"].items()} == dict.fromkeys(METHODS, 2)

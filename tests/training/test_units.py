@@ -919,3 +919,23 @@ def test_the_paper_config_trains_both_stages_as_long_as_its_epochs_table_picks()
     chosen = record["results"][epochs_choice(record)]
     assert chosen["epochs"] == config.stage2.epochs
     assert chosen.get("stage1_epochs", config.stage1.epochs) == config.stage1.epochs  # older records: stage 1 as now
+
+
+def test_eval_scenes_all_replays_every_area_and_scores_later_traversals(tmp_path: Path) -> None:
+    """A held-out dataset (``areas="all"``): every traversal of every area replayed in chronological order,
+    each area's first traversal only building the prior (replayed, not scored)."""
+    from nmp.training.data import SimDataset
+
+    records = [
+        {"scene": f"scenes/a{a}-t{t}", "area": f"area-{a}", "traversal": t, "start_time": 10 * t + a}
+        for t in range(3)
+        for a in range(2)
+    ]
+    chronological = [r["scene"] for r in records]
+    splits = {"train": [], "test_prior": [], "test": [], "chronological": chronological}
+    (tmp_path / "splits.json").write_text(json.dumps(splits))
+    (tmp_path / "manifest.json").write_text(json.dumps({"map_id": "m", "traversals": records}))
+    replay, scored = SimDataset(tmp_path).eval_scenes("all")
+    assert replay == chronological
+    assert scored == {r["scene"] for r in records if r["traversal"] > 0}
+    assert {"scenes/a0-t0", "scenes/a1-t0"}.isdisjoint(scored) and len(scored) == 4
