@@ -75,18 +75,25 @@ def _logits(n: int, shape: tuple[int, int], columns: np.ndarray) -> torch.Tensor
     return out
 
 
-class Columns(StandIn):
-    """A model that predicts every class on a fixed set of GT columns, whatever it sees."""
+class Fixed(StandIn):
+    """A model whose logits are the same ``3 × H × W`` tensor for every frame, whatever it sees."""
 
-    def __init__(self, config: Any, columns: np.ndarray) -> None:
+    def __init__(self, config: Any, logits: torch.Tensor) -> None:
         self.config = config
-        self.columns = columns
+        self.logits = logits
 
     def fuse(self, current: torch.Tensor, prior: torch.Tensor) -> SimpleNamespace:
         return SimpleNamespace(prior_next=current)
 
     def decode(self, features: torch.Tensor) -> torch.Tensor:
-        return _logits(features.shape[0], self.config.gt_bev.shape, self.columns)
+        return self.logits.expand(features.shape[0], *self.logits.shape).clone()
+
+
+class Columns(Fixed):
+    """A model that predicts every class on a fixed set of GT columns, whatever it sees."""
+
+    def __init__(self, config: Any, columns: np.ndarray) -> None:
+        super().__init__(config, _logits(1, config.gt_bev.shape, columns)[0])
 
 
 class PriorSensitive(StandIn):
@@ -194,20 +201,6 @@ def test_iou_counts_the_whole_raster_far_ahead_and_far_behind(tmp_path: Path) ->
     _assert_rows(result["first_drive"], every, "first drive")
     _assert_rows(result["by_range"]["near"], dict.fromkeys(METHODS, 100.0), "range:near")
     _assert_rows(result["by_range"]["far"], dict.fromkeys(METHODS, 0.0), "range:far")
-
-
-class Fixed(StandIn):
-    """A model whose logits are the same ``3 × H × W`` tensor for every frame, whatever it sees."""
-
-    def __init__(self, config: Any, logits: torch.Tensor) -> None:
-        self.config = config
-        self.logits = logits
-
-    def fuse(self, current: torch.Tensor, prior: torch.Tensor) -> SimpleNamespace:
-        return SimpleNamespace(prior_next=current)
-
-    def decode(self, features: torch.Tensor) -> torch.Tensor:
-        return self.logits.expand(features.shape[0], *self.logits.shape).clone()
 
 
 def _fixed_models(config: Any, logits: torch.Tensor) -> SimpleNamespace:
