@@ -245,6 +245,11 @@ class VariantSpec(_Strict):
     stage1: dict[str, Any] = Field(default_factory=dict, description="Stage1Spec fields to replace (e.g. a budget)")
     stage2: dict[str, Any] = Field(default_factory=dict, description="Stage2Spec fields to replace")
     bases: list[str] | None = Field(None, description="base models to run (default: paper.ablation_base)")
+    seeds: list[int] | None = Field(
+        None,
+        min_length=1,
+        description="of [paper] seeds, those its rows take where its table scores several (Table 7); default: all",
+    )
     encoder_kwargs: dict[str, Any] = Field(
         default_factory=dict, description="encoder_kwargs of those bases to replace (e.g. a cheaper lift)"
     )
@@ -329,6 +334,9 @@ class ExperimentConfig(_Strict):
         if len(self.loss.pos_weight) != len(CLASSES):
             raise ValueError("loss.pos_weight needs one value per class")
         for v in self.paper.variants:  # a variant that cannot be built fails now too
+            first = self.paper.seeds[0]
+            if v.seeds is not None and first not in v.seeds:  # its first row is the main's first seed
+                raise ValueError(f"variant {v.name!r}: seeds {v.seeds} must hold [paper] seeds' first ({first})")
             self.variant(v)
         return self
 

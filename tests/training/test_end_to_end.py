@@ -289,6 +289,29 @@ def test_status_names_a_missing_rows_validation_steps_too(tiny, tmp_path, capsys
     assert "tiny-res-1.2: geometric-nmp-s0-straight" in line and "tiny-res-1.2: geometric-nmp-s0-second" in line
 
 
+def test_a_table7_variant_that_names_fewer_seeds_asks_for_those_alone(tiny, tmp_path, capsys) -> None:
+    """``seeds = [0]`` on a Table 7 variant: its other seeds' steps are not asked for (status names none), the main's
+    are; without it they are."""
+    config_path, out = tiny
+    fresh = tmp_path / "status"
+    shutil.copytree(out / "results", fresh / "results")
+    steps = fresh / "results" / "variants" / "res-1.2" / "steps"
+    gone = sorted(p.stem for p in steps.glob("geometric-nmp-s1-*.json"))
+    assert gone  # the test-area step and a validation step of seed 1
+    for name in gone:
+        (steps / f"{name}.json").unlink()
+    text = config_path.read_text().replace(f'out_dir = "{out}"', f'out_dir = "{fresh}"')
+    config = _written(fresh / "tiny.toml", text)
+    assert nmp_train(["status", "--config", str(config), "--table", "table7"]) == 0
+    line = capsys.readouterr().out.splitlines()[1]
+    assert all(f"tiny-res-1.2: {name}" in line for name in gone)
+    one_seed = 'name = "res-1.2"\ntable = "table7"\nseeds = [0]'
+    config = _written(fresh / "tiny.toml", text.replace('name = "res-1.2"\ntable = "table7"', one_seed))
+    assert nmp_train(["status", "--config", str(config), "--table", "table7"]) == 0
+    line = capsys.readouterr().out.splitlines()[1]
+    assert "tiny-res-1.2" not in line
+
+
 def test_the_change_table_scores_stale_and_fresh_priors_on_the_changed_cells(tiny) -> None:
     _, out = tiny
     record = json.loads((out / "results" / "change" / "results.json").read_text())

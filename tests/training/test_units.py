@@ -109,6 +109,19 @@ def test_seeds_given_on_the_command_line_are_the_config_with_those_seeds(tmp_pat
         load_config(paper, seeds=[])
 
 
+def test_a_variants_seeds_hold_the_first_seed(tmp_path: Path) -> None:
+    """A variant naming fewer seeds keeps the main's first: its first row is scored beside the main's first seed."""
+    tiny = (REPO / "configs" / "tiny.toml").read_text()
+    variant = 'name = "res-1.2"\ntable = "table7"'
+    assert variant in tiny
+    ok, bad = tmp_path / "ok.toml", tmp_path / "bad.toml"
+    ok.write_text(tiny.replace(variant, variant + "\nseeds = [0]"))
+    assert next(v for v in load_config(ok).paper.variants if v.name == "res-1.2").seeds == [0]
+    bad.write_text(tiny.replace(variant, variant + "\nseeds = [1]"))
+    with pytest.raises(ConfigError, match="must hold \\[paper\\] seeds' first"):
+        load_config(bad)
+
+
 def test_the_real_road_test_set_is_never_trained_on_and_dataset_names_are_unique(tmp_path: Path) -> None:
     tiny = (REPO / "configs" / "tiny.toml").read_text()
     bad = tmp_path / "bad.toml"

@@ -71,9 +71,13 @@ class Table7(Table):
         ``by_seed`` is the test areas' mIoU of every seed (matched baseline, +NMP, +NMP without a prior).
         """
         out: dict[str, Any] = {}
-        seeds = pipeline.config.paper.seeds
+        cfg = pipeline.config
+        # a variant may name fewer seeds (one over the uplink budget whatever it scores need not train three)
+        variant_seeds = {cfg.variant(v).name: v.seeds for v in cfg.paper.variants if v.table == self.name}
         for name, pipe, base, res in pipeline.configurations(self.name):
             vc = pipe.config
+            named = variant_seeds.get(vc.name)
+            seeds = [s for s in cfg.paper.seeds if named is None or s in named]
             storage = pipe.evaluate_more(self.name, base, vc.model.nmp_preset, seeds[0], vc.data)
             validation: dict[str, dict[str, dict[str, float]]] = {}
             for seed in seeds:  # asked for before a missing row is skipped, so that status names these steps too
