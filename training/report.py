@@ -260,20 +260,17 @@ def _no_prior_limitation(table1: dict[str, Any]) -> list[str]:
     unmapped road still fills the prior from its own frames, so it is told apart (``first_drive_vs_baseline``).
     """
 
-    def over_rows(field: str) -> dict[str, float]:
-        return {
-            f"{data} {base}": mean_std([(r.get(field) or {}).get("miou") for r in levels["exact"].values()])[0]
-            for data, per_base in table1["results"].items()
-            for base, levels in per_base.items()
-        }
-
-    gaps = over_rows("no_prior_vs_baseline")
+    rows = {
+        f"{data} {base}": levels["exact"]
+        for data, per_base in table1["results"].items()
+        for base, levels in per_base.items()
+    }
+    gaps = {name: no_prior_gap(per_seed) for name, per_seed in rows.items()}
     if not gaps:
         return []
     lo, hi = min(gaps.values()), max(gaps.values())
     where = "When the prior reads empty for the whole drive (the tile service out),"
-    rows = [levels["exact"] for per_base in table1["results"].values() for levels in per_base.values()]
-    if all(no_prior_met(no_prior_gaps(per_seed)) for per_seed in rows):
+    if all(no_prior_met(no_prior_gaps(per_seed)) for per_seed in rows.values()):
         lines = [f"- {where} +NMP is {lo:+.2f} to {hi:+.2f} mIoU against its matched baseline ({NO_PRIOR_TARGET})."]
     else:
         worst = min(gaps, key=gaps.get)
@@ -281,7 +278,10 @@ def _no_prior_limitation(table1: dict[str, Any]) -> list[str]:
             f"- {where} +NMP is {lo:+.2f} to {hi:+.2f} mIoU against its matched baseline (mean over the seeds, "
             f"Table 1; worst: {worst}): there the `*-baseline.pt` of the same base sees slightly better."
         ]
-    first = [v for v in over_rows("first_drive_vs_baseline").values() if not math.isnan(v)]
+    first = [
+        mean_std([(r.get("first_drive_vs_baseline") or {}).get("miou") for r in s.values()])[0] for s in rows.values()
+    ]
+    first = [v for v in first if not math.isnan(v)]
     if first:
         lines.append(
             f"- On a first drive over an unmapped road (the prior holding only that drive's own frames) +NMP is "
